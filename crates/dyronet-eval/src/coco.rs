@@ -1,0 +1,422 @@
+//! COCO bbox evaluation, identical to pycocotools' `COCOeval` (SPEC §6.1).
+//!
+//! [`CocoIndex`] is the prepared ground truth (built once, reusable across many result sets, which
+//! is what streaming sweeps need). [`CocoIndex::evaluate`] runs `evaluate()` + `accumulate()` and
+//! returns the `precision` / `recall` arrays; [`crate::summary`] turns them into the 12 stats.
+//!
+//! The algorithm is pycocotools' own, reorganised for speed without changing any arithmetic:
+//! detections are grouped per (category, image) with a stable counting sort, matched with one bit
+//! per IoU threshold, and the accumulation sorts each category once (the order restricted to the
+//! top-m of each image is the order of the top-m subset, because the sort key is a total order).
+
+use std::collections::HashMap;
+
+use dyronet_data::{CocoGt, Detection};
+use dyronet_geom::{coco_iou, Ltwh};
+use rayon::prelude::*;
+use serde::Serialize;
+
+use crate::params::Params;
+use crate::EvalError;
+
+/// `np.spacing(1)`.
+const EPS: f64 = f64::EPSILON;
+
+#[derive(Debug, Clone, Copy)]
+struct GtBox {
+    bbox: Ltwh,
+    /// The annotation's `area` field (used for the area ranges).
+    area: f64,
+    crowd: bool,
+    id: i64,
+}
+
+/// Prepared ground truth: GT grouped per (category, image) in file order, images and categories
+/// sorted by id as `COCOeval` sorts `imgIds` and `catIds`.
+#[derive(Debug, Clone)]
+pub struct CocoIndex {
+    params: Params,
+    img_ids: Vec<i64>,
+    img_pos: HashMap<i64, usize>,
+    cat_ids: Vec<i64>,
+    cat_pos: HashMap<i64, usize>,
+    /// Offsets into `gts` for key `k * n_img + i`.
+    gt_start: Vec<usize>,
+    gts: Vec<GtBox>,
+    /// Non-ignored GT count per (category, area range): `npig` of `accumulate`.
+    npig: Vec<usize>,
+}
+
+/// `precision` (T×R×K×A×M) and `recall` (T×K×A×M) exactly as `COCOeval.eval` holds them, in
+/// numpy C order, with −1 where a cell is undefined.
+#[derive(Debug, Clone, Serialize)]
+pub struct CocoEvaluation {
+    pub params: Params,
+    pub cat_ids: Vec<i64>,
+    pub num_images: usize,
+    /// Detections that took part (after dropping those of undeclared categories / images).
+    pub num_detections: usize,
+    #[serde(skip)]
+    pub precision: Vec<f64>,
+    #[serde(skip)]
+    pub recall: Vec<f64>,
+}
+
+impl CocoEvaluation {
+    pub fn dims(&self) -> (usize, usize, usize, usize, usize) {
+        let p = &self.params;
+        (p.iou_thrs.len(), p.rec_thrs.len(), self.cat_ids.len(), p.area_rngs.len(), p.max_dets.len())
+    }
+
+    #[inline]
+    pub fn precision_at(&self, t: usize, r: usize, k: usize, a: usize, m: usize) -> f64 {
+        let (_, nr, nk, na, nm) = self.dims();
+        self.precision[(((t * nr + r) * nk + k) * na + a) * nm + m]
+    }
+
+    #[inline]
+    pub fn recall_at(&self, t: usize, k: usize, a: usize, m: usize) -> f64 {
+        let (_, _, nk, na, nm) = self.dims();
+        self.recall[((t * nk + k) * na + a) * nm + m]
+    }
+}
+
+impl CocoIndex {
+    /// Prepare `gt` (already validated by [`CocoGt::validate`]) with the default parameters.
+    pub fn new(gt: &CocoGt) -> Result<Self, EvalError> {
+        Self::with_params(gt, Params::default())
+    }
+
+    pub fn with_params(gt: &CocoGt, params: Params) -> Result<Self, EvalError> {
+        params.check().map_err(EvalError::Params)?;
+        let mut img_ids: Vec<i64> = gt.images.iter().map(|i| i.id).collect();
+        img_ids.sort_unstable();
+        img_ids.dedup();
+        let mut cat_ids: Vec<i64> = gt.categories.iter().map(|c| c.id).collect();
+        cat_ids.sort_unstable();
+        cat_ids.dedup();
+        let img_pos: HashMap<i64, usize> = img_ids.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+        let cat_pos: HashMap<i64, usize> = cat_ids.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+        let n_img = img_ids.len();
+        let n_keys = cat_ids.len() * n_img;
+
+        // Stable counting sort of the annotations by (category, image): file order within a key.
+        let mut keys = Vec::with_capacity(gt.annotations.len());
+        for (j, a) in gt.annotations.iter().enumerate() {
+            let (Some(&i), Some(&k)) = (img_pos.get(&a.image_id), cat_pos.get(&a.category_id)) else {
+                return Err(EvalError::Invalid(format!(
+                    "annotations[{j}] (id {}) refers to an undeclared image or category",
+                    a.id
+                )));
+            };
+            keys.push(k * n_img + i);
+        }
+        let mut gt_start = vec![0usize; n_keys + 1];
+        for &key in &keys {
+            gt_start[key + 1] += 1;
+        }
+        for x in 0..n_keys {
+            gt_start[x + 1] += gt_start[x];
+        }
+        let mut fill = gt_start.clone();
+        let placeholder = GtBox { bbox: Ltwh::default(), area: 0.0, crowd: false, id: 0 };
+        let mut gts = vec![placeholder; keys.len()];
+        for (a, &key) in gt.annotations.iter().zip(&keys) {
+            let area = a.area.ok_or_else(|| EvalError::Invalid(format!("annotation id {} has no area", a.id)))?;
+            gts[fill[key]] = GtBox { bbox: Ltwh::from_array(a.bbox), area, crowd: a.iscrowd, id: a.id };
+            fill[key] += 1;
+        }
+        let n_area = params.area_rngs.len();
+        let mut npig = vec![0usize; cat_ids.len() * n_area];
+        for k in 0..cat_ids.len() {
+            for g in &gts[gt_start[k * n_img]..gt_start[(k + 1) * n_img]] {
+                for (a, rng) in params.area_rngs.iter().enumerate() {
+                    // `ignore` := iscrowd (COCOeval._prepare overwrites any `ignore` field).
+                    if !g.crowd && !rng.excludes(g.area) {
+                        npig[k * n_area + a] += 1;
+                    }
+                }
+            }
+        }
+        Ok(Self { params, img_ids, img_pos, cat_ids, cat_pos, gt_start, gts, npig })
+    }
+
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    pub fn cat_ids(&self) -> &[i64] {
+        &self.cat_ids
+    }
+
+    pub fn num_images(&self) -> usize {
+        self.img_ids.len()
+    }
+
+    /// Whether `image_id` is a ground-truth image.
+    pub fn has_image(&self, image_id: i64) -> bool {
+        self.img_pos.contains_key(&image_id)
+    }
+
+    /// `evaluate()` + `accumulate()`. Detections whose image or category is not in the ground truth
+    /// are dropped, as pycocotools' prepare step drops unknown categories (validate first with
+    /// [`dyronet_data::coco::check_detections`] to turn them into errors). An empty list is
+    /// evaluated as "no detections" (SPEC §6.1 project decision; pycocotools raises).
+    pub fn evaluate(&self, dets: &[Detection]) -> CocoEvaluation {
+        let n_img = self.img_ids.len();
+        let n_cat = self.cat_ids.len();
+        let max_det = self.params.max_det();
+
+        // Group the detections per (category, image), stable in file order.
+        let mut det_key: Vec<u32> = Vec::with_capacity(dets.len());
+        let mut det_start = vec![0u32; n_cat * n_img + 1];
+        for d in dets {
+            let key = match (self.img_pos.get(&d.image_id), self.cat_pos.get(&d.category_id)) {
+                (Some(&i), Some(&k)) => (k * n_img + i) as u32,
+                _ => u32::MAX,
+            };
+            if key != u32::MAX {
+                det_start[key as usize + 1] += 1;
+            }
+            det_key.push(key);
+        }
+        for x in 0..n_cat * n_img {
+            det_start[x + 1] += det_start[x];
+        }
+        let num_detections = det_start[n_cat * n_img] as usize;
+        let mut order = vec![0u32; num_detections];
+        {
+            let mut fill = det_start.clone();
+            for (j, &key) in det_key.iter().enumerate() {
+                if key != u32::MAX {
+                    order[fill[key as usize] as usize] = j as u32;
+                    fill[key as usize] += 1;
+                }
+            }
+        }
+        drop(det_key);
+
+        let per_cat: Vec<CategoryAccum> = (0..n_cat)
+            .into_par_iter()
+            .map(|k| {
+                let lo = det_start[k * n_img] as usize;
+                let hi = det_start[(k + 1) * n_img] as usize;
+                self.evaluate_category(k, dets, &order[lo..hi], &det_start[k * n_img..=(k + 1) * n_img], lo, max_det)
+            })
+            .collect();
+
+        let (nt, nr, na, nm) =
+            (self.params.iou_thrs.len(), self.params.rec_thrs.len(), self.params.area_rngs.len(), self.params.max_dets.len());
+        let mut precision = vec![-1.0; nt * nr * n_cat * na * nm];
+        let mut recall = vec![-1.0; nt * n_cat * na * nm];
+        for (k, acc) in per_cat.iter().enumerate() {
+            for a in 0..na {
+                for m in 0..nm {
+                    let Some(cell) = &acc.cells[a * nm + m] else { continue };
+                    for t in 0..nt {
+                        recall[((t * n_cat + k) * na + a) * nm + m] = cell.recall[t];
+                        for r in 0..nr {
+                            precision[(((t * nr + r) * n_cat + k) * na + a) * nm + m] = cell.precision[t * nr + r];
+                        }
+                    }
+                }
+            }
+        }
+        CocoEvaluation {
+            params: self.params.clone(),
+            cat_ids: self.cat_ids.clone(),
+            num_images: n_img,
+            num_detections,
+            precision,
+            recall,
+        }
+    }
+
+    /// Matching and accumulation for category `k`. `order` lists the category's detections grouped
+    /// by image (file order within an image); `starts` are the per-image offsets (absolute, minus
+    /// `base`).
+    fn evaluate_category(&self, k: usize, dets: &[Detection], order: &[u32], starts: &[u32], base: usize, max_det: usize) -> CategoryAccum {
+        let n_img = self.img_ids.len();
+        let p = &self.params;
+        let (nt, na, nm) = (p.iou_thrs.len(), p.area_rngs.len(), p.max_dets.len());
+
+        // Per kept detection slot (image order, then score order within the image).
+        let mut slot_score: Vec<f64> = Vec::with_capacity(order.len());
+        let mut slot_rank: Vec<u32> = Vec::with_capacity(order.len());
+        // Per area range, per slot: (true-positive bits, ignored bits), one bit per IoU threshold.
+        let mut masks: Vec<Vec<(u16, u16)>> = vec![Vec::with_capacity(order.len()); na];
+
+        let mut sorted: Vec<u32> = Vec::new();
+        let mut ious: Vec<f64> = Vec::new();
+        let mut gt_ig: Vec<bool> = Vec::new();
+        let mut gt_order: Vec<usize> = Vec::new();
+        let mut gt_used: Vec<bool> = Vec::new();
+        // Matching thresholds, pycocotools: `iou = min([t, 1 - 1e-10])`.
+        let thr: Vec<f64> = p.iou_thrs.iter().map(|&t| t.min(1.0 - 1e-10)).collect();
+
+        for i in 0..n_img {
+            let g = &self.gts[self.gt_start[k * n_img + i]..self.gt_start[k * n_img + i + 1]];
+            let d_lo = starts[i] as usize - base;
+            let d_hi = starts[i + 1] as usize - base;
+            if g.is_empty() && d_lo == d_hi {
+                continue;
+            }
+            // computeIoU: stable sort by descending score, keep the first maxDets[-1].
+            sorted.clear();
+            sorted.extend_from_slice(&order[d_lo..d_hi]);
+            sorted.sort_by(|&a, &b| desc(dets[a as usize].score, dets[b as usize].score));
+            sorted.truncate(max_det);
+            let nd = sorted.len();
+            let ng = g.len();
+            ious.clear();
+            for &di in &sorted {
+                let db = dets[di as usize].ltwh();
+                ious.extend(g.iter().map(|gb| coco_iou(db, gb.bbox, gb.crowd)));
+            }
+            for (rank, &di) in sorted.iter().enumerate() {
+                slot_score.push(dets[di as usize].score);
+                slot_rank.push(rank as u32);
+            }
+            for (a, rng) in p.area_rngs.iter().enumerate() {
+                // evaluateImg: `_ignore` = ignore (= iscrowd) or area outside the range; GTs
+                // stable-sorted so that non-ignored come first.
+                gt_ig.clear();
+                gt_ig.extend(g.iter().map(|gb| gb.crowd || rng.excludes(gb.area)));
+                gt_order.clear();
+                gt_order.extend((0..ng).filter(|&j| !gt_ig[j]));
+                gt_order.extend((0..ng).filter(|&j| gt_ig[j]));
+                let out = &mut masks[a];
+                let mut tp_bits = vec![0u16; nd];
+                let mut ig_bits = vec![0u16; nd];
+                if ng > 0 && nd > 0 {
+                    for (t, &t_iou) in thr.iter().enumerate() {
+                        gt_used.clear();
+                        gt_used.resize(ng, false);
+                        for d in 0..nd {
+                            let row = &ious[d * ng..(d + 1) * ng];
+                            let mut best = t_iou;
+                            let mut m: Option<usize> = None;
+                            for &gj in &gt_order {
+                                if gt_used[gj] && !g[gj].crowd {
+                                    continue;
+                                }
+                                if let Some(mj) = m {
+                                    if !gt_ig[mj] && gt_ig[gj] {
+                                        break;
+                                    }
+                                }
+                                if row[gj] < best {
+                                    continue;
+                                }
+                                best = row[gj];
+                                m = Some(gj);
+                            }
+                            if let Some(mj) = m {
+                                gt_used[mj] = true;
+                                if gt_ig[mj] {
+                                    ig_bits[d] |= 1 << t;
+                                }
+                                // dtMatches holds the GT's id; id 0 reads as "unmatched" (quirk).
+                                if g[mj].id != 0 {
+                                    tp_bits[d] |= 1 << t;
+                                }
+                            }
+                        }
+                    }
+                }
+                for (d, &di) in sorted.iter().enumerate() {
+                    let det_out = rng.excludes(dets[di as usize].ltwh().area());
+                    let mut ig = ig_bits[d];
+                    if det_out {
+                        // dtIg |= (dtm == 0) & outside-range
+                        ig |= !tp_bits[d] & ((1u32 << nt) - 1) as u16;
+                    }
+                    let tp = tp_bits[d] & !ig;
+                    out.push((tp, ig));
+                }
+            }
+        }
+
+        // accumulate: one stable order per category (score descending, then concatenation order).
+        let n = slot_score.len();
+        let mut by_score: Vec<u32> = (0..n as u32).collect();
+        by_score.sort_unstable_by(|&a, &b| desc(slot_score[a as usize], slot_score[b as usize]).then(a.cmp(&b)));
+
+        let nr = p.rec_thrs.len();
+        let mut cells: Vec<Option<Cell>> = vec![None; na * nm];
+        let mut compact: Vec<(u16, u16)> = Vec::with_capacity(n);
+        let mut rc: Vec<f64> = Vec::with_capacity(n);
+        let mut pr: Vec<f64> = Vec::with_capacity(n);
+        for a in 0..na {
+            let npig = self.npig[k * na + a];
+            if npig == 0 {
+                continue;
+            }
+            for (m, &md) in p.max_dets.iter().enumerate() {
+                compact.clear();
+                compact.extend(by_score.iter().filter(|&&s| (slot_rank[s as usize] as usize) < md).map(|&s| masks[a][s as usize]));
+                let mut cell = Cell { precision: vec![0.0; nt * nr], recall: vec![0.0; nt] };
+                for t in 0..nt {
+                    let bit = 1u16 << t;
+                    rc.clear();
+                    pr.clear();
+                    let (mut tp, mut fp) = (0u64, 0u64);
+                    for &(tpm, igm) in &compact {
+                        if igm & bit != 0 {
+                            // Ignored detections repeat the previous (rc, pr); skipping them changes
+                            // neither the envelope nor the first index reaching a recall threshold.
+                            continue;
+                        }
+                        if tpm & bit != 0 {
+                            tp += 1;
+                        } else {
+                            fp += 1;
+                        }
+                        let tpf = tp as f64;
+                        rc.push(tpf / npig as f64);
+                        pr.push(tpf / ((fp as f64 + tpf) + EPS));
+                    }
+                    cell.recall[t] = rc.last().copied().unwrap_or(0.0);
+                    for x in (1..pr.len()).rev() {
+                        if pr[x] > pr[x - 1] {
+                            pr[x - 1] = pr[x];
+                        }
+                    }
+                    // searchsorted(rc, recThrs, side='left'); past the end: 0 for the rest.
+                    let mut q = 0usize;
+                    for (r, &rt) in p.rec_thrs.iter().enumerate() {
+                        while q < rc.len() && rc[q] < rt {
+                            q += 1;
+                        }
+                        if q == rc.len() {
+                            break;
+                        }
+                        cell.precision[t * nr + r] = pr[q];
+                    }
+                }
+                cells[a * nm + m] = Some(cell);
+            }
+        }
+        CategoryAccum { cells }
+    }
+}
+
+/// Descending order as numpy's `argsort(-score)` sees it: `-0.0 == 0.0`, scores are finite.
+#[inline]
+fn desc(a: f64, b: f64) -> std::cmp::Ordering {
+    b.partial_cmp(&a).unwrap_or(std::cmp::Ordering::Equal)
+}
+
+#[derive(Debug, Clone)]
+struct Cell {
+    /// T×R
+    precision: Vec<f64>,
+    /// T
+    recall: Vec<f64>,
+}
+
+#[derive(Debug)]
+struct CategoryAccum {
+    /// A×M; `None` where `npig == 0` (the cell stays −1).
+    cells: Vec<Option<Cell>>,
+}
