@@ -163,6 +163,11 @@ impl CocoIndex {
     /// [`dyronet_data::coco::check_detections`] to turn them into errors). An empty list is
     /// evaluated as "no detections" (SPEC §6.1 project decision; pycocotools raises).
     pub fn evaluate(&self, dets: &[Detection]) -> CocoEvaluation {
+        self.evaluate_with(dets, DetArea::F64)
+    }
+
+    /// [`Self::evaluate`] with a choice of how a detection's area (for the area ranges) is formed.
+    pub fn evaluate_with(&self, dets: &[Detection], det_area: DetArea) -> CocoEvaluation {
         let n_img = self.img_ids.len();
         let n_cat = self.cat_ids.len();
         let max_det = self.params.max_det();
@@ -201,7 +206,7 @@ impl CocoIndex {
             .map(|k| {
                 let lo = det_start[k * n_img] as usize;
                 let hi = det_start[(k + 1) * n_img] as usize;
-                self.evaluate_category(k, dets, &order[lo..hi], &det_start[k * n_img..=(k + 1) * n_img], lo, max_det)
+                self.evaluate_category(k, dets, &order[lo..hi], &det_start[k * n_img..=(k + 1) * n_img], lo, max_det, det_area)
             })
             .collect();
 
@@ -235,7 +240,7 @@ impl CocoIndex {
     /// Matching and accumulation for category `k`. `order` lists the category's detections grouped
     /// by image (file order within an image); `starts` are the per-image offsets (absolute, minus
     /// `base`).
-    fn evaluate_category(&self, k: usize, dets: &[Detection], order: &[u32], starts: &[u32], base: usize, max_det: usize) -> CategoryAccum {
+    fn evaluate_category(&self, k: usize, dets: &[Detection], order: &[u32], starts: &[u32], base: usize, max_det: usize, det_area: DetArea) -> CategoryAccum {
         let n_img = self.img_ids.len();
         let p = &self.params;
         let (nt, na, nm) = (p.iou_thrs.len(), p.area_rngs.len(), p.max_dets.len());
@@ -325,7 +330,7 @@ impl CocoIndex {
                     }
                 }
                 for (d, &di) in sorted.iter().enumerate() {
-                    let det_out = rng.excludes(dets[di as usize].ltwh().area());
+                    let det_out = rng.excludes(det_area.of(&dets[di as usize]));
                     let mut ig = ig_bits[d];
                     if det_out {
                         // dtIg |= (dtm == 0) & outside-range
@@ -398,6 +403,28 @@ impl CocoIndex {
             }
         }
         CategoryAccum { cells }
+    }
+}
+
+/// How a detection's area is computed for the area-range test.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum DetArea {
+    /// `w * h` in f64: pycocotools' `loadRes` on a JSON results list.
+    #[default]
+    F64,
+    /// `w * h` rounded to f32: what `loadRes` computes when the sAP evaluators hand it float32
+    /// numpy boxes (`ann['area'] = bb[2] * bb[3]` on a float32 array).
+    F32,
+}
+
+impl DetArea {
+    #[inline]
+    #[allow(clippy::cast_possible_truncation)]
+    pub fn of(self, d: &Detection) -> f64 {
+        match self {
+            Self::F64 => d.bbox[2] * d.bbox[3],
+            Self::F32 => f64::from(d.bbox[2] as f32 * d.bbox[3] as f32),
+        }
     }
 }
 

@@ -14,7 +14,7 @@ pub mod reference;
 pub mod stream;
 pub mod summary;
 
-pub use coco::{CocoEvaluation, CocoIndex};
+pub use coco::{CocoEvaluation, CocoIndex, DetArea};
 pub use params::Params;
 pub use summary::Summary;
 

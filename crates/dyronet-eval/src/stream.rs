@@ -1,0 +1,229 @@
+//! Streaming AP (SPEC §6.2): pair every ground-truth frame with the latest output finished by its
+//! query time, then run one COCO evaluation over the whole annotation file.
+//!
+//! Mirrors `sAP:det/streaming_eval.py` (identical rule in `sap_toolkit` and StreamYOLO's copy).
+
+use std::collections::BTreeSet;
+
+use dyronet_data::coco::{DropReason, DropReport};
+use dyronet_data::{CocoGt, DataError, Detection, StreamResults};
+use dyronet_geom::Xyxy;
+use serde::Serialize;
+
+use crate::coco::{CocoEvaluation, CocoIndex, DetArea};
+use crate::summary::Summary;
+use crate::EvalError;
+
+/// Arithmetic of the ltrb → ltwh conversion and of the detection areas.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum BoxPrecision {
+    /// As upstream: boxes and scores are float32 arrays, `w = x2 - x1` in float32, area in float32.
+    #[default]
+    F32,
+    /// Everything in f64.
+    F64,
+}
+
+/// Options of the streaming evaluation.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct StreamOptions {
+    /// Frame rate of the annotation (Argoverse-HD: 30).
+    pub fps: f64,
+    /// Query-time offset in frames: frame `ii` is queried at `(ii - eta) / fps`. −1 removes the lag.
+    pub eta: f64,
+    pub box_precision: BoxPrecision,
+    /// Drop and count bad boxes (non-finite, negative size, unknown label) instead of failing.
+    pub lenient: bool,
+}
+
+impl Default for StreamOptions {
+    fn default() -> Self {
+        Self { fps: 30.0, eta: 0.0, box_precision: BoxPrecision::F32, lenient: false }
+    }
+}
+
+/// For each of `n_frames` frames, the index of the latest output whose timestamp is `<=` the
+/// frame's query time `(ii - eta) / fps`, or `None` before the first output.
+pub fn pair_indices(timestamps: &[f64], n_frames: usize, fps: f64, eta: f64) -> Vec<Option<usize>> {
+    let mut out = Vec::with_capacity(n_frames);
+    let mut ptr = 0usize;
+    for ii in 0..n_frames {
+        let t = (ii as f64 - eta) / fps;
+        while ptr < timestamps.len() && timestamps[ptr] <= t {
+            ptr += 1;
+        }
+        out.push(ptr.checked_sub(1));
+    }
+    out
+}
+
+/// Association diagnostics, summed over all frames of all sequences.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct Assoc {
+    /// Frames before the first output (no detections).
+    pub miss: u64,
+    /// Paired frames whose output was computed on that very frame.
+    pub in_time: u64,
+    /// Σ (frame index − input frame index) over paired frames: total staleness in frames.
+    pub mismatch: i64,
+}
+
+/// What pairing produced: the COCO results list plus diagnostics.
+#[derive(Debug, Clone, Default)]
+pub struct Paired {
+    pub detections: Vec<Detection>,
+    pub assoc: Assoc,
+    pub frames: u64,
+    pub warnings: Vec<String>,
+    pub dropped: DropReport,
+}
+
+/// Pair the outputs of every sequence with its frames and convert the paired boxes to COCO results
+/// under each frame's `image_id`. `origin` names the results file in messages.
+pub fn pair(gt: &CocoGt, results: &StreamResults, opts: &StreamOptions, origin: &str) -> Result<Paired, EvalError> {
+    if !(opts.fps.is_finite() && opts.fps > 0.0) {
+        return Err(EvalError::Invalid(format!("fps must be positive, got {}", opts.fps)));
+    }
+    if !opts.eta.is_finite() || opts.eta < -1.0 {
+        return Err(EvalError::Invalid(format!("eta must be >= -1, got {}", opts.eta)));
+    }
+    let seqs = gt.sequences.as_deref().unwrap_or_default();
+    let frames = gt.frames_by_sequence("annotations")?;
+    let known: BTreeSet<&str> = seqs.iter().map(String::as_str).collect();
+    let unknown: Vec<&str> = results.keys().map(String::as_str).filter(|k| !known.contains(k)).collect();
+    if !unknown.is_empty() {
+        return Err(EvalError::Data(DataError::invalid(
+            origin,
+            format!(
+                "{} sequence(s) are not in the annotations' \"sequences\": {}",
+                unknown.len(),
+                unknown.iter().map(|s| format!("\"{s}\"")).collect::<Vec<_>>().join(", ")
+            ),
+        )));
+    }
+    let categories: BTreeSet<i64> = gt.categories.iter().map(|c| c.id).collect();
+    let mut out = Paired::default();
+    let missing: Vec<&str> = seqs.iter().map(String::as_str).filter(|s| !results.contains_key(*s)).collect();
+    if !missing.is_empty() {
+        out.warnings.push(format!(
+            "{} sequence(s) have no outputs in {origin} and count as all-miss: {}",
+            missing.len(),
+            missing.join(", ")
+        ));
+    }
+    let empty = dyronet_data::SequenceOutputs::default();
+    for (sid, name) in seqs.iter().enumerate() {
+        let frame_list = &frames[sid];
+        let so = results.get(name).unwrap_or(&empty);
+        so.validate(frame_list.len(), &format!("{origin}: sequence \"{name}\""))?;
+        out.frames += frame_list.len() as u64;
+        for (ii, pick) in pair_indices(&so.timestamps, frame_list.len(), opts.fps, opts.eta).into_iter().enumerate() {
+            let Some(j) = pick else {
+                out.assoc.miss += 1;
+                continue;
+            };
+            let ifidx = so.input_fidx[j];
+            out.assoc.in_time += u64::from(ii as i64 == ifidx);
+            out.assoc.mismatch += ii as i64 - ifidx;
+            let image_id = gt.images[frame_list[ii]].id;
+            let o = &so.results[j];
+            for (b, (&score, &label)) in o.bboxes_ltrb.iter().zip(o.scores.iter().zip(&o.labels)) {
+                let xyxy = Xyxy::from_array(*b);
+                let (ltwh, score) = match opts.box_precision {
+                    BoxPrecision::F32 => (xyxy.to_ltwh_f32(), f64::from(score as f32)),
+                    BoxPrecision::F64 => (xyxy.to_ltwh(), score),
+                };
+                let reason = if !ltwh.is_finite() || !score.is_finite() {
+                    Some(DropReason::NonFinite)
+                } else if ltwh.w < 0.0 || ltwh.h < 0.0 {
+                    Some(DropReason::NegativeSize)
+                } else if !categories.contains(&label) {
+                    Some(DropReason::UnknownCategory)
+                } else {
+                    None
+                };
+                if let Some(r) = reason {
+                    if !opts.lenient {
+                        return Err(EvalError::Data(DataError::invalid(
+                            origin,
+                            format!(
+                                "sequence \"{name}\" output {j} box {b:?} (score {score}, label {label}): {} (use --lenient to drop and count such boxes)",
+                                r.describe()
+                            ),
+                        )));
+                    }
+                    *out.dropped.dropped.entry(r).or_default() += 1;
+                    continue;
+                }
+                out.detections.push(Detection { image_id, category_id: label, bbox: ltwh.to_array(), score });
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// A complete streaming evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct StreamEvaluation {
+    pub stats: [f64; 12],
+    pub per_category: std::collections::BTreeMap<i64, f64>,
+    pub assoc: Assoc,
+    pub frames: u64,
+    /// mismatch / (frames − miss): the mean staleness of the paired outputs, in frames.
+    pub mean_staleness_frames: Option<f64>,
+    pub num_paired_detections: usize,
+    pub options: StreamOptions,
+    pub warnings: Vec<String>,
+    pub dropped: DropReport,
+    #[serde(skip)]
+    pub evaluation: CocoEvaluation,
+    #[serde(skip)]
+    pub summary: Summary,
+}
+
+/// Pair and evaluate. `index` must be built from the same `gt`.
+pub fn evaluate(gt: &CocoGt, index: &CocoIndex, results: &StreamResults, opts: &StreamOptions, origin: &str) -> Result<StreamEvaluation, EvalError> {
+    let paired = pair(gt, results, opts, origin)?;
+    let area = match opts.box_precision {
+        BoxPrecision::F32 => DetArea::F32,
+        BoxPrecision::F64 => DetArea::F64,
+    };
+    let evaluation = index.evaluate_with(&paired.detections, area);
+    let summary = Summary::from_eval(&evaluation);
+    let paired_frames = paired.frames - paired.assoc.miss;
+    Ok(StreamEvaluation {
+        stats: summary.stats,
+        per_category: summary.per_category.clone(),
+        assoc: paired.assoc,
+        frames: paired.frames,
+        mean_staleness_frames: (paired_frames > 0).then(|| paired.assoc.mismatch as f64 / paired_frames as f64),
+        num_paired_detections: paired.detections.len(),
+        options: *opts,
+        warnings: paired.warnings,
+        dropped: paired.dropped,
+        evaluation,
+        summary,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn boundary_is_inclusive() {
+        let ts = [1.0 / 30.0];
+        assert_eq!(pair_indices(&ts, 2, 30.0, 0.0), vec![None, Some(0)]);
+    }
+
+    #[test]
+    fn f64_accumulation_decides_the_boundary() {
+        // 0.1 + 0.1 + 0.1 = 0.30000000000000004 > 9/30: frame 9 still sees the second output.
+        let ts = [0.1, 0.1 + 0.1, 0.1 + 0.1 + 0.1];
+        let p = pair_indices(&ts, 10, 30.0, 0.0);
+        assert_eq!(p[9], Some(1));
+        assert_eq!(p[6], Some(1));
+        assert_eq!(p[5], Some(0));
+    }
+}
