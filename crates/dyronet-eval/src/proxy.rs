@@ -136,3 +136,59 @@ pub fn rekey(gt: &CocoGt, preds: &[Detection], rule: &ProxyRule) -> Result<(Vec<
     report.images_receiving = receiving.iter().filter(|&&b| b).count();
     Ok((out, report))
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use dyronet_data::{Category, Image};
+
+    fn video() -> CocoGt {
+        // Two sequences, ids deliberately not list positions.
+        let mk = |id: i64, sid: i64, fid: i64| Image { id, width: None, height: None, file_name: None, sid: Some(sid), fid: Some(fid), name: None };
+        CocoGt {
+            images: vec![mk(50, 0, 0), mk(51, 0, 1), mk(52, 0, 2), mk(7, 1, 0), mk(8, 1, 1)],
+            annotations: vec![],
+            categories: vec![Category { id: 0, name: "a".into() }],
+            sequences: Some(vec!["s0".into(), "s1".into()]),
+            seq_dirs: None,
+        }
+    }
+
+    fn pred(image_id: i64, score: f64) -> Detection {
+        Detection { image_id, category_id: 0, bbox: [0.0, 0.0, 1.0, 1.0], score }
+    }
+
+    #[test]
+    fn clean_rule_keys_to_the_next_frame_of_the_same_sequence() {
+        let gt = video();
+        let preds: Vec<Detection> = gt.images.iter().map(|im| pred(im.id, im.id as f64 / 100.0)).collect();
+        let (out, rep) = rekey(&gt, &preds, &ProxyRule::Clean).expect("rekey");
+        let got: Vec<(i64, f64)> = out.iter().map(|d| (d.image_id, d.score)).collect();
+        assert_eq!(got, vec![(51, 0.50), (52, 0.51), (8, 0.07)]);
+        assert_eq!(rep.dropped_last_frame, 2);
+        assert_eq!(rep.images_receiving, 3);
+    }
+
+    #[test]
+    fn upstream_rule_needs_positional_ids() {
+        let gt = video();
+        let err = rekey(&gt, &[], &ProxyRule::Upstream { skip_ids: vec![] }).expect_err("ids are not positions");
+        assert!(err.to_string().contains("list position"), "{err}");
+    }
+
+    #[test]
+    fn upstream_rule_loses_fid0_and_fid1_frames() {
+        let mut gt = video();
+        for (i, im) in gt.images.iter_mut().enumerate() {
+            im.id = i as i64;
+        }
+        let preds: Vec<Detection> = (0..5).map(|i| pred(i, 0.5)).collect();
+        let (out, rep) = rekey(&gt, &preds, &ProxyRule::Upstream { skip_ids: vec![] }).expect("rekey");
+        // Input 0 (fid 0): lost; 1 -> 2; 2: last of seq 0; 3 (fid 0): lost; 4: last image.
+        assert_eq!(out.iter().map(|d| d.image_id).collect::<Vec<_>>(), vec![2]);
+        assert_eq!((rep.dropped_fid0, rep.dropped_last_frame), (2, 2));
+        let (out, _) = rekey(&gt, &preds, &ProxyRule::FidZeroToSelf { skip_ids: vec![1] }).expect("rekey");
+        assert_eq!(out.iter().map(|d| d.image_id).collect::<Vec<_>>(), vec![0, 3]);
+        assert!(rekey(&gt, &preds, &ProxyRule::Upstream { skip_ids: vec![99] }).is_err());
+    }
+}

@@ -227,3 +227,31 @@ mod tests {
         assert_eq!(p[5], Some(0));
     }
 }
+
+#[cfg(test)]
+mod prop {
+    use super::pair_indices;
+    use proptest::prelude::*;
+
+    /// Plain reference: the last output (largest index) whose timestamp is <= the query time.
+    fn reference(ts: &[f64], n: usize, fps: f64, eta: f64) -> Vec<Option<usize>> {
+        (0..n).map(|ii| {
+            let t = (ii as f64 - eta) / fps;
+            ts.iter().rposition(|&s| s <= t)
+        }).collect()
+    }
+
+    proptest! {
+        #[test]
+        fn pointer_equals_reference(mut ts in proptest::collection::vec(0.0..3.0f64, 0..40), n in 0usize..90,
+                                    eta in prop_oneof![Just(0.0), Just(-1.0), 0.0..2.0f64], fps in prop_oneof![Just(30.0), 5.0..60.0f64],
+                                    snap in any::<bool>()) {
+            ts.sort_by(|a, b| a.partial_cmp(b).expect("finite"));
+            if snap {
+                // Put outputs exactly on frame times to exercise the `<=`.
+                for s in &mut ts { *s = (*s * fps).floor() / fps; }
+            }
+            prop_assert_eq!(pair_indices(&ts, n, fps, eta), reference(&ts, n, fps, eta));
+        }
+    }
+}
