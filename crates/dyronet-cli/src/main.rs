@@ -1,1 +1,41 @@
-fn main(){}
+//! `dyronet`: DyRoNet streaming perception in one binary.
+
+mod demo;
+mod eval;
+mod report;
+
+use clap::{Parser, Subcommand};
+
+/// DyRoNet streaming perception: evaluation (COCO AP identical to pycocotools, streaming AP, the
+/// offline next-frame proxy), and, as the project grows, detectors, router, training and streaming.
+#[derive(Debug, Parser)]
+#[command(name = "dyronet", version, about, long_about = None, propagate_version = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Evaluate detections: COCO AP, streaming AP (sAP) or the offline next-frame proxy.
+    #[command(subcommand)]
+    Eval(eval::EvalCommand),
+    /// Run the embedded example end to end (no files needed): sAP of a 3-sequence streaming run,
+    /// the offline AP of the same outputs and the next-frame proxy.
+    Demo(demo::DemoArgs),
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    let res = match cli.command {
+        Command::Eval(cmd) => eval::run(cmd),
+        Command::Demo(args) => demo::run(&args),
+    };
+    match res {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

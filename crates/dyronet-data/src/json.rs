@@ -8,12 +8,24 @@ use crate::DataError;
 
 /// Parse `text` (the content of `path`, used for messages only).
 pub fn from_str<T: DeserializeOwned>(path: &Path, text: &str) -> Result<T, DataError> {
-    serde_json::from_str(text).map_err(|e| DataError::Json {
-        path: path.to_path_buf(),
-        line: e.line(),
-        column: e.column(),
-        message: strip_position(&e.to_string()),
+    serde_json::from_str(text).map_err(|e| {
+        let mut message = strip_position(&e.to_string());
+        if let Some(tok) = non_finite_token_at(text, e.line(), e.column()) {
+            message.push_str(&format!(
+                " (found `{tok}`: NaN and Infinity are not JSON numbers; remove or fix that entry, e.g. write finite values)"
+            ));
+        }
+        DataError::Json { path: path.to_path_buf(), line: e.line(), column: e.column(), message }
     })
+}
+
+/// Python's `json` writes `NaN`, `Infinity`, `-Infinity`; say so when a parse error sits on one.
+fn non_finite_token_at(text: &str, line: usize, column: usize) -> Option<&'static str> {
+    let l = text.lines().nth(line.checked_sub(1)?)?;
+    // serde_json's column points at (or just after) the offending character.
+    let start = column.saturating_sub(2).min(l.len());
+    let around = l.get(start.saturating_sub(1)..(start + 12).min(l.len()))?;
+    ["-Infinity", "Infinity", "NaN"].into_iter().find(|t| around.contains(t))
 }
 
 /// Read and parse a JSON file. Floats are parsed with correct rounding (serde_json

@@ -255,3 +255,28 @@ mod prop {
         }
     }
 }
+
+/// Every output's detections keyed by the image it was **computed on** (its `input_fidx`), as a
+/// COCO results list: turns a streaming run back into offline detections (for the offline AP and
+/// the next-frame proxy of the same run). Boxes are converted like [`pair`] converts them.
+pub fn outputs_as_offline_detections(gt: &CocoGt, results: &StreamResults, precision: BoxPrecision) -> Result<Vec<Detection>, EvalError> {
+    let frames = gt.frames_by_sequence("annotations")?;
+    let seqs = gt.sequences.as_deref().unwrap_or_default();
+    let mut out = Vec::new();
+    for (sid, name) in seqs.iter().enumerate() {
+        let Some(so) = results.get(name) else { continue };
+        so.validate(frames[sid].len(), &format!("sequence \"{name}\""))?;
+        for (o, &k) in so.results.iter().zip(&so.input_fidx) {
+            let image_id = gt.images[frames[sid][k as usize]].id;
+            for (b, (&score, &label)) in o.bboxes_ltrb.iter().zip(o.scores.iter().zip(&o.labels)) {
+                let xyxy = Xyxy::from_array(*b);
+                let (ltwh, score) = match precision {
+                    BoxPrecision::F32 => (xyxy.to_ltwh_f32(), f64::from(score as f32)),
+                    BoxPrecision::F64 => (xyxy.to_ltwh(), score),
+                };
+                out.push(Detection { image_id, category_id: label, bbox: ltwh.to_array(), score });
+            }
+        }
+    }
+    Ok(out)
+}

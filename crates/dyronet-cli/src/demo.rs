@@ -1,0 +1,63 @@
+//! `dyronet demo`: the embedded example, evaluated three ways.
+
+use std::path::PathBuf;
+
+use clap::Args;
+use dyronet_data::{json, CocoGt, StreamResults};
+use dyronet_eval::proxy::ProxyRule;
+use dyronet_eval::stream::{outputs_as_offline_detections, BoxPrecision, StreamOptions};
+use serde_json::json;
+
+use crate::eval::{coco_eval, print_assoc, print_proxy_report, proxy_eval, stream_eval};
+use crate::report::{print_summary, summary_json, write_json};
+
+const ANNOTATIONS: &str = include_str!("../../../examples/stream_3seq/annotations.json");
+const RESULTS: &str = include_str!("../../../examples/stream_3seq/results.json");
+
+#[derive(Debug, Args)]
+pub struct DemoArgs {
+    /// Also write all three evaluations as JSON to this file.
+    #[arg(long, value_name = "OUT.json")]
+    pub json: Option<PathBuf>,
+}
+
+pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
+    let gt = CocoGt::from_json_str("examples/stream_3seq/annotations.json", ANNOTATIONS)?;
+    let results: StreamResults = json::from_str(std::path::Path::new("examples/stream_3seq/results.json"), RESULTS)?;
+    println!(
+        "Embedded example: 3 sequences ({} frames, {} GT boxes, 8 Argoverse-HD classes) and a simulated real-time detector",
+        gt.images.len(),
+        gt.annotations.len()
+    );
+    println!("that always takes the latest frame (runtime 12..75 ms). Files: examples/stream_3seq/.\n");
+    let names = gt.category_names();
+
+    let ev = stream_eval(&gt, &results, &StreamOptions::default(), "examples/stream_3seq/results.json")?;
+    print_summary("1. streaming AP (true protocol, fps 30, eta 0)", &ev.summary, &names);
+    print_assoc(&ev);
+
+    let offline = outputs_as_offline_detections(&gt, &results, BoxPrecision::F32)?;
+    println!();
+    let s_off = coco_eval(&gt, &offline)?;
+    print_summary("2. offline AP of the same outputs, each scored on the frame it was computed from", &s_off, &names);
+
+    println!();
+    let (s_proxy, rep) = proxy_eval(&gt, &offline, &ProxyRule::Clean)?;
+    print_summary("3. offline next-frame proxy (clean rule): frame t's outputs scored on frame t+1", &s_proxy, &names);
+    print_proxy_report(&rep);
+    println!(
+        "\nsAP {:.4} vs offline AP {:.4} vs proxy {:.4}: the latency the offline numbers ignore.",
+        ev.summary.stats[0], s_off.stats[0], s_proxy.stats[0]
+    );
+    if let Some(out) = &a.json {
+        let mut sm = summary_json(&ev.summary, &names);
+        sm.insert("assoc".into(), serde_json::to_value(ev.assoc)?);
+        let v = json!({
+            "stream": sm,
+            "offline": summary_json(&s_off, &names),
+            "proxy_clean": summary_json(&s_proxy, &names),
+        });
+        write_json(out, &v)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,303 @@
+//! `dyronet eval coco | stream | proxy`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::{Args, Subcommand, ValueEnum};
+use dyronet_data::coco::{check_detections, read_detections, DropReport};
+use dyronet_data::streaming::read_results;
+use dyronet_data::{CocoGt, Detection};
+use dyronet_eval::proxy::{rekey, ProxyReport, ProxyRule};
+use dyronet_eval::stream::{self, BoxPrecision, StreamEvaluation, StreamOptions};
+use dyronet_eval::{CocoIndex, Summary};
+use serde_json::{json, Value};
+
+use crate::report::{print_summary, summary_json, warn, write_json};
+
+#[derive(Debug, Subcommand)]
+pub enum EvalCommand {
+    /// COCO bbox AP of a results list, identical to pycocotools' COCOeval (12 stats, per-class AP).
+    ///
+    /// GT is a COCO detection file (Argoverse-HD files work as they are); DETS is a JSON list of
+    /// {image_id, category_id, bbox: [x, y, w, h], score}. An empty list evaluates as "no
+    /// detections" (pycocotools crashes there).
+    Coco(CocoArgs),
+    /// Streaming AP: pair every annotated frame with the latest output finished by (i - eta) / fps,
+    /// then COCO-evaluate the whole annotation file.
+    ///
+    /// ANN needs "sequences" and per-image "sid" (Argoverse-HD layout). RESULTS maps each sequence
+    /// name to {timestamps, input_fidx, results: [{bboxes_ltrb, scores, labels}]}. Prints the 12
+    /// stats, the per-class AP and the association diagnostics (miss, in_time, mismatch).
+    Stream(StreamArgs),
+    /// The offline next-frame proxy the StreamYOLO / LongShortNet / DAMO-StreamNet / DyRoNet papers
+    /// report: predictions made on input frame t are scored against frame t+1.
+    ///
+    /// DETS are keyed by the *input* image id. The default (clean) rule gives every frame that has a
+    /// predecessor in its sequence the predictions made on that predecessor. --upstream-quirks
+    /// reproduces the upstream evaluator exactly.
+    Proxy(ProxyArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct Common {
+    /// Write the results as JSON to this file ({"stats": [...], "per_category": {...}, ...}).
+    #[arg(long, value_name = "OUT.json")]
+    pub json: Option<PathBuf>,
+    /// Drop and count invalid detections (unknown image or category, NaN/inf, negative size)
+    /// instead of stopping at the first one.
+    #[arg(long)]
+    pub lenient: bool,
+    /// Print only the 12 summary lines.
+    #[arg(long, short)]
+    pub quiet: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct CocoArgs {
+    /// Ground truth, COCO detection JSON.
+    #[arg(long, value_name = "GT.json")]
+    pub gt: PathBuf,
+    /// Detections, COCO results JSON list.
+    #[arg(long, value_name = "DETS.json")]
+    pub dets: PathBuf,
+    /// Fail on an empty results list, as pycocotools does.
+    #[arg(long)]
+    pub strict_empty: bool,
+    #[command(flatten)]
+    pub common: Common,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum Precision {
+    /// float32 box arithmetic, as the upstream evaluators do on their float32 arrays.
+    F32,
+    /// f64 throughout.
+    F64,
+}
+
+#[derive(Debug, Args)]
+pub struct StreamArgs {
+    /// Annotations with sequences (Argoverse-HD layout).
+    #[arg(long, value_name = "ANN.json")]
+    pub annotations: PathBuf,
+    /// Timestamped per-sequence outputs (results.json layout).
+    #[arg(long, value_name = "RESULTS.json")]
+    pub results: PathBuf,
+    /// Frame rate of the annotated stream.
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+    /// Query offset in frames: frame i is queried at (i - eta) / fps; -1 removes the one-frame lag.
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
+    pub eta: f64,
+    /// Box arithmetic of the ltrb -> ltwh conversion.
+    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    pub box_precision: Precision,
+    #[command(flatten)]
+    pub common: Common,
+}
+
+#[derive(Debug, Clone, Copy, ValueEnum)]
+pub enum Rule {
+    /// Every frame with a predecessor in its sequence gets the predecessor's predictions.
+    Clean,
+    /// The upstream evaluator exactly (skip ids, fid 0 and 1 frames get nothing, last frame dropped).
+    Upstream,
+    /// Upstream, but fid-0 inputs are keyed to themselves (SPEC's offline_proxy_fixed).
+    Fid0Self,
+}
+
+#[derive(Debug, Args)]
+pub struct ProxyArgs {
+    /// Annotations with sid / fid per image (Argoverse-HD layout).
+    #[arg(long, value_name = "ANN.json")]
+    pub annotations: PathBuf,
+    /// Predictions keyed by the INPUT image id (COCO results list).
+    #[arg(long, value_name = "DETS.json")]
+    pub dets: PathBuf,
+    /// Reproduce the upstream evaluator exactly (same as --rule upstream).
+    #[arg(long, conflicts_with = "rule")]
+    pub upstream_quirks: bool,
+    /// Re-keying rule.
+    #[arg(long, value_enum, default_value_t = Rule::Clean)]
+    pub rule: Rule,
+    /// Input ids the upstream rules drop (default: 15060,15061 where they exist).
+    #[arg(long, value_delimiter = ',', value_name = "ID,ID")]
+    pub skip_ids: Option<Vec<i64>>,
+    #[command(flatten)]
+    pub common: Common,
+}
+
+pub fn run(cmd: EvalCommand) -> anyhow::Result<()> {
+    match cmd {
+        EvalCommand::Coco(a) => coco(&a),
+        EvalCommand::Stream(a) => stream_cmd(&a),
+        EvalCommand::Proxy(a) => proxy(&a),
+    }
+}
+
+fn load_dets(gt: &CocoGt, path: &Path, lenient: bool) -> anyhow::Result<(Vec<Detection>, DropReport)> {
+    let mut dets = read_detections(path)?;
+    let report = check_detections(gt, &mut dets, lenient, &path.display().to_string())?;
+    report_drops(&report);
+    Ok((dets, report))
+}
+
+fn report_drops(report: &DropReport) {
+    for (reason, n) in &report.dropped {
+        warn(&format!("--lenient: dropped {n} detection(s): {}", reason.describe()));
+    }
+}
+
+fn drops_json(report: &DropReport) -> Value {
+    json!(report.dropped.iter().map(|(r, n)| (serde_json::to_value(r).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(), *n)).collect::<std::collections::BTreeMap<_, _>>())
+}
+
+fn print_or_quiet(title: &str, s: &Summary, gt: &CocoGt, quiet: bool) {
+    if quiet {
+        for l in s.lines() {
+            println!("{l}");
+        }
+    } else {
+        print_summary(title, s, &gt.category_names());
+    }
+}
+
+/// COCO evaluation of already-loaded data (shared with the demo).
+pub fn coco_eval(gt: &CocoGt, dets: &[Detection]) -> anyhow::Result<Summary> {
+    if dets.is_empty() {
+        warn("the results list is empty: evaluating as \"no detections\" (pycocotools would raise here)");
+    }
+    let index = CocoIndex::new(gt)?;
+    Ok(Summary::from_eval(&index.evaluate(dets)))
+}
+
+fn coco(a: &CocoArgs) -> anyhow::Result<()> {
+    let t0 = Instant::now();
+    let gt = CocoGt::read(&a.gt)?;
+    let (dets, drops) = load_dets(&gt, &a.dets, a.common.lenient)?;
+    if dets.is_empty() && a.strict_empty {
+        anyhow::bail!("{}: the results list is empty (--strict-empty)", a.dets.display());
+    }
+    let t_load = t0.elapsed();
+    let s = coco_eval(&gt, &dets)?;
+    eprintln!(
+        "{} images, {} GT, {} detections; load {:.2}s, evaluate {:.2}s",
+        gt.images.len(),
+        gt.annotations.len(),
+        dets.len(),
+        t_load.as_secs_f64(),
+        (t0.elapsed() - t_load).as_secs_f64()
+    );
+    print_or_quiet("COCO bbox evaluation", &s, &gt, a.common.quiet);
+    if let Some(out) = &a.common.json {
+        let mut m = summary_json(&s, &gt.category_names());
+        m.insert("num_images".into(), json!(gt.images.len()));
+        m.insert("num_detections".into(), json!(dets.len()));
+        m.insert("dropped".into(), drops_json(&drops));
+        write_json(out, &Value::Object(m))?;
+    }
+    Ok(())
+}
+
+/// Streaming evaluation of already-loaded data (shared with the demo).
+pub fn stream_eval(gt: &CocoGt, results: &dyronet_data::StreamResults, opts: &StreamOptions, origin: &str) -> anyhow::Result<StreamEvaluation> {
+    let index = CocoIndex::new(gt)?;
+    let ev = stream::evaluate(gt, &index, results, opts, origin)?;
+    for w in &ev.warnings {
+        warn(w);
+    }
+    report_drops(&ev.dropped);
+    Ok(ev)
+}
+
+pub fn print_assoc(ev: &StreamEvaluation) {
+    println!();
+    println!(
+        "frames {}  miss {}  in_time {}  mismatch {}  mean staleness {} frames  (fps {}, eta {})",
+        ev.frames,
+        ev.assoc.miss,
+        ev.assoc.in_time,
+        ev.assoc.mismatch,
+        ev.mean_staleness_frames.map_or("n/a".to_string(), |v| format!("{v:.3}")),
+        ev.options.fps,
+        ev.options.eta
+    );
+}
+
+fn stream_cmd(a: &StreamArgs) -> anyhow::Result<()> {
+    let gt = CocoGt::read(&a.annotations)?;
+    let results = read_results(&a.results)?;
+    let opts = StreamOptions {
+        fps: a.fps,
+        eta: a.eta,
+        box_precision: match a.box_precision {
+            Precision::F32 => BoxPrecision::F32,
+            Precision::F64 => BoxPrecision::F64,
+        },
+        lenient: a.common.lenient,
+    };
+    let ev = stream_eval(&gt, &results, &opts, &a.results.display().to_string())?;
+    print_or_quiet("streaming AP (sAP)", &ev.summary, &gt, a.common.quiet);
+    if !a.common.quiet {
+        print_assoc(&ev);
+    }
+    if let Some(out) = &a.common.json {
+        let mut m = summary_json(&ev.summary, &gt.category_names());
+        m.insert("assoc".into(), serde_json::to_value(ev.assoc)?);
+        m.insert("frames".into(), json!(ev.frames));
+        m.insert("mean_staleness_frames".into(), json!(ev.mean_staleness_frames));
+        m.insert("num_paired_detections".into(), json!(ev.num_paired_detections));
+        m.insert("fps".into(), json!(ev.options.fps));
+        m.insert("eta".into(), json!(ev.options.eta));
+        m.insert("warnings".into(), json!(ev.warnings));
+        m.insert("dropped".into(), drops_json(&ev.dropped));
+        write_json(out, &Value::Object(m))?;
+    }
+    Ok(())
+}
+
+/// Proxy evaluation of already-loaded data (shared with the demo).
+pub fn proxy_eval(gt: &CocoGt, preds: &[Detection], rule: &ProxyRule) -> anyhow::Result<(Summary, ProxyReport)> {
+    let (dets, report) = rekey(gt, preds, rule)?;
+    let index = CocoIndex::new(gt)?;
+    Ok((Summary::from_eval(&index.evaluate(&dets)), report))
+}
+
+pub fn print_proxy_report(r: &ProxyReport) {
+    println!();
+    println!(
+        "predictions {}  submitted {}  images receiving {}  dropped: last frame {}, skip ids {}, fid-0 (upstream bug) {}",
+        r.num_predictions, r.num_submitted, r.images_receiving, r.dropped_last_frame, r.dropped_skip_id, r.dropped_fid0
+    );
+}
+
+fn proxy(a: &ProxyArgs) -> anyhow::Result<()> {
+    let gt = CocoGt::read(&a.annotations)?;
+    let (preds, drops) = load_dets(&gt, &a.dets, a.common.lenient)?;
+    let rule_kind = if a.upstream_quirks { Rule::Upstream } else { a.rule };
+    let skip_ids = a.skip_ids.clone().unwrap_or_else(|| ProxyRule::default_skip_ids(&gt));
+    let rule = match rule_kind {
+        Rule::Clean => {
+            if a.skip_ids.is_some() {
+                warn("--skip-ids only applies to the upstream rules; ignored");
+            }
+            ProxyRule::Clean
+        }
+        Rule::Upstream => ProxyRule::Upstream { skip_ids },
+        Rule::Fid0Self => ProxyRule::FidZeroToSelf { skip_ids },
+    };
+    let (s, report) = proxy_eval(&gt, &preds, &rule).with_context(|| format!("proxy evaluation of {}", a.dets.display()))?;
+    print_or_quiet("offline next-frame proxy", &s, &gt, a.common.quiet);
+    if !a.common.quiet {
+        print_proxy_report(&report);
+    }
+    if let Some(out) = &a.common.json {
+        let mut m = summary_json(&s, &gt.category_names());
+        m.insert("rule".into(), serde_json::to_value(&rule)?);
+        m.insert("report".into(), serde_json::to_value(&report)?);
+        m.insert("dropped".into(), drops_json(&drops));
+        write_json(out, &Value::Object(m))?;
+    }
+    Ok(())
+}

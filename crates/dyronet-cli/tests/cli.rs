@@ -1,0 +1,226 @@
+//! End-to-end tests of the `dyronet` binary: the demo, the three eval commands on fixtures, and
+//! every kind of bad input the evaluation issue names.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use dyronet_data::fixtures;
+use serde_json::Value;
+
+fn dyronet(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dyronet")).args(args).env("COLUMNS", "100").output().expect("run dyronet")
+}
+
+fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dyronet-cli-test-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&d).expect("tmp");
+    d
+}
+
+fn write(dir: &Path, name: &str, text: &str) -> String {
+    let p = dir.join(name);
+    std::fs::write(&p, text).expect("write");
+    p.display().to_string()
+}
+
+fn read_json(p: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
+}
+
+const GT: &str = r#"{"images": [{"id": 1, "width": 100, "height": 100}, {"id": 2}],
+ "annotations": [{"id": 1, "image_id": 1, "category_id": 3, "bbox": [10, 10, 20, 20], "area": 400, "iscrowd": 0}],
+ "categories": [{"id": 3, "name": "car"}]}"#;
+
+#[test]
+fn demo_runs_on_the_embedded_example() {
+    let o = dyronet(&["demo"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = stdout(&o);
+    // The streaming case is the fixture case_3seq_30fps: sAP 0.1930 per pycocotools/sAP toolkit.
+    assert!(s.contains(" Average Precision  (AP) @[ IoU=0.50:0.95 | area=   all | maxDets=100 ] = 0.193"), "{s}");
+    assert!(s.contains("miss 9  in_time 0  mismatch 332"), "{s}");
+}
+
+#[test]
+fn eval_coco_json_equals_pycocotools_on_every_fixture_case() {
+    let dir = tmpdir("coco");
+    for case in fixtures::cases("coco_eval", "expected.json").unwrap_or_else(|e| panic!("{e}")) {
+        let out = dir.join("out.json");
+        let o = dyronet(&[
+            "eval", "coco", "--gt", &case.join("gt.json").display().to_string(), "--dets", &case.join("dets.json").display().to_string(),
+            "--json", &out.display().to_string(),
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        let got = read_json(&out);
+        let want = read_json(&case.join("expected.json"));
+        for (g, w) in got["stats"].as_array().expect("stats").iter().zip(want["stats"].as_array().expect("stats")) {
+            assert!((g.as_f64().expect("f") - w.as_f64().expect("f")).abs() <= 1e-12, "{}: {g} vs {w}", case.display());
+        }
+        // The printed lines are pycocotools' lines.
+        for l in want["summarize_stdout"].as_array().expect("lines").iter().filter_map(Value::as_str).filter(|l| l.starts_with(" Average")) {
+            assert!(stdout(&o).contains(l), "missing line {l:?}");
+        }
+    }
+}
+
+#[test]
+fn eval_stream_and_proxy_json_match_fixtures() {
+    let dir = tmpdir("stream");
+    let case = fixtures::root().join("streaming_sap/stream1_rt0.1");
+    let out = dir.join("s.json");
+    let o = dyronet(&[
+        "eval", "stream", "--annotations", &case.join("annotations.json").display().to_string(), "--results",
+        &case.join("results.json").display().to_string(), "--fps", "30", "--eta", "0", "--json", &out.display().to_string(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let got = read_json(&out);
+    let want = read_json(&case.join("expected.json"));
+    assert_eq!(got["assoc"], want["assoc"]);
+    assert!((got["stats"][0].as_f64().expect("f") - want["stats"][0].as_f64().expect("f")).abs() <= 1e-12);
+
+    let case = fixtures::root().join("offline_proxy/stream1_forecast");
+    let out = dir.join("p.json");
+    let o = dyronet(&[
+        "eval", "proxy", "--annotations", &case.join("annotations.json").display().to_string(), "--dets",
+        &case.join("preds.json").display().to_string(), "--upstream-quirks", "--json", &out.display().to_string(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let got = read_json(&out);
+    let want = read_json(&case.join("expected.json"));
+    assert_eq!(got["report"]["num_submitted"], want["num_submitted"]);
+    assert!((got["stats"][0].as_f64().expect("f") - want["stats"][0].as_f64().expect("f")).abs() <= 1e-12);
+}
+
+#[test]
+fn malformed_json_names_file_line_and_column() {
+    let dir = tmpdir("malformed");
+    let gt = write(&dir, "gt.json", GT);
+    let dets = write(&dir, "dets.json", "[\n {\"image_id\": 1, \"category_id\": 3,\n  \"bbox\": [1, 2, 3 4], \"score\": 0.5}]");
+    let o = dyronet(&["eval", "coco", "--gt", &gt, "--dets", &dets]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains(&format!("{dets}:3:")), "{e}");
+}
+
+#[test]
+fn nan_gets_a_hint() {
+    let dir = tmpdir("nan");
+    let gt = write(&dir, "gt.json", GT);
+    let dets = write(&dir, "dets.json", r#"[{"image_id": 1, "category_id": 3, "bbox": [1, 2, NaN, 4], "score": 0.5}]"#);
+    let o = dyronet(&["eval", "coco", "--gt", &gt, "--dets", &dets]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("NaN and Infinity are not JSON numbers"), "{}", stderr(&o));
+}
+
+#[test]
+fn bad_detections_are_named_or_dropped_with_lenient() {
+    let dir = tmpdir("bad");
+    let gt = write(&dir, "gt.json", GT);
+    let cases = [
+        (r#"{"image_id": 9, "category_id": 3, "bbox": [1, 2, 3, 4], "score": 0.5}"#, "image_id is not a ground-truth image"),
+        (r#"{"image_id": 1, "category_id": 4, "bbox": [1, 2, 3, 4], "score": 0.5}"#, "category_id is not a ground-truth category"),
+        (r#"{"image_id": 1, "category_id": 3, "bbox": [1, 2, -3, 4], "score": 0.5}"#, "negative width or height"),
+    ];
+    for (bad, msg) in cases {
+        let good = r#"{"image_id": 1, "category_id": 3, "bbox": [10, 10, 20, 20], "score": 0.9}"#;
+        let dets = write(&dir, "dets.json", &format!("[{good}, {bad}]"));
+        let o = dyronet(&["eval", "coco", "--gt", &gt, "--dets", &dets]);
+        assert!(!o.status.success(), "{bad}");
+        let e = stderr(&o);
+        assert!(e.contains("detection [1]") && e.contains(msg), "{e}");
+        let out = dir.join("out.json");
+        let o = dyronet(&["eval", "coco", "--gt", &gt, "--dets", &dets, "--lenient", "--json", &out.display().to_string()]);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(stderr(&o).contains("dropped 1 detection(s)"), "{}", stderr(&o));
+        let v = read_json(&out);
+        assert_eq!(v["num_detections"], 1);
+        assert!((v["stats"][1].as_f64().expect("f") - 1.0).abs() < 1e-12);
+    }
+}
+
+#[test]
+fn overflowing_numbers_are_parse_errors() {
+    let dir = tmpdir("overflow");
+    let gt = write(&dir, "gt.json", GT);
+    let dets = write(&dir, "dets.json", r#"[{"image_id": 1, "category_id": 3, "bbox": [1, 2, 3, 1e999], "score": 0.5}]"#);
+    let o = dyronet(&["eval", "coco", "--gt", &gt, "--dets", &dets]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains(&format!("{dets}:1:")) && stderr(&o).contains("out of range"), "{}", stderr(&o));
+}
+
+#[test]
+fn empty_results_warn_and_follow_the_project_decision() {
+    let dir = tmpdir("empty");
+    let gt = write(&dir, "gt.json", GT);
+    let dets = write(&dir, "dets.json", "[]");
+    let out = dir.join("out.json");
+    let o = dyronet(&["eval", "coco", "--gt", &gt, "--dets", &dets, "--json", &out.display().to_string()]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("empty"), "{}", stderr(&o));
+    let stats: Vec<f64> = read_json(&out)["stats"].as_array().expect("stats").iter().map(|x| x.as_f64().expect("f")).collect();
+    // One non-crowd GT of area 400 (small): 0 for all/small, -1 for medium/large.
+    assert_eq!(stats, vec![0.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, -1.0]);
+    let o = dyronet(&["eval", "coco", "--gt", &gt, "--dets", &dets, "--strict-empty"]);
+    assert!(!o.status.success());
+}
+
+#[test]
+fn stream_rejects_unknown_sequences_and_decreasing_timestamps() {
+    let dir = tmpdir("streambad");
+    let ann = r#"{"images": [{"id": 0, "sid": 0, "fid": 0, "name": "a.jpg"}, {"id": 1, "sid": 0, "fid": 1, "name": "b.jpg"}],
+      "annotations": [], "categories": [{"id": 0, "name": "person"}], "sequences": ["s0"], "seq_dirs": ["val/s0"]}"#;
+    let ann = write(&dir, "ann.json", ann);
+    let res = write(&dir, "res.json", r#"{"s9": {"timestamps": [], "input_fidx": [], "results": []}, "s8": {"timestamps": [], "input_fidx": [], "results": []}}"#);
+    let o = dyronet(&["eval", "stream", "--annotations", &ann, "--results", &res]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("\"s8\", \"s9\""), "{}", stderr(&o));
+    let empty = r#"{"bboxes_ltrb": [], "scores": [], "labels": []}"#;
+    let res = write(&dir, "res.json", &format!(r#"{{"s0": {{"timestamps": [0.2, 0.1], "input_fidx": [0, 1], "results": [{empty}, {empty}]}}}}"#));
+    let o = dyronet(&["eval", "stream", "--annotations", &ann, "--results", &res]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("non-decreasing"), "{}", stderr(&o));
+    let res = write(&dir, "res.json", "{}");
+    let o = dyronet(&["eval", "stream", "--annotations", &ann, "--results", &res]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stderr(&o).contains("no outputs"), "{}", stderr(&o));
+}
+
+/// `--help` texts are part of the interface: compared with the snapshots in `tests/snapshots/`.
+/// After an intended change, regenerate with `UPDATE_SNAPSHOTS=1 cargo test -p dyronet-cli`.
+#[test]
+fn help_snapshots() {
+    let snaps = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/snapshots");
+    let mut fails = Vec::new();
+    for (name, args) in [
+        ("dyronet", vec!["--help"]),
+        ("eval", vec!["eval", "--help"]),
+        ("eval-coco", vec!["eval", "coco", "--help"]),
+        ("eval-stream", vec!["eval", "stream", "--help"]),
+        ("eval-proxy", vec!["eval", "proxy", "--help"]),
+        ("demo", vec!["demo", "--help"]),
+    ] {
+        let o = dyronet(&args);
+        assert!(o.status.success());
+        let got = stdout(&o);
+        let path = snaps.join(format!("{name}.txt"));
+        if std::env::var_os("UPDATE_SNAPSHOTS").is_some() {
+            std::fs::create_dir_all(&snaps).expect("mkdir");
+            std::fs::write(&path, &got).expect("write snapshot");
+            continue;
+        }
+        match std::fs::read_to_string(&path) {
+            Ok(want) if want == got => {}
+            Ok(want) => fails.push(format!("{name}: help text changed:\n--- snapshot\n{want}\n--- now\n{got}")),
+            Err(e) => fails.push(format!("{name}: snapshot {} missing ({e})", path.display())),
+        }
+    }
+    assert!(fails.is_empty(), "{}", fails.join("\n"));
+}
