@@ -23,27 +23,49 @@ pub struct DemoArgs {
 
 pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
     let gt = CocoGt::from_json_str("examples/stream_3seq/annotations.json", ANNOTATIONS)?;
-    let results: StreamResults = json::from_str(std::path::Path::new("examples/stream_3seq/results.json"), RESULTS)?;
+    let results: StreamResults = json::from_str(
+        std::path::Path::new("examples/stream_3seq/results.json"),
+        RESULTS,
+    )?;
     println!(
         "Embedded example: 3 sequences ({} frames, {} GT boxes, 8 Argoverse-HD classes) and a simulated real-time detector",
         gt.images.len(),
         gt.annotations.len()
     );
-    println!("that always takes the latest frame (runtime 12..75 ms). Files: examples/stream_3seq/.\n");
+    println!(
+        "that always takes the latest frame (runtime 12..75 ms). Files: examples/stream_3seq/.\n"
+    );
     let names = gt.category_names();
 
-    let ev = stream_eval(&gt, &results, &StreamOptions::default(), "examples/stream_3seq/results.json")?;
-    print_summary("1. streaming AP (true protocol, fps 30, eta 0)", &ev.summary, &names);
+    let ev = stream_eval(
+        &gt,
+        &results,
+        &StreamOptions::default(),
+        "examples/stream_3seq/results.json",
+    )?;
+    print_summary(
+        "1. streaming AP (true protocol, fps 30, eta 0)",
+        &ev.summary,
+        &names,
+    );
     print_assoc(&ev);
 
     let offline = outputs_as_offline_detections(&gt, &results, BoxPrecision::F32)?;
     println!();
     let s_off = coco_eval(&gt, &offline)?;
-    print_summary("2. offline AP of the same outputs, each scored on the frame it was computed from", &s_off, &names);
+    print_summary(
+        "2. offline AP of the same outputs, each scored on the frame it was computed from",
+        &s_off,
+        &names,
+    );
 
     println!();
     let (s_proxy, rep) = proxy_eval(&gt, &offline, &ProxyRule::Clean)?;
-    print_summary("3. offline next-frame proxy (clean rule): frame t's outputs scored on frame t+1", &s_proxy, &names);
+    print_summary(
+        "3. offline next-frame proxy (clean rule): frame t's outputs scored on frame t+1",
+        &s_proxy,
+        &names,
+    );
     print_proxy_report(&rep);
     println!(
         "\nsAP {:.4} vs offline AP {:.4} vs proxy {:.4}: the latency the offline numbers ignore.",

@@ -136,7 +136,11 @@ pub fn run(cmd: EvalCommand) -> anyhow::Result<()> {
     }
 }
 
-fn load_dets(gt: &CocoGt, path: &Path, lenient: bool) -> anyhow::Result<(Vec<Detection>, DropReport)> {
+fn load_dets(
+    gt: &CocoGt,
+    path: &Path,
+    lenient: bool,
+) -> anyhow::Result<(Vec<Detection>, DropReport)> {
     let mut dets = read_detections(path)?;
     let report = check_detections(gt, &mut dets, lenient, &path.display().to_string())?;
     report_drops(&report);
@@ -145,12 +149,25 @@ fn load_dets(gt: &CocoGt, path: &Path, lenient: bool) -> anyhow::Result<(Vec<Det
 
 fn report_drops(report: &DropReport) {
     for (reason, n) in &report.dropped {
-        warn(&format!("--lenient: dropped {n} detection(s): {}", reason.describe()));
+        warn(&format!(
+            "--lenient: dropped {n} detection(s): {}",
+            reason.describe()
+        ));
     }
 }
 
 fn drops_json(report: &DropReport) -> Value {
-    json!(report.dropped.iter().map(|(r, n)| (serde_json::to_value(r).ok().and_then(|v| v.as_str().map(String::from)).unwrap_or_default(), *n)).collect::<std::collections::BTreeMap<_, _>>())
+    json!(report
+        .dropped
+        .iter()
+        .map(|(r, n)| (
+            serde_json::to_value(r)
+                .ok()
+                .and_then(|v| v.as_str().map(String::from))
+                .unwrap_or_default(),
+            *n
+        ))
+        .collect::<std::collections::BTreeMap<_, _>>())
 }
 
 fn print_or_quiet(title: &str, s: &Summary, gt: &CocoGt, quiet: bool) {
@@ -177,7 +194,10 @@ fn coco(a: &CocoArgs) -> anyhow::Result<()> {
     let gt = CocoGt::read(&a.gt)?;
     let (dets, drops) = load_dets(&gt, &a.dets, a.common.lenient)?;
     if dets.is_empty() && a.strict_empty {
-        anyhow::bail!("{}: the results list is empty (--strict-empty)", a.dets.display());
+        anyhow::bail!(
+            "{}: the results list is empty (--strict-empty)",
+            a.dets.display()
+        );
     }
     let t_load = t0.elapsed();
     let s = coco_eval(&gt, &dets)?;
@@ -201,7 +221,12 @@ fn coco(a: &CocoArgs) -> anyhow::Result<()> {
 }
 
 /// Streaming evaluation of already-loaded data (shared with the demo).
-pub fn stream_eval(gt: &CocoGt, results: &dyronet_data::StreamResults, opts: &StreamOptions, origin: &str) -> anyhow::Result<StreamEvaluation> {
+pub fn stream_eval(
+    gt: &CocoGt,
+    results: &dyronet_data::StreamResults,
+    opts: &StreamOptions,
+    origin: &str,
+) -> anyhow::Result<StreamEvaluation> {
     let index = CocoIndex::new(gt)?;
     let ev = stream::evaluate(gt, &index, results, opts, origin)?;
     for w in &ev.warnings {
@@ -219,7 +244,8 @@ pub fn print_assoc(ev: &StreamEvaluation) {
         ev.assoc.miss,
         ev.assoc.in_time,
         ev.assoc.mismatch,
-        ev.mean_staleness_frames.map_or("n/a".to_string(), |v| format!("{v:.3}")),
+        ev.mean_staleness_frames
+            .map_or("n/a".to_string(), |v| format!("{v:.3}")),
         ev.options.fps,
         ev.options.eta
     );
@@ -246,8 +272,14 @@ fn stream_cmd(a: &StreamArgs) -> anyhow::Result<()> {
         let mut m = summary_json(&ev.summary, &gt.category_names());
         m.insert("assoc".into(), serde_json::to_value(ev.assoc)?);
         m.insert("frames".into(), json!(ev.frames));
-        m.insert("mean_staleness_frames".into(), json!(ev.mean_staleness_frames));
-        m.insert("num_paired_detections".into(), json!(ev.num_paired_detections));
+        m.insert(
+            "mean_staleness_frames".into(),
+            json!(ev.mean_staleness_frames),
+        );
+        m.insert(
+            "num_paired_detections".into(),
+            json!(ev.num_paired_detections),
+        );
         m.insert("fps".into(), json!(ev.options.fps));
         m.insert("eta".into(), json!(ev.options.eta));
         m.insert("warnings".into(), json!(ev.warnings));
@@ -258,7 +290,11 @@ fn stream_cmd(a: &StreamArgs) -> anyhow::Result<()> {
 }
 
 /// Proxy evaluation of already-loaded data (shared with the demo).
-pub fn proxy_eval(gt: &CocoGt, preds: &[Detection], rule: &ProxyRule) -> anyhow::Result<(Summary, ProxyReport)> {
+pub fn proxy_eval(
+    gt: &CocoGt,
+    preds: &[Detection],
+    rule: &ProxyRule,
+) -> anyhow::Result<(Summary, ProxyReport)> {
     let (dets, report) = rekey(gt, preds, rule)?;
     let index = CocoIndex::new(gt)?;
     Ok((Summary::from_eval(&index.evaluate(&dets)), report))
@@ -275,8 +311,15 @@ pub fn print_proxy_report(r: &ProxyReport) {
 fn proxy(a: &ProxyArgs) -> anyhow::Result<()> {
     let gt = CocoGt::read(&a.annotations)?;
     let (preds, drops) = load_dets(&gt, &a.dets, a.common.lenient)?;
-    let rule_kind = if a.upstream_quirks { Rule::Upstream } else { a.rule };
-    let skip_ids = a.skip_ids.clone().unwrap_or_else(|| ProxyRule::default_skip_ids(&gt));
+    let rule_kind = if a.upstream_quirks {
+        Rule::Upstream
+    } else {
+        a.rule
+    };
+    let skip_ids = a
+        .skip_ids
+        .clone()
+        .unwrap_or_else(|| ProxyRule::default_skip_ids(&gt));
     let rule = match rule_kind {
         Rule::Clean => {
             if a.skip_ids.is_some() {
@@ -287,7 +330,8 @@ fn proxy(a: &ProxyArgs) -> anyhow::Result<()> {
         Rule::Upstream => ProxyRule::Upstream { skip_ids },
         Rule::Fid0Self => ProxyRule::FidZeroToSelf { skip_ids },
     };
-    let (s, report) = proxy_eval(&gt, &preds, &rule).with_context(|| format!("proxy evaluation of {}", a.dets.display()))?;
+    let (s, report) = proxy_eval(&gt, &preds, &rule)
+        .with_context(|| format!("proxy evaluation of {}", a.dets.display()))?;
     print_or_quiet("offline next-frame proxy", &s, &gt, a.common.quiet);
     if !a.common.quiet {
         print_proxy_report(&report);

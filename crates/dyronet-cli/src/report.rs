@@ -23,8 +23,21 @@ pub fn summary_json(s: &Summary, names: &BTreeMap<i64, String>) -> serde_json::M
     let mut m = serde_json::Map::new();
     m.insert("stats".into(), json!(s.stats));
     m.insert("stat_names".into(), json!(STAT_NAMES));
-    m.insert("per_category".into(), json!(s.per_category.iter().map(|(k, v)| (k.to_string(), *v)).collect::<BTreeMap<_, _>>()));
-    m.insert("category_names".into(), json!(names.iter().map(|(k, v)| (k.to_string(), v.clone())).collect::<BTreeMap<_, _>>()));
+    m.insert(
+        "per_category".into(),
+        json!(s
+            .per_category
+            .iter()
+            .map(|(k, v)| (k.to_string(), *v))
+            .collect::<BTreeMap<_, _>>()),
+    );
+    m.insert(
+        "category_names".into(),
+        json!(names
+            .iter()
+            .map(|(k, v)| (k.to_string(), v.clone()))
+            .collect::<BTreeMap<_, _>>()),
+    );
     m
 }
 
@@ -33,7 +46,8 @@ pub fn write_json(path: &Path, value: &Value) -> anyhow::Result<()> {
     let text = serde_json::to_string_pretty(value)?;
     let tmp = path.with_extension("json.tmp");
     std::fs::write(&tmp, text + "\n").with_context(|| format!("cannot write {}", tmp.display()))?;
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
+    std::fs::rename(&tmp, path)
+        .with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
     eprintln!("wrote {}", path.display());
     Ok(())
 }

@@ -8,7 +8,11 @@ use dyronet_data::fixtures;
 use serde_json::Value;
 
 fn dyronet(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dyronet")).args(args).env("COLUMNS", "100").output().expect("run dyronet")
+    Command::new(env!("CARGO_BIN_EXE_dyronet"))
+        .args(args)
+        .env("COLUMNS", "100")
+        .output()
+        .expect("run dyronet")
 }
 
 fn stdout(o: &Output) -> String {
@@ -45,7 +49,12 @@ fn demo_runs_on_the_embedded_example() {
     assert!(o.status.success(), "{}", stderr(&o));
     let s = stdout(&o);
     // The streaming case is the fixture case_3seq_30fps: sAP 0.1930 per pycocotools/sAP toolkit.
-    assert!(s.contains(" Average Precision  (AP) @[ IoU=0.50:0.95 | area=   all | maxDets=100 ] = 0.193"), "{s}");
+    assert!(
+        s.contains(
+            " Average Precision  (AP) @[ IoU=0.50:0.95 | area=   all | maxDets=100 ] = 0.193"
+        ),
+        "{s}"
+    );
     assert!(s.contains("miss 9  in_time 0  mismatch 332"), "{s}");
 }
 
@@ -55,17 +64,38 @@ fn eval_coco_json_equals_pycocotools_on_every_fixture_case() {
     for case in fixtures::cases("coco_eval", "expected.json").unwrap_or_else(|e| panic!("{e}")) {
         let out = dir.join("out.json");
         let o = dyronet(&[
-            "eval", "coco", "--gt", &case.join("gt.json").display().to_string(), "--dets", &case.join("dets.json").display().to_string(),
-            "--json", &out.display().to_string(),
+            "eval",
+            "coco",
+            "--gt",
+            &case.join("gt.json").display().to_string(),
+            "--dets",
+            &case.join("dets.json").display().to_string(),
+            "--json",
+            &out.display().to_string(),
         ]);
         assert!(o.status.success(), "{}", stderr(&o));
         let got = read_json(&out);
         let want = read_json(&case.join("expected.json"));
-        for (g, w) in got["stats"].as_array().expect("stats").iter().zip(want["stats"].as_array().expect("stats")) {
-            assert!((g.as_f64().expect("f") - w.as_f64().expect("f")).abs() <= 1e-12, "{}: {g} vs {w}", case.display());
+        for (g, w) in got["stats"]
+            .as_array()
+            .expect("stats")
+            .iter()
+            .zip(want["stats"].as_array().expect("stats"))
+        {
+            assert!(
+                (g.as_f64().expect("f") - w.as_f64().expect("f")).abs() <= 1e-12,
+                "{}: {g} vs {w}",
+                case.display()
+            );
         }
         // The printed lines are pycocotools' lines.
-        for l in want["summarize_stdout"].as_array().expect("lines").iter().filter_map(Value::as_str).filter(|l| l.starts_with(" Average")) {
+        for l in want["summarize_stdout"]
+            .as_array()
+            .expect("lines")
+            .iter()
+            .filter_map(Value::as_str)
+            .filter(|l| l.starts_with(" Average"))
+        {
             assert!(stdout(&o).contains(l), "missing line {l:?}");
         }
     }
@@ -77,33 +107,60 @@ fn eval_stream_and_proxy_json_match_fixtures() {
     let case = fixtures::root().join("streaming_sap/stream1_rt0.1");
     let out = dir.join("s.json");
     let o = dyronet(&[
-        "eval", "stream", "--annotations", &case.join("annotations.json").display().to_string(), "--results",
-        &case.join("results.json").display().to_string(), "--fps", "30", "--eta", "0", "--json", &out.display().to_string(),
+        "eval",
+        "stream",
+        "--annotations",
+        &case.join("annotations.json").display().to_string(),
+        "--results",
+        &case.join("results.json").display().to_string(),
+        "--fps",
+        "30",
+        "--eta",
+        "0",
+        "--json",
+        &out.display().to_string(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let got = read_json(&out);
     let want = read_json(&case.join("expected.json"));
     assert_eq!(got["assoc"], want["assoc"]);
-    assert!((got["stats"][0].as_f64().expect("f") - want["stats"][0].as_f64().expect("f")).abs() <= 1e-12);
+    assert!(
+        (got["stats"][0].as_f64().expect("f") - want["stats"][0].as_f64().expect("f")).abs()
+            <= 1e-12
+    );
 
     let case = fixtures::root().join("offline_proxy/stream1_forecast");
     let out = dir.join("p.json");
     let o = dyronet(&[
-        "eval", "proxy", "--annotations", &case.join("annotations.json").display().to_string(), "--dets",
-        &case.join("preds.json").display().to_string(), "--upstream-quirks", "--json", &out.display().to_string(),
+        "eval",
+        "proxy",
+        "--annotations",
+        &case.join("annotations.json").display().to_string(),
+        "--dets",
+        &case.join("preds.json").display().to_string(),
+        "--upstream-quirks",
+        "--json",
+        &out.display().to_string(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let got = read_json(&out);
     let want = read_json(&case.join("expected.json"));
     assert_eq!(got["report"]["num_submitted"], want["num_submitted"]);
-    assert!((got["stats"][0].as_f64().expect("f") - want["stats"][0].as_f64().expect("f")).abs() <= 1e-12);
+    assert!(
+        (got["stats"][0].as_f64().expect("f") - want["stats"][0].as_f64().expect("f")).abs()
+            <= 1e-12
+    );
 }
 
 #[test]
 fn malformed_json_names_file_line_and_column() {
     let dir = tmpdir("malformed");
     let gt = write(&dir, "gt.json", GT);
-    let dets = write(&dir, "dets.json", "[\n {\"image_id\": 1, \"category_id\": 3,\n  \"bbox\": [1, 2, 3 4], \"score\": 0.5}]");
+    let dets = write(
+        &dir,
+        "dets.json",
+        "[\n {\"image_id\": 1, \"category_id\": 3,\n  \"bbox\": [1, 2, 3 4], \"score\": 0.5}]",
+    );
     let o = dyronet(&["eval", "coco", "--gt", &gt, "--dets", &dets]);
     assert!(!o.status.success());
     let e = stderr(&o);
@@ -114,10 +171,18 @@ fn malformed_json_names_file_line_and_column() {
 fn nan_gets_a_hint() {
     let dir = tmpdir("nan");
     let gt = write(&dir, "gt.json", GT);
-    let dets = write(&dir, "dets.json", r#"[{"image_id": 1, "category_id": 3, "bbox": [1, 2, NaN, 4], "score": 0.5}]"#);
+    let dets = write(
+        &dir,
+        "dets.json",
+        r#"[{"image_id": 1, "category_id": 3, "bbox": [1, 2, NaN, 4], "score": 0.5}]"#,
+    );
     let o = dyronet(&["eval", "coco", "--gt", &gt, "--dets", &dets]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains("NaN and Infinity are not JSON numbers"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("NaN and Infinity are not JSON numbers"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
@@ -125,9 +190,18 @@ fn bad_detections_are_named_or_dropped_with_lenient() {
     let dir = tmpdir("bad");
     let gt = write(&dir, "gt.json", GT);
     let cases = [
-        (r#"{"image_id": 9, "category_id": 3, "bbox": [1, 2, 3, 4], "score": 0.5}"#, "image_id is not a ground-truth image"),
-        (r#"{"image_id": 1, "category_id": 4, "bbox": [1, 2, 3, 4], "score": 0.5}"#, "category_id is not a ground-truth category"),
-        (r#"{"image_id": 1, "category_id": 3, "bbox": [1, 2, -3, 4], "score": 0.5}"#, "negative width or height"),
+        (
+            r#"{"image_id": 9, "category_id": 3, "bbox": [1, 2, 3, 4], "score": 0.5}"#,
+            "image_id is not a ground-truth image",
+        ),
+        (
+            r#"{"image_id": 1, "category_id": 4, "bbox": [1, 2, 3, 4], "score": 0.5}"#,
+            "category_id is not a ground-truth category",
+        ),
+        (
+            r#"{"image_id": 1, "category_id": 3, "bbox": [1, 2, -3, 4], "score": 0.5}"#,
+            "negative width or height",
+        ),
     ];
     for (bad, msg) in cases {
         let good = r#"{"image_id": 1, "category_id": 3, "bbox": [10, 10, 20, 20], "score": 0.9}"#;
@@ -137,9 +211,23 @@ fn bad_detections_are_named_or_dropped_with_lenient() {
         let e = stderr(&o);
         assert!(e.contains("detection [1]") && e.contains(msg), "{e}");
         let out = dir.join("out.json");
-        let o = dyronet(&["eval", "coco", "--gt", &gt, "--dets", &dets, "--lenient", "--json", &out.display().to_string()]);
+        let o = dyronet(&[
+            "eval",
+            "coco",
+            "--gt",
+            &gt,
+            "--dets",
+            &dets,
+            "--lenient",
+            "--json",
+            &out.display().to_string(),
+        ]);
         assert!(o.status.success(), "{}", stderr(&o));
-        assert!(stderr(&o).contains("dropped 1 detection(s)"), "{}", stderr(&o));
+        assert!(
+            stderr(&o).contains("dropped 1 detection(s)"),
+            "{}",
+            stderr(&o)
+        );
         let v = read_json(&out);
         assert_eq!(v["num_detections"], 1);
         assert!((v["stats"][1].as_f64().expect("f") - 1.0).abs() < 1e-12);
@@ -150,10 +238,18 @@ fn bad_detections_are_named_or_dropped_with_lenient() {
 fn overflowing_numbers_are_parse_errors() {
     let dir = tmpdir("overflow");
     let gt = write(&dir, "gt.json", GT);
-    let dets = write(&dir, "dets.json", r#"[{"image_id": 1, "category_id": 3, "bbox": [1, 2, 3, 1e999], "score": 0.5}]"#);
+    let dets = write(
+        &dir,
+        "dets.json",
+        r#"[{"image_id": 1, "category_id": 3, "bbox": [1, 2, 3, 1e999], "score": 0.5}]"#,
+    );
     let o = dyronet(&["eval", "coco", "--gt", &gt, "--dets", &dets]);
     assert!(!o.status.success());
-    assert!(stderr(&o).contains(&format!("{dets}:1:")) && stderr(&o).contains("out of range"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains(&format!("{dets}:1:")) && stderr(&o).contains("out of range"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
@@ -162,13 +258,38 @@ fn empty_results_warn_and_follow_the_project_decision() {
     let gt = write(&dir, "gt.json", GT);
     let dets = write(&dir, "dets.json", "[]");
     let out = dir.join("out.json");
-    let o = dyronet(&["eval", "coco", "--gt", &gt, "--dets", &dets, "--json", &out.display().to_string()]);
+    let o = dyronet(&[
+        "eval",
+        "coco",
+        "--gt",
+        &gt,
+        "--dets",
+        &dets,
+        "--json",
+        &out.display().to_string(),
+    ]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(stderr(&o).contains("empty"), "{}", stderr(&o));
-    let stats: Vec<f64> = read_json(&out)["stats"].as_array().expect("stats").iter().map(|x| x.as_f64().expect("f")).collect();
+    let stats: Vec<f64> = read_json(&out)["stats"]
+        .as_array()
+        .expect("stats")
+        .iter()
+        .map(|x| x.as_f64().expect("f"))
+        .collect();
     // One non-crowd GT of area 400 (small): 0 for all/small, -1 for medium/large.
-    assert_eq!(stats, vec![0.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, -1.0]);
-    let o = dyronet(&["eval", "coco", "--gt", &gt, "--dets", &dets, "--strict-empty"]);
+    assert_eq!(
+        stats,
+        vec![0.0, 0.0, 0.0, 0.0, -1.0, -1.0, 0.0, 0.0, 0.0, 0.0, -1.0, -1.0]
+    );
+    let o = dyronet(&[
+        "eval",
+        "coco",
+        "--gt",
+        &gt,
+        "--dets",
+        &dets,
+        "--strict-empty",
+    ]);
     assert!(!o.status.success());
 }
 
@@ -178,12 +299,22 @@ fn stream_rejects_unknown_sequences_and_decreasing_timestamps() {
     let ann = r#"{"images": [{"id": 0, "sid": 0, "fid": 0, "name": "a.jpg"}, {"id": 1, "sid": 0, "fid": 1, "name": "b.jpg"}],
       "annotations": [], "categories": [{"id": 0, "name": "person"}], "sequences": ["s0"], "seq_dirs": ["val/s0"]}"#;
     let ann = write(&dir, "ann.json", ann);
-    let res = write(&dir, "res.json", r#"{"s9": {"timestamps": [], "input_fidx": [], "results": []}, "s8": {"timestamps": [], "input_fidx": [], "results": []}}"#);
+    let res = write(
+        &dir,
+        "res.json",
+        r#"{"s9": {"timestamps": [], "input_fidx": [], "results": []}, "s8": {"timestamps": [], "input_fidx": [], "results": []}}"#,
+    );
     let o = dyronet(&["eval", "stream", "--annotations", &ann, "--results", &res]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("\"s8\", \"s9\""), "{}", stderr(&o));
     let empty = r#"{"bboxes_ltrb": [], "scores": [], "labels": []}"#;
-    let res = write(&dir, "res.json", &format!(r#"{{"s0": {{"timestamps": [0.2, 0.1], "input_fidx": [0, 1], "results": [{empty}, {empty}]}}}}"#));
+    let res = write(
+        &dir,
+        "res.json",
+        &format!(
+            r#"{{"s0": {{"timestamps": [0.2, 0.1], "input_fidx": [0, 1], "results": [{empty}, {empty}]}}}}"#
+        ),
+    );
     let o = dyronet(&["eval", "stream", "--annotations", &ann, "--results", &res]);
     assert!(!o.status.success());
     assert!(stderr(&o).contains("non-decreasing"), "{}", stderr(&o));
@@ -218,7 +349,9 @@ fn help_snapshots() {
         }
         match std::fs::read_to_string(&path) {
             Ok(want) if want == got => {}
-            Ok(want) => fails.push(format!("{name}: help text changed:\n--- snapshot\n{want}\n--- now\n{got}")),
+            Ok(want) => fails.push(format!(
+                "{name}: help text changed:\n--- snapshot\n{want}\n--- now\n{got}"
+            )),
             Err(e) => fails.push(format!("{name}: snapshot {} missing ({e})", path.display())),
         }
     }

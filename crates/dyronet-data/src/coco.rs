@@ -43,7 +43,11 @@ pub struct Annotation {
     #[serde(default, deserialize_with = "json::flag::deserialize")]
     pub iscrowd: bool,
     /// Informational only: COCOeval overwrites it with `iscrowd`.
-    #[serde(default, deserialize_with = "json::flag::deserialize_opt", skip_serializing_if = "Option::is_none")]
+    #[serde(
+        default,
+        deserialize_with = "json::flag::deserialize_opt",
+        skip_serializing_if = "Option::is_none"
+    )]
     pub ignore: Option<bool>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub track: Option<i64>,
@@ -127,21 +131,40 @@ impl CocoGt {
                 return err(format!("{}: duplicate annotation id", at()));
             }
             if !img_ids.contains(&a.image_id) {
-                return err(format!("{}: image_id {} is not in images", at(), a.image_id));
+                return err(format!(
+                    "{}: image_id {} is not in images",
+                    at(),
+                    a.image_id
+                ));
             }
             if !cat_ids.contains(&a.category_id) {
-                return err(format!("{}: category_id {} is not in categories", at(), a.category_id));
+                return err(format!(
+                    "{}: category_id {} is not in categories",
+                    at(),
+                    a.category_id
+                ));
             }
             let b = Ltwh::from_array(a.bbox);
             if !b.is_finite() {
                 return err(format!("{}: bbox {:?} is not finite", at(), a.bbox));
             }
             if b.w < 0.0 || b.h < 0.0 {
-                return err(format!("{}: bbox {:?} has a negative width or height", at(), a.bbox));
+                return err(format!(
+                    "{}: bbox {:?} has a negative width or height",
+                    at(),
+                    a.bbox
+                ));
             }
             match a.area {
-                None => return err(format!("{}: missing \"area\" (COCOeval's area ranges need it)", at())),
-                Some(ar) if !ar.is_finite() => return err(format!("{}: area {ar} is not finite", at())),
+                None => {
+                    return err(format!(
+                        "{}: missing \"area\" (COCOeval's area ranges need it)",
+                        at()
+                    ))
+                }
+                Some(ar) if !ar.is_finite() => {
+                    return err(format!("{}: area {ar} is not finite", at()))
+                }
                 Some(_) => {}
             }
         }
@@ -165,17 +188,29 @@ impl CocoGt {
     /// evaluators never sort by `fid`). Requires `sequences` and a `sid` on every image.
     pub fn frames_by_sequence(&self, origin: &str) -> Result<Vec<Vec<usize>>, DataError> {
         let Some(seqs) = &self.sequences else {
-            return Err(DataError::invalid(origin, "no \"sequences\" list: this is not a video (Argoverse-HD style) annotation file"));
+            return Err(DataError::invalid(
+                origin,
+                "no \"sequences\" list: this is not a video (Argoverse-HD style) annotation file",
+            ));
         };
         let mut out = vec![Vec::new(); seqs.len()];
         for (i, im) in self.images.iter().enumerate() {
             let Some(sid) = im.sid else {
-                return Err(DataError::invalid(origin, format!("images[{i}] (id {}): missing \"sid\"", im.id)));
+                return Err(DataError::invalid(
+                    origin,
+                    format!("images[{i}] (id {}): missing \"sid\"", im.id),
+                ));
             };
             // validate() has checked the range.
-            let sid = usize::try_from(sid).map_err(|_| DataError::invalid(origin, format!("images[{i}]: negative sid")))?;
+            let sid = usize::try_from(sid)
+                .map_err(|_| DataError::invalid(origin, format!("images[{i}]: negative sid")))?;
             out.get_mut(sid)
-                .ok_or_else(|| DataError::invalid(origin, format!("images[{i}] (id {}): sid {sid} out of range", im.id)))?
+                .ok_or_else(|| {
+                    DataError::invalid(
+                        origin,
+                        format!("images[{i}] (id {}): sid {sid} out of range", im.id),
+                    )
+                })?
                 .push(i);
         }
         Ok(out)
@@ -183,7 +218,10 @@ impl CocoGt {
 
     /// Category id → name, in id order.
     pub fn category_names(&self) -> BTreeMap<i64, String> {
-        self.categories.iter().map(|c| (c.id, c.name.clone())).collect()
+        self.categories
+            .iter()
+            .map(|c| (c.id, c.name.clone()))
+            .collect()
     }
 }
 
@@ -229,7 +267,12 @@ impl DropReport {
 ///
 /// Strict (`lenient = false`): the first bad detection is an error naming its position, its content
 /// and the reason. Lenient: bad detections are removed and counted. `origin` names the results file.
-pub fn check_detections(gt: &CocoGt, dets: &mut Vec<Detection>, lenient: bool, origin: &str) -> Result<DropReport, DataError> {
+pub fn check_detections(
+    gt: &CocoGt,
+    dets: &mut Vec<Detection>,
+    lenient: bool,
+    origin: &str,
+) -> Result<DropReport, DataError> {
     let images: HashSet<i64> = gt.images.iter().map(|i| i.id).collect();
     let cats: HashSet<i64> = gt.categories.iter().map(|c| c.id).collect();
     let classify = |d: &Detection| -> Option<DropReason> {
@@ -248,7 +291,11 @@ pub fn check_detections(gt: &CocoGt, dets: &mut Vec<Detection>, lenient: bool, o
     };
     let mut report = DropReport::default();
     if !lenient {
-        if let Some((i, d, r)) = dets.iter().enumerate().find_map(|(i, d)| classify(d).map(|r| (i, d, r))) {
+        if let Some((i, d, r)) = dets
+            .iter()
+            .enumerate()
+            .find_map(|(i, d)| classify(d).map(|r| (i, d, r)))
+        {
             return Err(DataError::invalid(
                 origin,
                 format!(
@@ -275,5 +322,9 @@ pub fn check_detections(gt: &CocoGt, dets: &mut Vec<Detection>, lenient: bool, o
 
 /// Map image id → position in `images`.
 pub fn image_positions(gt: &CocoGt) -> HashMap<i64, usize> {
-    gt.images.iter().enumerate().map(|(i, im)| (im.id, i)).collect()
+    gt.images
+        .iter()
+        .enumerate()
+        .map(|(i, im)| (im.id, i))
+        .collect()
 }

@@ -4,15 +4,26 @@ use std::path::PathBuf;
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
     #[error("cannot read {path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
     #[error("{path}:{line}:{column}: {message}")]
-    Json { path: PathBuf, line: usize, column: usize, message: String },
+    Json {
+        path: PathBuf,
+        line: usize,
+        column: usize,
+        message: String,
+    },
     #[error("{origin}: {message}")]
     Invalid { origin: String, message: String },
 }
 
 impl DataError {
     pub fn invalid(origin: impl Into<String>, message: impl Into<String>) -> Self {
-        Self::Invalid { origin: origin.into(), message: message.into() }
+        Self::Invalid {
+            origin: origin.into(),
+            message: message.into(),
+        }
     }
 }

@@ -17,8 +17,17 @@ pub fn root() -> PathBuf {
 /// Errors (with the path) when the kind directory is missing or holds no case.
 pub fn cases(kind: &str, manifest: &str) -> Result<Vec<PathBuf>, String> {
     let dir = root().join(kind);
-    let rd = std::fs::read_dir(&dir).map_err(|e| format!("fixture directory {} is missing ({e}); set DYRONET_FIXTURES", dir.display()))?;
-    let mut out: Vec<PathBuf> = rd.filter_map(Result::ok).map(|e| e.path()).filter(|p| p.join(manifest).is_file()).collect();
+    let rd = std::fs::read_dir(&dir).map_err(|e| {
+        format!(
+            "fixture directory {} is missing ({e}); set DYRONET_FIXTURES",
+            dir.display()
+        )
+    })?;
+    let mut out: Vec<PathBuf> = rd
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.join(manifest).is_file())
+        .collect();
     out.sort();
     if out.is_empty() {
         return Err(format!("no case with {manifest} under {}", dir.display()));
@@ -29,9 +38,17 @@ pub fn cases(kind: &str, manifest: &str) -> Result<Vec<PathBuf>, String> {
 /// Every `*.json` file directly in `root()/kind`, sorted. Errors when there is none.
 pub fn json_files(kind: &str) -> Result<Vec<PathBuf>, String> {
     let dir = root().join(kind);
-    let rd = std::fs::read_dir(&dir).map_err(|e| format!("fixture directory {} is missing ({e}); set DYRONET_FIXTURES", dir.display()))?;
-    let mut out: Vec<PathBuf> =
-        rd.filter_map(Result::ok).map(|e| e.path()).filter(|p| p.is_file() && p.extension().is_some_and(|x| x == "json")).collect();
+    let rd = std::fs::read_dir(&dir).map_err(|e| {
+        format!(
+            "fixture directory {} is missing ({e}); set DYRONET_FIXTURES",
+            dir.display()
+        )
+    })?;
+    let mut out: Vec<PathBuf> = rd
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.is_file() && p.extension().is_some_and(|x| x == "json"))
+        .collect();
     out.sort();
     if out.is_empty() {
         return Err(format!("no *.json file under {}", dir.display()));

@@ -25,13 +25,18 @@ fn non_finite_token_at(text: &str, line: usize, column: usize) -> Option<&'stati
     // serde_json's column points at (or just after) the offending character.
     let start = column.saturating_sub(2).min(l.len());
     let around = l.get(start.saturating_sub(1)..(start + 12).min(l.len()))?;
-    ["-Infinity", "Infinity", "NaN"].into_iter().find(|t| around.contains(t))
+    ["-Infinity", "Infinity", "NaN"]
+        .into_iter()
+        .find(|t| around.contains(t))
 }
 
 /// Read and parse a JSON file. Floats are parsed with correct rounding (serde_json
 /// `float_roundtrip`), so every value equals what Python's `json` module reads.
 pub fn read<T: DeserializeOwned>(path: &Path) -> Result<T, DataError> {
-    let text = std::fs::read_to_string(path).map_err(|source| DataError::Io { path: path.to_path_buf(), source })?;
+    let text = std::fs::read_to_string(path).map_err(|source| DataError::Io {
+        path: path.to_path_buf(),
+        source,
+    })?;
     from_str(path, &text)
 }
 

@@ -70,7 +70,9 @@ impl SequenceOutputs {
         }
         for (j, &k) in self.input_fidx.iter().enumerate() {
             if k < 0 || k as u64 >= n_frames as u64 {
-                return err(format!("input_fidx[{j}] = {k} is outside the sequence's {n_frames} frames"));
+                return err(format!(
+                    "input_fidx[{j}] = {k} is outside the sequence's {n_frames} frames"
+                ));
             }
         }
         for (j, o) in self.results.iter().enumerate() {

@@ -65,7 +65,13 @@ pub struct CocoEvaluation {
 impl CocoEvaluation {
     pub fn dims(&self) -> (usize, usize, usize, usize, usize) {
         let p = &self.params;
-        (p.iou_thrs.len(), p.rec_thrs.len(), self.cat_ids.len(), p.area_rngs.len(), p.max_dets.len())
+        (
+            p.iou_thrs.len(),
+            p.rec_thrs.len(),
+            self.cat_ids.len(),
+            p.area_rngs.len(),
+            p.max_dets.len(),
+        )
     }
 
     #[inline]
@@ -95,15 +101,18 @@ impl CocoIndex {
         let mut cat_ids: Vec<i64> = gt.categories.iter().map(|c| c.id).collect();
         cat_ids.sort_unstable();
         cat_ids.dedup();
-        let img_pos: HashMap<i64, usize> = img_ids.iter().enumerate().map(|(i, &id)| (id, i)).collect();
-        let cat_pos: HashMap<i64, usize> = cat_ids.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+        let img_pos: HashMap<i64, usize> =
+            img_ids.iter().enumerate().map(|(i, &id)| (id, i)).collect();
+        let cat_pos: HashMap<i64, usize> =
+            cat_ids.iter().enumerate().map(|(i, &id)| (id, i)).collect();
         let n_img = img_ids.len();
         let n_keys = cat_ids.len() * n_img;
 
         // Stable counting sort of the annotations by (category, image): file order within a key.
         let mut keys = Vec::with_capacity(gt.annotations.len());
         for (j, a) in gt.annotations.iter().enumerate() {
-            let (Some(&i), Some(&k)) = (img_pos.get(&a.image_id), cat_pos.get(&a.category_id)) else {
+            let (Some(&i), Some(&k)) = (img_pos.get(&a.image_id), cat_pos.get(&a.category_id))
+            else {
                 return Err(EvalError::Invalid(format!(
                     "annotations[{j}] (id {}) refers to an undeclared image or category",
                     a.id
@@ -119,11 +128,23 @@ impl CocoIndex {
             gt_start[x + 1] += gt_start[x];
         }
         let mut fill = gt_start.clone();
-        let placeholder = GtBox { bbox: Ltwh::default(), area: 0.0, crowd: false, id: 0 };
+        let placeholder = GtBox {
+            bbox: Ltwh::default(),
+            area: 0.0,
+            crowd: false,
+            id: 0,
+        };
         let mut gts = vec![placeholder; keys.len()];
         for (a, &key) in gt.annotations.iter().zip(&keys) {
-            let area = a.area.ok_or_else(|| EvalError::Invalid(format!("annotation id {} has no area", a.id)))?;
-            gts[fill[key]] = GtBox { bbox: Ltwh::from_array(a.bbox), area, crowd: a.iscrowd, id: a.id };
+            let area = a
+                .area
+                .ok_or_else(|| EvalError::Invalid(format!("annotation id {} has no area", a.id)))?;
+            gts[fill[key]] = GtBox {
+                bbox: Ltwh::from_array(a.bbox),
+                area,
+                crowd: a.iscrowd,
+                id: a.id,
+            };
             fill[key] += 1;
         }
         let n_area = params.area_rngs.len();
@@ -138,7 +159,16 @@ impl CocoIndex {
                 }
             }
         }
-        Ok(Self { params, img_ids, img_pos, cat_ids, cat_pos, gt_start, gts, npig })
+        Ok(Self {
+            params,
+            img_ids,
+            img_pos,
+            cat_ids,
+            cat_pos,
+            gt_start,
+            gts,
+            npig,
+        })
     }
 
     pub fn params(&self) -> &Params {
@@ -170,13 +200,15 @@ impl CocoIndex {
     pub fn evaluate_with(&self, dets: &[Detection], det_area: DetArea) -> CocoEvaluation {
         let n_img = self.img_ids.len();
         let n_cat = self.cat_ids.len();
-        let max_det = self.params.max_det();
 
         // Group the detections per (category, image), stable in file order.
         let mut det_key: Vec<u32> = Vec::with_capacity(dets.len());
         let mut det_start = vec![0u32; n_cat * n_img + 1];
         for d in dets {
-            let key = match (self.img_pos.get(&d.image_id), self.cat_pos.get(&d.category_id)) {
+            let key = match (
+                self.img_pos.get(&d.image_id),
+                self.cat_pos.get(&d.category_id),
+            ) {
                 (Some(&i), Some(&k)) => (k * n_img + i) as u32,
                 _ => u32::MAX,
             };
@@ -206,22 +238,35 @@ impl CocoIndex {
             .map(|k| {
                 let lo = det_start[k * n_img] as usize;
                 let hi = det_start[(k + 1) * n_img] as usize;
-                self.evaluate_category(k, dets, &order[lo..hi], &det_start[k * n_img..=(k + 1) * n_img], lo, max_det, det_area)
+                self.evaluate_category(
+                    k,
+                    dets,
+                    &order[lo..hi],
+                    &det_start[k * n_img..=(k + 1) * n_img],
+                    det_area,
+                )
             })
             .collect();
 
-        let (nt, nr, na, nm) =
-            (self.params.iou_thrs.len(), self.params.rec_thrs.len(), self.params.area_rngs.len(), self.params.max_dets.len());
+        let (nt, nr, na, nm) = (
+            self.params.iou_thrs.len(),
+            self.params.rec_thrs.len(),
+            self.params.area_rngs.len(),
+            self.params.max_dets.len(),
+        );
         let mut precision = vec![-1.0; nt * nr * n_cat * na * nm];
         let mut recall = vec![-1.0; nt * n_cat * na * nm];
         for (k, acc) in per_cat.iter().enumerate() {
             for a in 0..na {
                 for m in 0..nm {
-                    let Some(cell) = &acc.cells[a * nm + m] else { continue };
+                    let Some(cell) = &acc.cells[a * nm + m] else {
+                        continue;
+                    };
                     for t in 0..nt {
                         recall[((t * n_cat + k) * na + a) * nm + m] = cell.recall[t];
                         for r in 0..nr {
-                            precision[(((t * nr + r) * n_cat + k) * na + a) * nm + m] = cell.precision[t * nr + r];
+                            precision[(((t * nr + r) * n_cat + k) * na + a) * nm + m] =
+                                cell.precision[t * nr + r];
                         }
                     }
                 }
@@ -238,10 +283,19 @@ impl CocoIndex {
     }
 
     /// Matching and accumulation for category `k`. `order` lists the category's detections grouped
-    /// by image (file order within an image); `starts` are the per-image offsets (absolute, minus
-    /// `base`).
-    fn evaluate_category(&self, k: usize, dets: &[Detection], order: &[u32], starts: &[u32], base: usize, max_det: usize, det_area: DetArea) -> CategoryAccum {
+    /// by image (file order within an image); `starts` are the category's per-image offsets into the
+    /// global grouping (`starts[0]` is where `order` begins).
+    fn evaluate_category(
+        &self,
+        k: usize,
+        dets: &[Detection],
+        order: &[u32],
+        starts: &[u32],
+        det_area: DetArea,
+    ) -> CategoryAccum {
         let n_img = self.img_ids.len();
+        let base = starts[0] as usize;
+        let max_det = self.params.max_det();
         let p = &self.params;
         let (nt, na, nm) = (p.iou_thrs.len(), p.area_rngs.len(), p.max_dets.len());
 
@@ -345,7 +399,9 @@ impl CocoIndex {
         // accumulate: one stable order per category (score descending, then concatenation order).
         let n = slot_score.len();
         let mut by_score: Vec<u32> = (0..n as u32).collect();
-        by_score.sort_unstable_by(|&a, &b| desc(slot_score[a as usize], slot_score[b as usize]).then(a.cmp(&b)));
+        by_score.sort_unstable_by(|&a, &b| {
+            desc(slot_score[a as usize], slot_score[b as usize]).then(a.cmp(&b))
+        });
 
         let nr = p.rec_thrs.len();
         let mut cells: Vec<Option<Cell>> = vec![None; na * nm];
@@ -359,8 +415,16 @@ impl CocoIndex {
             }
             for (m, &md) in p.max_dets.iter().enumerate() {
                 compact.clear();
-                compact.extend(by_score.iter().filter(|&&s| (slot_rank[s as usize] as usize) < md).map(|&s| masks[a][s as usize]));
-                let mut cell = Cell { precision: vec![0.0; nt * nr], recall: vec![0.0; nt] };
+                compact.extend(
+                    by_score
+                        .iter()
+                        .filter(|&&s| (slot_rank[s as usize] as usize) < md)
+                        .map(|&s| masks[a][s as usize]),
+                );
+                let mut cell = Cell {
+                    precision: vec![0.0; nt * nr],
+                    recall: vec![0.0; nt],
+                };
                 for t in 0..nt {
                     let bit = 1u16 << t;
                     rc.clear();

@@ -30,7 +30,10 @@ pub enum EvalError {
 }
 
 /// Evaluate `dets` against `gt` with the default parameters and summarise: the one-call API.
-pub fn evaluate_coco(gt: &dyronet_data::CocoGt, dets: &[dyronet_data::Detection]) -> Result<(CocoEvaluation, Summary), EvalError> {
+pub fn evaluate_coco(
+    gt: &dyronet_data::CocoGt,
+    dets: &[dyronet_data::Detection],
+) -> Result<(CocoEvaluation, Summary), EvalError> {
     let index = CocoIndex::new(gt)?;
     let e = index.evaluate(dets);
     let s = Summary::from_eval(&e);

@@ -12,7 +12,11 @@ pub struct AreaRange {
 
 impl AreaRange {
     pub fn new(label: &str, lo: f64, hi: f64) -> Self {
-        Self { label: label.to_string(), lo, hi }
+        Self {
+            label: label.to_string(),
+            lo,
+            hi,
+        }
     }
 
     /// pycocotools: `area < aRng[0] or area > aRng[1]`.
@@ -61,7 +65,10 @@ impl Params {
     /// Check the invariants the evaluator relies on.
     pub fn check(&self) -> Result<(), String> {
         if self.iou_thrs.is_empty() || self.iou_thrs.len() > MAX_IOU_THRESHOLDS {
-            return Err(format!("need 1..={MAX_IOU_THRESHOLDS} IoU thresholds, got {}", self.iou_thrs.len()));
+            return Err(format!(
+                "need 1..={MAX_IOU_THRESHOLDS} IoU thresholds, got {}",
+                self.iou_thrs.len()
+            ));
         }
         if self.rec_thrs.is_empty() {
             return Err("need at least one recall threshold".into());
@@ -70,7 +77,10 @@ impl Params {
             return Err("recall thresholds must be increasing".into());
         }
         if self.max_dets.is_empty() || self.max_dets.windows(2).any(|w| w[0] > w[1]) {
-            return Err(format!("maxDets must be non-empty and increasing, got {:?}", self.max_dets));
+            return Err(format!(
+                "maxDets must be non-empty and increasing, got {:?}",
+                self.max_dets
+            ));
         }
         if self.area_rngs.is_empty() {
             return Err("need at least one area range".into());

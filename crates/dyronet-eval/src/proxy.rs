@@ -34,7 +34,11 @@ impl ProxyRule {
     /// The upstream skip set restricted to the ids that exist in `gt`.
     pub fn default_skip_ids(gt: &CocoGt) -> Vec<i64> {
         let ids: BTreeSet<i64> = gt.images.iter().map(|i| i.id).collect();
-        UPSTREAM_SKIP_IDS.iter().copied().filter(|i| ids.contains(i)).collect()
+        UPSTREAM_SKIP_IDS
+            .iter()
+            .copied()
+            .filter(|i| ids.contains(i))
+            .collect()
     }
 }
 
@@ -52,10 +56,17 @@ pub struct ProxyReport {
 }
 
 /// Re-key `preds` (COCO results keyed by the *input* image id) to the scored image.
-pub fn rekey(gt: &CocoGt, preds: &[Detection], rule: &ProxyRule) -> Result<(Vec<Detection>, ProxyReport), EvalError> {
+pub fn rekey(
+    gt: &CocoGt,
+    preds: &[Detection],
+    rule: &ProxyRule,
+) -> Result<(Vec<Detection>, ProxyReport), EvalError> {
     let n = gt.images.len();
     let mut target: Vec<Option<usize>> = vec![None; n];
-    let mut report = ProxyReport { num_predictions: preds.len(), ..ProxyReport::default() };
+    let mut report = ProxyReport {
+        num_predictions: preds.len(),
+        ..ProxyReport::default()
+    };
     // Why an input position yields nothing (for the report).
     #[derive(Clone, Copy)]
     enum Why {
@@ -75,12 +86,16 @@ pub fn rekey(gt: &CocoGt, preds: &[Detection], rule: &ProxyRule) -> Result<(Vec<
                     )));
                 }
                 if im.fid.is_none() {
-                    return Err(EvalError::Invalid(format!("images[{i}] has no \"fid\": the proxy needs frame indices")));
+                    return Err(EvalError::Invalid(format!(
+                        "images[{i}] has no \"fid\": the proxy needs frame indices"
+                    )));
                 }
             }
             for &s in skip_ids {
                 if s < 0 || s as usize >= n {
-                    return Err(EvalError::Invalid(format!("skip id {s} is not an image id of the annotations (0..{n})")));
+                    return Err(EvalError::Invalid(format!(
+                        "skip id {s} is not an image id of the annotations (0..{n})"
+                    )));
                 }
             }
             let skip: BTreeSet<i64> = skip_ids.iter().copied().collect();
@@ -118,12 +133,18 @@ pub fn rekey(gt: &CocoGt, preds: &[Detection], rule: &ProxyRule) -> Result<(Vec<
     let mut receiving = vec![false; n];
     for (j, p) in preds.iter().enumerate() {
         let Some(&i) = pos.get(&p.image_id) else {
-            return Err(EvalError::Data(DataError::invalid("predictions", format!("[{j}]: image_id {} is not an annotated image", p.image_id))));
+            return Err(EvalError::Data(DataError::invalid(
+                "predictions",
+                format!("[{j}]: image_id {} is not an annotated image", p.image_id),
+            )));
         };
         match target[i] {
             Some(t) => {
                 receiving[t] = true;
-                out.push(Detection { image_id: gt.images[t].id, ..*p });
+                out.push(Detection {
+                    image_id: gt.images[t].id,
+                    ..*p
+                });
             }
             None => match why[i] {
                 Some(Why::Skip) => report.dropped_skip_id += 1,
@@ -144,24 +165,50 @@ mod tests {
 
     fn video() -> CocoGt {
         // Two sequences, ids deliberately not list positions.
-        let mk = |id: i64, sid: i64, fid: i64| Image { id, width: None, height: None, file_name: None, sid: Some(sid), fid: Some(fid), name: None };
+        let mk = |id: i64, sid: i64, fid: i64| Image {
+            id,
+            width: None,
+            height: None,
+            file_name: None,
+            sid: Some(sid),
+            fid: Some(fid),
+            name: None,
+        };
         CocoGt {
-            images: vec![mk(50, 0, 0), mk(51, 0, 1), mk(52, 0, 2), mk(7, 1, 0), mk(8, 1, 1)],
+            images: vec![
+                mk(50, 0, 0),
+                mk(51, 0, 1),
+                mk(52, 0, 2),
+                mk(7, 1, 0),
+                mk(8, 1, 1),
+            ],
             annotations: vec![],
-            categories: vec![Category { id: 0, name: "a".into() }],
+            categories: vec![Category {
+                id: 0,
+                name: "a".into(),
+            }],
             sequences: Some(vec!["s0".into(), "s1".into()]),
             seq_dirs: None,
         }
     }
 
     fn pred(image_id: i64, score: f64) -> Detection {
-        Detection { image_id, category_id: 0, bbox: [0.0, 0.0, 1.0, 1.0], score }
+        Detection {
+            image_id,
+            category_id: 0,
+            bbox: [0.0, 0.0, 1.0, 1.0],
+            score,
+        }
     }
 
     #[test]
     fn clean_rule_keys_to_the_next_frame_of_the_same_sequence() {
         let gt = video();
-        let preds: Vec<Detection> = gt.images.iter().map(|im| pred(im.id, im.id as f64 / 100.0)).collect();
+        let preds: Vec<Detection> = gt
+            .images
+            .iter()
+            .map(|im| pred(im.id, im.id as f64 / 100.0))
+            .collect();
         let (out, rep) = rekey(&gt, &preds, &ProxyRule::Clean).expect("rekey");
         let got: Vec<(i64, f64)> = out.iter().map(|d| (d.image_id, d.score)).collect();
         assert_eq!(got, vec![(51, 0.50), (52, 0.51), (8, 0.07)]);
@@ -172,7 +219,8 @@ mod tests {
     #[test]
     fn upstream_rule_needs_positional_ids() {
         let gt = video();
-        let err = rekey(&gt, &[], &ProxyRule::Upstream { skip_ids: vec![] }).expect_err("ids are not positions");
+        let err = rekey(&gt, &[], &ProxyRule::Upstream { skip_ids: vec![] })
+            .expect_err("ids are not positions");
         assert!(err.to_string().contains("list position"), "{err}");
     }
 
@@ -183,12 +231,17 @@ mod tests {
             im.id = i as i64;
         }
         let preds: Vec<Detection> = (0..5).map(|i| pred(i, 0.5)).collect();
-        let (out, rep) = rekey(&gt, &preds, &ProxyRule::Upstream { skip_ids: vec![] }).expect("rekey");
+        let (out, rep) =
+            rekey(&gt, &preds, &ProxyRule::Upstream { skip_ids: vec![] }).expect("rekey");
         // Input 0 (fid 0): lost; 1 -> 2; 2: last of seq 0; 3 (fid 0): lost; 4: last image.
         assert_eq!(out.iter().map(|d| d.image_id).collect::<Vec<_>>(), vec![2]);
         assert_eq!((rep.dropped_fid0, rep.dropped_last_frame), (2, 2));
-        let (out, _) = rekey(&gt, &preds, &ProxyRule::FidZeroToSelf { skip_ids: vec![1] }).expect("rekey");
-        assert_eq!(out.iter().map(|d| d.image_id).collect::<Vec<_>>(), vec![0, 3]);
+        let (out, _) =
+            rekey(&gt, &preds, &ProxyRule::FidZeroToSelf { skip_ids: vec![1] }).expect("rekey");
+        assert_eq!(
+            out.iter().map(|d| d.image_id).collect::<Vec<_>>(),
+            vec![0, 3]
+        );
         assert!(rekey(&gt, &preds, &ProxyRule::Upstream { skip_ids: vec![99] }).is_err());
     }
 }

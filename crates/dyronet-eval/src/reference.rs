@@ -11,6 +11,10 @@ use dyronet_geom::{coco_iou, Ltwh};
 use crate::coco::CocoEvaluation;
 use crate::params::Params;
 
+/// (bbox, area field, iscrowd, id) of a GT; (bbox, score, id) of a detection.
+type GtRec = (Ltwh, f64, bool, i64);
+type DtRec = (Ltwh, f64, i64);
+
 struct EvalImg {
     dt_scores: Vec<f64>,
     /// T×D matched GT id (0 = unmatched).
@@ -29,15 +33,26 @@ pub fn evaluate(gt: &CocoGt, dets: &[Detection], p: &Params) -> CocoEvaluation {
     cat_ids.sort_unstable();
     cat_ids.dedup();
     // _prepare
-    let mut gts: HashMap<(i64, i64), Vec<(Ltwh, f64, bool, i64)>> = HashMap::new();
+    let mut gts: HashMap<(i64, i64), Vec<GtRec>> = HashMap::new();
     for a in &gt.annotations {
-        gts.entry((a.image_id, a.category_id)).or_default().push((Ltwh::from_array(a.bbox), a.area.unwrap_or(0.0), a.iscrowd, a.id));
+        gts.entry((a.image_id, a.category_id)).or_default().push((
+            Ltwh::from_array(a.bbox),
+            a.area.unwrap_or(0.0),
+            a.iscrowd,
+            a.id,
+        ));
     }
-    let mut dts: HashMap<(i64, i64), Vec<(Ltwh, f64, i64)>> = HashMap::new();
+    let mut dts: HashMap<(i64, i64), Vec<DtRec>> = HashMap::new();
     for (j, d) in dets.iter().enumerate() {
-        if img_ids.binary_search(&d.image_id).is_ok() && cat_ids.binary_search(&d.category_id).is_ok() {
+        if img_ids.binary_search(&d.image_id).is_ok()
+            && cat_ids.binary_search(&d.category_id).is_ok()
+        {
             // loadRes: id = 1..n
-            dts.entry((d.image_id, d.category_id)).or_default().push((d.ltwh(), d.score, j as i64 + 1));
+            dts.entry((d.image_id, d.category_id)).or_default().push((
+                d.ltwh(),
+                d.score,
+                j as i64 + 1,
+            ));
         }
     }
     let max_det = p.max_det();
@@ -56,10 +71,20 @@ pub fn evaluate(gt: &CocoGt, dets: &[Detection], p: &Params) -> CocoEvaluation {
                 }
                 // computeIoU: dt sorted (stable) by -score, cut to maxDets[-1]
                 let mut dsorted: Vec<usize> = (0..d.len()).collect();
-                dsorted.sort_by(|&a, &b| (-d[a].1).partial_cmp(&-d[b].1).unwrap_or(std::cmp::Ordering::Equal));
+                dsorted.sort_by(|&a, &b| {
+                    (-d[a].1)
+                        .partial_cmp(&-d[b].1)
+                        .unwrap_or(std::cmp::Ordering::Equal)
+                });
                 dsorted.truncate(max_det);
-                let ious: Vec<Vec<f64>> = dsorted.iter().map(|&di| g.iter().map(|gg| coco_iou(d[di].0, gg.0, gg.2)).collect()).collect();
-                let g_ignore: Vec<bool> = g.iter().map(|gg| gg.2 || gg.1 < rng.lo || gg.1 > rng.hi).collect();
+                let ious: Vec<Vec<f64>> = dsorted
+                    .iter()
+                    .map(|&di| g.iter().map(|gg| coco_iou(d[di].0, gg.0, gg.2)).collect())
+                    .collect();
+                let g_ignore: Vec<bool> = g
+                    .iter()
+                    .map(|gg| gg.2 || gg.1 < rng.lo || gg.1 > rng.hi)
+                    .collect();
                 let mut gtind: Vec<usize> = (0..g.len()).collect();
                 gtind.sort_by_key(|&x| g_ignore[x]);
                 let gsorted: Vec<usize> = gtind.clone();
@@ -107,12 +132,23 @@ pub fn evaluate(gt: &CocoGt, dets: &[Detection], p: &Params) -> CocoEvaluation {
                         dt_ig[tind][dind] = dt_ig[tind][dind] || (dtm[tind][dind] == 0 && out);
                     }
                 }
-                eval_imgs.push(Some(EvalImg { dt_scores: dsorted.iter().map(|&di| d[di].1).collect(), dtm, dt_ig, gt_ig }));
+                eval_imgs.push(Some(EvalImg {
+                    dt_scores: dsorted.iter().map(|&di| d[di].1).collect(),
+                    dtm,
+                    dt_ig,
+                    gt_ig,
+                }));
             }
         }
     }
     // accumulate
-    let (nt, nr, nk, na, nm) = (p.iou_thrs.len(), p.rec_thrs.len(), cat_ids.len(), p.area_rngs.len(), p.max_dets.len());
+    let (nt, nr, nk, na, nm) = (
+        p.iou_thrs.len(),
+        p.rec_thrs.len(),
+        cat_ids.len(),
+        p.area_rngs.len(),
+        p.max_dets.len(),
+    );
     let ni = img_ids.len();
     let mut precision = vec![-1.0; nt * nr * nk * na * nm];
     let mut recall = vec![-1.0; nt * nk * na * nm];
@@ -123,7 +159,9 @@ pub fn evaluate(gt: &CocoGt, dets: &[Detection], p: &Params) -> CocoEvaluation {
     for k in 0..nk {
         for a in 0..na {
             for (m, &md) in p.max_dets.iter().enumerate() {
-                let e: Vec<&EvalImg> = (0..ni).filter_map(|i| eval_imgs[(k * na + a) * ni + i].as_ref()).collect();
+                let e: Vec<&EvalImg> = (0..ni)
+                    .filter_map(|i| eval_imgs[(k * na + a) * ni + i].as_ref())
+                    .collect();
                 if e.is_empty() {
                     continue;
                 }
@@ -136,8 +174,15 @@ pub fn evaluate(gt: &CocoGt, dets: &[Detection], p: &Params) -> CocoEvaluation {
                     }
                 }
                 let mut inds: Vec<usize> = (0..scores.len()).collect();
-                inds.sort_by(|&x, &y| (-scores[x]).partial_cmp(&-scores[y]).unwrap_or(std::cmp::Ordering::Equal));
-                let npig = e.iter().map(|x| x.gt_ig.iter().filter(|&&b| !b).count()).sum::<usize>();
+                inds.sort_by(|&x, &y| {
+                    (-scores[x])
+                        .partial_cmp(&-scores[y])
+                        .unwrap_or(std::cmp::Ordering::Equal)
+                });
+                let npig = e
+                    .iter()
+                    .map(|x| x.gt_ig.iter().filter(|&&b| !b).count())
+                    .sum::<usize>();
                 if npig == 0 {
                     continue;
                 }
@@ -160,8 +205,13 @@ pub fn evaluate(gt: &CocoGt, dets: &[Detection], p: &Params) -> CocoEvaluation {
                     }
                     let nd = tp_sum.len();
                     let rc: Vec<f64> = tp_sum.iter().map(|&x| x / npig as f64).collect();
-                    let mut pr: Vec<f64> = tp_sum.iter().zip(&fp_sum).map(|(&x, &y)| x / (y + x + f64::EPSILON)).collect();
-                    recall[((t * nk + k) * na + a) * nm + m] = if nd > 0 { rc[nd - 1] } else { 0.0 };
+                    let mut pr: Vec<f64> = tp_sum
+                        .iter()
+                        .zip(&fp_sum)
+                        .map(|(&x, &y)| x / (y + x + f64::EPSILON))
+                        .collect();
+                    recall[((t * nk + k) * na + a) * nm + m] =
+                        if nd > 0 { rc[nd - 1] } else { 0.0 };
                     for i in (1..nd).rev() {
                         if pr[i] > pr[i - 1] {
                             pr[i - 1] = pr[i];
@@ -182,5 +232,12 @@ pub fn evaluate(gt: &CocoGt, dets: &[Detection], p: &Params) -> CocoEvaluation {
             }
         }
     }
-    CocoEvaluation { params: p.clone(), cat_ids, num_images: ni, num_detections, precision, recall }
+    CocoEvaluation {
+        params: p.clone(),
+        cat_ids,
+        num_images: ni,
+        num_detections,
+        precision,
+        recall,
+    }
 }

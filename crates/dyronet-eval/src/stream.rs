@@ -39,7 +39,12 @@ pub struct StreamOptions {
 
 impl Default for StreamOptions {
     fn default() -> Self {
-        Self { fps: 30.0, eta: 0.0, box_precision: BoxPrecision::F32, lenient: false }
+        Self {
+            fps: 30.0,
+            eta: 0.0,
+            box_precision: BoxPrecision::F32,
+            lenient: false,
+        }
     }
 }
 
@@ -81,30 +86,53 @@ pub struct Paired {
 
 /// Pair the outputs of every sequence with its frames and convert the paired boxes to COCO results
 /// under each frame's `image_id`. `origin` names the results file in messages.
-pub fn pair(gt: &CocoGt, results: &StreamResults, opts: &StreamOptions, origin: &str) -> Result<Paired, EvalError> {
+pub fn pair(
+    gt: &CocoGt,
+    results: &StreamResults,
+    opts: &StreamOptions,
+    origin: &str,
+) -> Result<Paired, EvalError> {
     if !(opts.fps.is_finite() && opts.fps > 0.0) {
-        return Err(EvalError::Invalid(format!("fps must be positive, got {}", opts.fps)));
+        return Err(EvalError::Invalid(format!(
+            "fps must be positive, got {}",
+            opts.fps
+        )));
     }
     if !opts.eta.is_finite() || opts.eta < -1.0 {
-        return Err(EvalError::Invalid(format!("eta must be >= -1, got {}", opts.eta)));
+        return Err(EvalError::Invalid(format!(
+            "eta must be >= -1, got {}",
+            opts.eta
+        )));
     }
     let seqs = gt.sequences.as_deref().unwrap_or_default();
     let frames = gt.frames_by_sequence("annotations")?;
     let known: BTreeSet<&str> = seqs.iter().map(String::as_str).collect();
-    let unknown: Vec<&str> = results.keys().map(String::as_str).filter(|k| !known.contains(k)).collect();
+    let unknown: Vec<&str> = results
+        .keys()
+        .map(String::as_str)
+        .filter(|k| !known.contains(k))
+        .collect();
     if !unknown.is_empty() {
         return Err(EvalError::Data(DataError::invalid(
             origin,
             format!(
                 "{} sequence(s) are not in the annotations' \"sequences\": {}",
                 unknown.len(),
-                unknown.iter().map(|s| format!("\"{s}\"")).collect::<Vec<_>>().join(", ")
+                unknown
+                    .iter()
+                    .map(|s| format!("\"{s}\""))
+                    .collect::<Vec<_>>()
+                    .join(", ")
             ),
         )));
     }
     let categories: BTreeSet<i64> = gt.categories.iter().map(|c| c.id).collect();
     let mut out = Paired::default();
-    let missing: Vec<&str> = seqs.iter().map(String::as_str).filter(|s| !results.contains_key(*s)).collect();
+    let missing: Vec<&str> = seqs
+        .iter()
+        .map(String::as_str)
+        .filter(|s| !results.contains_key(*s))
+        .collect();
     if !missing.is_empty() {
         out.warnings.push(format!(
             "{} sequence(s) have no outputs in {origin} and count as all-miss: {}",
@@ -118,7 +146,10 @@ pub fn pair(gt: &CocoGt, results: &StreamResults, opts: &StreamOptions, origin: 
         let so = results.get(name).unwrap_or(&empty);
         so.validate(frame_list.len(), &format!("{origin}: sequence \"{name}\""))?;
         out.frames += frame_list.len() as u64;
-        for (ii, pick) in pair_indices(&so.timestamps, frame_list.len(), opts.fps, opts.eta).into_iter().enumerate() {
+        for (ii, pick) in pair_indices(&so.timestamps, frame_list.len(), opts.fps, opts.eta)
+            .into_iter()
+            .enumerate()
+        {
             let Some(j) = pick else {
                 out.assoc.miss += 1;
                 continue;
@@ -156,7 +187,12 @@ pub fn pair(gt: &CocoGt, results: &StreamResults, opts: &StreamOptions, origin: 
                     *out.dropped.dropped.entry(r).or_default() += 1;
                     continue;
                 }
-                out.detections.push(Detection { image_id, category_id: label, bbox: ltwh.to_array(), score });
+                out.detections.push(Detection {
+                    image_id,
+                    category_id: label,
+                    bbox: ltwh.to_array(),
+                    score,
+                });
             }
         }
     }
@@ -183,7 +219,13 @@ pub struct StreamEvaluation {
 }
 
 /// Pair and evaluate. `index` must be built from the same `gt`.
-pub fn evaluate(gt: &CocoGt, index: &CocoIndex, results: &StreamResults, opts: &StreamOptions, origin: &str) -> Result<StreamEvaluation, EvalError> {
+pub fn evaluate(
+    gt: &CocoGt,
+    index: &CocoIndex,
+    results: &StreamResults,
+    opts: &StreamOptions,
+    origin: &str,
+) -> Result<StreamEvaluation, EvalError> {
     let paired = pair(gt, results, opts, origin)?;
     let area = match opts.box_precision {
         BoxPrecision::F32 => DetArea::F32,
@@ -197,7 +239,8 @@ pub fn evaluate(gt: &CocoGt, index: &CocoIndex, results: &StreamResults, opts: &
         per_category: summary.per_category.clone(),
         assoc: paired.assoc,
         frames: paired.frames,
-        mean_staleness_frames: (paired_frames > 0).then(|| paired.assoc.mismatch as f64 / paired_frames as f64),
+        mean_staleness_frames: (paired_frames > 0)
+            .then(|| paired.assoc.mismatch as f64 / paired_frames as f64),
         num_paired_detections: paired.detections.len(),
         options: *opts,
         warnings: paired.warnings,
@@ -235,10 +278,12 @@ mod prop {
 
     /// Plain reference: the last output (largest index) whose timestamp is <= the query time.
     fn reference(ts: &[f64], n: usize, fps: f64, eta: f64) -> Vec<Option<usize>> {
-        (0..n).map(|ii| {
-            let t = (ii as f64 - eta) / fps;
-            ts.iter().rposition(|&s| s <= t)
-        }).collect()
+        (0..n)
+            .map(|ii| {
+                let t = (ii as f64 - eta) / fps;
+                ts.iter().rposition(|&s| s <= t)
+            })
+            .collect()
     }
 
     proptest! {
@@ -259,12 +304,18 @@ mod prop {
 /// Every output's detections keyed by the image it was **computed on** (its `input_fidx`), as a
 /// COCO results list: turns a streaming run back into offline detections (for the offline AP and
 /// the next-frame proxy of the same run). Boxes are converted like [`pair`] converts them.
-pub fn outputs_as_offline_detections(gt: &CocoGt, results: &StreamResults, precision: BoxPrecision) -> Result<Vec<Detection>, EvalError> {
+pub fn outputs_as_offline_detections(
+    gt: &CocoGt,
+    results: &StreamResults,
+    precision: BoxPrecision,
+) -> Result<Vec<Detection>, EvalError> {
     let frames = gt.frames_by_sequence("annotations")?;
     let seqs = gt.sequences.as_deref().unwrap_or_default();
     let mut out = Vec::new();
     for (sid, name) in seqs.iter().enumerate() {
-        let Some(so) = results.get(name) else { continue };
+        let Some(so) = results.get(name) else {
+            continue;
+        };
         so.validate(frames[sid].len(), &format!("sequence \"{name}\""))?;
         for (o, &k) in so.results.iter().zip(&so.input_fidx) {
             let image_id = gt.images[frames[sid][k as usize]].id;
@@ -274,7 +325,12 @@ pub fn outputs_as_offline_detections(gt: &CocoGt, results: &StreamResults, preci
                     BoxPrecision::F32 => (xyxy.to_ltwh_f32(), f64::from(score as f32)),
                     BoxPrecision::F64 => (xyxy.to_ltwh(), score),
                 };
-                out.push(Detection { image_id, category_id: label, bbox: ltwh.to_array(), score });
+                out.push(Detection {
+                    image_id,
+                    category_id: label,
+                    bbox: ltwh.to_array(),
+                    score,
+                });
             }
         }
     }

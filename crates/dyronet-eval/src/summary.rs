@@ -33,7 +33,12 @@ struct StatSpec {
 }
 
 const fn spec(ap: bool, iou: Option<f64>, area: &'static str, max_dets: usize) -> StatSpec {
-    StatSpec { ap, iou, area, max_dets }
+    StatSpec {
+        ap,
+        iou,
+        area,
+        max_dets,
+    }
 }
 
 const SPECS: [StatSpec; 12] = [
@@ -118,10 +123,28 @@ impl Summary {
         let mut stats = [-1.0; 12];
         let mut buf = Vec::new();
         for (s, sp) in SPECS.iter().enumerate() {
-            let aind: Vec<usize> = p.area_rngs.iter().enumerate().filter(|(_, r)| r.label == sp.area).map(|(i, _)| i).collect();
-            let mind: Vec<usize> = p.max_dets.iter().enumerate().filter(|(_, &m)| m == sp.max_dets).map(|(i, _)| i).collect();
+            let aind: Vec<usize> = p
+                .area_rngs
+                .iter()
+                .enumerate()
+                .filter(|(_, r)| r.label == sp.area)
+                .map(|(i, _)| i)
+                .collect();
+            let mind: Vec<usize> = p
+                .max_dets
+                .iter()
+                .enumerate()
+                .filter(|(_, &m)| m == sp.max_dets)
+                .map(|(i, _)| i)
+                .collect();
             let tind: Vec<usize> = match sp.iou {
-                Some(v) => p.iou_thrs.iter().enumerate().filter(|(_, &t)| t == v).map(|(i, _)| i).collect(),
+                Some(v) => p
+                    .iou_thrs
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, &t)| t == v)
+                    .map(|(i, _)| i)
+                    .collect(),
                 None => (0..nt).collect(),
             };
             buf.clear();
@@ -156,7 +179,11 @@ impl Summary {
             stats[s] = mean_defined(&buf);
         }
         let mut per_category = BTreeMap::new();
-        let all = p.area_rngs.iter().position(|r| r.label == "all").unwrap_or(0);
+        let all = p
+            .area_rngs
+            .iter()
+            .position(|r| r.label == "all")
+            .unwrap_or(0);
         let last_m = nm.saturating_sub(1);
         for (k, &cid) in e.cat_ids.iter().enumerate() {
             buf.clear();
@@ -170,7 +197,10 @@ impl Summary {
             }
             per_category.insert(cid, mean_defined(&buf));
         }
-        Self { stats, per_category }
+        Self {
+            stats,
+            per_category,
+        }
     }
 
     /// The 12 lines exactly as `COCOeval.summarize()` prints them.
@@ -179,12 +209,19 @@ impl Summary {
             .iter()
             .zip(self.stats)
             .map(|(sp, v)| {
-                let (title, ty) = if sp.ap { ("Average Precision", "(AP)") } else { ("Average Recall", "(AR)") };
+                let (title, ty) = if sp.ap {
+                    ("Average Precision", "(AP)")
+                } else {
+                    ("Average Recall", "(AR)")
+                };
                 let iou = match sp.iou {
                     Some(t) => format!("{t:0.2}"),
                     None => "0.50:0.95".to_string(),
                 };
-                format!(" {title:<18} {ty} @[ IoU={iou:<9} | area={:>6} | maxDets={:>3} ] = {v:0.3}", sp.area, sp.max_dets)
+                format!(
+                    " {title:<18} {ty} @[ IoU={iou:<9} | area={:>6} | maxDets={:>3} ] = {v:0.3}",
+                    sp.area, sp.max_dets
+                )
             })
             .collect()
     }
@@ -194,10 +231,20 @@ impl Summary {
         let mut out = String::new();
         let w = names.values().map(String::len).max().unwrap_or(8).max(8);
         let _ = writeln!(out, "| {:>4} | {:<w$} | {:>7} |", "id", "category", "AP");
-        let _ = writeln!(out, "|{}|{}|{}|", "-".repeat(6), "-".repeat(w + 2), "-".repeat(9));
+        let _ = writeln!(
+            out,
+            "|{}|{}|{}|",
+            "-".repeat(6),
+            "-".repeat(w + 2),
+            "-".repeat(9)
+        );
         for (id, ap) in &self.per_category {
             let name = names.get(id).map_or("", String::as_str);
-            let v = if *ap < 0.0 { "    n/a".to_string() } else { format!("{:>7.3}", ap * 100.0) };
+            let v = if *ap < 0.0 {
+                "    n/a".to_string()
+            } else {
+                format!("{:>7.3}", ap * 100.0)
+            };
             let _ = writeln!(out, "| {id:>4} | {name:<w$} | {v} |");
         }
         out
@@ -212,7 +259,7 @@ mod tests {
     fn pairwise_equals_naive_on_small_integers() {
         let v: Vec<f64> = (0..1000).map(f64::from).collect();
         assert_eq!(pairwise_sum(&v), 499_500.0);
-        assert_eq!(np_mean(&[]).is_nan(), true);
+        assert!(np_mean(&[]).is_nan());
     }
 
     #[test]

@@ -8,17 +8,28 @@ use serde_json::Value;
 const TOL: f64 = 1e-12;
 
 fn stats_of(v: &Value) -> Vec<f64> {
-    v.as_array().expect("stats array").iter().map(|x| x.as_f64().expect("number")).collect()
+    v.as_array()
+        .expect("stats array")
+        .iter()
+        .map(|x| x.as_f64().expect("number"))
+        .collect()
 }
 
 fn compare(name: &str, got: &[f64], want: &[f64], fails: &mut Vec<String>) {
     if got.len() != want.len() {
-        fails.push(format!("{name}: {} stats, expected {}", got.len(), want.len()));
+        fails.push(format!(
+            "{name}: {} stats, expected {}",
+            got.len(),
+            want.len()
+        ));
         return;
     }
     for (i, (g, w)) in got.iter().zip(want).enumerate() {
         if (g - w).abs() > TOL {
-            fails.push(format!("{name}: stat {i}: got {g:.17}, expected {w:.17} (diff {:.3e})", g - w));
+            fails.push(format!(
+                "{name}: stat {i}: got {g:.17}, expected {w:.17} (diff {:.3e})",
+                g - w
+            ));
         }
     }
 }
@@ -35,32 +46,65 @@ fn coco_eval_cases_match_pycocotools() {
     let cases = fixtures::cases("coco_eval", "expected.json").unwrap_or_else(|e| panic!("{e}"));
     let mut fails = Vec::new();
     for case in &cases {
-        let name = case.file_name().and_then(|n| n.to_str()).unwrap_or("?").to_string();
+        let name = case
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("?")
+            .to_string();
         let gt = CocoGt::read(&case.join("gt.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
-        let dets = read_detections(&case.join("dets.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
-        let expected: Value = serde_json::from_str(&std::fs::read_to_string(case.join("expected.json")).expect("read")).expect("json");
+        let dets =
+            read_detections(&case.join("dets.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let expected: Value = serde_json::from_str(
+            &std::fs::read_to_string(case.join("expected.json")).expect("read"),
+        )
+        .expect("json");
         let (fast, slow) = eval_both(&gt, &dets);
-        compare(&format!("{name} (fast)"), &fast.stats, &stats_of(&expected["stats"]), &mut fails);
-        compare(&format!("{name} (reference)"), &slow.stats, &stats_of(&expected["stats"]), &mut fails);
+        compare(
+            &format!("{name} (fast)"),
+            &fast.stats,
+            &stats_of(&expected["stats"]),
+            &mut fails,
+        );
+        compare(
+            &format!("{name} (reference)"),
+            &slow.stats,
+            &stats_of(&expected["stats"]),
+            &mut fails,
+        );
         if let Some(pc) = expected["per_category_AP_all_area_maxDets100"].as_object() {
             for (cid, want) in pc {
                 let cid: i64 = cid.parse().expect("category id");
                 let want = want.as_f64().expect("number");
                 match fast.per_category.get(&cid) {
                     Some(g) if (g - want).abs() <= TOL => {}
-                    other => fails.push(format!("{name}: per-category AP of {cid}: got {other:?}, expected {want}")),
+                    other => fails.push(format!(
+                        "{name}: per-category AP of {cid}: got {other:?}, expected {want}"
+                    )),
                 }
             }
         }
         if let Some(lines) = expected["summarize_stdout"].as_array() {
-            let want: Vec<&str> = lines.iter().filter_map(Value::as_str).filter(|l| l.starts_with(" Average")).collect();
+            let want: Vec<&str> = lines
+                .iter()
+                .filter_map(Value::as_str)
+                .filter(|l| l.starts_with(" Average"))
+                .collect();
             let got = fast.lines();
             if got.iter().map(String::as_str).collect::<Vec<_>>() != want {
-                fails.push(format!("{name}: printed summary differs:\n{}\nexpected:\n{}", got.join("\n"), want.join("\n")));
+                fails.push(format!(
+                    "{name}: printed summary differs:\n{}\nexpected:\n{}",
+                    got.join("\n"),
+                    want.join("\n")
+                ));
             }
         }
     }
-    assert!(fails.is_empty(), "{} case(s) checked, failures:\n{}", cases.len(), fails.join("\n"));
+    assert!(
+        fails.is_empty(),
+        "{} case(s) checked, failures:\n{}",
+        cases.len(),
+        fails.join("\n")
+    );
     eprintln!("{} coco_eval case(s) match pycocotools", cases.len());
 }
 
@@ -69,13 +113,18 @@ fn coco_eval_cases_match_pycocotools() {
 fn empty_results_expectation(gt: &CocoGt) -> Vec<f64> {
     let areas: [(f64, f64); 4] = [(0.0, 1e10), (0.0, 1024.0), (1024.0, 9216.0), (9216.0, 1e10)];
     let has = |a: usize| {
-        gt.annotations.iter().any(|x| !x.iscrowd && {
-            let ar = x.area.unwrap_or(f64::NAN);
-            ar >= areas[a].0 && ar <= areas[a].1
+        gt.annotations.iter().any(|x| {
+            !x.iscrowd && {
+                let ar = x.area.unwrap_or(f64::NAN);
+                ar >= areas[a].0 && ar <= areas[a].1
+            }
         })
     };
     let area_of_stat = [0, 0, 0, 1, 2, 3, 0, 0, 0, 1, 2, 3];
-    area_of_stat.iter().map(|&a| if has(a) { 0.0 } else { -1.0 }).collect()
+    area_of_stat
+        .iter()
+        .map(|&a| if has(a) { 0.0 } else { -1.0 })
+        .collect()
 }
 
 #[test]
@@ -89,20 +138,34 @@ fn coco_quirk_vectors_match_pycocotools() {
         for v in &vectors {
             n += 1;
             let name = v["name"].as_str().unwrap_or("?");
-            let gt = CocoGt::from_json_str(name, &v["gt"].to_string()).unwrap_or_else(|e| panic!("{name}: {e}"));
-            let dets: Vec<Detection> = serde_json::from_value(v["dt"].clone()).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let gt = CocoGt::from_json_str(name, &v["gt"].to_string())
+                .unwrap_or_else(|e| panic!("{name}: {e}"));
+            let dets: Vec<Detection> =
+                serde_json::from_value(v["dt"].clone()).unwrap_or_else(|e| panic!("{name}: {e}"));
             let want = if v["stats"].is_object() {
-                assert!(dets.is_empty(), "{name}: only the empty-results error has a project decision");
+                assert!(
+                    dets.is_empty(),
+                    "{name}: only the empty-results error has a project decision"
+                );
                 empty_results_expectation(&gt)
             } else {
                 stats_of(&v["stats"])
             };
             let (fast, slow) = eval_both(&gt, &dets);
             compare(&format!("{name} (fast)"), &fast.stats, &want, &mut fails);
-            compare(&format!("{name} (reference)"), &slow.stats, &want, &mut fails);
+            compare(
+                &format!("{name} (reference)"),
+                &slow.stats,
+                &want,
+                &mut fails,
+            );
         }
     }
     assert!(n > 0, "no quirk vectors found in {files:?}");
-    assert!(fails.is_empty(), "{n} vector(s) checked, failures:\n{}", fails.join("\n"));
+    assert!(
+        fails.is_empty(),
+        "{n} vector(s) checked, failures:\n{}",
+        fails.join("\n")
+    );
     eprintln!("{n} quirk vector(s) match pycocotools");
 }

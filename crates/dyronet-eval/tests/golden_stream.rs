@@ -9,11 +9,18 @@ use serde_json::Value;
 const TOL: f64 = 1e-12;
 
 fn read_json(p: &std::path::Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))).expect("json")
+    serde_json::from_str(
+        &std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())),
+    )
+    .expect("json")
 }
 
 fn f64s(v: &Value) -> Vec<f64> {
-    v.as_array().expect("array").iter().map(|x| x.as_f64().expect("number")).collect()
+    v.as_array()
+        .expect("array")
+        .iter()
+        .map(|x| x.as_f64().expect("number"))
+        .collect()
 }
 
 fn compare(name: &str, got: &[f64], want: &[f64], fails: &mut Vec<String>) {
@@ -43,7 +50,12 @@ fn pairing_vectors_match_upstream() {
             .into_iter()
             .map(|o| o.map_or(-1, |j| j as i64))
             .collect();
-            let want: Vec<i64> = c["expected_output_index"].as_array().expect("idx").iter().map(|x| x.as_i64().expect("int")).collect();
+            let want: Vec<i64> = c["expected_output_index"]
+                .as_array()
+                .expect("idx")
+                .iter()
+                .map(|x| x.as_i64().expect("int"))
+                .collect();
             assert_eq!(got, want, "pairing vector {name} in {}", f.display());
         }
     }
@@ -56,32 +68,53 @@ fn streaming_sap_cases_match_upstream() {
     let cases = fixtures::cases("streaming_sap", "expected.json").unwrap_or_else(|e| panic!("{e}"));
     let mut fails = Vec::new();
     for case in &cases {
-        let name = case.file_name().and_then(|n| n.to_str()).unwrap_or("?").to_string();
+        let name = case
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("?")
+            .to_string();
         let expected = read_json(&case.join("expected.json"));
-        let gt = CocoGt::read(&case.join("annotations.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
-        let results = read_results(&case.join("results.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let gt =
+            CocoGt::read(&case.join("annotations.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let results =
+            read_results(&case.join("results.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
         let opts = StreamOptions {
             fps: expected["fps"].as_f64().expect("fps"),
             eta: expected["eta"].as_f64().expect("eta"),
             ..StreamOptions::default()
         };
         let index = CocoIndex::new(&gt).expect("index");
-        let ev = stream::evaluate(&gt, &index, &results, &opts, "results.json").unwrap_or_else(|e| panic!("{name}: {e}"));
+        let ev = stream::evaluate(&gt, &index, &results, &opts, "results.json")
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
         compare(&name, &ev.stats, &f64s(&expected["stats"]), &mut fails);
         let a = &expected["assoc"];
-        let want = (a["miss"].as_u64(), a["in_time"].as_u64(), a["mismatch"].as_i64());
-        let got = (Some(ev.assoc.miss), Some(ev.assoc.in_time), Some(ev.assoc.mismatch));
+        let want = (
+            a["miss"].as_u64(),
+            a["in_time"].as_u64(),
+            a["mismatch"].as_i64(),
+        );
+        let got = (
+            Some(ev.assoc.miss),
+            Some(ev.assoc.in_time),
+            Some(ev.assoc.mismatch),
+        );
         if got != want {
             fails.push(format!("{name}: assoc {got:?}, expected {want:?}"));
         }
         if let Some(n) = expected["num_paired_dets"].as_u64() {
             if n as usize != ev.num_paired_detections {
-                fails.push(format!("{name}: {} paired detections, expected {n}", ev.num_paired_detections));
+                fails.push(format!(
+                    "{name}: {} paired detections, expected {n}",
+                    ev.num_paired_detections
+                ));
             }
         }
         if let Some(pc) = expected["per_category_AP_all_area_maxDets100"].as_object() {
             for (cid, want) in pc {
-                let g = ev.per_category.get(&cid.parse::<i64>().expect("id")).copied();
+                let g = ev
+                    .per_category
+                    .get(&cid.parse::<i64>().expect("id"))
+                    .copied();
                 if g.is_none_or(|g| (g - want.as_f64().expect("num")).abs() > TOL) {
                     fails.push(format!("{name}: per-category AP {cid}: {g:?} vs {want}"));
                 }
@@ -93,11 +126,18 @@ fn streaming_sap_cases_match_upstream() {
             let want: Vec<Detection> = read_detections(&ccf).expect("ccf");
             let paired = stream::pair(&gt, &results, &opts, "results.json").expect("pair");
             if paired.detections != want {
-                fails.push(format!("{name}: paired detections differ from paired_results_ccf.json"));
+                fails.push(format!(
+                    "{name}: paired detections differ from paired_results_ccf.json"
+                ));
             }
         }
     }
-    assert!(fails.is_empty(), "{} case(s), failures:\n{}", cases.len(), fails.join("\n"));
+    assert!(
+        fails.is_empty(),
+        "{} case(s), failures:\n{}",
+        cases.len(),
+        fails.join("\n")
+    );
     eprintln!("{} streaming_sap case(s) match", cases.len());
 }
 
@@ -106,34 +146,82 @@ fn offline_proxy_cases_match_upstream() {
     let cases = fixtures::cases("offline_proxy", "expected.json").unwrap_or_else(|e| panic!("{e}"));
     let mut fails = Vec::new();
     for case in &cases {
-        let name = case.file_name().and_then(|n| n.to_str()).unwrap_or("?").to_string();
+        let name = case
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("?")
+            .to_string();
         let expected = read_json(&case.join("expected.json"));
-        let gt = CocoGt::read(&case.join("annotations.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
-        let preds = read_detections(&case.join("preds.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
-        let skip_ids: Vec<i64> = expected["skip_ids"].as_array().expect("skip_ids").iter().map(|x| x.as_i64().expect("int")).collect();
-        let existing: Vec<i64> = skip_ids.iter().copied().filter(|&s| s >= 0 && (s as usize) < gt.images.len()).collect();
-        assert_eq!(ProxyRule::default_skip_ids(&gt), existing, "{name}: default skip set");
+        let gt =
+            CocoGt::read(&case.join("annotations.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let preds =
+            read_detections(&case.join("preds.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let skip_ids: Vec<i64> = expected["skip_ids"]
+            .as_array()
+            .expect("skip_ids")
+            .iter()
+            .map(|x| x.as_i64().expect("int"))
+            .collect();
+        let existing: Vec<i64> = skip_ids
+            .iter()
+            .copied()
+            .filter(|&s| s >= 0 && (s as usize) < gt.images.len())
+            .collect();
+        assert_eq!(
+            ProxyRule::default_skip_ids(&gt),
+            existing,
+            "{name}: default skip set"
+        );
         let index = CocoIndex::new(&gt).expect("index");
-        let mut variants = vec![("upstream", ProxyRule::Upstream { skip_ids: existing.clone() }, expected.clone())];
+        let mut variants = vec![(
+            "upstream",
+            ProxyRule::Upstream {
+                skip_ids: existing.clone(),
+            },
+            expected.clone(),
+        )];
         if expected["fixed_variant"].is_object() {
-            variants.push(("fid0_to_self", ProxyRule::FidZeroToSelf { skip_ids: existing.clone() }, expected["fixed_variant"].clone()));
+            variants.push((
+                "fid0_to_self",
+                ProxyRule::FidZeroToSelf {
+                    skip_ids: existing.clone(),
+                },
+                expected["fixed_variant"].clone(),
+            ));
         }
         for (vname, rule, exp) in variants {
-            let (dets, report) = rekey(&gt, &preds, &rule).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let (dets, report) =
+                rekey(&gt, &preds, &rule).unwrap_or_else(|e| panic!("{name}: {e}"));
             if let Some(n) = exp["num_submitted"].as_u64() {
                 if n as usize != report.num_submitted {
-                    fails.push(format!("{name}/{vname}: {} submitted, expected {n}", report.num_submitted));
+                    fails.push(format!(
+                        "{name}/{vname}: {} submitted, expected {n}",
+                        report.num_submitted
+                    ));
                 }
             }
             if let Some(n) = exp["image_ids_receiving_predictions"].as_u64() {
                 if n as usize != report.images_receiving {
-                    fails.push(format!("{name}/{vname}: {} images receive predictions, expected {n}", report.images_receiving));
+                    fails.push(format!(
+                        "{name}/{vname}: {} images receive predictions, expected {n}",
+                        report.images_receiving
+                    ));
                 }
             }
             let s = Summary::from_eval(&index.evaluate(&dets));
-            compare(&format!("{name}/{vname}"), &s.stats, &f64s(&exp["stats"]), &mut fails);
+            compare(
+                &format!("{name}/{vname}"),
+                &s.stats,
+                &f64s(&exp["stats"]),
+                &mut fails,
+            );
         }
     }
-    assert!(fails.is_empty(), "{} case(s), failures:\n{}", cases.len(), fails.join("\n"));
+    assert!(
+        fails.is_empty(),
+        "{} case(s), failures:\n{}",
+        cases.len(),
+        fails.join("\n")
+    );
     eprintln!("{} offline_proxy case(s) match", cases.len());
 }

@@ -28,8 +28,23 @@ fn random_case(seed: u64) -> (CocoGt, Vec<Detection>) {
     let mut r = Rng(seed);
     let n_img = 1 + r.below(6) as i64;
     let n_cat = 1 + r.below(3) as i64;
-    let images = (0..n_img).map(|i| Image { id: 10 + i * 3, width: None, height: None, file_name: None, sid: None, fid: None, name: None }).collect();
-    let categories = (0..n_cat).map(|c| Category { id: c * 2 + 1, name: format!("c{c}") }).collect();
+    let images = (0..n_img)
+        .map(|i| Image {
+            id: 10 + i * 3,
+            width: None,
+            height: None,
+            file_name: None,
+            sid: None,
+            fid: None,
+            name: None,
+        })
+        .collect();
+    let categories = (0..n_cat)
+        .map(|c| Category {
+            id: c * 2 + 1,
+            name: format!("c{c}"),
+        })
+        .collect();
     let mut annotations = Vec::new();
     let mut gt_boxes = Vec::new();
     // Annotation ids start at 0 sometimes, to exercise the id-0 quirk.
@@ -64,16 +79,45 @@ fn random_case(seed: u64) -> (CocoGt, Vec<Detection>) {
         let (image_id, category_id, b) = if !gt_boxes.is_empty() && r.below(2) == 0 {
             let (i, c, b) = gt_boxes[r.below(gt_boxes.len() as u64) as usize];
             let j = |r: &mut Rng| (r.unit() - 0.5) * 6.0;
-            (i, c, [b[0] + j(&mut r), b[1] + j(&mut r), (b[2] + j(&mut r)).max(0.5), (b[3] + j(&mut r)).max(0.5)])
+            (
+                i,
+                c,
+                [
+                    b[0] + j(&mut r),
+                    b[1] + j(&mut r),
+                    (b[2] + j(&mut r)).max(0.5),
+                    (b[3] + j(&mut r)).max(0.5),
+                ],
+            )
         } else {
             let i = 10 + r.below(n_img as u64) as i64 * 3;
             let c = r.below(n_cat as u64 + 1) as i64 * 2 + 1; // sometimes an undeclared category
-            (i, c, [r.unit() * 60.0, r.unit() * 60.0, 1.0 + r.unit() * 40.0, 1.0 + r.unit() * 40.0])
+            (
+                i,
+                c,
+                [
+                    r.unit() * 60.0,
+                    r.unit() * 60.0,
+                    1.0 + r.unit() * 40.0,
+                    1.0 + r.unit() * 40.0,
+                ],
+            )
         };
         let score = (r.below(6) as f64) / 5.0;
-        dets.push(Detection { image_id, category_id, bbox: b, score });
+        dets.push(Detection {
+            image_id,
+            category_id,
+            bbox: b,
+            score,
+        });
     }
-    let gt = CocoGt { images, annotations, categories, sequences: None, seq_dirs: None };
+    let gt = CocoGt {
+        images,
+        annotations,
+        categories,
+        sequences: None,
+        seq_dirs: None,
+    };
     (gt, dets)
 }
 
@@ -91,14 +135,28 @@ fn small_params() -> Params {
 }
 
 fn assert_same(gt: &CocoGt, dets: &[Detection], params: Params) -> Result<(), TestCaseError> {
-    let fast = CocoIndex::with_params(gt, params.clone()).expect("index").evaluate(dets);
+    let fast = CocoIndex::with_params(gt, params.clone())
+        .expect("index")
+        .evaluate(dets);
     let slow = reference::evaluate(gt, dets, &params);
     prop_assert_eq!(fast.num_detections, slow.num_detections);
     for (i, (a, b)) in fast.precision.iter().zip(&slow.precision).enumerate() {
-        prop_assert!(a.to_bits() == b.to_bits(), "precision[{}]: fast {} vs reference {}", i, a, b);
+        prop_assert!(
+            a.to_bits() == b.to_bits(),
+            "precision[{}]: fast {} vs reference {}",
+            i,
+            a,
+            b
+        );
     }
     for (i, (a, b)) in fast.recall.iter().zip(&slow.recall).enumerate() {
-        prop_assert!(a.to_bits() == b.to_bits(), "recall[{}]: fast {} vs reference {}", i, a, b);
+        prop_assert!(
+            a.to_bits() == b.to_bits(),
+            "recall[{}]: fast {} vs reference {}",
+            i,
+            a,
+            b
+        );
     }
     Ok(())
 }

@@ -61,7 +61,12 @@ impl Ltwh {
     }
 
     pub fn to_xyxy(self) -> Xyxy {
-        Xyxy { x1: self.x, y1: self.y, x2: self.x + self.w, y2: self.y + self.h }
+        Xyxy {
+            x1: self.x,
+            y1: self.y,
+            x2: self.x + self.w,
+            y2: self.y + self.h,
+        }
     }
 }
 
@@ -80,7 +85,12 @@ impl Xyxy {
 
     /// `w = x2 - x1`, `h = y2 - y1` in f64.
     pub fn to_ltwh(self) -> Ltwh {
-        Ltwh { x: self.x1, y: self.y1, w: self.x2 - self.x1, h: self.y2 - self.y1 }
+        Ltwh {
+            x: self.x1,
+            y: self.y1,
+            w: self.x2 - self.x1,
+            h: self.y2 - self.y1,
+        }
     }
 
     /// The conversion the sAP evaluators perform on their float32 `bboxes` arrays: the corners are
@@ -88,14 +98,29 @@ impl Xyxy {
     /// `bboxes[:, 2:] -= bboxes[:, :2]` on a float32 array), then widened to f64 for pycocotools.
     #[allow(clippy::cast_possible_truncation)]
     pub fn to_ltwh_f32(self) -> Ltwh {
-        let (x1, y1, x2, y2) = (self.x1 as f32, self.y1 as f32, self.x2 as f32, self.y2 as f32);
-        Ltwh { x: f64::from(x1), y: f64::from(y1), w: f64::from(x2 - x1), h: f64::from(y2 - y1) }
+        let (x1, y1, x2, y2) = (
+            self.x1 as f32,
+            self.y1 as f32,
+            self.x2 as f32,
+            self.y2 as f32,
+        );
+        Ltwh {
+            x: f64::from(x1),
+            y: f64::from(y1),
+            w: f64::from(x2 - x1),
+            h: f64::from(y2 - y1),
+        }
     }
 
     pub fn to_cxcywh(self) -> Cxcywh {
         let w = self.x2 - self.x1;
         let h = self.y2 - self.y1;
-        Cxcywh { cx: self.x1 + w / 2.0, cy: self.y1 + h / 2.0, w, h }
+        Cxcywh {
+            cx: self.x1 + w / 2.0,
+            cy: self.y1 + h / 2.0,
+            w,
+            h,
+        }
     }
 }
 
@@ -106,7 +131,12 @@ impl Cxcywh {
 
     /// Half-extent subtraction as YOLOX's `postprocess` does it: `x1 = cx - w / 2`, `x2 = cx + w / 2`.
     pub fn to_xyxy(self) -> Xyxy {
-        Xyxy { x1: self.cx - self.w / 2.0, y1: self.cy - self.h / 2.0, x2: self.cx + self.w / 2.0, y2: self.cy + self.h / 2.0 }
+        Xyxy {
+            x1: self.cx - self.w / 2.0,
+            y1: self.cy - self.h / 2.0,
+            x2: self.cx + self.w / 2.0,
+            y2: self.cy + self.h / 2.0,
+        }
     }
 }
 
@@ -124,7 +154,11 @@ pub fn coco_iou(det: Ltwh, gt: Ltwh, gt_is_crowd: bool) -> f64 {
     }
     let inter = w * h;
     let da = det.w * det.h;
-    let union = if gt_is_crowd { da } else { da + gt.w * gt.h - inter };
+    let union = if gt_is_crowd {
+        da
+    } else {
+        da + gt.w * gt.h - inter
+    };
     inter / union
 }
 
@@ -181,7 +215,12 @@ mod tests {
     #[test]
     fn f32_conversion_rounds_width_in_f32() {
         // 1797.72607421875 and 1919.0 are f32 values; their f32 difference is what upstream stores.
-        let b = Xyxy::new(1797.726_074_218_75, 535.716_064_453_125, 1919.0, 723.625_061_035_156_2);
+        let b = Xyxy::new(
+            1_797.726_074_218_75,
+            535.716_064_453_125,
+            1_919.0,
+            723.625_061_035_156_2,
+        );
         let l = b.to_ltwh_f32();
         assert_eq!(l.w, 121.273_925_781_25);
         assert_eq!(l.h, 187.908_996_582_031_25);
@@ -196,7 +235,11 @@ mod tests {
         if i == 0.0 {
             return 0.0;
         }
-        let u = if crowd { d.w * d.h } else { d.w * d.h + g.w * g.h - i };
+        let u = if crowd {
+            d.w * d.h
+        } else {
+            d.w * d.h + g.w * g.h - i
+        };
         i / u
     }
 
