@@ -50,7 +50,7 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
     );
     print_assoc(&ev);
 
-    let offline = outputs_as_offline_detections(&gt, &results, BoxPrecision::F32)?;
+    let offline = outputs_as_offline_detections(&gt, &results, BoxPrecision::Auto)?;
     println!();
     let s_off = coco_eval(&gt, &offline)?;
     print_summary(

@@ -70,7 +70,10 @@ pub struct CocoArgs {
 
 #[derive(Debug, Clone, Copy, ValueEnum)]
 pub enum Precision {
-    /// float32 box arithmetic, as the upstream evaluators do on their float32 arrays.
+    /// f32 when every coordinate and score in the file is a float32 value (written from float32
+    /// arrays), else f64: reproduces upstream whatever dtype the producer had.
+    Auto,
+    /// float32 box arithmetic, as the upstream evaluators do on float32 arrays.
     F32,
     /// f64 throughout.
     F64,
@@ -91,7 +94,7 @@ pub struct StreamArgs {
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub eta: f64,
     /// Box arithmetic of the ltrb -> ltwh conversion.
-    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    #[arg(long, value_enum, default_value_t = Precision::Auto)]
     pub box_precision: Precision,
     #[command(flatten)]
     pub common: Common,
@@ -239,7 +242,7 @@ pub fn stream_eval(
 pub fn print_assoc(ev: &StreamEvaluation) {
     println!();
     println!(
-        "frames {}  miss {}  in_time {}  mismatch {}  mean staleness {} frames  (fps {}, eta {})",
+        "frames {}  miss {}  in_time {}  mismatch {}  mean staleness {} frames  (fps {}, eta {}, boxes {:?})",
         ev.frames,
         ev.assoc.miss,
         ev.assoc.in_time,
@@ -247,7 +250,8 @@ pub fn print_assoc(ev: &StreamEvaluation) {
         ev.mean_staleness_frames
             .map_or("n/a".to_string(), |v| format!("{v:.3}")),
         ev.options.fps,
-        ev.options.eta
+        ev.options.eta,
+        ev.options.box_precision
     );
 }
 
@@ -258,6 +262,7 @@ fn stream_cmd(a: &StreamArgs) -> anyhow::Result<()> {
         fps: a.fps,
         eta: a.eta,
         box_precision: match a.box_precision {
+            Precision::Auto => BoxPrecision::Auto,
             Precision::F32 => BoxPrecision::F32,
             Precision::F64 => BoxPrecision::F64,
         },
@@ -282,6 +287,10 @@ fn stream_cmd(a: &StreamArgs) -> anyhow::Result<()> {
         );
         m.insert("fps".into(), json!(ev.options.fps));
         m.insert("eta".into(), json!(ev.options.eta));
+        m.insert(
+            "box_precision".into(),
+            serde_json::to_value(ev.options.box_precision)?,
+        );
         m.insert("warnings".into(), json!(ev.warnings));
         m.insert("dropped".into(), drops_json(&ev.dropped));
         write_json(out, &Value::Object(m))?;

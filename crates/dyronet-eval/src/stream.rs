@@ -18,11 +18,42 @@ use crate::EvalError;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
 #[serde(rename_all = "lowercase")]
 pub enum BoxPrecision {
-    /// As upstream: boxes and scores are float32 arrays, `w = x2 - x1` in float32, area in float32.
+    /// `F32` when every box coordinate and score in the results is exactly a float32 value (the
+    /// file was written from float32 arrays, as the real-time detectors' pickles are), else `F64`.
+    /// This reproduces upstream whichever dtype the producer had.
     #[default]
+    Auto,
+    /// As upstream on float32 arrays: `w = x2 - x1` in float32, area in float32.
     F32,
-    /// Everything in f64.
+    /// Everything in f64 (upstream on float64 arrays, e.g. the simulator fed by offline results).
     F64,
+}
+
+impl BoxPrecision {
+    /// Resolve `Auto` for `results`; `F32` / `F64` are returned as they are.
+    pub fn resolve(self, results: &StreamResults) -> Self {
+        if self != Self::Auto {
+            return self;
+        }
+        let exact = |v: f64| f64::from(v as f32) == v;
+        let all_f32 = results.values().flat_map(|s| &s.results).all(|o| {
+            o.bboxes_ltrb.iter().all(|b| b.iter().all(|&v| exact(v)))
+                && o.scores.iter().all(|&v| exact(v))
+        });
+        if all_f32 {
+            Self::F32
+        } else {
+            Self::F64
+        }
+    }
+
+    fn convert(self, b: [f64; 4], score: f64) -> (dyronet_geom::Ltwh, f64) {
+        let xyxy = Xyxy::from_array(b);
+        match self {
+            Self::F32 => (xyxy.to_ltwh_f32(), f64::from(score as f32)),
+            Self::Auto | Self::F64 => (xyxy.to_ltwh(), score),
+        }
+    }
 }
 
 /// Options of the streaming evaluation.
@@ -42,7 +73,7 @@ impl Default for StreamOptions {
         Self {
             fps: 30.0,
             eta: 0.0,
-            box_precision: BoxPrecision::F32,
+            box_precision: BoxPrecision::Auto,
             lenient: false,
         }
     }
@@ -82,6 +113,8 @@ pub struct Paired {
     pub frames: u64,
     pub warnings: Vec<String>,
     pub dropped: DropReport,
+    /// The box arithmetic used (`Auto` resolved).
+    pub box_precision: BoxPrecision,
 }
 
 /// Pair the outputs of every sequence with its frames and convert the paired boxes to COCO results
@@ -127,7 +160,11 @@ pub fn pair(
         )));
     }
     let categories: BTreeSet<i64> = gt.categories.iter().map(|c| c.id).collect();
-    let mut out = Paired::default();
+    let precision = opts.box_precision.resolve(results);
+    let mut out = Paired {
+        box_precision: precision,
+        ..Paired::default()
+    };
     let missing: Vec<&str> = seqs
         .iter()
         .map(String::as_str)
@@ -160,11 +197,7 @@ pub fn pair(
             let image_id = gt.images[frame_list[ii]].id;
             let o = &so.results[j];
             for (b, (&score, &label)) in o.bboxes_ltrb.iter().zip(o.scores.iter().zip(&o.labels)) {
-                let xyxy = Xyxy::from_array(*b);
-                let (ltwh, score) = match opts.box_precision {
-                    BoxPrecision::F32 => (xyxy.to_ltwh_f32(), f64::from(score as f32)),
-                    BoxPrecision::F64 => (xyxy.to_ltwh(), score),
-                };
+                let (ltwh, score) = precision.convert(*b, score);
                 let reason = if !ltwh.is_finite() || !score.is_finite() {
                     Some(DropReason::NonFinite)
                 } else if ltwh.w < 0.0 || ltwh.h < 0.0 {
@@ -227,9 +260,9 @@ pub fn evaluate(
     origin: &str,
 ) -> Result<StreamEvaluation, EvalError> {
     let paired = pair(gt, results, opts, origin)?;
-    let area = match opts.box_precision {
+    let area = match paired.box_precision {
         BoxPrecision::F32 => DetArea::F32,
-        BoxPrecision::F64 => DetArea::F64,
+        BoxPrecision::Auto | BoxPrecision::F64 => DetArea::F64,
     };
     let evaluation = index.evaluate_with(&paired.detections, area);
     let summary = Summary::from_eval(&evaluation);
@@ -242,7 +275,10 @@ pub fn evaluate(
         mean_staleness_frames: (paired_frames > 0)
             .then(|| paired.assoc.mismatch as f64 / paired_frames as f64),
         num_paired_detections: paired.detections.len(),
-        options: *opts,
+        options: StreamOptions {
+            box_precision: paired.box_precision,
+            ..*opts
+        },
         warnings: paired.warnings,
         dropped: paired.dropped,
         evaluation,
@@ -253,6 +289,41 @@ pub fn evaluate(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn auto_precision_follows_the_producer_dtype() {
+        let mk = |b: [f64; 4], s: f64| {
+            let mut r = StreamResults::new();
+            let o = dyronet_data::StreamOutput {
+                bboxes_ltrb: vec![b],
+                scores: vec![s],
+                labels: vec![0],
+            };
+            r.insert(
+                "s".into(),
+                dyronet_data::SequenceOutputs {
+                    timestamps: vec![0.0],
+                    input_fidx: vec![0],
+                    runtime: None,
+                    results: vec![o],
+                },
+            );
+            r
+        };
+        let f32_file = mk(
+            [
+                1_797.726_074_218_75,
+                535.716_064_453_125,
+                1_919.0,
+                723.625_061_035_156_2,
+            ],
+            0.5,
+        );
+        assert_eq!(BoxPrecision::Auto.resolve(&f32_file), BoxPrecision::F32);
+        let f64_file = mk([655.38, 576.11, 997.69, 1186.7], 0.7403);
+        assert_eq!(BoxPrecision::Auto.resolve(&f64_file), BoxPrecision::F64);
+        assert_eq!(BoxPrecision::F32.resolve(&f64_file), BoxPrecision::F32);
+    }
 
     #[test]
     fn boundary_is_inclusive() {
@@ -309,6 +380,7 @@ pub fn outputs_as_offline_detections(
     results: &StreamResults,
     precision: BoxPrecision,
 ) -> Result<Vec<Detection>, EvalError> {
+    let precision = precision.resolve(results);
     let frames = gt.frames_by_sequence("annotations")?;
     let seqs = gt.sequences.as_deref().unwrap_or_default();
     let mut out = Vec::new();
@@ -320,11 +392,7 @@ pub fn outputs_as_offline_detections(
         for (o, &k) in so.results.iter().zip(&so.input_fidx) {
             let image_id = gt.images[frames[sid][k as usize]].id;
             for (b, (&score, &label)) in o.bboxes_ltrb.iter().zip(o.scores.iter().zip(&o.labels)) {
-                let xyxy = Xyxy::from_array(*b);
-                let (ltwh, score) = match precision {
-                    BoxPrecision::F32 => (xyxy.to_ltwh_f32(), f64::from(score as f32)),
-                    BoxPrecision::F64 => (xyxy.to_ltwh(), score),
-                };
+                let (ltwh, score) = precision.convert(*b, score);
                 out.push(Detection {
                     image_id,
                     category_id: label,

@@ -225,3 +225,113 @@ fn offline_proxy_cases_match_upstream() {
     );
     eprintln!("{} offline_proxy case(s) match", cases.len());
 }
+
+/// The simulator fixtures (`streaming_sim/<case>/schedules.json`) also pin the sAP of every upstream
+/// schedule: rebuild each schedule's outputs from its expected timestamps / input_fidx and the
+/// offline detections of the input frame, then pair and score them.
+#[test]
+fn streaming_sim_schedules_score_as_upstream() {
+    use dyronet_data::{SequenceOutputs, StreamOutput, StreamResults};
+    use std::collections::BTreeMap;
+    let cases =
+        fixtures::cases("streaming_sim", "schedules.json").unwrap_or_else(|e| panic!("{e}"));
+    let mut fails = Vec::new();
+    let mut n = 0;
+    for case in &cases {
+        let name = case
+            .file_name()
+            .and_then(|n| n.to_str())
+            .unwrap_or("?")
+            .to_string();
+        let gt =
+            CocoGt::read(&case.join("annotations.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let offline = read_detections(&case.join("offline_dets.json"))
+            .unwrap_or_else(|e| panic!("{name}: {e}"));
+        let mut by_image: BTreeMap<i64, StreamOutput> = BTreeMap::new();
+        for d in &offline {
+            let o = by_image.entry(d.image_id).or_default();
+            o.bboxes_ltrb.push([
+                d.bbox[0],
+                d.bbox[1],
+                d.bbox[0] + d.bbox[2],
+                d.bbox[1] + d.bbox[3],
+            ]);
+            o.scores.push(d.score);
+            o.labels.push(d.category_id);
+        }
+        let frames = gt.frames_by_sequence("annotations").expect("sequences");
+        let seqs = gt.sequences.clone().expect("sequences");
+        let index = CocoIndex::new(&gt).expect("index");
+        let schedules = read_json(&case.join("schedules.json"));
+        for sc in schedules["schedules"].as_array().expect("schedules") {
+            n += 1;
+            let sname = sc["name"].as_str().unwrap_or("?");
+            let exp = &sc["expected"];
+            let mut results = StreamResults::new();
+            for (sid, seq) in seqs.iter().enumerate() {
+                let e = &exp["sequences"][seq];
+                let input_fidx: Vec<i64> = e["input_fidx"]
+                    .as_array()
+                    .expect("idx")
+                    .iter()
+                    .map(|x| x.as_i64().expect("int"))
+                    .collect();
+                let outputs = input_fidx
+                    .iter()
+                    .map(|&k| {
+                        by_image
+                            .get(&gt.images[frames[sid][k as usize]].id)
+                            .cloned()
+                            .unwrap_or_default()
+                    })
+                    .collect();
+                results.insert(
+                    seq.clone(),
+                    SequenceOutputs {
+                        timestamps: f64s(&e["timestamps"]),
+                        input_fidx,
+                        runtime: None,
+                        results: outputs,
+                    },
+                );
+            }
+            let opts = StreamOptions {
+                fps: sc["fps"].as_f64().expect("fps"),
+                ..StreamOptions::default()
+            };
+            let ev = stream::evaluate(&gt, &index, &results, &opts, sname)
+                .unwrap_or_else(|e| panic!("{name}/{sname}: {e}"));
+            compare(
+                &format!("{name}/{sname}"),
+                &ev.stats,
+                &f64s(&exp["sap_eta0"]["stats"]),
+                &mut fails,
+            );
+            let a = &exp["sap_eta0"]["assoc"];
+            let want = (
+                a["miss"].as_u64(),
+                a["in_time"].as_u64(),
+                a["mismatch"].as_i64(),
+            );
+            if want
+                != (
+                    Some(ev.assoc.miss),
+                    Some(ev.assoc.in_time),
+                    Some(ev.assoc.mismatch),
+                )
+            {
+                fails.push(format!(
+                    "{name}/{sname}: assoc {:?}, expected {want:?}",
+                    ev.assoc
+                ));
+            }
+        }
+    }
+    assert!(n > 0, "no schedules found");
+    assert!(
+        fails.is_empty(),
+        "{n} schedule(s), failures:\n{}",
+        fails.join("\n")
+    );
+    eprintln!("{n} simulator schedule(s) score as upstream");
+}
