@@ -310,6 +310,9 @@ impl CocoIndex {
         let mut gt_ig: Vec<bool> = Vec::new();
         let mut gt_order: Vec<usize> = Vec::new();
         let mut gt_used: Vec<bool> = Vec::new();
+        let mut row_max: Vec<f64> = Vec::new();
+        let mut tp_bits: Vec<u16> = Vec::new();
+        let mut ig_bits: Vec<u16> = Vec::new();
         // Matching thresholds, pycocotools: `iou = min([t, 1 - 1e-10])`.
         let thr: Vec<f64> = p.iou_thrs.iter().map(|&t| t.min(1.0 - 1e-10)).collect();
 
@@ -328,10 +331,20 @@ impl CocoIndex {
             let nd = sorted.len();
             let ng = g.len();
             ious.clear();
+            row_max.clear();
             for &di in &sorted {
                 let db = dets[di as usize].ltwh();
-                ious.extend(g.iter().map(|gb| coco_iou(db, gb.bbox, gb.crowd)));
+                let mut mx = 0.0f64;
+                ious.extend(g.iter().map(|gb| {
+                    let v = coco_iou(db, gb.bbox, gb.crowd);
+                    mx = mx.max(v);
+                    v
+                }));
+                row_max.push(mx);
             }
+            // A detection whose best IoU is below a threshold matches nothing at it (every GT fails
+            // `iou >= best`), so it cannot consume a GT either: skip it there.
+            let any_match = row_max.iter().any(|&m| m >= thr[0]);
             for (rank, &di) in sorted.iter().enumerate() {
                 slot_score.push(dets[di as usize].score);
                 slot_rank.push(rank as u32);
@@ -345,13 +358,18 @@ impl CocoIndex {
                 gt_order.extend((0..ng).filter(|&j| !gt_ig[j]));
                 gt_order.extend((0..ng).filter(|&j| gt_ig[j]));
                 let out = &mut masks[a];
-                let mut tp_bits = vec![0u16; nd];
-                let mut ig_bits = vec![0u16; nd];
-                if ng > 0 && nd > 0 {
+                tp_bits.clear();
+                tp_bits.resize(nd, 0);
+                ig_bits.clear();
+                ig_bits.resize(nd, 0);
+                if any_match {
                     for (t, &t_iou) in thr.iter().enumerate() {
                         gt_used.clear();
                         gt_used.resize(ng, false);
                         for d in 0..nd {
+                            if row_max[d] < t_iou {
+                                continue;
+                            }
                             let row = &ious[d * ng..(d + 1) * ng];
                             let mut best = t_iou;
                             let mut m: Option<usize> = None;
@@ -397,76 +415,133 @@ impl CocoIndex {
         }
 
         // accumulate: one stable order per category (score descending, then concatenation order).
-        let n = slot_score.len();
-        let mut by_score: Vec<u32> = (0..n as u32).collect();
-        by_score.sort_unstable_by(|&a, &b| {
-            desc(slot_score[a as usize], slot_score[b as usize]).then(a.cmp(&b))
-        });
+        let mut by_score: Vec<(f64, u32)> = slot_score
+            .iter()
+            .enumerate()
+            .map(|(j, &sc)| (sc, j as u32))
+            .collect();
+        by_score.sort_unstable_by(|a, b| desc(a.0, b.0).then(a.1.cmp(&b.1)));
+
+        // Gather once into accumulation order (sequential access from here on).
+        let rank_sorted: Vec<u32> = by_score
+            .iter()
+            .map(|&(_, s)| slot_rank[s as usize])
+            .collect();
+        let masks_sorted: Vec<Vec<(u16, u16)>> = masks
+            .iter()
+            .map(|ma| by_score.iter().map(|&(_, s)| ma[s as usize]).collect())
+            .collect();
+        drop(masks);
 
         let nr = p.rec_thrs.len();
-        let mut cells: Vec<Option<Cell>> = vec![None; na * nm];
-        let mut compact: Vec<(u16, u16)> = Vec::with_capacity(n);
-        let mut rc: Vec<f64> = Vec::with_capacity(n);
-        let mut pr: Vec<f64> = Vec::with_capacity(n);
-        for a in 0..na {
-            let npig = self.npig[k * na + a];
-            if npig == 0 {
-                continue;
-            }
-            for (m, &md) in p.max_dets.iter().enumerate() {
-                compact.clear();
-                compact.extend(
-                    by_score
+        let cells: Vec<Option<Cell>> = (0..na * nm)
+            .into_par_iter()
+            .map(|am| {
+                let (a, m) = (am / nm, am % nm);
+                let npig = self.npig[k * na + a];
+                if npig == 0 {
+                    return None;
+                }
+                let md = p.max_dets[m];
+                let filtered: Vec<(u16, u16)>;
+                let entries: &[(u16, u16)] = if rank_sorted.iter().all(|&r| (r as usize) < md) {
+                    &masks_sorted[a]
+                } else {
+                    filtered = masks_sorted[a]
                         .iter()
-                        .filter(|&&s| (slot_rank[s as usize] as usize) < md)
-                        .map(|&s| masks[a][s as usize]),
-                );
+                        .zip(&rank_sorted)
+                        .filter(|&(_, &r)| (r as usize) < md)
+                        .map(|(&e, _)| e)
+                        .collect();
+                    &filtered
+                };
                 let mut cell = Cell {
                     precision: vec![0.0; nt * nr],
                     recall: vec![0.0; nt],
                 };
-                for t in 0..nt {
-                    let bit = 1u16 << t;
-                    rc.clear();
-                    pr.clear();
-                    let (mut tp, mut fp) = (0u64, 0u64);
-                    for &(tpm, igm) in &compact {
-                        if igm & bit != 0 {
-                            // Ignored detections repeat the previous (rc, pr); skipping them changes
-                            // neither the envelope nor the first index reaching a recall threshold.
-                            continue;
-                        }
-                        if tpm & bit != 0 {
-                            tp += 1;
-                        } else {
-                            fp += 1;
-                        }
-                        let tpf = tp as f64;
-                        rc.push(tpf / npig as f64);
-                        pr.push(tpf / ((fp as f64 + tpf) + EPS));
-                    }
-                    cell.recall[t] = rc.last().copied().unwrap_or(0.0);
-                    for x in (1..pr.len()).rev() {
-                        if pr[x] > pr[x - 1] {
-                            pr[x - 1] = pr[x];
-                        }
-                    }
-                    // searchsorted(rc, recThrs, side='left'); past the end: 0 for the rest.
-                    let mut q = 0usize;
-                    for (r, &rt) in p.rec_thrs.iter().enumerate() {
-                        while q < rc.len() && rc[q] < rt {
-                            q += 1;
-                        }
-                        if q == rc.len() {
-                            break;
-                        }
-                        cell.precision[t * nr + r] = pr[q];
-                    }
-                }
-                cells[a * nm + m] = Some(cell);
+                accumulate_cell(
+                    entries,
+                    npig,
+                    &p.rec_thrs,
+                    &mut cell.recall,
+                    &mut cell.precision,
+                );
+                Some(cell)
+            })
+            .collect();
+        CategoryAccum { cells }
+    }
+}
+
+/// One (category, area, maxDet) cell of `accumulate`, for every IoU threshold at once: fills
+/// `recall` (T) and `precision` (T×R, pre-zeroed).
+///
+/// `entries` are the detections in accumulation order as (TP bits, ignored bits). pycocotools builds
+/// `rc = cumTP / npig` and `pr = cumTP / (cumFP + cumTP + eps)`, makes `pr` non-increasing from the
+/// right and reads it at the first index whose `rc` reaches each recall threshold. Equivalently, and
+/// in one pass: `rc` only rises at true positives and `pr` only falls after a false positive, so the
+/// envelope at a true positive is the maximum `pr` over the true positives from there on, and each
+/// recall threshold in `(rc_prev, rc]` of a true positive reads that envelope. Ignored detections
+/// repeat the previous `(rc, pr)` and change nothing. Every `rc` and `pr` comes from the same integer
+/// counts through the same float operations, so the values are pycocotools' bit for bit (the
+/// property tests compare against [`crate::reference`]).
+fn accumulate_cell(
+    entries: &[(u16, u16)],
+    npig: usize,
+    rec_thrs: &[f64],
+    recall: &mut [f64],
+    precision: &mut [f64],
+) {
+    let nt = recall.len();
+    let nr = rec_thrs.len();
+    let mut fp = [0u32; 16];
+    // Per threshold: the false-positive count at each true positive, in order.
+    let mut events: Vec<Vec<u32>> = vec![Vec::new(); nt];
+    for &(tpm, igm) in entries {
+        let fpm = !tpm & !igm;
+        for (t, c) in fp.iter_mut().enumerate() {
+            *c += u32::from((fpm >> t) & 1);
+        }
+        let mut b = tpm;
+        while b != 0 {
+            let t = b.trailing_zeros() as usize;
+            b &= b - 1;
+            events[t].push(fp[t]);
+        }
+    }
+    let npig_f = npig as f64;
+    for t in 0..nt {
+        let ev = &events[t];
+        let prec = &mut precision[t * nr..(t + 1) * nr];
+        if ev.is_empty() && fp[t] == 0 {
+            recall[t] = 0.0;
+            continue;
+        }
+        let rc_last = ev.len() as f64 / npig_f;
+        recall[t] = rc_last;
+        let mut j = rec_thrs.partition_point(|&r| r <= rc_last);
+        let mut env = 0.0f64;
+        for e in (1..=ev.len()).rev() {
+            if j == 0 {
+                break;
+            }
+            let tpf = e as f64;
+            let pr = tpf / ((f64::from(ev[e - 1]) + tpf) + EPS);
+            if pr > env {
+                env = pr;
+            }
+            let rc_prev = (e - 1) as f64 / npig_f;
+            while j > 0 && rec_thrs[j - 1] > rc_prev {
+                prec[j - 1] = env;
+                j -= 1;
             }
         }
-        CategoryAccum { cells }
+        // Thresholds at or below the recall before the first true positive (r = 0) read index 0,
+        // whose envelope is the global maximum.
+        while j > 0 {
+            prec[j - 1] = env;
+            j -= 1;
+        }
     }
 }
 
