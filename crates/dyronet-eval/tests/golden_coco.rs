@@ -5,34 +5,8 @@ use dyronet_data::{coco::read_detections, fixtures, CocoGt, Detection};
 use dyronet_eval::{reference, CocoIndex, Params, Summary};
 use serde_json::Value;
 
-const TOL: f64 = 1e-12;
-
-fn stats_of(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .expect("stats array")
-        .iter()
-        .map(|x| x.as_f64().expect("number"))
-        .collect()
-}
-
-fn compare(name: &str, got: &[f64], want: &[f64], fails: &mut Vec<String>) {
-    if got.len() != want.len() {
-        fails.push(format!(
-            "{name}: {} stats, expected {}",
-            got.len(),
-            want.len()
-        ));
-        return;
-    }
-    for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        if (g - w).abs() > TOL {
-            fails.push(format!(
-                "{name}: stat {i}: got {g:.17}, expected {w:.17} (diff {:.3e})",
-                g - w
-            ));
-        }
-    }
-}
+mod common;
+use common::{compare, compare_per_category, f64s as stats_of};
 
 fn eval_both(gt: &CocoGt, dets: &[Detection]) -> (Summary, Summary) {
     let index = CocoIndex::new(gt).expect("index");
@@ -71,18 +45,12 @@ fn coco_eval_cases_match_pycocotools() {
             &stats_of(&expected["stats"]),
             &mut fails,
         );
-        if let Some(pc) = expected["per_category_AP_all_area_maxDets100"].as_object() {
-            for (cid, want) in pc {
-                let cid: i64 = cid.parse().expect("category id");
-                let want = want.as_f64().expect("number");
-                match fast.per_category.get(&cid) {
-                    Some(g) if (g - want).abs() <= TOL => {}
-                    other => fails.push(format!(
-                        "{name}: per-category AP of {cid}: got {other:?}, expected {want}"
-                    )),
-                }
-            }
-        }
+        compare_per_category(
+            &name,
+            &fast.per_category,
+            &expected["per_category_AP_all_area_maxDets100"],
+            &mut fails,
+        );
         if let Some(lines) = expected["summarize_stdout"].as_array() {
             let want: Vec<&str> = lines
                 .iter()

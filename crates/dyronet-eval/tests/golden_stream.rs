@@ -4,33 +4,8 @@ use dyronet_data::{coco::read_detections, fixtures, streaming::read_results, Coc
 use dyronet_eval::proxy::{rekey, ProxyRule};
 use dyronet_eval::stream::{self, pair_indices, StreamOptions};
 use dyronet_eval::{CocoIndex, Summary};
-use serde_json::Value;
-
-const TOL: f64 = 1e-12;
-
-fn read_json(p: &std::path::Path) -> Value {
-    serde_json::from_str(
-        &std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())),
-    )
-    .expect("json")
-}
-
-fn f64s(v: &Value) -> Vec<f64> {
-    v.as_array()
-        .expect("array")
-        .iter()
-        .map(|x| x.as_f64().expect("number"))
-        .collect()
-}
-
-fn compare(name: &str, got: &[f64], want: &[f64], fails: &mut Vec<String>) {
-    assert_eq!(got.len(), want.len(), "{name}");
-    for (i, (g, w)) in got.iter().zip(want).enumerate() {
-        if (g - w).abs() > TOL {
-            fails.push(format!("{name}: stat {i}: got {g:.17}, expected {w:.17}"));
-        }
-    }
-}
+mod common;
+use common::{compare, compare_per_category, f64s, i64s, read_json};
 
 #[test]
 fn pairing_vectors_match_upstream() {
@@ -50,12 +25,7 @@ fn pairing_vectors_match_upstream() {
             .into_iter()
             .map(|o| o.map_or(-1, |j| j as i64))
             .collect();
-            let want: Vec<i64> = c["expected_output_index"]
-                .as_array()
-                .expect("idx")
-                .iter()
-                .map(|x| x.as_i64().expect("int"))
-                .collect();
+            let want: Vec<i64> = i64s(&c["expected_output_index"]);
             assert_eq!(got, want, "pairing vector {name} in {}", f.display());
         }
     }
@@ -109,17 +79,12 @@ fn streaming_sap_cases_match_upstream() {
                 ));
             }
         }
-        if let Some(pc) = expected["per_category_AP_all_area_maxDets100"].as_object() {
-            for (cid, want) in pc {
-                let g = ev
-                    .per_category
-                    .get(&cid.parse::<i64>().expect("id"))
-                    .copied();
-                if g.is_none_or(|g| (g - want.as_f64().expect("num")).abs() > TOL) {
-                    fails.push(format!("{name}: per-category AP {cid}: {g:?} vs {want}"));
-                }
-            }
-        }
+        compare_per_category(
+            &name,
+            &ev.per_category,
+            &expected["per_category_AP_all_area_maxDets100"],
+            &mut fails,
+        );
         // Where the upstream paired list is stored, our pairing must produce it entry for entry.
         let ccf = case.join("paired_results_ccf.json");
         if ccf.is_file() {
@@ -156,12 +121,7 @@ fn offline_proxy_cases_match_upstream() {
             CocoGt::read(&case.join("annotations.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
         let preds =
             read_detections(&case.join("preds.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
-        let skip_ids: Vec<i64> = expected["skip_ids"]
-            .as_array()
-            .expect("skip_ids")
-            .iter()
-            .map(|x| x.as_i64().expect("int"))
-            .collect();
+        let skip_ids: Vec<i64> = i64s(&expected["skip_ids"]);
         let existing: Vec<i64> = skip_ids
             .iter()
             .copied()
@@ -270,12 +230,7 @@ fn streaming_sim_schedules_score_as_upstream() {
             let mut results = StreamResults::new();
             for (sid, seq) in seqs.iter().enumerate() {
                 let e = &exp["sequences"][seq];
-                let input_fidx: Vec<i64> = e["input_fidx"]
-                    .as_array()
-                    .expect("idx")
-                    .iter()
-                    .map(|x| x.as_i64().expect("int"))
-                    .collect();
+                let input_fidx: Vec<i64> = i64s(&e["input_fidx"]);
                 let outputs = input_fidx
                     .iter()
                     .map(|&k| {
