@@ -1,5 +1,7 @@
 //! `dyronet`: DyRoNet streaming perception in one binary.
 
+mod data;
+mod data_synth;
 mod demo;
 mod eval;
 mod report;
@@ -17,6 +19,10 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
+    /// Datasets: check an Argoverse-HD (or COCO video) set, generate the synthetic driving world,
+    /// preview a sequence.
+    #[command(subcommand)]
+    Data(data::DataCommand),
     /// Evaluate detections: COCO AP, streaming AP (sAP) or the offline next-frame proxy.
     #[command(subcommand)]
     Eval(eval::EvalCommand),
@@ -28,6 +34,7 @@ enum Command {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     let res = match cli.command {
+        Command::Data(cmd) => data::run(cmd),
         Command::Eval(cmd) => eval::run(cmd),
         Command::Demo(args) => demo::run(&args),
     };

@@ -26,6 +26,10 @@ pub struct Image {
     pub fid: Option<i64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub name: Option<String>,
+    /// Any other fields, kept as they are (the synthetic world writes per-frame metadata such as
+    /// `ego_speed_mps`, `yaw_rate_dps`, `motion_state`, `weather`, `time_of_day`).
+    #[serde(flatten, default, skip_serializing_if = "serde_json::Map::is_empty")]
+    pub extra: serde_json::Map<String, serde_json::Value>,
 }
 
 /// One ground-truth box.

@@ -10,7 +10,10 @@ pub mod coco;
 pub mod error;
 pub mod fixtures;
 pub mod json;
+pub mod loader;
+pub mod preprocess;
 pub mod streaming;
+pub mod synth;
 
 pub use coco::{Annotation, Category, CocoGt, Detection, Image};
 pub use error::DataError;

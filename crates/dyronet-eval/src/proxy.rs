@@ -173,6 +173,7 @@ mod tests {
             sid: Some(sid),
             fid: Some(fid),
             name: None,
+            extra: Default::default(),
         };
         CocoGt {
             images: vec![

@@ -37,6 +37,7 @@ fn random_case(seed: u64) -> (CocoGt, Vec<Detection>) {
             sid: None,
             fid: None,
             name: None,
+            extra: Default::default(),
         })
         .collect();
     let categories = (0..n_cat)

@@ -1,0 +1,1 @@
+//! Parallel prefetching loader with a bounded queue and deterministic order.
