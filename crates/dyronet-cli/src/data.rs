@@ -1,20 +1,166 @@
 //! `dyronet data check | synth | preview`.
 
-use clap::Subcommand;
+use std::io::IsTerminal;
+use std::path::PathBuf;
+
+use clap::{Args, Subcommand};
+use dyronet_data::argoverse::{self, CheckOptions, Layout};
 
 use crate::data_synth;
+use crate::report::write_json;
 
 #[derive(Debug, Subcommand)]
 pub enum DataCommand {
+    /// Check an Argoverse-HD split (or any COCO video set with sid/fid) and print its statistics.
+    ///
+    /// Fails, naming the file and entry, on: missing image files, ids that are not the list
+    /// position, sid out of range, sequences not contiguous or frames out of fid order, boxes
+    /// outside the image or with non-positive size, unknown categories, duplicate ids, and (with
+    /// --decode) unreadable, truncated or mis-sized images. Reports sequences, frames, boxes per
+    /// class, boxes per frame and the small-object share (area < 1 % of the frame).
+    Check(CheckArgs),
     /// Generate the synthetic driving world in the Argoverse-HD layout.
     Synth(data_synth::SynthArgs),
     /// Tile a few frames of one sequence with their boxes and metadata into a PNG.
     Preview(data_synth::PreviewArgs),
 }
 
+#[derive(Debug, Args)]
+pub struct CheckArgs {
+    /// Dataset root holding Argoverse-HD/annotations/ and Argoverse-1.1/tracking/.
+    #[arg(long, required_unless_present = "annotations")]
+    pub root: Option<PathBuf>,
+    /// Split (the annotation file's stem: train, val, test-meta).
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// Instead of --root: an annotation file of any COCO video set.
+    #[arg(long, conflicts_with = "root", value_name = "ANN.json")]
+    pub annotations: Option<PathBuf>,
+    /// With --annotations: the directory image paths are relative to (default: the file's directory).
+    #[arg(long, requires = "annotations", value_name = "DIR")]
+    pub image_root: Option<PathBuf>,
+    /// Decode every image fully (slower): catches unreadable, truncated and mis-sized files.
+    #[arg(long)]
+    pub decode: bool,
+    /// Do not look at the image files at all (annotation checks only).
+    #[arg(long, conflicts_with = "decode")]
+    pub no_files: bool,
+    /// Pixels a box may extend beyond the image before it counts as outside.
+    #[arg(long, default_value_t = 0.0)]
+    pub box_tolerance: f64,
+    /// At most this many messages per kind of problem.
+    #[arg(long, default_value_t = 20)]
+    pub max_listed: usize,
+    /// Write the report as JSON.
+    #[arg(long, value_name = "OUT.json")]
+    pub json: Option<PathBuf>,
+}
+
 pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
     match cmd {
+        DataCommand::Check(a) => check(&a),
         DataCommand::Synth(a) => data_synth::run_synth(&a),
         DataCommand::Preview(a) => data_synth::run_preview(&a),
     }
+}
+
+fn check(a: &CheckArgs) -> anyhow::Result<()> {
+    let layout = match (&a.root, &a.annotations) {
+        (Some(root), _) => Layout::argoverse(root, &a.split),
+        (None, Some(ann)) => Layout {
+            annotations: ann.clone(),
+            image_root: a
+                .image_root
+                .clone()
+                .unwrap_or_else(|| ann.parent().map(PathBuf::from).unwrap_or_default()),
+        },
+        (None, None) => anyhow::bail!("give --root ROOT or --annotations FILE"),
+    };
+    if !layout.annotations.is_file() {
+        let dir = layout
+            .annotations
+            .parent()
+            .map(PathBuf::from)
+            .unwrap_or_default();
+        let have: Vec<String> = std::fs::read_dir(&dir)
+            .map(|rd| {
+                rd.filter_map(Result::ok)
+                    .map(|e| e.file_name().to_string_lossy().into_owned())
+                    .collect()
+            })
+            .unwrap_or_default();
+        anyhow::bail!(
+            "{} does not exist{}",
+            layout.annotations.display(),
+            if have.is_empty() {
+                format!(" ({} is empty or missing)", dir.display())
+            } else {
+                format!(" ({} has: {})", dir.display(), have.join(", "))
+            }
+        );
+    }
+    let opts = CheckOptions {
+        files: !a.no_files,
+        decode: a.decode,
+        box_tolerance_px: a.box_tolerance,
+        max_listed: a.max_listed,
+    };
+    let tty = std::io::stderr().is_terminal();
+    let progress = move |done: usize, total: usize| {
+        if tty {
+            eprint!(
+                "\r{} images {done}/{total}",
+                if opts.decode { "decoding" } else { "checking" }
+            );
+            if done == total {
+                eprintln!();
+            }
+        }
+    };
+    let r = argoverse::check(&layout, &opts, &progress)?;
+    println!("{}", r.annotations);
+    println!(
+        "  sequences {}  frames {}  boxes {} ({} crowd)  boxes/frame mean {:.2} max {}",
+        r.sequences,
+        r.frames,
+        r.boxes,
+        r.crowd_boxes,
+        r.boxes_per_frame_mean,
+        r.boxes_per_frame_max
+    );
+    println!(
+        "  small objects (area < 1 % of the frame): {:.1} %   COCO-small (< 32²): {:.1} %",
+        100.0 * r.small_share_1pct,
+        100.0 * r.coco_small_share
+    );
+    println!("  boxes per class:");
+    for (c, n) in &r.boxes_per_class {
+        println!("    {c:<18} {n:>9}");
+    }
+    if opts.files {
+        println!(
+            "  image files checked: {}{}",
+            r.images_checked_on_disk,
+            if opts.decode { " (decoded)" } else { "" }
+        );
+    }
+    if let Some(out) = &a.json {
+        write_json(out, &serde_json::to_value(&r)?)?;
+    }
+    let n = r.problem_count();
+    if n == 0 {
+        println!("OK: no problems found");
+        return Ok(());
+    }
+    for (kind, msgs) in &r.problems {
+        let more = r.problems_not_listed.get(kind).copied().unwrap_or(0);
+        eprintln!("problem: {kind} ({} case(s))", msgs.len() + more);
+        for m in msgs {
+            eprintln!("  {m}");
+        }
+        if more > 0 {
+            eprintln!("  ... and {more} more");
+        }
+    }
+    anyhow::bail!("{n} problem(s) in {}", r.annotations)
 }

@@ -6,12 +6,14 @@
 //! * [`streaming`]: the per-sequence timestamped output file of a streaming run (SPEC §7.2).
 //! * [`json`]: reading JSON files so that a syntax or schema error names the file, line and column.
 
+pub mod argoverse;
 pub mod coco;
 pub mod error;
 pub mod fixtures;
 pub mod json;
 pub mod loader;
 pub mod preprocess;
+pub mod samples;
 pub mod streaming;
 pub mod synth;
 
