@@ -337,6 +337,7 @@ fn help_snapshots() {
         ("eval-stream", vec!["eval", "stream", "--help"]),
         ("eval-proxy", vec!["eval", "proxy", "--help"]),
         ("demo", vec!["demo", "--help"]),
+        ("data-check", vec!["data", "check", "--help"]),
     ] {
         let o = dyronet(&args);
         assert!(o.status.success());
@@ -356,4 +357,45 @@ fn help_snapshots() {
         }
     }
     assert!(fails.is_empty(), "{}", fails.join("\n"));
+}
+
+#[test]
+fn data_check_reports_problems_and_fails() {
+    let dir = tmpdir("datacheck");
+    let ann = r#"{"images": [{"id": 0, "sid": 0, "fid": 0, "name": "a.jpg", "width": 64, "height": 40},
+                            {"id": 5, "sid": 0, "fid": 1, "name": "b.jpg", "width": 64, "height": 40}],
+      "annotations": [{"id": 1, "image_id": 0, "category_id": 2, "bbox": [60, 5, 20, 10], "area": 200, "iscrowd": 0}],
+      "categories": [{"id": 2, "name": "car"}], "sequences": ["s0"], "seq_dirs": ["val/s0"]}"#;
+    let ann = write(&dir, "ann.json", ann);
+    let o = dyronet(&["data", "check", "--annotations", &ann, "--no-files"]);
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(
+        e.contains("id is not the list position") && e.contains("images[1] (id 5)"),
+        "{e}"
+    );
+    assert!(
+        e.contains("box outside the image") && e.contains("annotations[0]"),
+        "{e}"
+    );
+    assert!(
+        stdout(&o).contains("sequences 1  frames 2  boxes 1"),
+        "{}",
+        stdout(&o)
+    );
+    // Without --no-files the missing images are reported too.
+    let o = dyronet(&["data", "check", "--annotations", &ann]);
+    assert!(stderr(&o).contains("missing image file"), "{}", stderr(&o));
+    // A missing root names the file it looked for.
+    let o = dyronet(&[
+        "data",
+        "check",
+        "--root",
+        &dir.join("nope").display().to_string(),
+    ]);
+    assert!(
+        stderr(&o).contains("Argoverse-HD/annotations/val.json does not exist"),
+        "{}",
+        stderr(&o)
+    );
 }

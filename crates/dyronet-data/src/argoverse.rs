@@ -136,6 +136,16 @@ pub fn check(
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<CheckReport, DataError> {
     let gt = read_unvalidated(&layout.annotations)?;
+    Ok(check_gt(&gt, layout, opts, progress))
+}
+
+/// [`check`] on already-parsed annotations (`layout.annotations` only names them in messages).
+pub fn check_gt(
+    gt: &CocoGt,
+    layout: &Layout,
+    opts: &CheckOptions,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> CheckReport {
     let file = layout.annotations.display().to_string();
     let mut r = CheckReport {
         annotations: file.clone(),
@@ -369,7 +379,7 @@ pub fn check(
                 }
                 let im = &gt.images[i];
                 let at = format!("images[{i}] (id {})", im.id);
-                let Some(path) = layout.image_path(&gt, i) else {
+                let Some(path) = layout.image_path(gt, i) else {
                     return Some((
                         "image without a path".into(),
                         format!("{file}: {at}: no seq_dirs/sid/name or file_name"),
@@ -417,7 +427,7 @@ pub fn check(
             r.push(&kind, max, msg);
         }
     }
-    Ok(r)
+    r
 }
 
 /// Fully decode an image and return its (width, height). A JPEG must also end with its EOI marker:
