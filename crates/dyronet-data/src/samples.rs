@@ -317,6 +317,65 @@ impl<'a> SampleBuilder<'a> {
     }
 }
 
+/// A small deterministic generator (splitmix64) for sample order and flip decisions: the same seed
+/// gives the same epoch plan on every machine.
+#[derive(Debug, Clone)]
+pub struct SplitMix64(u64);
+
+impl SplitMix64 {
+    pub fn new(seed: u64) -> Self {
+        Self(seed)
+    }
+
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1) with 53 random bits.
+    pub fn next_f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// Uniform in 0..n (n > 0), by rejection (no modulo bias).
+    pub fn below(&mut self, n: u64) -> u64 {
+        let zone = u64::MAX - u64::MAX % n;
+        loop {
+            let v = self.next_u64();
+            if v < zone {
+                return v % n;
+            }
+        }
+    }
+}
+
+/// The order and flip decisions of one epoch: `(sample index, flip)` for every sample, shuffled
+/// (Fisher–Yates) when `shuffle`, each flip drawn once per sample with probability `flip_p`.
+/// Deterministic in (`seed`, `epoch`).
+pub fn epoch_plan(
+    n: usize,
+    seed: u64,
+    epoch: u64,
+    shuffle: bool,
+    flip_p: f64,
+) -> Vec<(usize, bool)> {
+    let mut rng = SplitMix64::new(seed ^ epoch.wrapping_mul(0xA24B_AED4_963E_E407));
+    let mut order: Vec<usize> = (0..n).collect();
+    if shuffle {
+        for i in (1..n).rev() {
+            let j = rng.below(i as u64 + 1) as usize;
+            order.swap(i, j);
+        }
+    }
+    order
+        .into_iter()
+        .map(|i| (i, rng.next_f64() < flip_p))
+        .collect()
+}
+
 /// `(16 * floor(0.625 * s), 16 * s)`: the multi-scale training size for s ~ U{50..70} (SPEC §5.7).
 pub fn multiscale_size(s: usize) -> (usize, usize) {
     (16 * (s * 5 / 8), 16 * s)
@@ -449,6 +508,22 @@ mod tests {
         assert_eq!(b.labels(1)[0].x1, 0.0);
         assert!(b.sample(1, false).current.is_empty());
         assert_eq!(b.labels(2)[0].x2, 1919.0 * 0.5);
+    }
+
+    #[test]
+    fn epoch_plans_are_deterministic_permutations() {
+        let a = epoch_plan(500, 7, 0, true, 0.5);
+        assert_eq!(a, epoch_plan(500, 7, 0, true, 0.5));
+        assert_ne!(a, epoch_plan(500, 7, 1, true, 0.5));
+        let mut idx: Vec<usize> = a.iter().map(|p| p.0).collect();
+        idx.sort_unstable();
+        assert_eq!(idx, (0..500).collect::<Vec<_>>());
+        let flips = a.iter().filter(|p| p.1).count();
+        assert!((200..300).contains(&flips), "{flips}");
+        assert!(epoch_plan(10, 1, 0, false, 0.0)
+            .iter()
+            .enumerate()
+            .all(|(i, p)| *p == (i, false)));
     }
 
     #[test]
