@@ -1,0 +1,313 @@
+//! Safe reading of PyTorch checkpoints, framework-free.
+//!
+//! * `.pth` written by `torch.save` (zip format, PyTorch ≥ 1.6): `archive/data.pkl` is unpickled by
+//!   a **restricted** pickle machine ([`pickle`]) that only knows plain data (ints, floats,
+//!   strings, tuples, lists, dicts) and an allowlist of globals needed to rebuild tensors
+//!   (`collections.OrderedDict`, `torch._utils._rebuild_tensor_v2`, `torch._utils._rebuild_parameter`,
+//!   the `torch.*Storage` types). Any other global is rejected with an error naming it: loading never
+//!   executes anything from the file. Storages come from `archive/data/<key>`.
+//! * `.safetensors`.
+//!
+//! The result is a [`Checkpoint`]: named tensors ([`RawTensor`]: dtype, shape, contiguous
+//! little-endian bytes) in file order, plus the container's scalar metadata (`start_epoch`, ...).
+//! Upstream trainers save `{"start_epoch", "model": state_dict, "optimizer", "best_ap"}`; a bare
+//! state_dict works too.
+
+pub mod pickle;
+pub mod safetensors;
+
+use std::collections::BTreeMap;
+use std::io::Read;
+use std::path::Path;
+
+use serde::Serialize;
+
+/// Element types of stored tensors.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize)]
+pub enum DType {
+    F64,
+    F32,
+    F16,
+    BF16,
+    I64,
+    I32,
+    I16,
+    I8,
+    U8,
+    Bool,
+}
+
+impl DType {
+    pub fn size(self) -> usize {
+        match self {
+            Self::F64 | Self::I64 => 8,
+            Self::F32 | Self::I32 => 4,
+            Self::F16 | Self::BF16 | Self::I16 => 2,
+            Self::I8 | Self::U8 | Self::Bool => 1,
+        }
+    }
+
+    /// The safetensors / numpy-style short name (`F32`, `I64`, ...).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::F64 => "F64",
+            Self::F32 => "F32",
+            Self::F16 => "F16",
+            Self::BF16 => "BF16",
+            Self::I64 => "I64",
+            Self::I32 => "I32",
+            Self::I16 => "I16",
+            Self::I8 => "I8",
+            Self::U8 => "U8",
+            Self::Bool => "BOOL",
+        }
+    }
+
+    /// The PyTorch name as manifests write it (`float32`, `int64`, ...).
+    pub fn torch_name(self) -> &'static str {
+        match self {
+            Self::F64 => "float64",
+            Self::F32 => "float32",
+            Self::F16 => "float16",
+            Self::BF16 => "bfloat16",
+            Self::I64 => "int64",
+            Self::I32 => "int32",
+            Self::I16 => "int16",
+            Self::I8 => "int8",
+            Self::U8 => "uint8",
+            Self::Bool => "bool",
+        }
+    }
+}
+
+/// A tensor as stored: dtype, shape and contiguous (row-major) little-endian bytes.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RawTensor {
+    pub dtype: DType,
+    pub shape: Vec<usize>,
+    pub data: Vec<u8>,
+}
+
+impl RawTensor {
+    pub fn numel(&self) -> usize {
+        self.shape.iter().product()
+    }
+
+    /// The values as f32 (F32 as is; F64, F16, BF16 and integers converted).
+    pub fn to_f32(&self) -> Vec<f32> {
+        let d = &self.data;
+        match self.dtype {
+            DType::F32 => d
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            DType::F64 => d
+                .chunks_exact(8)
+                .map(|c| f64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
+                .collect(),
+            DType::F16 => d
+                .chunks_exact(2)
+                .map(|c| f16_to_f32(u16::from_le_bytes([c[0], c[1]])))
+                .collect(),
+            DType::BF16 => d
+                .chunks_exact(2)
+                .map(|c| f32::from_bits(u32::from(u16::from_le_bytes([c[0], c[1]])) << 16))
+                .collect(),
+            DType::I64 => d
+                .chunks_exact(8)
+                .map(|c| i64::from_le_bytes(c.try_into().unwrap_or([0; 8])) as f32)
+                .collect(),
+            DType::I32 => d
+                .chunks_exact(4)
+                .map(|c| i32::from_le_bytes([c[0], c[1], c[2], c[3]]) as f32)
+                .collect(),
+            DType::I16 => d
+                .chunks_exact(2)
+                .map(|c| f32::from(i16::from_le_bytes([c[0], c[1]])))
+                .collect(),
+            DType::I8 => d.iter().map(|&b| f32::from(b as i8)).collect(),
+            DType::U8 | DType::Bool => d.iter().map(|&b| f32::from(b)).collect(),
+        }
+    }
+}
+
+fn f16_to_f32(h: u16) -> f32 {
+    let sign = u32::from(h >> 15) << 31;
+    let exp = (h >> 10) & 0x1f;
+    let man = u32::from(h & 0x3ff);
+    let bits = match exp {
+        0 if man == 0 => sign,
+        0 => {
+            // subnormal: normalise
+            let mut e = 127 - 15 + 1;
+            let mut m = man;
+            while m & 0x400 == 0 {
+                m <<= 1;
+                e -= 1;
+            }
+            sign | ((e as u32) << 23) | ((m & 0x3ff) << 13)
+        }
+        0x1f => sign | 0x7f80_0000 | (man << 13),
+        _ => sign | ((u32::from(exp) + 127 - 15) << 23) | (man << 13),
+    };
+    f32::from_bits(bits)
+}
+
+/// Where the tensors came from.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub enum Format {
+    /// `torch.save` zip; `container` is the key the state_dict sat under (`"model"`), or `None`
+    /// for a bare state_dict.
+    Pth {
+        container: Option<String>,
+    },
+    Safetensors,
+}
+
+/// A loaded checkpoint: the state_dict's tensors in file order plus scalar metadata.
+#[derive(Debug, Clone)]
+pub struct Checkpoint {
+    pub format: Format,
+    pub tensors: Vec<(String, RawTensor)>,
+    /// Other top-level entries rendered as short text (`start_epoch`, `best_ap`, `optimizer: ...`).
+    pub meta: BTreeMap<String, String>,
+}
+
+impl Checkpoint {
+    pub fn get(&self, key: &str) -> Option<&RawTensor> {
+        self.tensors.iter().find(|(k, _)| k == key).map(|(_, t)| t)
+    }
+
+    /// Number of elements over all floating-point tensors (the usual "parameter count",
+    /// BatchNorm running statistics included, `num_batches_tracked` excluded).
+    pub fn num_float_elements(&self) -> usize {
+        self.tensors
+            .iter()
+            .filter(|(_, t)| matches!(t.dtype, DType::F32 | DType::F64 | DType::F16 | DType::BF16))
+            .map(|(_, t)| t.numel())
+            .sum()
+    }
+}
+
+/// Everything that can go wrong reading a checkpoint; messages name the file.
+#[derive(Debug, thiserror::Error)]
+pub enum CkptError {
+    #[error("cannot read {path}: {source}")]
+    Io {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Format { path: String, message: String },
+    #[error("{path}: refusing to load: the pickle references the global `{global}`, which is not a tensor-rebuild function (only plain data, collections.OrderedDict, torch._utils._rebuild_tensor_v2 / _rebuild_parameter and torch.*Storage are allowed; loading must never run code from the file)")]
+    ForbiddenGlobal { path: String, global: String },
+}
+
+/// Read a `.pth` or `.safetensors` file (detected from its content, not its name).
+pub fn read(path: &Path) -> Result<Checkpoint, CkptError> {
+    let p = path.display().to_string();
+    let bytes = std::fs::read(path).map_err(|source| CkptError::Io {
+        path: p.clone(),
+        source,
+    })?;
+    read_bytes(&bytes, &p)
+}
+
+/// [`read`] from memory; `origin` names the data in messages.
+pub fn read_bytes(bytes: &[u8], origin: &str) -> Result<Checkpoint, CkptError> {
+    if bytes.starts_with(b"PK\x03\x04") {
+        read_pth(bytes, origin)
+    } else if bytes.len() >= 9 && bytes[8] == b'{' {
+        safetensors::parse(bytes, origin)
+    } else if bytes.starts_with(&[0x80]) || bytes.starts_with(&[0x8a, 0x0a]) {
+        Err(fmt_err(origin, "this is a legacy (pre-1.6, non-zip) torch.save file; re-save it with a current PyTorch (torch.save(torch.load(f), f))"))
+    } else {
+        Err(fmt_err(
+            origin,
+            "not a checkpoint: neither a torch.save zip (.pth) nor a safetensors file",
+        ))
+    }
+}
+
+pub(crate) fn fmt_err(origin: &str, m: impl Into<String>) -> CkptError {
+    CkptError::Format {
+        path: origin.to_string(),
+        message: m.into(),
+    }
+}
+
+fn read_pth(bytes: &[u8], origin: &str) -> Result<Checkpoint, CkptError> {
+    let mut z = zip::ZipArchive::new(std::io::Cursor::new(bytes))
+        .map_err(|e| fmt_err(origin, format!("broken zip archive: {e}")))?;
+    let pkl_name = z
+        .file_names()
+        .filter_map(|n| n.ok().map(|n| n.into_owned()))
+        .find(|n| n.ends_with("/data.pkl") || n == "data.pkl")
+        .ok_or_else(|| {
+            fmt_err(
+                origin,
+                "zip archive without data.pkl: not a torch.save file",
+            )
+        })?;
+    let prefix = pkl_name.strip_suffix("data.pkl").unwrap_or("").to_string();
+    if let Ok(mut f) = z.by_name(&format!("{prefix}byteorder")) {
+        let mut s = String::new();
+        let _ = f.read_to_string(&mut s);
+        if s.trim() != "little" && !s.trim().is_empty() {
+            return Err(fmt_err(
+                origin,
+                format!(
+                    "byteorder {:?} is not supported (only little-endian)",
+                    s.trim()
+                ),
+            ));
+        }
+    }
+    let pkl = read_entry(&mut z, &pkl_name, origin)?;
+    let root = pickle::load(&pkl).map_err(|e| match e {
+        pickle::PickleError::Forbidden(global) => CkptError::ForbiddenGlobal {
+            path: origin.to_string(),
+            global,
+        },
+        pickle::PickleError::Malformed { offset, message } => {
+            fmt_err(origin, format!("data.pkl offset {offset}: {message}"))
+        }
+    })?;
+    let (container, dict, meta) = pickle::state_dict_of(&root).map_err(|m| fmt_err(origin, m))?;
+    let mut storages: BTreeMap<String, Vec<u8>> = BTreeMap::new();
+    let mut tensors = Vec::with_capacity(dict.len());
+    for (name, t) in dict {
+        if !storages.contains_key(&t.storage_key) {
+            let data = read_entry(&mut z, &format!("{prefix}data/{}", t.storage_key), origin)?;
+            storages.insert(t.storage_key.clone(), data);
+        }
+        let storage = &storages[&t.storage_key];
+        let raw = t
+            .materialize(storage)
+            .map_err(|m| fmt_err(origin, format!("tensor {name}: {m}")))?;
+        tensors.push((name, raw));
+    }
+    Ok(Checkpoint {
+        format: Format::Pth { container },
+        tensors,
+        meta,
+    })
+}
+
+fn read_entry(
+    z: &mut zip::ZipArchive<std::io::Cursor<&[u8]>>,
+    name: &str,
+    origin: &str,
+) -> Result<Vec<u8>, CkptError> {
+    let mut f = z
+        .by_name(name)
+        .map_err(|e| fmt_err(origin, format!("missing zip entry {name}: {e}")))?;
+    let mut out = Vec::with_capacity(usize::try_from(f.size()).unwrap_or(0).min(1 << 30));
+    f.read_to_end(&mut out).map_err(|e| {
+        fmt_err(
+            origin,
+            format!("cannot read zip entry {name} (truncated file?): {e}"),
+        )
+    })?;
+    Ok(out)
+}
