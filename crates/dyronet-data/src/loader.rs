@@ -9,9 +9,9 @@
 //! number of workers or on scheduling.
 //!
 //! [`FrameLoader`] uses it for images: each [`LoadJob`] (path, target size, [`ResizeMode`]) is
-//! decoded ([`crate::preprocess::decode_file`]) and turned into a CHW float32 tensor.
+//! decoded ([`crate::preprocess::decode_bytes_with`]) and turned into a CHW float32 tensor.
 
-use crate::preprocess::{decode_file, letterbox, plain_resize_chw};
+use crate::preprocess::{decode_bytes_with, letterbox, plain_resize_chw, JpegBackend};
 use crate::DataError;
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -66,13 +66,29 @@ pub struct LoadError {
     pub source: DataError,
 }
 
-/// Loads one job on the calling thread (what a worker does).
+/// Loads one job on the calling thread (what a worker does), with the default JPEG decoder.
 pub fn load_one(index: usize, job: &LoadJob) -> Result<LoadedFrame, LoadError> {
-    let img = decode_file(&job.path).map_err(|source| LoadError {
+    load_one_with(index, job, JpegBackend::default())
+}
+
+/// [`load_one`] with an explicit JPEG decoder.
+pub fn load_one_with(
+    index: usize,
+    job: &LoadJob,
+    backend: JpegBackend,
+) -> Result<LoadedFrame, LoadError> {
+    let fail = |source| LoadError {
         index,
         path: job.path.clone(),
         source,
+    };
+    let bytes = std::fs::read(&job.path).map_err(|source| {
+        fail(DataError::Io {
+            path: job.path.clone(),
+            source,
+        })
     })?;
+    let img = decode_bytes_with(&bytes, &job.path.display().to_string(), backend).map_err(fail)?;
     let (h0, w0) = (img.height, img.width);
     let (data, ratio, scale_hw) = match job.mode {
         ResizeMode::Letterbox => {
@@ -298,9 +314,17 @@ pub struct FrameLoader {
 }
 
 impl FrameLoader {
+    /// A loader with the default JPEG decoder (the closer one to OpenCV).
     pub fn new(jobs: Vec<LoadJob>, config: LoaderConfig) -> Self {
+        Self::with_backend(jobs, config, JpegBackend::default())
+    }
+
+    /// A loader with an explicit JPEG decoder ([`JpegBackend::Zune`] is about twice as fast).
+    pub fn with_backend(jobs: Vec<LoadJob>, config: LoaderConfig, backend: JpegBackend) -> Self {
         Self {
-            pool: OrderedPool::new(jobs, config, load_one),
+            pool: OrderedPool::new(jobs, config, move |i, job: &LoadJob| {
+                load_one_with(i, job, backend)
+            }),
         }
     }
 

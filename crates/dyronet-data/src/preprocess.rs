@@ -66,8 +66,11 @@ impl BgrImage {
     /// The image as CHW float32 (BGR planes, values 0..255), `3 * height * width` values: the
     /// `img.transpose(2, 0, 1).astype(np.float32)` of the upstream code.
     pub fn to_chw_f32(&self) -> Vec<f32> {
-        let mut out = vec![0f32; self.data.len()];
-        write_chw(self, &mut out, self.height, self.width);
+        // One sequential pass per plane, written straight into the new vector.
+        let mut out = Vec::with_capacity(self.data.len());
+        for c in 0..3 {
+            out.extend(self.data.chunks_exact(3).map(|px| f32::from(px[c])));
+        }
         out
     }
 }
@@ -347,16 +350,23 @@ fn taps(n_in: usize, n_out: usize, clamp_weights: bool) -> Vec<Tap> {
 
 /// Horizontal pass of one source row into `out` (`3 * out_w` values): `t = a0 * p[sx] + a1 *
 /// p[sx + 1]` per channel, in i32 (OpenCV `HResizeLinear` with fixed-point weights).
-fn hresize_row(src_row: &[u8], xtaps: &[Tap], w_in: usize, out: &mut [i32]) {
+fn hresize_row(src_row: &[u8], xtaps: &[XTap], out: &mut [i32]) {
     for (tap, o) in xtaps.iter().zip(out.chunks_exact_mut(3)) {
-        let x0 = tap.i0 as usize; // clamped to [0, w_in - 1] by `taps(.., true)`
-        let x1 = (x0 + 1).min(w_in - 1); // its weight is 0 when clamped
-        let p0 = &src_row[x0 * 3..x0 * 3 + 3];
-        let p1 = &src_row[x1 * 3..x1 * 3 + 3];
-        for c in 0..3 {
-            o[c] = tap.w0 * i32::from(p0[c]) + tap.w1 * i32::from(p1[c]);
-        }
+        let p0 = &src_row[tap.o0..tap.o0 + 3];
+        let p1 = &src_row[tap.o1..tap.o1 + 3];
+        o[0] = tap.w0 * i32::from(p0[0]) + tap.w1 * i32::from(p1[0]);
+        o[1] = tap.w0 * i32::from(p0[1]) + tap.w1 * i32::from(p1[1]);
+        o[2] = tap.w0 * i32::from(p0[2]) + tap.w1 * i32::from(p1[2]);
     }
+}
+
+/// A horizontal tap with the byte offsets of its two source pixels in a BGR row.
+#[derive(Debug, Clone, Copy)]
+struct XTap {
+    o0: usize,
+    o1: usize,
+    w0: i32,
+    w1: i32,
 }
 
 /// `cv2.resize(src, (out_w, out_h), interpolation=cv2.INTER_LINEAR)`, bit-exact on x86-64
@@ -377,7 +387,19 @@ pub fn resize_linear(src: &BgrImage, out_h: usize, out_w: usize) -> BgrImage {
         return BgrImage::filled(out_h, out_w, 0);
     }
     let (h_in, w_in) = (src.height, src.width);
-    let xtaps = taps(w_in, out_w, true);
+    let xtaps: Vec<XTap> = taps(w_in, out_w, true)
+        .into_iter()
+        .map(|t| {
+            let x0 = t.i0 as usize; // clamped to [0, w_in - 1] by `taps(.., true)`
+            let x1 = (x0 + 1).min(w_in - 1); // its weight is 0 when clamped
+            XTap {
+                o0: x0 * 3,
+                o1: x1 * 3,
+                w0: t.w0,
+                w1: t.w1,
+            }
+        })
+        .collect();
     let ytaps = taps(h_in, out_h, false);
     let row_len = out_w * 3;
     let src_row = |y: usize| &src.data[y * w_in * 3..(y + 1) * w_in * 3];
@@ -408,7 +430,7 @@ pub fn resize_linear(src: &BgrImage, out_h: usize, out_w: usize) -> BgrImage {
                 dst.1.copy_from_slice(&from.1);
                 dst.0 = y;
             } else {
-                hresize_row(src_row(y), &xtaps, w_in, &mut rows[slot].1);
+                hresize_row(src_row(y), &xtaps, &mut rows[slot].1);
                 rows[slot].0 = y;
             }
         }
@@ -433,13 +455,20 @@ pub fn resize_linear(src: &BgrImage, out_h: usize, out_w: usize) -> BgrImage {
 /// buffer; the rest is left as it is.
 fn write_chw(img: &BgrImage, out: &mut [f32], canvas_h: usize, canvas_w: usize) {
     let plane = canvas_h * canvas_w;
-    for y in 0..img.height.min(canvas_h) {
-        let row = &img.data[y * img.width * 3..(y + 1) * img.width * 3];
-        for (x, px) in row.chunks_exact(3).take(canvas_w).enumerate() {
-            let i = y * canvas_w + x;
-            out[i] = f32::from(px[0]);
-            out[plane + i] = f32::from(px[1]);
-            out[2 * plane + i] = f32::from(px[2]);
+    let (rows, cols) = (img.height.min(canvas_h), img.width.min(canvas_w));
+    if rows == 0 || cols == 0 {
+        return;
+    }
+    for (c, out_plane) in out.chunks_exact_mut(plane).take(3).enumerate() {
+        for (src_row, out_row) in img
+            .data
+            .chunks_exact(img.width * 3)
+            .zip(out_plane.chunks_exact_mut(canvas_w))
+            .take(rows)
+        {
+            for (o, px) in out_row[..cols].iter_mut().zip(src_row.chunks_exact(3)) {
+                *o = f32::from(px[c]);
+            }
         }
     }
 }

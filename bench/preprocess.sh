@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Benchmark: decode a 1200x1920 JPEG (fixture preprocess/src_A_1200x1920.q90.jpg) N times and
+# resize it to 600x960 (INTER_LINEAR): OpenCV (cv2.imread + cv2.resize, cv2.setNumThreads(1))
+# vs dyronet's FrameLoader (1 and 2 workers, each JPEG backend; CHW float32 output) and the serial
+# Rust decode+resize (HWC uint8, what cv2 computes) per JPEG backend.
+# Runs sequentially on this machine and prints frames/s side by side.
+#
+#   bash bench/preprocess.sh [--repeat N]      (default 200)
+#
+# Everything it installs goes into bench/.venv-cv (numpy, opencv-python-headless from PyPI).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+REPEAT=200
+[ "${1:-}" = "--repeat" ] && REPEAT="$2"
+VENV=bench/.venv-cv
+OUT=bench/out
+mkdir -p "$OUT"
+FIX="${DYRONET_FIXTURES:-../shared/fixtures}"
+IMG="$FIX/preprocess/src_A_1200x1920.q90.jpg"
+[ -f "$IMG" ] || { echo "missing $IMG (set DYRONET_FIXTURES)" >&2; exit 1; }
+if [ ! -x "$VENV/bin/python" ]; then python3 -m venv "$VENV"; echo '*' > "$VENV/.gitignore"; fi
+"$VENV/bin/python" -c "import numpy, cv2" 2>/dev/null || "$VENV/bin/pip" install -q numpy opencv-python-headless
+PY="$VENV/bin/python"
+cargo build --release -q -p dyronet-data --example loader_bench
+BIN=target/release/examples/loader_bench
+echo "machine: $(nproc) cores; image $IMG; $REPEAT frames; 600x960"
+{
+  "$PY" bench/cv_preprocess.py "$IMG" "$REPEAT" 600 960 1
+  "$BIN" --image "$IMG" --repeat "$REPEAT" --mode resize-only --backend jpeg-decoder
+  "$BIN" --image "$IMG" --repeat "$REPEAT" --mode resize-only --backend zune
+  for B in jpeg-decoder zune; do
+    "$BIN" --image "$IMG" --repeat "$REPEAT" --mode plain --workers 1 --backend "$B"
+    "$BIN" --image "$IMG" --repeat "$REPEAT" --mode plain --workers 2 --backend "$B"
+  done
+  "$BIN" --image "$IMG" --repeat "$REPEAT" --mode letterbox --workers 2 --backend zune
+} | tee "$OUT/preprocess_timings.jsonl"
+"$PY" - "$OUT/preprocess_timings.jsonl" <<'PYEOF'
+import json, sys
+rows = [json.loads(l) for l in open(sys.argv[1])]
+base = rows[0]["fps"]
+print()
+print(f"{'':62s} {'frames/s':>9s} {'vs OpenCV':>9s}")
+for r in rows:
+    print(f"{r['name']:62s} {r['fps']:9.1f} {r['fps'] / base:8.2f}x")
+PYEOF
