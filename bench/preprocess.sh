@@ -5,13 +5,23 @@
 # Rust decode+resize (HWC uint8, what cv2 computes) per JPEG backend.
 # Runs sequentially on this machine and prints frames/s side by side.
 #
-#   bash bench/preprocess.sh [--repeat N]      (default 200)
+#   bash bench/preprocess.sh [--repeat N] [--rounds R]   (defaults 200 frames, 3 rounds)
+#
+# Each configuration runs R times, interleaved; the table shows the best round of each (the
+# machine is shared, so the slower rounds mostly measure other load).
 #
 # Everything it installs goes into bench/.venv-cv (numpy, opencv-python-headless from PyPI).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 REPEAT=200
-[ "${1:-}" = "--repeat" ] && REPEAT="$2"
+ROUNDS=3
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --repeat) REPEAT="$2"; shift 2 ;;
+    --rounds) ROUNDS="$2"; shift 2 ;;
+    *) echo "unknown argument $1" >&2; exit 2 ;;
+  esac
+done
 VENV=bench/.venv-cv
 OUT=bench/out
 mkdir -p "$OUT"
@@ -23,9 +33,10 @@ if [ ! -x "$VENV/bin/python" ]; then python3 -m venv "$VENV"; echo '*' > "$VENV/
 PY="$VENV/bin/python"
 cargo build --release -q -p dyronet-data --example loader_bench
 BIN=target/release/examples/loader_bench
-echo "machine: $(nproc) cores; image $IMG; $REPEAT frames; 600x960"
-{
+echo "machine: $(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg); image $IMG; $REPEAT frames; 600x960"
+for ROUND in $(seq "$ROUNDS"); do
   "$PY" bench/cv_preprocess.py "$IMG" "$REPEAT" 600 960 1
+  "$PY" bench/cv_preprocess.py "$IMG" "$REPEAT" 600 960 1 chw
   "$BIN" --image "$IMG" --repeat "$REPEAT" --mode resize-only --backend jpeg-decoder
   "$BIN" --image "$IMG" --repeat "$REPEAT" --mode resize-only --backend zune
   for B in jpeg-decoder zune; do
@@ -33,10 +44,15 @@ echo "machine: $(nproc) cores; image $IMG; $REPEAT frames; 600x960"
     "$BIN" --image "$IMG" --repeat "$REPEAT" --mode plain --workers 2 --backend "$B"
   done
   "$BIN" --image "$IMG" --repeat "$REPEAT" --mode letterbox --workers 2 --backend zune
-} | tee "$OUT/preprocess_timings.jsonl"
+done | tee "$OUT/preprocess_timings.jsonl"
 "$PY" - "$OUT/preprocess_timings.jsonl" <<'PYEOF'
 import json, sys
-rows = [json.loads(l) for l in open(sys.argv[1])]
+best = {}
+for l in open(sys.argv[1]):
+    r = json.loads(l)
+    if r["name"] not in best or r["fps"] > best[r["name"]]["fps"]:
+        best[r["name"]] = r
+rows = list(best.values())
 base = rows[0]["fps"]
 print()
 print(f"{'':62s} {'frames/s':>9s} {'vs OpenCV':>9s}")

@@ -82,9 +82,10 @@ fn main() -> ExitCode {
     let mut checksum = 0f64;
     let label;
     if a.mode == "breakdown" {
-        // Per-stage times of the serial path, averaged over the repeats.
+        // Per-stage times of the serial path: the fastest of the repeats (the least disturbed by
+        // other load on the machine).
         let origin = a.image.display().to_string();
-        let (mut td, mut tr, mut tc) = (0f64, 0f64, 0f64);
+        let (mut td, mut tr, mut tc) = (f64::MAX, f64::MAX, f64::MAX);
         for _ in 0..a.repeat {
             let t = Instant::now();
             let img = match std::fs::read(&a.image)
@@ -97,18 +98,18 @@ fn main() -> ExitCode {
                     return ExitCode::FAILURE;
                 }
             };
-            td += t.elapsed().as_secs_f64();
+            td = td.min(t.elapsed().as_secs_f64());
             let t = Instant::now();
             let r = resize_linear(&img, h, w);
-            tr += t.elapsed().as_secs_f64();
+            tr = tr.min(t.elapsed().as_secs_f64());
             let t = Instant::now();
             let chw = r.to_chw_f32();
-            tc += t.elapsed().as_secs_f64();
+            tc = tc.min(t.elapsed().as_secs_f64());
             checksum += f64::from(chw[0]);
         }
-        let n = a.repeat as f64 * 1e-3;
+        let n = 1e-3;
         eprintln!(
-            "breakdown ({:?}): decode {:.2} ms, resize {:.2} ms, to CHW f32 {:.2} ms per frame",
+            "breakdown ({:?}), fastest of the repeats: decode {:.2} ms, resize {:.2} ms, to CHW f32 {:.2} ms",
             a.backend,
             td / n,
             tr / n,

@@ -66,10 +66,14 @@ impl BgrImage {
     /// The image as CHW float32 (BGR planes, values 0..255), `3 * height * width` values: the
     /// `img.transpose(2, 0, 1).astype(np.float32)` of the upstream code.
     pub fn to_chw_f32(&self) -> Vec<f32> {
-        // One sequential pass per plane, written straight into the new vector.
-        let mut out = Vec::with_capacity(self.data.len());
-        for c in 0..3 {
-            out.extend(self.data.chunks_exact(3).map(|px| f32::from(px[c])));
+        let plane = self.height * self.width;
+        let mut out = vec![0f32; 3 * plane];
+        let (b, gr) = out.split_at_mut(plane);
+        let (g, r) = gr.split_at_mut(plane);
+        for (((px, b), g), r) in self.data.chunks_exact(3).zip(b).zip(g).zip(r) {
+            *b = f32::from(px[0]);
+            *g = f32::from(px[1]);
+            *r = f32::from(px[2]);
         }
         out
     }
@@ -386,6 +390,47 @@ pub fn resize_linear(src: &BgrImage, out_h: usize, out_w: usize) -> BgrImage {
     if out_h == 0 || out_w == 0 || src.height == 0 || src.width == 0 {
         return BgrImage::filled(out_h, out_w, 0);
     }
+    if src.height == 2 * out_h && src.width == 2 * out_w {
+        // OpenCV also special-cases this scale (its INTER_AREA 2x2 path); the generic weights
+        // give the same values, this is only faster (the Argoverse 1200x1920 -> 600x960 case).
+        return resize_half(src);
+    }
+    resize_linear_generic(src, out_h, out_w)
+}
+
+/// Exact 2x downscale in both axes: `(p00 + p01 + p10 + p11 + 2) >> 2` per channel (OpenCV's
+/// `resizeAreaFast` for a scale of exactly 2, which `cv::resize` picks for INTER_LINEAR too).
+fn resize_half(src: &BgrImage) -> BgrImage {
+    let (out_h, out_w) = (src.height / 2, src.width / 2);
+    let row_in = src.width * 3;
+    let mut out = vec![0u8; out_h * out_w * 3];
+    for (pair, out_row) in src
+        .data
+        .chunks_exact(2 * row_in)
+        .zip(out.chunks_exact_mut(out_w * 3))
+    {
+        let (r0, r1) = pair.split_at(row_in);
+        for ((o, a), b) in out_row
+            .chunks_exact_mut(3)
+            .zip(r0.chunks_exact(6))
+            .zip(r1.chunks_exact(6))
+        {
+            for c in 0..3 {
+                let sum =
+                    u16::from(a[c]) + u16::from(a[c + 3]) + u16::from(b[c]) + u16::from(b[c + 3]);
+                o[c] = ((sum + 2) >> 2) as u8;
+            }
+        }
+    }
+    BgrImage {
+        height: out_h,
+        width: out_w,
+        data: out,
+    }
+}
+
+/// The general fixed-point path of [`resize_linear`] (any sizes > 0).
+fn resize_linear_generic(src: &BgrImage, out_h: usize, out_w: usize) -> BgrImage {
     let (h_in, w_in) = (src.height, src.width);
     let xtaps: Vec<XTap> = taps(w_in, out_w, true)
         .into_iter()
@@ -658,6 +703,21 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn half_fast_path_equals_generic_weights() {
+        let mut seed = 12345u32;
+        let data: Vec<u8> = (0..40 * 66 * 3)
+            .map(|_| {
+                seed = seed.wrapping_mul(1_103_515_245).wrapping_add(12345);
+                (seed >> 16) as u8
+            })
+            .collect();
+        let img = BgrImage::new(40, 66, data).expect("valid");
+        let fast = resize_linear(&img, 20, 33);
+        assert_eq!(fast, resize_half(&img));
+        assert_eq!(fast, resize_linear_generic(&img, 20, 33));
     }
 
     #[test]
