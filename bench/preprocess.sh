@@ -10,6 +10,13 @@
 # Each configuration runs R times, interleaved; the table shows the best round of each (the
 # machine is shared, so the slower rounds mostly measure other load).
 #
+# Everything runs twice: with glibc's default malloc settings, and with
+#   GLIBC_TUNABLES=glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=536870912
+# ("malloc tuned"). Every frame allocates and frees ~15 MB (decoded image, resized image, CHW
+# tensor); with the defaults glibc returns that memory to the kernel each time and the next frame
+# page-faults it back in (~3800 minor faults per frame), which costs several ms per frame and,
+# across threads, TLB shootdowns. The tuned settings keep it in the heap (OpenCV gets them too).
+#
 # Everything it installs goes into bench/.venv-cv (numpy, opencv-python-headless from PyPI).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -34,7 +41,8 @@ PY="$VENV/bin/python"
 cargo build --release -q -p dyronet-data --example loader_bench
 BIN=target/release/examples/loader_bench
 echo "machine: $(nproc) cores, load average $(cut -d' ' -f1-3 /proc/loadavg); image $IMG; $REPEAT frames; 600x960"
-for ROUND in $(seq "$ROUNDS"); do
+TUNED=glibc.malloc.mmap_threshold=33554432:glibc.malloc.trim_threshold=536870912
+one_round() {
   "$PY" bench/cv_preprocess.py "$IMG" "$REPEAT" 600 960 1
   "$PY" bench/cv_preprocess.py "$IMG" "$REPEAT" 600 960 1 chw
   "$BIN" --image "$IMG" --repeat "$REPEAT" --mode resize-only --backend jpeg-decoder
@@ -44,18 +52,28 @@ for ROUND in $(seq "$ROUNDS"); do
     "$BIN" --image "$IMG" --repeat "$REPEAT" --mode plain --workers 2 --backend "$B"
   done
   "$BIN" --image "$IMG" --repeat "$REPEAT" --mode letterbox --workers 2 --backend zune
+}
+for ROUND in $(seq "$ROUNDS"); do
+  one_round | sed 's/^{/{"variant": "default malloc", /'
+  GLIBC_TUNABLES=$TUNED one_round | sed 's/^{/{"variant": "malloc tuned", /'
 done | tee "$OUT/preprocess_timings.jsonl"
 "$PY" - "$OUT/preprocess_timings.jsonl" <<'PYEOF'
 import json, sys
 best = {}
 for l in open(sys.argv[1]):
     r = json.loads(l)
-    if r["name"] not in best or r["fps"] > best[r["name"]]["fps"]:
-        best[r["name"]] = r
-rows = list(best.values())
-base = rows[0]["fps"]
+    k = (r["variant"], r["name"])
+    if k not in best or r["fps"] > best[k]["fps"]:
+        best[k] = r
+variants = list(dict.fromkeys(v for v, _ in best))
+names = list(dict.fromkeys(n for _, n in best))
 print()
-print(f"{'':62s} {'frames/s':>9s} {'vs OpenCV':>9s}")
-for r in rows:
-    print(f"{r['name']:62s} {r['fps']:9.1f} {r['fps'] / base:8.2f}x")
+print(f"frames/s, best of rounds (ratio to the first OpenCV row of the same column)")
+print(f"{'':62s}" + "".join(f" {v:>22s}" for v in variants))
+for n in names:
+    cells = []
+    for v in variants:
+        r, base = best.get((v, n)), best[(v, names[0])]["fps"]
+        cells.append(f" {r['fps']:13.1f} ({r['fps'] / base:4.2f}x)" if r else f" {'-':>22s}")
+    print(f"{n:62s}" + "".join(cells))
 PYEOF
