@@ -102,8 +102,10 @@ pub enum JpegBackend {
 /// `origin` (a file name, usually) names the image in errors.
 ///
 /// Mirrors `cv2.imread(path)` with the default `IMREAD_COLOR`: grey images are expanded to three
-/// equal channels, an alpha channel is dropped (not composited), 16-bit samples are reduced to 8
-/// bits, CMYK JPEGs are converted as OpenCV does, and the EXIF orientation of a JPEG is applied.
+/// equal channels, an alpha channel is dropped (not composited), CMYK JPEGs are converted as
+/// OpenCV does, and the EXIF orientation is applied. 16-bit PNG samples are reduced to 8 bits by
+/// the `image` crate's rounding (`v * 255 / 65535`); OpenCV's own conversion may differ by 1 on
+/// such files.
 ///
 /// Corrupt or truncated data gives [`DataError::Invalid`], never a panic. Deliberate difference:
 /// a JPEG whose entropy-coded data ends without the EOI marker (a truncated file) is rejected,
