@@ -121,20 +121,37 @@ pub fn decode_bytes_with(
     origin: &str,
     backend: JpegBackend,
 ) -> Result<BgrImage, DataError> {
-    if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
-        check_jpeg_complete(bytes, origin)?;
-        match backend {
-            JpegBackend::JpegDecoder => decode_jpeg_decoder(bytes, origin),
-            JpegBackend::Zune => decode_with_image_crate(bytes, origin, image::ImageFormat::Jpeg),
+    let decode = || {
+        if bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
+            check_jpeg_complete(bytes, origin)?;
+            match backend {
+                JpegBackend::JpegDecoder => decode_jpeg_decoder(bytes, origin),
+                JpegBackend::Zune => {
+                    decode_with_image_crate(bytes, origin, image::ImageFormat::Jpeg)
+                }
+            }
+        } else if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
+            decode_with_image_crate(bytes, origin, image::ImageFormat::Png)
+        } else {
+            Err(DataError::invalid(
+                origin,
+                "cannot decode image: not a JPEG or PNG file",
+            ))
         }
-    } else if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
-        decode_with_image_crate(bytes, origin, image::ImageFormat::Png)
-    } else {
+    };
+    // The decoders are meant to return errors on bad data; should one of them panic on some
+    // corrupt file anyway, that is still reported as this file's decode error.
+    std::panic::catch_unwind(decode).unwrap_or_else(|payload| {
+        let why = payload
+            .downcast_ref::<&str>()
+            .map(|s| (*s).to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "decoder panicked".into());
         Err(DataError::invalid(
             origin,
-            "cannot decode image: not a JPEG or PNG file",
+            format!("cannot decode image (corrupt data; decoder panicked: {why})"),
         ))
-    }
+    })
 }
 
 fn decode_error(origin: &str, what: &str, e: &dyn std::fmt::Display) -> DataError {

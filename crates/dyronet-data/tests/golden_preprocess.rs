@@ -290,6 +290,59 @@ fn truncated_and_corrupt_jpeg_is_an_error() {
     assert!(e.to_string().contains("no_such_image.jpg"), "{e}");
 }
 
+/// Corrupted copies of every fixture image (bytes overwritten at pseudo-random places, cut at many
+/// lengths) decode to an image or an error, never a panic, with both JPEG backends.
+#[test]
+fn corrupted_images_never_panic() {
+    let m = manifest();
+    let mut names: Vec<String> = Vec::new();
+    for s in m["sources"].as_object().expect("sources").values() {
+        for k in ["png", "jpeg"] {
+            if let Some(n) = s.get(k).and_then(Value::as_str) {
+                names.push(n.to_string());
+            }
+        }
+    }
+    // The small images only, to keep the test fast.
+    names.retain(|n| std::fs::metadata(dir().join(n)).is_ok_and(|md| md.len() < 100_000));
+    assert!(!names.is_empty(), "no small fixture image");
+    let mut seed = 0x9e37_79b9_u32;
+    let mut rnd = move |n: usize| {
+        seed ^= seed << 13;
+        seed ^= seed >> 17;
+        seed ^= seed << 5;
+        seed as usize % n
+    };
+    let mut errors = 0;
+    let mut runs = 0;
+    for name in &names {
+        let bytes = std::fs::read(file(name)).expect("read");
+        for trial in 0..40 {
+            let mut b = bytes.clone();
+            if trial % 2 == 0 {
+                for _ in 0..1 + trial / 4 {
+                    let i = rnd(b.len());
+                    b[i] = rnd(256) as u8;
+                }
+            } else {
+                b.truncate(rnd(b.len()));
+            }
+            for backend in [JpegBackend::JpegDecoder, JpegBackend::Zune] {
+                runs += 1;
+                match decode_bytes_with(&b, name, backend) {
+                    Ok(img) => assert_eq!(img.data.len(), img.height * img.width * 3),
+                    Err(e) => {
+                        errors += 1;
+                        assert!(e.to_string().contains(name.as_str()), "{e}");
+                    }
+                }
+            }
+        }
+    }
+    println!("corrupted decodes: {runs} runs, {errors} errors, no panic");
+    assert!(errors > 0, "no corruption was detected at all");
+}
+
 #[test]
 fn resize_linear_bit_exact() {
     let m = manifest();
