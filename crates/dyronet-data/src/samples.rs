@@ -7,6 +7,8 @@
 //!   long frames t−δ, t−2δ, … clamped to the sequence start; DAMO adds the future frame for the
 //!   teacher.
 //!
+//! Multi-scale training sizes are [`crate::preprocess::multiscale_size`].
+//!
 //! Indices are positions in `images` (upstream: image id = position; [`crate::argoverse`] checks it).
 //! Labels are `[x1, y1, x2, y2]` in **input pixels** (scaled by `r = min(H_in / h, W_in / w)`) with a
 //! class index = position of the category id among the sorted category ids.
@@ -376,11 +378,6 @@ pub fn epoch_plan(
         .collect()
 }
 
-/// `(16 * floor(0.625 * s), 16 * s)`: the multi-scale training size for s ~ U{50..70} (SPEC §5.7).
-pub fn multiscale_size(s: usize) -> (usize, usize) {
-    (16 * (s * 5 / 8), 16 * s)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -524,12 +521,5 @@ mod tests {
             .iter()
             .enumerate()
             .all(|(i, p)| *p == (i, false)));
-    }
-
-    #[test]
-    fn multiscale_sizes() {
-        assert_eq!(multiscale_size(60), (592, 960));
-        assert_eq!(multiscale_size(50), (496, 800));
-        assert_eq!(multiscale_size(70), (688, 1120));
     }
 }
