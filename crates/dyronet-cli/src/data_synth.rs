@@ -1,30 +1,190 @@
 //! `dyronet data synth` and `dyronet data preview`.
 
 use std::path::PathBuf;
+use std::sync::Mutex;
+use std::time::Instant;
 
+use anyhow::Context;
 use clap::Args;
+use dyronet_data::synth::{self, preview, Progress, SynthConfig};
 
+/// Generate the synthetic driving world in the Argoverse-HD layout.
+///
+/// Writes ROOT/Argoverse-HD/annotations/{train,val}.json and the JPEG frames under
+/// ROOT/Argoverse-1.1/tracking/<split>/<log id>/ring_front_center/, exactly like the real set, so
+/// every other command reads it as Argoverse-HD. Frames are 30 FPS from a forward-facing pinhole
+/// camera over an urban road (lanes, kerbs, sidewalks, buildings, trees, sky), with all 8 classes
+/// moving on their own. The ego stops, drives straight (slow to fast) and turns; each image entry
+/// records ego_speed_mps, yaw_rate_dps, motion_state (stop|straight|turning), weather
+/// (sunny|cloudy|rainy) and time_of_day (day|night). Boxes are the visible extent after occlusion,
+/// clipped to the frame; hidden or tiny (< 2 px) objects are not labelled. The same seed gives
+/// byte-identical output.
 #[derive(Debug, Args)]
+#[command(long_about)]
 pub struct SynthArgs {
-    /// Output root (gets Argoverse-HD/annotations/ and Argoverse-1.1/tracking/).
+    /// Output root (gets Argoverse-HD/annotations/ and Argoverse-1.1/tracking/); must be missing
+    /// or empty unless --force.
     #[arg(long)]
     pub out: PathBuf,
+    /// Number of sequences, over both splits (the first six cycle through every weather x
+    /// lighting combination).
+    #[arg(long, default_value_t = 10)]
+    pub sequences: usize,
+    /// Frames per sequence (30 FPS; the real clips have 400 to 900).
+    #[arg(long, default_value_t = 300)]
+    pub frames: usize,
+    /// Image size as HEIGHTxWIDTH, e.g. 600x960 (the models' input size) or 1200x1920.
+    #[arg(long, default_value = "600x960", value_parser = parse_size)]
+    pub size: (usize, usize),
+    /// Random seed; the same seed writes identical files.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Share of the sequences written to train.json; the rest go to val.json (each split gets at
+    /// least one sequence when there are two or more).
+    #[arg(long, default_value_t = 0.7)]
+    pub split_ratio: f64,
+    /// JPEG quality, 1..100.
+    #[arg(long, default_value_t = 88)]
+    pub quality: u8,
+    /// Replace the Argoverse-HD/ and Argoverse-1.1/ folders of a non-empty output root (nothing
+    /// else in it is touched).
+    #[arg(long)]
+    pub force: bool,
+    /// Print the world's statistics as JSON on stdout instead of the text summary.
+    #[arg(long)]
+    pub json: bool,
 }
 
+/// Tile a few frames of one sequence with their boxes (class colours) and per-frame metadata into
+/// a PNG, to look at a (synthetic or real) Argoverse-HD sequence.
 #[derive(Debug, Args)]
 pub struct PreviewArgs {
-    /// Dataset root.
+    /// Dataset root (holds Argoverse-HD/ and Argoverse-1.1/).
     #[arg(long)]
     pub root: PathBuf,
+    /// Split whose annotation file is read (Argoverse-HD/annotations/<split>.json).
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// Sequence index (sid) within the split.
+    #[arg(long, default_value_t = 0)]
+    pub sequence: usize,
     /// Output PNG.
     #[arg(long)]
     pub out: PathBuf,
+    /// Number of frames, spread evenly over the sequence.
+    #[arg(long, default_value_t = 6)]
+    pub frames: usize,
+    /// Width of each tile in pixels (frames are scaled to it).
+    #[arg(long, default_value_t = 640)]
+    pub tile_width: usize,
 }
 
-pub fn run_synth(_a: &SynthArgs) -> anyhow::Result<()> {
-    anyhow::bail!("dyronet data synth is not built yet")
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (h, w) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("{s:?} is not HEIGHTxWIDTH, e.g. 600x960"))?;
+    let h: usize = h
+        .trim()
+        .parse()
+        .map_err(|_| format!("height {h:?} in {s:?} is not a whole number"))?;
+    let w: usize = w
+        .trim()
+        .parse()
+        .map_err(|_| format!("width {w:?} in {s:?} is not a whole number"))?;
+    Ok((h, w))
 }
 
-pub fn run_preview(_a: &PreviewArgs) -> anyhow::Result<()> {
-    anyhow::bail!("dyronet data preview is not built yet")
+pub fn run_synth(a: &SynthArgs) -> anyhow::Result<()> {
+    let cfg = SynthConfig {
+        sequences: a.sequences,
+        frames: a.frames,
+        width: a.size.1,
+        height: a.size.0,
+        seed: a.seed,
+        split_ratio: a.split_ratio,
+        jpeg_quality: a.quality,
+    };
+    let t0 = Instant::now();
+    let last = Mutex::new((Instant::now(), 0usize));
+    let report = |p: Progress| {
+        let Ok(mut l) = last.lock() else { return };
+        let now = Instant::now();
+        if p.done == p.total || now.duration_since(l.0).as_secs_f64() >= 2.0 {
+            let secs = t0.elapsed().as_secs_f64().max(1e-9);
+            eprintln!(
+                "synth: {}/{} frames ({:.0} %), {:.0} frames/s",
+                p.done,
+                p.total,
+                100.0 * p.done as f64 / p.total.max(1) as f64,
+                p.done as f64 / secs
+            );
+            *l = (now, p.done);
+        }
+    };
+    let s = synth::generate(&cfg, &a.out, a.force, &report)
+        .with_context(|| format!("dyronet data synth --out {}", a.out.display()))?;
+    let secs = t0.elapsed().as_secs_f64();
+    if a.json {
+        let mut v = serde_json::to_value(&s)?;
+        v["seconds"] = serde_json::json!(secs);
+        v["frames_per_second"] = serde_json::json!(s.frames as f64 / secs.max(1e-9));
+        v["small_share"] = serde_json::json!(s.small_share());
+        println!("{}", serde_json::to_string_pretty(&v)?);
+        return Ok(());
+    }
+    println!(
+        "wrote {} frames ({} train + {} val sequences, {}x{} HxW) to {} in {:.1} s ({:.0} frames/s, {} threads)",
+        s.frames,
+        cfg.train_count(),
+        cfg.sequences - cfg.train_count(),
+        cfg.height,
+        cfg.width,
+        a.out.display(),
+        secs,
+        s.frames as f64 / secs.max(1e-9),
+        synth::threads()
+    );
+    println!(
+        "boxes: {} ({:.1} % small, {:.1} % medium, {:.1} % large by COCO area)",
+        s.boxes,
+        100.0 * s.small_share(),
+        100.0 * s.medium as f64 / s.boxes.max(1) as f64,
+        100.0 * s.large as f64 / s.boxes.max(1) as f64
+    );
+    for name in synth::CATEGORIES {
+        println!(
+            "  {name:<14} {:>8}",
+            s.per_class.get(name).copied().unwrap_or(0)
+        );
+    }
+    println!("motion states (frames, mean |frame - previous frame| over RGB, 0..255):");
+    for st in ["stop", "straight", "turning"] {
+        println!(
+            "  {st:<9} {:>7} frames  diff {:.2}",
+            s.frames_per_state.get(st).copied().unwrap_or(0),
+            s.mean_frame_diff.get(st).copied().unwrap_or(f64::NAN)
+        );
+    }
+    Ok(())
+}
+
+
+pub fn run_preview(a: &PreviewArgs) -> anyhow::Result<()> {
+    let opts = preview::PreviewOptions {
+        split: a.split.clone(),
+        sequence: a.sequence,
+        frames: a.frames,
+        tile_width: a.tile_width,
+    };
+    let info = preview::write_preview(&a.root, &opts, &a.out)
+        .with_context(|| format!("dyronet data preview --root {}", a.root.display()))?;
+    println!(
+        "wrote {} ({} frames of sequence {} {:?}, {} boxes drawn)",
+        a.out.display(),
+        info.frames,
+        a.sequence,
+        info.sequence_name,
+        info.boxes
+    );
+    Ok(())
 }

@@ -53,42 +53,43 @@ fn scaled_table(base: &[u16; 64], quality: u8) -> [u8; 64] {
     t
 }
 
-/// One-dimensional scaled AAN forward DCT over 8 values at `d[i * stride]`.
+/// One-dimensional scaled AAN forward DCT of 8 values.
 #[inline(always)]
-fn fdct_1d(d: &mut [f32; 64], base: usize, stride: usize) {
-    let g = |i: usize| base + i * stride;
-    let t0 = d[g(0)] + d[g(7)];
-    let t7 = d[g(0)] - d[g(7)];
-    let t1 = d[g(1)] + d[g(6)];
-    let t6 = d[g(1)] - d[g(6)];
-    let t2 = d[g(2)] + d[g(5)];
-    let t5 = d[g(2)] - d[g(5)];
-    let t3 = d[g(3)] + d[g(4)];
-    let t4 = d[g(3)] - d[g(4)];
+fn fdct8(d: [f32; 8]) -> [f32; 8] {
+    let t0 = d[0] + d[7];
+    let t7 = d[0] - d[7];
+    let t1 = d[1] + d[6];
+    let t6 = d[1] - d[6];
+    let t2 = d[2] + d[5];
+    let t5 = d[2] - d[5];
+    let t3 = d[3] + d[4];
+    let t4 = d[3] - d[4];
     // Even part.
     let t10 = t0 + t3;
     let t13 = t0 - t3;
     let t11 = t1 + t2;
     let t12 = t1 - t2;
-    d[g(0)] = t10 + t11;
-    d[g(4)] = t10 - t11;
     let z1 = (t12 + t13) * 0.707_106_77;
-    d[g(2)] = t13 + z1;
-    d[g(6)] = t13 - z1;
     // Odd part.
-    let t10 = t4 + t5;
-    let t11 = t5 + t6;
-    let t12 = t6 + t7;
-    let z5 = (t10 - t12) * 0.382_683_43;
-    let z2 = 0.541_196_1 * t10 + z5;
-    let z4 = 1.306_563 * t12 + z5;
-    let z3 = t11 * 0.707_106_77;
+    let o10 = t4 + t5;
+    let o11 = t5 + t6;
+    let o12 = t6 + t7;
+    let z5 = (o10 - o12) * 0.382_683_43;
+    let z2 = 0.541_196_1 * o10 + z5;
+    let z4 = 1.306_563 * o12 + z5;
+    let z3 = o11 * 0.707_106_77;
     let z11 = t7 + z3;
     let z13 = t7 - z3;
-    d[g(5)] = z13 + z2;
-    d[g(3)] = z13 - z2;
-    d[g(1)] = z11 + z4;
-    d[g(7)] = z11 - z4;
+    [
+        t10 + t11,
+        z11 + z4,
+        t13 + z1,
+        z13 - z2,
+        t10 - t11,
+        z13 + z2,
+        t13 - z1,
+        z11 - z4,
+    ]
 }
 
 /// Reciprocal divisors (natural order) that turn AAN outputs into quantised coefficients.
@@ -143,7 +144,9 @@ impl Symbols {
         let mut c = [0i32; 64];
         for k in 0..64 {
             let n = zz[k];
-            c[k] = (d[n] * recip[n]).round() as i32;
+            let v = d[n] * recip[n];
+            // Round half away from zero without a libm call.
+            c[k] = (v + 0.5f32.copysign(v)) as i32;
         }
         let diff = c[0] - *pred;
         *pred = c[0];
@@ -276,6 +279,7 @@ struct BitWriter<'a> {
 }
 
 impl BitWriter<'_> {
+    /// Append the low `len` bits of `bits` (`len` <= 32).
     #[inline]
     fn put(&mut self, bits: u32, len: u32) {
         if len == 0 {
@@ -283,6 +287,28 @@ impl BitWriter<'_> {
         }
         self.acc = (self.acc << len) | (bits as u64 & ((1u64 << len) - 1));
         self.n += len;
+        if self.n >= 32 {
+            self.n -= 32;
+            let word = (self.acc >> self.n) as u32;
+            if !has_ff(word) {
+                self.out.extend_from_slice(&word.to_be_bytes());
+            } else {
+                for b in word.to_be_bytes() {
+                    self.out.push(b);
+                    if b == 0xFF {
+                        self.out.push(0);
+                    }
+                }
+            }
+            self.acc &= (1u64 << self.n) - 1;
+        }
+    }
+
+    fn flush(&mut self) {
+        // Pad to a byte with ones, then emit the remaining whole bytes.
+        let pad = (8 - self.n % 8) % 8;
+        self.acc = (self.acc << pad) | ((1u64 << pad) - 1);
+        self.n += pad;
         while self.n >= 8 {
             self.n -= 8;
             let b = (self.acc >> self.n) as u8;
@@ -291,15 +317,14 @@ impl BitWriter<'_> {
                 self.out.push(0);
             }
         }
-        self.acc &= (1u64 << self.n) - 1;
     }
+}
 
-    fn flush(&mut self) {
-        if self.n > 0 {
-            let pad = 8 - self.n;
-            self.put((1 << pad) - 1, pad);
-        }
-    }
+/// Whether any byte of `w` is 0xFF.
+#[inline]
+fn has_ff(w: u32) -> bool {
+    let x = !w;
+    x.wrapping_sub(0x0101_0101) & !x & 0x8080_8080 != 0
 }
 
 fn marker(out: &mut Vec<u8>, m: u8, payload: &[u8]) {
@@ -332,24 +357,28 @@ pub fn encode_rgb(rgb: &[u8], w: usize, h: usize, quality: u8, out: &mut Vec<u8>
     let mut crp = vec![0f32; cw * 8];
     let mut blk = [0f32; 64];
     for my in 0..mh {
-        // Colour conversion with edge replication.
-        for ry in 0..8 {
-            for cx in 0..cw {
-                let (mut sr, mut sg, mut sb) = (0f32, 0f32, 0f32);
-                for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
-                    let py = (my * 16 + ry * 2 + dy).min(h - 1);
-                    let px = (cx * 2 + dx).min(w - 1);
-                    let p = 3 * (py * w + px);
-                    let (r, g, b) = (rgb[p] as f32, rgb[p + 1] as f32, rgb[p + 2] as f32);
-                    yp[(ry * 2 + dy) * yw + cx * 2 + dx] =
-                        0.299 * r + 0.587 * g + 0.114 * b - 128.0;
-                    sr += r;
-                    sg += g;
-                    sb += b;
-                }
-                let (r, g, b) = (sr * 0.25, sg * 0.25, sb * 0.25);
-                cbp[ry * cw + cx] = -0.168_736 * r - 0.331_264 * g + 0.5 * b;
-                crp[ry * cw + cx] = 0.5 * r - 0.418_688 * g - 0.081_312 * b;
+        // Colour conversion with edge replication: Y per pixel, chroma averaged over 2x2.
+        cbp.fill(0.0);
+        crp.fill(0.0);
+        for r in 0..16 {
+            let sy = (my * 16 + r).min(h - 1);
+            let src = &rgb[3 * sy * w..3 * (sy + 1) * w];
+            let yrow = &mut yp[r * yw..(r + 1) * yw];
+            let crow = (r / 2) * cw;
+            let cbrow = &mut cbp[crow..crow + cw];
+            let crrow = &mut crp[crow..crow + cw];
+            let mut last = (0f32, 0f32, 0f32);
+            for x in 0..yw {
+                let (rr, gg, bb) = if x < w {
+                    let p = &src[3 * x..3 * x + 3];
+                    last = (p[0] as f32, p[1] as f32, p[2] as f32);
+                    last
+                } else {
+                    last
+                };
+                yrow[x] = 0.299 * rr + 0.587 * gg + 0.114 * bb - 128.0;
+                cbrow[x / 2] += 0.25 * (-0.168_736 * rr - 0.331_264 * gg + 0.5 * bb);
+                crrow[x / 2] += 0.25 * (0.5 * rr - 0.418_688 * gg - 0.081_312 * bb);
             }
         }
         for mx in 0..mw {
@@ -402,8 +431,9 @@ pub fn encode_rgb(rgb: &[u8], w: usize, h: usize, quality: u8, out: &mut Vec<u8>
     for &it in &sy.items {
         let t = &tables[(it >> 40) as usize & 3];
         let sym = (it >> 32) as usize & 0xFF;
-        bw.put(t.code[sym] as u32, t.len[sym] as u32);
-        bw.put(it as u32 & 0xFFFF, (it >> 16) as u32 & 0x1F);
+        let xl = (it >> 16) as u32 & 0x1F;
+        let code = (t.code[sym] as u32) << xl | (it as u32 & 0xFFFF);
+        bw.put(code, t.len[sym] as u32 + xl);
     }
     bw.flush();
     out.extend_from_slice(&[0xFF, 0xD9]);
@@ -412,10 +442,25 @@ pub fn encode_rgb(rgb: &[u8], w: usize, h: usize, quality: u8, out: &mut Vec<u8>
 #[inline]
 fn dct(blk: &mut [f32; 64]) {
     for r in 0..8 {
-        fdct_1d(blk, r * 8, 1);
+        let mut row = [0f32; 8];
+        row.copy_from_slice(&blk[r * 8..r * 8 + 8]);
+        blk[r * 8..r * 8 + 8].copy_from_slice(&fdct8(row));
     }
     for c in 0..8 {
-        fdct_1d(blk, c, 8);
+        let col = [
+            blk[c],
+            blk[8 + c],
+            blk[16 + c],
+            blk[24 + c],
+            blk[32 + c],
+            blk[40 + c],
+            blk[48 + c],
+            blk[56 + c],
+        ];
+        let o = fdct8(col);
+        for (k, v) in o.into_iter().enumerate() {
+            blk[k * 8 + c] = v;
+        }
     }
 }
 
