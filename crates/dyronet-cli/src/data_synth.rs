@@ -168,7 +168,6 @@ pub fn run_synth(a: &SynthArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-
 pub fn run_preview(a: &PreviewArgs) -> anyhow::Result<()> {
     let opts = preview::PreviewOptions {
         split: a.split.clone(),

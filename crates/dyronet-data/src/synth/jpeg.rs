@@ -139,7 +139,14 @@ impl Symbols {
 
     /// Quantise one DCT'd block and record its symbols. `pred` is the component's DC predictor.
     #[inline]
-    fn block(&mut self, d: &[f32; 64], recip: &[f32; 64], zz: &[usize; 64], pred: &mut i32, dc_t: usize) {
+    fn block(
+        &mut self,
+        d: &[f32; 64],
+        recip: &[f32; 64],
+        zz: &[usize; 64],
+        pred: &mut i32,
+        dc_t: usize,
+    ) {
         let ac_t = dc_t + 1;
         let mut c = [0i32; 64];
         for k in 0..64 {
@@ -183,6 +190,7 @@ struct Huffman {
 }
 
 /// Build a length-limited (16-bit) Huffman code from symbol frequencies (T.81 Annex K.2).
+#[allow(clippy::needless_range_loop)]
 fn build_huffman(freq_in: &[u32; 257]) -> Huffman {
     let mut freq: [u64; 257] = [0; 257];
     for (f, &x) in freq.iter_mut().zip(freq_in) {
@@ -246,7 +254,7 @@ fn build_huffman(freq_in: &[u32; 257]) -> Huffman {
         i -= 1;
     }
     bits[i] -= 1; // drop the reserved symbol's code
-    // Symbols sorted by code size, then value; the reserved one (longest) is last and dropped.
+                  // Symbols sorted by code size, then value; the reserved one (longest) is last and dropped.
     let mut syms: Vec<usize> = (0..256).filter(|&s| codesize[s] > 0).collect();
     syms.sort_by_key(|&s| (codesize[s], s));
     let mut out = Huffman {
@@ -404,7 +412,11 @@ pub fn encode_rgb(rgb: &[u8], w: usize, h: usize, quality: u8, out: &mut Vec<u8>
 
     // Headers.
     out.extend_from_slice(&[0xFF, 0xD8]);
-    marker(out, 0xE0, &[b'J', b'F', b'I', b'F', 0, 1, 1, 0, 0, 1, 0, 1, 0, 0]);
+    marker(
+        out,
+        0xE0,
+        &[b'J', b'F', b'I', b'F', 0, 1, 1, 0, 0, 1, 0, 1, 0, 0],
+    );
     let mut dqt = Vec::with_capacity(130);
     for (id, q) in [(0u8, &ql), (1, &qc)] {
         dqt.push(id);
@@ -415,7 +427,9 @@ pub fn encode_rgb(rgb: &[u8], w: usize, h: usize, quality: u8, out: &mut Vec<u8>
     marker(
         out,
         0xC0,
-        &[8, hb[0], hb[1], wb[0], wb[1], 3, 1, 0x22, 0, 2, 0x11, 1, 3, 0x11, 1],
+        &[
+            8, hb[0], hb[1], wb[0], wb[1], 3, 1, 0x22, 0, 2, 0x11, 1, 3, 0x11, 1,
+        ],
     );
     let mut dht = Vec::new();
     for (i, t) in tables.iter().enumerate() {

@@ -268,7 +268,8 @@ fn mean_abs_diff(a: &[u8], b: &[u8]) -> f64 {
 
 /// `ring_front_center_<ns>.jpg`: a 30 FPS timestamp per frame.
 fn frame_name(global_seq: usize, fid: usize) -> String {
-    let ns = 315_966_000_000_000_000u64 + global_seq as u64 * 1_000_000_000_000 + fid as u64 * FRAME_NS;
+    let ns =
+        315_966_000_000_000_000u64 + global_seq as u64 * 1_000_000_000_000 + fid as u64 * FRAME_NS;
     format!("ring_front_center_{ns}.jpg")
 }
 
@@ -378,7 +379,9 @@ pub fn generate(
     let mut summary = SynthSummary::default();
     let mut diff_sum: BTreeMap<String, (f64, usize)> = BTreeMap::new();
     for split in ["train", "val"] {
-        let members: Vec<usize> = (0..seqs.len()).filter(|&i| plan[i].split == split).collect();
+        let members: Vec<usize> = (0..seqs.len())
+            .filter(|&i| plan[i].split == split)
+            .collect();
         let mut gt = CocoGt {
             images: Vec::new(),
             annotations: Vec::new(),

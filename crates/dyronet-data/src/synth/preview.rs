@@ -77,7 +77,11 @@ fn field(extra: &serde_json::Map<String, serde_json::Value>, k: &str) -> Option<
 }
 
 /// Render the preview of one sequence of `root` to `out` (PNG).
-pub fn write_preview(root: &Path, opts: &PreviewOptions, out: &Path) -> Result<PreviewInfo, SynthError> {
+pub fn write_preview(
+    root: &Path,
+    opts: &PreviewOptions,
+    out: &Path,
+) -> Result<PreviewInfo, SynthError> {
     let ann = annotation_path(root, &opts.split);
     let origin = ann.display().to_string();
     let gt = CocoGt::read(&ann)?;
@@ -91,10 +95,15 @@ pub fn write_preview(root: &Path, opts: &PreviewOptions, out: &Path) -> Result<P
         )));
     };
     if frames.is_empty() {
-        return Err(SynthError::Preview(format!("{origin}: sequence {} has no frames", opts.sequence)));
+        return Err(SynthError::Preview(format!(
+            "{origin}: sequence {} has no frames",
+            opts.sequence
+        )));
     }
     if opts.frames == 0 || opts.tile_width < 32 {
-        return Err(SynthError::Preview("--frames must be at least 1 and --tile-width at least 32".into()));
+        return Err(SynthError::Preview(
+            "--frames must be at least 1 and --tile-width at least 32".into(),
+        ));
     }
     let seq_name = gt
         .sequences
@@ -107,17 +116,34 @@ pub fn write_preview(root: &Path, opts: &PreviewOptions, out: &Path) -> Result<P
         .as_ref()
         .and_then(|s| s.get(opts.sequence))
         .cloned()
-        .ok_or_else(|| SynthError::Preview(format!("{origin}: no seq_dirs entry for sequence {}", opts.sequence)))?;
+        .ok_or_else(|| {
+            SynthError::Preview(format!(
+                "{origin}: no seq_dirs entry for sequence {}",
+                opts.sequence
+            ))
+        })?;
     let n = opts.frames.min(frames.len());
     let picks: Vec<usize> = (0..n)
-        .map(|i| if n == 1 { frames[0] } else { frames[i * (frames.len() - 1) / (n - 1)] })
+        .map(|i| {
+            if n == 1 {
+                frames[0]
+            } else {
+                frames[i * (frames.len() - 1) / (n - 1)]
+            }
+        })
         .collect();
     let mut boxes_of: std::collections::HashMap<i64, Vec<usize>> = Default::default();
     for (k, a) in gt.annotations.iter().enumerate() {
         boxes_of.entry(a.image_id).or_default().push(k);
     }
 
-    let cols = if n <= 2 { n } else if n <= 4 { 2 } else { 3 };
+    let cols = if n <= 2 {
+        n
+    } else if n <= 4 {
+        2
+    } else {
+        3
+    };
     let rows = n.div_ceil(cols);
     let tw = opts.tile_width;
     let scale = if tw >= 480 { 2 } else { 1 };
@@ -133,10 +159,15 @@ pub fn write_preview(root: &Path, opts: &PreviewOptions, out: &Path) -> Result<P
             .name
             .as_deref()
             .or(im.file_name.as_deref())
-            .ok_or_else(|| SynthError::Preview(format!("{origin}: image id {} has no name", im.id)))?;
+            .ok_or_else(|| {
+                SynthError::Preview(format!("{origin}: image id {} has no name", im.id))
+            })?;
         let path: PathBuf = tracking_root(root).join(&seq_dir).join(name);
         let img = image::open(&path)
-            .map_err(|source| SynthError::Image { path: path.clone(), source })?
+            .map_err(|source| SynthError::Image {
+                path: path.clone(),
+                source,
+            })?
             .to_rgb8();
         let (sw, sh) = (img.width() as usize, img.height() as usize);
         let h = (sh * tw).div_ceil(sw.max(1)).max(1);
@@ -150,7 +181,10 @@ pub fn write_preview(root: &Path, opts: &PreviewOptions, out: &Path) -> Result<P
             let c = CLASS_COLOURS[a.category_id.clamp(0, 7) as usize];
             let [x, y, w, hh] = a.bbox;
             let (x0, y0) = ((x * k).floor() as i64, (y * k).floor() as i64);
-            let (x1, y1) = (((x + w) * k).ceil() as i64 - 1, ((y + hh) * k).ceil() as i64 - 1);
+            let (x1, y1) = (
+                ((x + w) * k).ceil() as i64 - 1,
+                ((y + hh) * k).ceil() as i64 - 1,
+            );
             cv.outline(x0 - 1, y0 - 1, x1.max(x0) + 1, y1.max(y0) + 1, 1, c);
             nb += 1;
         }
@@ -186,7 +220,9 @@ pub fn write_preview(root: &Path, opts: &PreviewOptions, out: &Path) -> Result<P
     sheet.clear([24, 24, 28]);
     let title = format!(
         "{} / {} / SEQUENCE {} {}  ({} FRAMES)",
-        root.file_name().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default(),
+        root.file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default(),
         opts.split,
         opts.sequence,
         seq_name,
@@ -201,23 +237,47 @@ pub fn write_preview(root: &Path, opts: &PreviewOptions, out: &Path) -> Result<P
             sheet.rgb[d..d + src.len()].copy_from_slice(src);
         }
         draw_text(&mut sheet, cx, cy + cv.h + 2, l1, scale, [235, 235, 235]);
-        draw_text(&mut sheet, cx, cy + cv.h + 2 + line, l2, scale, [170, 200, 235]);
+        draw_text(
+            &mut sheet,
+            cx,
+            cy + cv.h + 2 + line,
+            l2,
+            scale,
+            [170, 200, 235],
+        );
     }
     let mut x = pad;
     let y = h - legend;
     for (k, name) in CATEGORIES.iter().enumerate() {
         let sq = GLYPH_H * scale;
-        sheet.fill_rect(x as f32, y as f32, (x + sq) as f32, (y + sq) as f32, CLASS_COLOURS[k], 0);
+        sheet.fill_rect(
+            x as f32,
+            y as f32,
+            (x + sq) as f32,
+            (y + sq) as f32,
+            CLASS_COLOURS[k],
+            0,
+        );
         x += sq + 2 * scale;
         draw_text(&mut sheet, x, y, name, scale, [235, 235, 235]);
         x += text_width(name, scale) + 4 * scale;
     }
     if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
-        std::fs::create_dir_all(dir).map_err(|source| SynthError::Io { path: dir.to_path_buf(), source })?;
+        std::fs::create_dir_all(dir).map_err(|source| SynthError::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
     }
     let img = image::RgbImage::from_raw(w as u32, h as u32, sheet.rgb)
         .ok_or_else(|| SynthError::Preview("internal: preview buffer size".into()))?;
     img.save_with_format(out, image::ImageFormat::Png)
-        .map_err(|source| SynthError::Image { path: out.to_path_buf(), source })?;
-    Ok(PreviewInfo { frames: n, boxes: drawn, sequence_name: seq_name })
+        .map_err(|source| SynthError::Image {
+            path: out.to_path_buf(),
+            source,
+        })?;
+    Ok(PreviewInfo {
+        frames: n,
+        boxes: drawn,
+        sequence_name: seq_name,
+    })
 }

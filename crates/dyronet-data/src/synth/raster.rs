@@ -155,9 +155,8 @@ impl Canvas {
                 }
                 let k = strength * d * d;
                 let p = 3 * (y * self.w + x);
-                for ch in 0..3 {
-                    let v = self.rgb[p + ch] as f32 + k * c[ch] as f32;
-                    self.rgb[p + ch] = v.min(255.0) as u8;
+                for (o, &cc) in self.rgb[p..p + 3].iter_mut().zip(&c) {
+                    *o = (*o as f32 + k * cc as f32).min(255.0) as u8;
                 }
             }
         }
@@ -184,9 +183,9 @@ impl Canvas {
     #[inline]
     pub fn blend_px(&mut self, x: usize, y: usize, c: Rgb, alpha: f32) {
         let p = 3 * (y * self.w + x);
-        for ch in 0..3 {
-            let v = self.rgb[p + ch] as f32;
-            self.rgb[p + ch] = (v + (c[ch] as f32 - v) * alpha) as u8;
+        for (o, &cc) in self.rgb[p..p + 3].iter_mut().zip(&c) {
+            let v = *o as f32;
+            *o = (v + (cc as f32 - v) * alpha) as u8;
         }
     }
 
@@ -244,7 +243,11 @@ mod tests {
         let mut a = Canvas::new(16, 16);
         let mut b = Canvas::new(16, 16);
         a.fill_rect(2.2, 3.7, 9.1, 11.4, [1, 2, 3], 1);
-        b.fill_convex(&[(2.2, 3.7), (9.1, 3.7), (9.1, 11.4), (2.2, 11.4)], [1, 2, 3], 1);
+        b.fill_convex(
+            &[(2.2, 3.7), (9.1, 3.7), (9.1, 11.4), (2.2, 11.4)],
+            [1, 2, 3],
+            1,
+        );
         assert_eq!(a.ids, b.ids);
     }
 }

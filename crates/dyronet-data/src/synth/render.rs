@@ -47,7 +47,7 @@ struct Camera {
 
 impl Camera {
     #[inline]
-    fn to_cam(&self, p: V3) -> V3 {
+    fn cam_space(&self, p: V3) -> V3 {
         let dx = p[0] - self.x;
         let dz = p[2] - self.z;
         let zc = dx * self.sin + dz * self.cos;
@@ -84,12 +84,48 @@ impl Env {
     fn new(w: Weather, t: TimeOfDay) -> Self {
         let night = t == TimeOfDay::Night;
         let (ambient, haze, visibility, sky_top, sky_bottom) = match (w, night) {
-            (Weather::Sunny, false) => ([1.05, 1.03, 1.0], [195, 208, 225], 900.0, [70, 125, 205], [175, 200, 230]),
-            (Weather::Cloudy, false) => ([0.84, 0.85, 0.88], [172, 176, 182], 450.0, [128, 133, 142], [185, 188, 192]),
-            (Weather::Rainy, false) => ([0.62, 0.64, 0.69], [125, 130, 137], 200.0, [88, 93, 101], [135, 139, 145]),
-            (Weather::Sunny, true) => ([0.2, 0.21, 0.27], [22, 24, 34], 500.0, [4, 6, 16], [24, 28, 42]),
-            (Weather::Cloudy, true) => ([0.18, 0.18, 0.22], [34, 33, 38], 350.0, [18, 18, 24], [45, 42, 45]),
-            (Weather::Rainy, true) => ([0.15, 0.16, 0.2], [30, 31, 37], 170.0, [14, 15, 20], [38, 38, 42]),
+            (Weather::Sunny, false) => (
+                [1.05, 1.03, 1.0],
+                [195, 208, 225],
+                900.0,
+                [70, 125, 205],
+                [175, 200, 230],
+            ),
+            (Weather::Cloudy, false) => (
+                [0.84, 0.85, 0.88],
+                [172, 176, 182],
+                450.0,
+                [128, 133, 142],
+                [185, 188, 192],
+            ),
+            (Weather::Rainy, false) => (
+                [0.62, 0.64, 0.69],
+                [125, 130, 137],
+                200.0,
+                [88, 93, 101],
+                [135, 139, 145],
+            ),
+            (Weather::Sunny, true) => (
+                [0.2, 0.21, 0.27],
+                [22, 24, 34],
+                500.0,
+                [4, 6, 16],
+                [24, 28, 42],
+            ),
+            (Weather::Cloudy, true) => (
+                [0.18, 0.18, 0.22],
+                [34, 33, 38],
+                350.0,
+                [18, 18, 24],
+                [45, 42, 45],
+            ),
+            (Weather::Rainy, true) => (
+                [0.15, 0.16, 0.2],
+                [30, 31, 37],
+                170.0,
+                [14, 15, 20],
+                [38, 38, 42],
+            ),
         };
         Self {
             ambient,
@@ -100,9 +136,9 @@ impl Env {
             night,
             rain: w == Weather::Rainy,
             noise: match (w, night) {
-                (_, true) => 4.0,
-                (Weather::Rainy, false) => 2.5,
-                _ => 2.0,
+                (_, true) => 2.8,
+                (Weather::Rainy, false) => 1.8,
+                _ => 1.2,
             },
         }
     }
@@ -164,11 +200,22 @@ struct Cuboid {
 }
 
 impl Cuboid {
-    fn new(x: f32, z: f32, heading: f32, along: f32, side: f32, dims: [f32; 2], y: [f32; 2]) -> Self {
+    fn new(
+        x: f32,
+        z: f32,
+        heading: f32,
+        along: f32,
+        side: f32,
+        dims: [f32; 2],
+        y: [f32; 2],
+    ) -> Self {
         let fw = [heading.sin(), heading.cos()];
         let rt = [heading.cos(), -heading.sin()];
         Self {
-            c: [x + fw[0] * along + rt[0] * side, z + fw[1] * along + rt[1] * side],
+            c: [
+                x + fw[0] * along + rt[0] * side,
+                z + fw[1] * along + rt[1] * side,
+            ],
             fw,
             rt,
             hl: dims[0] * 0.5,
@@ -192,11 +239,36 @@ impl Cuboid {
     fn face(&self, f: Face) -> [V3; 4] {
         let (l, w, y0, y1) = (self.hl, self.hw, self.y0, self.y1);
         match f {
-            Face::Back => [self.pt(-l, -w, y0), self.pt(-l, w, y0), self.pt(-l, w, y1), self.pt(-l, -w, y1)],
-            Face::Front => [self.pt(l, w, y0), self.pt(l, -w, y0), self.pt(l, -w, y1), self.pt(l, w, y1)],
-            Face::Right => [self.pt(-l, w, y0), self.pt(l, w, y0), self.pt(l, w, y1), self.pt(-l, w, y1)],
-            Face::Left => [self.pt(l, -w, y0), self.pt(-l, -w, y0), self.pt(-l, -w, y1), self.pt(l, -w, y1)],
-            Face::Top => [self.pt(-l, -w, y1), self.pt(-l, w, y1), self.pt(l, w, y1), self.pt(l, -w, y1)],
+            Face::Back => [
+                self.pt(-l, -w, y0),
+                self.pt(-l, w, y0),
+                self.pt(-l, w, y1),
+                self.pt(-l, -w, y1),
+            ],
+            Face::Front => [
+                self.pt(l, w, y0),
+                self.pt(l, -w, y0),
+                self.pt(l, -w, y1),
+                self.pt(l, w, y1),
+            ],
+            Face::Right => [
+                self.pt(-l, w, y0),
+                self.pt(l, w, y0),
+                self.pt(l, w, y1),
+                self.pt(-l, w, y1),
+            ],
+            Face::Left => [
+                self.pt(l, -w, y0),
+                self.pt(-l, -w, y0),
+                self.pt(-l, -w, y1),
+                self.pt(l, -w, y1),
+            ],
+            Face::Top => [
+                self.pt(-l, -w, y1),
+                self.pt(-l, w, y1),
+                self.pt(l, w, y1),
+                self.pt(l, -w, y1),
+            ],
         }
     }
 
@@ -237,7 +309,7 @@ impl Renderer<'_> {
         let mut all_in = true;
         let mut any_in = false;
         for i in 0..n {
-            cam[i] = self.cam.to_cam(pts[i]);
+            cam[i] = self.cam.cam_space(pts[i]);
             let inside = cam[i][2] >= NEAR;
             all_in &= inside;
             any_in |= inside;
@@ -296,13 +368,18 @@ impl Renderer<'_> {
         let (e, f, _) = r.point(s1, d1);
         let (g, h, _) = r.point(s0, d1);
         let col = self.env.lit(c, z);
-        self.poly(&[[a, 0.0, b], [c2, 0.0, d], [e, 0.0, f], [g, 0.0, h]], col, 0);
+        self.poly(
+            &[[a, 0.0, b], [c2, 0.0, d], [e, 0.0, f], [g, 0.0, h]],
+            col,
+            0,
+        );
     }
 
     fn sky(&mut self) {
         let hz = self.cam.horizon();
         let hrow = hz.clamp(0.0, self.cv.h as f32) as usize;
-        self.cv.vertical_gradient(0, hrow, self.env.sky_top, self.env.sky_bottom);
+        self.cv
+            .vertical_gradient(0, hrow, self.env.sky_top, self.env.sky_bottom);
         let seq = self.seq;
         let (f, cx) = (self.cam.f, self.cam.cx);
         // Clouds and stars fixed in azimuth: they move only when the ego turns.
@@ -330,7 +407,14 @@ impl Renderer<'_> {
             let v = hz - f * el.tan();
             let c = scale_rgb(col, shade);
             self.cv.fill_ellipse(u, v, f * rx, f * ry, c, 0);
-            self.cv.fill_ellipse(u + f * rx * 0.5, v + f * ry * 0.3, f * rx * 0.7, f * ry * 0.8, scale_rgb(c, 0.97), 0);
+            self.cv.fill_ellipse(
+                u + f * rx * 0.5,
+                v + f * ry * 0.3,
+                f * rx * 0.7,
+                f * ry * 0.8,
+                scale_rgb(c, 0.97),
+                0,
+            );
             let _ = i;
         }
         if seq.weather == Weather::Sunny && self.env.night {
@@ -351,32 +435,56 @@ impl Renderer<'_> {
         }
         // The distant skyline: blocky silhouettes by azimuth.
         let sky_col = lerp_rgb(self.env.haze, scale_rgb(self.env.sky_top, 0.7), 0.3);
-        let city = lerp_rgb(self.env.haze, [70, 75, 85], if self.env.night { 0.5 } else { 0.28 });
+        let city = lerp_rgb(
+            self.env.haze,
+            [70, 75, 85],
+            if self.env.night { 0.5 } else { 0.28 },
+        );
         for u in 0..self.cv.w {
             let az = self.cam.heading + ((u as f32 + 0.5 - cx) / f).atan();
             let bin = (az.to_degrees() * 1.5).floor() as i64;
             let hgt = hash01(&[seq.sky_seed, bin as u64]);
             let el = 0.004 + 0.028 * hgt * hgt;
             let top = hz - f * el;
-            let c = if hgt > 0.5 { city } else { lerp_rgb(city, sky_col, 0.35) };
-            self.cv.fill_rect(u as f32, top, u as f32 + 1.0, hz + 1.0, c, 0);
+            let c = if hgt > 0.5 {
+                city
+            } else {
+                lerp_rgb(city, sky_col, 0.35)
+            };
+            self.cv
+                .fill_rect(u as f32, top, u as f32 + 1.0, hz + 1.0, c, 0);
         }
     }
 
     fn ground_all(&mut self) {
         let hz = self.cam.horizon();
         let far_col = self.env.fog([90, 98, 80], VIEW_AHEAD * 2.0);
-        self.cv.fill_rect(0.0, hz, self.cv.w as f32, self.cv.h as f32, far_col, 0);
+        self.cv
+            .fill_rect(0.0, hz, self.cv.w as f32, self.cv.h as f32, far_col, 0);
         let seq = self.seq;
         let ego = self.ego_s;
         let mut s_far = (ego + VIEW_AHEAD).floor();
         let s_near = (ego - 1.0).floor();
         let asphalt_edges = [
-            -PARKING.1, -PARKING.0, -BIKE_LANE.0, -LANE, 0.0, LANE, BIKE_LANE.0, PARKING.0, PARKING.1,
+            -PARKING.1,
+            -PARKING.0,
+            -BIKE_LANE.0,
+            -LANE,
+            0.0,
+            LANE,
+            BIKE_LANE.0,
+            PARKING.0,
+            PARKING.1,
         ];
         while s_far > s_near {
             let dist = s_far - ego;
-            let step = if dist > 90.0 { 4.0 } else if dist > 45.0 { 2.0 } else { 1.0 };
+            let step = if dist > 90.0 {
+                4.0
+            } else if dist > 45.0 {
+                2.0
+            } else {
+                1.0
+            };
             let s1 = s_far;
             let s0 = ((s_far - step) / step).ceil() * step;
             let s0 = if s0 >= s1 { s1 - step } else { s0 };
@@ -397,7 +505,11 @@ impl Renderer<'_> {
                     continue;
                 }
                 let g = hash01(&[si / 2, 10 + salt]);
-                let verge = [(62.0 + 22.0 * g) as u8, (88.0 + 18.0 * g) as u8, (48.0 + 8.0 * g) as u8];
+                let verge = [
+                    (62.0 + 22.0 * g) as u8,
+                    (88.0 + 18.0 * g) as u8,
+                    (48.0 + 8.0 * g) as u8,
+                ];
                 self.ground(s0, s1, side * VERGE.0, side * VERGE.1, verge, z);
                 let tile = (s0 / 1.5).floor() as i64;
                 let t = if tile % 2 == 0 { 0.0 } else { 10.0 } + 8.0 * hash01(&[si, 20 + salt]);
@@ -421,7 +533,14 @@ impl Renderer<'_> {
                 self.ground(s0, s1, -0.2, -0.08, yellow, z);
                 self.ground(s0, s1, 0.08, 0.2, yellow, z);
                 for side in [-1.0f32, 1.0] {
-                    self.ground(s0, s1, side * BIKE_LANE.0 - 0.08, side * BIKE_LANE.0 + 0.08, white, z);
+                    self.ground(
+                        s0,
+                        s1,
+                        side * BIKE_LANE.0 - 0.08,
+                        side * BIKE_LANE.0 + 0.08,
+                        white,
+                        z,
+                    );
                 }
                 // Dashes 3 m on, 6 m off, world-aligned.
                 let mut s = (s0 / 9.0).floor() * 9.0;
@@ -542,10 +661,22 @@ impl Renderer<'_> {
                         self.env.lit(scale_rgb(b.window, k), dist)
                     };
                     let q = if fl == 0 {
-                        sub(&facade, u0 + 0.05 / cols as f32, u1 - 0.05 / cols as f32, v0 + 0.08 * fh, v0 + 0.75 * fh)
+                        sub(
+                            &facade,
+                            u0 + 0.05 / cols as f32,
+                            u1 - 0.05 / cols as f32,
+                            v0 + 0.08 * fh,
+                            v0 + 0.75 * fh,
+                        )
                     } else {
                         let du = u1 - u0;
-                        sub(&facade, u0 + 0.2 * du, u1 - 0.2 * du, v0 + 0.25 * fh, v0 + 0.8 * fh)
+                        sub(
+                            &facade,
+                            u0 + 0.2 * du,
+                            u1 - 0.2 * du,
+                            v0 + 0.25 * fh,
+                            v0 + 0.8 * fh,
+                        )
                     };
                     self.poly(&q, c, 0);
                 }
@@ -571,27 +702,51 @@ impl Renderer<'_> {
 
     /// Draw a detail rectangle on a face when that face is visible.
     #[allow(clippy::too_many_arguments)]
-    fn detail(&mut self, b: &Cuboid, f: Face, uv: [f32; 4], c: Rgb, emissive: bool, dist: f32, id: u16) -> Option<[V3; 4]> {
+    fn detail(
+        &mut self,
+        b: &Cuboid,
+        f: Face,
+        uv: [f32; 4],
+        c: Rgb,
+        emissive: bool,
+        dist: f32,
+        id: u16,
+    ) -> Option<[V3; 4]> {
         if !b.visible(f, [self.cam.x, self.cam.z]) {
             return None;
         }
         let q = sub(&b.face(f), uv[0], uv[1], uv[2], uv[3]);
-        let col = if emissive { self.env.emit(c, dist) } else { self.env.lit(c, dist) };
+        let col = if emissive {
+            self.env.emit(c, dist)
+        } else {
+            self.env.lit(c, dist)
+        };
         self.poly(&q, col, id);
         Some(q)
     }
 
     fn glow_at(&mut self, p: V3, radius_m: f32, c: Rgb, strength: f32) {
-        let q = self.cam.to_cam(p);
+        let q = self.cam.cam_space(p);
         if q[2] < NEAR {
             return;
         }
         let (u, v) = self.cam.proj(q);
         let r = radius_m * self.cam.f / q[2];
-        self.cv.add_glow(u, v, r.max(1.5).min(0.08 * self.cv.w as f32), c, strength);
+        self.cv
+            .add_glow(u, v, r.max(1.5).min(0.08 * self.cv.w as f32), c, strength);
     }
 
-    fn wheels(&mut self, x: f32, z: f32, h: f32, positions: &[(f32, f32)], dims: [f32; 3], dist: f32, id: u16) {
+    #[allow(clippy::too_many_arguments)]
+    fn wheels(
+        &mut self,
+        x: f32,
+        z: f32,
+        h: f32,
+        positions: &[(f32, f32)],
+        dims: [f32; 3],
+        dist: f32,
+        id: u16,
+    ) {
         for &(a, s) in positions {
             let w = Cuboid::new(x, z, h, a, s, [dims[0], dims[1]], [0.0, dims[2]]);
             self.cuboid(&w, [22, 22, 24], dist, id);
@@ -608,54 +763,161 @@ impl Renderer<'_> {
         let mut head = Vec::new();
         match o.kind {
             Kind::Car => {
-                let wp = [(0.33 * len, 0.5 * wid - 0.14), (0.33 * len, -0.5 * wid + 0.14), (-0.33 * len, 0.5 * wid - 0.14), (-0.33 * len, -0.5 * wid + 0.14)];
+                let wp = [
+                    (0.33 * len, 0.5 * wid - 0.14),
+                    (0.33 * len, -0.5 * wid + 0.14),
+                    (-0.33 * len, 0.5 * wid - 0.14),
+                    (-0.33 * len, -0.5 * wid + 0.14),
+                ];
                 self.wheels(x, z, h, &wp, [0.64, 0.26, 0.64], dist, id);
                 let body = Cuboid::new(x, z, h, 0.0, 0.0, [len, wid], [0.28, 0.58 * hgt]);
                 self.cuboid(&body, main, dist, id);
-                let cab = Cuboid::new(x, z, h, -0.06 * len, 0.0, [0.52 * len, 0.86 * wid], [0.58 * hgt, hgt]);
+                let cab = Cuboid::new(
+                    x,
+                    z,
+                    h,
+                    -0.06 * len,
+                    0.0,
+                    [0.52 * len, 0.86 * wid],
+                    [0.58 * hgt, hgt],
+                );
                 self.cuboid(&cab, main, dist, id);
                 for f in [Face::Front, Face::Back, Face::Left, Face::Right] {
                     self.detail(&cab, f, [0.07, 0.93, 0.08, 0.9], glass, false, dist, id);
                 }
                 for u in [[0.04, 0.2], [0.8, 0.96]] {
-                    if let Some(q) = self.detail(&body, Face::Back, [u[0], u[1], 0.55, 0.85], [190, 25, 25], lights_on, dist, id) {
+                    if let Some(q) = self.detail(
+                        &body,
+                        Face::Back,
+                        [u[0], u[1], 0.55, 0.85],
+                        [190, 25, 25],
+                        lights_on,
+                        dist,
+                        id,
+                    ) {
                         tail.push(q);
                     }
-                    if let Some(q) = self.detail(&body, Face::Front, [u[0], u[1], 0.5, 0.8], [235, 235, 215], lights_on, dist, id) {
+                    if let Some(q) = self.detail(
+                        &body,
+                        Face::Front,
+                        [u[0], u[1], 0.5, 0.8],
+                        [235, 235, 215],
+                        lights_on,
+                        dist,
+                        id,
+                    ) {
                         head.push(q);
                     }
                 }
-                self.detail(&body, Face::Back, [0.38, 0.62, 0.25, 0.5], [220, 220, 200], false, dist, id);
-                self.detail(&body, Face::Front, [0.3, 0.7, 0.3, 0.7], [40, 40, 42], false, dist, id);
+                self.detail(
+                    &body,
+                    Face::Back,
+                    [0.38, 0.62, 0.25, 0.5],
+                    [220, 220, 200],
+                    false,
+                    dist,
+                    id,
+                );
+                self.detail(
+                    &body,
+                    Face::Front,
+                    [0.3, 0.7, 0.3, 0.7],
+                    [40, 40, 42],
+                    false,
+                    dist,
+                    id,
+                );
             }
             Kind::Truck => {
                 let cab_l = 2.3f32.min(0.35 * len);
-                let wp = [(0.5 * len - 1.0, 0.5 * wid - 0.2), (0.5 * len - 1.0, -0.5 * wid + 0.2), (-0.35 * len, 0.5 * wid - 0.2), (-0.35 * len, -0.5 * wid + 0.2)];
+                let wp = [
+                    (0.5 * len - 1.0, 0.5 * wid - 0.2),
+                    (0.5 * len - 1.0, -0.5 * wid + 0.2),
+                    (-0.35 * len, 0.5 * wid - 0.2),
+                    (-0.35 * len, -0.5 * wid + 0.2),
+                ];
                 self.wheels(x, z, h, &wp, [1.0, 0.35, 1.0], dist, id);
-                let cargo = Cuboid::new(x, z, h, -0.5 * cab_l, 0.0, [len - cab_l - 0.2, wid], [0.6, hgt]);
-                let cab = Cuboid::new(x, z, h, 0.5 * len - 0.5 * cab_l, 0.0, [cab_l, wid * 0.96], [0.5, 0.8 * hgt]);
+                let cargo = Cuboid::new(
+                    x,
+                    z,
+                    h,
+                    -0.5 * cab_l,
+                    0.0,
+                    [len - cab_l - 0.2, wid],
+                    [0.6, hgt],
+                );
+                let cab = Cuboid::new(
+                    x,
+                    z,
+                    h,
+                    0.5 * len - 0.5 * cab_l,
+                    0.0,
+                    [cab_l, wid * 0.96],
+                    [0.5, 0.8 * hgt],
+                );
                 // Draw the nearer part last.
                 let cam_along = (self.cam.x - x) * h.sin() + (self.cam.z - z) * h.cos();
-                let parts = if cam_along > 0.0 { [(cargo, second), (cab, main)] } else { [(cab, main), (cargo, second)] };
+                let parts = if cam_along > 0.0 {
+                    [(cargo, second), (cab, main)]
+                } else {
+                    [(cab, main), (cargo, second)]
+                };
                 for (p, c) in parts {
                     self.cuboid(&p, c, dist, id);
                 }
-                self.detail(&cab, Face::Front, [0.08, 0.92, 0.55, 0.9], glass, false, dist, id);
+                self.detail(
+                    &cab,
+                    Face::Front,
+                    [0.08, 0.92, 0.55, 0.9],
+                    glass,
+                    false,
+                    dist,
+                    id,
+                );
                 for f in [Face::Left, Face::Right] {
                     self.detail(&cab, f, [0.1, 0.6, 0.55, 0.9], glass, false, dist, id);
                 }
                 for u in [[0.03, 0.15], [0.85, 0.97]] {
-                    if let Some(q) = self.detail(&cargo, Face::Back, [u[0], u[1], 0.04, 0.12], [190, 25, 25], lights_on, dist, id) {
+                    if let Some(q) = self.detail(
+                        &cargo,
+                        Face::Back,
+                        [u[0], u[1], 0.04, 0.12],
+                        [190, 25, 25],
+                        lights_on,
+                        dist,
+                        id,
+                    ) {
                         tail.push(q);
                     }
-                    if let Some(q) = self.detail(&cab, Face::Front, [u[0], u[1], 0.12, 0.25], [235, 235, 215], lights_on, dist, id) {
+                    if let Some(q) = self.detail(
+                        &cab,
+                        Face::Front,
+                        [u[0], u[1], 0.12, 0.25],
+                        [235, 235, 215],
+                        lights_on,
+                        dist,
+                        id,
+                    ) {
                         head.push(q);
                     }
                 }
-                self.detail(&cargo, Face::Back, [0.49, 0.51, 0.1, 0.98], scale_rgb(second, 0.6), false, dist, id);
+                self.detail(
+                    &cargo,
+                    Face::Back,
+                    [0.49, 0.51, 0.1, 0.98],
+                    scale_rgb(second, 0.6),
+                    false,
+                    dist,
+                    id,
+                );
             }
             Kind::Bus => {
-                let wp = [(0.3 * len, 0.5 * wid - 0.2), (0.3 * len, -0.5 * wid + 0.2), (-0.3 * len, 0.5 * wid - 0.2), (-0.3 * len, -0.5 * wid + 0.2)];
+                let wp = [
+                    (0.3 * len, 0.5 * wid - 0.2),
+                    (0.3 * len, -0.5 * wid + 0.2),
+                    (-0.3 * len, 0.5 * wid - 0.2),
+                    (-0.3 * len, -0.5 * wid + 0.2),
+                ];
                 self.wheels(x, z, h, &wp, [1.0, 0.32, 1.0], dist, id);
                 let body = Cuboid::new(x, z, h, 0.0, 0.0, [len, wid], [0.3, hgt]);
                 self.cuboid(&body, main, dist, id);
@@ -664,25 +926,85 @@ impl Renderer<'_> {
                     let n = 8;
                     for k in 1..n {
                         let u = k as f32 / n as f32;
-                        self.detail(&body, f, [u - 0.006, u + 0.006, 0.45, 0.85], main, false, dist, id);
+                        self.detail(
+                            &body,
+                            f,
+                            [u - 0.006, u + 0.006, 0.45, 0.85],
+                            main,
+                            false,
+                            dist,
+                            id,
+                        );
                     }
                 }
-                self.detail(&body, Face::Front, [0.05, 0.95, 0.35, 0.9], glass, false, dist, id);
-                self.detail(&body, Face::Front, [0.2, 0.8, 0.91, 0.97], [240, 160, 30], true, dist, id);
-                self.detail(&body, Face::Back, [0.12, 0.88, 0.55, 0.85], glass, false, dist, id);
+                self.detail(
+                    &body,
+                    Face::Front,
+                    [0.05, 0.95, 0.35, 0.9],
+                    glass,
+                    false,
+                    dist,
+                    id,
+                );
+                self.detail(
+                    &body,
+                    Face::Front,
+                    [0.2, 0.8, 0.91, 0.97],
+                    [240, 160, 30],
+                    true,
+                    dist,
+                    id,
+                );
+                self.detail(
+                    &body,
+                    Face::Back,
+                    [0.12, 0.88, 0.55, 0.85],
+                    glass,
+                    false,
+                    dist,
+                    id,
+                );
                 for u in [[0.04, 0.16], [0.84, 0.96]] {
-                    if let Some(q) = self.detail(&body, Face::Back, [u[0], u[1], 0.1, 0.22], [190, 25, 25], lights_on, dist, id) {
+                    if let Some(q) = self.detail(
+                        &body,
+                        Face::Back,
+                        [u[0], u[1], 0.1, 0.22],
+                        [190, 25, 25],
+                        lights_on,
+                        dist,
+                        id,
+                    ) {
                         tail.push(q);
                     }
-                    if let Some(q) = self.detail(&body, Face::Front, [u[0], u[1], 0.1, 0.2], [235, 235, 215], lights_on, dist, id) {
+                    if let Some(q) = self.detail(
+                        &body,
+                        Face::Front,
+                        [u[0], u[1], 0.1, 0.2],
+                        [235, 235, 215],
+                        lights_on,
+                        dist,
+                        id,
+                    ) {
                         head.push(q);
                     }
                 }
             }
             Kind::Motorcycle | Kind::Bicycle => {
                 let bike = o.kind == Kind::Bicycle;
-                let (wr, ww, wheel_off) = if bike { (0.66, 0.05, 0.52) } else { (0.62, 0.16, 0.68) };
-                self.wheels(x, z, h, &[(wheel_off, 0.0), (-wheel_off, 0.0)], [wr, ww, wr], dist, id);
+                let (wr, ww, wheel_off) = if bike {
+                    (0.66, 0.05, 0.52)
+                } else {
+                    (0.62, 0.16, 0.68)
+                };
+                self.wheels(
+                    x,
+                    z,
+                    h,
+                    &[(wheel_off, 0.0), (-wheel_off, 0.0)],
+                    [wr, ww, wr],
+                    dist,
+                    id,
+                );
                 if bike {
                     let frame = Cuboid::new(x, z, h, 0.0, 0.0, [0.95, 0.06], [0.42, 0.9]);
                     self.cuboid(&frame, main, dist, id);
@@ -693,10 +1015,26 @@ impl Renderer<'_> {
                     self.cuboid(&body, main, dist, id);
                     let bar = Cuboid::new(x, z, h, 0.55, 0.0, [0.06, 0.75], [1.0, 1.06]);
                     self.cuboid(&bar, [30, 30, 30], dist, id);
-                    if let Some(q) = self.detail(&body, Face::Back, [0.3, 0.7, 0.7, 0.95], [190, 25, 25], lights_on, dist, id) {
+                    if let Some(q) = self.detail(
+                        &body,
+                        Face::Back,
+                        [0.3, 0.7, 0.7, 0.95],
+                        [190, 25, 25],
+                        lights_on,
+                        dist,
+                        id,
+                    ) {
                         tail.push(q);
                     }
-                    if let Some(q) = self.detail(&body, Face::Front, [0.3, 0.7, 0.7, 0.95], [235, 235, 215], lights_on, dist, id) {
+                    if let Some(q) = self.detail(
+                        &body,
+                        Face::Front,
+                        [0.3, 0.7, 0.7, 0.95],
+                        [235, 235, 215],
+                        lights_on,
+                        dist,
+                        id,
+                    ) {
                         head.push(q);
                     }
                 }
@@ -716,7 +1054,7 @@ impl Renderer<'_> {
     /// Screen placement of an upright billboard standing at ground point (x, z): centre column,
     /// ground row and pixels per metre; `None` when behind the camera.
     fn stand(&self, x: f32, z: f32, y: f32) -> Option<(f32, f32, f32)> {
-        let q = self.cam.to_cam([x, y, z]);
+        let q = self.cam.cam_space([x, y, z]);
         if q[2] < NEAR + 0.2 {
             return None;
         }
@@ -724,34 +1062,95 @@ impl Renderer<'_> {
         Some((u, v, self.cam.f / q[2]))
     }
 
+    #[allow(clippy::too_many_arguments)]
     fn person(&mut self, o: &Object, x: f32, z: f32, gait: f32, riding: bool, dist: f32, id: u16) {
         let Some((u, vg, k)) = self.stand(x, z, 0.0) else {
             return;
         };
         let [_, wid, hgt] = o.size;
         let [shirt, pants, skin] = o.colours;
-        let (shirt, pants, skin) = (self.env.lit(shirt, dist), self.env.lit(pants, dist), self.env.lit(skin, dist));
+        let (shirt, pants, skin) = (
+            self.env.lit(shirt, dist),
+            self.env.lit(pants, dist),
+            self.env.lit(skin, dist),
+        );
         let hw = 0.5 * wid * k;
         let m = |y: f32| vg - y * k;
         if riding {
             let s = hgt / 1.75;
-            self.cv.fill_rect(u - 0.32 * hw, m(0.95 * s), u + 0.32 * hw, m(0.35), pants, id);
-            self.cv.fill_rect(u - 0.9 * hw, m(1.5 * s), u + 0.9 * hw, m(0.9 * s), shirt, id);
-            self.cv.fill_ellipse(u, m(1.62 * s), 0.42 * hw, 0.13 * s * k, skin, id);
+            self.cv.fill_rect(
+                u - 0.32 * hw,
+                m(0.95 * s),
+                u + 0.32 * hw,
+                m(0.35),
+                pants,
+                id,
+            );
+            self.cv.fill_rect(
+                u - 0.9 * hw,
+                m(1.5 * s),
+                u + 0.9 * hw,
+                m(0.9 * s),
+                shirt,
+                id,
+            );
+            self.cv
+                .fill_ellipse(u, m(1.62 * s), 0.42 * hw, 0.13 * s * k, skin, id);
             return;
         }
         let swing = 0.25 * hw * gait.sin();
         let leg_top = m(0.47 * hgt);
-        self.cv.fill_rect(u - 0.75 * hw + swing, leg_top, u - 0.08 * hw + swing, vg, pants, id);
-        self.cv.fill_rect(u + 0.08 * hw - swing, leg_top, u + 0.75 * hw - swing, vg, pants, id);
-        self.cv.fill_rect(u - hw, m(0.82 * hgt), u + hw, leg_top + 0.5, shirt, id);
+        self.cv.fill_rect(
+            u - 0.75 * hw + swing,
+            leg_top,
+            u - 0.08 * hw + swing,
+            vg,
+            pants,
+            id,
+        );
+        self.cv.fill_rect(
+            u + 0.08 * hw - swing,
+            leg_top,
+            u + 0.75 * hw - swing,
+            vg,
+            pants,
+            id,
+        );
+        self.cv
+            .fill_rect(u - hw, m(0.82 * hgt), u + hw, leg_top + 0.5, shirt, id);
         let arm = 0.18 * hw * gait.cos();
-        self.cv.fill_rect(u - 1.22 * hw, m(0.8 * hgt) + arm, u - hw, m(0.5 * hgt) + arm, shirt, id);
-        self.cv.fill_rect(u + hw, m(0.8 * hgt) - arm, u + 1.22 * hw, m(0.5 * hgt) - arm, shirt, id);
-        self.cv.fill_ellipse(u, m(0.905 * hgt), 0.42 * hw, 0.085 * hgt * k, skin, id);
+        self.cv.fill_rect(
+            u - 1.22 * hw,
+            m(0.8 * hgt) + arm,
+            u - hw,
+            m(0.5 * hgt) + arm,
+            shirt,
+            id,
+        );
+        self.cv.fill_rect(
+            u + hw,
+            m(0.8 * hgt) - arm,
+            u + 1.22 * hw,
+            m(0.5 * hgt) - arm,
+            shirt,
+            id,
+        );
+        self.cv
+            .fill_ellipse(u, m(0.905 * hgt), 0.42 * hw, 0.085 * hgt * k, skin, id);
     }
 
-    fn traffic_light(&mut self, o: &Object, pose_d: f32, s: f32, toward: bool, arm: Option<f32>, phase: f32, dist: f32, id: u16) {
+    #[allow(clippy::too_many_arguments)]
+    fn traffic_light(
+        &mut self,
+        o: &Object,
+        pose_d: f32,
+        s: f32,
+        toward: bool,
+        arm: Option<f32>,
+        phase: f32,
+        dist: f32,
+        id: u16,
+    ) {
         let r = &self.seq.road;
         let (x, z, h) = r.point(s, pose_d);
         let pole = self.env.lit([95, 98, 100], dist);
@@ -789,7 +1188,13 @@ impl Renderer<'_> {
             return;
         }
         let cyc = (self.t + phase).rem_euclid(24.0);
-        let on = if cyc < 10.0 { 2 } else if cyc < 13.0 { 1 } else { 0 };
+        let on = if cyc < 10.0 {
+            2
+        } else if cyc < 13.0 {
+            1
+        } else {
+            0
+        };
         let cols = [[255, 40, 30], [255, 190, 30], [40, 255, 120]];
         let q = hous.face(face);
         for (i, v) in [0.8f32, 0.5, 0.2].into_iter().enumerate() {
@@ -797,7 +1202,11 @@ impl Renderer<'_> {
             let Some((u, vv, k)) = self.stand(c[0], c[2], c[1]) else {
                 continue;
             };
-            let col = if i == on { self.env.emit(cols[i], dist) } else { self.env.lit(scale_rgb(cols[i], 0.25), dist) };
+            let col = if i == on {
+                self.env.emit(cols[i], dist)
+            } else {
+                self.env.lit(scale_rgb(cols[i], 0.25), dist)
+            };
             self.cv.fill_ellipse(u, vv, 0.11 * k, 0.11 * k, col, id);
             if i == on && self.env.night {
                 self.cv.add_glow(u, vv, (0.7 * k).max(2.0), cols[i], 0.7);
@@ -821,11 +1230,21 @@ impl Renderer<'_> {
                 .collect()
         };
         if toward {
-            self.cv.fill_convex(&oct(r), self.env.lit([240, 240, 240], dist), id);
-            self.cv.fill_convex(&oct(0.88 * r), self.env.lit([195, 20, 25], dist), id);
-            self.cv.fill_rect(u - 0.62 * r, v - 0.14 * r, u + 0.62 * r, v + 0.14 * r, self.env.lit([240, 240, 240], dist), id);
+            self.cv
+                .fill_convex(&oct(r), self.env.lit([240, 240, 240], dist), id);
+            self.cv
+                .fill_convex(&oct(0.88 * r), self.env.lit([195, 20, 25], dist), id);
+            self.cv.fill_rect(
+                u - 0.62 * r,
+                v - 0.14 * r,
+                u + 0.62 * r,
+                v + 0.14 * r,
+                self.env.lit([240, 240, 240], dist),
+                id,
+            );
         } else {
-            self.cv.fill_convex(&oct(r), self.env.lit([140, 140, 140], dist), 0);
+            self.cv
+                .fill_convex(&oct(r), self.env.lit([140, 140, 140], dist), 0);
         }
     }
 
@@ -835,16 +1254,31 @@ impl Renderer<'_> {
         };
         let [trunk_w, crown, hgt] = o.size;
         let [leaf, bark, _] = o.colours;
-        self.cv.fill_rect(u - 0.5 * trunk_w * k, vg - 0.55 * hgt * k, u + 0.5 * trunk_w * k, vg, self.env.lit(bark, dist), 0);
+        self.cv.fill_rect(
+            u - 0.5 * trunk_w * k,
+            vg - 0.55 * hgt * k,
+            u + 0.5 * trunk_w * k,
+            vg,
+            self.env.lit(bark, dist),
+            0,
+        );
         let cy = vg - 0.66 * hgt * k;
         let (rx, ry) = (0.5 * crown * k, 0.34 * hgt * k);
-        self.cv.fill_ellipse(u, cy, rx, ry, self.env.lit(leaf, dist), 0);
+        self.cv
+            .fill_ellipse(u, cy, rx, ry, self.env.lit(leaf, dist), 0);
         if rx > 4.0 {
             let mut r = Rng::new(o.seed);
             for _ in 0..7 {
                 let (dx, dy) = (r.range(-0.6, 0.6) * rx, r.range(-0.6, 0.5) * ry);
                 let kk = r.range(0.7, 1.25);
-                self.cv.fill_ellipse(u + dx, cy + dy, rx * 0.35, ry * 0.3, self.env.lit(scale_rgb(leaf, kk), dist), 0);
+                self.cv.fill_ellipse(
+                    u + dx,
+                    cy + dy,
+                    rx * 0.35,
+                    ry * 0.3,
+                    self.env.lit(scale_rgb(leaf, kk), dist),
+                    0,
+                );
             }
         }
     }
@@ -889,9 +1323,13 @@ impl Renderer<'_> {
             let (x, z, rh) = seq.road.point(s, d);
             let h = rh + o.facing;
             match o.kind {
-                Kind::Car | Kind::Truck | Kind::Bus | Kind::Motorcycle | Kind::Bicycle => self.vehicle(o, x, z, h, dist, id),
+                Kind::Car | Kind::Truck | Kind::Bus | Kind::Motorcycle | Kind::Bicycle => {
+                    self.vehicle(o, x, z, h, dist, id)
+                }
                 Kind::Person { riding } => self.person(o, x, z, gait, riding, dist, id),
-                Kind::TrafficLight { toward, arm, phase } => self.traffic_light(o, d, s, toward, arm, phase, dist, id),
+                Kind::TrafficLight { toward, arm, phase } => {
+                    self.traffic_light(o, d, s, toward, arm, phase, dist, id)
+                }
                 Kind::StopSign { toward } => self.stop_sign(x, z, rh, toward, dist, id),
                 Kind::Tree => self.tree(o, x, z, dist),
                 Kind::Lamp => self.lamp(x, z, rh, d, dist),
@@ -935,7 +1373,11 @@ impl Renderer<'_> {
         let (w, h) = (self.cv.w as f32, self.cv.h as f32);
         let n = (w * h / 700.0) as usize;
         let scale = h / 600.0;
-        let (c, a) = if self.env.night { ([150, 152, 160], 0.35) } else { ([205, 208, 215], 0.3) };
+        let (c, a) = if self.env.night {
+            ([150, 152, 160], 0.35)
+        } else {
+            ([205, 208, 215], 0.3)
+        };
         for _ in 0..n {
             let x = r.range(0.0, w);
             let y = r.range(0.0, h);

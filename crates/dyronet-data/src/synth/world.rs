@@ -361,7 +361,12 @@ const SHIRTS: [Rgb; 8] = [
     [150, 150, 150],
 ];
 const PANTS: [Rgb; 4] = [[35, 45, 80], [25, 25, 28], [150, 130, 95], [80, 80, 85]];
-const SKIN: [Rgb; 4] = [[235, 200, 170], [200, 150, 110], [140, 95, 65], [90, 60, 40]];
+const SKIN: [Rgb; 4] = [
+    [235, 200, 170],
+    [200, 150, 110],
+    [140, 95, 65],
+    [90, 60, 40],
+];
 const WALLS: [Rgb; 7] = [
     [150, 80, 60],
     [175, 165, 150],
@@ -401,7 +406,10 @@ fn schedule(r: &mut Rng, frames: usize) -> Vec<Segment> {
                 let (lo, hi) = [(2.0, 7.0), (7.0, 13.0), (13.0, 22.0)][band];
                 (r.range(lo, hi), 0.0)
             }
-            _ => (r.range(6.0, 10.0), r.sign() * r.range(12.0, 22.0).to_radians()),
+            _ => (
+                r.range(6.0, 10.0),
+                r.sign() * r.range(12.0, 22.0).to_radians(),
+            ),
         };
         let n = (secs * FPS) as usize;
         segs.push(Segment {
@@ -418,7 +426,7 @@ fn schedule(r: &mut Rng, frames: usize) -> Vec<Segment> {
 fn simulate_ego(r: &mut Rng, frames: usize) -> (Vec<EgoFrame>, Road) {
     let segs = schedule(r, frames);
     let dt = 1.0 / FPS;
-    let bob_phase = r.range(0.0, 6.28);
+    let bob_phase = r.range(0.0, std::f32::consts::TAU);
     let mut v = segs[0].speed;
     let mut s = 0.0f32;
     let mut heading = 0.0f32;
@@ -562,10 +570,10 @@ impl Sequence {
             if road.max_curvature(s - 20.0, s + CROSS_LEN + 20.0) < 1.0 / 300.0 {
                 intersections.push(Intersection {
                     s,
-                    lights: r.chance(0.65),
+                    lights: r.chance(0.75),
                 });
             }
-            s += r.range(70.0, 160.0);
+            s += r.range(60.0, 130.0);
         }
         let near_crossing = |s: f32, margin: f32| {
             intersections
@@ -586,17 +594,37 @@ impl Sequence {
                 1 => (
                     Kind::Truck,
                     [r.range(6.5, 10.0), 2.5, r.range(3.0, 3.8)],
-                    [main, pick(r, &[[225, 225, 220], [180, 180, 175], [140, 40, 30]]), [200, 30, 30]],
+                    [
+                        main,
+                        pick(r, &[[225, 225, 220], [180, 180, 175], [140, 40, 30]]),
+                        [200, 30, 30],
+                    ],
                 ),
                 2 => (
                     Kind::Bus,
                     [r.range(11.0, 12.5), 2.55, 3.2],
-                    [pick(r, &[[230, 190, 30], [40, 90, 170], [235, 235, 230], [180, 40, 40]]), [40, 50, 60], [200, 30, 30]],
+                    [
+                        pick(
+                            r,
+                            &[
+                                [230, 190, 30],
+                                [40, 90, 170],
+                                [235, 235, 230],
+                                [180, 40, 40],
+                            ],
+                        ),
+                        [40, 50, 60],
+                        [200, 30, 30],
+                    ],
                 ),
                 _ => (
                     Kind::Motorcycle,
                     [2.0, 0.7, 1.2],
-                    [pick(r, &[[30, 30, 30], [170, 20, 20], [40, 60, 150]]), [60, 60, 60], [200, 30, 30]],
+                    [
+                        pick(r, &[[30, 30, 30], [170, 20, 20], [40, 60, 150]]),
+                        [60, 60, 60],
+                        [200, 30, 30],
+                    ],
                 ),
             }
         };
@@ -625,7 +653,14 @@ impl Sequence {
                 );
                 if kind == Kind::Motorcycle {
                     let p = person(&mut r, true);
-                    add(&mut objects, Object { motion: Motion::Along { s0: s, v, d }, facing, ..p });
+                    add(
+                        &mut objects,
+                        Object {
+                            motion: Motion::Along { s0: s, v, d },
+                            facing,
+                            ..p
+                        },
+                    );
                 }
                 s += len + r.range(8.0, 70.0);
             }
@@ -633,8 +668,16 @@ impl Sequence {
         // A lead vehicle in the ego lane in most sequences.
         if r.chance(0.6) {
             let (kind, size, colours) = vehicle(&mut r);
-            let kind = if kind == Kind::Motorcycle { Kind::Car } else { kind };
-            let size = if kind == Kind::Car { size } else { [size[0], size[1], size[2]] };
+            let kind = if kind == Kind::Motorcycle {
+                Kind::Car
+            } else {
+                kind
+            };
+            let size = if kind == Kind::Car {
+                size
+            } else {
+                [size[0], size[1], size[2]]
+            };
             add(
                 &mut objects,
                 Object {
@@ -657,7 +700,7 @@ impl Sequence {
             let d = side * 0.5 * (PARKING.0 + PARKING.1);
             let mut s = s_lo + r.range(0.0, 10.0);
             while s < s_hi {
-                if !near_crossing(s, 6.0) && r.chance(0.55) {
+                if !near_crossing(s, 6.0) && r.chance(0.35) {
                     let truck = r.chance(0.15);
                     let size = if truck {
                         [r.range(5.5, 7.5), 2.3, r.range(2.6, 3.2)]
@@ -670,7 +713,11 @@ impl Sequence {
                             kind: if truck { Kind::Truck } else { Kind::Car },
                             track: 0,
                             motion: Motion::Along { s0: s, v: 0.0, d },
-                            facing: if side > 0.0 { 0.0 } else { std::f32::consts::PI },
+                            facing: if side > 0.0 {
+                                0.0
+                            } else {
+                                std::f32::consts::PI
+                            },
                             size,
                             colours: [pick(&mut r, &CAR_COLOURS), [220, 220, 215], [200, 30, 30]],
                             seed: r.next_u64(),
@@ -687,7 +734,11 @@ impl Sequence {
             let reach = v.abs() * duration;
             let mut s = s_lo - reach + r.range(0.0, 60.0);
             while s < s_hi + reach {
-                let facing = if side > 0.0 { 0.0 } else { std::f32::consts::PI };
+                let facing = if side > 0.0 {
+                    0.0
+                } else {
+                    std::f32::consts::PI
+                };
                 add(
                     &mut objects,
                     Object {
@@ -696,12 +747,26 @@ impl Sequence {
                         motion: Motion::Along { s0: s, v, d },
                         facing,
                         size: [1.75, 0.55, 1.05],
-                        colours: [pick(&mut r, &[[180, 30, 30], [30, 30, 30], [40, 120, 180], [220, 220, 220]]), [20, 20, 20], [90, 90, 90]],
+                        colours: [
+                            pick(
+                                &mut r,
+                                &[[180, 30, 30], [30, 30, 30], [40, 120, 180], [220, 220, 220]],
+                            ),
+                            [20, 20, 20],
+                            [90, 90, 90],
+                        ],
                         seed: r.next_u64(),
                     },
                 );
                 let p = person(&mut r, true);
-                add(&mut objects, Object { motion: Motion::Along { s0: s, v, d }, facing, ..p });
+                add(
+                    &mut objects,
+                    Object {
+                        motion: Motion::Along { s0: s, v, d },
+                        facing,
+                        ..p
+                    },
+                );
                 s += r.range(60.0, 220.0);
             }
         }
@@ -710,7 +775,11 @@ impl Sequence {
             let mut s = s_lo + r.range(0.0, 5.0);
             while s < s_hi + 60.0 {
                 let d = side * r.range(SIDEWALK.0 + 0.5, SIDEWALK.1 - 0.4);
-                let v = if r.chance(0.25) { 0.0 } else { r.sign() * r.range(0.8, 1.6) };
+                let v = if r.chance(0.25) {
+                    0.0
+                } else {
+                    r.sign() * r.range(0.8, 1.6)
+                };
                 let p = person(&mut r, false);
                 add(
                     &mut objects,
@@ -720,7 +789,7 @@ impl Sequence {
                         ..p
                     },
                 );
-                s += r.range(3.0, 22.0);
+                s += r.range(9.0, 45.0);
             }
         }
         // Intersection furniture: crossing pedestrians, lights or stop signs, lamps.
@@ -765,6 +834,9 @@ impl Sequence {
                     (far, EGO_D, true, Some(5.6)),
                     (far, EGO_D + LANE, true, Some(5.6)),
                     (x.s - 1.0, -(KERB.1 + 0.3), false, None),
+                    // Signals for the cross street, seen from the side.
+                    (x.s + CROSS_LEN + 1.0, KERB.1 + 0.3, false, None),
+                    (x.s - 1.0, KERB.1 + 0.8, false, Some(5.2)),
                 ] {
                     add(
                         &mut objects,
@@ -818,7 +890,10 @@ impl Sequence {
                                 [0.2, 0.2, 7.0]
                             },
                             colours: [
-                                pick(&mut r, &[[55, 95, 40], [40, 80, 35], [75, 105, 45], [60, 85, 50]]),
+                                pick(
+                                    &mut r,
+                                    &[[55, 95, 40], [40, 80, 35], [75, 105, 45], [60, 85, 50]],
+                                ),
                                 [85, 60, 40],
                                 [255, 220, 150],
                             ],
@@ -853,13 +928,21 @@ impl Sequence {
                         d_far,
                         height: floors * floor_h + r.range(0.0, 2.0),
                         wall: pick(&mut r, &WALLS),
-                        window: pick(&mut r, &[[60, 75, 90], [45, 55, 70], [90, 110, 125], [35, 40, 45]]),
+                        window: pick(
+                            &mut r,
+                            &[[60, 75, 90], [45, 55, 70], [90, 110, 125], [35, 40, 45]],
+                        ),
                         floor_h,
                         col_w: r.range(2.2, 3.4),
                         seed: r.next_u64(),
                     });
                 }
-                s = s1 + if r.chance(0.3) { r.range(2.0, 10.0) } else { 0.3 };
+                s = s1
+                    + if r.chance(0.3) {
+                        r.range(2.0, 10.0)
+                    } else {
+                        0.3
+                    };
             }
         }
         Self {
