@@ -9,18 +9,8 @@ use clap::Args;
 use dyronet_data::synth::{self, preview, Progress, SynthConfig};
 
 /// Generate the synthetic driving world in the Argoverse-HD layout.
-///
-/// Writes ROOT/Argoverse-HD/annotations/{train,val}.json and the JPEG frames under
-/// ROOT/Argoverse-1.1/tracking/<split>/<log id>/ring_front_center/, exactly like the real set, so
-/// every other command reads it as Argoverse-HD. Frames are 30 FPS from a forward-facing pinhole
-/// camera over an urban road (lanes, kerbs, sidewalks, buildings, trees, sky), with all 8 classes
-/// moving on their own. The ego stops, drives straight (slow to fast) and turns; each image entry
-/// records ego_speed_mps, yaw_rate_dps, motion_state (stop|straight|turning), weather
-/// (sunny|cloudy|rainy) and time_of_day (day|night). Boxes are the visible extent after occlusion,
-/// clipped to the frame; hidden or tiny (< 2 px) objects are not labelled. The same seed gives
-/// byte-identical output.
 #[derive(Debug, Args)]
-#[command(long_about)]
+#[command(after_help = SYNTH_HELP)]
 pub struct SynthArgs {
     /// Output root (gets Argoverse-HD/annotations/ and Argoverse-1.1/tracking/); must be missing
     /// or empty unless --force.
@@ -78,6 +68,26 @@ pub struct PreviewArgs {
     #[arg(long, default_value_t = 640)]
     pub tile_width: usize,
 }
+
+const SYNTH_HELP: &str = "\
+What it writes (exactly the Argoverse-HD layout, so every other command reads it as the real set):
+  ROOT/Argoverse-HD/annotations/train.json, val.json   COCO + sequences, seq_dirs, sid, fid, name
+  ROOT/Argoverse-1.1/tracking/<split>/<log id>/ring_front_center/ring_front_center_<ns>.jpg
+
+The world: a forward-facing pinhole camera (about 69 degrees wide) over an urban road with lanes,
+kerbs, sidewalks, buildings, trees and sky, at 30 FPS. All 8 classes (person, bicycle, car,
+motorcycle, bus, truck, traffic_light, stop_sign) move on their own. The ego stops, drives straight
+(2 to 22 m/s) and turns (up to about 20 deg/s); weather is sunny, cloudy or rainy, by day or night.
+
+Per image: ego_speed_mps, yaw_rate_dps, motion_state (stop | straight | turning), weather,
+time_of_day. Boxes are the visible extent after occlusion, clipped to the frame; hidden objects and
+boxes under 2 px are not labelled; track ids are stable across frames. The same seed gives
+byte-identical files. A summary (boxes per class, COCO size shares, mean frame difference per
+motion state) is printed at the end.
+
+Example:
+  dyronet data synth --out /tmp/synth --sequences 10 --frames 300
+  dyronet data preview --root /tmp/synth --sequence 0 --out /tmp/preview.png";
 
 fn parse_size(s: &str) -> Result<(usize, usize), String> {
     let (h, w) = s

@@ -148,34 +148,42 @@ impl Symbols {
         dc_t: usize,
     ) {
         let ac_t = dc_t + 1;
-        let mut c = [0i32; 64];
-        for k in 0..64 {
-            let n = zz[k];
+        // Quantise in natural order (vectorisable), then gather in zig-zag order with a mask of
+        // the nonzero coefficients so runs of zeros cost nothing.
+        let mut qn = [0i32; 64];
+        for n in 0..64 {
             let v = d[n] * recip[n];
             // Round half away from zero without a libm call.
-            c[k] = (v + 0.5f32.copysign(v)) as i32;
+            qn[n] = (v + 0.5f32.copysign(v)) as i32;
+        }
+        let mut c = [0i32; 64];
+        let mut mask = 0u64;
+        for k in 0..64 {
+            c[k] = qn[zz[k]];
+            mask |= ((c[k] != 0) as u64) << k;
         }
         let diff = c[0] - *pred;
         *pred = c[0];
         let s = bit_size(diff);
         let extra = if diff < 0 { diff - 1 } else { diff } as u32 & ((1u32 << s) - 1);
         self.push(dc_t, s, s, extra);
-        let mut run = 0u32;
-        for &v in &c[1..] {
-            if v == 0 {
-                run += 1;
-                continue;
-            }
+        let mut m = mask & !1;
+        let mut last = 0usize;
+        while m != 0 {
+            let k = m.trailing_zeros() as usize;
+            let mut run = (k - last - 1) as u32;
             while run > 15 {
                 self.push(ac_t, 0xF0, 0, 0);
                 run -= 16;
             }
+            let v = c[k];
             let s = bit_size(v);
             let extra = if v < 0 { v - 1 } else { v } as u32 & ((1u32 << s) - 1);
             self.push(ac_t, (run << 4) | s, s, extra);
-            run = 0;
+            last = k;
+            m &= m - 1;
         }
-        if run > 0 {
+        if last != 63 {
             self.push(ac_t, 0x00, 0, 0);
         }
     }
@@ -365,28 +373,43 @@ pub fn encode_rgb(rgb: &[u8], w: usize, h: usize, quality: u8, out: &mut Vec<u8>
     let mut crp = vec![0f32; cw * 8];
     let mut blk = [0f32; 64];
     for my in 0..mh {
-        // Colour conversion with edge replication: Y per pixel, chroma averaged over 2x2.
-        cbp.fill(0.0);
-        crp.fill(0.0);
+        // Colour conversion with edge replication: Y per pixel, chroma from 2x2 sums.
         for r in 0..16 {
             let sy = (my * 16 + r).min(h - 1);
             let src = &rgb[3 * sy * w..3 * (sy + 1) * w];
             let yrow = &mut yp[r * yw..(r + 1) * yw];
-            let crow = (r / 2) * cw;
-            let cbrow = &mut cbp[crow..crow + cw];
-            let crrow = &mut crp[crow..crow + cw];
-            let mut last = (0f32, 0f32, 0f32);
-            for x in 0..yw {
-                let (rr, gg, bb) = if x < w {
-                    let p = &src[3 * x..3 * x + 3];
-                    last = (p[0] as f32, p[1] as f32, p[2] as f32);
-                    last
-                } else {
-                    last
-                };
-                yrow[x] = 0.299 * rr + 0.587 * gg + 0.114 * bb - 128.0;
-                cbrow[x / 2] += 0.25 * (-0.168_736 * rr - 0.331_264 * gg + 0.5 * bb);
-                crrow[x / 2] += 0.25 * (0.5 * rr - 0.418_688 * gg - 0.081_312 * bb);
+            for (yv, p) in yrow[..w].iter_mut().zip(src.chunks_exact(3)) {
+                *yv = 0.299 * p[0] as f32 + 0.587 * p[1] as f32 + 0.114 * p[2] as f32 - 128.0;
+            }
+            let edge = yrow[w - 1];
+            yrow[w..].fill(edge);
+        }
+        for cr_row in 0..8 {
+            let y0 = (my * 16 + 2 * cr_row).min(h - 1);
+            let y1 = (my * 16 + 2 * cr_row + 1).min(h - 1);
+            let (s0, s1) = (
+                &rgb[3 * y0 * w..3 * (y0 + 1) * w],
+                &rgb[3 * y1 * w..3 * (y1 + 1) * w],
+            );
+            let cbrow = &mut cbp[cr_row * cw..(cr_row + 1) * cw];
+            let crrow = &mut crp[cr_row * cw..(cr_row + 1) * cw];
+            for cx in 0..cw {
+                let xa = (2 * cx).min(w - 1);
+                let xb = (2 * cx + 1).min(w - 1);
+                let mut sum = [0u32; 3];
+                for (k, v) in sum.iter_mut().enumerate() {
+                    *v = s0[3 * xa + k] as u32
+                        + s0[3 * xb + k] as u32
+                        + s1[3 * xa + k] as u32
+                        + s1[3 * xb + k] as u32;
+                }
+                let (rr, gg, bb) = (
+                    sum[0] as f32 * 0.25,
+                    sum[1] as f32 * 0.25,
+                    sum[2] as f32 * 0.25,
+                );
+                cbrow[cx] = -0.168_736 * rr - 0.331_264 * gg + 0.5 * bb;
+                crrow[cx] = 0.5 * rr - 0.418_688 * gg - 0.081_312 * bb;
             }
         }
         for mx in 0..mw {
@@ -453,29 +476,44 @@ pub fn encode_rgb(rgb: &[u8], w: usize, h: usize, quality: u8, out: &mut Vec<u8>
     out.extend_from_slice(&[0xFF, 0xD9]);
 }
 
-#[inline]
-fn dct(blk: &mut [f32; 64]) {
-    for r in 0..8 {
-        let mut row = [0f32; 8];
-        row.copy_from_slice(&blk[r * 8..r * 8 + 8]);
-        blk[r * 8..r * 8 + 8].copy_from_slice(&fdct8(row));
-    }
-    for c in 0..8 {
-        let col = [
-            blk[c],
-            blk[8 + c],
-            blk[16 + c],
-            blk[24 + c],
-            blk[32 + c],
-            blk[40 + c],
-            blk[48 + c],
-            blk[56 + c],
-        ];
-        let o = fdct8(col);
+/// The 1-D DCT applied to the 8 columns at once: row `k` of the output holds frequency `k` of
+/// every column. Written lane-wise so the compiler vectorises it.
+#[inline(always)]
+fn dct_columns(b: &mut [f32; 64]) {
+    let mut out = [0f32; 64];
+    for j in 0..8 {
+        let o = fdct8([
+            b[j],
+            b[8 + j],
+            b[16 + j],
+            b[24 + j],
+            b[32 + j],
+            b[40 + j],
+            b[48 + j],
+            b[56 + j],
+        ]);
         for (k, v) in o.into_iter().enumerate() {
-            blk[k * 8 + c] = v;
+            out[k * 8 + j] = v;
         }
     }
+    *b = out;
+}
+
+#[inline(always)]
+fn transpose(b: &mut [f32; 64]) {
+    for r in 0..8 {
+        for c in r + 1..8 {
+            b.swap(r * 8 + c, c * 8 + r);
+        }
+    }
+}
+
+#[inline]
+fn dct(blk: &mut [f32; 64]) {
+    dct_columns(blk);
+    transpose(blk);
+    dct_columns(blk);
+    transpose(blk);
 }
 
 #[cfg(test)]
