@@ -187,7 +187,7 @@ pub enum Motion {
         lo: f32,
         hi: f32,
     },
-    /// In the ego lane ahead of the ego, at a slowly varying gap.
+    /// In the ego lane ahead of the ego, at a gap that varies with the distance driven.
     Lead { gap: f32, amp: f32, freq: f32 },
 }
 
@@ -289,7 +289,8 @@ impl Object {
                 }
             }
             Motion::Lead { gap, amp, freq } => Pose {
-                s: ego_s + gap + amp * (freq * t).sin(),
+                // The gap varies with the distance driven, so it holds still while the ego stops.
+                s: ego_s + gap + amp * (freq * 0.1 * ego_s).sin(),
                 d: EGO_D,
                 facing: 0.0,
                 gait: 0.0,
