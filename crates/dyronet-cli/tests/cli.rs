@@ -337,7 +337,10 @@ fn help_snapshots() {
         ("eval-stream", vec!["eval", "stream", "--help"]),
         ("eval-proxy", vec!["eval", "proxy", "--help"]),
         ("demo", vec!["demo", "--help"]),
+        ("data", vec!["data", "--help"]),
         ("data-check", vec!["data", "check", "--help"]),
+        ("data-synth", vec!["data", "synth", "--help"]),
+        ("data-preview", vec!["data", "preview", "--help"]),
     ] {
         let o = dyronet(&args);
         assert!(o.status.success());
