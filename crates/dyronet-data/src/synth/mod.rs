@@ -45,16 +45,7 @@ use rng::Rng;
 use world::{MotionState, Sequence, TimeOfDay, Weather};
 
 /// The Argoverse-HD classes, ids 0..7 (SPEC §5.2).
-pub const CATEGORIES: [&str; 8] = [
-    "person",
-    "bicycle",
-    "car",
-    "motorcycle",
-    "bus",
-    "truck",
-    "traffic_light",
-    "stop_sign",
-];
+pub use crate::argoverse::CLASSES as CATEGORIES;
 
 /// Frames rendered by one parallel job (consecutive frames of one sequence).
 const CHUNK: usize = 24;
