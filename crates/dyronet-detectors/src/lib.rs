@@ -1,0 +1,10 @@
+//! Detector families on libtorch with the upstream checkpoint key layouts (SPEC §3).
+//!
+//! * [`yolox`]: CSPDarknet, PAFPN and the YOLOX / TAL head (same modules in every family).
+//! * Raw outputs → [`yolox::decode`] → [`postprocess`] are three functions.
+
+pub mod postprocess;
+pub mod scale;
+pub mod yolox;
+
+pub use scale::Scale;

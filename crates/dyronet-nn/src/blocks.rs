@@ -1,0 +1,160 @@
+//! YOLOX building blocks (SPEC §3.1).
+
+use tch::nn::{self, ModuleT};
+use tch::Tensor;
+
+/// BatchNorm settings of every upstream model.
+pub fn bn_config() -> nn::BatchNormConfig {
+    nn::BatchNormConfig {
+        eps: 1e-3,
+        momentum: 0.03,
+        ..Default::default()
+    }
+}
+
+/// Conv2d(k, stride, padding (k−1)/2, no bias) → BN → SiLU. Keys `conv.weight`, `bn.*`.
+#[derive(Debug)]
+pub struct BaseConv {
+    conv: nn::Conv2D,
+    bn: nn::BatchNorm,
+}
+
+impl BaseConv {
+    pub fn new(p: &nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64) -> Self {
+        let cfg = nn::ConvConfig {
+            stride,
+            padding: (k - 1) / 2,
+            bias: false,
+            ..Default::default()
+        };
+        Self {
+            conv: nn::conv2d(p / "conv", c_in, c_out, k, cfg),
+            bn: nn::batch_norm2d(p / "bn", c_out, bn_config()),
+        }
+    }
+
+    /// # Shapes
+    /// `[B, c_in, H, W]` → `[B, c_out, ⌈H/s⌉, ⌈W/s⌉]`.
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        self.bn.forward_t(&x.apply(&self.conv), train).silu()
+    }
+}
+
+/// Space-to-depth: sub-images TL, BL, TR, BR concatenated on channels, then a 3×3 BaseConv
+/// (keys `conv.*`).
+#[derive(Debug)]
+pub struct Focus {
+    conv: BaseConv,
+}
+
+impl Focus {
+    pub fn new(p: &nn::Path, c_in: i64, c_out: i64, k: i64) -> Self {
+        Self {
+            conv: BaseConv::new(&(p / "conv"), 4 * c_in, c_out, k, 1),
+        }
+    }
+
+    /// # Shapes
+    /// `[B, C, H, W]` → `[B, c_out, H/2, W/2]`.
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let tl = x.slice(2, 0, None, 2).slice(3, 0, None, 2);
+        let bl = x.slice(2, 1, None, 2).slice(3, 0, None, 2);
+        let tr = x.slice(2, 0, None, 2).slice(3, 1, None, 2);
+        let br = x.slice(2, 1, None, 2).slice(3, 1, None, 2);
+        self.conv
+            .forward_t(&Tensor::cat(&[tl, bl, tr, br], 1), train)
+    }
+}
+
+/// `conv2(conv1(x))` (+ x when `shortcut` and the channels agree). Keys `conv1.*`, `conv2.*`.
+#[derive(Debug)]
+pub struct Bottleneck {
+    conv1: BaseConv,
+    conv2: BaseConv,
+    residual: bool,
+}
+
+impl Bottleneck {
+    pub fn new(p: &nn::Path, c_in: i64, c_out: i64, shortcut: bool, expansion: f64) -> Self {
+        let h = (c_out as f64 * expansion) as i64;
+        Self {
+            conv1: BaseConv::new(&(p / "conv1"), c_in, h, 1, 1),
+            conv2: BaseConv::new(&(p / "conv2"), h, c_out, 3, 1),
+            residual: shortcut && c_in == c_out,
+        }
+    }
+
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let y = self.conv2.forward_t(&self.conv1.forward_t(x, train), train);
+        if self.residual {
+            y + x
+        } else {
+            y
+        }
+    }
+}
+
+/// `conv3(cat[m(conv1(x)), conv2(x)])` with `n` bottlenecks `m.0..m.{n-1}`.
+#[derive(Debug)]
+pub struct CspLayer {
+    conv1: BaseConv,
+    conv2: BaseConv,
+    conv3: BaseConv,
+    m: Vec<Bottleneck>,
+}
+
+impl CspLayer {
+    pub fn new(p: &nn::Path, c_in: i64, c_out: i64, n: usize, shortcut: bool) -> Self {
+        let h = (c_out as f64 * 0.5) as i64;
+        let mp = p / "m";
+        Self {
+            conv1: BaseConv::new(&(p / "conv1"), c_in, h, 1, 1),
+            conv2: BaseConv::new(&(p / "conv2"), c_in, h, 1, 1),
+            conv3: BaseConv::new(&(p / "conv3"), 2 * h, c_out, 1, 1),
+            m: (0..n)
+                .map(|i| Bottleneck::new(&(&mp / i), h, h, shortcut, 1.0))
+                .collect(),
+        }
+    }
+
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let mut a = self.conv1.forward_t(x, train);
+        for b in &self.m {
+            a = b.forward_t(&a, train);
+        }
+        let b = self.conv2.forward_t(x, train);
+        self.conv3.forward_t(&Tensor::cat(&[a, b], 1), train)
+    }
+}
+
+/// `conv2(cat[x, maxpool5(x), maxpool9(x), maxpool13(x)])` with `x = conv1(input)`.
+#[derive(Debug)]
+pub struct SppBottleneck {
+    conv1: BaseConv,
+    conv2: BaseConv,
+}
+
+impl SppBottleneck {
+    pub fn new(p: &nn::Path, c_in: i64, c_out: i64) -> Self {
+        let h = c_in / 2;
+        Self {
+            conv1: BaseConv::new(&(p / "conv1"), c_in, h, 1, 1),
+            conv2: BaseConv::new(&(p / "conv2"), h * 4, c_out, 1, 1),
+        }
+    }
+
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let x = self.conv1.forward_t(x, train);
+        let mut parts = vec![x.shallow_clone()];
+        for k in [5i64, 9, 13] {
+            parts.push(x.max_pool2d([k, k], [1, 1], [k / 2, k / 2], [1, 1], false));
+        }
+        self.conv2.forward_t(&Tensor::cat(&parts, 1), train)
+    }
+}
+
+/// PyTorch's `F.interpolate(x, size=(h, w), mode="nearest")` (legacy nearest: src = ⌊dst·in/out⌋
+/// with a float32 scale), exactly: libtorch's own kernel with the output size given.
+pub fn upsample_nearest_to(x: &Tensor, h: i64, w: i64) -> Tensor {
+    x.upsample_nearest2d([h, w], None, None)
+}

@@ -1,0 +1,24 @@
+//! Building blocks on libtorch through `tch` (pinned 0.24 / libtorch 2.11), mirroring YOLOX 0.3.0
+//! `yolox/models/network_blocks.py` (SPEC §3.1). Variable names are the PyTorch state_dict keys:
+//! each block is created on a `nn::Path` named like the upstream attribute.
+//!
+//! BatchNorm uses eps 1e-3 and momentum 0.03 (set by every upstream Exp's `init_yolo`, not stored in
+//! checkpoints). Mode is an argument: `forward_t(x, train)`.
+
+pub mod blocks;
+pub mod load;
+
+pub use blocks::{BaseConv, Bottleneck, CspLayer, Focus, SppBottleneck};
+pub use load::{load_checkpoint, LoadReport, NnError};
+
+#[cfg(test)]
+mod tests {
+    use tch::{Kind, Tensor};
+
+    #[test]
+    fn libtorch_links_and_computes() {
+        let x = Tensor::from_slice(&[1.0f32, 2.0, 3.0]).to_kind(Kind::Float);
+        let y = (&x * &x).sum(Kind::Float);
+        assert_eq!(y.double_value(&[]), 14.0);
+    }
+}
