@@ -5,6 +5,7 @@
 
 pub mod postprocess;
 pub mod scale;
+pub mod streamyolo;
 pub mod yolox;
 
 pub use scale::Scale;
