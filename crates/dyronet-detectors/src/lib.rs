@@ -3,6 +3,7 @@
 //! * [`yolox`]: CSPDarknet, PAFPN and the YOLOX / TAL head (same modules in every family).
 //! * Raw outputs → [`yolox::decode`] → [`postprocess`] are three functions.
 
+pub mod longshort;
 pub mod postprocess;
 pub mod scale;
 pub mod streamyolo;

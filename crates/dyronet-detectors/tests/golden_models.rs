@@ -9,6 +9,7 @@ use std::path::{Path, PathBuf};
 
 use dyronet_ckpt::{Checkpoint, RawTensor};
 use dyronet_data::fixtures;
+use dyronet_detectors::longshort::{Groups, LongShortConfig, LongShortNet, MergeForm};
 use dyronet_detectors::postprocess::postprocess;
 use dyronet_detectors::streamyolo::StreamYolo;
 use dyronet_detectors::yolox::{LevelRaw, Yolox};
@@ -16,7 +17,7 @@ use dyronet_detectors::Scale;
 use serde_json::Value;
 use tch::{nn, Device, Kind, Tensor};
 
-const FAMILIES: [&str; 2] = ["yolox", "streamyolo"];
+const FAMILIES: [&str; 3] = ["yolox", "streamyolo", "longshortnet"];
 
 fn manifests() -> Vec<(PathBuf, Value)> {
     let root = fixtures::root();
@@ -175,7 +176,7 @@ fn run_case(dir: &Path, m: &Value, weights: &str) -> (usize, Vec<String>) {
         fails: Vec::new(),
         compared: 0,
     };
-    let input = tensor(tf.get("input").expect("input tensor"));
+    let input = tf.get("input").map(tensor);
     let mut vs = nn::VarStore::new(Device::Cpu);
     let mut ours: Vec<(String, Tensor)> = Vec::new();
     let decoded;
@@ -184,7 +185,7 @@ fn run_case(dir: &Path, m: &Value, weights: &str) -> (usize, Vec<String>) {
             let model = Yolox::new(&vs.root(), scale, nc);
             dyronet_nn::load_checkpoint(&mut vs, &ck, true)
                 .unwrap_or_else(|e| panic!("{}: {e}", c.name));
-            let o = tch::no_grad(|| model.forward_all(&input, false));
+            let o = tch::no_grad(|| model.forward_all(input.as_ref().expect("input"), false));
             push3(&mut ours, "darknet.frame[t].", DARK, &o.darknet);
             push3(&mut ours, "pan.frame[t].", OUT, &o.pan);
             push3(&mut ours, "neck.", OUT, &o.pan);
@@ -195,7 +196,7 @@ fn run_case(dir: &Path, m: &Value, weights: &str) -> (usize, Vec<String>) {
             let model = StreamYolo::new(&vs.root(), scale, nc);
             dyronet_nn::load_checkpoint(&mut vs, &ck, true)
                 .unwrap_or_else(|e| panic!("{}: {e}", c.name));
-            let o = tch::no_grad(|| model.forward_offline(&input, false));
+            let o = tch::no_grad(|| model.forward_offline(input.as_ref().expect("input"), false));
             push3(&mut ours, "darknet.frame[t].", DARK, &o.darknet_t);
             if let Some(d) = &o.darknet_prev {
                 push3(&mut ours, "darknet.frame[t-1].", DARK, d);
@@ -220,6 +221,59 @@ fn run_case(dir: &Path, m: &Value, weights: &str) -> (usize, Vec<String>) {
                 c.compare_detections(&format!("stream.step{step}.detections"), &o.decoded.get(0));
                 buffer = Some(o.pan_t);
             }
+        }
+        "longshortnet" => {
+            let groups = |v: &Value| -> Groups {
+                v.as_array()
+                    .expect("out_channels")
+                    .iter()
+                    .map(|g| {
+                        let ch: Vec<i64> = g[0]
+                            .as_array()
+                            .expect("ch")
+                            .iter()
+                            .map(|x| x.as_i64().expect("int"))
+                            .collect();
+                        ([ch[0], ch[1], ch[2]], g[1].as_u64().expect("n") as usize)
+                    })
+                    .collect()
+            };
+            let merge = match m["yolox_cfg"]["merge_form"].as_str().expect("merge_form") {
+                "long_fusion" => MergeForm::LongFusion,
+                "pure_concat" => MergeForm::PureConcat,
+                "add" => MergeForm::Add,
+                other => panic!("merge form {other}"),
+            };
+            let cfg = LongShortConfig {
+                short: groups(&m["short_cfg"]["out_channels"]),
+                long: groups(&m["long_cfg"]["out_channels"]),
+                merge,
+                shortcut: m["yolox_cfg"]["with_short_cut"]
+                    .as_bool()
+                    .expect("shortcut"),
+            };
+            let model = LongShortNet::new(&vs.root(), scale, nc, cfg);
+            dyronet_nn::load_checkpoint(&mut vs, &ck, true)
+                .unwrap_or_else(|e| panic!("{}: {e}", c.name));
+            let short = tensor(tf.get("input.short").expect("input.short"));
+            let long = tensor(tf.get("input.long").expect("input.long"));
+            let o = tch::no_grad(|| model.forward(&short, &long, false));
+            for (f, feats) in o.frames.iter().enumerate() {
+                let tag = if f == 0 {
+                    "t".to_string()
+                } else {
+                    format!("t-{f}")
+                };
+                push3(
+                    &mut ours,
+                    &format!("backbone_neck.frame[{tag}]."),
+                    OUT,
+                    feats,
+                );
+            }
+            push3(&mut ours, "neck.", OUT, &o.fused);
+            push_head(&mut ours, &o.raw, &o.undecoded, &o.decoded);
+            decoded = o.decoded;
         }
         other => panic!("family {other} is not built here"),
     }
