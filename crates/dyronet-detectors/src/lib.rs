@@ -7,6 +7,7 @@ pub mod longshort;
 pub mod postprocess;
 pub mod scale;
 pub mod streamyolo;
+pub mod verify;
 pub mod yolox;
 
 pub use scale::Scale;

@@ -8,8 +8,13 @@ use serde_json::Value;
 #[test]
 fn postprocess_matches_yolox() {
     let dir = fixtures::root().join("postprocess_nms");
-    let exp: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("expected.json")).unwrap_or_else(|e| panic!("{}: {e}", dir.display()))).expect("json");
-    let tf = dyronet_ckpt::read(&dir.join("postprocess.safetensors")).unwrap_or_else(|e| panic!("{e}"));
+    let exp: Value = serde_json::from_str(
+        &std::fs::read_to_string(dir.join("expected.json"))
+            .unwrap_or_else(|e| panic!("{}: {e}", dir.display())),
+    )
+    .expect("json");
+    let tf =
+        dyronet_ckpt::read(&dir.join("postprocess.safetensors")).unwrap_or_else(|e| panic!("{e}"));
     let pred = tf.get("prediction").expect("prediction");
     let (b, a, ch) = (pred.shape[0], pred.shape[1], pred.shape[2]);
     let nc = exp["num_classes"].as_u64().expect("num_classes") as usize;
@@ -24,13 +29,28 @@ fn postprocess_matches_yolox() {
         let agnostic = c["class_agnostic"].as_bool().expect("agnostic");
         for i in 0..b {
             let dets = postprocess(&p[i * a * ch..(i + 1) * a * ch], nc, conf, nms, agnostic);
-            let want = tf.get(&format!("{name}.detections.b{i}")).unwrap_or_else(|| panic!("{name}.detections.b{i} missing")).to_f32();
+            let want = tf
+                .get(&format!("{name}.detections.b{i}"))
+                .unwrap_or_else(|| panic!("{name}.detections.b{i} missing"))
+                .to_f32();
             if dets.len() * 7 != want.len() {
-                fails.push(format!("{name} b{i}: {} kept, expected {}", dets.len(), want.len() / 7));
+                fails.push(format!(
+                    "{name} b{i}: {} kept, expected {}",
+                    dets.len(),
+                    want.len() / 7
+                ));
                 continue;
             }
             for (j, (d, r)) in dets.iter().zip(want.chunks_exact(7)).enumerate() {
-                let row = [d.bbox.x1 as f32, d.bbox.y1 as f32, d.bbox.x2 as f32, d.bbox.y2 as f32, d.obj, d.class_conf, d.class as f32];
+                let row = [
+                    d.bbox.x1 as f32,
+                    d.bbox.y1 as f32,
+                    d.bbox.x2 as f32,
+                    d.bbox.y2 as f32,
+                    d.obj,
+                    d.class_conf,
+                    d.class as f32,
+                ];
                 if row != [r[0], r[1], r[2], r[3], r[4], r[5], r[6]] {
                     fails.push(format!("{name} b{i} row {j}: {row:?} vs {r:?}"));
                     break;

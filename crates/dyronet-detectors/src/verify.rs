@@ -1,0 +1,401 @@
+//! `dyronet verify`: rebuild the model a fixture manifest names, load its checkpoint strictly, run
+//! it on the stored inputs and compare **every** stored output tensor (features, fused neck, raw
+//! head, undecoded, decoded, post-processed detections, StreamYOLO streaming steps).
+//!
+//! Tolerance: |a − b| ≤ 1e-3 + 1e-4·|b| per element; detections: same count, classes and order,
+//! values within the same tolerance. Stored tensors that are inputs (`input*`, `*.input`) or loss data
+//! (`loss.*`, checked by the training crate) are skipped by name; any other stored tensor this code
+//! does not produce is a failure.
+
+use std::path::{Path, PathBuf};
+
+use dyronet_ckpt::{Checkpoint, RawTensor};
+use serde::Serialize;
+use serde_json::Value;
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::longshort::{Groups, LongShortConfig, LongShortNet, MergeForm};
+use crate::postprocess::postprocess;
+use crate::streamyolo::StreamYolo;
+use crate::yolox::{LevelRaw, Yolox};
+use crate::Scale;
+
+/// The families this crate can verify.
+pub const FAMILIES: [&str; 3] = ["yolox", "streamyolo", "longshortnet"];
+
+/// One compared tensor or detection set.
+#[derive(Debug, Clone, Serialize)]
+pub struct Check {
+    pub name: String,
+    pub max_abs_err: f64,
+    pub max_rel_err: f64,
+    pub ok: bool,
+    pub note: Option<String>,
+}
+
+/// The result of verifying one fixture with one weights file.
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub fixture: String,
+    pub family: String,
+    pub weights: String,
+    pub checks: Vec<Check>,
+    /// Stored output tensors nobody compared (a failure).
+    pub not_compared: Vec<String>,
+}
+
+impl Report {
+    pub fn ok(&self) -> bool {
+        self.not_compared.is_empty() && self.checks.iter().all(|c| c.ok)
+    }
+
+    pub fn failures(&self) -> Vec<String> {
+        let mut v: Vec<String> = self
+            .checks
+            .iter()
+            .filter(|c| !c.ok)
+            .map(|c| {
+                format!(
+                    "{}: {}: max abs err {:.3e}{}",
+                    self.weights,
+                    c.name,
+                    c.max_abs_err,
+                    c.note
+                        .as_deref()
+                        .map(|n| format!(" ({n})"))
+                        .unwrap_or_default()
+                )
+            })
+            .collect();
+        v.extend(self.not_compared.iter().map(|n| {
+            format!(
+                "{}: {n}: stored but not produced by the model",
+                self.weights
+            )
+        }));
+        v
+    }
+}
+
+/// Verification errors (bad fixture, unreadable files, checkpoint that does not fit).
+#[derive(Debug, thiserror::Error)]
+pub enum VerifyError {
+    #[error("{0}")]
+    Fixture(String),
+    #[error(transparent)]
+    Ckpt(#[from] dyronet_ckpt::CkptError),
+    #[error(transparent)]
+    Nn(#[from] dyronet_nn::NnError),
+}
+
+/// The `*.manifest.json` of a fixture directory (exactly one).
+pub fn manifest_of(dir: &Path) -> Result<(PathBuf, Value), VerifyError> {
+    let rd = std::fs::read_dir(dir)
+        .map_err(|e| VerifyError::Fixture(format!("{}: {e}", dir.display())))?;
+    let mut found: Vec<PathBuf> = rd
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.to_string_lossy().ends_with(".manifest.json"))
+        .collect();
+    found.sort();
+    let Some(p) = found.first() else {
+        return Err(VerifyError::Fixture(format!(
+            "{}: no *.manifest.json",
+            dir.display()
+        )));
+    };
+    let text = std::fs::read_to_string(p)
+        .map_err(|e| VerifyError::Fixture(format!("{}: {e}", p.display())))?;
+    let v: Value = serde_json::from_str(&text)
+        .map_err(|e| VerifyError::Fixture(format!("{}: {e}", p.display())))?;
+    Ok((p.clone(), v))
+}
+
+fn field<'a>(m: &'a Value, path: &[&str]) -> Result<&'a Value, VerifyError> {
+    let mut v = m;
+    for k in path {
+        v = &v[*k];
+    }
+    if v.is_null() {
+        return Err(VerifyError::Fixture(format!(
+            "manifest has no {}",
+            path.join(".")
+        )));
+    }
+    Ok(v)
+}
+
+fn f64_of(m: &Value, path: &[&str]) -> Result<f64, VerifyError> {
+    field(m, path)?
+        .as_f64()
+        .ok_or_else(|| VerifyError::Fixture(format!("manifest {} is not a number", path.join("."))))
+}
+
+fn str_of<'a>(m: &'a Value, path: &[&str]) -> Result<&'a str, VerifyError> {
+    field(m, path)?
+        .as_str()
+        .ok_or_else(|| VerifyError::Fixture(format!("manifest {} is not a string", path.join("."))))
+}
+
+/// A stored tensor as float32.
+pub fn tensor(t: &RawTensor) -> Tensor {
+    dyronet_nn::load::to_tensor(t).to_kind(Kind::Float)
+}
+
+const DARK: [&str; 3] = ["dark3", "dark4", "dark5"];
+const OUT: [&str; 3] = ["out0", "out1", "out2"];
+
+struct Run<'a> {
+    tf: &'a Checkpoint,
+    nc: usize,
+    conf: f32,
+    nms: f64,
+    checks: Vec<Check>,
+}
+
+impl Run<'_> {
+    fn compare(&mut self, key: &str, ours: &Tensor) {
+        let Some(want) = self.tf.get(key) else { return };
+        let want = tensor(want);
+        if ours.size() != want.size() {
+            self.checks.push(Check {
+                name: key.into(),
+                max_abs_err: f64::INFINITY,
+                max_rel_err: f64::INFINITY,
+                ok: false,
+                note: Some(format!("shape {:?} vs {:?}", ours.size(), want.size())),
+            });
+            return;
+        }
+        let d = (ours - &want).abs();
+        let ok = bool::try_from(d.le_tensor(&(want.abs() * 1e-4 + 1e-3)).all()).unwrap_or(false);
+        let rel = (&d / (want.abs() + 1e-6)).max().double_value(&[]);
+        self.checks.push(Check {
+            name: key.into(),
+            max_abs_err: d.max().double_value(&[]),
+            max_rel_err: rel,
+            ok,
+            note: None,
+        });
+    }
+
+    fn compare3(&mut self, prefix: &str, names: [&str; 3], t: &[Tensor; 3]) {
+        for (n, x) in names.iter().zip(t) {
+            self.compare(&format!("{prefix}{n}"), x);
+        }
+    }
+
+    fn compare_head(&mut self, raw: &[LevelRaw], und: &Tensor, dec: &Tensor) {
+        for (k, l) in raw.iter().enumerate() {
+            self.compare(&format!("head.raw.level{k}.reg"), &l.reg);
+            self.compare(&format!("head.raw.level{k}.obj_logits"), &l.obj);
+            self.compare(&format!("head.raw.level{k}.cls_logits"), &l.cls);
+        }
+        self.compare("head.undecoded", und);
+        self.compare("decoded", dec);
+        for i in 0..dec.size()[0] {
+            self.compare_detections(&format!("detections.b{i}"), &dec.get(i));
+        }
+    }
+
+    fn compare_detections(&mut self, key: &str, decoded_one: &Tensor) {
+        let Some(want) = self.tf.get(key) else { return };
+        let pred: Vec<f32> = Vec::<f32>::try_from(decoded_one.flatten(0, -1)).unwrap_or_default();
+        let dets = postprocess(&pred, self.nc, self.conf, self.nms, false);
+        let w = want.to_f32();
+        let mut check = Check {
+            name: key.into(),
+            max_abs_err: 0.0,
+            max_rel_err: 0.0,
+            ok: true,
+            note: None,
+        };
+        if dets.len() * 7 != w.len() {
+            check.ok = false;
+            check.note = Some(format!("{} rows, expected {}", dets.len(), w.len() / 7));
+        } else {
+            for (j, (d, r)) in dets.iter().zip(w.chunks_exact(7)).enumerate() {
+                let row = [
+                    d.bbox.x1 as f32,
+                    d.bbox.y1 as f32,
+                    d.bbox.x2 as f32,
+                    d.bbox.y2 as f32,
+                    d.obj,
+                    d.class_conf,
+                    d.class as f32,
+                ];
+                for (c, (a, b)) in row.iter().zip(r).enumerate() {
+                    let e = f64::from((a - b).abs());
+                    check.max_abs_err = check.max_abs_err.max(e);
+                    check.max_rel_err = check.max_rel_err.max(e / (f64::from(b.abs()) + 1e-6));
+                    let bad = if c == 6 {
+                        a != b
+                    } else {
+                        (a - b).abs() > 1e-3 + 1e-4 * b.abs()
+                    };
+                    if bad && check.ok {
+                        check.ok = false;
+                        check.note = Some(format!("row {j}: {row:?} vs {r:?}"));
+                    }
+                }
+            }
+        }
+        self.checks.push(check);
+    }
+}
+
+fn groups_of(v: &Value) -> Result<Groups, VerifyError> {
+    let bad =
+        || VerifyError::Fixture("manifest out_channels must be [[[c0, c1, c2], n], ...]".into());
+    v.as_array()
+        .ok_or_else(bad)?
+        .iter()
+        .map(|g| {
+            let ch: Vec<i64> = g[0]
+                .as_array()
+                .ok_or_else(bad)?
+                .iter()
+                .filter_map(Value::as_i64)
+                .collect();
+            let n = g[1].as_u64().ok_or_else(bad)? as usize;
+            if ch.len() != 3 {
+                return Err(bad());
+            }
+            Ok(([ch[0], ch[1], ch[2]], n))
+        })
+        .collect()
+}
+
+/// Verify the fixture in `dir` (manifest `m`) with its weights file `weights` (a file name in `dir`).
+pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyError> {
+    let family = str_of(m, &["family"])?.to_string();
+    let scale = Scale {
+        depth: f64_of(m, &["depth"])?,
+        width: f64_of(m, &["width"])?,
+    };
+    let nc = f64_of(m, &["num_classes"])? as i64;
+    let ck = dyronet_ckpt::read(&dir.join(weights))?;
+    let tf = dyronet_ckpt::read(&dir.join(str_of(m, &["tensors_file"])?))?;
+    let mut run = Run {
+        tf: &tf,
+        nc: nc as usize,
+        conf: f64_of(m, &["postprocess", "conf_thre"])? as f32,
+        nms: f64_of(m, &["postprocess", "nms_thre"])?,
+        checks: Vec::new(),
+    };
+    let input = |k: &str| {
+        tf.get(k)
+            .map(tensor)
+            .ok_or_else(|| VerifyError::Fixture(format!("tensors file has no {k}")))
+    };
+    let mut vs = nn::VarStore::new(Device::Cpu);
+    match family.as_str() {
+        "yolox" => {
+            let model = Yolox::new(&vs.root(), scale, nc);
+            dyronet_nn::load_checkpoint(&mut vs, &ck, true)?;
+            let x = input("input")?;
+            let o = tch::no_grad(|| model.forward_all(&x, false));
+            run.compare3("darknet.frame[t].", DARK, &o.darknet);
+            run.compare3("pan.frame[t].", OUT, &o.pan);
+            run.compare3("neck.", OUT, &o.pan);
+            run.compare_head(&o.raw, &o.undecoded, &o.decoded);
+        }
+        "streamyolo" => {
+            let model = StreamYolo::new(&vs.root(), scale, nc);
+            dyronet_nn::load_checkpoint(&mut vs, &ck, true)?;
+            let x = input("input")?;
+            let o = tch::no_grad(|| model.forward_offline(&x, false));
+            run.compare3("darknet.frame[t].", DARK, &o.darknet_t);
+            if let Some(d) = &o.darknet_prev {
+                run.compare3("darknet.frame[t-1].", DARK, d);
+            }
+            run.compare3("pan.frame[t].", OUT, &o.pan_t);
+            run.compare3("pan.frame[t-1].", OUT, &o.pan_prev);
+            run.compare3("neck.", OUT, &o.fused);
+            run.compare_head(&o.raw, &o.undecoded, &o.decoded);
+            // on_pipe: the steps chained through the feature buffer, the first with none.
+            let mut buffer: Option<[Tensor; 3]> = None;
+            for step in 0.. {
+                let Some(x) = tf.get(&format!("stream.step{step}.input")) else {
+                    break;
+                };
+                let o =
+                    tch::no_grad(|| model.forward_streaming(&tensor(x), buffer.as_ref(), false));
+                run.compare(&format!("stream.step{step}.decoded"), &o.decoded);
+                run.compare3(&format!("stream.step{step}.buffer_"), OUT, &o.pan_t);
+                run.compare_detections(&format!("stream.step{step}.detections"), &o.decoded.get(0));
+                buffer = Some(o.pan_t);
+            }
+        }
+        "longshortnet" => {
+            let merge = match str_of(m, &["yolox_cfg", "merge_form"])? {
+                "long_fusion" => MergeForm::LongFusion,
+                "pure_concat" => MergeForm::PureConcat,
+                "add" => MergeForm::Add,
+                other => {
+                    return Err(VerifyError::Fixture(format!(
+                        "merge_form {other:?} is not supported"
+                    )))
+                }
+            };
+            let cfg = LongShortConfig {
+                short: groups_of(field(m, &["short_cfg", "out_channels"])?)?,
+                long: groups_of(field(m, &["long_cfg", "out_channels"])?)?,
+                merge,
+                shortcut: field(m, &["yolox_cfg", "with_short_cut"])?
+                    .as_bool()
+                    .unwrap_or(true),
+            };
+            let model = LongShortNet::new(&vs.root(), scale, nc, cfg);
+            dyronet_nn::load_checkpoint(&mut vs, &ck, true)?;
+            let (short, long) = (input("input.short")?, input("input.long")?);
+            let o = tch::no_grad(|| model.forward(&short, &long, false));
+            for (f, feats) in o.frames.iter().enumerate() {
+                let tag = if f == 0 {
+                    "t".to_string()
+                } else {
+                    format!("t-{f}")
+                };
+                run.compare3(&format!("backbone_neck.frame[{tag}]."), OUT, feats);
+            }
+            run.compare3("neck.", OUT, &o.fused);
+            run.compare_head(&o.raw, &o.undecoded, &o.decoded);
+        }
+        other => {
+            return Err(VerifyError::Fixture(format!(
+                "family {other:?} is not built yet (known: {FAMILIES:?})"
+            )))
+        }
+    }
+    let compared: std::collections::BTreeSet<&str> =
+        run.checks.iter().map(|c| c.name.as_str()).collect();
+    let not_compared = tf
+        .tensors
+        .iter()
+        .map(|(k, _)| k.as_str())
+        .filter(|k| {
+            !k.starts_with("input")
+                && !k.ends_with(".input")
+                && !k.starts_with("loss.")
+                && !compared.contains(k)
+        })
+        .map(str::to_string)
+        .collect();
+    Ok(Report {
+        fixture: dir.display().to_string(),
+        family,
+        weights: weights.to_string(),
+        checks: run.checks,
+        not_compared,
+    })
+}
+
+/// The weights files a manifest names that exist (`checkpoint.pth`, `checkpoint.safetensors`).
+pub fn weights_files(dir: &Path, m: &Value) -> Vec<String> {
+    ["pth", "safetensors"]
+        .iter()
+        .filter_map(|k| m["checkpoint"][*k].as_str())
+        .filter(|w| dir.join(w).is_file())
+        .map(str::to_string)
+        .collect()
+}
