@@ -4,6 +4,7 @@ mod data;
 mod data_synth;
 mod demo;
 mod eval;
+mod models;
 mod report;
 
 use clap::{Parser, Subcommand};
@@ -26,17 +27,38 @@ enum Command {
     /// Evaluate detections: COCO AP, streaming AP (sAP) or the offline next-frame proxy.
     #[command(subcommand)]
     Eval(eval::EvalCommand),
+    /// Check a model fixture: rebuild the model its manifest names, load its checkpoint(s), run the
+    /// stored inputs and compare every stored tensor with the upstream PyTorch outputs.
+    Verify(models::VerifyArgs),
+    /// Checkpoint tools.
+    #[command(subcommand)]
+    Weights(models::WeightsCommand),
     /// Run the embedded example end to end (no files needed): sAP of a 3-sequence streaming run,
     /// the offline AP of the same outputs and the next-frame proxy.
     Demo(demo::DemoArgs),
 }
 
 fn main() -> std::process::ExitCode {
+    // `dyronet ... | head` closes stdout early: end quietly (like a shell tool) instead of a panic.
+    let default_hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(move |info| {
+        let msg = info
+            .payload()
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .unwrap_or("");
+        if msg.contains("failed printing to stdout") && msg.contains("Broken pipe") {
+            std::process::exit(141);
+        }
+        default_hook(info);
+    }));
     let cli = Cli::parse();
     let res = match cli.command {
         Command::Data(cmd) => data::run(cmd),
         Command::Eval(cmd) => eval::run(cmd),
         Command::Demo(args) => demo::run(&args),
+        Command::Verify(a) => models::run_verify(&a),
+        Command::Weights(c) => models::run_weights(&c),
     };
     match res {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -338,6 +338,8 @@ fn help_snapshots() {
         ("eval-proxy", vec!["eval", "proxy", "--help"]),
         ("demo", vec!["demo", "--help"]),
         ("data", vec!["data", "--help"]),
+        ("verify", vec!["verify", "--help"]),
+        ("weights-inspect", vec!["weights", "inspect", "--help"]),
         ("data-check", vec!["data", "check", "--help"]),
         ("data-synth", vec!["data", "synth", "--help"]),
         ("data-preview", vec!["data", "preview", "--help"]),
@@ -398,6 +400,51 @@ fn data_check_reports_problems_and_fails() {
     ]);
     assert!(
         stderr(&o).contains("Argoverse-HD/annotations/val.json does not exist"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn verify_and_inspect_a_model_fixture() {
+    let dir = fixtures::root().join("yolox_nano");
+    let out = tmpdir("verify").join("v.json");
+    let o = dyronet(&[
+        "verify",
+        &dir.display().to_string(),
+        "--json",
+        &out.display().to_string(),
+    ]);
+    assert!(o.status.success(), "{}{}", stdout(&o), stderr(&o));
+    assert!(
+        stdout(&o).contains("OK: every stored tensor within tolerance"),
+        "{}",
+        stdout(&o)
+    );
+    let v = read_json(&out);
+    assert_eq!(v.as_array().map(Vec::len), Some(2), "pth and safetensors");
+    let o = dyronet(&[
+        "weights",
+        "inspect",
+        &dir.join("yolox_nano.pth").display().to_string(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("detected: yolox") && stdout(&o).contains("80 classes"),
+        "{}",
+        stdout(&o)
+    );
+    // A directory without a manifest, and a file that is not a checkpoint, are clear errors.
+    let o = dyronet(&["verify", &tmpdir("empty-fixture").display().to_string()]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("no *.manifest.json"),
+        "{}",
+        stderr(&o)
+    );
+    let junk = write(&tmpdir("junk"), "x.pth", "not a checkpoint");
+    let o = dyronet(&["weights", "inspect", &junk]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("not a checkpoint"),
         "{}",
         stderr(&o)
     );

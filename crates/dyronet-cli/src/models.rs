@@ -1,0 +1,172 @@
+//! `dyronet verify` and `dyronet weights inspect`.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use dyronet_ckpt::Format;
+use dyronet_detectors::verify::{manifest_of, verify, weights_files};
+
+use crate::report::write_json;
+
+#[derive(Debug, Args)]
+pub struct VerifyArgs {
+    /// A fixture directory (one `*.manifest.json`, its checkpoint(s) and tensors file).
+    pub fixture_dir: PathBuf,
+    /// Only this weights file of the fixture (default: every one the manifest names).
+    #[arg(long, value_name = "FILE")]
+    pub weights: Option<String>,
+    /// Write every check as JSON.
+    #[arg(long, value_name = "OUT.json")]
+    pub json: Option<PathBuf>,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum WeightsCommand {
+    /// List a checkpoint's tensors (.pth or .safetensors): keys, shapes, dtypes, element counts,
+    /// and the family and scale its keys and shapes indicate. Nothing in the file is executed.
+    Inspect(InspectArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct InspectArgs {
+    pub checkpoint: PathBuf,
+    /// Print every key (default: a summary by top-level module).
+    #[arg(long)]
+    pub all: bool,
+}
+
+pub fn run_verify(a: &VerifyArgs) -> anyhow::Result<()> {
+    let (manifest, m) = manifest_of(&a.fixture_dir)?;
+    let files = match &a.weights {
+        Some(w) => vec![w.clone()],
+        None => weights_files(&a.fixture_dir, &m),
+    };
+    anyhow::ensure!(
+        !files.is_empty(),
+        "{}: names no existing checkpoint",
+        manifest.display()
+    );
+    let mut reports = Vec::new();
+    let mut bad = 0;
+    for w in &files {
+        let r = verify(&a.fixture_dir, &m, w)
+            .with_context(|| format!("verifying {} with {w}", a.fixture_dir.display()))?;
+        println!("== {} ({}) with {w}", r.fixture, r.family);
+        println!(
+            "{:<40} {:>12} {:>12}  result",
+            "tensor", "max abs err", "max rel err"
+        );
+        for c in &r.checks {
+            println!(
+                "{:<40} {:>12.3e} {:>12.3e}  {}{}",
+                c.name,
+                c.max_abs_err,
+                c.max_rel_err,
+                if c.ok { "ok" } else { "FAIL" },
+                c.note
+                    .as_deref()
+                    .map(|n| format!("  {n}"))
+                    .unwrap_or_default()
+            );
+        }
+        for n in &r.not_compared {
+            println!(
+                "{n:<40} {:>12} {:>12}  FAIL  stored but not produced by the model",
+                "-", "-"
+            );
+        }
+        let f = r.failures().len();
+        println!("{} checks, {} failures\n", r.checks.len(), f);
+        bad += f;
+        reports.push(r);
+    }
+    if let Some(out) = &a.json {
+        write_json(out, &serde_json::to_value(&reports)?)?;
+    }
+    anyhow::ensure!(bad == 0, "{bad} check(s) failed");
+    println!(
+        "OK: every stored tensor within tolerance (|a-b| <= 1e-3 + 1e-4|b|; detections: same rows)"
+    );
+    Ok(())
+}
+
+/// Family and scale from the keys and shapes (stem width, CSP depth, family-specific modules).
+fn detect(ck: &dyronet_ckpt::Checkpoint) -> String {
+    let has = |p: &str| ck.tensors.iter().any(|(k, _)| k.starts_with(p));
+    let family = if has("backbone.neck.merge_3") {
+        "damo_streamnet"
+    } else if has("long_backbone.") {
+        "longshortnet"
+    } else if has("backbone.jian0.") {
+        "streamyolo"
+    } else if has("backbone.backbone.stem.") && has("head.") {
+        "yolox"
+    } else {
+        return "unknown (not a YOLOX-family state_dict)".into();
+    };
+    let width = ck
+        .get("backbone.backbone.stem.conv.conv.weight")
+        .map(|t| t.shape[0] as f64 / 64.0);
+    let n1 = ck
+        .tensors
+        .iter()
+        .filter(|(k, _)| {
+            k.starts_with("backbone.backbone.dark2.1.m.") && k.ends_with("conv1.conv.weight")
+        })
+        .count();
+    let classes = ck.get("head.cls_preds.0.weight").map(|t| t.shape[0]);
+    let scale = match (width, n1) {
+        (Some(w), 1) if (w - 0.5).abs() < 1e-9 => "s".to_string(),
+        (Some(w), 2) if (w - 0.75).abs() < 1e-9 => "m".to_string(),
+        (Some(w), 3) if (w - 1.0).abs() < 1e-9 => "l".to_string(),
+        (Some(w), n) => format!("custom (width {w}, {n} bottleneck(s) in dark2)"),
+        (None, _) => "unknown".into(),
+    };
+    format!(
+        "{family}, scale {scale}, {} classes",
+        classes.map_or("?".into(), |c| c.to_string())
+    )
+}
+
+pub fn run_weights(cmd: &WeightsCommand) -> anyhow::Result<()> {
+    let WeightsCommand::Inspect(a) = cmd;
+    let ck = dyronet_ckpt::read(&a.checkpoint)?;
+    let fmt = match &ck.format {
+        Format::Pth { container: Some(c) } => {
+            format!(".pth (torch.save zip), state_dict under \"{c}\"")
+        }
+        Format::Pth { container: None } => ".pth (torch.save zip), bare state_dict".into(),
+        Format::Safetensors => ".safetensors".into(),
+    };
+    println!("{}: {fmt}", a.checkpoint.display());
+    for (k, v) in &ck.meta {
+        println!("  {k}: {v}");
+    }
+    println!(
+        "  {} tensors, {} floating-point elements",
+        ck.tensors.len(),
+        ck.num_float_elements()
+    );
+    println!("  detected: {}", detect(&ck));
+    if a.all {
+        for (k, t) in &ck.tensors {
+            println!("  {k:<70} {:<6} {:?}", t.dtype.torch_name(), t.shape);
+        }
+    } else {
+        let mut groups: BTreeMap<String, (usize, usize)> = BTreeMap::new();
+        for (k, t) in &ck.tensors {
+            let top = k.split('.').take(2).collect::<Vec<_>>().join(".");
+            let g = groups.entry(top).or_default();
+            g.0 += 1;
+            g.1 += t.numel();
+        }
+        println!("  {:<40} {:>6} {:>12}", "module", "keys", "elements");
+        for (g, (n, e)) in groups {
+            println!("  {g:<40} {n:>6} {e:>12}");
+        }
+        println!("  (--all lists every key)");
+    }
+    Ok(())
+}
