@@ -5,7 +5,7 @@
 use dyronet_nn::blocks::BaseConv;
 use tch::{nn, Tensor};
 
-use crate::yolox::{decode, undecoded, CspDarknet, Head, LevelRaw, Pafpn};
+use crate::yolox::{CspDarknet, Head, LevelRaw, Pafpn};
 use crate::Scale;
 
 /// How the short and long features are fused per level (`merge_form` upstream).
@@ -192,13 +192,7 @@ impl LongShortNet {
             }
             out
         });
-        let raw = self.head.forward_raw(&fused, train);
-        let und = undecoded(&raw);
-        let hw: Vec<(i64, i64)> = raw
-            .iter()
-            .map(|r| (r.reg.size()[2], r.reg.size()[3]))
-            .collect();
-        let decoded = decode(&und, &hw, &self.head.strides);
+        let (raw, und, decoded) = self.head.forward_all(&fused, train);
         LongShortOutputs {
             frames,
             fused,

@@ -7,7 +7,7 @@
 use dyronet_nn::blocks::BaseConv;
 use tch::{nn, Tensor};
 
-use crate::yolox::{decode, undecoded, CspDarknet, Head, LevelRaw, Pafpn};
+use crate::yolox::{CspDarknet, Head, LevelRaw, Pafpn};
 use crate::Scale;
 
 /// StreamYOLO with the upstream key layout (`backbone.backbone.*`, `backbone.<pafpn>`,
@@ -74,13 +74,7 @@ impl StreamYolo {
                 1,
             ) + &pan_t[l]
         });
-        let raw = self.head.forward_raw(&fused, train);
-        let und = undecoded(&raw);
-        let hw: Vec<(i64, i64)> = raw
-            .iter()
-            .map(|l| (l.reg.size()[2], l.reg.size()[3]))
-            .collect();
-        let decoded = decode(&und, &hw, &self.head.strides);
+        let (raw, und, decoded) = self.head.forward_all(&fused, train);
         StreamYoloOutputs {
             darknet_t,
             darknet_prev,

@@ -194,6 +194,20 @@ impl Head {
     }
 }
 
+impl Head {
+    /// Raw outputs, the undecoded `[B, A, 5 + C]` tensor and the decoded one.
+    pub fn forward_all(&self, feats: &[Tensor; 3], train: bool) -> (Vec<LevelRaw>, Tensor, Tensor) {
+        let raw = self.forward_raw(feats, train);
+        let und = undecoded(&raw);
+        let hw: Vec<(i64, i64)> = raw
+            .iter()
+            .map(|l| (l.reg.size()[2], l.reg.size()[3]))
+            .collect();
+        let decoded = decode(&und, &hw, &self.strides);
+        (raw, und, decoded)
+    }
+}
+
 /// `[B, A, 5 + C]` with channels [reg 4, sigmoid obj, sigmoid cls], levels concatenated in stride
 /// order and each flattened row-major over (y, x): YOLOX `decode_in_inference = False`.
 pub fn undecoded(raw: &[LevelRaw]) -> Tensor {
@@ -270,13 +284,7 @@ impl Yolox {
     pub fn forward_all(&self, x: &Tensor, train: bool) -> YoloxOutputs {
         let darknet = self.darknet.forward_t(x, train);
         let pan = self.pafpn.forward_t(&darknet, train);
-        let raw = self.head.forward_raw(&pan, train);
-        let und = undecoded(&raw);
-        let hw: Vec<(i64, i64)> = raw
-            .iter()
-            .map(|l| (l.reg.size()[2], l.reg.size()[3]))
-            .collect();
-        let decoded = decode(&und, &hw, &self.head.strides);
+        let (raw, und, decoded) = self.head.forward_all(&pan, train);
         YoloxOutputs {
             darknet,
             pan,
