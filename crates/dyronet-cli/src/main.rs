@@ -3,6 +3,7 @@
 mod data;
 mod data_synth;
 mod demo;
+mod detect;
 mod eval;
 mod models;
 mod report;
@@ -27,6 +28,9 @@ enum Command {
     /// Evaluate detections: COCO AP, streaming AP (sAP) or the offline next-frame proxy.
     #[command(subcommand)]
     Eval(eval::EvalCommand),
+    /// Run a detector checkpoint on frames (a directory, or an Argoverse-HD split) and write COCO
+    /// results in original-image pixels, ready for `dyronet eval`.
+    Detect(detect::DetectArgs),
     /// Check a model fixture: rebuild the model its manifest names, load its checkpoint(s), run the
     /// stored inputs and compare every stored tensor with the upstream PyTorch outputs.
     Verify(models::VerifyArgs),
@@ -57,6 +61,7 @@ fn main() -> std::process::ExitCode {
         Command::Data(cmd) => data::run(cmd),
         Command::Eval(cmd) => eval::run(cmd),
         Command::Demo(args) => demo::run(&args),
+        Command::Detect(a) => detect::run(&a),
         Command::Verify(a) => models::run_verify(&a),
         Command::Weights(c) => models::run_weights(&c),
     };

@@ -339,6 +339,7 @@ fn help_snapshots() {
         ("demo", vec!["demo", "--help"]),
         ("data", vec!["data", "--help"]),
         ("verify", vec!["verify", "--help"]),
+        ("detect", vec!["detect", "--help"]),
         ("weights-inspect", vec!["weights", "inspect", "--help"]),
         ("data-check", vec!["data", "check", "--help"]),
         ("data-synth", vec!["data", "synth", "--help"]),
@@ -445,6 +446,88 @@ fn verify_and_inspect_a_model_fixture() {
     let o = dyronet(&["weights", "inspect", &junk]);
     assert!(
         !o.status.success() && stderr(&o).contains("not a checkpoint"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn detect_on_a_synthetic_split_feeds_eval() {
+    let dir = tmpdir("detect");
+    let root = dir.join("world");
+    let o = dyronet(&[
+        "data",
+        "synth",
+        "--out",
+        &root.display().to_string(),
+        "--sequences",
+        "2",
+        "--frames",
+        "4",
+        "--size",
+        "128x192",
+        "--force",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ann = root.join("Argoverse-HD/annotations/val.json");
+    let out = dir.join("dets.json");
+    let weights = fixtures::root().join("streamyolo_nano/streamyolo_nano.pth");
+    for extra in [vec![], vec!["--streaming"]] {
+        let mut args = vec![
+            "detect",
+            "--weights",
+            weights.to_str().expect("utf8"),
+            "--annotations",
+            ann.to_str().expect("utf8"),
+            "--root",
+            root.to_str().expect("utf8"),
+            "--size",
+            "128x192",
+            "--out",
+            out.to_str().expect("utf8"),
+        ];
+        args.extend(extra);
+        let o = dyronet(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        assert!(
+            stderr(&o).contains("streamyolo (depth 0.33, width 0.25), 8 classes"),
+            "{}",
+            stderr(&o)
+        );
+        let dets = read_json(&out);
+        assert!(
+            dets.as_array().is_some_and(|a| !a.is_empty()),
+            "random-weight fixture model still emits boxes"
+        );
+        let o = dyronet(&[
+            "eval",
+            "coco",
+            "--gt",
+            ann.to_str().expect("utf8"),
+            "--dets",
+            out.to_str().expect("utf8"),
+            "-q",
+        ]);
+        assert!(o.status.success(), "{}", stderr(&o));
+    }
+    // --streaming on a non-StreamYOLO checkpoint is refused.
+    let yolox = fixtures::root().join("yolox_nano/yolox_nano.pth");
+    let o = dyronet(&[
+        "detect",
+        "--weights",
+        yolox.to_str().expect("utf8"),
+        "--annotations",
+        ann.to_str().expect("utf8"),
+        "--root",
+        root.to_str().expect("utf8"),
+        "--size",
+        "128x192",
+        "--out",
+        out.to_str().expect("utf8"),
+        "--streaming",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("only available for StreamYOLO"),
         "{}",
         stderr(&o)
     );

@@ -9,5 +9,6 @@ pub mod scale;
 pub mod streamyolo;
 pub mod verify;
 pub mod yolox;
+pub mod zoo;
 
 pub use scale::Scale;

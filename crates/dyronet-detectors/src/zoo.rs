@@ -1,0 +1,200 @@
+//! The model zoo: what a checkpoint is (family, scale, classes, branch layout), detected from its
+//! keys and shapes, and one [`Detector`] type that runs any family.
+
+use dyronet_ckpt::Checkpoint;
+use tch::{nn, Device, Tensor};
+
+use crate::longshort::{LongShortConfig, LongShortNet, MergeForm};
+use crate::streamyolo::StreamYolo;
+use crate::yolox::Yolox;
+use crate::Scale;
+
+/// Detector families.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Family {
+    Yolox,
+    StreamYolo,
+    LongShortNet,
+    DamoStreamNet,
+}
+
+impl Family {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Yolox => "yolox",
+            Self::StreamYolo => "streamyolo",
+            Self::LongShortNet => "longshortnet",
+            Self::DamoStreamNet => "damo_streamnet",
+        }
+    }
+}
+
+/// Everything needed to build a model for a checkpoint.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ModelSpec {
+    pub family: Family,
+    pub scale: Scale,
+    pub num_classes: i64,
+    /// LongShortNet only.
+    pub longshort: Option<LongShortConfig>,
+}
+
+impl ModelSpec {
+    /// Detect the spec from keys and shapes: the family from family-specific modules, the width
+    /// from the stem (`64·w` channels), the depth from the dark2 bottleneck count (`round(3d)`),
+    /// the classes from `cls_preds`, LongShortNet's groups from its `group_j_jian*` shapes (frames per
+    /// group as released: one group takes 3 frames, two groups take 2 + 1).
+    pub fn from_checkpoint(ck: &Checkpoint) -> Result<Self, String> {
+        let has = |p: &str| ck.tensors.iter().any(|(k, _)| k.starts_with(p));
+        let family = if has("backbone.neck.merge_3") {
+            Family::DamoStreamNet
+        } else if has("long_backbone.") {
+            Family::LongShortNet
+        } else if has("backbone.jian0.") {
+            Family::StreamYolo
+        } else if has("backbone.backbone.stem.") && has("head.cls_preds.") {
+            Family::Yolox
+        } else {
+            return Err(
+                "not a YOLOX-family state_dict (no backbone.backbone.stem / head.cls_preds keys)"
+                    .into(),
+            );
+        };
+        let stem = ck
+            .get("backbone.backbone.stem.conv.conv.weight")
+            .ok_or("no stem conv")?;
+        let width = stem.shape[0] as f64 / 64.0;
+        let n1 = ck
+            .tensors
+            .iter()
+            .filter(|(k, _)| {
+                k.starts_with("backbone.backbone.dark2.1.m.") && k.ends_with(".conv1.conv.weight")
+            })
+            .count();
+        let depth = match n1 {
+            1 => 0.33,
+            2 => 0.67,
+            3 => 1.0,
+            n => return Err(format!("{n} bottlenecks in dark2: not a known depth")),
+        };
+        let num_classes = ck
+            .get("head.cls_preds.0.weight")
+            .ok_or("no head.cls_preds.0.weight")?
+            .shape[0] as i64;
+        let longshort = if family == Family::LongShortNet {
+            let groups = |branch: &str| -> Vec<[i64; 3]> {
+                (0..)
+                    .map_while(|j| {
+                        let ch = |l: &str| {
+                            ck.get(&format!("{branch}.group_{j}_jian{l}.conv.weight"))
+                                .map(|t| t.shape[0] as i64)
+                        };
+                        Some([ch("2")?, ch("1")?, ch("0")?])
+                    })
+                    .collect()
+            };
+            let short = groups("short_backbone");
+            let long = groups("long_backbone");
+            let frames: Vec<usize> = match long.len() {
+                1 => vec![3],
+                2 => vec![2, 1],
+                n => return Err(format!("{n} long groups: frame assignment unknown")),
+            };
+            Some(LongShortConfig {
+                short: short.into_iter().map(|c| (c, 1)).collect(),
+                long: long.into_iter().zip(frames).collect(),
+                merge: if ck.get("jian2.conv.weight").is_some() {
+                    MergeForm::LongFusion
+                } else {
+                    MergeForm::PureConcat
+                },
+                shortcut: true,
+            })
+        } else {
+            None
+        };
+        Ok(Self {
+            family,
+            scale: Scale { depth, width },
+            num_classes,
+            longshort,
+        })
+    }
+}
+
+/// A built model of any family.
+#[derive(Debug)]
+pub enum Model {
+    Yolox(Yolox),
+    StreamYolo(StreamYolo),
+    LongShortNet(LongShortNet),
+}
+
+/// A model with its weights.
+#[derive(Debug)]
+pub struct Detector {
+    pub spec: ModelSpec,
+    pub model: Model,
+    pub vs: nn::VarStore,
+}
+
+impl Detector {
+    /// Build the model the checkpoint describes and load it (strictly unless `strict = false`).
+    pub fn from_checkpoint(
+        ck: &Checkpoint,
+        strict: bool,
+        device: Device,
+    ) -> Result<(Self, dyronet_nn::LoadReport), String> {
+        let spec = ModelSpec::from_checkpoint(ck)?;
+        let mut vs = nn::VarStore::new(device);
+        let model = match spec.family {
+            Family::Yolox => Model::Yolox(Yolox::new(&vs.root(), spec.scale, spec.num_classes)),
+            Family::StreamYolo => {
+                Model::StreamYolo(StreamYolo::new(&vs.root(), spec.scale, spec.num_classes))
+            }
+            Family::LongShortNet => Model::LongShortNet(LongShortNet::new(
+                &vs.root(),
+                spec.scale,
+                spec.num_classes,
+                spec.longshort.clone().ok_or("no branch layout")?,
+            )),
+            Family::DamoStreamNet => return Err("DAMO-StreamNet is not built yet".into()),
+        };
+        let report = dyronet_nn::load_checkpoint(&mut vs, ck, strict).map_err(|e| e.to_string())?;
+        Ok((Self { spec, model, vs }, report))
+    }
+
+    /// How many past frames the family needs (StreamYOLO 1, LongShortNet its long frames, YOLOX 0).
+    pub fn history(&self) -> usize {
+        match &self.model {
+            Model::Yolox(_) => 0,
+            Model::StreamYolo(_) => 1,
+            Model::LongShortNet(m) => m.config.long_frames(),
+        }
+    }
+
+    /// Offline inference on frame t and its history (`past[0]` = t−1, …; shorter histories repeat
+    /// the oldest available frame, as the upstream sequence-start rule does).
+    ///
+    /// # Shapes
+    /// each frame `[B, 3, H, W]` → decoded `[B, A, 5 + C]`.
+    pub fn detect(&self, frame: &Tensor, past: &[Tensor]) -> Tensor {
+        let get = |k: usize| {
+            past.get(k)
+                .or_else(|| past.last())
+                .unwrap_or(frame)
+                .shallow_clone()
+        };
+        tch::no_grad(|| match &self.model {
+            Model::Yolox(m) => m.forward_all(frame, false).decoded,
+            Model::StreamYolo(m) => {
+                m.forward_offline(&Tensor::cat(&[frame.shallow_clone(), get(0)], 1), false)
+                    .decoded
+            }
+            Model::LongShortNet(m) => {
+                let long: Vec<Tensor> = (0..m.config.long_frames()).map(get).collect();
+                m.forward(frame, &Tensor::cat(&long, 1), false).decoded
+            }
+        })
+    }
+}
