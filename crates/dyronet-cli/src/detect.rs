@@ -174,7 +174,7 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
             past.insert(0, x);
             past.truncate(det.history().max(1));
             done += 1;
-            if done % 50 == 0 || done == total {
+            if done.is_multiple_of(50) || done == total {
                 eprintln!(
                     "detect: {done}/{total} frames ({:.1} frames/s)",
                     done as f64 / t0.elapsed().as_secs_f64()
