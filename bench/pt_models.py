@@ -1,0 +1,254 @@
+"""Our own torch.nn definitions of YOLOX / StreamYOLO / LongShortNet (written from SPEC §3, not
+copied), used only as the PyTorch side of bench/detector_latency.sh. `check` proves them faithful:
+the fixture checkpoints load strictly and reproduce the fixture's `decoded` tensors.
+
+Usage: python pt_models.py check FIXTURES_ROOT
+       python pt_models.py latency H W RUNS THREADS
+"""
+import json
+import sys
+import time
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+class BaseConv(nn.Module):
+    def __init__(self, cin, cout, k, s=1):
+        super().__init__()
+        self.conv = nn.Conv2d(cin, cout, k, s, (k - 1) // 2, bias=False)
+        self.bn = nn.BatchNorm2d(cout, eps=1e-3, momentum=0.03)
+
+    def forward(self, x):
+        return F.silu(self.bn(self.conv(x)))
+
+
+class Focus(nn.Module):
+    def __init__(self, cin, cout, k=3):
+        super().__init__()
+        self.conv = BaseConv(cin * 4, cout, k, 1)
+
+    def forward(self, x):
+        return self.conv(torch.cat([x[..., ::2, ::2], x[..., 1::2, ::2], x[..., ::2, 1::2], x[..., 1::2, 1::2]], 1))
+
+
+class Bottleneck(nn.Module):
+    def __init__(self, cin, cout, shortcut, e=1.0):
+        super().__init__()
+        h = int(cout * e)
+        self.conv1, self.conv2 = BaseConv(cin, h, 1), BaseConv(h, cout, 3)
+        self.res = shortcut and cin == cout
+
+    def forward(self, x):
+        y = self.conv2(self.conv1(x))
+        return y + x if self.res else y
+
+
+class CSPLayer(nn.Module):
+    def __init__(self, cin, cout, n, shortcut=True):
+        super().__init__()
+        h = int(cout * 0.5)
+        self.conv1, self.conv2, self.conv3 = BaseConv(cin, h, 1), BaseConv(cin, h, 1), BaseConv(2 * h, cout, 1)
+        self.m = nn.Sequential(*[Bottleneck(h, h, shortcut) for _ in range(n)])
+
+    def forward(self, x):
+        return self.conv3(torch.cat([self.m(self.conv1(x)), self.conv2(x)], 1))
+
+
+class SPP(nn.Module):
+    def __init__(self, cin, cout):
+        super().__init__()
+        self.conv1, self.conv2 = BaseConv(cin, cin // 2, 1), BaseConv(cin // 2 * 4, cout, 1)
+
+    def forward(self, x):
+        x = self.conv1(x)
+        return self.conv2(torch.cat([x] + [F.max_pool2d(x, k, 1, k // 2) for k in (5, 9, 13)], 1))
+
+
+class Darknet(nn.Module):
+    def __init__(self, d, w):
+        super().__init__()
+        b, n = int(64 * w), max(round(3 * d), 1)
+        self.stem = Focus(3, b)
+        self.dark2 = nn.Sequential(BaseConv(b, 2 * b, 3, 2), CSPLayer(2 * b, 2 * b, n))
+        self.dark3 = nn.Sequential(BaseConv(2 * b, 4 * b, 3, 2), CSPLayer(4 * b, 4 * b, 3 * n))
+        self.dark4 = nn.Sequential(BaseConv(4 * b, 8 * b, 3, 2), CSPLayer(8 * b, 8 * b, 3 * n))
+        self.dark5 = nn.Sequential(BaseConv(8 * b, 16 * b, 3, 2), SPP(16 * b, 16 * b), CSPLayer(16 * b, 16 * b, n, False))
+
+    def forward(self, x):
+        x = self.dark2(self.stem(x))
+        d3 = self.dark3(x)
+        d4 = self.dark4(d3)
+        return d3, d4, self.dark5(d4)
+
+
+class PAFPN(nn.Module):
+    """Holds the darknet as `backbone` and the eight PAFPN modules (YOLOPAFPN layout)."""
+
+    def __init__(self, d, w):
+        super().__init__()
+        c0, c1, c2, n = int(256 * w), int(512 * w), int(1024 * w), round(3 * d)
+        self.backbone = Darknet(d, w)
+        self.lateral_conv0 = BaseConv(c2, c1, 1)
+        self.C3_p4 = CSPLayer(2 * c1, c1, n, False)
+        self.reduce_conv1 = BaseConv(c1, c0, 1)
+        self.C3_p3 = CSPLayer(2 * c0, c0, n, False)
+        self.bu_conv2 = BaseConv(c0, c0, 3, 2)
+        self.C3_n3 = CSPLayer(2 * c0, c1, n, False)
+        self.bu_conv1 = BaseConv(c1, c1, 3, 2)
+        self.C3_n4 = CSPLayer(2 * c1, c2, n, False)
+
+    def pan(self, x):
+        x2, x1, x0 = self.backbone(x)
+        f0 = self.lateral_conv0(x0)
+        f = self.C3_p4(torch.cat([F.interpolate(f0, size=x1.shape[2:], mode="nearest"), x1], 1))
+        f1 = self.reduce_conv1(f)
+        p2 = self.C3_p3(torch.cat([F.interpolate(f1, size=x2.shape[2:], mode="nearest"), x2], 1))
+        p1 = self.C3_n3(torch.cat([self.bu_conv2(p2), f1], 1))
+        p0 = self.C3_n4(torch.cat([self.bu_conv1(p1), f0], 1))
+        return p2, p1, p0
+
+
+class Head(nn.Module):
+    def __init__(self, w, nc):
+        super().__init__()
+        ch = int(256 * w)
+        cin = [int(256 * w), int(512 * w), int(1024 * w)]
+        self.stems = nn.ModuleList([BaseConv(c, ch, 1) for c in cin])
+        self.cls_convs = nn.ModuleList([nn.Sequential(BaseConv(ch, ch, 3), BaseConv(ch, ch, 3)) for _ in cin])
+        self.reg_convs = nn.ModuleList([nn.Sequential(BaseConv(ch, ch, 3), BaseConv(ch, ch, 3)) for _ in cin])
+        self.cls_preds = nn.ModuleList([nn.Conv2d(ch, nc, 1) for _ in cin])
+        self.reg_preds = nn.ModuleList([nn.Conv2d(ch, 4, 1) for _ in cin])
+        self.obj_preds = nn.ModuleList([nn.Conv2d(ch, 1, 1) for _ in cin])
+
+    def forward(self, feats):
+        outs, grids, strides = [], [], []
+        for k, (x, s) in enumerate(zip(feats, (8, 16, 32))):
+            x = self.stems[k](x)
+            c, r = self.cls_convs[k](x), self.reg_convs[k](x)
+            o = torch.cat([self.reg_preds[k](r), self.obj_preds[k](r).sigmoid(), self.cls_preds[k](c).sigmoid()], 1)
+            b, ch, h, w = o.shape
+            outs.append(o.flatten(2).permute(0, 2, 1))
+            gy, gx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+            grids.append(torch.stack([gx, gy], 2).reshape(-1, 2).float())
+            strides.append(torch.full((h * w, 1), float(s)))
+        o, g, s = torch.cat(outs, 1), torch.cat(grids)[None], torch.cat(strides)[None]
+        return torch.cat([(o[..., :2] + g) * s, o[..., 2:4].exp() * s, o[..., 4:]], -1)
+
+
+class StreamYOLO(nn.Module):
+    def __init__(self, d, w, nc):
+        super().__init__()
+        self.backbone = PAFPN(d, w)
+        c0, c1, c2 = int(256 * w), int(512 * w), int(1024 * w)
+        self.backbone.jian2, self.backbone.jian1, self.backbone.jian0 = BaseConv(c0, c0 // 2, 1), BaseConv(c1, c1 // 2, 1), BaseConv(c2, c2 // 2, 1)
+        self.head = Head(w, nc)
+
+    def fuse(self, pt, ps):
+        j = (self.backbone.jian2, self.backbone.jian1, self.backbone.jian0)
+        return [torch.cat([j[l](pt[l]), j[l](ps[l])], 1) + pt[l] for l in range(3)]
+
+    def forward(self, x):
+        pt, ps = self.backbone.pan(x[:, :3]), self.backbone.pan(x[:, 3:])
+        return self.head(self.fuse(pt, ps))
+
+    def streaming(self, frame, buffer):
+        pt = self.backbone.pan(frame)
+        return self.head(self.fuse(pt, buffer if buffer is not None else pt)), pt
+
+
+class LongShortNet(nn.Module):
+    """long_fusion with model-level shortcut (the released S layout; nano groups from a manifest)."""
+
+    def __init__(self, d, w, nc, short, long):
+        super().__init__()
+        self.backbone = PAFPN(d, w)
+        cin = [int(256 * w), int(512 * w), int(1024 * w)]
+        self.short_backbone, self.long_backbone = nn.Module(), nn.Module()
+        for br, groups in ((self.short_backbone, short), (self.long_backbone, long)):
+            for j, (ch, _) in enumerate(groups):
+                for l, name in enumerate(("jian2", "jian1", "jian0")):
+                    setattr(br, f"group_{j}_{name}", BaseConv(cin[l], ch[l], 1))
+        self.short, self.long = short, long
+        tot = [sum(ch[l] * n for ch, n in long) for l in range(3)]
+        self.jian2, self.jian1, self.jian0 = (BaseConv(tot[l], cin[l] // 2, 1) for l in range(3))
+        self.head = Head(w, nc)
+
+    def branch(self, mod, groups, feats):
+        out = []
+        for l, name in enumerate(("jian2", "jian1", "jian0")):
+            parts, f = [], 0
+            for j, (_, n) in enumerate(groups):
+                for _ in range(n):
+                    parts.append(getattr(mod, f"group_{j}_{name}")(feats[f][l]))
+                    f += 1
+            out.append(torch.cat(parts, 1))
+        return out
+
+    def forward(self, short, long):
+        feats = [self.backbone.pan(short)] + [self.backbone.pan(long[:, 3 * i:3 * i + 3]) for i in range(long.shape[1] // 3)]
+        s, lo = self.branch(self.short_backbone, self.short, feats[:1]), self.branch(self.long_backbone, self.long, feats[1:])
+        j = (self.jian2, self.jian1, self.jian0)
+        return self.head([torch.cat([s[l], j[l](lo[l])], 1) + feats[0][l] for l in range(3)])
+
+
+def check(root):
+    from safetensors.torch import load_file
+    for name in ("streamyolo_nano", "streamyolo_s", "longshortnet_nano"):
+        m = json.load(open(f"{root}/{name}/{name}.manifest.json"))
+        d, w, nc = m["depth"], m["width"], m["num_classes"]
+        if m["family"] == "streamyolo":
+            model = StreamYOLO(d, w, nc)
+        else:
+            g = lambda cfg: [(tuple(c), n) for c, n in cfg["out_channels"]]
+            model = LongShortNet(d, w, nc, g(m["short_cfg"]), g(m["long_cfg"]))
+        sd = torch.load(f"{root}/{name}/{name}.pth", weights_only=True)["model"]
+        model.load_state_dict(sd, strict=True)
+        model.eval()
+        t = load_file(f"{root}/{name}/{m['tensors_file']}")
+        with torch.no_grad():
+            if m["family"] == "streamyolo":
+                out = model(t["input"].float())
+            else:
+                out = model(t["input.short"].float(), t["input.long"].float())
+        err = (out - t["decoded"]).abs().max().item()
+        print(f"{name}: our torch.nn model reproduces the fixture's decoded output, max abs err {err:.3e}")
+        assert err < 1e-2, name
+
+
+def latency(h, w, runs, threads):
+    torch.set_num_threads(threads)
+    x3 = torch.rand(1, 3, h, w) * 255
+    x6, x9 = torch.cat([x3, x3], 1), torch.cat([x3, x3, x3], 1)
+
+    def t(f):
+        with torch.no_grad():
+            for _ in range(3):
+                f()
+            v = []
+            for _ in range(runs):
+                s = time.perf_counter()
+                f()
+                v.append((time.perf_counter() - s) * 1e3)
+        v.sort()
+        return v[len(v) // 2], v[0]
+
+    sy = StreamYOLO(0.33, 0.5, 8).eval()
+    buf = sy.streaming(x3, None)[1] if True else None
+    with torch.no_grad():
+        buf = sy.streaming(x3, None)[1]
+    ls = LongShortNet(0.33, 0.5, 8, [((64, 128, 256), 1)], [((21, 42, 85), 3)]).eval()
+    res = {
+        "streamyolo-s offline": t(lambda: sy(x6)),
+        "streamyolo-s streaming": t(lambda: sy.streaming(x3, buf)),
+        "longshortnet-s offline": t(lambda: ls(x3, x9)),
+    }
+    print(json.dumps(res))
+
+
+if __name__ == "__main__":
+    if sys.argv[1] == "check":
+        check(sys.argv[2])
+    else:
+        latency(int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]))
