@@ -6,13 +6,14 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use dyronet_ckpt::Format;
-use dyronet_detectors::verify::{manifest_of, verify, weights_files};
+use dyronet_detectors::verify::{manifest_of, verify, verify_postprocess, weights_files};
 
 use crate::report::write_json;
 
 #[derive(Debug, Args)]
 pub struct VerifyArgs {
-    /// A fixture directory (one `*.manifest.json`, its checkpoint(s) and tensors file).
+    /// A fixture directory: a model fixture (one `*.manifest.json`, its checkpoint(s) and tensors
+    /// file) or a post-processing fixture (`expected.json` + `postprocess.safetensors`).
     pub fixture_dir: PathBuf,
     /// Only this weights file of the fixture (default: every one the manifest names).
     #[arg(long, value_name = "FILE")]
@@ -38,6 +39,12 @@ pub struct InspectArgs {
 }
 
 pub fn run_verify(a: &VerifyArgs) -> anyhow::Result<()> {
+    if a.fixture_dir.join("postprocess.safetensors").is_file()
+        && a.fixture_dir.join("expected.json").is_file()
+    {
+        let r = verify_postprocess(&a.fixture_dir)?;
+        return finish(a, &[r]);
+    }
     let (manifest, m) = manifest_of(&a.fixture_dir)?;
     let files = match &a.weights {
         Some(w) => vec![w.clone()],
@@ -49,11 +56,20 @@ pub fn run_verify(a: &VerifyArgs) -> anyhow::Result<()> {
         manifest.display()
     );
     let mut reports = Vec::new();
-    let mut bad = 0;
     for w in &files {
-        let r = verify(&a.fixture_dir, &m, w)
-            .with_context(|| format!("verifying {} with {w}", a.fixture_dir.display()))?;
-        println!("== {} ({}) with {w}", r.fixture, r.family);
+        reports.push(
+            verify(&a.fixture_dir, &m, w)
+                .with_context(|| format!("verifying {} with {w}", a.fixture_dir.display()))?,
+        );
+    }
+    finish(a, &reports)
+}
+
+/// Print every report's checks, write the JSON, and fail if anything failed.
+fn finish(a: &VerifyArgs, reports: &[dyronet_detectors::verify::Report]) -> anyhow::Result<()> {
+    let mut bad = 0;
+    for r in reports {
+        println!("== {} ({}) with {}", r.fixture, r.family, r.weights);
         println!(
             "{:<40} {:>12} {:>12}  result",
             "tensor", "max abs err", "max rel err"
@@ -73,17 +89,16 @@ pub fn run_verify(a: &VerifyArgs) -> anyhow::Result<()> {
         }
         for n in &r.not_compared {
             println!(
-                "{n:<40} {:>12} {:>12}  FAIL  stored but not produced by the model",
+                "{n:<40} {:>12} {:>12}  FAIL  stored but not produced",
                 "-", "-"
             );
         }
         let f = r.failures().len();
         println!("{} checks, {} failures\n", r.checks.len(), f);
         bad += f;
-        reports.push(r);
     }
     if let Some(out) = &a.json {
-        write_json(out, &serde_json::to_value(&reports)?)?;
+        write_json(out, &serde_json::to_value(reports)?)?;
     }
     anyhow::ensure!(bad == 0, "{bad} check(s) failed");
     println!(

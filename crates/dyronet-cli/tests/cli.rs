@@ -435,6 +435,19 @@ fn verify_and_inspect_a_model_fixture() {
         "{}",
         stdout(&o)
     );
+    let o = dyronet(&[
+        "verify",
+        &fixtures::root()
+            .join("postprocess_nms")
+            .display()
+            .to_string(),
+    ]);
+    assert!(
+        o.status.success() && stdout(&o).contains("repo_eval.detections.b0"),
+        "{}{}",
+        stdout(&o),
+        stderr(&o)
+    );
     // A directory without a manifest, and a file that is not a checkpoint, are clear errors.
     let o = dyronet(&["verify", &tmpdir("empty-fixture").display().to_string()]);
     assert!(

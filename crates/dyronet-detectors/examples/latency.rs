@@ -31,25 +31,53 @@ fn time(runs: usize, mut f: impl FnMut()) -> (f64, f64) {
 
 fn main() {
     let args: Vec<String> = std::env::args().collect();
-    let arg = |k: &str, d: &str| args.iter().position(|a| a == k).and_then(|i| args.get(i + 1)).cloned().unwrap_or_else(|| d.to_string());
+    let arg = |k: &str, d: &str| {
+        args.iter()
+            .position(|a| a == k)
+            .and_then(|i| args.get(i + 1))
+            .cloned()
+            .unwrap_or_else(|| d.to_string())
+    };
     let size = arg("--size", "600x960");
-    let (h, w) = size.split_once('x').map(|(a, b)| (a.parse::<i64>().unwrap_or(600), b.parse::<i64>().unwrap_or(960))).unwrap_or((600, 960));
+    let (h, w) = size
+        .split_once('x')
+        .map(|(a, b)| {
+            (
+                a.parse::<i64>().unwrap_or(600),
+                b.parse::<i64>().unwrap_or(960),
+            )
+        })
+        .unwrap_or((600, 960));
     let runs: usize = arg("--runs", "10").parse().unwrap_or(10);
     let threads: i32 = arg("--threads", "2").parse().unwrap_or(2);
     tch::set_num_threads(threads);
     let x3 = Tensor::rand([1, 3, h, w], (Kind::Float, Device::Cpu)) * 255.0;
     let x6 = Tensor::cat(&[x3.shallow_clone(), x3.shallow_clone()], 1);
-    let x9 = Tensor::cat(&[x3.shallow_clone(), x3.shallow_clone(), x3.shallow_clone()], 1);
+    let x9 = Tensor::cat(
+        &[x3.shallow_clone(), x3.shallow_clone(), x3.shallow_clone()],
+        1,
+    );
     println!("CPU, batch 1, {h}x{w}, {threads} thread(s), median / min of {runs} runs (ms)");
     let vs = nn::VarStore::new(Device::Cpu);
     let sy = StreamYolo::new(&vs.root(), Scale::S, 8);
-    let (m, n) = time(runs, || drop(tch::no_grad(|| sy.forward_offline(&x6, false))));
+    let (m, n) = time(runs, || {
+        drop(tch::no_grad(|| sy.forward_offline(&x6, false)))
+    });
     println!("streamyolo-s offline (2 backbone passes)  {m:8.1} {n:8.1}");
     let buf = tch::no_grad(|| sy.forward_streaming(&x3, None, false)).pan_t;
-    let (m, n) = time(runs, || drop(tch::no_grad(|| sy.forward_streaming(&x3, Some(&buf), false))));
+    let (m, n) = time(runs, || {
+        drop(tch::no_grad(|| {
+            sy.forward_streaming(&x3, Some(&buf), false)
+        }))
+    });
     println!("streamyolo-s streaming (1 pass + buffer)  {m:8.1} {n:8.1}");
     let vs = nn::VarStore::new(Device::Cpu);
-    let ls = LongShortNet::new(&vs.root(), Scale::S, 8, LongShortConfig::preset("s").expect("preset"));
+    let ls = LongShortNet::new(
+        &vs.root(),
+        Scale::S,
+        8,
+        LongShortConfig::preset("s").expect("preset"),
+    );
     let (m, n) = time(runs, || drop(tch::no_grad(|| ls.forward(&x3, &x9, false))));
     println!("longshortnet-s offline (4 passes)         {m:8.1} {n:8.1}");
     let vs = nn::VarStore::new(Device::Cpu);

@@ -399,3 +399,85 @@ pub fn weights_files(dir: &Path, m: &Value) -> Vec<String> {
         .map(str::to_string)
         .collect()
 }
+
+/// Verify a post-processing fixture directory (`expected.json` with `cases`, and
+/// `postprocess.safetensors` holding `prediction` and `<case>.detections.b<i>`): YOLOX
+/// `postprocess` (threshold + class-aware or class-agnostic NMS) in plain Rust, rows compared
+/// exactly.
+pub fn verify_postprocess(dir: &Path) -> Result<Report, VerifyError> {
+    let text = std::fs::read_to_string(dir.join("expected.json"))
+        .map_err(|e| VerifyError::Fixture(format!("{}: {e}", dir.display())))?;
+    let exp: Value = serde_json::from_str(&text)
+        .map_err(|e| VerifyError::Fixture(format!("{}/expected.json: {e}", dir.display())))?;
+    let cases = exp["cases"].as_object().ok_or_else(|| {
+        VerifyError::Fixture(format!("{}/expected.json has no cases", dir.display()))
+    })?;
+    let tf = dyronet_ckpt::read(&dir.join("postprocess.safetensors"))?;
+    let pred = tf
+        .get("prediction")
+        .ok_or_else(|| VerifyError::Fixture("postprocess.safetensors has no prediction".into()))?;
+    let nc = f64_of(&exp, &["num_classes"])? as usize;
+    if pred.shape.len() != 3 || pred.shape[2] != 5 + nc {
+        return Err(VerifyError::Fixture(format!(
+            "prediction shape {:?} does not fit {nc} classes",
+            pred.shape
+        )));
+    }
+    let (b, a, ch) = (pred.shape[0], pred.shape[1], pred.shape[2]);
+    let p = pred.to_f32();
+    let mut checks = Vec::new();
+    for (name, c) in cases {
+        let conf = f64_of(c, &["conf_thre"])? as f32;
+        let nms = f64_of(c, &["nms_thre"])?;
+        let agnostic = c["class_agnostic"].as_bool().unwrap_or(false);
+        for i in 0..b {
+            let key = format!("{name}.detections.b{i}");
+            let Some(want) = tf.get(&key) else { continue };
+            let dets = postprocess(&p[i * a * ch..(i + 1) * a * ch], nc, conf, nms, agnostic);
+            let w = want.to_f32();
+            let mut check = Check {
+                name: key,
+                max_abs_err: 0.0,
+                max_rel_err: 0.0,
+                ok: dets.len() * 7 == w.len(),
+                note: None,
+            };
+            if check.ok {
+                for (d, r) in dets.iter().zip(w.chunks_exact(7)) {
+                    let row = [
+                        d.bbox.x1 as f32,
+                        d.bbox.y1 as f32,
+                        d.bbox.x2 as f32,
+                        d.bbox.y2 as f32,
+                        d.obj,
+                        d.class_conf,
+                        d.class as f32,
+                    ];
+                    for (x, y) in row.iter().zip(r) {
+                        check.max_abs_err = check.max_abs_err.max(f64::from((x - y).abs()));
+                    }
+                }
+                check.ok = check.max_abs_err == 0.0;
+            } else {
+                check.note = Some(format!("{} rows, expected {}", dets.len(), w.len() / 7));
+            }
+            checks.push(check);
+        }
+    }
+    let compared: std::collections::BTreeSet<&str> =
+        checks.iter().map(|c| c.name.as_str()).collect();
+    let not_compared = tf
+        .tensors
+        .iter()
+        .map(|(k, _)| k.as_str())
+        .filter(|k| *k != "prediction" && !compared.contains(k))
+        .map(str::to_string)
+        .collect();
+    Ok(Report {
+        fixture: dir.display().to_string(),
+        family: "postprocess".into(),
+        weights: "-".into(),
+        checks,
+        not_compared,
+    })
+}
