@@ -47,6 +47,12 @@ pub struct DetectArgs {
     /// Class-aware NMS IoU threshold.
     #[arg(long, default_value_t = 0.65)]
     pub nms: f64,
+    /// Also write every frame with its boxes (class colours, scores) as JPEG into this directory.
+    #[arg(long, value_name = "OUTDIR")]
+    pub draw: Option<PathBuf>,
+    /// Boxes drawn with --draw need at least this score.
+    #[arg(long, default_value_t = 0.3)]
+    pub draw_conf: f32,
     /// Load what fits and report the rest (e.g. COCO-pretrained YOLOX weights with 80 classes).
     #[arg(long)]
     pub non_strict: bool,
@@ -162,7 +168,11 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
                 _ => det.detect(&x, &past),
             };
             let pred: Vec<f32> = Vec::<f32>::try_from(decoded.get(0).flatten(0, -1))?;
-            for d in postprocess(&pred, det.spec.num_classes as usize, a.conf, a.nms, false) {
+            let dets = postprocess(&pred, det.spec.num_classes as usize, a.conf, a.nms, false);
+            if let Some(dir) = &a.draw {
+                draw(dir, *image_id, &img, &dets, r, a.draw_conf)?;
+            }
+            for d in dets {
                 let (x1, y1) = (d.bbox.x1 / r, d.bbox.y1 / r);
                 out.push(Detection {
                     image_id: *image_id,
@@ -189,6 +199,50 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
         a.out.display()
     );
     Ok(())
+}
+
+/// Write `img` with the boxes of `dets` (input pixels, divided by `r`) as `<dir>/<image_id>.jpg`.
+fn draw(
+    dir: &Path,
+    image_id: i64,
+    img: &dyronet_data::preprocess::BgrImage,
+    dets: &[dyronet_detectors::postprocess::Det],
+    r: f64,
+    min_score: f32,
+) -> anyhow::Result<()> {
+    use dyronet_data::synth::{font, jpeg, preview::CLASS_COLOURS, raster::Canvas};
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let mut cv = Canvas::new(img.width, img.height);
+    for (px, bgr) in cv.rgb.chunks_exact_mut(3).zip(img.data.chunks_exact(3)) {
+        px.copy_from_slice(&[bgr[2], bgr[1], bgr[0]]);
+    }
+    for d in dets.iter().filter(|d| d.score() >= min_score) {
+        let c = CLASS_COLOURS[d.class % CLASS_COLOURS.len()];
+        let (x0, y0) = (
+            (d.bbox.x1 / r).round() as i64,
+            (d.bbox.y1 / r).round() as i64,
+        );
+        cv.outline(
+            x0,
+            y0,
+            (d.bbox.x2 / r).round() as i64,
+            (d.bbox.y2 / r).round() as i64,
+            2,
+            c,
+        );
+        font::draw_text(
+            &mut cv,
+            x0.max(0) as usize,
+            (y0 - 10).max(0) as usize,
+            &format!("{} {:.2}", d.class, d.score()),
+            1,
+            c,
+        );
+    }
+    let mut bytes = Vec::new();
+    jpeg::encode_rgb(&cv.rgb, cv.w, cv.h, 90, &mut bytes);
+    let p = dir.join(format!("{image_id}.jpg"));
+    std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))
 }
 
 fn write_results(path: &Path, dets: &[Detection]) -> anyhow::Result<()> {

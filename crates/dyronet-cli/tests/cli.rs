@@ -485,7 +485,12 @@ fn detect_on_a_synthetic_split_feeds_eval() {
     let ann = root.join("Argoverse-HD/annotations/val.json");
     let out = dir.join("dets.json");
     let weights = fixtures::root().join("streamyolo_nano/streamyolo_nano.pth");
-    for extra in [vec![], vec!["--streaming"]] {
+    let drawn = dir.join("drawn");
+    let drawn_arg = drawn.display().to_string();
+    for extra in [
+        vec!["--draw", drawn_arg.as_str(), "--draw-conf", "0.05"],
+        vec!["--streaming"],
+    ] {
         let mut args = vec![
             "detect",
             "--weights",
@@ -523,6 +528,8 @@ fn detect_on_a_synthetic_split_feeds_eval() {
         ]);
         assert!(o.status.success(), "{}", stderr(&o));
     }
+    let n_drawn = std::fs::read_dir(&drawn).expect("drawn dir").count();
+    assert_eq!(n_drawn, 4, "one drawn frame per val frame");
     // --streaming on a non-StreamYOLO checkpoint is refused.
     let yolox = fixtures::root().join("yolox_nano/yolox_nano.pth");
     let o = dyronet(&[
