@@ -218,18 +218,14 @@ fn draw(
     }
     for d in dets.iter().filter(|d| d.score() >= min_score) {
         let c = CLASS_COLOURS[d.class % CLASS_COLOURS.len()];
-        let (x0, y0) = (
-            (d.bbox.x1 / r).round() as i64,
-            (d.bbox.y1 / r).round() as i64,
-        );
-        cv.outline(
-            x0,
-            y0,
-            (d.bbox.x2 / r).round() as i64,
-            (d.bbox.y2 / r).round() as i64,
-            2,
-            c,
-        );
+        // Clip to the frame first: a box may extend far outside it (boxes are not clipped).
+        let clip = |v: f64, hi: usize| (v / r).round().clamp(-1.0, hi as f64) as i64;
+        let (x0, y0) = (clip(d.bbox.x1, img.width), clip(d.bbox.y1, img.height));
+        let (x1, y1) = (clip(d.bbox.x2, img.width), clip(d.bbox.y2, img.height));
+        if x1 <= x0 || y1 <= y0 {
+            continue;
+        }
+        cv.outline(x0, y0, x1, y1, 2, c);
         font::draw_text(
             &mut cv,
             x0.max(0) as usize,
