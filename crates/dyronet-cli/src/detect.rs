@@ -18,6 +18,10 @@ pub struct DetectArgs {
     /// Checkpoint (.pth or .safetensors); the family, scale and classes are detected from it.
     #[arg(long, value_name = "CKPT")]
     pub weights: PathBuf,
+    /// Expected model, e.g. streamyolo-s, longshortnet-m, yolox-l: an error if the checkpoint is
+    /// something else (the model itself is always built from what the checkpoint contains).
+    #[arg(long, value_name = "FAMILY-SCALE")]
+    pub model: Option<String>,
     /// A directory of frames (.jpg/.png, sorted by name, one sequence).
     #[arg(
         long,
@@ -89,6 +93,22 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
         det.spec.num_classes,
         if a.streaming { ", streaming" } else { "" }
     );
+    if let Some(want) = &a.model {
+        let scale = match (det.spec.scale.depth, det.spec.scale.width) {
+            (d, w) if d == 0.33 && w == 0.5 => "s",
+            (d, w) if d == 0.67 && w == 0.75 => "m",
+            (d, w) if d == 1.0 && w == 1.0 => "l",
+            _ => "custom",
+        };
+        let have = format!("{}-{scale}", det.spec.family.name());
+        anyhow::ensure!(
+            want.eq_ignore_ascii_case(&have),
+            "--model {want}: {} is a {have} checkpoint (depth {}, width {})",
+            a.weights.display(),
+            det.spec.scale.depth,
+            det.spec.scale.width
+        );
+    }
     if a.streaming && !matches!(det.model, Model::StreamYolo(_)) {
         anyhow::bail!("--streaming is only available for StreamYOLO checkpoints");
     }

@@ -530,6 +530,25 @@ fn detect_on_a_synthetic_split_feeds_eval() {
     }
     let n_drawn = std::fs::read_dir(&drawn).expect("drawn dir").count();
     assert_eq!(n_drawn, 4, "one drawn frame per val frame");
+    // --model names what the checkpoint must be.
+    let o = dyronet(&[
+        "detect",
+        "--weights",
+        weights.to_str().expect("utf8"),
+        "--model",
+        "streamyolo-s",
+        "--annotations",
+        ann.to_str().expect("utf8"),
+        "--root",
+        root.to_str().expect("utf8"),
+        "--out",
+        out.to_str().expect("utf8"),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("is a streamyolo-custom checkpoint"),
+        "{}",
+        stderr(&o)
+    );
     // --streaming on a non-StreamYOLO checkpoint is refused.
     let yolox = fixtures::root().join("yolox_nano/yolox_nano.pth");
     let o = dyronet(&[
