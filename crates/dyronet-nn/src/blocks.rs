@@ -145,10 +145,13 @@ impl SppBottleneck {
 
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
         let x = self.conv1.forward_t(x, train);
-        let mut parts = vec![x.shallow_clone()];
-        for k in [5i64, 9, 13] {
-            parts.push(x.max_pool2d([k, k], [1, 1], [k / 2, k / 2], [1, 1], false));
-        }
+        // maxpool9 = maxpool5∘maxpool5 and maxpool13 = maxpool5∘maxpool5∘maxpool5 exactly (stride 1,
+        // −∞ padding: the nested windows cover the same valid pixels), at under half the cost.
+        let pool5 = |t: &Tensor| t.max_pool2d([5, 5], [1, 1], [2, 2], [1, 1], false);
+        let p5 = pool5(&x);
+        let p9 = pool5(&p5);
+        let p13 = pool5(&p9);
+        let parts = [x, p5, p9, p13];
         self.conv2.forward_t(&Tensor::cat(&parts, 1), train)
     }
 }

@@ -16,6 +16,17 @@ mod tests {
     use tch::{Kind, Tensor};
 
     #[test]
+    fn cascaded_pools_equal_direct_pools_exactly() {
+        let x = Tensor::randn([2, 3, 11, 17], (Kind::Float, tch::Device::Cpu));
+        let pool = |t: &Tensor, k: i64| t.max_pool2d([k, k], [1, 1], [k / 2, k / 2], [1, 1], false);
+        let p5 = pool(&x, 5);
+        let p9 = pool(&p5, 5);
+        let p13 = pool(&p9, 5);
+        assert!(p9.equal(&pool(&x, 9)));
+        assert!(p13.equal(&pool(&x, 13)));
+    }
+
+    #[test]
     fn libtorch_links_and_computes() {
         let x = Tensor::from_slice(&[1.0f32, 2.0, 3.0]).to_kind(Kind::Float);
         let y = (&x * &x).sum(Kind::Float);
