@@ -15,6 +15,20 @@ impl Det {
     pub fn score(&self) -> f32 {
         self.obj * self.class_conf
     }
+
+    /// The YOLOX output row `(x1, y1, x2, y2, obj_conf, class_conf, class_index)` in float32.
+    pub fn row(&self) -> [f32; 7] {
+        let b = self.bbox;
+        [
+            b.x1 as f32,
+            b.y1 as f32,
+            b.x2 as f32,
+            b.y2 as f32,
+            self.obj,
+            self.class_conf,
+            self.class as f32,
+        ]
+    }
 }
 
 /// Post-process one image's decoded predictions `[A, 5 + C]` (row-major f32, cxcywh + obj + cls

@@ -215,15 +215,7 @@ impl Run<'_> {
             check.note = Some(format!("{} rows, expected {}", dets.len(), w.len() / 7));
         } else {
             for (j, (d, r)) in dets.iter().zip(w.chunks_exact(7)).enumerate() {
-                let row = [
-                    d.bbox.x1 as f32,
-                    d.bbox.y1 as f32,
-                    d.bbox.x2 as f32,
-                    d.bbox.y2 as f32,
-                    d.obj,
-                    d.class_conf,
-                    d.class as f32,
-                ];
+                let row = d.row();
                 for (c, (a, b)) in row.iter().zip(r).enumerate() {
                     let e = f64::from((a - b).abs());
                     check.max_abs_err = check.max_abs_err.max(e);
@@ -444,15 +436,7 @@ pub fn verify_postprocess(dir: &Path) -> Result<Report, VerifyError> {
             };
             if check.ok {
                 for (d, r) in dets.iter().zip(w.chunks_exact(7)) {
-                    let row = [
-                        d.bbox.x1 as f32,
-                        d.bbox.y1 as f32,
-                        d.bbox.x2 as f32,
-                        d.bbox.y2 as f32,
-                        d.obj,
-                        d.class_conf,
-                        d.class as f32,
-                    ];
+                    let row = d.row();
                     for (x, y) in row.iter().zip(r) {
                         check.max_abs_err = check.max_abs_err.max(f64::from((x - y).abs()));
                     }
