@@ -94,12 +94,7 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
         if a.streaming { ", streaming" } else { "" }
     );
     if let Some(want) = &a.model {
-        let scale = match (det.spec.scale.depth, det.spec.scale.width) {
-            (d, w) if d == 0.33 && w == 0.5 => "s",
-            (d, w) if d == 0.67 && w == 0.75 => "m",
-            (d, w) if d == 1.0 && w == 1.0 => "l",
-            _ => "custom",
-        };
+        let scale = det.spec.scale.name().unwrap_or("custom");
         let have = format!("{}-{scale}", det.spec.family.name());
         anyhow::ensure!(
             want.eq_ignore_ascii_case(&have),

@@ -7,6 +7,7 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 use dyronet_ckpt::Format;
 use dyronet_detectors::verify::{manifest_of, verify, verify_postprocess, weights_files};
+use dyronet_detectors::zoo::ModelSpec;
 
 use crate::report::write_json;
 
@@ -107,42 +108,36 @@ fn finish(a: &VerifyArgs, reports: &[dyronet_detectors::verify::Report]) -> anyh
     Ok(())
 }
 
-/// Family and scale from the keys and shapes (stem width, CSP depth, family-specific modules).
+/// Family and scale from the keys and shapes (stem width, CSP depth, depthwise convs,
+/// family-specific modules), as `dyronet detect` builds it.
 fn detect(ck: &dyronet_ckpt::Checkpoint) -> String {
-    let has = |p: &str| ck.tensors.iter().any(|(k, _)| k.starts_with(p));
-    let family = if has("backbone.neck.merge_3") {
-        "damo_streamnet"
-    } else if has("long_backbone.") {
-        "longshortnet"
-    } else if has("backbone.jian0.") {
-        "streamyolo"
-    } else if has("backbone.backbone.stem.") && has("head.") {
-        "yolox"
-    } else {
-        return "unknown (not a YOLOX-family state_dict)".into();
-    };
-    let width = ck
-        .get("backbone.backbone.stem.conv.conv.weight")
-        .map(|t| t.shape[0] as f64 / 64.0);
-    let n1 = ck
-        .tensors
-        .iter()
-        .filter(|(k, _)| {
-            k.starts_with("backbone.backbone.dark2.1.m.") && k.ends_with("conv1.conv.weight")
-        })
-        .count();
-    let classes = ck.get("head.cls_preds.0.weight").map(|t| t.shape[0]);
-    let scale = match (width, n1) {
-        (Some(w), 1) if (w - 0.5).abs() < 1e-9 => "s".to_string(),
-        (Some(w), 2) if (w - 0.75).abs() < 1e-9 => "m".to_string(),
-        (Some(w), 3) if (w - 1.0).abs() < 1e-9 => "l".to_string(),
-        (Some(w), n) => format!("custom (width {w}, {n} bottleneck(s) in dark2)"),
-        (None, _) => "unknown".into(),
-    };
-    format!(
-        "{family}, scale {scale}, {} classes",
-        classes.map_or("?".into(), |c| c.to_string())
-    )
+    match ModelSpec::from_checkpoint(ck) {
+        Err(e) => format!("unknown ({e})"),
+        Ok(spec) => {
+            let scale = match spec.scale.name() {
+                Some(n) => n.to_string(),
+                None => format!(
+                    "custom (depth {}, width {}{})",
+                    spec.scale.depth,
+                    spec.scale.width,
+                    if spec.scale.depthwise {
+                        ", depthwise"
+                    } else {
+                        ""
+                    }
+                ),
+            };
+            let layout = spec
+                .longshort
+                .map(|c| format!(", fusion {:?}, long groups {:?}", c.merge, c.long))
+                .unwrap_or_default();
+            format!(
+                "{}, scale {scale}, {} classes{layout}",
+                spec.family.name(),
+                spec.num_classes
+            )
+        }
+    }
 }
 
 pub fn run_weights(cmd: &WeightsCommand) -> anyhow::Result<()> {

@@ -17,6 +17,9 @@ pub enum MergeForm {
     LongFusion,
     /// `short + long` (channel counts must agree).
     Add,
+    /// `cat[jian(short), jian(long)]` with model-level `jian{2,1,0}`: C → C/2, shared by both
+    /// branches (upstream `concat`, unused by the released configs).
+    Concat,
 }
 
 /// Frame groups of a branch: per group its per-level output channels and its number of frames.
@@ -60,6 +63,16 @@ impl LongShortConfig {
 
     pub fn long_frames(&self) -> usize {
         self.long.iter().map(|g| g.1).sum()
+    }
+
+    /// Channels of the concatenated long-branch output at level `l` (0 = stride 8).
+    pub fn long_total(&self, l: usize) -> i64 {
+        self.long.iter().map(|(ch, n)| ch[l] * *n as i64).sum()
+    }
+
+    /// Channels of the short-branch output at level `l`.
+    pub fn short_total(&self, l: usize) -> i64 {
+        self.short.iter().map(|(ch, n)| ch[l] * *n as i64).sum()
     }
 }
 
@@ -138,13 +151,14 @@ impl LongShortNet {
     pub fn new(root: &nn::Path, s: Scale, num_classes: i64, config: LongShortConfig) -> Self {
         let b = root / "backbone";
         let c = [s.ch(256.0), s.ch(512.0), s.ch(1024.0)];
-        let jian = (config.merge == MergeForm::LongFusion).then(|| {
-            let long_total: [i64; 3] =
-                std::array::from_fn(|l| config.long.iter().map(|(ch, n)| ch[l] * *n as i64).sum());
+        let jian_in: Option<[i64; 3]> = match config.merge {
+            MergeForm::LongFusion => Some(std::array::from_fn(|l| config.long_total(l))),
+            MergeForm::Concat => Some(c),
+            MergeForm::PureConcat | MergeForm::Add => None,
+        };
+        let jian = jian_in.map(|c_in| {
             let names = ["jian2", "jian1", "jian0"];
-            std::array::from_fn(|l| {
-                BaseConv::new(&(root / names[l]), long_total[l], c[l] / 2, 1, 1)
-            })
+            std::array::from_fn(|l| BaseConv::new(&(root / names[l]), c_in[l], c[l] / 2, 1, 1))
         });
         Self {
             darknet: CspDarknet::new(&(&b / "backbone"), s),
@@ -184,6 +198,10 @@ impl LongShortNet {
                 (MergeForm::LongFusion, Some(j)) => {
                     Tensor::cat(&[s[k].shallow_clone(), j[k].forward_t(&l[k], train)], 1)
                 }
+                (MergeForm::Concat, Some(j)) => Tensor::cat(
+                    &[j[k].forward_t(&s[k], train), j[k].forward_t(&l[k], train)],
+                    1,
+                ),
                 (MergeForm::Add, _) => &s[k] + &l[k],
                 _ => Tensor::cat(&[s[k].shallow_clone(), l[k].shallow_clone()], 1),
             };

@@ -1,29 +1,63 @@
 //! Scale presets as data (SPEC §3.6).
 
-/// Depth and width multipliers of a preset.
+/// Depth and width multipliers of a preset, and whether its k×k convs are depthwise-separable.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Scale {
     pub depth: f64,
     pub width: f64,
+    /// YOLOX's `depthwise=True` (YOLOX-Nano): the 3×3 convs of the stages, bottlenecks, PAFPN
+    /// down-sampling and head become `DWConv` (`dconv` + `pconv`).
+    pub depthwise: bool,
 }
 
 impl Scale {
-    pub const NANO_FIXTURE: Self = Self {
-        depth: 0.33,
-        width: 0.25,
+    /// A preset with plain convs.
+    pub const fn new(depth: f64, width: f64) -> Self {
+        Self {
+            depth,
+            width,
+            depthwise: false,
+        }
+    }
+
+    /// The fixtures' "nano" (width 0.25, plain convs; not YOLOX-Nano, SPEC §3.6).
+    pub const NANO_FIXTURE: Self = Self::new(0.33, 0.25);
+    /// YOLOX-Nano: depth 0.33, width 0.25, depthwise-separable convs.
+    pub const NANO: Self = Self {
+        depthwise: true,
+        ..Self::new(0.33, 0.25)
     };
-    pub const S: Self = Self {
-        depth: 0.33,
-        width: 0.50,
-    };
-    pub const M: Self = Self {
-        depth: 0.67,
-        width: 0.75,
-    };
-    pub const L: Self = Self {
-        depth: 1.0,
-        width: 1.0,
-    };
+    /// YOLOX-Tiny: depth 0.33, width 0.375.
+    pub const TINY: Self = Self::new(0.33, 0.375);
+    pub const S: Self = Self::new(0.33, 0.50);
+    pub const M: Self = Self::new(0.67, 0.75);
+    pub const L: Self = Self::new(1.0, 1.0);
+
+    /// The named presets, one table: (name, scale).
+    pub const PRESETS: [(&'static str, Self); 5] = [
+        ("nano", Self::NANO),
+        ("tiny", Self::TINY),
+        ("s", Self::S),
+        ("m", Self::M),
+        ("l", Self::L),
+    ];
+
+    /// The preset called `name` (case-insensitive: nano, tiny, s, m, l).
+    pub fn preset(name: &str) -> Option<Self> {
+        Self::PRESETS
+            .iter()
+            .find(|(n, _)| n.eq_ignore_ascii_case(name))
+            .map(|(_, s)| *s)
+    }
+
+    /// The preset name of this scale, if it is one (`None` for custom scales such as the fixtures'
+    /// plain-conv nano).
+    pub fn name(self) -> Option<&'static str> {
+        Self::PRESETS
+            .iter()
+            .find(|(_, s)| *s == self)
+            .map(|(n, _)| *n)
+    }
 
     /// Base channels `int(64 w)`.
     pub fn base(self) -> i64 {

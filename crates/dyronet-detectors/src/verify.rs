@@ -264,6 +264,7 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
     let scale = Scale {
         depth: f64_of(m, &["depth"])?,
         width: f64_of(m, &["width"])?,
+        depthwise: m.get("depthwise").and_then(Value::as_bool).unwrap_or(false),
     };
     let nc = f64_of(m, &["num_classes"])? as i64;
     let ck = dyronet_ckpt::read(&dir.join(weights))?;

@@ -1,6 +1,6 @@
 //! YOLOX 0.3.0: CSPDarknet (SPEC §3.2), YOLOPAFPN (§3.3) and the head (§3.5).
 
-use dyronet_nn::blocks::{upsample_nearest_to, BaseConv, CspLayer, Focus, SppBottleneck};
+use dyronet_nn::blocks::{upsample_nearest_to, BaseConv, Conv, CspLayer, Focus, SppBottleneck};
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
@@ -10,21 +10,22 @@ use crate::Scale;
 #[derive(Debug)]
 pub struct CspDarknet {
     stem: Focus,
-    dark2: (BaseConv, CspLayer),
-    dark3: (BaseConv, CspLayer),
-    dark4: (BaseConv, CspLayer),
-    dark5: (BaseConv, SppBottleneck, CspLayer),
+    dark2: (Conv, CspLayer),
+    dark3: (Conv, CspLayer),
+    dark4: (Conv, CspLayer),
+    dark5: (Conv, SppBottleneck, CspLayer),
 }
 
 impl CspDarknet {
     pub fn new(p: &nn::Path, s: Scale) -> Self {
         let b = s.base();
         let n1 = s.n1();
+        let dw = s.depthwise;
         let stage = |name: &str, cin: i64, cout: i64, n: usize| {
             let q = p / name;
             (
-                BaseConv::new(&(&q / 0), cin, cout, 3, 2),
-                CspLayer::new(&(&q / 1), cout, cout, n, true),
+                Conv::new(&(&q / 0), cin, cout, 3, 2, dw),
+                CspLayer::with_depthwise(&(&q / 1), cout, cout, n, true, dw),
             )
         };
         let d5 = p / "dark5";
@@ -34,9 +35,9 @@ impl CspDarknet {
             dark3: stage("dark3", 2 * b, 4 * b, 3 * n1),
             dark4: stage("dark4", 4 * b, 8 * b, 3 * n1),
             dark5: (
-                BaseConv::new(&(&d5 / 0), 8 * b, 16 * b, 3, 2),
+                Conv::new(&(&d5 / 0), 8 * b, 16 * b, 3, 2, dw),
                 SppBottleneck::new(&(&d5 / 1), 16 * b, 16 * b),
-                CspLayer::new(&(&d5 / 2), 16 * b, 16 * b, n1, false),
+                CspLayer::with_depthwise(&(&d5 / 2), 16 * b, 16 * b, n1, false, dw),
             ),
         }
     }
@@ -71,9 +72,9 @@ pub struct Pafpn {
     c3_p4: CspLayer,
     reduce_conv1: BaseConv,
     c3_p3: CspLayer,
-    bu_conv2: BaseConv,
+    bu_conv2: Conv,
     c3_n3: CspLayer,
-    bu_conv1: BaseConv,
+    bu_conv1: Conv,
     c3_n4: CspLayer,
 }
 
@@ -82,15 +83,18 @@ impl Pafpn {
     pub fn new(p: &nn::Path, s: Scale) -> Self {
         let (c0, c1, c2) = (s.ch(256.0), s.ch(512.0), s.ch(1024.0));
         let n = s.n_fpn();
+        let dw = s.depthwise;
+        let csp =
+            |name: &str, cin, cout| CspLayer::with_depthwise(&(p / name), cin, cout, n, false, dw);
         Self {
             lateral_conv0: BaseConv::new(&(p / "lateral_conv0"), c2, c1, 1, 1),
-            c3_p4: CspLayer::new(&(p / "C3_p4"), 2 * c1, c1, n, false),
+            c3_p4: csp("C3_p4", 2 * c1, c1),
             reduce_conv1: BaseConv::new(&(p / "reduce_conv1"), c1, c0, 1, 1),
-            c3_p3: CspLayer::new(&(p / "C3_p3"), 2 * c0, c0, n, false),
-            bu_conv2: BaseConv::new(&(p / "bu_conv2"), c0, c0, 3, 2),
-            c3_n3: CspLayer::new(&(p / "C3_n3"), 2 * c0, c1, n, false),
-            bu_conv1: BaseConv::new(&(p / "bu_conv1"), c1, c1, 3, 2),
-            c3_n4: CspLayer::new(&(p / "C3_n4"), 2 * c1, c2, n, false),
+            c3_p3: csp("C3_p3", 2 * c0, c0),
+            bu_conv2: Conv::new(&(p / "bu_conv2"), c0, c0, 3, 2, dw),
+            c3_n3: csp("C3_n3", 2 * c0, c1),
+            bu_conv1: Conv::new(&(p / "bu_conv1"), c1, c1, 3, 2, dw),
+            c3_n4: csp("C3_n4", 2 * c1, c2),
         }
     }
 
@@ -139,8 +143,8 @@ pub struct LevelRaw {
 #[derive(Debug)]
 pub struct Head {
     stems: Vec<BaseConv>,
-    cls_convs: Vec<[BaseConv; 2]>,
-    reg_convs: Vec<[BaseConv; 2]>,
+    cls_convs: Vec<[Conv; 2]>,
+    reg_convs: Vec<[Conv; 2]>,
     cls_preds: Vec<nn::Conv2D>,
     reg_preds: Vec<nn::Conv2D>,
     obj_preds: Vec<nn::Conv2D>,
@@ -155,8 +159,8 @@ impl Head {
         let conv1 = |q: nn::Path, cin, cout| nn::conv2d(q, cin, cout, 1, Default::default());
         let two = |q: nn::Path| {
             [
-                BaseConv::new(&(&q / 0), ch, ch, 3, 1),
-                BaseConv::new(&(&q / 1), ch, ch, 3, 1),
+                Conv::new(&(&q / 0), ch, ch, 3, 1, s.depthwise),
+                Conv::new(&(&q / 1), ch, ch, 3, 1, s.depthwise),
             ]
         };
         Self {

@@ -42,6 +42,7 @@ pub struct ModelSpec {
 impl ModelSpec {
     /// Detect the spec from keys and shapes: the family from family-specific modules, the width
     /// from the stem (`64·w` channels), the depth from the dark2 bottleneck count (`round(3d)`),
+    /// depthwise-separable convs from `dconv` keys,
     /// the classes from `cls_preds`, LongShortNet's groups from its `group_j_jian*` shapes (frames per
     /// group as released: one group takes 3 frames, two groups take 2 + 1).
     pub fn from_checkpoint(ck: &Checkpoint) -> Result<Self, String> {
@@ -100,22 +101,34 @@ impl ModelSpec {
                 2 => vec![2, 1],
                 n => return Err(format!("{n} long groups: frame assignment unknown")),
             };
-            Some(LongShortConfig {
+            let mut cfg = LongShortConfig {
                 short: short.into_iter().map(|c| (c, 1)).collect(),
                 long: long.into_iter().zip(frames).collect(),
-                merge: if ck.get("jian2.conv.weight").is_some() {
-                    MergeForm::LongFusion
-                } else {
-                    MergeForm::PureConcat
-                },
+                merge: MergeForm::PureConcat,
+                // Not visible in the weights (no parameters); every released config has it.
                 shortcut: true,
-            })
+            };
+            // The fusion form from the model-level jian and the channel counts: `concat`'s jian
+            // takes the full short output, `long_fusion`'s the long one; without jian, `add` needs
+            // both branches at the neck width, `pure_concat` their sum.
+            let c0 = (256.0 * width) as i64;
+            cfg.merge = match ck.get("jian2.conv.weight").map(|t| t.shape[1] as i64) {
+                Some(c_in) if c_in == cfg.short_total(0) && c_in == c0 => MergeForm::Concat,
+                Some(_) => MergeForm::LongFusion,
+                None if cfg.short_total(0) == c0 && cfg.long_total(0) == c0 => MergeForm::Add,
+                None => MergeForm::PureConcat,
+            };
+            Some(cfg)
         } else {
             None
         };
         Ok(Self {
             family,
-            scale: Scale { depth, width },
+            scale: Scale {
+                depth,
+                width,
+                depthwise: has("backbone.backbone.dark2.0.dconv."),
+            },
             num_classes,
             longshort,
         })

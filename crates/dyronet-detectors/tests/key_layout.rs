@@ -47,10 +47,10 @@ fn key_layouts_match_upstream() {
             serde_json::from_str(&std::fs::read_to_string(f).expect("read")).expect("json");
         let family = d["family"].as_str().expect("family");
         let scale_name = d["scale"].as_str().expect("scale");
-        let s = Scale {
-            depth: d["depth"].as_f64().expect("depth"),
-            width: d["width"].as_f64().expect("width"),
-        };
+        let s = Scale::new(
+            d["depth"].as_f64().expect("depth"),
+            d["width"].as_f64().expect("width"),
+        );
         let Some(ours) = model_keys(
             family,
             scale_name,

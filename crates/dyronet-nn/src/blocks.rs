@@ -21,10 +21,16 @@ pub struct BaseConv {
 
 impl BaseConv {
     pub fn new(p: &nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64) -> Self {
+        Self::grouped(p, c_in, c_out, k, stride, 1)
+    }
+
+    /// With `groups` convolution groups (`groups = c_in` is the depthwise conv of [`DwConv`]).
+    pub fn grouped(p: &nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64, groups: i64) -> Self {
         let cfg = nn::ConvConfig {
             stride,
             padding: (k - 1) / 2,
             bias: false,
+            groups,
             ..Default::default()
         };
         Self {
@@ -37,6 +43,51 @@ impl BaseConv {
     /// `[B, c_in, H, W]` → `[B, c_out, ⌈H/s⌉, ⌈W/s⌉]`.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
         self.bn.forward_t(&x.apply(&self.conv), train).silu()
+    }
+}
+
+/// Depthwise-separable conv of YOLOX-Nano: `dconv` = BaseConv(c_in → c_in, k, stride, groups =
+/// c_in), then `pconv` = BaseConv(c_in → c_out, 1). Keys `dconv.*`, `pconv.*`.
+#[derive(Debug)]
+pub struct DwConv {
+    dconv: BaseConv,
+    pconv: BaseConv,
+}
+
+impl DwConv {
+    pub fn new(p: &nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64) -> Self {
+        Self {
+            dconv: BaseConv::grouped(&(p / "dconv"), c_in, c_in, k, stride, c_in),
+            pconv: BaseConv::new(&(p / "pconv"), c_in, c_out, 1, 1),
+        }
+    }
+
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        self.pconv.forward_t(&self.dconv.forward_t(x, train), train)
+    }
+}
+
+/// YOLOX's `Conv = DWConv if depthwise else BaseConv`: the k×k convs of the depthwise presets.
+#[derive(Debug)]
+pub enum Conv {
+    Base(BaseConv),
+    Dw(DwConv),
+}
+
+impl Conv {
+    pub fn new(p: &nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64, depthwise: bool) -> Self {
+        if depthwise {
+            Self::Dw(DwConv::new(p, c_in, c_out, k, stride))
+        } else {
+            Self::Base(BaseConv::new(p, c_in, c_out, k, stride))
+        }
+    }
+
+    pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        match self {
+            Self::Base(c) => c.forward_t(x, train),
+            Self::Dw(c) => c.forward_t(x, train),
+        }
     }
 }
 
@@ -70,16 +121,28 @@ impl Focus {
 #[derive(Debug)]
 pub struct Bottleneck {
     conv1: BaseConv,
-    conv2: BaseConv,
+    conv2: Conv,
     residual: bool,
 }
 
 impl Bottleneck {
     pub fn new(p: &nn::Path, c_in: i64, c_out: i64, shortcut: bool, expansion: f64) -> Self {
+        Self::with_depthwise(p, c_in, c_out, shortcut, expansion, false)
+    }
+
+    /// `conv2` depthwise-separable when `depthwise` (YOLOX-Nano).
+    pub fn with_depthwise(
+        p: &nn::Path,
+        c_in: i64,
+        c_out: i64,
+        shortcut: bool,
+        expansion: f64,
+        depthwise: bool,
+    ) -> Self {
         let h = (c_out as f64 * expansion) as i64;
         Self {
             conv1: BaseConv::new(&(p / "conv1"), c_in, h, 1, 1),
-            conv2: BaseConv::new(&(p / "conv2"), h, c_out, 3, 1),
+            conv2: Conv::new(&(p / "conv2"), h, c_out, 3, 1, depthwise),
             residual: shortcut && c_in == c_out,
         }
     }
@@ -105,6 +168,18 @@ pub struct CspLayer {
 
 impl CspLayer {
     pub fn new(p: &nn::Path, c_in: i64, c_out: i64, n: usize, shortcut: bool) -> Self {
+        Self::with_depthwise(p, c_in, c_out, n, shortcut, false)
+    }
+
+    /// Bottlenecks with depthwise-separable 3×3 convs when `depthwise` (YOLOX-Nano).
+    pub fn with_depthwise(
+        p: &nn::Path,
+        c_in: i64,
+        c_out: i64,
+        n: usize,
+        shortcut: bool,
+        depthwise: bool,
+    ) -> Self {
         let h = (c_out as f64 * 0.5) as i64;
         let mp = p / "m";
         Self {
@@ -112,7 +187,7 @@ impl CspLayer {
             conv2: BaseConv::new(&(p / "conv2"), c_in, h, 1, 1),
             conv3: BaseConv::new(&(p / "conv3"), 2 * h, c_out, 1, 1),
             m: (0..n)
-                .map(|i| Bottleneck::new(&(&mp / i), h, h, shortcut, 1.0))
+                .map(|i| Bottleneck::with_depthwise(&(&mp / i), h, h, shortcut, 1.0, depthwise))
                 .collect(),
         }
     }

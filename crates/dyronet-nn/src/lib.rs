@@ -8,7 +8,7 @@
 pub mod blocks;
 pub mod load;
 
-pub use blocks::{BaseConv, Bottleneck, CspLayer, Focus, SppBottleneck};
+pub use blocks::{BaseConv, Bottleneck, Conv, CspLayer, DwConv, Focus, SppBottleneck};
 pub use load::{load_checkpoint, LoadReport, NnError};
 
 #[cfg(test)]
