@@ -71,13 +71,13 @@ impl DwConv {
 #[derive(Debug)]
 pub enum Conv {
     Base(BaseConv),
-    Dw(DwConv),
+    Dw(Box<DwConv>),
 }
 
 impl Conv {
     pub fn new(p: &nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64, depthwise: bool) -> Self {
         if depthwise {
-            Self::Dw(DwConv::new(p, c_in, c_out, k, stride))
+            Self::Dw(Box::new(DwConv::new(p, c_in, c_out, k, stride)))
         } else {
             Self::Base(BaseConv::new(p, c_in, c_out, k, stride))
         }
