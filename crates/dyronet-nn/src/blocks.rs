@@ -68,16 +68,18 @@ impl DwConv {
 }
 
 /// YOLOX's `Conv = DWConv if depthwise else BaseConv`: the k×k convs of the depthwise presets.
+// Built once per model; the size of a module value does not matter.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug)]
 pub enum Conv {
     Base(BaseConv),
-    Dw(Box<DwConv>),
+    Dw(DwConv),
 }
 
 impl Conv {
     pub fn new(p: &nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64, depthwise: bool) -> Self {
         if depthwise {
-            Self::Dw(Box::new(DwConv::new(p, c_in, c_out, k, stride)))
+            Self::Dw(DwConv::new(p, c_in, c_out, k, stride))
         } else {
             Self::Base(BaseConv::new(p, c_in, c_out, k, stride))
         }
