@@ -89,6 +89,23 @@ pub struct RawTensor {
 }
 
 impl RawTensor {
+    /// A float32 tensor of `shape` from row-major values.
+    ///
+    /// # Panics
+    /// When the number of values does not match the shape.
+    pub fn from_f32(values: Vec<f32>, shape: Vec<usize>) -> Self {
+        assert_eq!(
+            values.len(),
+            shape.iter().product::<usize>(),
+            "values vs shape"
+        );
+        Self {
+            dtype: DType::F32,
+            shape,
+            data: values.iter().flat_map(|v| v.to_le_bytes()).collect(),
+        }
+    }
+
     pub fn numel(&self) -> usize {
         self.shape.iter().product()
     }

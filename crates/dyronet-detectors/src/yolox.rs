@@ -1,7 +1,8 @@
 //! YOLOX 0.3.0: CSPDarknet (SPEC §3.2), YOLOPAFPN (§3.3) and the head (§3.5).
 
 use dyronet_nn::blocks::{upsample_nearest_to, BaseConv, Conv, CspLayer, Focus, SppBottleneck};
-use tch::nn::{self, Module};
+use dyronet_nn::conv::{Conv2d, ConvSpec};
+use tch::nn;
 use tch::{Kind, Tensor};
 
 use crate::Scale;
@@ -145,9 +146,9 @@ pub struct Head {
     stems: Vec<BaseConv>,
     cls_convs: Vec<[Conv; 2]>,
     reg_convs: Vec<[Conv; 2]>,
-    cls_preds: Vec<nn::Conv2D>,
-    reg_preds: Vec<nn::Conv2D>,
-    obj_preds: Vec<nn::Conv2D>,
+    cls_preds: Vec<Conv2d>,
+    reg_preds: Vec<Conv2d>,
+    obj_preds: Vec<Conv2d>,
     pub num_classes: i64,
     pub strides: [i64; 3],
 }
@@ -156,7 +157,9 @@ impl Head {
     pub fn new(p: &nn::Path, s: Scale, num_classes: i64) -> Self {
         let ch = s.ch(256.0);
         let c_in = [s.ch(256.0), s.ch(512.0), s.ch(1024.0)];
-        let conv1 = |q: nn::Path, cin, cout| nn::conv2d(q, cin, cout, 1, Default::default());
+        let conv1 = |q: nn::Path, cin, cout| {
+            Conv2d::new(&q, ConvSpec::same(cin, cout, 1, 1).with_bias(true))
+        };
         let two = |q: nn::Path| {
             [
                 Conv::new(&(&q / 0), ch, ch, 3, 1, s.depthwise),

@@ -3,6 +3,8 @@
 use tch::nn::{self, ModuleT};
 use tch::Tensor;
 
+use crate::conv::{Conv2d, ConvSpec};
+
 /// BatchNorm settings of every upstream model.
 pub fn bn_config() -> nn::BatchNormConfig {
     nn::BatchNormConfig {
@@ -15,7 +17,7 @@ pub fn bn_config() -> nn::BatchNormConfig {
 /// Conv2d(k, stride, padding (k−1)/2, no bias) → BN → SiLU. Keys `conv.weight`, `bn.*`.
 #[derive(Debug)]
 pub struct BaseConv {
-    conv: nn::Conv2D,
+    pub conv: Conv2d,
     bn: nn::BatchNorm,
 }
 
@@ -26,15 +28,11 @@ impl BaseConv {
 
     /// With `groups` convolution groups (`groups = c_in` is the depthwise conv of [`DwConv`]).
     pub fn grouped(p: &nn::Path, c_in: i64, c_out: i64, k: i64, stride: i64, groups: i64) -> Self {
-        let cfg = nn::ConvConfig {
-            stride,
-            padding: (k - 1) / 2,
-            bias: false,
-            groups,
-            ..Default::default()
-        };
         Self {
-            conv: nn::conv2d(p / "conv", c_in, c_out, k, cfg),
+            conv: Conv2d::new(
+                &(p / "conv"),
+                ConvSpec::same(c_in, c_out, k, stride).with_groups(groups),
+            ),
             bn: nn::batch_norm2d(p / "bn", c_out, bn_config()),
         }
     }

@@ -6,9 +6,12 @@
 //! checkpoints). Mode is an argument: `forward_t(x, train)`.
 
 pub mod blocks;
+pub mod conv;
 pub mod load;
+pub mod lora;
 
 pub use blocks::{BaseConv, Bottleneck, Conv, CspLayer, DwConv, Focus, SppBottleneck};
+pub use conv::{Conv2d, ConvSpec};
 pub use load::{load_checkpoint, LoadReport, NnError};
 
 #[cfg(test)]
