@@ -322,7 +322,7 @@ fn end_to_end_lora_checkpoint_reproduces_upstream() {
 
         // Hand-merged plain model: same numbers.
         let merged = set.merged_state(&vs);
-        let mut plain_vs = nn::VarStore::new(Device::Cpu);
+        let plain_vs = nn::VarStore::new(Device::Cpu);
         let plain = StreamYolo::new(&plain_vs.root(), Scale::NANO_FIXTURE, 8);
         let mut vars = plain_vs.variables();
         for (k, _) in &merged {
