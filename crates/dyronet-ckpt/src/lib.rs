@@ -328,3 +328,46 @@ fn read_entry(
     })?;
     Ok(out)
 }
+
+/// Write `bytes` to `path` atomically: a temporary file in the same directory, flushed and
+/// fsynced, then renamed over `path`. A crash leaves either the old file or the new one, never a
+/// partial file.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
+    use std::io::Write;
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty());
+    let name = path
+        .file_name()
+        .ok_or_else(|| std::io::Error::other(format!("{}: not a file path", path.display())))?;
+    let tmp = dir.unwrap_or(Path::new(".")).join(format!(
+        ".{}.tmp-{}",
+        name.to_string_lossy(),
+        std::process::id()
+    ));
+    {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)?;
+    if let Some(d) = dir {
+        // Persist the rename itself (best effort: not every filesystem supports it).
+        if let Ok(f) = std::fs::File::open(d) {
+            let _ = f.sync_all();
+        }
+    }
+    Ok(())
+}
+
+/// Write tensors and metadata as a `.safetensors` file, atomically ([`write_atomic`]).
+pub fn write_safetensors(
+    path: &Path,
+    tensors: &[(String, RawTensor)],
+    metadata: &BTreeMap<String, String>,
+) -> Result<(), CkptError> {
+    let bytes = safetensors::to_bytes(tensors, metadata)
+        .map_err(|m| fmt_err(&path.display().to_string(), m))?;
+    write_atomic(path, &bytes).map_err(|source| CkptError::Io {
+        path: path.display().to_string(),
+        source,
+    })
+}

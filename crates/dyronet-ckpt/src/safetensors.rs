@@ -92,3 +92,98 @@ pub fn parse(bytes: &[u8], origin: &str) -> Result<Checkpoint, CkptError> {
         meta,
     })
 }
+
+/// Serialise tensors (in the given order) and string metadata as a safetensors file.
+///
+/// # Errors
+/// When a tensor's byte length does not match its dtype and shape, or a name repeats.
+pub fn to_bytes(
+    tensors: &[(String, RawTensor)],
+    metadata: &BTreeMap<String, String>,
+) -> Result<Vec<u8>, String> {
+    let mut header = serde_json::Map::new();
+    if !metadata.is_empty() {
+        header.insert(
+            "__metadata__".into(),
+            serde_json::Value::Object(
+                metadata
+                    .iter()
+                    .map(|(k, v)| (k.clone(), serde_json::Value::String(v.clone())))
+                    .collect(),
+            ),
+        );
+    }
+    let mut offset = 0usize;
+    for (name, t) in tensors {
+        let want = t.numel() * t.dtype.size();
+        if t.data.len() != want {
+            return Err(format!(
+                "{name}: {} data bytes for {} {:?} ({want} expected)",
+                t.data.len(),
+                t.dtype.name(),
+                t.shape
+            ));
+        }
+        if name == "__metadata__" || header.contains_key(name) {
+            return Err(format!("{name}: duplicate or reserved tensor name"));
+        }
+        header.insert(
+            name.clone(),
+            serde_json::json!({
+                "dtype": t.dtype.name(),
+                "shape": t.shape,
+                "data_offsets": [offset, offset + want],
+            }),
+        );
+        offset += want;
+    }
+    let mut h =
+        serde_json::to_vec(&serde_json::Value::Object(header)).map_err(|e| e.to_string())?;
+    // Pad the header with spaces to an 8-byte boundary (as the reference implementation does).
+    while h.len() % 8 != 0 {
+        h.push(b' ');
+    }
+    let mut out = Vec::with_capacity(8 + h.len() + offset);
+    out.extend_from_slice(&(h.len() as u64).to_le_bytes());
+    out.extend_from_slice(&h);
+    for (_, t) in tensors {
+        out.extend_from_slice(&t.data);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn write_then_parse_round_trips() {
+        let a = RawTensor::from_f32(vec![1.0, -2.5, 3.25, 0.0, 5.0, 6.0], vec![2, 3]);
+        let b = RawTensor {
+            dtype: DType::I64,
+            shape: vec![2],
+            data: [7i64, -9].iter().flat_map(|v| v.to_le_bytes()).collect(),
+        };
+        let mut meta = BTreeMap::new();
+        meta.insert("iteration".to_string(), "42".to_string());
+        let bytes = to_bytes(&[("w".into(), a.clone()), ("n".into(), b.clone())], &meta)
+            .expect("serialise");
+        assert_eq!(u64::from_le_bytes(bytes[..8].try_into().expect("8")) % 8, 0);
+        let ck = parse(&bytes, "mem").expect("parse");
+        assert_eq!(ck.get("w"), Some(&a));
+        assert_eq!(ck.get("n"), Some(&b));
+        assert_eq!(ck.meta.get("iteration").map(String::as_str), Some("42"));
+        // Inconsistent sizes are refused.
+        let bad = RawTensor {
+            dtype: DType::F32,
+            shape: vec![3],
+            data: vec![0; 8],
+        };
+        assert!(to_bytes(&[("x".into(), bad)], &BTreeMap::new()).is_err());
+        assert!(to_bytes(
+            &[("x".into(), a.clone()), ("x".into(), a)],
+            &BTreeMap::new()
+        )
+        .is_err());
+    }
+}

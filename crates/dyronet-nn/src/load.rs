@@ -108,3 +108,21 @@ pub fn load_checkpoint(
     });
     Ok(report)
 }
+
+/// A tch tensor as a checkpoint tensor (float kinds as F32, integer kinds as I64; moved to the
+/// CPU and made contiguous), for writing checkpoints with [`dyronet_ckpt::write_safetensors`].
+pub fn from_tensor(t: &Tensor) -> dyronet_ckpt::RawTensor {
+    let shape: Vec<usize> = t.size().iter().map(|&d| d as usize).collect();
+    let t = t.detach().to_device(tch::Device::Cpu).contiguous();
+    if t.is_floating_point() {
+        let v = Vec::<f32>::try_from(t.to_kind(Kind::Float).flatten(0, -1)).unwrap_or_default();
+        dyronet_ckpt::RawTensor::from_f32(v, shape)
+    } else {
+        let v = Vec::<i64>::try_from(t.to_kind(Kind::Int64).flatten(0, -1)).unwrap_or_default();
+        dyronet_ckpt::RawTensor {
+            dtype: DType::I64,
+            shape,
+            data: v.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        }
+    }
+}
