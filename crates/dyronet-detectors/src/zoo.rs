@@ -151,6 +151,115 @@ pub struct Detector {
     pub vs: nn::VarStore,
 }
 
+impl ModelSpec {
+    /// The spec of a fresh model: `family` = yolox | streamyolo | longshortnet, a scale preset (or the
+    /// fixtures' plain-conv nano as `nano-fixture`). LongShortNet uses its released layout at s / m /
+    /// l and the S recipe (short C/2, long 3 × ⌊C/6⌋ with `long_fusion`) at other widths, which
+    /// reproduces the nano fixture's layout.
+    pub fn new(family: &str, scale: &str, num_classes: i64) -> Result<Self, String> {
+        let family = match family.to_ascii_lowercase().replace('-', "_").as_str() {
+            "yolox" => Family::Yolox,
+            "streamyolo" => Family::StreamYolo,
+            "longshortnet" | "lsn" => Family::LongShortNet,
+            "damo_streamnet" | "damo" => Family::DamoStreamNet,
+            other => return Err(format!("unknown family {other:?} (yolox, streamyolo, longshortnet)")),
+        };
+        let s = if scale.eq_ignore_ascii_case("nano-fixture") {
+            Scale::NANO_FIXTURE
+        } else {
+            Scale::preset(scale).ok_or_else(|| {
+                format!("unknown scale {scale:?} (nano, tiny, s, m, l, nano-fixture)")
+            })?
+        };
+        let longshort = (family == Family::LongShortNet).then(|| {
+            LongShortConfig::preset(&scale.to_ascii_lowercase()).unwrap_or_else(|| {
+                let c = [s.ch(256.0), s.ch(512.0), s.ch(1024.0)];
+                LongShortConfig {
+                    short: vec![(c.map(|x| x / 2), 1)],
+                    long: vec![(c.map(|x| x / 6), 3)],
+                    merge: MergeForm::LongFusion,
+                    shortcut: true,
+                }
+            })
+        });
+        Ok(Self {
+            family,
+            scale: s,
+            num_classes,
+            longshort,
+        })
+    }
+}
+
+impl Model {
+    /// Build the (randomly initialised) model of `spec` under `root`.
+    pub fn build(root: &nn::Path, spec: &ModelSpec) -> Result<Self, String> {
+        Ok(match spec.family {
+            Family::Yolox => Model::Yolox(Yolox::new(root, spec.scale, spec.num_classes)),
+            Family::StreamYolo => {
+                Model::StreamYolo(StreamYolo::new(root, spec.scale, spec.num_classes))
+            }
+            Family::LongShortNet => Model::LongShortNet(LongShortNet::new(
+                root,
+                spec.scale,
+                spec.num_classes,
+                spec.longshort.clone().ok_or("no branch layout")?,
+            )),
+            Family::DamoStreamNet => return Err("DAMO-StreamNet is not built yet".into()),
+        })
+    }
+
+    /// How many past frames the family needs (StreamYOLO 1, LongShortNet its long frames, YOLOX 0).
+    pub fn history(&self) -> usize {
+        match self {
+            Model::Yolox(_) => 0,
+            Model::StreamYolo(_) => 1,
+            Model::LongShortNet(m) => m.config.long_frames(),
+        }
+    }
+
+    /// The head of the model.
+    pub fn head(&self) -> &crate::yolox::Head {
+        match self {
+            Model::Yolox(m) => &m.head,
+            Model::StreamYolo(m) => &m.head,
+            Model::LongShortNet(m) => &m.head,
+        }
+    }
+
+    /// Offline forward on frame t and its history (`past[0]` = t−1, …; shorter histories repeat
+    /// the oldest available frame, as the upstream sequence-start rule does): the raw head outputs
+    /// per level and the decoded `[B, A, 5 + C]`. Keeps the autograd graph (training).
+    pub fn forward_frames(
+        &self,
+        frame: &Tensor,
+        past: &[Tensor],
+        train: bool,
+    ) -> (Vec<crate::yolox::LevelRaw>, Tensor) {
+        let get = |k: usize| {
+            past.get(k)
+                .or_else(|| past.last())
+                .unwrap_or(frame)
+                .shallow_clone()
+        };
+        match self {
+            Model::Yolox(m) => {
+                let o = m.forward_all(frame, train);
+                (o.raw, o.decoded)
+            }
+            Model::StreamYolo(m) => {
+                let o = m.forward_offline(&Tensor::cat(&[frame.shallow_clone(), get(0)], 1), train);
+                (o.raw, o.decoded)
+            }
+            Model::LongShortNet(m) => {
+                let long: Vec<Tensor> = (0..m.config.long_frames()).map(get).collect();
+                let o = m.forward(frame, &Tensor::cat(&long, 1), train);
+                (o.raw, o.decoded)
+            }
+        }
+    }
+}
+
 impl Detector {
     /// Build the model the checkpoint describes and load it (strictly unless `strict = false`).
     pub fn from_checkpoint(
@@ -160,54 +269,21 @@ impl Detector {
     ) -> Result<(Self, dyronet_nn::LoadReport), String> {
         let spec = ModelSpec::from_checkpoint(ck)?;
         let mut vs = nn::VarStore::new(device);
-        let model = match spec.family {
-            Family::Yolox => Model::Yolox(Yolox::new(&vs.root(), spec.scale, spec.num_classes)),
-            Family::StreamYolo => {
-                Model::StreamYolo(StreamYolo::new(&vs.root(), spec.scale, spec.num_classes))
-            }
-            Family::LongShortNet => Model::LongShortNet(LongShortNet::new(
-                &vs.root(),
-                spec.scale,
-                spec.num_classes,
-                spec.longshort.clone().ok_or("no branch layout")?,
-            )),
-            Family::DamoStreamNet => return Err("DAMO-StreamNet is not built yet".into()),
-        };
+        let model = Model::build(&vs.root(), &spec)?;
         let report = dyronet_nn::load_checkpoint(&mut vs, ck, strict).map_err(|e| e.to_string())?;
         Ok((Self { spec, model, vs }, report))
     }
 
     /// How many past frames the family needs (StreamYOLO 1, LongShortNet its long frames, YOLOX 0).
     pub fn history(&self) -> usize {
-        match &self.model {
-            Model::Yolox(_) => 0,
-            Model::StreamYolo(_) => 1,
-            Model::LongShortNet(m) => m.config.long_frames(),
-        }
+        self.model.history()
     }
 
-    /// Offline inference on frame t and its history (`past[0]` = t−1, …; shorter histories repeat
-    /// the oldest available frame, as the upstream sequence-start rule does).
+    /// Offline inference on frame t and its history (see [`Model::forward_frames`]).
     ///
     /// # Shapes
     /// each frame `[B, 3, H, W]` → decoded `[B, A, 5 + C]`.
     pub fn detect(&self, frame: &Tensor, past: &[Tensor]) -> Tensor {
-        let get = |k: usize| {
-            past.get(k)
-                .or_else(|| past.last())
-                .unwrap_or(frame)
-                .shallow_clone()
-        };
-        tch::no_grad(|| match &self.model {
-            Model::Yolox(m) => m.forward_all(frame, false).decoded,
-            Model::StreamYolo(m) => {
-                m.forward_offline(&Tensor::cat(&[frame.shallow_clone(), get(0)], 1), false)
-                    .decoded
-            }
-            Model::LongShortNet(m) => {
-                let long: Vec<Tensor> = (0..m.config.long_frames()).map(get).collect();
-                m.forward(frame, &Tensor::cat(&long, 1), false).decoded
-            }
-        })
+        tch::no_grad(|| self.model.forward_frames(frame, past, false).1)
     }
 }
