@@ -7,6 +7,7 @@ mod detect;
 mod eval;
 mod models;
 mod report;
+mod stream;
 
 use clap::{Parser, Subcommand};
 
@@ -37,6 +38,9 @@ enum Command {
     /// Checkpoint tools.
     #[command(subcommand)]
     Weights(models::WeightsCommand),
+    /// Streaming runs: simulate one from cached per-frame detections of every branch.
+    #[command(subcommand)]
+    Stream(stream::StreamCommand),
     /// Run the embedded example end to end (no files needed): sAP of a 3-sequence streaming run,
     /// the offline AP of the same outputs and the next-frame proxy.
     Demo(demo::DemoArgs),
@@ -64,6 +68,7 @@ fn main() -> std::process::ExitCode {
         Command::Detect(a) => detect::run(&a),
         Command::Verify(a) => models::run_verify(&a),
         Command::Weights(c) => models::run_weights(&c),
+        Command::Stream(c) => stream::run(c),
     };
     match res {
         Ok(()) => std::process::ExitCode::SUCCESS,

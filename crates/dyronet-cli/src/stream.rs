@@ -1,0 +1,313 @@
+//! `dyronet stream simulate`: a streaming run simulated from cached per-frame detections.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context};
+use clap::{Args, Subcommand};
+use dyronet_data::CocoGt;
+use dyronet_eval::stream::StreamOptions;
+use dyronet_stream::runtime::samples_from_file;
+use dyronet_stream::{
+    simulate, Branch, DetectionCache, FixedPolicy, NoFeatures, Policy, RandomPolicy,
+    RuntimeModel, Schedule, SimOptions, TablePolicy,
+};
+use serde_json::{json, Value};
+
+use crate::eval::{print_assoc, stream_eval};
+use crate::report::{print_summary, write_json};
+
+#[derive(Debug, Subcommand)]
+pub enum StreamCommand {
+    /// Simulate a streaming run from cached detections: no network runs, so a sweep over
+    /// strategies, runtimes and schedulers costs only the evaluation.
+    ///
+    /// Each branch contributes its offline detections of every frame (--dets NAME=DETS.json) and
+    /// a runtime model (--runtime). The simulated clock and the schedulers are those of the sAP
+    /// toolkit (mtli/sAP det/srt_det.py, det/srt_det_inf.py), in the same f64 arithmetic: with the
+    /// same runtimes the timestamps are bit-identical to upstream's. Per candidate frame the
+    /// strategy picks a branch, the scheduler decides whether it runs, the branch's runtime is
+    /// drawn, and the output (that branch's detections of that frame) is stamped with its
+    /// completion time. The output file is what `dyronet eval stream` scores.
+    ///
+    /// Example (two branches, a measured latency profile, random routing):
+    ///   dyronet stream simulate --annotations val.json --dets s=s.json --dets l=l.json
+    ///     --runtime s=0.021 --runtime l=profile.json --strategy random --out results.json
+    ///     --evaluate
+    Simulate(SimulateArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct SimulateArgs {
+    /// Annotations with sequences (Argoverse-HD layout); sequences are simulated in its order.
+    #[arg(long, value_name = "ANN.json")]
+    pub annotations: PathBuf,
+    /// A branch and its offline detections of every frame (COCO results list keyed by the image
+    /// each was computed on, boxes ltwh in original pixels). Repeat per branch; the order is the
+    /// branch index that strategies and traces use.
+    #[arg(long = "dets", value_name = "NAME=DETS.json", required = true)]
+    pub dets: Vec<String>,
+    /// Runtime of a branch, seconds per processed frame: NAME=SECONDS (constant) or
+    /// NAME=PROFILE.json (empirical samples, drawn with replacement). PROFILE.json is a list of
+    /// seconds, {"samples_s": [...]}, {"branches": {NAME: ...}} (a latency profile) or a
+    /// streaming results file (its measured "runtime" lists). Without "NAME=" the model applies
+    /// to every branch that has no model of its own.
+    #[arg(long = "runtime", value_name = "[NAME=]SECONDS|PROFILE.json", required = true)]
+    pub runtime: Vec<String>,
+    /// Divide every runtime by this (1.25 = 25 % faster hardware), as the toolkit's
+    /// --perf-factor.
+    #[arg(long, default_value_t = 1.0)]
+    pub perf_factor: f64,
+    /// Seed of the empirical draws: branch i draws like numpy's np.random.seed(SEED + i) followed
+    /// by np.random.choice(samples) per processed frame (so SEED reproduces an upstream run).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u32,
+    /// Consume the runtimes of each PROFILE.json in order, one per processed frame (continuing
+    /// across sequences), instead of drawing from them; running out is an error.
+    #[arg(long)]
+    pub replay_runtimes: bool,
+    /// Branch selection per candidate frame: fixed:NAME, random[:SEED] (uniform, numpy-compatible
+    /// seeded draws; default seed 0) or table:FILE.json (a per-frame oracle or cached router
+    /// decisions: {"<image_id>": "NAME", ..., "default": "NAME"}). Default: fixed on the first
+    /// branch.
+    #[arg(long, value_name = "STRATEGY")]
+    pub strategy: Option<String>,
+    /// latest (always the latest available frame; busy -> skipped), stride:N (every N-th
+    /// candidate), dynamic (the shrinking-tail rule, with the chosen branch's mean runtime),
+    /// dynamic+stride:N, or infinite (every frame on its own GPU).
+    #[arg(long, default_value = "latest", value_parser = clap::value_parser!(Schedule))]
+    pub scheduler: Schedule,
+    /// Frame rate of the stream.
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+    /// Streaming results to write ({sequence: {timestamps, input_fidx, runtime, results}}).
+    #[arg(long, value_name = "RESULTS.json")]
+    pub out: PathBuf,
+    /// Also write the per-frame trace: every candidate frame with the chosen branch, start,
+    /// runtime, finish and outcome (emitted, skipped_dynamic, skipped_stride, over_ran).
+    #[arg(long, value_name = "TRACE.json")]
+    pub trace: Option<PathBuf>,
+    /// Also score the run (streaming AP against --annotations) and print it.
+    #[arg(long)]
+    pub evaluate: bool,
+    /// Query offset of --evaluate in frames (-1 removes the one-frame lag).
+    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, requires = "evaluate")]
+    pub eta: f64,
+}
+
+pub fn run(cmd: StreamCommand) -> anyhow::Result<()> {
+    match cmd {
+        StreamCommand::Simulate(a) => simulate_cmd(&a),
+    }
+}
+
+/// Split `NAME=VALUE`.
+fn split_named<'a>(s: &'a str, flag: &str) -> anyhow::Result<(&'a str, &'a str)> {
+    match s.split_once('=') {
+        Some((n, v)) if !n.is_empty() && !v.is_empty() => Ok((n, v)),
+        _ => bail!("{flag} \"{s}\": expected NAME=VALUE"),
+    }
+}
+
+fn runtime_model(
+    spec: &str,
+    branch: &str,
+    seed: u32,
+    replay: bool,
+    perf_factor: f64,
+) -> anyhow::Result<RuntimeModel> {
+    let model = if let Ok(v) = spec.parse::<f64>() {
+        RuntimeModel::constant(v)
+    } else {
+        let path = Path::new(spec);
+        if !path.is_file() {
+            bail!("--runtime {branch}={spec}: neither a number of seconds nor an existing file");
+        }
+        let samples = samples_from_file(path, branch)?;
+        if replay {
+            RuntimeModel::sequence(samples)
+        } else {
+            RuntimeModel::empirical(samples, seed)
+        }
+    };
+    let model = model.with_perf_factor(perf_factor);
+    model.validate(branch)?;
+    Ok(model)
+}
+
+fn build_policy(spec: Option<&str>, names: &[String]) -> anyhow::Result<Box<dyn Policy>> {
+    let index = |n: &str| {
+        names.iter().position(|b| b == n).with_context(|| {
+            format!(
+                "--strategy: no branch \"{n}\" (branches: {})",
+                names.join(", ")
+            )
+        })
+    };
+    let Some(spec) = spec else {
+        return Ok(Box::new(FixedPolicy(0)));
+    };
+    if let Some(n) = spec.strip_prefix("fixed:") {
+        return Ok(Box::new(FixedPolicy(index(n)?)));
+    }
+    if spec == "random" {
+        return Ok(Box::new(RandomPolicy::new(0)));
+    }
+    if let Some(s) = spec.strip_prefix("random:") {
+        let seed = s
+            .parse::<u32>()
+            .with_context(|| format!("--strategy {spec}: the seed must be an integer in 0..2^32"))?;
+        return Ok(Box::new(RandomPolicy::new(seed)));
+    }
+    if let Some(f) = spec.strip_prefix("table:") {
+        let v: Value = dyronet_data::json::read(Path::new(f))?;
+        let m = v
+            .as_object()
+            .with_context(|| format!("{f}: expected an object {{\"<image_id>\": \"NAME\"}}"))?;
+        let mut table = HashMap::new();
+        let mut fallback = None;
+        for (k, b) in m {
+            let b = b
+                .as_str()
+                .with_context(|| format!("{f}: \"{k}\": the value must be a branch name"))?;
+            let bi = index(b).with_context(|| format!("{f}: \"{k}\""))?;
+            if k == "default" {
+                fallback = Some(bi);
+            } else {
+                let id = k
+                    .parse::<i64>()
+                    .with_context(|| format!("{f}: key \"{k}\" is not an image id"))?;
+                table.insert(id, bi);
+            }
+        }
+        return Ok(Box::new(TablePolicy {
+            name: format!("table:{f}"),
+            table,
+            fallback,
+        }));
+    }
+    bail!("--strategy \"{spec}\": expected fixed:NAME, random, random:SEED or table:FILE.json")
+}
+
+fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
+    let gt = CocoGt::read(&a.annotations)?;
+    // Branches in --dets order.
+    let mut names: Vec<String> = Vec::new();
+    let mut caches = Vec::new();
+    for d in &a.dets {
+        let (name, path) = split_named(d, "--dets")?;
+        if names.iter().any(|n| n == name) {
+            bail!("--dets: branch \"{name}\" is given twice");
+        }
+        let cache = DetectionCache::read(&gt, Path::new(path))?;
+        eprintln!(
+            "branch {name}: {} detections on {} images from {path}",
+            cache.len(),
+            cache.images_with_detections()
+        );
+        names.push(name.to_string());
+        caches.push(cache);
+    }
+    // Runtime specs: named ones per branch, an unnamed one as the default.
+    let mut specs: HashMap<String, String> = HashMap::new();
+    let mut default_spec: Option<String> = None;
+    for r in &a.runtime {
+        match r.split_once('=') {
+            Some((n, v)) if !n.is_empty() => {
+                if !names.iter().any(|b| b == n) {
+                    bail!(
+                        "--runtime {r}: no branch \"{n}\" (branches: {})",
+                        names.join(", ")
+                    );
+                }
+                if specs.insert(n.to_string(), v.to_string()).is_some() {
+                    bail!("--runtime: branch \"{n}\" has two runtime models");
+                }
+            }
+            _ => {
+                if default_spec.replace(r.clone()).is_some() {
+                    bail!("--runtime: two runtime models without a branch name");
+                }
+            }
+        }
+    }
+    let mut branches = Vec::new();
+    for (i, (name, cache)) in names.iter().zip(caches).enumerate() {
+        let spec = specs
+            .get(name)
+            .or(default_spec.as_ref())
+            .with_context(|| format!("branch \"{name}\" has no --runtime (give {name}=SECONDS or {name}=PROFILE.json)"))?;
+        let model = runtime_model(spec, name, a.seed.wrapping_add(i as u32), a.replay_runtimes, a.perf_factor)
+            .with_context(|| format!("runtime of branch \"{name}\""))?;
+        eprintln!(
+            "branch {name}: runtime {} (mean {:.2} ms)",
+            model.describe(),
+            model.mean_s() * 1e3
+        );
+        branches.push(Branch {
+            name: name.clone(),
+            detections: cache,
+            runtime: model,
+        });
+    }
+    let mut policy = build_policy(a.strategy.as_deref(), &names)?;
+    let opts = SimOptions {
+        fps: a.fps,
+        schedule: a.scheduler,
+    };
+    let sim = simulate(&gt, &branches, policy.as_mut(), &NoFeatures, &opts)?;
+    let frames: usize = sim.traces.iter().map(|t| t.n_frames).sum();
+    let per_branch = sim.outputs_per_branch();
+    println!(
+        "simulated {} sequence(s), {frames} frames at {} fps, scheduler {}, strategy {}",
+        sim.traces.len(),
+        a.fps,
+        a.scheduler,
+        sim.policy
+    );
+    println!(
+        "outputs {}  mean runtime {}",
+        sim.outputs(),
+        sim.mean_runtime_s()
+            .map_or("n/a".into(), |r| format!("{:.2} ms", r * 1e3))
+    );
+    for (i, n) in names.iter().enumerate() {
+        println!(
+            "  {n}: {} outputs ({:.1} %), {} runtime draws",
+            per_branch[i],
+            100.0 * per_branch[i] as f64 / sim.outputs().max(1) as f64,
+            sim.draws[i]
+        );
+    }
+    write_json(&a.out, &serde_json::to_value(&sim.results)?)?;
+    if let Some(t) = &a.trace {
+        let mut v = serde_json::to_value(&sim)?;
+        if let Some(m) = v.as_object_mut() {
+            m.insert("outputs_per_branch".into(), json!(per_branch));
+            m.insert(
+                "runtimes".into(),
+                json!(branches
+                    .iter()
+                    .map(|b| json!({"branch": b.name, "model": b.runtime.describe(), "mean_s": b.runtime.mean_s()}))
+                    .collect::<Vec<_>>()),
+            );
+        }
+        write_json(t, &v)?;
+    }
+    if a.evaluate {
+        let ev = stream_eval(
+            &gt,
+            &sim.results,
+            &StreamOptions {
+                fps: a.fps,
+                eta: a.eta,
+                ..StreamOptions::default()
+            },
+            &a.out.display().to_string(),
+        )?;
+        println!();
+        print_summary("streaming AP (sAP) of the simulated run", &ev.summary, &gt.category_names());
+        print_assoc(&ev);
+    }
+    Ok(())
+}

@@ -1,0 +1,49 @@
+//! Streaming perception runtime (SPEC §6.3), framework-free.
+//!
+//! * [`clock`]: the [`Clock`] trait, with [`SimClock`] (f64 seconds accumulated exactly as the sAP
+//!   toolkit does: `t += r`, `t = k / fps`, `fc = t * fps`) and [`WallClock`].
+//! * [`runtime`]: per-branch [`RuntimeModel`]s (constant, empirical samples drawn like numpy's
+//!   legacy `np.random.choice`, explicit sequences), with `perf_factor`.
+//! * [`schedule`]: the toolkit's scheduling regimes ([`Schedule`]): latest available frame with
+//!   busy skipping, det-stride, the dynamic "shrinking-tail" rule, infinite GPUs.
+//! * [`policy`]: the [`Policy`] trait that picks a branch per frame, with fixed, seeded random,
+//!   table (oracle) and callback policies.
+//! * [`sim`]: simulation from cached per-frame detections of every branch ([`simulate`]),
+//!   producing the streaming results file (`dyronet_data::StreamResults`) that the sAP evaluator
+//!   reads, plus a per-frame trace; and [`sim::run_realtime`], the real-time loop over any clock.
+//! * [`rng`]: numpy-compatible MT19937 `RandomState` (legacy seeding, `randint`) and numpy's
+//!   pairwise `mean`, so that empirical draws and the dynamic rule's mean match upstream bit for bit.
+
+pub mod cache;
+pub mod clock;
+pub mod policy;
+pub mod rng;
+pub mod runtime;
+pub mod schedule;
+pub mod sim;
+
+pub use cache::DetectionCache;
+pub use clock::{Clock, SimClock, WallClock};
+pub use policy::{FixedPolicy, FnPolicy, FrameContext, FrameFeatures, NoFeatures, Policy, RandomPolicy, TablePolicy};
+pub use runtime::{RuntimeModel, RuntimeSampler, RuntimeSource};
+pub use schedule::Schedule;
+pub use sim::{simulate, Branch, Outcome, SequenceTrace, SimOptions, Simulation, Step};
+
+/// Every way building or running a streaming simulation can fail.
+#[derive(Debug, thiserror::Error)]
+pub enum StreamError {
+    #[error(transparent)]
+    Data(#[from] dyronet_data::DataError),
+    #[error("{0}")]
+    Invalid(String),
+    #[error("runtime of branch \"{branch}\": {message}")]
+    Runtime { branch: String, message: String },
+    #[error("policy {policy}: {message}")]
+    Policy { policy: String, message: String },
+}
+
+impl StreamError {
+    pub fn invalid(message: impl Into<String>) -> Self {
+        Self::Invalid(message.into())
+    }
+}

@@ -1,0 +1,229 @@
+//! Branch-selection policies: which branch of the model bank processes a frame.
+//!
+//! The simulator consults the policy once per *candidate* frame (the latest available frame, or
+//! every frame with infinite GPUs), before the skip rules, because the dynamic rule needs the
+//! chosen branch's mean runtime. A frame the schedule then skips discards the choice.
+//! The router, MoE and mean-difference policies live with the router; here are the general ones.
+
+use std::collections::{BTreeMap, HashMap};
+
+use crate::rng::NumpyRandomState;
+use crate::StreamError;
+
+/// What a policy knows about a candidate frame.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameContext<'a> {
+    /// Position of the sequence in the annotations' `sequences`.
+    pub sequence_index: usize,
+    pub sequence: &'a str,
+    /// Frame index within the sequence (position in file order).
+    pub frame: usize,
+    pub n_frames: usize,
+    pub image_id: i64,
+    /// The stream clock when the frame is considered, seconds since the sequence started.
+    pub time_s: f64,
+    /// The last frame of this sequence that was processed and the branch that processed it.
+    pub previous: Option<(usize, usize)>,
+    /// Caller-supplied per-frame features (see [`FrameFeatures`]), if any.
+    pub features: Option<&'a [f64]>,
+    /// The branch names, indexed as the policy's answer.
+    pub branches: &'a [String],
+}
+
+/// Picks a branch (an index into [`FrameContext::branches`]) per candidate frame.
+pub trait Policy {
+    /// A short name for reports (`fixed:yolox_s`, `random(seed 0)`).
+    fn name(&self) -> String;
+    /// Called at the start of every sequence, before its first frame.
+    fn start_sequence(&mut self, _sequence_index: usize, _sequence: &str, _n_frames: usize) {}
+    /// The branch for this frame.
+    fn choose(&mut self, ctx: &FrameContext<'_>) -> Result<usize, StreamError>;
+}
+
+/// Per-frame features a caller supplies to the policy (frame-difference statistics, ego speed,
+/// router inputs ...), keyed by image id.
+pub trait FrameFeatures {
+    fn features(&self, image_id: i64) -> Option<&[f64]>;
+}
+
+/// No features.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct NoFeatures;
+
+impl FrameFeatures for NoFeatures {
+    fn features(&self, _image_id: i64) -> Option<&[f64]> {
+        None
+    }
+}
+
+impl FrameFeatures for BTreeMap<i64, Vec<f64>> {
+    fn features(&self, image_id: i64) -> Option<&[f64]> {
+        self.get(&image_id).map(Vec::as_slice)
+    }
+}
+
+impl FrameFeatures for HashMap<i64, Vec<f64>> {
+    fn features(&self, image_id: i64) -> Option<&[f64]> {
+        self.get(&image_id).map(Vec::as_slice)
+    }
+}
+
+/// Always the same branch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FixedPolicy(pub usize);
+
+impl Policy for FixedPolicy {
+    fn name(&self) -> String {
+        format!("fixed:{}", self.0)
+    }
+    fn choose(&mut self, _ctx: &FrameContext<'_>) -> Result<usize, StreamError> {
+        Ok(self.0)
+    }
+}
+
+/// A uniformly random branch per candidate frame, from a numpy-compatible seeded generator
+/// (`np.random.RandomState(seed).randint(0, n_branches)` per call), so a run is reproducible.
+#[derive(Debug, Clone)]
+pub struct RandomPolicy {
+    seed: u32,
+    rng: NumpyRandomState,
+}
+
+impl RandomPolicy {
+    pub fn new(seed: u32) -> Self {
+        Self {
+            seed,
+            rng: NumpyRandomState::new(seed),
+        }
+    }
+}
+
+impl Policy for RandomPolicy {
+    fn name(&self) -> String {
+        format!("random(seed {})", self.seed)
+    }
+    fn choose(&mut self, ctx: &FrameContext<'_>) -> Result<usize, StreamError> {
+        if ctx.branches.is_empty() {
+            return Err(StreamError::Policy {
+                policy: self.name(),
+                message: "no branches to choose from".into(),
+            });
+        }
+        Ok(self.rng.randint(ctx.branches.len()))
+    }
+}
+
+/// A precomputed choice per image id (an oracle computed offline, a router's cached decisions),
+/// with an optional fallback for frames the table does not list.
+#[derive(Debug, Clone, Default)]
+pub struct TablePolicy {
+    pub name: String,
+    pub table: HashMap<i64, usize>,
+    pub fallback: Option<usize>,
+}
+
+impl Policy for TablePolicy {
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+    fn choose(&mut self, ctx: &FrameContext<'_>) -> Result<usize, StreamError> {
+        self.table
+            .get(&ctx.image_id)
+            .copied()
+            .or(self.fallback)
+            .ok_or_else(|| StreamError::Policy {
+                policy: self.name.clone(),
+                message: format!(
+                    "no branch for image id {} (sequence \"{}\", frame {}) and no fallback",
+                    ctx.image_id, ctx.sequence, ctx.frame
+                ),
+            })
+    }
+}
+
+/// A policy from a closure (tests, oracles that look at the ground truth, experiments).
+pub struct FnPolicy<F> {
+    pub name: String,
+    pub f: F,
+}
+
+impl<F> std::fmt::Debug for FnPolicy<F> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("FnPolicy").field("name", &self.name).finish_non_exhaustive()
+    }
+}
+
+impl<F> FnPolicy<F>
+where
+    F: FnMut(&FrameContext<'_>) -> usize,
+{
+    pub fn new(name: impl Into<String>, f: F) -> Self {
+        Self {
+            name: name.into(),
+            f,
+        }
+    }
+}
+
+impl<F> Policy for FnPolicy<F>
+where
+    F: FnMut(&FrameContext<'_>) -> usize,
+{
+    fn name(&self) -> String {
+        self.name.clone()
+    }
+    fn choose(&mut self, ctx: &FrameContext<'_>) -> Result<usize, StreamError> {
+        Ok((self.f)(ctx))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn ctx<'a>(branches: &'a [String], image_id: i64) -> FrameContext<'a> {
+        FrameContext {
+            sequence_index: 0,
+            sequence: "s",
+            frame: 0,
+            n_frames: 1,
+            image_id,
+            time_s: 0.0,
+            previous: None,
+            features: None,
+            branches,
+        }
+    }
+
+    #[test]
+    fn random_is_seeded_and_covers_every_branch() {
+        let b: Vec<String> = ["a", "b", "c"].iter().map(|s| s.to_string()).collect();
+        let draw = |seed| {
+            let mut p = RandomPolicy::new(seed);
+            (0..300)
+                .map(|_| p.choose(&ctx(&b, 0)).expect("choose"))
+                .collect::<Vec<_>>()
+        };
+        let a = draw(7);
+        assert_eq!(a, draw(7));
+        assert_ne!(a, draw(8));
+        for k in 0..3 {
+            let n = a.iter().filter(|&&x| x == k).count();
+            assert!((60..140).contains(&n), "branch {k} chosen {n} / 300 times");
+        }
+    }
+
+    #[test]
+    fn table_uses_fallback_or_fails() {
+        let b = vec!["a".to_string(), "b".to_string()];
+        let mut p = TablePolicy {
+            name: "oracle".into(),
+            table: HashMap::from([(5, 1)]),
+            fallback: None,
+        };
+        assert_eq!(p.choose(&ctx(&b, 5)).expect("listed"), 1);
+        assert!(p.choose(&ctx(&b, 6)).is_err());
+        p.fallback = Some(0);
+        assert_eq!(p.choose(&ctx(&b, 6)).expect("fallback"), 0);
+    }
+}

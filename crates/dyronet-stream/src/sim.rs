@@ -1,0 +1,673 @@
+//! Streaming simulation from cached detections (SPEC §6.3, regimes 2 and 3), and the real-time
+//! loop (regime 1) over any [`Clock`].
+//!
+//! [`simulate`] walks every sequence of the annotations in order with a [`SimClock`], asks the
+//! [`Policy`] for a branch per candidate frame, applies the [`Schedule`], draws the branch's
+//! runtime and emits the branch's cached detections of the input frame. The result is the
+//! streaming results file that `dyronet_eval::stream` scores, plus a per-frame trace.
+
+use dyronet_data::{CocoGt, SequenceOutputs, StreamResults};
+use serde::Serialize;
+
+use crate::cache::DetectionCache;
+use crate::clock::{Clock, SimClock};
+use crate::policy::{FrameContext, FrameFeatures, Policy};
+use crate::runtime::{RuntimeModel, RuntimeSampler};
+use crate::schedule::Schedule;
+use crate::StreamError;
+
+/// One branch of the model bank: its cached per-frame detections and its runtime model.
+#[derive(Debug, Clone)]
+pub struct Branch {
+    pub name: String,
+    pub detections: DetectionCache,
+    pub runtime: RuntimeModel,
+}
+
+/// Simulation parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct SimOptions {
+    /// Frame rate of the stream (Argoverse-HD: 30).
+    pub fps: f64,
+    pub schedule: Schedule,
+}
+
+impl Default for SimOptions {
+    fn default() -> Self {
+        Self {
+            fps: 30.0,
+            schedule: Schedule::latest(),
+        }
+    }
+}
+
+/// What happened to a candidate frame.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Outcome {
+    /// Processed; its output is in the results.
+    Emitted,
+    /// Skipped by the dynamic (shrinking-tail) rule.
+    SkippedDynamic,
+    /// Skipped by the det-stride rule.
+    SkippedStride,
+    /// Processed, but it would finish at or after the end of the stream: discarded (its runtime
+    /// draw is consumed all the same) and the sequence ends.
+    OverRan,
+}
+
+/// One candidate frame of the trace.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Step {
+    pub frame: usize,
+    /// The branch the policy chose.
+    pub branch: usize,
+    /// Clock when the frame was considered (single GPU) or started (infinite GPUs).
+    pub start_s: f64,
+    /// Drawn runtime, for processed frames.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub runtime_s: Option<f64>,
+    /// Completion time, for processed frames.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub finish_s: Option<f64>,
+    pub outcome: Outcome,
+}
+
+/// The trace of one sequence.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SequenceTrace {
+    pub sequence: String,
+    pub n_frames: usize,
+    pub steps: Vec<Step>,
+}
+
+/// The outcome of [`simulate`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Simulation {
+    pub branches: Vec<String>,
+    pub policy: String,
+    pub options: SimOptions,
+    /// The streaming results file (timestamps, input_fidx, runtime, results per sequence).
+    #[serde(skip)]
+    pub results: StreamResults,
+    /// Per sequence, in annotation order.
+    pub traces: Vec<SequenceTrace>,
+    /// Runtime draws consumed per branch (including the over-running ones).
+    pub draws: Vec<usize>,
+}
+
+impl Simulation {
+    /// Emitted outputs per branch.
+    pub fn outputs_per_branch(&self) -> Vec<usize> {
+        let mut n = vec![0; self.branches.len()];
+        for s in self.traces.iter().flat_map(|t| &t.steps) {
+            if s.outcome == Outcome::Emitted {
+                n[s.branch] += 1;
+            }
+        }
+        n
+    }
+
+    /// Total emitted outputs.
+    pub fn outputs(&self) -> usize {
+        self.outputs_per_branch().iter().sum()
+    }
+
+    /// Mean runtime of the emitted outputs, seconds (None without outputs).
+    pub fn mean_runtime_s(&self) -> Option<f64> {
+        let r: Vec<f64> = self
+            .traces
+            .iter()
+            .flat_map(|t| &t.steps)
+            .filter(|s| s.outcome == Outcome::Emitted)
+            .filter_map(|s| s.runtime_s)
+            .collect();
+        (!r.is_empty()).then(|| r.iter().sum::<f64>() / r.len() as f64)
+    }
+}
+
+fn check_options(opts: &SimOptions) -> Result<(), StreamError> {
+    if !(opts.fps.is_finite() && opts.fps > 0.0) {
+        return Err(StreamError::invalid(format!(
+            "fps must be finite and > 0, got {}",
+            opts.fps
+        )));
+    }
+    if let Schedule::SingleGpu { det_stride: 0, .. } = opts.schedule {
+        return Err(StreamError::invalid("det_stride must be >= 1"));
+    }
+    Ok(())
+}
+
+/// Mutable state shared by the sequences of one simulation.
+struct Run<'a> {
+    branches: &'a [Branch],
+    names: Vec<String>,
+    means: Vec<f64>,
+    samplers: Vec<RuntimeSampler>,
+    policy: &'a mut dyn Policy,
+    features: &'a dyn FrameFeatures,
+    fps: f64,
+}
+
+/// The frame being considered, for the policy and the trace.
+struct Candidate<'s> {
+    sid: usize,
+    seq: &'s str,
+    n: usize,
+    image_ids: &'s [i64],
+}
+
+impl Run<'_> {
+    fn choose(
+        &mut self,
+        c: &Candidate<'_>,
+        k: usize,
+        time_s: f64,
+        previous: Option<(usize, usize)>,
+    ) -> Result<usize, StreamError> {
+        let image_id = c.image_ids[k];
+        let ctx = FrameContext {
+            sequence_index: c.sid,
+            sequence: c.seq,
+            frame: k,
+            n_frames: c.n,
+            image_id,
+            time_s,
+            previous,
+            features: self.features.features(image_id),
+            branches: &self.names,
+        };
+        let b = self.policy.choose(&ctx)?;
+        if b >= self.branches.len() {
+            return Err(StreamError::Policy {
+                policy: self.policy.name(),
+                message: format!(
+                    "chose branch {b} for sequence \"{}\" frame {k}, but there are only {} branches",
+                    c.seq,
+                    self.branches.len()
+                ),
+            });
+        }
+        Ok(b)
+    }
+
+    fn draw(&mut self, b: usize) -> Result<f64, StreamError> {
+        let s = &mut self.samplers[b];
+        s.draw().ok_or_else(|| StreamError::Runtime {
+            branch: self.names[b].clone(),
+            message: format!(
+                "the runtime sequence is used up after {} draws",
+                s.draws()
+            ),
+        })
+    }
+
+    /// `sAP:det/srt_det.py`, one sequence, in the toolkit's exact order of f64 operations.
+    fn single_gpu(
+        &mut self,
+        c: &Candidate<'_>,
+        det_stride: usize,
+        dynamic: bool,
+    ) -> Result<Vec<Step>, StreamError> {
+        let fps = self.fps;
+        let t_total = c.n as f64 / fps;
+        let mut clock = SimClock::new();
+        let mut steps = Vec::new();
+        let mut last: Option<usize> = None;
+        let mut previous: Option<(usize, usize)> = None;
+        let mut cnt = 0usize;
+        loop {
+            let t = clock.now();
+            if t >= t_total {
+                break;
+            }
+            let fc = t * fps;
+            let mut k = fc.floor() as usize;
+            if last == Some(k) {
+                // Faster than a frame: idle until the next one arrives (fc keeps its value).
+                k += 1;
+                if k >= c.n {
+                    break;
+                }
+                clock.wait_until(k as f64 / fps);
+            }
+            if k >= c.n {
+                // fc rounded up to n just before the end of the stream (upstream would index
+                // past the sequence here).
+                break;
+            }
+            last = Some(k);
+            let start_s = clock.now();
+            let b = self.choose(c, k, start_s, previous)?;
+            let skip = |outcome| Step {
+                frame: k,
+                branch: b,
+                start_s,
+                runtime_s: None,
+                finish_s: None,
+                outcome,
+            };
+            if dynamic {
+                let rho = self.means[b] * fps;
+                if rho > 1.0 && rho < ((fc - k as f64) + rho).floor() {
+                    steps.push(skip(Outcome::SkippedDynamic));
+                    continue;
+                }
+            }
+            if cnt % det_stride == 0 {
+                cnt = 1;
+            } else {
+                cnt += 1;
+                steps.push(skip(Outcome::SkippedStride));
+                continue;
+            }
+            let r = self.draw(b)?;
+            clock.spend(r);
+            let finish = clock.now();
+            let over = finish >= t_total;
+            steps.push(Step {
+                frame: k,
+                branch: b,
+                start_s,
+                runtime_s: Some(r),
+                finish_s: Some(finish),
+                outcome: if over {
+                    Outcome::OverRan
+                } else {
+                    Outcome::Emitted
+                },
+            });
+            if over {
+                break;
+            }
+            previous = Some((k, b));
+        }
+        Ok(steps)
+    }
+
+    /// `sAP:det/srt_det_inf.py`, one sequence: frame ii starts at ii / fps and finishes at
+    /// ii / fps + r_ii. Steps are in frame order; outputs are ordered by finishing time.
+    fn infinite_gpu(&mut self, c: &Candidate<'_>) -> Result<Vec<Step>, StreamError> {
+        let mut steps = Vec::with_capacity(c.n);
+        let mut previous = None;
+        for ii in 0..c.n {
+            let start = ii as f64 / self.fps;
+            let b = self.choose(c, ii, start, previous)?;
+            let r = self.draw(b)?;
+            steps.push(Step {
+                frame: ii,
+                branch: b,
+                start_s: start,
+                runtime_s: Some(r),
+                finish_s: Some(start + r),
+                outcome: Outcome::Emitted,
+            });
+            previous = Some((ii, b));
+        }
+        Ok(steps)
+    }
+}
+
+/// Simulate a streaming run over every sequence of `gt` (in `sequences` order) from the cached
+/// detections of `branches`, choosing a branch per candidate frame with `policy`.
+///
+/// Runtime draws continue across sequences (one per processed frame, the over-running one
+/// included), as the toolkit's global random state does.
+pub fn simulate(
+    gt: &CocoGt,
+    branches: &[Branch],
+    policy: &mut dyn Policy,
+    features: &dyn FrameFeatures,
+    opts: &SimOptions,
+) -> Result<Simulation, StreamError> {
+    check_options(opts)?;
+    if branches.is_empty() {
+        return Err(StreamError::invalid("no branches to simulate"));
+    }
+    for b in branches {
+        b.runtime.validate(&b.name)?;
+    }
+    let frames = gt.frames_by_sequence("annotations")?;
+    let seqs = gt.sequences.clone().unwrap_or_default();
+    let mut run = Run {
+        branches,
+        names: branches.iter().map(|b| b.name.clone()).collect(),
+        means: branches.iter().map(|b| b.runtime.mean_s()).collect(),
+        samplers: branches.iter().map(|b| b.runtime.sampler()).collect(),
+        policy,
+        features,
+        fps: opts.fps,
+    };
+    let mut results = StreamResults::new();
+    let mut traces = Vec::with_capacity(seqs.len());
+    for (sid, seq) in seqs.iter().enumerate() {
+        let image_ids: Vec<i64> = frames[sid].iter().map(|&i| gt.images[i].id).collect();
+        let c = Candidate {
+            sid,
+            seq,
+            n: image_ids.len(),
+            image_ids: &image_ids,
+        };
+        run.policy.start_sequence(sid, seq, c.n);
+        let steps = match opts.schedule {
+            Schedule::SingleGpu {
+                det_stride,
+                dynamic,
+            } => run.single_gpu(&c, det_stride, dynamic)?,
+            Schedule::InfiniteGpu => run.infinite_gpu(&c)?,
+        };
+        let mut emitted: Vec<&Step> = steps
+            .iter()
+            .filter(|s| s.outcome == Outcome::Emitted)
+            .collect();
+        // Stable: equal finishing times keep frame order (upstream's argsort is unstable).
+        emitted.sort_by(|a, b| a.finish_s.partial_cmp(&b.finish_s).expect("finite times"));
+        let out = SequenceOutputs {
+            timestamps: emitted.iter().filter_map(|s| s.finish_s).collect(),
+            input_fidx: emitted.iter().map(|s| s.frame as i64).collect(),
+            runtime: Some(emitted.iter().filter_map(|s| s.runtime_s).collect()),
+            results: emitted
+                .iter()
+                .map(|s| branches[s.branch].detections.output(image_ids[s.frame]))
+                .collect(),
+        };
+        results.insert(seq.clone(), out);
+        traces.push(SequenceTrace {
+            sequence: seq.clone(),
+            n_frames: c.n,
+            steps,
+        });
+    }
+    Ok(Simulation {
+        branches: run.names,
+        policy: run.policy.name(),
+        options: *opts,
+        results,
+        traces,
+        draws: run.samplers.iter().map(RuntimeSampler::draws).collect(),
+    })
+}
+
+/// Options of the real-time loop.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct RealtimeOptions {
+    pub fps: f64,
+    /// Process every `det_stride`-th candidate frame.
+    pub det_stride: usize,
+    /// The real-time dynamic rule: skip frame k when the fractional frame position
+    /// elapsed·fps − k exceeds 0.5 (SPEC §6.3 (1).3; differs from the simulator's rule).
+    pub dynamic: bool,
+}
+
+impl Default for RealtimeOptions {
+    fn default() -> Self {
+        Self {
+            fps: 30.0,
+            det_stride: 1,
+            dynamic: false,
+        }
+    }
+}
+
+/// One output of [`run_realtime`].
+#[derive(Debug, Clone, PartialEq)]
+pub struct Timed<R> {
+    /// Completion time, seconds since the sequence started.
+    pub timestamp_s: f64,
+    pub input_fidx: usize,
+    /// Completion − the clock reading that started this iteration.
+    pub runtime_s: f64,
+    pub output: R,
+}
+
+/// The real-time loop of `sAP:det/rt_det.py` for one sequence of `n_frames` (frames preloaded by
+/// the caller): restart the clock, and repeatedly take the latest available frame k =
+/// ⌊elapsed·fps⌋, waiting for the next frame when k was already processed, and `process` it.
+/// `process` does the work; with a [`crate::WallClock`] the time passes by itself, with a
+/// [`SimClock`] it must call [`Clock::spend`]. Outputs that complete at or after n / fps are
+/// dropped and end the sequence.
+pub fn run_realtime<C: Clock, R, E>(
+    clock: &mut C,
+    n_frames: usize,
+    opts: &RealtimeOptions,
+    mut process: impl FnMut(&mut C, usize) -> Result<R, E>,
+) -> Result<Vec<Timed<R>>, E> {
+    let fps = opts.fps;
+    let stride = opts.det_stride.max(1);
+    let t_total = n_frames as f64 / fps;
+    let mut out = Vec::new();
+    let mut last: Option<usize> = None;
+    let mut cnt = 0usize;
+    clock.restart();
+    loop {
+        let mut start = clock.now();
+        if start >= t_total {
+            break;
+        }
+        let mut k = (start * fps).floor() as usize;
+        if let Some(l) = last {
+            if k <= l {
+                // The toolkit busy-waits, re-reading the clock, until the next frame arrives.
+                if l + 1 >= n_frames {
+                    break;
+                }
+                clock.wait_until((l + 1) as f64 / fps);
+                start = clock.now();
+                if start >= t_total {
+                    break;
+                }
+                k = ((start * fps).floor() as usize).max(l + 1);
+            }
+        }
+        if k >= n_frames {
+            break;
+        }
+        last = Some(k);
+        if opts.dynamic && start * fps - k as f64 > 0.5 {
+            continue;
+        }
+        if cnt % stride == 0 {
+            cnt = 1;
+        } else {
+            cnt += 1;
+            continue;
+        }
+        let output = process(clock, k)?;
+        let done = clock.now();
+        if done >= t_total {
+            break;
+        }
+        out.push(Timed {
+            timestamp_s: done,
+            input_fidx: k,
+            runtime_s: done - start,
+            output,
+        });
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::policy::{FixedPolicy, FnPolicy, NoFeatures};
+
+    fn gt(frames: &[usize]) -> CocoGt {
+        let mut images = Vec::new();
+        let mut id = 0;
+        for (sid, &n) in frames.iter().enumerate() {
+            for fid in 0..n {
+                images.push(serde_json::json!({"id": id, "sid": sid, "fid": fid, "width": 100, "height": 100}));
+                id += 1;
+            }
+        }
+        let v = serde_json::json!({
+            "images": images, "annotations": [], "categories": [{"id": 0, "name": "car"}],
+            "sequences": (0..frames.len()).map(|i| format!("s{i}")).collect::<Vec<_>>(),
+        });
+        CocoGt::from_json_str("test", &v.to_string()).expect("gt")
+    }
+
+    fn branch(name: &str, rt: RuntimeModel) -> Branch {
+        Branch {
+            name: name.into(),
+            detections: DetectionCache::default(),
+            runtime: rt,
+        }
+    }
+
+    #[test]
+    fn boundary_case_of_the_spec() {
+        // 0.1 s per frame: outputs at 0.1, 0.2, 0.30000000000000004 on frames 0, 3, 6.
+        let g = gt(&[12]);
+        let s = simulate(
+            &g,
+            &[branch("a", RuntimeModel::constant(0.1))],
+            &mut FixedPolicy(0),
+            &NoFeatures,
+            &SimOptions::default(),
+        )
+        .expect("sim");
+        let o = &s.results["s0"];
+        assert_eq!(o.timestamps, vec![0.1, 0.2, 0.1 + 0.1 + 0.1]);
+        assert_eq!(o.input_fidx, vec![0, 3, 6]);
+        // The fourth draw (frame 9, finishing at 0.4 = 12/30) over-runs and is consumed.
+        assert_eq!(s.draws, vec![4]);
+        assert_eq!(s.traces[0].steps.last().map(|st| st.outcome), Some(Outcome::OverRan));
+    }
+
+    #[test]
+    fn fast_detector_idles_and_processes_every_frame() {
+        let g = gt(&[5, 3]);
+        let s = simulate(
+            &g,
+            &[branch("a", RuntimeModel::constant(0.01))],
+            &mut FixedPolicy(0),
+            &NoFeatures,
+            &SimOptions::default(),
+        )
+        .expect("sim");
+        assert_eq!(s.results["s0"].input_fidx, vec![0, 1, 2, 3, 4]);
+        assert_eq!(s.results["s1"].input_fidx, vec![0, 1, 2]);
+        assert_eq!(s.results["s0"].timestamps[1], 1.0 / 30.0 + 0.01);
+    }
+
+    #[test]
+    fn policy_sees_previous_processed_frame_and_branch_runtimes_apply() {
+        let g = gt(&[30]);
+        let mut seen = Vec::new();
+        let mut p = FnPolicy::new("alternate", |c: &FrameContext<'_>| {
+            seen.push(c.previous);
+            c.frame % 2
+        });
+        let s = simulate(
+            &g,
+            &[
+                branch("fast", RuntimeModel::constant(0.01)),
+                branch("slow", RuntimeModel::constant(0.05)),
+            ],
+            &mut p,
+            &NoFeatures,
+            &SimOptions::default(),
+        )
+        .expect("sim");
+        let o = &s.results["s0"];
+        // frame 0 fast (idle to 1), frame 1 slow: 1/30 + 0.05 = 2.5 frames -> next is frame 2.
+        assert_eq!(&o.input_fidx[..3], &[0, 1, 2]);
+        assert_eq!(o.runtime.as_ref().expect("rt")[..2], [0.01, 0.05]);
+        assert_eq!(seen[0], None);
+        assert_eq!(seen[1], Some((0, 0)));
+        assert_eq!(seen[2], Some((1, 1)));
+        assert_eq!(s.outputs_per_branch().iter().sum::<usize>(), o.timestamps.len());
+    }
+
+    #[test]
+    fn bad_policy_and_options_are_errors() {
+        let g = gt(&[3]);
+        let b = [branch("a", RuntimeModel::constant(0.01))];
+        let e = simulate(&g, &b, &mut FixedPolicy(2), &NoFeatures, &SimOptions::default())
+            .expect_err("index");
+        assert!(e.to_string().contains("only 1 branches"), "{e}");
+        let opts = SimOptions {
+            fps: 0.0,
+            ..SimOptions::default()
+        };
+        assert!(simulate(&g, &b, &mut FixedPolicy(0), &NoFeatures, &opts).is_err());
+        let e = simulate(
+            &g,
+            &[branch("a", RuntimeModel::sequence(vec![0.01]))],
+            &mut FixedPolicy(0),
+            &NoFeatures,
+            &SimOptions::default(),
+        )
+        .expect_err("used up");
+        assert!(e.to_string().contains("used up after 1 draws"), "{e}");
+    }
+
+    #[test]
+    fn infinite_gpu_sorts_by_finish_time_stably() {
+        let g = gt(&[3]);
+        let run = |rts: Vec<f64>| {
+            let s = simulate(
+                &g,
+                &[branch("a", RuntimeModel::sequence(rts))],
+                &mut FixedPolicy(0),
+                &NoFeatures,
+                &SimOptions {
+                    fps: 1.0,
+                    schedule: Schedule::InfiniteGpu,
+                },
+            )
+            .expect("sim");
+            let o = s.results["s0"].clone();
+            (o.input_fidx, o.timestamps)
+        };
+        assert_eq!(run(vec![3.0, 1.0, 0.5]), (vec![1, 2, 0], vec![2.0, 2.5, 3.0]));
+        // Frames 0 and 1 both finish at 2.0: frame order is kept.
+        assert_eq!(run(vec![2.0, 1.0, 0.5]), (vec![0, 1, 2], vec![2.0, 2.0, 2.5]));
+    }
+
+    #[test]
+    fn realtime_loop_on_the_simulated_clock_matches_the_simulator() {
+        for rt in [0.01, 0.05, 0.1, 1.0 / 30.0] {
+            let g = gt(&[40]);
+            let s = simulate(
+                &g,
+                &[branch("a", RuntimeModel::constant(rt))],
+                &mut FixedPolicy(0),
+                &NoFeatures,
+                &SimOptions::default(),
+            )
+            .expect("sim");
+            let mut clock = SimClock::new();
+            let out = run_realtime(&mut clock, 40, &RealtimeOptions::default(), |c, _k| {
+                c.spend(rt);
+                Ok::<(), StreamError>(())
+            })
+            .expect("rt");
+            let ts: Vec<f64> = out.iter().map(|o| o.timestamp_s).collect();
+            let k: Vec<i64> = out.iter().map(|o| o.input_fidx as i64).collect();
+            assert_eq!(ts, s.results["s0"].timestamps, "runtime {rt}");
+            assert_eq!(k, s.results["s0"].input_fidx, "runtime {rt}");
+        }
+    }
+
+    #[test]
+    fn realtime_dynamic_rule_skips_late_frames() {
+        // 0.06 s = 1.8 frames: frame 0 finishes 0.8 into frame 1, so frame 1 is skipped and the
+        // detector waits for frame 2.
+        let mut clock = SimClock::new();
+        let opts = RealtimeOptions {
+            dynamic: true,
+            ..RealtimeOptions::default()
+        };
+        let out = run_realtime(&mut clock, 10, &opts, |c, _| {
+            c.spend(0.06);
+            Ok::<(), StreamError>(())
+        })
+        .expect("rt");
+        assert_eq!(out[0].input_fidx, 0);
+        assert_eq!(out[1].input_fidx, 2);
+    }
+}
