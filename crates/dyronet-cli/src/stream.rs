@@ -9,13 +9,23 @@ use dyronet_data::CocoGt;
 use dyronet_eval::stream::StreamOptions;
 use dyronet_stream::runtime::samples_from_file;
 use dyronet_stream::{
-    simulate, Branch, DetectionCache, FixedPolicy, NoFeatures, Policy, RandomPolicy,
-    RuntimeModel, Schedule, SimOptions, TablePolicy,
+    simulate, Branch, DetectionCache, FixedPolicy, NoFeatures, Policy, RandomPolicy, RuntimeModel,
+    Schedule, SimOptions, TablePolicy,
 };
 use serde_json::{json, Value};
 
 use crate::eval::{print_assoc, stream_eval};
 use crate::report::{print_summary, write_json};
+
+const EXAMPLES: &str = "Examples:
+  # one detector at a constant 50 ms, scored at once
+  dyronet stream simulate --annotations val.json --dets yolox=dets.json --runtime 0.05 \\
+      --out results.json --evaluate
+  # two branches, one with a measured latency profile, random routing, dynamic scheduling
+  dyronet stream simulate --annotations val.json --dets s=s.json --dets l=l.json \\
+      --runtime s=0.021 --runtime l=profile.json --strategy random:1 --scheduler dynamic \\
+      --out results.json
+  dyronet eval stream --annotations val.json --results results.json";
 
 #[derive(Debug, Subcommand)]
 pub enum StreamCommand {
@@ -29,11 +39,7 @@ pub enum StreamCommand {
     /// strategy picks a branch, the scheduler decides whether it runs, the branch's runtime is
     /// drawn, and the output (that branch's detections of that frame) is stamped with its
     /// completion time. The output file is what `dyronet eval stream` scores.
-    ///
-    /// Example (two branches, a measured latency profile, random routing):
-    ///   dyronet stream simulate --annotations val.json --dets s=s.json --dets l=l.json
-    ///     --runtime s=0.021 --runtime l=profile.json --strategy random --out results.json
-    ///     --evaluate
+    #[command(after_long_help = EXAMPLES)]
     Simulate(SimulateArgs),
 }
 
@@ -52,7 +58,11 @@ pub struct SimulateArgs {
     /// seconds, {"samples_s": [...]}, {"branches": {NAME: ...}} (a latency profile) or a
     /// streaming results file (its measured "runtime" lists). Without "NAME=" the model applies
     /// to every branch that has no model of its own.
-    #[arg(long = "runtime", value_name = "[NAME=]SECONDS|PROFILE.json", required = true)]
+    #[arg(
+        long = "runtime",
+        value_name = "[NAME=]SECONDS|PROFILE.json",
+        required = true
+    )]
     pub runtime: Vec<String>,
     /// Divide every runtime by this (1.25 = 25 % faster hardware), as the toolkit's
     /// --perf-factor.
@@ -91,7 +101,12 @@ pub struct SimulateArgs {
     #[arg(long)]
     pub evaluate: bool,
     /// Query offset of --evaluate in frames (-1 removes the one-frame lag).
-    #[arg(long, default_value_t = 0.0, allow_negative_numbers = true, requires = "evaluate")]
+    #[arg(
+        long,
+        default_value_t = 0.0,
+        allow_negative_numbers = true,
+        requires = "evaluate"
+    )]
     pub eta: f64,
 }
 
@@ -154,9 +169,9 @@ fn build_policy(spec: Option<&str>, names: &[String]) -> anyhow::Result<Box<dyn 
         return Ok(Box::new(RandomPolicy::new(0)));
     }
     if let Some(s) = spec.strip_prefix("random:") {
-        let seed = s
-            .parse::<u32>()
-            .with_context(|| format!("--strategy {spec}: the seed must be an integer in 0..2^32"))?;
+        let seed = s.parse::<u32>().with_context(|| {
+            format!("--strategy {spec}: the seed must be an integer in 0..2^32")
+        })?;
         return Ok(Box::new(RandomPolicy::new(seed)));
     }
     if let Some(f) = spec.strip_prefix("table:") {
@@ -233,12 +248,19 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
     }
     let mut branches = Vec::new();
     for (i, (name, cache)) in names.iter().zip(caches).enumerate() {
-        let spec = specs
-            .get(name)
-            .or(default_spec.as_ref())
-            .with_context(|| format!("branch \"{name}\" has no --runtime (give {name}=SECONDS or {name}=PROFILE.json)"))?;
-        let model = runtime_model(spec, name, a.seed.wrapping_add(i as u32), a.replay_runtimes, a.perf_factor)
-            .with_context(|| format!("runtime of branch \"{name}\""))?;
+        let spec = specs.get(name).or(default_spec.as_ref()).with_context(|| {
+            format!(
+                "branch \"{name}\" has no --runtime (give {name}=SECONDS or {name}=PROFILE.json)"
+            )
+        })?;
+        let model = runtime_model(
+            spec,
+            name,
+            a.seed.wrapping_add(i as u32),
+            a.replay_runtimes,
+            a.perf_factor,
+        )
+        .with_context(|| format!("runtime of branch \"{name}\""))?;
         eprintln!(
             "branch {name}: runtime {} (mean {:.2} ms)",
             model.describe(),
@@ -251,6 +273,10 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
         });
     }
     let mut policy = build_policy(a.strategy.as_deref(), &names)?;
+    let strategy = a
+        .strategy
+        .clone()
+        .unwrap_or_else(|| format!("fixed:{}", names[0]));
     let opts = SimOptions {
         fps: a.fps,
         schedule: a.scheduler,
@@ -263,7 +289,7 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
         sim.traces.len(),
         a.fps,
         a.scheduler,
-        sim.policy
+        strategy
     );
     println!(
         "outputs {}  mean runtime {}",
@@ -306,7 +332,11 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
             &a.out.display().to_string(),
         )?;
         println!();
-        print_summary("streaming AP (sAP) of the simulated run", &ev.summary, &gt.category_names());
+        print_summary(
+            "streaming AP (sAP) of the simulated run",
+            &ev.summary,
+            &gt.category_names(),
+        );
         print_assoc(&ev);
     }
     Ok(())

@@ -344,6 +344,8 @@ fn help_snapshots() {
         ("data-check", vec!["data", "check", "--help"]),
         ("data-synth", vec!["data", "synth", "--help"]),
         ("data-preview", vec!["data", "preview", "--help"]),
+        ("stream", vec!["stream", "--help"]),
+        ("stream-simulate", vec!["stream", "simulate", "--help"]),
     ] {
         let o = dyronet(&args);
         assert!(o.status.success());
@@ -570,4 +572,137 @@ fn detect_on_a_synthetic_split_feeds_eval() {
         "{}",
         stderr(&o)
     );
+}
+
+/// `stream simulate` on the streaming_sim fixture: the constant-runtime run is byte-for-byte the
+/// upstream results file of the matching streaming_sap case and `eval stream` scores it as
+/// upstream; an empirical profile with the upstream seed reproduces the upstream dynamic schedule.
+#[test]
+fn stream_simulate_reproduces_upstream_and_feeds_eval() {
+    let dir = tmpdir("simulate");
+    let sim = fixtures::root().join("streaming_sim/stream1");
+    let ann = sim.join("annotations.json").display().to_string();
+    let dets = format!("det={}", sim.join("offline_dets.json").display());
+    let out = dir.join("results.json");
+    let o = dyronet(&[
+        "stream",
+        "simulate",
+        "--annotations",
+        &ann,
+        "--dets",
+        &dets,
+        "--runtime",
+        "0.1",
+        "--out",
+        &out.display().to_string(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(stdout(&o).contains("outputs 150"), "{}", stdout(&o));
+    let case = fixtures::root().join("streaming_sap/stream1_rt0.1");
+    assert_eq!(read_json(&out), read_json(&case.join("results.json")));
+    let ev = dir.join("ev.json");
+    let o = dyronet(&[
+        "eval",
+        "stream",
+        "--annotations",
+        &ann,
+        "--results",
+        &out.display().to_string(),
+        "--json",
+        &ev.display().to_string(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (got, want) = (read_json(&ev), read_json(&case.join("expected.json")));
+    assert_eq!(got["assoc"], want["assoc"]);
+    for i in 0..12 {
+        let (g, w) = (
+            got["stats"][i].as_f64().expect("f"),
+            want["stats"][i].as_f64().expect("f"),
+        );
+        assert!((g - w).abs() <= 1e-12, "stat {i}: {g} vs {w}");
+    }
+
+    let schedules = read_json(&sim.join("schedules.json"));
+    let sc = schedules["schedules"]
+        .as_array()
+        .expect("schedules")
+        .iter()
+        .find(|s| s["name"] == "empirical_seed3_dynamic")
+        .expect("empirical_seed3_dynamic schedule");
+    let profile = write(
+        &dir,
+        "profile.json",
+        &serde_json::json!({"samples_s": sc["runtime"]["empirical_samples"]}).to_string(),
+    );
+    let trace = dir.join("trace.json");
+    let o = dyronet(&[
+        "stream",
+        "simulate",
+        "--annotations",
+        &ann,
+        "--dets",
+        &dets,
+        "--runtime",
+        &format!("det={profile}"),
+        "--seed",
+        "3",
+        "--scheduler",
+        "dynamic",
+        "--out",
+        &out.display().to_string(),
+        "--trace",
+        &trace.display().to_string(),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let got = read_json(&out);
+    for (seq, e) in sc["expected"]["sequences"].as_object().expect("sequences") {
+        for key in ["timestamps", "input_fidx", "runtime"] {
+            assert_eq!(got[seq][key], e[key], "{seq} {key}");
+        }
+    }
+    let t = read_json(&trace);
+    assert_eq!(
+        t["draws"][0].as_u64(),
+        Some(sc["runtime"]["sequence"].as_array().expect("seq").len() as u64)
+    );
+}
+
+#[test]
+fn stream_simulate_rejects_bad_arguments() {
+    let dir = tmpdir("simulate-bad");
+    let sim = fixtures::root().join("streaming_sim/stream1");
+    let ann = sim.join("annotations.json").display().to_string();
+    let dets = format!("det={}", sim.join("offline_dets.json").display());
+    let out = dir.join("r.json").display().to_string();
+    for (args, msg) in [
+        (vec!["--runtime", "other=0.1"], "no branch \"other\""),
+        (
+            vec!["--runtime", "0.1", "--strategy", "fixed:x"],
+            "no branch \"x\"",
+        ),
+        (vec!["--runtime", "0"], "not a positive finite number"),
+        (
+            vec!["--runtime", "nofile.json"],
+            "neither a number of seconds nor an existing file",
+        ),
+        (
+            vec!["--runtime", "0.1", "--scheduler", "stride:0"],
+            "stride must be an integer >= 1",
+        ),
+    ] {
+        let mut a = vec![
+            "stream",
+            "simulate",
+            "--annotations",
+            &ann,
+            "--dets",
+            &dets,
+            "--out",
+            &out,
+        ];
+        a.extend(args);
+        let o = dyronet(&a);
+        assert!(!o.status.success(), "{a:?} should fail");
+        assert!(stderr(&o).contains(msg), "{a:?}: {}", stderr(&o));
+    }
 }

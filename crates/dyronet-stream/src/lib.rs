@@ -24,7 +24,10 @@ pub mod sim;
 
 pub use cache::DetectionCache;
 pub use clock::{Clock, SimClock, WallClock};
-pub use policy::{FixedPolicy, FnPolicy, FrameContext, FrameFeatures, NoFeatures, Policy, RandomPolicy, TablePolicy};
+pub use policy::{
+    FixedPolicy, FnPolicy, FrameContext, FrameFeatures, NoFeatures, Policy, RandomPolicy,
+    TablePolicy,
+};
 pub use runtime::{RuntimeModel, RuntimeSampler, RuntimeSource};
 pub use schedule::Schedule;
 pub use sim::{simulate, Branch, Outcome, SequenceTrace, SimOptions, Simulation, Step};

@@ -149,7 +149,9 @@ pub struct FnPolicy<F> {
 
 impl<F> std::fmt::Debug for FnPolicy<F> {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("FnPolicy").field("name", &self.name).finish_non_exhaustive()
+        f.debug_struct("FnPolicy")
+            .field("name", &self.name)
+            .finish_non_exhaustive()
     }
 }
 

@@ -21,7 +21,10 @@ use crate::StreamError;
 pub enum RuntimeSource {
     Const(f64),
     /// Drawn uniformly with replacement; `seed` seeds a numpy-compatible legacy `RandomState`.
-    Empirical { samples: Vec<f64>, seed: u32 },
+    Empirical {
+        samples: Vec<f64>,
+        seed: u32,
+    },
     /// Consumed in order, one per processed frame; running out is an error.
     Sequence(Vec<f64>),
 }
@@ -96,7 +99,9 @@ impl RuntimeModel {
         }
         if let Some(m) = self.mean_override {
             if !(m.is_finite() && m > 0.0) {
-                return err(format!("mean runtime {m} s is not a positive finite number"));
+                return err(format!(
+                    "mean runtime {m} s is not a positive finite number"
+                ));
             }
         }
         if let Some((i, v)) = values
@@ -204,7 +209,11 @@ impl RuntimeSampler {
 /// * a latency profile with one entry per branch: `{"branches": {"<branch>": <either above>}}`;
 /// * a streaming results file (`{"<seq>": {"timestamps": ..., "runtime": [...]}}`): the measured
 ///   `runtime` lists of all sequences, in sequence-name order.
-pub fn samples_from_json(value: &Value, branch: &str, origin: &str) -> Result<Vec<f64>, StreamError> {
+pub fn samples_from_json(
+    value: &Value,
+    branch: &str,
+    origin: &str,
+) -> Result<Vec<f64>, StreamError> {
     let bad = |m: String| StreamError::Invalid(format!("{origin}: {m}"));
     let numbers = |v: &Value, what: &str| -> Result<Vec<f64>, StreamError> {
         let arr = v
@@ -310,16 +319,22 @@ mod tests {
     #[test]
     fn sample_layouts() {
         let j = |s: &str| serde_json::from_str::<Value>(s).expect("json");
-        assert_eq!(samples_from_json(&j("[0.1, 0.2]"), "a", "f").expect("list"), vec![0.1, 0.2]);
         assert_eq!(
-            samples_from_json(&j(r#"{"samples_s": [0.3], "median_s": 0.3}"#), "a", "f").expect("obj"),
+            samples_from_json(&j("[0.1, 0.2]"), "a", "f").expect("list"),
+            vec![0.1, 0.2]
+        );
+        assert_eq!(
+            samples_from_json(&j(r#"{"samples_s": [0.3], "median_s": 0.3}"#), "a", "f")
+                .expect("obj"),
             vec![0.3]
         );
         assert_eq!(
-            samples_from_json(&j(r#"{"branches": {"a": [0.4], "b": [0.5]}}"#), "b", "f").expect("br"),
+            samples_from_json(&j(r#"{"branches": {"a": [0.4], "b": [0.5]}}"#), "b", "f")
+                .expect("br"),
             vec![0.5]
         );
-        let e = samples_from_json(&j(r#"{"branches": {"a": [0.4]}}"#), "c", "f").expect_err("missing");
+        let e =
+            samples_from_json(&j(r#"{"branches": {"a": [0.4]}}"#), "c", "f").expect_err("missing");
         assert!(e.to_string().contains("it has: a"), "{e}");
         assert_eq!(
             samples_from_json(

@@ -107,7 +107,13 @@ mod tests {
 
     #[test]
     fn parse_and_display_round_trip() {
-        for s in ["latest", "stride:3", "dynamic", "dynamic+stride:2", "infinite"] {
+        for s in [
+            "latest",
+            "stride:3",
+            "dynamic",
+            "dynamic+stride:2",
+            "infinite",
+        ] {
             let p: Schedule = s.parse().expect(s);
             assert_eq!(p.to_string(), s);
         }

@@ -196,10 +196,7 @@ impl Run<'_> {
         let s = &mut self.samplers[b];
         s.draw().ok_or_else(|| StreamError::Runtime {
             branch: self.names[b].clone(),
-            message: format!(
-                "the runtime sequence is used up after {} draws",
-                s.draws()
-            ),
+            message: format!("the runtime sequence is used up after {} draws", s.draws()),
         })
     }
 
@@ -534,7 +531,10 @@ mod tests {
         assert_eq!(o.input_fidx, vec![0, 3, 6]);
         // The fourth draw (frame 9, finishing at 0.4 = 12/30) over-runs and is consumed.
         assert_eq!(s.draws, vec![4]);
-        assert_eq!(s.traces[0].steps.last().map(|st| st.outcome), Some(Outcome::OverRan));
+        assert_eq!(
+            s.traces[0].steps.last().map(|st| st.outcome),
+            Some(Outcome::OverRan)
+        );
     }
 
     #[test]
@@ -579,15 +579,24 @@ mod tests {
         assert_eq!(seen[0], None);
         assert_eq!(seen[1], Some((0, 0)));
         assert_eq!(seen[2], Some((1, 1)));
-        assert_eq!(s.outputs_per_branch().iter().sum::<usize>(), o.timestamps.len());
+        assert_eq!(
+            s.outputs_per_branch().iter().sum::<usize>(),
+            o.timestamps.len()
+        );
     }
 
     #[test]
     fn bad_policy_and_options_are_errors() {
         let g = gt(&[3]);
         let b = [branch("a", RuntimeModel::constant(0.01))];
-        let e = simulate(&g, &b, &mut FixedPolicy(2), &NoFeatures, &SimOptions::default())
-            .expect_err("index");
+        let e = simulate(
+            &g,
+            &b,
+            &mut FixedPolicy(2),
+            &NoFeatures,
+            &SimOptions::default(),
+        )
+        .expect_err("index");
         assert!(e.to_string().contains("only 1 branches"), "{e}");
         let opts = SimOptions {
             fps: 0.0,
@@ -623,9 +632,15 @@ mod tests {
             let o = s.results["s0"].clone();
             (o.input_fidx, o.timestamps)
         };
-        assert_eq!(run(vec![3.0, 1.0, 0.5]), (vec![1, 2, 0], vec![2.0, 2.5, 3.0]));
+        assert_eq!(
+            run(vec![3.0, 1.0, 0.5]),
+            (vec![1, 2, 0], vec![2.0, 2.5, 3.0])
+        );
         // Frames 0 and 1 both finish at 2.0: frame order is kept.
-        assert_eq!(run(vec![2.0, 1.0, 0.5]), (vec![0, 1, 2], vec![2.0, 2.0, 2.5]));
+        assert_eq!(
+            run(vec![2.0, 1.0, 0.5]),
+            (vec![0, 1, 2], vec![2.0, 2.0, 2.5])
+        );
     }
 
     #[test]

@@ -89,7 +89,11 @@ fn runtime_models(sc: &Value) -> Vec<(&'static str, RuntimeModel)> {
 /// Exact comparison of two f64 lists; returns the max |difference| and records mismatches.
 fn exact(what: &str, got: &[f64], want: &[f64], fails: &mut Vec<String>) -> f64 {
     if got.len() != want.len() {
-        fails.push(format!("{what}: {} values, expected {}", got.len(), want.len()));
+        fails.push(format!(
+            "{what}: {} values, expected {}",
+            got.len(),
+            want.len()
+        ));
         return f64::INFINITY;
     }
     let mut max = 0.0f64;
@@ -111,7 +115,9 @@ fn stats_diff(what: &str, got: &[f64], want: &[f64], fails: &mut Vec<String>) ->
         .map(|(g, w)| (g - w).abs())
         .fold(0.0, f64::max);
     if d > TOL {
-        fails.push(format!("{what}: stats differ by {d:.3e}: {got:?} vs {want:?}"));
+        fails.push(format!(
+            "{what}: stats differ by {d:.3e}: {got:?} vs {want:?}"
+        ));
     }
     d
 }
@@ -129,8 +135,8 @@ fn sim_cases() -> Vec<Case> {
     dirs.iter()
         .map(|d| {
             let name = name_of(d);
-            let gt = CocoGt::read(&d.join("annotations.json"))
-                .unwrap_or_else(|e| panic!("{name}: {e}"));
+            let gt =
+                CocoGt::read(&d.join("annotations.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
             let cache = DetectionCache::read(&gt, &d.join("offline_dets.json"))
                 .unwrap_or_else(|e| panic!("{name}: {e}"));
             let index = CocoIndex::new(&gt).expect("index");
@@ -184,7 +190,10 @@ fn every_streaming_sim_schedule_matches_upstream_exactly() {
                 }
                 if let Some(eff) = sc["runtime"]["effective_value"].as_f64() {
                     if model.mean_s().to_bits() != eff.to_bits() {
-                        fails.push(format!("{what}: effective runtime {}, expected {eff}", model.mean_s()));
+                        fails.push(format!(
+                            "{what}: effective runtime {}, expected {eff}",
+                            model.mean_s()
+                        ));
                     }
                 }
                 let sim = simulate(
@@ -243,8 +252,16 @@ fn every_streaming_sim_schedule_matches_upstream_exactly() {
                     &mut fails,
                 ));
                 let a = &exp["sap_eta0"]["assoc"];
-                let want = (a["miss"].as_u64(), a["in_time"].as_u64(), a["mismatch"].as_i64());
-                let got = (Some(ev.assoc.miss), Some(ev.assoc.in_time), Some(ev.assoc.mismatch));
+                let want = (
+                    a["miss"].as_u64(),
+                    a["in_time"].as_u64(),
+                    a["mismatch"].as_i64(),
+                );
+                let got = (
+                    Some(ev.assoc.miss),
+                    Some(ev.assoc.in_time),
+                    Some(ev.assoc.mismatch),
+                );
                 if got != want {
                     fails.push(format!("{what}: assoc {got:?}, expected {want:?}"));
                 }
@@ -304,7 +321,8 @@ fn simulated_streaming_sap_cases_are_reproduced() {
             },
         )
         .unwrap_or_else(|e| panic!("{name}: {e}"));
-        let want = read_results(&dir.join("results.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
+        let want =
+            read_results(&dir.join("results.json")).unwrap_or_else(|e| panic!("{name}: {e}"));
         if sim.results != want {
             fails.push(format!(
                 "{name}: the simulated results differ from results.json"
@@ -322,17 +340,40 @@ fn simulated_streaming_sap_cases_are_reproduced() {
             &name,
         )
         .unwrap_or_else(|e| panic!("{name}: {e}"));
-        max_stat = max_stat.max(stats_diff(&name, &ev.stats, &f64s(&expected["stats"]), &mut fails));
+        max_stat = max_stat.max(stats_diff(
+            &name,
+            &ev.stats,
+            &f64s(&expected["stats"]),
+            &mut fails,
+        ));
         let a = &expected["assoc"];
-        let want = (a["miss"].as_u64(), a["in_time"].as_u64(), a["mismatch"].as_i64());
-        let got = (Some(ev.assoc.miss), Some(ev.assoc.in_time), Some(ev.assoc.mismatch));
+        let want = (
+            a["miss"].as_u64(),
+            a["in_time"].as_u64(),
+            a["mismatch"].as_i64(),
+        );
+        let got = (
+            Some(ev.assoc.miss),
+            Some(ev.assoc.in_time),
+            Some(ev.assoc.mismatch),
+        );
         if got != want {
             fails.push(format!("{name}: assoc {got:?}, expected {want:?}"));
         }
     }
-    assert!(n > 0, "no streaming_sap case with runtime_const under {}", fixtures::root().display());
-    assert!(fails.is_empty(), "{n} case(s), failures:\n{}", fails.join("\n"));
-    eprintln!("{n} simulated streaming_sap case(s) reproduced exactly, max |stat diff| {max_stat:e}");
+    assert!(
+        n > 0,
+        "no streaming_sap case with runtime_const under {}",
+        fixtures::root().display()
+    );
+    assert!(
+        fails.is_empty(),
+        "{n} case(s), failures:\n{}",
+        fails.join("\n")
+    );
+    eprintln!(
+        "{n} simulated streaming_sap case(s) reproduced exactly, max |stat diff| {max_stat:e}"
+    );
 }
 
 /// Zero latency (a runtime well under one frame) scored with eta = -1 equals the offline AP of
@@ -393,7 +434,12 @@ fn offline_detections_are_indexed_per_frame() {
         let o = case.cache.output(d.image_id);
         assert_eq!(
             o.bboxes_ltrb[0],
-            [d.bbox[0], d.bbox[1], d.bbox[0] + d.bbox[2], d.bbox[1] + d.bbox[3]]
+            [
+                d.bbox[0],
+                d.bbox[1],
+                d.bbox[0] + d.bbox[2],
+                d.bbox[1] + d.bbox[3]
+            ]
         );
         assert_eq!((o.scores[0], o.labels[0]), (d.score, d.category_id));
     }

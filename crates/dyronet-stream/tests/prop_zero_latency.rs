@@ -14,8 +14,14 @@ use serde_json::json;
 
 /// A box on a quarter-pixel grid, so that ltwh -> ltrb -> ltwh is exact in f64.
 fn grid_box() -> impl Strategy<Value = [f64; 4]> {
-    (0u32..3200, 0u32..2000, 4u32..800, 4u32..600)
-        .prop_map(|(x, y, w, h)| [x as f64 / 4.0, y as f64 / 4.0, w as f64 / 4.0, h as f64 / 4.0])
+    (0u32..3200, 0u32..2000, 4u32..800, 4u32..600).prop_map(|(x, y, w, h)| {
+        [
+            x as f64 / 4.0,
+            y as f64 / 4.0,
+            w as f64 / 4.0,
+            h as f64 / 4.0,
+        ]
+    })
 }
 
 #[derive(Debug, Clone)]
@@ -29,10 +35,8 @@ struct World {
 fn world() -> impl Strategy<Value = World> {
     proptest::collection::vec(1usize..20, 1..4).prop_flat_map(|frames| {
         let n: usize = frames.iter().sum();
-        let gt = proptest::collection::vec(
-            proptest::collection::vec((grid_box(), 0i64..3), 0..4),
-            n,
-        );
+        let gt =
+            proptest::collection::vec(proptest::collection::vec((grid_box(), 0i64..3), 0..4), n);
         let dets = proptest::collection::vec(
             proptest::collection::vec((grid_box(), 0i64..3, 1u32..100), 0..5),
             n,
@@ -42,7 +46,11 @@ fn world() -> impl Strategy<Value = World> {
             gt,
             dets: dets
                 .into_iter()
-                .map(|v| v.into_iter().map(|(b, c, s)| (b, c, s as f64 / 100.0)).collect())
+                .map(|v| {
+                    v.into_iter()
+                        .map(|(b, c, s)| (b, c, s as f64 / 100.0))
+                        .collect()
+                })
                 .collect(),
         })
     })
@@ -57,11 +65,18 @@ fn build(w: &World) -> (CocoGt, Vec<Detection>) {
         for fid in 0..n {
             images.push(json!({"id": id, "sid": sid, "fid": fid, "width": 1920, "height": 1200}));
             for (b, c) in &w.gt[id as usize] {
-                anns.push(json!({"id": anns.len() + 1, "image_id": id, "category_id": c,
-                                 "bbox": b, "area": b[2] * b[3], "iscrowd": 0}));
+                anns.push(
+                    json!({"id": anns.len() + 1, "image_id": id, "category_id": c,
+                                 "bbox": b, "area": b[2] * b[3], "iscrowd": 0}),
+                );
             }
             for &(b, c, s) in &w.dets[id as usize] {
-                dets.push(Detection { image_id: id, category_id: c, bbox: b, score: s });
+                dets.push(Detection {
+                    image_id: id,
+                    category_id: c,
+                    bbox: b,
+                    score: s,
+                });
             }
             id += 1;
         }
@@ -71,7 +86,10 @@ fn build(w: &World) -> (CocoGt, Vec<Detection>) {
         "categories": [{"id": 0, "name": "a"}, {"id": 1, "name": "b"}, {"id": 2, "name": "c"}],
         "sequences": (0..w.frames.len()).map(|i| format!("seq{i}")).collect::<Vec<_>>(),
     });
-    (CocoGt::from_json_str("prop", &v.to_string()).expect("gt"), dets)
+    (
+        CocoGt::from_json_str("prop", &v.to_string()).expect("gt"),
+        dets,
+    )
 }
 
 proptest! {
