@@ -252,7 +252,7 @@ impl Run<'_> {
                     continue;
                 }
             }
-            if cnt % det_stride == 0 {
+            if cnt.is_multiple_of(det_stride) {
                 cnt = 1;
             } else {
                 cnt += 1;
@@ -464,7 +464,7 @@ pub fn run_realtime<C: Clock, R, E>(
         if opts.dynamic && start * fps - k as f64 > 0.5 {
             continue;
         }
-        if cnt % stride == 0 {
+        if cnt.is_multiple_of(stride) {
             cnt = 1;
         } else {
             cnt += 1;
