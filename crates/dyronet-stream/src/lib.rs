@@ -30,7 +30,10 @@ pub use policy::{
 };
 pub use runtime::{RuntimeModel, RuntimeSampler, RuntimeSource};
 pub use schedule::Schedule;
-pub use sim::{simulate, Branch, Outcome, SequenceTrace, SimOptions, Simulation, Step};
+pub use sim::{
+    run_realtime, simulate, Branch, Outcome, RealtimeOptions, SequenceTrace, SimOptions,
+    Simulation, Step, Timed,
+};
 
 /// Every way building or running a streaming simulation can fail.
 #[derive(Debug, thiserror::Error)]

@@ -586,6 +586,88 @@ mod tests {
     }
 
     #[test]
+    fn outputs_carry_the_chosen_branch_detections_of_the_input_frame() {
+        let g = gt(&[20]);
+        // Branch b detects one box per image with label b and score = image id / 100.
+        let cache = |label: i64| {
+            let dets: Vec<dyronet_data::Detection> = g
+                .images
+                .iter()
+                .map(|im| dyronet_data::Detection {
+                    image_id: im.id,
+                    category_id: label,
+                    bbox: [1.0, 2.0, 3.0, 4.0],
+                    score: im.id as f64 / 100.0,
+                })
+                .collect();
+            DetectionCache::from_detections(&g, &dets, "dets").expect("cache")
+        };
+        let branches = [
+            Branch {
+                name: "a".into(),
+                detections: cache(0),
+                runtime: RuntimeModel::constant(0.02),
+            },
+            Branch {
+                name: "b".into(),
+                detections: cache(1),
+                runtime: RuntimeModel::constant(0.045),
+            },
+        ];
+        let mut p = FnPolicy::new("thirds", |c: &FrameContext<'_>| {
+            usize::from(c.frame % 3 == 0)
+        });
+        let s = simulate(&g, &branches, &mut p, &NoFeatures, &SimOptions::default()).expect("sim");
+        let o = &s.results["s0"];
+        for (j, &k) in o.input_fidx.iter().enumerate() {
+            let want = i64::from(k % 3 == 0);
+            assert_eq!(o.results[j].labels, vec![want], "output {j}");
+            assert_eq!(o.results[j].scores, vec![k as f64 / 100.0]);
+            assert_eq!(o.results[j].bboxes_ltrb, vec![[1.0, 2.0, 4.0, 6.0]]);
+            let rt = if want == 1 { 0.045 } else { 0.02 };
+            assert_eq!(o.runtime.as_ref().expect("rt")[j], rt);
+        }
+        assert_eq!(
+            s.outputs_per_branch().iter().sum::<usize>(),
+            o.input_fidx.len()
+        );
+        assert!(s.outputs_per_branch().iter().all(|&n| n > 0));
+    }
+
+    #[test]
+    fn dynamic_rule_uses_the_chosen_branch_mean() {
+        // 0.05 s = 1.5 frames. After frame 0 finishes at 1.5 frames, the slow branch's rule
+        // skips frame 1 (1.5 < floor(0.5 + 1.5) = 2) and waits for frame 2; a branch under one
+        // frame is never held back.
+        let g = gt(&[12]);
+        let opts = SimOptions {
+            schedule: "dynamic".parse().expect("schedule"),
+            ..SimOptions::default()
+        };
+        let run = |rt: f64| {
+            simulate(
+                &g,
+                &[branch("x", RuntimeModel::constant(rt))],
+                &mut FixedPolicy(0),
+                &NoFeatures,
+                &opts,
+            )
+            .expect("sim")
+        };
+        let slow = run(0.05);
+        assert_eq!(&slow.results["s0"].input_fidx[..3], &[0, 2, 4]);
+        assert!(slow.traces[0]
+            .steps
+            .iter()
+            .any(|st| st.outcome == Outcome::SkippedDynamic && st.frame == 1));
+        let fast = run(0.02);
+        assert!(fast.traces[0]
+            .steps
+            .iter()
+            .all(|st| st.outcome != Outcome::SkippedDynamic));
+    }
+
+    #[test]
     fn bad_policy_and_options_are_errors() {
         let g = gt(&[3]);
         let b = [branch("a", RuntimeModel::constant(0.01))];
