@@ -620,7 +620,7 @@ mod tests {
         let s = simulate(&g, &branches, &mut p, &NoFeatures, &SimOptions::default()).expect("sim");
         let o = &s.results["s0"];
         for (j, &k) in o.input_fidx.iter().enumerate() {
-            let want = i64::from(k.is_multiple_of(3));
+            let want = i64::from(k % 3 == 0);
             assert_eq!(o.results[j].labels, vec![want], "output {j}");
             assert_eq!(o.results[j].scores, vec![k as f64 / 100.0]);
             assert_eq!(o.results[j].bboxes_ltrb, vec![[1.0, 2.0, 4.0, 6.0]]);
