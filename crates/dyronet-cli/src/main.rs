@@ -32,7 +32,8 @@ enum Command {
     /// results in original-image pixels, ready for `dyronet eval`.
     Detect(detect::DetectArgs),
     /// Check a model fixture: rebuild the model its manifest names, load its checkpoint(s), run the
-    /// stored inputs and compare every stored tensor with the upstream PyTorch outputs.
+    /// stored inputs and compare every stored tensor with the upstream PyTorch outputs; where the
+    /// manifest has loss data, also the SimOTA assignments and every loss component.
     Verify(models::VerifyArgs),
     /// Checkpoint tools.
     #[command(subcommand)]

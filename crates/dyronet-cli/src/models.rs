@@ -7,6 +7,7 @@ use anyhow::Context;
 use clap::{Args, Subcommand};
 use dyronet_ckpt::Format;
 use dyronet_detectors::verify::{manifest_of, verify, verify_postprocess, weights_files};
+use dyronet_train::loss_verify::{verify_loss, LossCheck};
 
 use crate::report::write_json;
 
@@ -61,6 +62,14 @@ pub fn run_verify(a: &VerifyArgs) -> anyhow::Result<()> {
             verify(&a.fixture_dir, &m, w)
                 .with_context(|| format!("verifying {} with {w}", a.fixture_dir.display()))?,
         );
+        // The manifest's loss data: SimOTA assignments and every loss component (SPEC §4).
+        match verify_loss(&a.fixture_dir, &m, w)
+            .with_context(|| format!("checking the loss of {} with {w}", a.fixture_dir.display()))?
+        {
+            LossCheck::Checked(r) => reports.push(r),
+            LossCheck::NotCovered(why) => println!("(loss not covered by this fixture: {why})"),
+            LossCheck::Absent => {}
+        }
     }
     finish(a, &reports)
 }
@@ -102,7 +111,8 @@ fn finish(a: &VerifyArgs, reports: &[dyronet_detectors::verify::Report]) -> anyh
     }
     anyhow::ensure!(bad == 0, "{bad} check(s) failed");
     println!(
-        "OK: every stored tensor within tolerance (|a-b| <= 1e-3 + 1e-4|b|; detections: same rows)"
+        "OK: every stored tensor within tolerance (|a-b| <= 1e-3 + 1e-4|b|; detections: same rows; \
+         loss: SimOTA assignments identical, components within 1e-4 relative)"
     );
     Ok(())
 }

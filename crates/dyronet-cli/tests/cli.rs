@@ -423,7 +423,21 @@ fn verify_and_inspect_a_model_fixture() {
         stdout(&o)
     );
     let v = read_json(&out);
-    assert_eq!(v.as_array().map(Vec::len), Some(2), "pth and safetensors");
+    // Per weights file (pth, safetensors): the model report and the loss report.
+    let reports = v.as_array().cloned().unwrap_or_default();
+    assert_eq!(reports.len(), 4, "pth and safetensors, model and loss");
+    assert_eq!(
+        reports
+            .iter()
+            .filter(|r| r["family"] == "yolox loss")
+            .count(),
+        2
+    );
+    assert!(
+        stdout(&o).contains("bn_eval__l1_on.total_loss [stored head]"),
+        "{}",
+        stdout(&o)
+    );
     let o = dyronet(&[
         "weights",
         "inspect",
