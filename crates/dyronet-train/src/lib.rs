@@ -1,8 +1,21 @@
-//! Training (SPEC §4, §5.7, "what upstream actually does" F6/F10): the optimiser with YOLOX's
-//! parameter groups, the learning-rate schedule, the EMA of the weights and checkpoints that are
-//! written atomically and resume a run exactly.
+//! Training (SPEC §4, §5.7, "what upstream actually does" F6/F10).
+//!
+//! * [`loss`]: the YOLOX / StreamYOLO-TAL detection loss with SimOTA label assignment, on tch
+//!   autograd (the trainer calls `.backward()` on [`loss::LossOutput::total`]).
+//! * [`loss_verify`]: the loss parity check against a model fixture's `loss.*` data, shared by the
+//!   golden tests and `dyronet verify`.
+//! * [`optim`], [`schedule`], [`ema`], [`state`]: SGD with YOLOX's parameter groups, the
+//!   learning-rate schedule, the EMA of the weights, snapshots written atomically that resume a
+//!   run exactly.
 
 pub mod ema;
+pub mod loss;
+pub mod loss_verify;
 pub mod optim;
 pub mod schedule;
 pub mod state;
+
+pub use loss::{
+    detection_loss, simota, Assignment, HeadOutputs, LossConfig, LossError, LossOutput, LossValues,
+    TalParams, Targets,
+};
