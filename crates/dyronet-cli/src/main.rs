@@ -8,6 +8,7 @@ mod eval;
 mod models;
 mod report;
 mod stream;
+mod train;
 
 use clap::{Parser, Subcommand};
 
@@ -36,6 +37,9 @@ enum Command {
     /// stored inputs and compare every stored tensor with the upstream PyTorch outputs; where the
     /// manifest has loss data, also the SimOTA assignments and every loss component.
     Verify(models::VerifyArgs),
+    /// Training: one detector (full or LoRA fine-tuning) with its family's streaming loss.
+    #[command(subcommand)]
+    Train(train::TrainCommand),
     /// Checkpoint tools.
     #[command(subcommand)]
     Weights(models::WeightsCommand),
@@ -70,6 +74,7 @@ fn main() -> std::process::ExitCode {
         Command::Verify(a) => models::run_verify(&a),
         Command::Weights(c) => models::run_weights(&c),
         Command::Stream(c) => stream::run(c),
+        Command::Train(c) => train::run(&c),
     };
     match res {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -330,23 +330,62 @@ fn stream_rejects_unknown_sequences_and_decreasing_timestamps() {
 fn help_snapshots() {
     let snaps = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/snapshots");
     let mut fails = Vec::new();
-    for (name, args) in [
-        ("dyronet", vec!["--help"]),
-        ("eval", vec!["eval", "--help"]),
-        ("eval-coco", vec!["eval", "coco", "--help"]),
-        ("eval-stream", vec!["eval", "stream", "--help"]),
-        ("eval-proxy", vec!["eval", "proxy", "--help"]),
-        ("demo", vec!["demo", "--help"]),
-        ("data", vec!["data", "--help"]),
-        ("verify", vec!["verify", "--help"]),
-        ("detect", vec!["detect", "--help"]),
-        ("weights-inspect", vec!["weights", "inspect", "--help"]),
-        ("data-check", vec!["data", "check", "--help"]),
-        ("data-synth", vec!["data", "synth", "--help"]),
-        ("data-preview", vec!["data", "preview", "--help"]),
-        ("stream", vec!["stream", "--help"]),
-        ("stream-simulate", vec!["stream", "simulate", "--help"]),
-    ] {
+    // Every command and subcommand, discovered from the help texts themselves (the "Commands:"
+    // section), so a new subcommand gets a snapshot without editing this list.
+    let mut todo: Vec<Vec<String>> = vec![Vec::new()];
+    let mut all: Vec<(String, Vec<String>)> = Vec::new();
+    while let Some(path) = todo.pop() {
+        let mut args: Vec<String> = path.clone();
+        args.push("--help".into());
+        let o = dyronet(&args.iter().map(String::as_str).collect::<Vec<_>>());
+        assert!(o.status.success(), "{args:?}");
+        let text = stdout(&o);
+        let mut in_cmds = false;
+        for line in text.lines() {
+            if line.starts_with("Commands:") {
+                in_cmds = true;
+                continue;
+            }
+            if in_cmds {
+                if !line.starts_with("  ") {
+                    in_cmds = false;
+                    continue;
+                }
+                // "  name  description": a subcommand line (not a wrapped description line).
+                let rest = &line[2..];
+                if rest.starts_with(' ') {
+                    continue;
+                }
+                let name = rest.split_whitespace().next().unwrap_or("");
+                if !name.is_empty() && name != "help" {
+                    let mut sub = path.clone();
+                    sub.push(name.to_string());
+                    todo.push(sub);
+                }
+            }
+        }
+        let name = if path.is_empty() {
+            "dyronet".to_string()
+        } else {
+            path.join("-")
+        };
+        all.push((name, args));
+    }
+    all.sort();
+    assert!(all.len() >= 15, "only {} commands found", all.len());
+    // No snapshot of a command that no longer exists.
+    if let Ok(rd) = std::fs::read_dir(&snaps) {
+        for e in rd.filter_map(Result::ok) {
+            let f = e.file_name().to_string_lossy().to_string();
+            if let Some(stem) = f.strip_suffix(".txt") {
+                if !all.iter().any(|(n, _)| n == stem) {
+                    fails.push(format!("snapshot {f} has no command"));
+                }
+            }
+        }
+    }
+    for (name, args) in all {
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let o = dyronet(&args);
         assert!(o.status.success());
         let got = stdout(&o);

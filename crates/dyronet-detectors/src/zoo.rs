@@ -162,7 +162,11 @@ impl ModelSpec {
             "streamyolo" => Family::StreamYolo,
             "longshortnet" | "lsn" => Family::LongShortNet,
             "damo_streamnet" | "damo" => Family::DamoStreamNet,
-            other => return Err(format!("unknown family {other:?} (yolox, streamyolo, longshortnet)")),
+            other => {
+                return Err(format!(
+                    "unknown family {other:?} (yolox, streamyolo, longshortnet)"
+                ))
+            }
         };
         let s = if scale.eq_ignore_ascii_case("nano-fixture") {
             Scale::NANO_FIXTURE

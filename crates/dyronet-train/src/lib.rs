@@ -7,13 +7,19 @@
 //! * [`optim`], [`schedule`], [`ema`], [`state`]: SGD with YOLOX's parameter groups, the
 //!   learning-rate schedule, the EMA of the weights, snapshots written atomically that resume a
 //!   run exactly.
+//! * [`config`], [`data`], [`evaluate`], [`trainer`]: the detector trainer behind
+//!   `dyronet train detector`.
 
+pub mod config;
+pub mod data;
 pub mod ema;
+pub mod evaluate;
 pub mod loss;
 pub mod loss_verify;
 pub mod optim;
 pub mod schedule;
 pub mod state;
+pub mod trainer;
 
 pub use loss::{
     detection_loss, simota, Assignment, HeadOutputs, LossConfig, LossError, LossOutput, LossValues,

@@ -1,0 +1,150 @@
+//! `dyronet train detector`.
+
+use std::io::{IsTerminal, Write};
+use std::path::PathBuf;
+
+use anyhow::Context;
+use clap::{Args, Subcommand};
+use dyronet_train::config::TrainConfig;
+use dyronet_train::trainer::{train, EvalPoint, Observer, Progress};
+
+#[derive(Debug, Subcommand)]
+pub enum TrainCommand {
+    /// Train or fine-tune one detector (fully or with LoRA) with its family's streaming loss.
+    #[command(after_long_help = DETECTOR_HELP)]
+    Detector(DetectorArgs),
+}
+
+const DETECTOR_HELP: &str = "\
+The recipe (TOML) names the model, the data and the schedule; see configs/train/*.toml. The run
+directory receives config.toml (the resolved recipe), metrics.jsonl (loss components, lr,
+throughput per iteration; offline-proxy AP at every evaluation), state.safetensors (the last
+snapshot, written atomically), model.safetensors (the EMA weights as a plain state_dict, LoRA
+merged: `dyronet detect --weights RUN/model.safetensors`) and, for LoRA runs, lora.safetensors
+(adapters, biases and BatchNorm statistics in DyRoNet's LoRA-checkpoint layout).
+
+An interrupted run (Ctrl-C, kill -9, power loss) continues from its last snapshot with --resume and
+produces exactly the numbers the uninterrupted run would have produced. A NaN/Inf loss stops the
+run with a message and leaves the last good snapshot in place.
+
+Examples:
+  dyronet data synth --out /tmp/synth --sequences 10 --frames 300 --size 320x512
+  dyronet train detector --config configs/train/streamyolo_nano_synth.toml --out runs/nano
+  dyronet train detector --resume runs/nano";
+
+#[derive(Debug, Args)]
+pub struct DetectorArgs {
+    /// The recipe (TOML). Not needed with --resume (the run directory keeps its resolved recipe).
+    #[arg(long, value_name = "RECIPE.toml", required_unless_present = "resume")]
+    pub config: Option<PathBuf>,
+    /// Run directory for a new run (must not hold a run already).
+    #[arg(
+        long,
+        value_name = "RUN_DIR",
+        required_unless_present = "resume",
+        conflicts_with = "resume"
+    )]
+    pub out: Option<PathBuf>,
+    /// Continue the run in RUN_DIR from its last snapshot, bit for bit.
+    #[arg(long, value_name = "RUN_DIR")]
+    pub resume: Option<PathBuf>,
+    /// Override the recipe's data root (e.g. to train the same recipe on another copy of the set).
+    #[arg(long, value_name = "ROOT")]
+    pub root: Option<PathBuf>,
+    /// Override the recipe's iteration cap (0 = the full schedule).
+    #[arg(long, value_name = "N")]
+    pub max_iters: Option<u64>,
+    /// Print one line per N iterations when stderr is not a terminal.
+    #[arg(long, default_value_t = 10, value_name = "N")]
+    pub log_every: u64,
+}
+
+struct Cli {
+    tty: bool,
+    log_every: u64,
+}
+
+impl Observer for Cli {
+    fn iteration(&mut self, p: &Progress) {
+        let l = &p.loss;
+        let line = format!(
+            "iter {}/{} ep {} lr {:.2e} loss {:.3} (iou {:.3} obj {:.3} cls {:.3} l1 {:.3}) fg {:.1} {:.1} img/s",
+            p.iter, p.total_iters, p.epoch, p.lr, l.total, l.iou, l.obj, l.cls, l.l1, l.fg_per_gt, p.images_per_s
+        );
+        if self.tty {
+            let width = 24usize;
+            let done = (p.iter as f64 / p.total_iters.max(1) as f64 * width as f64) as usize;
+            let bar: String = "#".repeat(done) + &".".repeat(width - done.min(width));
+            eprint!("\r[{bar}] {line}\x1b[K");
+            let _ = std::io::stderr().flush();
+        } else if p.iter % self.log_every.max(1) == 0 || p.iter == p.total_iters {
+            eprintln!("{line}");
+        }
+    }
+
+    fn evaluation(&mut self, e: &EvalPoint) {
+        if self.tty {
+            eprintln!();
+        }
+        eprintln!(
+            "eval @ iter {} (epoch {}, {:.1} min): offline-proxy AP {:.4}, AP50 {:.4}, AP75 {:.4}",
+            e.iter,
+            e.epoch,
+            e.elapsed_s / 60.0,
+            e.ap,
+            e.ap50,
+            e.ap75
+        );
+    }
+
+    fn message(&mut self, m: &str) {
+        if self.tty {
+            eprintln!();
+        }
+        eprintln!("{m}");
+    }
+}
+
+pub fn run(cmd: &TrainCommand) -> anyhow::Result<()> {
+    let TrainCommand::Detector(a) = cmd;
+    let (mut cfg, dir, resume) = match (&a.resume, &a.config, &a.out) {
+        (Some(dir), _, _) => {
+            let p = dir.join("config.toml");
+            let cfg = TrainConfig::read(&p)
+                .map_err(anyhow::Error::msg)
+                .with_context(|| format!("{} is not a run directory", dir.display()))?;
+            (cfg, dir.clone(), true)
+        }
+        (None, Some(c), Some(out)) => (
+            TrainConfig::read(c).map_err(anyhow::Error::msg)?,
+            out.clone(),
+            false,
+        ),
+        _ => anyhow::bail!("give --config RECIPE.toml --out RUN_DIR, or --resume RUN_DIR"),
+    };
+    if let Some(r) = &a.root {
+        cfg.data.root = r.clone();
+    }
+    if let Some(m) = a.max_iters {
+        cfg.optim.max_iters = m;
+    }
+    let mut obs = Cli {
+        tty: std::io::stderr().is_terminal(),
+        log_every: a.log_every,
+    };
+    let s = train(&cfg, &dir, resume, &mut obs)?;
+    if obs.tty {
+        eprintln!();
+    }
+    eprintln!(
+        "done: {} iterations; {} of {} parameters trained; run directory {}",
+        s.iters,
+        s.trainable_params,
+        s.total_params,
+        dir.display()
+    );
+    if let Some(e) = s.evals.last() {
+        eprintln!("final offline-proxy AP {:.4}, AP50 {:.4}", e.ap, e.ap50);
+    }
+    Ok(())
+}

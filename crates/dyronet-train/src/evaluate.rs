@@ -1,0 +1,83 @@
+//! The periodic evaluation of a training run: the offline next-frame proxy (SPEC §6.4, clean
+//! rule) of a model on the validation frames, COCO AP by `dyronet-eval`.
+
+use dyronet_data::Detection;
+use dyronet_detectors::postprocess::postprocess;
+use dyronet_detectors::zoo::Model;
+use dyronet_eval::coco::CocoIndex;
+use dyronet_eval::proxy::{rekey, ProxyRule};
+use dyronet_eval::summary::Summary;
+use tch::Tensor;
+
+use crate::data::FrameSet;
+
+/// Detections of `model` on every image position in `positions` (sequence order), each made
+/// from the frame and its history within the sequence, in original-image pixels and keyed by the
+/// input image. Runs under no-grad in eval mode, `batch` frames at a time.
+pub fn detect_frames(
+    model: &Model,
+    val: &FrameSet,
+    positions: &[usize],
+    batch: usize,
+    conf: f32,
+    nms: f64,
+) -> Result<Vec<Detection>, String> {
+    let gt = &val.gt;
+    let hist = model.history();
+    let mut cat_ids: Vec<i64> = gt.categories.iter().map(|c| c.id).collect();
+    cat_ids.sort_unstable();
+    let nc = model.head().num_classes as usize;
+    let mut out = Vec::new();
+    for chunk in positions.chunks(batch.max(1)) {
+        // History of each frame within its sequence (fid counts back to the sequence start).
+        let past_of = |i: usize, k: usize| -> usize {
+            let fid = gt.images[i].fid.unwrap_or(0).max(0) as usize;
+            i - k.min(fid)
+        };
+        let cur: Vec<(usize, bool)> = chunk.iter().map(|&i| (i, false)).collect();
+        let x = val.stack(&cur);
+        let past: Vec<Tensor> = (1..=hist)
+            .map(|k| {
+                let sel: Vec<(usize, bool)> =
+                    chunk.iter().map(|&i| (past_of(i, k), false)).collect();
+                val.stack(&sel)
+            })
+            .collect();
+        let decoded = tch::no_grad(|| model.forward_frames(&x, &past, false).1);
+        for (b, &i) in chunk.iter().enumerate() {
+            let pred: Vec<f32> = Vec::<f32>::try_from(decoded.get(b as i64).flatten(0, -1))
+                .map_err(|e| e.to_string())?;
+            let r = val.ratios[i];
+            for d in postprocess(&pred, nc, conf, nms, false) {
+                let (x1, y1) = (d.bbox.x1 / r, d.bbox.y1 / r);
+                out.push(Detection {
+                    image_id: gt.images[i].id,
+                    category_id: cat_ids.get(d.class).copied().unwrap_or(d.class as i64),
+                    bbox: [x1, y1, d.bbox.x2 / r - x1, d.bbox.y2 / r - y1],
+                    score: f64::from(d.score()),
+                });
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Offline-proxy COCO summary of `model` on the first `limit` validation frames (0 = all).
+pub fn proxy_ap(model: &Model, val: &FrameSet, limit: usize) -> Result<Summary, String> {
+    let n = if limit == 0 {
+        val.len()
+    } else {
+        limit.min(val.len())
+    };
+    let positions: Vec<usize> = (0..n).collect();
+    let dets = detect_frames(model, val, &positions, 8, 0.01, 0.65)?;
+    let mut gt = val.gt.clone();
+    if n < gt.images.len() {
+        let keep: std::collections::HashSet<i64> = gt.images[..n].iter().map(|i| i.id).collect();
+        gt.images.truncate(n);
+        gt.annotations.retain(|a| keep.contains(&a.image_id));
+    }
+    let (scored, _) = rekey(&gt, &dets, &ProxyRule::Clean).map_err(|e| e.to_string())?;
+    let index = CocoIndex::new(&gt).map_err(|e| e.to_string())?;
+    Ok(Summary::from_eval(&index.evaluate(&scored)))
+}

@@ -1,0 +1,557 @@
+//! The detector trainer: full or LoRA fine-tuning (or training from scratch) of one branch on an
+//! Argoverse-HD-layout split, with the streaming loss of its family, SGD + schedule + EMA, atomic
+//! snapshots, exact resume, `metrics.jsonl` and periodic offline-proxy evaluation.
+//!
+//! Run directory:
+//! * `config.toml` — the resolved recipe (what `--resume` reads);
+//! * `state.safetensors` — the last snapshot (model, EMA, optimiser, iteration), atomic;
+//! * `model.safetensors` — the EMA weights as a plain state_dict (LoRA merged), loadable by
+//!   `dyronet detect` / `dyronet verify`-style tools; `lora.safetensors` — the adapters in
+//!   DyRoNet's LoRA-checkpoint layout (LoRA runs only);
+//! * `metrics.jsonl` — one JSON object per logged iteration (`"kind": "train"`) and per
+//!   evaluation (`"kind": "eval"`).
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use dyronet_data::samples::{epoch_plan, FlipMode};
+use dyronet_detectors::zoo::{Family, Model, ModelSpec};
+use dyronet_nn::load::from_tensor;
+use dyronet_nn::lora::{build_with_lora, LoraBias, LoraSet, LoraSpec};
+use serde::Serialize;
+use tch::{nn, Device, Tensor};
+
+use crate::config::TrainConfig;
+use crate::data::{sample_kind, FrameSet, TrainSet};
+use crate::ema::Ema;
+use crate::evaluate::proxy_ap;
+use crate::loss::{detection_loss, HeadOutputs, LossConfig, LossValues, TalParams};
+use crate::optim::{Sgd, SgdConfig};
+use crate::schedule::LrSchedule;
+use crate::state::{self, Snapshot};
+
+/// What the caller sees while the run goes on.
+#[derive(Debug, Clone, Serialize)]
+pub struct Progress {
+    pub iter: u64,
+    pub total_iters: u64,
+    pub epoch: u64,
+    pub lr: f64,
+    pub loss: LossValues,
+    pub images_per_s: f64,
+    pub elapsed_s: f64,
+}
+
+/// One evaluation.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalPoint {
+    pub iter: u64,
+    pub epoch: u64,
+    pub elapsed_s: f64,
+    pub ap: f64,
+    pub ap50: f64,
+    pub ap75: f64,
+    pub stats: [f64; 12],
+}
+
+/// The end of a run.
+#[derive(Debug, Clone, Serialize)]
+pub struct RunSummary {
+    pub iters: u64,
+    pub evals: Vec<EvalPoint>,
+    pub last_loss: Option<LossValues>,
+    pub trainable_params: i64,
+    pub total_params: i64,
+}
+
+/// Callbacks of a run.
+pub trait Observer {
+    fn iteration(&mut self, _p: &Progress) {}
+    fn evaluation(&mut self, _e: &EvalPoint) {}
+    fn message(&mut self, _m: &str) {}
+}
+
+/// An observer that ignores everything.
+#[derive(Debug)]
+pub struct Quiet;
+impl Observer for Quiet {}
+
+/// Errors that end a run.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    #[error("{0}")]
+    Setup(String),
+    #[error("{0}")]
+    Io(String),
+    #[error("the loss became {value} at iteration {iter}: training stopped; the last good snapshot is {snapshot}")]
+    NonFinite {
+        iter: u64,
+        value: String,
+        snapshot: String,
+    },
+}
+
+fn io(e: impl std::fmt::Display) -> TrainError {
+    TrainError::Io(e.to_string())
+}
+
+/// The model of a recipe (LoRA-wrapped when the recipe has `[lora]`), with YOLOX's head-bias
+/// prior (`prior_prob = 0.01`) and the initial weights loaded.
+fn build_model(
+    cfg: &TrainConfig,
+    vs: &mut nn::VarStore,
+    obs: &mut dyn Observer,
+) -> Result<(ModelSpec, Model, Option<LoraSet>), TrainError> {
+    let spec = ModelSpec::new(&cfg.model.family, &cfg.model.scale, cfg.model.num_classes)
+        .map_err(TrainError::Setup)?;
+    let (model, lora) = match &cfg.lora {
+        None => (
+            Model::build(&vs.root(), &spec).map_err(TrainError::Setup)?,
+            None,
+        ),
+        Some(l) => {
+            let lspec = LoraSpec {
+                rank: l.rank,
+                alpha: l.alpha,
+                include: l.include.clone(),
+                exclude: l.exclude.clone(),
+            };
+            let (m, set) = build_with_lora(&lspec, || Model::build(&vs.root(), &spec));
+            (m.map_err(TrainError::Setup)?, Some(set))
+        }
+    };
+    init_head_prior(vs);
+    if let Some(init) = &cfg.model.init {
+        let ck = dyronet_ckpt::read(init).map_err(|e| TrainError::Setup(e.to_string()))?;
+        let ck = match &lora {
+            Some(set) => set.wrap_checkpoint_keys(&ck),
+            None => ck,
+        };
+        let report = dyronet_nn::load_checkpoint(vs, &ck, false)
+            .map_err(|e| TrainError::Setup(e.to_string()))?;
+        let missing: Vec<&String> = report
+            .missing
+            .iter()
+            .filter(|k| !k.contains("lora_"))
+            .collect();
+        if !missing.is_empty() || !report.shape_mismatch.is_empty() || !report.unexpected.is_empty()
+        {
+            obs.message(&format!(
+                "{}: {} tensors loaded; kept fresh initialisation for what does not fit (e.g. a head with another class count):\n{}",
+                init.display(),
+                report.loaded,
+                report.describe()
+            ));
+        } else {
+            obs.message(&format!(
+                "{}: {} tensors loaded",
+                init.display(),
+                report.loaded
+            ));
+        }
+    }
+    Ok((spec, model, lora))
+}
+
+/// `cls_preds` and `obj_preds` biases = −log((1 − p) / p) with p = 0.01 (YOLOX
+/// `initialize_biases`).
+fn init_head_prior(vs: &nn::VarStore) {
+    let b = -((1.0f64 - 0.01) / 0.01).ln();
+    tch::no_grad(|| {
+        for (k, t) in vs.variables() {
+            if (k.contains("head.cls_preds.") || k.contains("head.obj_preds."))
+                && k.ends_with("bias")
+            {
+                let mut t = t;
+                let _ = t.fill_(b);
+            }
+        }
+    });
+}
+
+fn loss_config(cfg: &TrainConfig, spec: &ModelSpec) -> Result<LossConfig, TrainError> {
+    let nc = spec.num_classes;
+    if spec.family == Family::Yolox || cfg.loss.tal == "none" {
+        return Ok(LossConfig::yolox(nc, cfg.loss.use_l1));
+    }
+    let params = if cfg.loss.tal == "dyronet-upstream" {
+        TalParams::DYRONET_UPSTREAM
+    } else {
+        TalParams::original(spec.family.name(), &cfg.model.scale).ok_or_else(|| {
+            TrainError::Setup(format!(
+                "no original TAL parameters for {} {}; set loss.tal",
+                spec.family.name(),
+                cfg.model.scale
+            ))
+        })?
+    };
+    Ok(LossConfig::tal(nc, params))
+}
+
+/// Slots of input frames and past frames by family.
+fn slots(model: &Model) -> (usize, usize) {
+    let h = model.history();
+    (1 + h, h.max(1))
+}
+
+/// Train by `cfg` into `run_dir` (created; must not hold a previous run unless `resume`).
+pub fn train(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    resume: bool,
+    obs: &mut dyn Observer,
+) -> Result<RunSummary, TrainError> {
+    cfg.validate().map_err(TrainError::Setup)?;
+    std::fs::create_dir_all(run_dir).map_err(io)?;
+    let state_path = run_dir.join("state.safetensors");
+    let metrics_path = run_dir.join("metrics.jsonl");
+    if !resume && (state_path.exists() || metrics_path.exists()) {
+        return Err(TrainError::Setup(format!(
+            "{} already holds a run: continue it with --resume, or choose a new directory",
+            run_dir.display()
+        )));
+    }
+    dyronet_ckpt::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())
+        .map_err(io)?;
+
+    // The fresh initialisation (and LoRA's lora_A) come from libtorch's generator: seed it.
+    tch::manual_seed(cfg.run.seed as i64);
+    if cfg.run.threads > 0 {
+        tch::set_num_threads(cfg.run.threads as i32);
+    }
+    let mut vs = nn::VarStore::new(Device::Cpu);
+    let (spec, model, lora) = build_model(cfg, &mut vs, obs)?;
+    let lora_bias = match cfg.lora.as_ref().map(|l| l.bias.as_str()) {
+        Some("none") => LoraBias::None,
+        _ => LoraBias::All,
+    };
+    if let Some(set) = &lora {
+        let names = set.mark_only_lora_trainable(&vs, lora_bias);
+        obs.message(&format!(
+            "LoRA r = {}, α = {}: {} convs wrapped, {} adapter parameters; {} tensors train",
+            set.spec.rank,
+            set.spec.alpha,
+            set.len(),
+            set.num_params(),
+            names.len()
+        ));
+    }
+    let loss_cfg = loss_config(cfg, &spec)?;
+    let (n_slots, past) = slots(&model);
+
+    // Data.
+    let (h, w) = (cfg.data.input[0], cfg.data.input[1]);
+    obs.message(&format!(
+        "decoding {} / {} frames at {h}x{w}",
+        cfg.data.train, cfg.data.val
+    ));
+    let train_frames = FrameSet::load(&cfg.data.root, &cfg.data.train, (h, w), |_, _| true)
+        .map_err(TrainError::Setup)?;
+    let subset = cfg.data.subset.clone();
+    let candidate = move |gt: &dyronet_data::CocoGt, i: usize| match &subset {
+        None => true,
+        Some(s) => gt.images[i]
+            .extra
+            .get(&s.key)
+            .map(|v| v.as_str().map_or_else(|| v.to_string(), str::to_string))
+            .is_some_and(|v| s.values.contains(&v)),
+    };
+    let flip_mode = if cfg.data.flip_mode == "compat" {
+        FlipMode::Compat
+    } else {
+        FlipMode::Consistent
+    };
+    let train_set = TrainSet::new(
+        train_frames,
+        sample_kind(spec.family),
+        past,
+        n_slots,
+        flip_mode,
+        candidate,
+    )
+    .map_err(TrainError::Setup)?;
+    let val_limit = cfg.data.val_frames;
+    let val = FrameSet::load(&cfg.data.root, &cfg.data.val, (h, w), |_, i| {
+        val_limit == 0 || i < val_limit
+    })
+    .map_err(TrainError::Setup)?;
+
+    // Optimiser, schedule, EMA.
+    let bs = cfg.optim.batch_size;
+    let per_epoch = (train_set.len() / bs) as u64;
+    if per_epoch == 0 {
+        return Err(TrainError::Setup(format!(
+            "{} training samples are fewer than one batch of {bs}",
+            train_set.len()
+        )));
+    }
+    let sched_total = per_epoch * cfg.optim.epochs;
+    let total = if cfg.optim.max_iters > 0 {
+        cfg.optim.max_iters.min(sched_total)
+    } else {
+        sched_total
+    };
+    let schedule = LrSchedule {
+        kind: cfg.optim.schedule,
+        lr0: cfg.optim.lr_per_image * bs as f64,
+        warmup: (cfg.optim.warmup_epochs * per_epoch as f64).round() as u64,
+        total: sched_total,
+        min_lr_ratio: cfg.optim.min_lr_ratio,
+    };
+    let mut sgd = Sgd::new(
+        &vs,
+        SgdConfig {
+            momentum: cfg.optim.momentum,
+            nesterov: cfg.optim.nesterov,
+            weight_decay: cfg.optim.weight_decay,
+        },
+    );
+    // EMA of what trains plus the BatchNorm statistics (frozen weights stay bit-identical).
+    let trains: std::collections::HashSet<String> = vs
+        .variables()
+        .into_iter()
+        .filter(|(_, t)| t.requires_grad())
+        .map(|(k, _)| k)
+        .collect();
+    let mut ema = cfg
+        .optim
+        .ema
+        .then(|| Ema::new(&vs, |k| trains.contains(k) || k.contains("running_")));
+    let trainable_params: i64 = vs
+        .variables()
+        .values()
+        .filter(|t| t.requires_grad())
+        .map(|t| t.numel() as i64)
+        .sum();
+    let total_params: i64 = vs
+        .variables()
+        .iter()
+        .filter(|(k, _)| !k.contains("running_"))
+        .map(|(_, t)| t.numel() as i64)
+        .sum();
+
+    // Resume.
+    let mut iter: u64 = 0;
+    if resume {
+        if state_path.exists() {
+            let snap = Snapshot::read(&state_path).map_err(io)?;
+            snap.restore_model(&vs).map_err(TrainError::Setup)?;
+            sgd.load_state(snap.optim).map_err(TrainError::Setup)?;
+            if let Some(e) = &mut ema {
+                e.load_state(snap.ema, snap.ema_updates)
+                    .map_err(TrainError::Setup)?;
+            }
+            iter = snap
+                .meta
+                .get("iteration")
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| TrainError::Setup("snapshot has no iteration".into()))?;
+            obs.message(&format!("resumed at iteration {iter} of {total}"));
+        } else {
+            obs.message("no snapshot yet: starting from the beginning");
+        }
+        truncate_metrics(&metrics_path, iter).map_err(io)?;
+    }
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .map_err(io)?;
+
+    // The evaluation copy of the model (EMA weights go here).
+    let eval_vs = nn::VarStore::new(Device::Cpu);
+    let (eval_model, eval_lora) = match &lora {
+        None => (
+            Model::build(&eval_vs.root(), &spec).map_err(TrainError::Setup)?,
+            None,
+        ),
+        Some(set) => {
+            let (m, eval_set) = build_with_lora(&set.spec, || Model::build(&eval_vs.root(), &spec));
+            (m.map_err(TrainError::Setup)?, Some(eval_set))
+        }
+    };
+
+    let train_bn = cfg.model.bn == "train";
+    let t0 = Instant::now();
+    let mut evals = Vec::new();
+    let mut last_loss = None;
+    let mut imgs_since = 0usize;
+    let mut t_since = Instant::now();
+    let mut plan_epoch = u64::MAX;
+    let mut plan: Vec<(usize, bool)> = Vec::new();
+    let ckpt_every = cfg.run.checkpoint_every.max(1);
+    while iter < total {
+        let epoch = iter / per_epoch;
+        let in_epoch = (iter % per_epoch) as usize;
+        if plan_epoch != epoch {
+            plan = epoch_plan(train_set.len(), cfg.run.seed, epoch, true, cfg.data.flip_p);
+            plan_epoch = epoch;
+        }
+        let items = &plan[in_epoch * bs..(in_epoch + 1) * bs];
+        let batch = train_set.batch(items);
+        let lr = schedule.lr(iter);
+        sgd.zero_grad();
+        let (raw, _) = model.forward_frames(&batch.frames[0], &batch.frames[1..], train_bn);
+        let strides = model.head().strides;
+        let out =
+            HeadOutputs::from_raw(&raw, &strides).map_err(|e| TrainError::Setup(e.to_string()))?;
+        let loss = detection_loss(&out, &batch.targets, &loss_cfg)
+            .map_err(|e| TrainError::Setup(e.to_string()))?;
+        let values = loss.values();
+        if !values.total.is_finite() {
+            return Err(TrainError::NonFinite {
+                iter,
+                value: format!("{}", values.total),
+                snapshot: if state_path.exists() {
+                    state_path.display().to_string()
+                } else {
+                    "none (no snapshot was written yet)".into()
+                },
+            });
+        }
+        loss.total.backward();
+        sgd.step(lr);
+        if let Some(e) = &mut ema {
+            e.update(&vs);
+        }
+        iter += 1;
+        imgs_since += bs;
+        last_loss = Some(values);
+        let p = Progress {
+            iter,
+            total_iters: total,
+            epoch,
+            lr,
+            loss: values,
+            images_per_s: imgs_since as f64 / t_since.elapsed().as_secs_f64().max(1e-9),
+            elapsed_s: t0.elapsed().as_secs_f64(),
+        };
+        writeln!(
+            metrics,
+            "{}",
+            serde_json::json!({"kind": "train", "iter": p.iter, "epoch": epoch, "lr": lr,
+                "loss": values, "images_per_s": p.images_per_s, "elapsed_s": p.elapsed_s})
+        )
+        .map_err(io)?;
+        obs.iteration(&p);
+        if iter.is_multiple_of(20) {
+            imgs_since = 0;
+            t_since = Instant::now();
+        }
+        let epoch_end = iter.is_multiple_of(per_epoch) || iter == total;
+        let eval_now =
+            epoch_end || (cfg.run.eval_every > 0 && iter.is_multiple_of(cfg.run.eval_every));
+        if eval_now {
+            let live: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+            copy_named(&eval_vs, &live);
+            if let Some(e) = &ema {
+                copy_named(&eval_vs, e.state());
+            }
+            let s = proxy_ap(&eval_model, &val, val_limit).map_err(TrainError::Setup)?;
+            let e = EvalPoint {
+                iter,
+                epoch,
+                elapsed_s: t0.elapsed().as_secs_f64(),
+                ap: s.stats[0],
+                ap50: s.stats[1],
+                ap75: s.stats[2],
+                stats: s.stats,
+            };
+            writeln!(
+                metrics,
+                "{}",
+                serde_json::json!({"kind": "eval", "iter": iter, "epoch": epoch,
+                    "elapsed_s": e.elapsed_s, "ap": e.ap, "ap50": e.ap50, "ap75": e.ap75, "stats": e.stats})
+            )
+            .map_err(io)?;
+            obs.evaluation(&e);
+            evals.push(e);
+            export_weights(run_dir, &eval_vs, eval_lora.as_ref(), lora_bias)?;
+        }
+        if iter.is_multiple_of(ckpt_every) || epoch_end {
+            metrics.flush().map_err(io)?;
+            let mut meta = BTreeMap::new();
+            meta.insert("iteration".into(), iter.to_string());
+            meta.insert("epoch".into(), epoch.to_string());
+            state::save(&state_path, &vs, ema.as_ref(), &sgd, meta).map_err(io)?;
+        }
+    }
+    metrics.flush().map_err(io)?;
+    Ok(RunSummary {
+        iters: iter,
+        evals,
+        last_loss,
+        trainable_params,
+        total_params,
+    })
+}
+
+/// Copy `values` into the same-named variables of `vs` (missing names are skipped).
+fn copy_named(vs: &nn::VarStore, values: &[(String, Tensor)]) {
+    let vars = vs.variables();
+    tch::no_grad(|| {
+        for (k, t) in values {
+            if let Some(v) = vars.get(k) {
+                let mut v = v.shallow_clone();
+                v.copy_(t);
+            }
+        }
+    });
+}
+
+/// `model.safetensors` (plain keys, LoRA merged) and, for LoRA runs, `lora.safetensors`.
+fn export_weights(
+    run_dir: &Path,
+    eval_vs: &nn::VarStore,
+    lora: Option<&LoraSet>,
+    bias: LoraBias,
+) -> Result<(), TrainError> {
+    let meta = BTreeMap::new();
+    let plain: Vec<(String, Tensor)> = match lora {
+        None => {
+            let mut v: Vec<(String, Tensor)> = eval_vs.variables().into_iter().collect();
+            v.sort_by(|a, b| a.0.cmp(&b.0));
+            v
+        }
+        Some(set) => {
+            // The evaluation copy holds unmerged EMA adapters; the merged plain weights are W + ΔW.
+            let adapters: Vec<(String, dyronet_ckpt::RawTensor)> = set
+                .adapter_state(eval_vs, bias)
+                .iter()
+                .map(|(k, t)| (k.clone(), from_tensor(t)))
+                .collect();
+            dyronet_ckpt::write_safetensors(&run_dir.join("lora.safetensors"), &adapters, &meta)
+                .map_err(io)?;
+            set.merged_state(eval_vs)
+        }
+    };
+    let raw: Vec<(String, dyronet_ckpt::RawTensor)> = plain
+        .iter()
+        .map(|(k, t)| (k.clone(), from_tensor(t)))
+        .collect();
+    dyronet_ckpt::write_safetensors(&run_dir.join("model.safetensors"), &raw, &meta).map_err(io)
+}
+
+/// Keep the metrics lines of iterations ≤ `iter` (a resumed run rewrites what came after its
+/// snapshot).
+fn truncate_metrics(path: &PathBuf, iter: u64) -> std::io::Result<()> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let kept: Vec<&str> = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["iter"].as_u64())
+                .is_some_and(|i| i <= iter)
+        })
+        .collect();
+    let mut s = kept.join("\n");
+    if !s.is_empty() {
+        s.push('\n');
+    }
+    dyronet_ckpt::write_atomic(path, s.as_bytes())
+}
