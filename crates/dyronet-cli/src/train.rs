@@ -77,7 +77,7 @@ impl Observer for Cli {
             let bar: String = "#".repeat(done) + &".".repeat(width - done.min(width));
             eprint!("\r[{bar}] {line}\x1b[K");
             let _ = std::io::stderr().flush();
-        } else if p.iter % self.log_every.max(1) == 0 || p.iter == p.total_iters {
+        } else if p.iter.is_multiple_of(self.log_every.max(1)) || p.iter == p.total_iters {
             eprintln!("{line}");
         }
     }
