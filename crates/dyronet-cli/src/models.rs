@@ -80,12 +80,12 @@ fn finish(a: &VerifyArgs, reports: &[dyronet_detectors::verify::Report]) -> anyh
     for r in reports {
         println!("== {} ({}) with {}", r.fixture, r.family, r.weights);
         println!(
-            "{:<40} {:>12} {:>12}  result",
+            "{:<56} {:>12} {:>12}  result",
             "tensor", "max abs err", "max rel err"
         );
         for c in &r.checks {
             println!(
-                "{:<40} {:>12.3e} {:>12.3e}  {}{}",
+                "{:<56} {:>12.3e} {:>12.3e}  {}{}",
                 c.name,
                 c.max_abs_err,
                 c.max_rel_err,
@@ -98,7 +98,7 @@ fn finish(a: &VerifyArgs, reports: &[dyronet_detectors::verify::Report]) -> anyh
         }
         for n in &r.not_compared {
             println!(
-                "{n:<40} {:>12} {:>12}  FAIL  stored but not produced",
+                "{n:<56} {:>12} {:>12}  FAIL  stored but not produced",
                 "-", "-"
             );
         }
