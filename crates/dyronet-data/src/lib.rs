@@ -5,6 +5,8 @@
 //!   `sequences`, `seq_dirs`, per-image `sid`/`fid`/`name`) and COCO detection results.
 //! * [`streaming`]: the per-sequence timestamped output file of a streaming run (SPEC §7.2).
 //! * [`json`]: reading JSON files so that a syntax or schema error names the file, line and column.
+//! * [`nuscenes`]: nuScenes / nuScenes-H 3D annotations → 2D camera boxes (the devkit export rule) in
+//!   the Argoverse-HD layout.
 
 pub mod argoverse;
 pub mod coco;
@@ -12,6 +14,7 @@ pub mod error;
 pub mod fixtures;
 pub mod json;
 pub mod loader;
+pub mod nuscenes;
 pub mod preprocess;
 pub mod samples;
 pub mod streaming;
