@@ -1,4 +1,4 @@
-//! `dyronet data check | synth | preview`.
+//! `dyronet data check | synth | preview | convert-nuscenes`.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -6,8 +6,8 @@ use std::path::PathBuf;
 use clap::{Args, Subcommand};
 use dyronet_data::argoverse::{self, CheckOptions, Layout};
 
-use crate::data_synth;
 use crate::report::write_json;
+use crate::{data_nuscenes, data_synth};
 
 #[derive(Debug, Subcommand)]
 pub enum DataCommand {
@@ -23,6 +23,9 @@ pub enum DataCommand {
     Synth(data_synth::SynthArgs),
     /// Tile a few frames of one sequence with their boxes and metadata into a PNG.
     Preview(data_synth::PreviewArgs),
+    /// Convert nuScenes / nuScenes-H 3D boxes of one camera to 2D (the devkit's export rule) in the
+    /// Argoverse-HD layout.
+    ConvertNuscenes(data_nuscenes::ConvertNuscenesArgs),
 }
 
 #[derive(Debug, Args)]
@@ -61,6 +64,7 @@ pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
         DataCommand::Check(a) => check(&a),
         DataCommand::Synth(a) => data_synth::run_synth(&a),
         DataCommand::Preview(a) => data_synth::run_preview(&a),
+        DataCommand::ConvertNuscenes(a) => data_nuscenes::run(&a),
     }
 }
 

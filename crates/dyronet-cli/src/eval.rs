@@ -87,9 +87,10 @@ pub struct StreamArgs {
     /// Timestamped per-sequence outputs (results.json layout).
     #[arg(long, value_name = "RESULTS.json")]
     pub results: PathBuf,
-    /// Frame rate of the annotated stream.
-    #[arg(long, default_value_t = 30.0)]
-    pub fps: f64,
+    /// Frame rate of the annotated stream [default: the annotation file's "fps" (12 for a
+    /// converted nuScenes-H split), else 30 (Argoverse-HD)].
+    #[arg(long)]
+    pub fps: Option<f64>,
     /// Query offset in frames: frame i is queried at (i - eta) / fps; -1 removes the one-frame lag.
     #[arg(long, default_value_t = 0.0, allow_negative_numbers = true)]
     pub eta: f64,
@@ -258,8 +259,12 @@ pub fn print_assoc(ev: &StreamEvaluation) {
 fn stream_cmd(a: &StreamArgs) -> anyhow::Result<()> {
     let gt = CocoGt::read(&a.annotations)?;
     let results = read_results(&a.results)?;
+    let fps = match a.fps {
+        Some(f) => f,
+        None => dyronet_data::argoverse::stated_fps(&a.annotations)?.unwrap_or(30.0),
+    };
     let opts = StreamOptions {
-        fps: a.fps,
+        fps,
         eta: a.eta,
         box_precision: match a.box_precision {
             Precision::Auto => BoxPrecision::Auto,

@@ -1,6 +1,7 @@
 //! `dyronet`: DyRoNet streaming perception in one binary.
 
 mod data;
+mod data_nuscenes;
 mod data_synth;
 mod demo;
 mod detect;
@@ -22,7 +23,7 @@ struct Cli {
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Datasets: check an Argoverse-HD (or COCO video) set, generate the synthetic driving world,
-    /// preview a sequence.
+    /// preview a sequence, convert nuScenes(-H) to 2D.
     #[command(subcommand)]
     Data(data::DataCommand),
     /// Evaluate detections: COCO AP, streaming AP (sAP) or the offline next-frame proxy.

@@ -344,6 +344,10 @@ fn help_snapshots() {
         ("data-check", vec!["data", "check", "--help"]),
         ("data-synth", vec!["data", "synth", "--help"]),
         ("data-preview", vec!["data", "preview", "--help"]),
+        (
+            "data-convert-nuscenes",
+            vec!["data", "convert-nuscenes", "--help"],
+        ),
     ] {
         let o = dyronet(&args);
         assert!(o.status.success());

@@ -128,6 +128,25 @@ pub fn read_unvalidated(path: &Path) -> Result<CocoGt, DataError> {
     json::read(path)
 }
 
+/// The frame rate an annotation file states in its top-level `"fps"` (written by
+/// `dyronet data convert-nuscenes`; Argoverse-HD files have none and are 30 FPS). Only that key is
+/// kept while the file is parsed.
+pub fn stated_fps(path: &Path) -> Result<Option<f64>, DataError> {
+    #[derive(serde::Deserialize)]
+    struct Head {
+        #[serde(default)]
+        fps: Option<f64>,
+    }
+    let h: Head = json::read(path)?;
+    match h.fps {
+        Some(f) if !(f.is_finite() && f > 0.0) => Err(DataError::invalid(
+            path.display().to_string(),
+            format!("\"fps\": {f} is not a positive frame rate"),
+        )),
+        f => Ok(f),
+    }
+}
+
 /// Check a split. Statistics are always computed; problems are collected (not just the first).
 /// `progress` is called with (done, total) while image files are checked.
 pub fn check(

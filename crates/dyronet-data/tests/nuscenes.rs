@@ -418,6 +418,10 @@ fn converted_splits_pass_the_checker_and_keep_every_cam_front_record() {
             let anns = gt["annotations"].as_array().expect("annotations");
             assert_eq!(anns.len(), want.len(), "{}", ef.path.display());
             assert_eq!(sum.boxes, want.len());
+            // Annotation ids 1.. (a GT id 0 never counts as matched in COCOeval).
+            for (j, a) in anns.iter().enumerate() {
+                assert_eq!(a["id"].as_u64(), Some(j as u64 + 1));
+            }
             let mut by_key: HashMap<(&str, &str), &Value> = HashMap::new();
             for a in anns {
                 let im = &images[a["image_id"].as_u64().expect("image_id") as usize];

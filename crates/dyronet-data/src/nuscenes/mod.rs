@@ -456,8 +456,10 @@ pub fn build(db: &NuScenes, opts: &ConvertOptions) -> Result<Converted, DataErro
                 let next_track = tracks.len();
                 let track = *tracks.entry(db.ann_instance[a]).or_insert(next_track);
                 let (bw, bh) = (x2 - x1, y2 - y1);
+                // Ids from 1: pycocotools (and so our evaluator, SPEC §6.1 rule 7) takes a match
+                // with GT id 0 for "unmatched".
                 annotations.push(json!({
-                    "id": annotations.len(),
+                    "id": annotations.len() + 1,
                     "image_id": image_id,
                     "category_id": cat,
                     "bbox": [x1, y1, bw, bh],

@@ -20,6 +20,27 @@ pub const CLASS_COLOURS: [Rgb; 8] = [
     [255, 255, 255],
 ];
 
+/// Box colour of any category id: [`CLASS_COLOURS`] for 0..7, then distinct hues (nuScenes-H has
+/// 23 classes).
+pub fn class_colour(id: i64) -> Rgb {
+    if let Some(c) = usize::try_from(id).ok().and_then(|i| CLASS_COLOURS.get(i)) {
+        return *c;
+    }
+    // Golden-ratio hue steps, full saturation and value.
+    let h = (id.unsigned_abs() as f64 * 0.618_033_988_75).fract() * 6.0;
+    let x = 1.0 - (h % 2.0 - 1.0).abs();
+    let (r, g, b) = match h as u32 {
+        0 => (1.0, x, 0.0),
+        1 => (x, 1.0, 0.0),
+        2 => (0.0, 1.0, x),
+        3 => (0.0, x, 1.0),
+        4 => (x, 0.0, 1.0),
+        _ => (1.0, 0.0, x),
+    };
+    let q = |v: f64| (80.0 + 175.0 * v) as u8;
+    [q(r), q(g), q(b)]
+}
+
 /// What to preview.
 #[derive(Debug, Clone)]
 pub struct PreviewOptions {
@@ -153,6 +174,7 @@ pub fn write_preview(
     let mut tiles = Vec::with_capacity(n);
     let mut th = 0;
     let mut drawn = 0;
+    let mut drawn_ids = std::collections::BTreeSet::new();
     for &pos in &picks {
         let im = &gt.images[pos];
         let name = im
@@ -178,7 +200,8 @@ pub fn write_preview(
         let mut nb = 0;
         for &ai in boxes_of.get(&im.id).map(|v| v.as_slice()).unwrap_or(&[]) {
             let a = &gt.annotations[ai];
-            let c = CLASS_COLOURS[a.category_id.clamp(0, 7) as usize];
+            let c = class_colour(a.category_id);
+            drawn_ids.insert(a.category_id);
             let [x, y, w, hh] = a.bbox;
             let (x0, y0) = ((x * k).floor() as i64, (y * k).floor() as i64);
             let (x1, y1) = (
@@ -248,14 +271,31 @@ pub fn write_preview(
     }
     let mut x = pad;
     let y = h - legend;
-    for (k, name) in CATEGORIES.iter().enumerate() {
+    // The legend: the file's categories (only those drawn when there are more than 8).
+    let mut legend_items: Vec<(i64, String)> = gt
+        .categories
+        .iter()
+        .map(|c| (c.id, c.name.clone()))
+        .collect();
+    if legend_items.is_empty() {
+        legend_items = (0..)
+            .zip(CATEGORIES.iter().map(|n| n.to_string()))
+            .collect();
+    }
+    if legend_items.len() > CLASS_COLOURS.len() {
+        legend_items.retain(|(id, _)| drawn_ids.contains(id));
+    }
+    for (id, name) in &legend_items {
         let sq = GLYPH_H * scale;
+        if x + sq + 2 * scale + text_width(name, scale) > w {
+            break;
+        }
         sheet.fill_rect(
             x as f32,
             y as f32,
             (x + sq) as f32,
             (y + sq) as f32,
-            CLASS_COLOURS[k],
+            class_colour(*id),
             0,
         );
         x += sq + 2 * scale;
