@@ -373,6 +373,11 @@ fn converted_splits_pass_the_checker_and_keep_every_cam_front_record() {
                 gt["annotations"].as_array().map(Vec::len),
                 gt["fps"]
             );
+            // `eval stream` reads the stated rate.
+            assert_eq!(
+                dyronet_data::argoverse::stated_fps(&layout.annotations).expect("fps"),
+                gt["fps"].as_f64()
+            );
             if ef.version == s(&m["h_version"]) {
                 assert_eq!(images.len(), frames.len());
                 for (im, fr) in images.iter().zip(frames) {
@@ -632,6 +637,20 @@ fn degenerate_boxes_are_dropped_and_counted() {
     .to_string();
     assert!(e.contains("CAM_SIDE") && e.contains("CAM_FRONT"), "{e}");
     let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn stated_fps_is_optional_and_must_be_positive() {
+    let d = tmp("fps");
+    let p = d.join("a.json");
+    std::fs::write(&p, r#"{"images": [], "categories": []}"#).expect("write");
+    assert_eq!(dyronet_data::argoverse::stated_fps(&p).expect("read"), None);
+    std::fs::write(&p, r#"{"fps": -3, "images": []}"#).expect("write");
+    let e = dyronet_data::argoverse::stated_fps(&p)
+        .expect_err("negative")
+        .to_string();
+    assert!(e.contains("a.json") && e.contains("fps"), "{e}");
+    let _ = std::fs::remove_dir_all(&d);
 }
 
 #[test]
