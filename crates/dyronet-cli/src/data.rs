@@ -138,8 +138,22 @@ fn check(a: &CheckArgs) -> anyhow::Result<()> {
         100.0 * r.coco_small_share
     );
     println!("  boxes per class:");
-    for (c, n) in &r.boxes_per_class {
-        println!("    {c:<18} {n:>9}");
+    // Keys are "<id> <name>": list them in id order (nuScenes-H has 23 classes).
+    let mut classes: Vec<(&String, &usize)> = r.boxes_per_class.iter().collect();
+    classes.sort_by_key(|(c, _)| {
+        c.split(' ')
+            .next()
+            .and_then(|i| i.parse::<i64>().ok())
+            .unwrap_or(i64::MAX)
+    });
+    let width = classes
+        .iter()
+        .map(|(c, _)| c.len())
+        .max()
+        .unwrap_or(0)
+        .max(18);
+    for (c, n) in classes {
+        println!("    {c:<width$} {n:>9}");
     }
     if opts.files {
         println!(
