@@ -1,4 +1,4 @@
-//! `dyronet data check | synth | preview`.
+//! `dyronet data check | synth | preview | convert-nuscenes`.
 
 use std::io::IsTerminal;
 use std::path::PathBuf;
@@ -6,8 +6,8 @@ use std::path::PathBuf;
 use clap::{Args, Subcommand};
 use dyronet_data::argoverse::{self, CheckOptions, Layout};
 
-use crate::data_synth;
 use crate::report::write_json;
+use crate::{data_nuscenes, data_synth};
 
 #[derive(Debug, Subcommand)]
 pub enum DataCommand {
@@ -23,6 +23,9 @@ pub enum DataCommand {
     Synth(data_synth::SynthArgs),
     /// Tile a few frames of one sequence with their boxes and metadata into a PNG.
     Preview(data_synth::PreviewArgs),
+    /// Convert nuScenes / nuScenes-H 3D boxes of one camera to 2D (the devkit's export rule) in the
+    /// Argoverse-HD layout.
+    ConvertNuscenes(data_nuscenes::ConvertNuscenesArgs),
 }
 
 #[derive(Debug, Args)]
@@ -61,6 +64,7 @@ pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
         DataCommand::Check(a) => check(&a),
         DataCommand::Synth(a) => data_synth::run_synth(&a),
         DataCommand::Preview(a) => data_synth::run_preview(&a),
+        DataCommand::ConvertNuscenes(a) => data_nuscenes::run(&a),
     }
 }
 
@@ -134,8 +138,22 @@ fn check(a: &CheckArgs) -> anyhow::Result<()> {
         100.0 * r.coco_small_share
     );
     println!("  boxes per class:");
-    for (c, n) in &r.boxes_per_class {
-        println!("    {c:<18} {n:>9}");
+    // Keys are "<id> <name>": list them in id order (nuScenes-H has 23 classes).
+    let mut classes: Vec<(&String, &usize)> = r.boxes_per_class.iter().collect();
+    classes.sort_by_key(|(c, _)| {
+        c.split(' ')
+            .next()
+            .and_then(|i| i.parse::<i64>().ok())
+            .unwrap_or(i64::MAX)
+    });
+    let width = classes
+        .iter()
+        .map(|(c, _)| c.len())
+        .max()
+        .unwrap_or(0)
+        .max(18);
+    for (c, n) in classes {
+        println!("    {c:<width$} {n:>9}");
     }
     if opts.files {
         println!(
