@@ -159,7 +159,17 @@ impl Detector {
         device: Device,
     ) -> Result<(Self, dyronet_nn::LoadReport), String> {
         let spec = ModelSpec::from_checkpoint(ck)?;
-        let mut vs = nn::VarStore::new(device);
+        let mut det = Self::build(&spec, device)?;
+        let report =
+            dyronet_nn::load_checkpoint(&mut det.vs, ck, strict).map_err(|e| e.to_string())?;
+        Ok((det, report))
+    }
+
+    /// Build the model `spec` describes with freshly initialised variables (no weights loaded).
+    /// Built inside [`dyronet_nn::lora::build_with_lora`], its convs come out LoRA-wrapped.
+    pub fn build(spec: &ModelSpec, device: Device) -> Result<Self, String> {
+        let spec = spec.clone();
+        let vs = nn::VarStore::new(device);
         let model = match spec.family {
             Family::Yolox => Model::Yolox(Yolox::new(&vs.root(), spec.scale, spec.num_classes)),
             Family::StreamYolo => {
@@ -173,8 +183,7 @@ impl Detector {
             )),
             Family::DamoStreamNet => return Err("DAMO-StreamNet is not built yet".into()),
         };
-        let report = dyronet_nn::load_checkpoint(&mut vs, ck, strict).map_err(|e| e.to_string())?;
-        Ok((Self { spec, model, vs }, report))
+        Ok(Self { spec, model, vs })
     }
 
     /// How many past frames the family needs (StreamYOLO 1, LongShortNet its long frames, YOLOX 0).

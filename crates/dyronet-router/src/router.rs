@@ -1,0 +1,406 @@
+//! The speed router: upstream DyRoNet `exps/model/speed_detector.py` `SpeedDetector` (and its
+//! `V2` / `V3` input variants), SPEC §1.2, §2.1, §2.3.
+//!
+//! ```text
+//! router input [B, C, H, W] ─ bilinear resize 100×100 (half-pixel, no antialias by default)
+//!   ─ extractor.0 Conv2d(C→8, 3×3, no padding, bias)   [B, 8, 98, 98]   (no activation)
+//!   ─ extractor.1 MaxPool2d(4) (floor: rows/cols 96, 97 dropped)   [B, 8, 24, 24]
+//!   ─ extractor.2 Flatten (c, y, x)   [B, 4608]
+//!   ─ head.0 Linear(4608→K)   logits [B, K]
+//!   ─ head.1 Softmax   p [B, K];   σ_b = argmax_k p_{b,k} (ties: lowest index)
+//! ```
+//!
+//! The router input is, by [`RouterInput`]: ΔI_t = I_t − I_{t−1} (the paper, default; C = 3),
+//! I_t (`SpeedDetectorV2`, C = 3) or cat(I_t, I_{t−1}) (`SpeedDetectorV3`, C = 6). The frames are
+//! the preprocessed detector inputs (BGR float32, 0..255), the difference is signed and unscaled.
+//! All three variants have the same key names (`speed_detector.extractor.0.*`,
+//! `speed_detector.head.0.*`); only the conv's input channels differ.
+
+use dyronet_data::samples::SplitMix64;
+use dyronet_nn::conv::{Conv2d, ConvSpec};
+use tch::{nn, Kind, Tensor};
+
+use crate::RouterError;
+
+/// The side of the square the router resizes to. The Linear's 4608 inputs are hard-coded
+/// upstream, so this is not a knob.
+pub const ROUTER_SIZE: i64 = 100;
+/// `8 · 24 · 24`: the Flatten output of a 100×100 input.
+pub const ROUTER_FEATURES: i64 = 4608;
+
+/// What the router looks at (SPEC §2.3 "Input modality variants").
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RouterInput {
+    /// ΔI_t = I_t − I_{t−1} (the paper; upstream `SpeedDetector`).
+    #[default]
+    Diff,
+    /// I_t alone (upstream `SpeedDetectorV2`).
+    Frame,
+    /// cat(I_t, I_{t−1}), 6 channels (upstream `SpeedDetectorV3`).
+    Concat,
+}
+
+impl RouterInput {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Diff => "diff",
+            Self::Frame => "frame",
+            Self::Concat => "concat",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Self, RouterError> {
+        match s {
+            "diff" => Ok(Self::Diff),
+            "frame" => Ok(Self::Frame),
+            "concat" => Ok(Self::Concat),
+            _ => Err(RouterError::Config(format!(
+                "router input {s:?}: expected diff, frame or concat"
+            ))),
+        }
+    }
+
+    /// Input channels of `extractor.0`.
+    pub fn channels(self) -> i64 {
+        match self {
+            Self::Concat => 6,
+            Self::Diff | Self::Frame => 3,
+        }
+    }
+}
+
+/// Which frames the router is fed (SPEC §2.2 F1).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FrameFeed {
+    /// The true ΔI_t for every bank type (project decision; default).
+    #[default]
+    Paper,
+    /// Upstream's input slicing ([`upstream_router_input`]): StreamYOLO banks get ΔI_t from the
+    /// 6-channel input (zero for a 3-channel input), LongShortNet / DAMO / mixed banks get the
+    /// raw frame I_{t−1} at evaluation (`tuple_eval`). For checkpoint-parity reproduction only.
+    Upstream,
+}
+
+/// The router's hyper-parameters.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RouterConfig {
+    /// Number of branches K (≥ 2).
+    pub k: i64,
+    pub input: RouterInput,
+    /// Antialiased bilinear resize (torchvision ≥ 0.17's default). Off by default: the pinned
+    /// upstream environment (torchvision 0.8.2) resizes without antialiasing (SPEC F13).
+    pub antialias: bool,
+}
+
+impl RouterConfig {
+    pub fn new(k: i64) -> Self {
+        Self {
+            k,
+            input: RouterInput::Diff,
+            antialias: false,
+        }
+    }
+}
+
+/// Everything one router forward computes.
+#[derive(Debug)]
+pub struct RouterOutput {
+    /// `[B, C, 100, 100]`
+    pub resized: Tensor,
+    /// `[B, 4608]`
+    pub features: Tensor,
+    /// `[B, K]`, the Linear output (the E² loss takes its log-softmax).
+    pub logits: Tensor,
+    /// `[B, K]`, softmax of the logits (what the upstream module returns).
+    pub probs: Tensor,
+}
+
+impl RouterOutput {
+    /// σ_b = argmax_k p_{b,k}, ties to the lowest index.
+    pub fn argmax(&self) -> Vec<usize> {
+        argmax_rows(&self.probs)
+    }
+}
+
+/// The speed router with the upstream key names, created under `root / "speed_detector"`.
+#[derive(Debug)]
+pub struct SpeedRouter {
+    conv: Conv2d,
+    linear: nn::Linear,
+    pub config: RouterConfig,
+}
+
+impl SpeedRouter {
+    /// Create the variables `speed_detector.extractor.0.{weight,bias}` and
+    /// `speed_detector.head.0.{weight,bias}` under `root` with PyTorch's default init
+    /// (kaiming-uniform a = √5, biases U(±1/√fan_in)). Build it outside any LoRA scope: the
+    /// router is never wrapped (upstream ignores `speed_detector` when converting to LoRA).
+    pub fn new(root: &nn::Path, config: RouterConfig) -> Self {
+        let p = root / "speed_detector";
+        let conv = Conv2d::new(
+            &(&p / "extractor" / "0"),
+            ConvSpec {
+                c_in: config.input.channels(),
+                c_out: 8,
+                k: 3,
+                stride: 1,
+                padding: 0,
+                groups: 1,
+                bias: true,
+            },
+        );
+        let linear = nn::linear(
+            &p / "head" / "0",
+            ROUTER_FEATURES,
+            config.k,
+            Default::default(),
+        );
+        Self {
+            conv,
+            linear,
+            config,
+        }
+    }
+
+    /// Bilinear resize to 100×100 (align_corners = false), antialiased or not per the config.
+    pub fn resize(&self, x: &Tensor) -> Tensor {
+        let size = [ROUTER_SIZE, ROUTER_SIZE];
+        if self.config.antialias {
+            x.internal_upsample_bilinear2d_aa(size, false, None, None)
+        } else {
+            x.upsample_bilinear2d(size, false, None, None)
+        }
+    }
+
+    /// The router input from frames t and t−1 (each `[B, 3, H, W]`, preprocessed BGR 0..255).
+    /// At a sequence start pass `prev = cur` (ΔI = 0, SPEC §2.3).
+    pub fn input(&self, cur: &Tensor, prev: &Tensor) -> Tensor {
+        match self.config.input {
+            RouterInput::Diff => cur - prev,
+            RouterInput::Frame => cur.shallow_clone(),
+            RouterInput::Concat => Tensor::cat(&[cur.shallow_clone(), prev.shallow_clone()], 1),
+        }
+    }
+
+    /// # Shapes
+    /// router input `[B, C, H, W]` (any H, W; C = [`RouterInput::channels`]) → [`RouterOutput`].
+    pub fn forward(&self, input: &Tensor) -> RouterOutput {
+        let resized = self.resize(&input.to_kind(Kind::Float));
+        let features = self
+            .conv
+            .forward(&resized)
+            .max_pool2d([4, 4], [4, 4], [0, 0], [1, 1], false)
+            .flatten(1, -1);
+        let logits = features.apply(&self.linear);
+        let probs = logits.softmax(1, Kind::Float);
+        RouterOutput {
+            resized,
+            features,
+            logits,
+            probs,
+        }
+    }
+
+    /// Route frames t (`cur`) against t−1 (`prev`): the per-sample argmax and the probabilities.
+    pub fn route(&self, cur: &Tensor, prev: &Tensor) -> (Vec<usize>, Tensor) {
+        let out = tch::no_grad(|| self.forward(&self.input(cur, prev)));
+        (out.argmax(), out.probs)
+    }
+}
+
+/// What upstream `SpeedDetector.forward` receives: a tensor (StreamYOLO banks) or a tuple
+/// `(x0, x1)` (LongShortNet / DAMO banks).
+#[derive(Debug, Clone, Copy)]
+pub enum UpstreamInput<'a> {
+    /// `[B, 3 or 6, H, W]`; 6 channels = cat(I_t, I_{t−1}).
+    Tensor(&'a Tensor),
+    /// `x0 [B, 3·n0, H, W]` (I_t, plus I_{t+1} in training), `x1 [B, 3·n1, H, W]` (I_{t−1}, …).
+    Tuple(&'a Tensor, &'a Tensor),
+}
+
+/// Upstream's input slicing (the `router_input = upstream` compatibility switch, SPEC F1): the
+/// tensor its resize sees.
+/// * 6-channel tensor: `x[:, :3] − x[:, -3:]` (a real ΔI_t);
+/// * 3-channel tensor: `x − x.clone()` = 0 everywhere;
+/// * tuple: current = `x0[:, :-3]`, history = `x1[:, :3]`; equal shapes → current − history,
+///   otherwise (evaluation: `x0` has 3 channels, so current is empty) → history = I_{t−1} itself.
+pub fn upstream_router_input(x: UpstreamInput<'_>) -> Result<Tensor, RouterError> {
+    match x {
+        UpstreamInput::Tensor(t) => match t.size().get(1) {
+            Some(3) => Ok(t - t.copy()),
+            Some(6) => Ok(t.narrow(1, 0, 3) - t.narrow(1, 3, 3)),
+            _ => Err(RouterError::Shape(format!(
+                "upstream router input {:?}: expected [B, 3 or 6, H, W]",
+                t.size()
+            ))),
+        },
+        UpstreamInput::Tuple(x0, x1) => {
+            let (c0, c1) = (x0.size()[1], x1.size()[1]);
+            if c0 < 3 || c1 < 3 {
+                return Err(RouterError::Shape(format!(
+                    "upstream router tuple input: x0 {:?}, x1 {:?} need ≥ 3 channels each",
+                    x0.size(),
+                    x1.size()
+                )));
+            }
+            let cur = x0.narrow(1, 0, c0 - 3);
+            let hist = x1.narrow(1, 0, 3);
+            Ok(if cur.size() == hist.size() {
+                cur - hist
+            } else {
+                hist
+            })
+        }
+    }
+}
+
+/// Per row of `[B, K]`, the index of the largest value (ties: the lowest index).
+pub fn argmax_rows(t: &Tensor) -> Vec<usize> {
+    let size = t.size();
+    let (b, k) = (size[0] as usize, size[1] as usize);
+    let v: Vec<f32> = Vec::<f32>::try_from(t.to_kind(Kind::Float).contiguous().view(-1))
+        .unwrap_or_else(|_| vec![0.0; b * k]);
+    (0..b)
+        .map(|i| {
+            let row = &v[i * k..(i + 1) * k];
+            let mut best = 0;
+            for (j, &x) in row.iter().enumerate() {
+                if x > row[best] {
+                    best = j;
+                }
+            }
+            best
+        })
+        .collect()
+}
+
+/// Batch-level routing: upstream evaluation runs ONE branch per batch, reduced from the
+/// per-sample argmaxes (`--router-mode`, SPEC §2.1); the project routes per sample (F9).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BatchRule {
+    /// Every sample keeps its own branch (project default).
+    #[default]
+    PerSample,
+    /// The largest index (upstream's default, used by every upstream script).
+    Max,
+    /// The smallest index.
+    Min,
+    /// The most frequent index; ties to the smallest (`torch.unique` sorts).
+    Most,
+    /// One branch drawn uniformly per batch (upstream `np.random.randint(K)`; here the seeded
+    /// project PRNG).
+    Random,
+}
+
+impl BatchRule {
+    pub fn parse(s: &str) -> Result<Self, RouterError> {
+        Ok(match s {
+            "per-sample" => Self::PerSample,
+            "max" => Self::Max,
+            "min" => Self::Min,
+            "most" => Self::Most,
+            "random" => Self::Random,
+            _ => {
+                return Err(RouterError::Config(format!(
+                    "batch rule {s:?}: expected per-sample, max, min, most or random"
+                )))
+            }
+        })
+    }
+
+    /// The branch of every sample after the reduction. `k` is the number of branches (for
+    /// `Random`); an empty batch stays empty.
+    pub fn apply(self, choices: &[usize], k: usize, rng: &mut SplitMix64) -> Vec<usize> {
+        let one = match self {
+            Self::PerSample => return choices.to_vec(),
+            _ if choices.is_empty() => return Vec::new(),
+            Self::Max => choices.iter().copied().max().unwrap_or(0),
+            Self::Min => choices.iter().copied().min().unwrap_or(0),
+            Self::Most => {
+                let mut counts = vec![0usize; choices.iter().copied().max().unwrap_or(0) + 1];
+                for &c in choices {
+                    counts[c] += 1;
+                }
+                // First maximum of the counts = the smallest of the most frequent values.
+                let mut best = 0;
+                for (v, &n) in counts.iter().enumerate() {
+                    if n > counts[best] {
+                        best = v;
+                    }
+                }
+                best
+            }
+            Self::Random => rng.below(k.max(1) as u64) as usize,
+        };
+        vec![one; choices.len()]
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn batch_rules() {
+        let mut rng = SplitMix64::new(1);
+        let c = [2, 0, 0, 1, 2];
+        assert_eq!(BatchRule::PerSample.apply(&c, 3, &mut rng), c.to_vec());
+        assert_eq!(BatchRule::Max.apply(&c, 3, &mut rng), vec![2; 5]);
+        assert_eq!(BatchRule::Min.apply(&c, 3, &mut rng), vec![0; 5]);
+        // 0 and 2 both twice: the smaller wins.
+        assert_eq!(BatchRule::Most.apply(&c, 3, &mut rng), vec![0; 5]);
+        assert_eq!(BatchRule::Most.apply(&[1, 2, 2], 3, &mut rng), vec![2; 3]);
+        let r = BatchRule::Random.apply(&c, 3, &mut rng);
+        assert!(r.iter().all(|&x| x == r[0] && x < 3));
+        assert!(BatchRule::Max.apply(&[], 3, &mut rng).is_empty());
+    }
+
+    #[test]
+    fn argmax_ties_go_to_the_lowest_index() {
+        let t = Tensor::from_slice(&[0.5f32, 0.5, 0.2, 0.7, 0.7, 0.1]).view([2, 3]);
+        assert_eq!(argmax_rows(&t), vec![0, 1]);
+    }
+
+    #[test]
+    fn shapes_and_key_names() {
+        for input in [RouterInput::Diff, RouterInput::Frame, RouterInput::Concat] {
+            let vs = nn::VarStore::new(tch::Device::Cpu);
+            let r = SpeedRouter::new(
+                &vs.root(),
+                RouterConfig {
+                    k: 3,
+                    input,
+                    antialias: false,
+                },
+            );
+            let x = Tensor::rand([2, 3, 60, 96], (Kind::Float, tch::Device::Cpu)) * 255.0;
+            let o = r.forward(&r.input(&x, &x.flip([3])));
+            assert_eq!(o.features.size(), vec![2, ROUTER_FEATURES]);
+            assert_eq!(o.logits.size(), vec![2, 3]);
+            let mut names: Vec<(String, Vec<i64>)> = vs
+                .variables()
+                .into_iter()
+                .map(|(k, v)| (k, v.size()))
+                .collect();
+            names.sort();
+            assert_eq!(
+                names,
+                vec![
+                    (
+                        "speed_detector.extractor.0.bias".to_string(),
+                        vec![8]
+                    ),
+                    (
+                        "speed_detector.extractor.0.weight".to_string(),
+                        vec![8, input.channels(), 3, 3]
+                    ),
+                    ("speed_detector.head.0.bias".to_string(), vec![3]),
+                    ("speed_detector.head.0.weight".to_string(), vec![3, 4608]),
+                ]
+            );
+        }
+    }
+}
