@@ -360,7 +360,7 @@ mod tests {
 
     #[test]
     fn argmax_ties_go_to_the_lowest_index() {
-        let t = Tensor::from_slice(&[0.5f32, 0.5, 0.2, 0.7, 0.7, 0.1]).view([2, 3]);
+        let t = Tensor::from_slice(&[0.5f32, 0.5, 0.2, 0.1, 0.7, 0.7]).view([2, 3]);
         assert_eq!(argmax_rows(&t), vec![0, 1]);
     }
 
