@@ -16,7 +16,7 @@
 //!
 //! [[branch]]
 //! family = "streamyolo"               # streamyolo | longshortnet | damo_streamnet | yolox
-//! scale = "s"                         # nano | tiny | s | m | l
+//! scale = "s"                         # nano | tiny | s | m | l, or <depth>x<width>[-dw]
 //! weights = "streamyolo_s.pth"
 //! lora = { rank = 32, alpha = 2 }     # optional; `weights = "..."` inside for the adapters
 //!
@@ -40,6 +40,7 @@ use std::path::{Path, PathBuf};
 
 use dyronet_ckpt::{Checkpoint, Format, RawTensor};
 use dyronet_detectors::zoo::{Detector, Family, ModelSpec};
+use dyronet_detectors::Scale;
 use dyronet_nn::lora::{build_with_lora, LoraSet, LoraSpec};
 use dyronet_nn::LoadReport;
 use serde::Deserialize;
@@ -179,6 +180,42 @@ pub fn parse_family(s: &str) -> Result<Family, String> {
     })
 }
 
+/// How a scale is written in bank files: a preset name (`nano`, `tiny`, `s`, `m`, `l`) or, for
+/// other multipliers, `<depth>x<width>` with `-dw` for depthwise-separable convs (the fixtures'
+/// plain-conv nano is `0.33x0.25`).
+pub fn scale_label(s: Scale) -> String {
+    match s.name() {
+        Some(n) => n.to_string(),
+        None => format!(
+            "{}x{}{}",
+            s.depth,
+            s.width,
+            if s.depthwise { "-dw" } else { "" }
+        ),
+    }
+}
+
+/// Whether the declared scale names `s` (see [`scale_label`]; case-insensitive).
+pub fn scale_matches(declared: &str, s: Scale) -> bool {
+    let d = declared.trim().to_ascii_lowercase();
+    if let Some(p) = Scale::preset(&d) {
+        return p == s;
+    }
+    let (body, dw) = match d.strip_suffix("-dw") {
+        Some(b) => (b, true),
+        None => (d.as_str(), false),
+    };
+    let Some((depth, width)) = body.split_once('x') else {
+        return false;
+    };
+    match (depth.parse::<f64>(), width.parse::<f64>()) {
+        (Ok(dp), Ok(w)) => {
+            (dp - s.depth).abs() < 1e-9 && (w - s.width).abs() < 1e-9 && dw == s.depthwise
+        }
+        _ => false,
+    }
+}
+
 /// One loaded branch.
 #[derive(Debug)]
 pub struct Branch {
@@ -260,24 +297,24 @@ impl Bank {
                 dir.join(p)
             }
         };
-        let read = |p: &Path| -> Result<Checkpoint, RouterError> {
-            Ok(dyronet_ckpt::read(&resolve(p))?)
-        };
+        let read =
+            |p: &Path| -> Result<Checkpoint, RouterError> { Ok(dyronet_ckpt::read(&resolve(p))?) };
         let k = cfg.branch.len();
-        let split_of = |p: &Option<PathBuf>, what: &str| -> Result<Option<UpstreamSplit>, RouterError> {
-            let Some(p) = p else { return Ok(None) };
-            let s = split_upstream(&read(p)?).map_err(|m| {
-                RouterError::Config(format!("{what} {}: {m}", resolve(p).display()))
-            })?;
-            if s.branches.len() > k {
-                return Err(RouterError::Config(format!(
-                    "{what} {} holds {} branches, the bank declares {k}",
-                    resolve(p).display(),
-                    s.branches.len()
-                )));
-            }
-            Ok(Some(s))
-        };
+        let split_of =
+            |p: &Option<PathBuf>, what: &str| -> Result<Option<UpstreamSplit>, RouterError> {
+                let Some(p) = p else { return Ok(None) };
+                let s = split_upstream(&read(p)?).map_err(|m| {
+                    RouterError::Config(format!("{what} {}: {m}", resolve(p).display()))
+                })?;
+                if s.branches.len() > k {
+                    return Err(RouterError::Config(format!(
+                        "{what} {} holds {} branches, the bank declares {k}",
+                        resolve(p).display(),
+                        s.branches.len()
+                    )));
+                }
+                Ok(Some(s))
+            };
         let full = split_of(&cfg.checkpoint, "checkpoint")?;
         let lora_full = split_of(&cfg.lora_checkpoint, "lora_checkpoint")?;
         if let Some(s) = &full {
@@ -310,8 +347,7 @@ impl Bank {
                 ),
                 (None, None) => {
                     return Err(ctx(
-                        "no weights: give `weights = \"...\"` or a bank-level `checkpoint`"
-                            .into(),
+                        "no weights: give `weights = \"...\"` or a bank-level `checkpoint`".into(),
                     ))
                 }
             };
@@ -331,11 +367,12 @@ impl Bank {
                 }
                 adapters.push(without_router(&ck));
             }
-            let branch = load_branch(i, b, &base, &adapters, cfg.strict, device, source)
-                .map_err(|e| match e {
+            let branch = load_branch(i, b, &base, &adapters, cfg.strict, device, source).map_err(
+                |e| match e {
                     RouterError::Config(m) => ctx(m),
                     other => ctx(other.to_string()),
-                })?;
+                },
+            )?;
             branches.push(branch);
         }
 
@@ -481,11 +518,18 @@ fn load_branch(
             b.family
         )));
     }
-    let have_scale = spec.scale.name().unwrap_or("custom");
-    if !have_scale.eq_ignore_ascii_case(b.scale.trim()) {
+    if !scale_matches(&b.scale, spec.scale) {
         return Err(RouterError::Config(format!(
-            "{source} is scale {have_scale} (depth {}, width {}), the bank declares scale = {:?}",
-            spec.scale.depth, spec.scale.width, b.scale
+            "{source} is scale {} (depth {}, width {}, {} convs), the bank declares scale = {:?}",
+            scale_label(spec.scale),
+            spec.scale.depth,
+            spec.scale.width,
+            if spec.scale.depthwise {
+                "depthwise-separable"
+            } else {
+                "plain"
+            },
+            b.scale
         )));
     }
     let has_adapters = !own_adapters.tensors.is_empty()
@@ -661,6 +705,20 @@ pub fn join_upstream(
     ck_from(tensors)
 }
 
+/// Write a checkpoint as `.safetensors` (floats as float32, integers as int64), e.g. a bank
+/// joined into the upstream layout by [`join_upstream`].
+pub fn save_safetensors(ck: &Checkpoint, path: &Path) -> Result<(), RouterError> {
+    let tensors: Vec<(String, tch::Tensor)> = ck
+        .tensors
+        .iter()
+        .map(|(k, t)| (k.clone(), dyronet_nn::load::to_tensor(t)))
+        .collect();
+    tch::Tensor::write_safetensors(&tensors, path).map_err(|e| RouterError::Bank {
+        path: path.display().to_string(),
+        message: format!("cannot write: {e}"),
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -681,7 +739,10 @@ mod tests {
         let s = split_upstream(&ck).expect("split");
         assert_eq!(s.branches.len(), 2);
         let keys = |c: &Checkpoint| c.tensors.iter().map(|(k, _)| k.clone()).collect::<Vec<_>>();
-        assert_eq!(keys(&s.branches[0]), vec!["backbone.backbone.stem.conv.conv.weight"]);
+        assert_eq!(
+            keys(&s.branches[0]),
+            vec!["backbone.backbone.stem.conv.conv.weight"]
+        );
         assert_eq!(
             keys(&s.branches[1]),
             vec!["head.stems.0.conv.weight", "jian2.conv.weight"]
@@ -699,8 +760,24 @@ mod tests {
         assert_eq!(a, b);
         // A gap in the branch indices is an error.
         let gap = ck_from(vec![("head.1.x.weight".into(), t(0.0))]);
-        assert!(split_upstream(&gap).unwrap_err().contains("no key for branch 0"));
+        assert!(split_upstream(&gap)
+            .unwrap_err()
+            .contains("no key for branch 0"));
         assert!(split_upstream(&ck_from(vec![("head.stems.0.w".into(), t(0.0))])).is_err());
+    }
+
+    #[test]
+    fn scale_names() {
+        assert!(scale_matches("S", Scale::S));
+        assert!(!scale_matches("m", Scale::S));
+        assert!(scale_matches("nano", Scale::NANO));
+        assert!(!scale_matches("nano", Scale::NANO_FIXTURE));
+        assert!(scale_matches("0.33x0.25", Scale::NANO_FIXTURE));
+        assert!(scale_matches("0.33x0.25-dw", Scale::NANO));
+        assert!(!scale_matches("0.33x0.25", Scale::NANO));
+        assert!(!scale_matches("small", Scale::S));
+        assert_eq!(scale_label(Scale::NANO_FIXTURE), "0.33x0.25");
+        assert_eq!(scale_label(Scale::M), "m");
     }
 
     #[test]

@@ -116,7 +116,9 @@ impl StaleBuffer {
 pub enum Mode {
     #[default]
     Offline,
-    Streaming { stale: StaleBuffer },
+    Streaming {
+        stale: StaleBuffer,
+    },
 }
 
 /// One input sample.
@@ -401,7 +403,8 @@ impl<'b> Dispatcher<'b> {
                             }
                             _ => None,
                         };
-                        let o = tch::no_grad(|| m.forward_streaming(&cur[b], support.as_ref(), false));
+                        let o =
+                            tch::no_grad(|| m.forward_streaming(&cur[b], support.as_ref(), false));
                         st.buffers[br] = Some((fi, o.pan_t));
                         decoded[b] = Some(o.decoded.squeeze_dim(0));
                     }
@@ -442,9 +445,9 @@ impl<'b> Dispatcher<'b> {
                 frame_index: index[b],
                 branch: choice[b],
                 probs: probs[b].take(),
-                decoded: decoded[b].take().ok_or_else(|| {
-                    RouterError::Config("internal: a sample was not run".into())
-                })?,
+                decoded: decoded[b]
+                    .take()
+                    .ok_or_else(|| RouterError::Config("internal: a sample was not run".into()))?,
                 recomputed_support: recomputed[b],
             });
         }

@@ -53,9 +53,7 @@ impl E2Targets {
     pub fn one_hot(&self) -> Tensor {
         let k = self.weighted.first().map_or(0, Vec::len) as i64;
         let idx: Vec<i64> = self.index.iter().map(|&c| c as i64).collect();
-        Tensor::from_slice(&idx)
-            .one_hot(k)
-            .to_kind(Kind::Float)
+        Tensor::from_slice(&idx).one_hot(k).to_kind(Kind::Float)
     }
 }
 

@@ -389,10 +389,7 @@ mod tests {
             assert_eq!(
                 names,
                 vec![
-                    (
-                        "speed_detector.extractor.0.bias".to_string(),
-                        vec![8]
-                    ),
+                    ("speed_detector.extractor.0.bias".to_string(), vec![8]),
                     (
                         "speed_detector.extractor.0.weight".to_string(),
                         vec![8, input.channels(), 3, 3]

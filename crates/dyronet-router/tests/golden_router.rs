@@ -16,6 +16,12 @@ use dyronet_router::{BatchRule, RouterConfig, RouterInput, SpeedRouter};
 use serde_json::Value;
 use tch::{nn, Device, Kind, Tensor};
 
+/// One intra-op thread: the tests run in parallel on a small shared machine, where libtorch's
+/// default thread pool oversubscribes the cores (10× slower).
+fn one_thread() {
+    tch::set_num_threads(1);
+}
+
 fn router_fixtures() -> Vec<(PathBuf, Value)> {
     let root = fixtures::root();
     let rd = std::fs::read_dir(&root)
@@ -96,7 +102,8 @@ fn router(dir: &Path, file: &str, k: i64, antialias: bool) -> SpeedRouter {
 /// The upstream input of a case, packed as `manifest.cases.<case>.call` describes.
 fn case_input(case: &str, t: &Tensor, t1: &Tensor) -> Tensor {
     let base = case.strip_prefix("fullres_").unwrap_or(case);
-    let cat = |v: &[&Tensor]| Tensor::cat(&v.iter().map(|x| x.shallow_clone()).collect::<Vec<_>>(), 1);
+    let cat =
+        |v: &[&Tensor]| Tensor::cat(&v.iter().map(|x| x.shallow_clone()).collect::<Vec<_>>(), 1);
     let r = match base {
         "tensor6" => upstream_router_input(UpstreamInput::Tensor(&cat(&[t, t1]))),
         "tensor3" => upstream_router_input(UpstreamInput::Tensor(t)),
@@ -104,13 +111,16 @@ fn case_input(case: &str, t: &Tensor, t1: &Tensor) -> Tensor {
             upstream_router_input(UpstreamInput::Tuple(&cat(&[t, t1]), &cat(&[t1, t, t])))
         }
         "tuple_eval" => upstream_router_input(UpstreamInput::Tuple(t, &cat(&[t1, t, t]))),
-        other => panic!("router fixture case {case:?} ({other}): input packing unknown to this test"),
+        other => {
+            panic!("router fixture case {case:?} ({other}): input packing unknown to this test")
+        }
     };
     r.unwrap_or_else(|e| panic!("{case}: {e}"))
 }
 
 #[test]
 fn router_matches_upstream_on_every_case() {
+    one_thread();
     for (dir, m) in router_fixtures() {
         let tens = read(&dir, m["tensors_file"].as_str().expect("tensors_file"));
         let weights = m["weights"]["files"].as_object().expect("weights.files");
@@ -147,50 +157,94 @@ fn router_matches_upstream_on_every_case() {
                 let what = format!("{}: {case}.{variant}", dir.display());
                 // The tensors the fixture stores for this case (features of the tuple_train
                 // case are bit-identical to tensor6's and stored once).
-                let feat_case = if case == "tuple_train" { "tensor6" } else { case };
+                let feat_case = if case == "tuple_train" {
+                    "tensor6"
+                } else {
+                    case
+                };
                 let p = format!("{feat_case}.{aa}");
                 if tens.get(&format!("{p}.resized")).is_some() {
-                    assert_close(&format!("{what} resized"), &o.resized, &float(&tens, &format!("{p}.resized")), 1e-6);
+                    assert_close(
+                        &format!("{what} resized"),
+                        &o.resized,
+                        &float(&tens, &format!("{p}.resized")),
+                        1e-6,
+                    );
                 }
                 // One features tensor per case: the K = 2 router's extractor (the K = 3 router
                 // has other conv weights; its features are covered by its logits).
                 if k == 2 && tens.get(&format!("{p}.features")).is_some() {
-                    assert_close(&format!("{what} features"), &o.features, &float(&tens, &format!("{p}.features")), 1e-5);
+                    assert_close(
+                        &format!("{what} features"),
+                        &o.features,
+                        &float(&tens, &format!("{p}.features")),
+                        1e-5,
+                    );
                 } else if k == 2 && case == "tensor3" {
                     // ΔI = 0: every feature of channel c is the conv bias b_c.
                     let bias = float(&read(&dir, file), "speed_detector.extractor.0.bias");
-                    let want = bias.view([1, 8, 1]).expand([2, 8, 576], false).reshape([2, 4608]);
+                    let want = bias
+                        .view([1, 8, 1])
+                        .expand([2, 8, 576], false)
+                        .reshape([2, 4608]);
                     assert_close(&format!("{what} features"), &o.features, &want, 1e-6);
                 }
                 let q = format!("{case}.{variant}");
-                assert_close(&format!("{what} logits"), &o.logits, &float(&tens, &format!("{q}.logits")), 1e-5);
-                assert_close(&format!("{what} softmax"), &o.probs, &float(&tens, &format!("{q}.softmax")), 1e-6);
+                assert_close(
+                    &format!("{what} logits"),
+                    &o.logits,
+                    &float(&tens, &format!("{q}.logits")),
+                    1e-5,
+                );
+                assert_close(
+                    &format!("{what} softmax"),
+                    &o.probs,
+                    &float(&tens, &format!("{q}.softmax")),
+                    1e-6,
+                );
                 let am: Vec<usize> = ints(&get(&tens, &format!("{q}.argmax")))
                     .into_iter()
                     .map(|x| x as usize)
                     .collect();
                 assert_eq!(o.argmax(), am, "{what} argmax");
-                assert_eq!(o.argmax(), usizes(&expect["argmax"]), "{what} manifest argmax");
+                assert_eq!(
+                    o.argmax(),
+                    usizes(&expect["argmax"]),
+                    "{what} manifest argmax"
+                );
                 let mut rng = SplitMix64::new(0);
                 for (rule, key) in [
                     (BatchRule::Max, "batch_branch_max"),
                     (BatchRule::Min, "batch_branch_min"),
                     (BatchRule::Most, "batch_branch_most"),
                 ] {
-                    let want = expect[key].as_u64().unwrap_or_else(|| panic!("{what}: {key}")) as usize;
+                    let want = expect[key]
+                        .as_u64()
+                        .unwrap_or_else(|| panic!("{what}: {key}"))
+                        as usize;
                     let got = rule.apply(&o.argmax(), k as usize, &mut rng);
-                    assert!(got.iter().all(|&g| g == want), "{what} {key}: {got:?} vs {want}");
+                    assert!(
+                        got.iter().all(|&g| g == want),
+                        "{what} {key}: {got:?} vs {want}"
+                    );
                 }
                 // The project's own path (true ΔI from frames t and t−1) equals upstream's
                 // 6-channel path.
                 if case.ends_with("tensor6") {
                     let own = tch::no_grad(|| r.forward(&r.input(cur, prev)));
-                    assert!(own.logits.equal(&o.logits), "{what}: paper input vs tensor6");
+                    assert!(
+                        own.logits.equal(&o.logits),
+                        "{what}: paper input vs tensor6"
+                    );
                 }
                 checked += 1;
             }
         }
-        assert!(checked >= 24, "{}: only {checked} case variants", dir.display());
+        assert!(
+            checked >= 24,
+            "{}: only {checked} case variants",
+            dir.display()
+        );
     }
 }
 
@@ -202,6 +256,7 @@ fn matrix(t: &Tensor) -> Vec<Vec<f32>> {
 
 #[test]
 fn e2_targets_and_both_kl_variants_match_upstream() {
+    one_thread();
     for (dir, m) in router_fixtures() {
         let tens = read(&dir, m["tensors_file"].as_str().expect("tensors_file"));
         let sets = m["e2"]["sets"].as_object().expect("e2.sets");
@@ -221,8 +276,15 @@ fn e2_targets_and_both_kl_variants_match_upstream() {
                 .map(|x| x as usize)
                 .collect();
             assert_eq!(t.index, idx, "{what} target_index");
-            assert_eq!(t.index, usizes(&s["target_index"]), "{what} manifest target_index");
-            assert!(t.one_hot().equal(&float(&tens, &key("one_hot"))), "{what} one_hot");
+            assert_eq!(
+                t.index,
+                usizes(&s["target_index"]),
+                "{what} manifest target_index"
+            );
+            assert!(
+                t.one_hot().equal(&float(&tens, &key("one_hot"))),
+                "{what} one_hot"
+            );
             // The fixture stores probabilities; log p are logits with softmax(log p) = p.
             let logits = float(&tens, &key("probs")).log();
             for (kl, k) in [
@@ -233,9 +295,17 @@ fn e2_targets_and_both_kl_variants_match_upstream() {
                     .unwrap_or_else(|e| panic!("{what}: {e}"))
                     .double_value(&[]);
                 let want = float(&tens, &key(k)).double_value(&[]);
-                assert!((got - want).abs() <= 1e-6 * want.abs().max(1.0), "{what} {k}: {got} vs {want}");
-                let mv = s[k].as_f64().unwrap_or_else(|| panic!("{what}: manifest {k}"));
-                assert!((got - mv).abs() <= 1e-6 * mv.abs().max(1.0), "{what} manifest {k}");
+                assert!(
+                    (got - want).abs() <= 1e-6 * want.abs().max(1.0),
+                    "{what} {k}: {got} vs {want}"
+                );
+                let mv = s[k]
+                    .as_f64()
+                    .unwrap_or_else(|| panic!("{what}: manifest {k}"));
+                assert!(
+                    (got - mv).abs() <= 1e-6 * mv.abs().max(1.0),
+                    "{what} manifest {k}"
+                );
             }
         }
     }
@@ -243,6 +313,7 @@ fn e2_targets_and_both_kl_variants_match_upstream() {
 
 #[test]
 fn e2_loss_is_differentiable_in_the_logits() {
+    one_thread();
     let logits = Tensor::from_slice(&[0.2f32, -0.1, 0.5, 1.0, 0.0, -1.0])
         .view([2, 3])
         .set_requires_grad(true);
@@ -250,6 +321,8 @@ fn e2_loss_is_differentiable_in_the_logits() {
     l.backward();
     // d/dz of −log softmax(z)_c = softmax(z) − onehot(c), averaged over B = 2.
     let p = logits.detach().softmax(1, Kind::Float);
-    let y = Tensor::from_slice(&[0i64, 0, 1, 1, 0, 0]).view([2, 3]).to_kind(Kind::Float);
+    let y = Tensor::from_slice(&[0i64, 0, 1, 1, 0, 0])
+        .view([2, 3])
+        .to_kind(Kind::Float);
     assert_close("grad", &logits.grad(), &((p - y) / 2.0), 1e-6);
 }
