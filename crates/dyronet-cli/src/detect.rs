@@ -1,4 +1,5 @@
-//! `dyronet detect`: run a checkpoint on frames and write COCO results in original-image pixels.
+//! `dyronet detect`: run a checkpoint (or a DyRoNet bank through the dispatcher) on frames and
+//! write COCO results in original-image pixels.
 
 use std::path::{Path, PathBuf};
 
@@ -9,6 +10,7 @@ use dyronet_data::preprocess::{decode_file, letterbox};
 use dyronet_data::{CocoGt, Detection};
 use dyronet_detectors::postprocess::postprocess;
 use dyronet_detectors::zoo::{Detector, Model};
+use dyronet_router::{Bank, Dispatcher, FrameIn, Mode, Policy, StaleBuffer};
 use tch::{Device, Tensor};
 
 use crate::report::warn;
@@ -16,11 +18,39 @@ use crate::report::warn;
 #[derive(Debug, Args)]
 pub struct DetectArgs {
     /// Checkpoint (.pth or .safetensors); the family, scale and classes are detected from it.
-    #[arg(long, value_name = "CKPT")]
-    pub weights: PathBuf,
+    #[arg(
+        long,
+        value_name = "CKPT",
+        required_unless_present = "bank",
+        conflicts_with = "bank"
+    )]
+    pub weights: Option<PathBuf>,
+    /// A DyRoNet model bank (TOML, see `dyronet router inspect --help`) instead of one
+    /// checkpoint: per frame the --policy picks a branch and only that branch runs, with the
+    /// history it needs kept as raw frames.
+    #[arg(long, value_name = "BANK.toml")]
+    pub bank: Option<PathBuf>,
+    /// With --bank: how the branch is chosen: router (the speed router on ΔI_t), fixed:K,
+    /// random[:SEED], mean-diff (larger branch when the mean frame difference is > 0).
+    #[arg(long, default_value = "router", requires = "bank")]
+    pub policy: String,
+    /// With --bank --streaming: a StreamYOLO branch whose feature buffer is stale (it did not run
+    /// on the previous frame) recomputes the support features from the stored raw frame
+    /// (recompute, exact) or uses the current frame as support (current-frame, cheaper).
+    #[arg(
+        long,
+        default_value = "recompute",
+        value_name = "RULE",
+        requires = "bank"
+    )]
+    pub stale_buffer: String,
+    /// With --bank: write the branch chosen for every frame as JSON lines (image_id, sequence,
+    /// frame, branch, name, router probabilities).
+    #[arg(long, value_name = "LOG.jsonl", requires = "bank")]
+    pub selection_log: Option<PathBuf>,
     /// Expected model, e.g. streamyolo-s, longshortnet-m, yolox-l: an error if the checkpoint is
     /// something else (the model itself is always built from what the checkpoint contains).
-    #[arg(long, value_name = "FAMILY-SCALE")]
+    #[arg(long, value_name = "FAMILY-SCALE", conflicts_with = "bank")]
     pub model: Option<String>,
     /// A directory of frames (.jpg/.png, sorted by name, one sequence).
     #[arg(
@@ -42,7 +72,8 @@ pub struct DetectArgs {
     /// Network input size HxW (YOLOX letterbox: resize by min ratio, pad 114 bottom/right).
     #[arg(long, default_value = "600x960")]
     pub size: String,
-    /// StreamYOLO only: streaming (on_pipe) mode, reusing the previous frame's features.
+    /// StreamYOLO only: streaming (on_pipe) mode, reusing the previous frame's features (with
+    /// --bank: for the StreamYOLO branches).
     #[arg(long)]
     pub streaming: bool,
     /// Score threshold (obj × class confidence).
@@ -58,7 +89,8 @@ pub struct DetectArgs {
     #[arg(long, default_value_t = 0.3)]
     pub draw_conf: f32,
     /// Load what fits and report the rest (e.g. COCO-pretrained YOLOX weights with 80 classes).
-    #[arg(long)]
+    /// A bank sets this with `strict = false` in its file.
+    #[arg(long, conflicts_with = "bank")]
     pub non_strict: bool,
 }
 
@@ -72,11 +104,11 @@ fn parse_size(s: &str) -> anyhow::Result<(usize, usize)> {
     ))
 }
 
-pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
-    let (h, w) = parse_size(&a.size)?;
-    let ck = dyronet_ckpt::read(&a.weights)?;
+/// Load one checkpoint, with the --model and --streaming checks.
+fn load_single(a: &DetectArgs, weights: &Path, h: usize, w: usize) -> anyhow::Result<Detector> {
+    let ck = dyronet_ckpt::read(weights)?;
     let (det, report) = Detector::from_checkpoint(&ck, !a.non_strict, Device::Cpu)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", a.weights.display()))?;
+        .map_err(|e| anyhow::anyhow!("{}: {e}", weights.display()))?;
     if !report.is_exact() {
         warn(&format!(
             "--non-strict: {} key(s) not loaded:\n{}",
@@ -86,7 +118,7 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
     }
     eprintln!(
         "{}: {} (depth {}, width {}), {} classes, input {h}x{w}{}",
-        a.weights.display(),
+        weights.display(),
         det.spec.family.name(),
         det.spec.scale.depth,
         det.spec.scale.width,
@@ -99,7 +131,7 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
         anyhow::ensure!(
             want.eq_ignore_ascii_case(&have),
             "--model {want}: {} is a {have} checkpoint (depth {}, width {})",
-            a.weights.display(),
+            weights.display(),
             det.spec.scale.depth,
             det.spec.scale.width
         );
@@ -107,6 +139,135 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
     if a.streaming && !matches!(det.model, Model::StreamYolo(_)) {
         anyhow::bail!("--streaming is only available for StreamYOLO checkpoints");
     }
+    Ok(det)
+}
+
+/// What runs on the frames: one detector, or a bank through the dispatcher.
+enum Engine<'b> {
+    Single {
+        det: Detector,
+        streaming: bool,
+        /// t-1, t-2, ... (most recent first)
+        past: Vec<Tensor>,
+        buffer: Option<[Tensor; 3]>,
+    },
+    Bank {
+        disp: Dispatcher<'b>,
+        log: Option<std::io::BufWriter<std::fs::File>>,
+    },
+}
+
+impl Engine<'_> {
+    /// Decoded `[A, 5 + C]` for frame `x` `[1, 3, H, W]` of sequence `seq`.
+    fn frame(
+        &mut self,
+        x: Tensor,
+        seq: usize,
+        first: bool,
+        image_id: i64,
+    ) -> anyhow::Result<Tensor> {
+        match self {
+            Self::Single {
+                det,
+                streaming,
+                past,
+                buffer,
+            } => {
+                if first {
+                    past.clear();
+                    *buffer = None;
+                }
+                let decoded = match (&det.model, *streaming) {
+                    (Model::StreamYolo(m), true) => {
+                        let o = tch::no_grad(|| m.forward_streaming(&x, buffer.as_ref(), false));
+                        *buffer = Some(o.pan_t);
+                        o.decoded
+                    }
+                    _ => det.detect(&x, past),
+                };
+                past.insert(0, x);
+                past.truncate(det.history().max(1));
+                Ok(decoded.get(0))
+            }
+            Self::Bank { disp, log } => {
+                let mut out = disp.step(vec![FrameIn {
+                    stream: 0,
+                    frame: x,
+                    new_sequence: first,
+                }])?;
+                let r = out.pop().context("dispatcher returned no output")?;
+                if let Some(w) = log {
+                    use std::io::Write;
+                    let line = serde_json::json!({
+                        "image_id": image_id,
+                        "sequence": seq,
+                        "frame": r.frame_index,
+                        "branch": r.branch,
+                        "name": disp.bank.branches[r.branch].name,
+                        "probs": r.probs,
+                    });
+                    writeln!(w, "{line}")?;
+                }
+                Ok(r.decoded)
+            }
+        }
+    }
+}
+
+pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
+    let (h, w) = parse_size(&a.size)?;
+    let bank = match &a.bank {
+        Some(p) => Some(Bank::load(p, Device::Cpu)?),
+        None => None,
+    };
+    let mut engine = match (&bank, &a.weights) {
+        (Some(bank), _) => {
+            let policy = Policy::parse(&a.policy)?;
+            let mode = if a.streaming {
+                Mode::Streaming {
+                    stale: StaleBuffer::parse(&a.stale_buffer)?,
+                }
+            } else {
+                Mode::Offline
+            };
+            eprintln!(
+                "{}: {} branches ({}), policy {policy:?}, input {h}x{w}{}",
+                a.bank
+                    .as_ref()
+                    .map(|p| p.display().to_string())
+                    .unwrap_or_default(),
+                bank.k(),
+                bank.branches
+                    .iter()
+                    .map(|b| b.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", "),
+                if a.streaming { ", streaming" } else { "" }
+            );
+            let log = match &a.selection_log {
+                Some(p) => Some(std::io::BufWriter::new(
+                    std::fs::File::create(p)
+                        .with_context(|| format!("cannot create {}", p.display()))?,
+                )),
+                None => None,
+            };
+            Engine::Bank {
+                disp: Dispatcher::new(bank, policy, mode)?,
+                log,
+            }
+        }
+        (None, Some(weights)) => Engine::Single {
+            det: load_single(a, weights, h, w)?,
+            streaming: a.streaming,
+            past: Vec::new(),
+            buffer: None,
+        },
+        (None, None) => anyhow::bail!("give --weights CKPT or --bank BANK.toml"),
+    };
+    let num_classes = match &engine {
+        Engine::Single { det, .. } => det.spec.num_classes,
+        Engine::Bank { disp, .. } => disp.bank.num_classes(),
+    };
     // Sequences of (image id, path), and the category id of each class index.
     let (sequences, cat_ids): (Vec<Vec<(i64, PathBuf)>>, Vec<i64>) =
         match (&a.frames, &a.annotations, &a.root) {
@@ -132,7 +293,7 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
                         .enumerate()
                         .map(|(i, p)| (i as i64, p))
                         .collect()],
-                    (0..det.spec.num_classes).collect(),
+                    (0..num_classes).collect(),
                 )
             }
             (None, Some(ann), Some(root)) => {
@@ -167,23 +328,14 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
     let mut out: Vec<Detection> = Vec::new();
     let mut done = 0usize;
     let t0 = std::time::Instant::now();
-    for seq in &sequences {
-        let mut past: Vec<Tensor> = Vec::new(); // t-1, t-2, ... (most recent first)
-        let mut buffer: Option<[Tensor; 3]> = None;
-        for (image_id, path) in seq {
+    for (si, seq) in sequences.iter().enumerate() {
+        for (fi, (image_id, path)) in seq.iter().enumerate() {
             let img = decode_file(path)?;
             let (chw, r) = letterbox(&img, h, w);
             let x = Tensor::from_slice(&chw).reshape([1, 3, h as i64, w as i64]);
-            let decoded = match (&det.model, a.streaming) {
-                (Model::StreamYolo(m), true) => {
-                    let o = tch::no_grad(|| m.forward_streaming(&x, buffer.as_ref(), false));
-                    buffer = Some(o.pan_t);
-                    o.decoded
-                }
-                _ => det.detect(&x, &past),
-            };
-            let pred: Vec<f32> = Vec::<f32>::try_from(decoded.get(0).flatten(0, -1))?;
-            let dets = postprocess(&pred, det.spec.num_classes as usize, a.conf, a.nms, false);
+            let decoded = engine.frame(x, si, fi == 0, *image_id)?;
+            let pred: Vec<f32> = Vec::<f32>::try_from(decoded.flatten(0, -1))?;
+            let dets = postprocess(&pred, num_classes as usize, a.conf, a.nms, false);
             if let Some(dir) = &a.draw {
                 draw(dir, *image_id, &img, &dets, r, a.draw_conf)?;
             }
@@ -196,8 +348,6 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
                     score: f64::from(d.score()),
                 });
             }
-            past.insert(0, x);
-            past.truncate(det.history().max(1));
             done += 1;
             if done.is_multiple_of(50) || done == total {
                 eprintln!(
@@ -206,6 +356,31 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
                 );
             }
         }
+    }
+    if let Engine::Bank { disp, log } = &mut engine {
+        if let Some(w) = log {
+            use std::io::Write;
+            w.flush().context("selection log")?;
+        }
+        let st = &disp.stats;
+        let n = st.frames.max(1) as f64;
+        for (b, c) in disp.bank.branches.iter().zip(&st.per_branch) {
+            eprintln!(
+                "  branch {:<24} {c:>7} frames ({:5.1} %)",
+                b.name,
+                100.0 * *c as f64 / n
+            );
+        }
+        eprintln!(
+            "  per frame: policy {:.2} ms, branches {:.2} ms{}",
+            1e3 * st.router_s / n,
+            1e3 * st.branch_s / n,
+            if st.recomputed > 0 {
+                format!(", {} stale buffers recomputed", st.recomputed)
+            } else {
+                String::new()
+            }
+        );
     }
     write_results(&a.out, &out)?;
     eprintln!(

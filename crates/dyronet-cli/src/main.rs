@@ -7,6 +7,7 @@ mod detect;
 mod eval;
 mod models;
 mod report;
+mod router;
 
 use clap::{Parser, Subcommand};
 
@@ -28,8 +29,8 @@ enum Command {
     /// Evaluate detections: COCO AP, streaming AP (sAP) or the offline next-frame proxy.
     #[command(subcommand)]
     Eval(eval::EvalCommand),
-    /// Run a detector checkpoint on frames (a directory, or an Argoverse-HD split) and write COCO
-    /// results in original-image pixels, ready for `dyronet eval`.
+    /// Run a detector checkpoint, or a DyRoNet bank (--bank), on frames (a directory, or an
+    /// Argoverse-HD split) and write COCO results in original-image pixels, ready for `dyronet eval`.
     Detect(detect::DetectArgs),
     /// Check a model fixture: rebuild the model its manifest names, load its checkpoint(s), run the
     /// stored inputs and compare every stored tensor with the upstream PyTorch outputs.
@@ -37,6 +38,10 @@ enum Command {
     /// Checkpoint tools.
     #[command(subcommand)]
     Weights(models::WeightsCommand),
+    /// DyRoNet model banks: K branches (any family and scale, optionally LoRA) and the speed
+    /// router. Run a bank on frames with `dyronet detect --bank BANK.toml`.
+    #[command(subcommand)]
+    Router(router::RouterCommand),
     /// Run the embedded example end to end (no files needed): sAP of a 3-sequence streaming run,
     /// the offline AP of the same outputs and the next-frame proxy.
     Demo(demo::DemoArgs),
@@ -64,6 +69,7 @@ fn main() -> std::process::ExitCode {
         Command::Detect(a) => detect::run(&a),
         Command::Verify(a) => models::run_verify(&a),
         Command::Weights(c) => models::run_weights(&c),
+        Command::Router(c) => router::run(&c),
     };
     match res {
         Ok(()) => std::process::ExitCode::SUCCESS,

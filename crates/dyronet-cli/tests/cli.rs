@@ -341,6 +341,8 @@ fn help_snapshots() {
         ("verify", vec!["verify", "--help"]),
         ("detect", vec!["detect", "--help"]),
         ("weights-inspect", vec!["weights", "inspect", "--help"]),
+        ("router", vec!["router", "--help"]),
+        ("router-inspect", vec!["router", "inspect", "--help"]),
         ("data-check", vec!["data", "check", "--help"]),
         ("data-synth", vec!["data", "synth", "--help"]),
         ("data-preview", vec!["data", "preview", "--help"]),
@@ -567,6 +569,157 @@ fn detect_on_a_synthetic_split_feeds_eval() {
     ]);
     assert!(
         !o.status.success() && stderr(&o).contains("only available for StreamYOLO"),
+        "{}",
+        stderr(&o)
+    );
+}
+
+#[test]
+fn bank_inspect_and_detect_with_every_policy() {
+    let dir = tmpdir("bank");
+    let root = dir.join("world");
+    let o = dyronet(&[
+        "data",
+        "synth",
+        "--out",
+        &root.display().to_string(),
+        "--sequences",
+        "2",
+        "--frames",
+        "4",
+        "--size",
+        "128x192",
+        "--force",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ann = root.join("Argoverse-HD/annotations/val.json");
+    let fx = fixtures::root();
+    let syolo = fx.join("streamyolo_nano/streamyolo_nano.pth");
+    let bank = write(
+        &dir,
+        "bank.toml",
+        &format!(
+            "[[branch]]\nfamily = \"streamyolo\"\nscale = \"0.33x0.25\"\nweights = \"{}\"\n\n\
+             [[branch]]\nfamily = \"longshortnet\"\nscale = \"0.33x0.25\"\nweights = \"{}\"\n\n\
+             [router]\nweights = \"{}\"\n",
+            syolo.display(),
+            fx.join("longshortnet_nano/longshortnet_nano.pth").display(),
+            fx.join("router/speed_detector_k2.safetensors").display()
+        ),
+    );
+    let o = dyronet(&["router", "inspect", &bank]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let s = stdout(&o);
+    for want in [
+        "2 branches, 8 classes",
+        "streamyolo-0.33x0.25",
+        "longshortnet-0.33x0.25",
+        "conv 3×3 3→8",
+        "9442 params",
+    ] {
+        assert!(s.contains(want), "{want}: {s}");
+    }
+    let base = |out: &Path| -> Vec<String> {
+        [
+            "detect",
+            "--annotations",
+            ann.to_str().expect("utf8"),
+            "--root",
+            root.to_str().expect("utf8"),
+            "--size",
+            "128x192",
+            "--out",
+            out.to_str().expect("utf8"),
+        ]
+        .iter()
+        .map(|x| x.to_string())
+        .collect()
+    };
+    let run = |extra: &[&str], out: &Path| {
+        let mut args = base(out);
+        args.extend(extra.iter().map(|x| x.to_string()));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        let o = dyronet(&args);
+        assert!(o.status.success(), "{extra:?}: {}", stderr(&o));
+        o
+    };
+    let n_frames = read_json(&ann)["images"].as_array().expect("images").len();
+    let log = dir.join("sel.jsonl");
+    let routed = dir.join("routed.json");
+    let o = run(
+        &[
+            "--bank",
+            &bank,
+            "--selection-log",
+            log.to_str().expect("utf8"),
+        ],
+        &routed,
+    );
+    assert!(stderr(&o).contains("policy router"), "{}", stderr(&o));
+    let lines: Vec<Value> = std::fs::read_to_string(&log)
+        .expect("log")
+        .lines()
+        .map(|l| serde_json::from_str(l).expect("json line"))
+        .collect();
+    assert_eq!(lines.len(), n_frames);
+    // Frame indices restart with each sequence; the first frame of a sequence sees ΔI = 0.
+    assert_eq!(lines[0]["frame"], 0);
+    let seqs: std::collections::BTreeSet<u64> = lines
+        .iter()
+        .map(|l| l["sequence"].as_u64().expect("sequence"))
+        .collect();
+    assert_eq!(lines.iter().filter(|l| l["frame"] == 0).count(), seqs.len());
+    for l in &lines {
+        assert!(l["branch"].as_u64().is_some_and(|b| b < 2), "{l}");
+        let p = l["probs"].as_array().expect("probs");
+        let sum: f64 = p.iter().map(|x| x.as_f64().expect("p")).sum();
+        assert!((sum - 1.0).abs() < 1e-5, "{l}");
+    }
+    assert!(read_json(&routed).as_array().is_some_and(|a| !a.is_empty()));
+    // fixed:0 is the StreamYOLO checkpoint alone, offline and streaming.
+    for streaming in [false, true] {
+        let extra: &[&str] = if streaming { &["--streaming"] } else { &[] };
+        let single = dir.join("single.json");
+        let mut a = vec!["--weights", syolo.to_str().expect("utf8")];
+        a.extend(extra);
+        run(&a, &single);
+        let fixed = dir.join("fixed.json");
+        let mut b = vec!["--bank", bank.as_str(), "--policy", "fixed:0"];
+        b.extend(extra);
+        let o = run(&b, &fixed);
+        assert!(stderr(&o).contains("100.0 %"), "{}", stderr(&o));
+        assert_eq!(
+            read_json(&single),
+            read_json(&fixed),
+            "streaming {streaming}"
+        );
+    }
+    for policy in ["random:3", "mean-diff", "fixed:1"] {
+        run(
+            &["--bank", &bank, "--policy", policy, "--streaming"],
+            &dir.join("p.json"),
+        );
+    }
+    // Bad input: an unknown policy, --model with --bank.
+    let mut args = base(&dir.join("x.json"));
+    args.extend([
+        "--bank".to_string(),
+        bank.clone(),
+        "--policy".into(),
+        "best".into(),
+    ]);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
+    let o = dyronet(&args);
+    assert!(
+        !o.status.success() && stderr(&o).contains("policy \"best\""),
+        "{}",
+        stderr(&o)
+    );
+    let o = dyronet(&[
+        "detect", "--bank", &bank, "--model", "x", "--frames", ".", "--out", "x",
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("cannot be used with"),
         "{}",
         stderr(&o)
     );

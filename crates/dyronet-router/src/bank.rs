@@ -376,6 +376,19 @@ impl Bank {
             branches.push(branch);
         }
 
+        // One results stream: every branch must predict the same classes.
+        if let Some(b) = branches
+            .iter()
+            .find(|b| b.detector.spec.num_classes != branches[0].detector.spec.num_classes)
+        {
+            return Err(RouterError::Config(format!(
+                "branch {} predicts {} classes, {} predicts {}: a bank needs one class set",
+                b.name,
+                b.detector.spec.num_classes,
+                branches[0].name,
+                branches[0].detector.spec.num_classes
+            )));
+        }
         let router_config = RouterConfig {
             k: k as i64,
             input: cfg.router.input,
@@ -415,6 +428,13 @@ impl Bank {
             feed: cfg.router.feed,
             batch_rule: cfg.router.batch_rule,
         })
+    }
+
+    /// Classes every branch predicts.
+    pub fn num_classes(&self) -> i64 {
+        self.branches
+            .first()
+            .map_or(0, |b| b.detector.spec.num_classes)
     }
 
     pub fn k(&self) -> usize {

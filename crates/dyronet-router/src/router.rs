@@ -83,6 +83,15 @@ pub enum FrameFeed {
     Upstream,
 }
 
+impl FrameFeed {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Paper => "paper",
+            Self::Upstream => "upstream",
+        }
+    }
+}
+
 /// The router's hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RouterConfig {
@@ -162,6 +171,14 @@ impl SpeedRouter {
             linear,
             config,
         }
+    }
+
+    /// Parameters: `8·C·9 + 8` (conv) + `K·4608 + K` (linear).
+    pub fn num_params(&self) -> i64 {
+        let mut n = self.conv.ws.numel() + self.linear.ws.numel();
+        n += self.conv.bs.as_ref().map_or(0, Tensor::numel);
+        n += self.linear.bs.as_ref().map_or(0, Tensor::numel);
+        n as i64
     }
 
     /// Bilinear resize to 100×100 (align_corners = false), antialiased or not per the config.
@@ -309,6 +326,16 @@ impl BatchRule {
                 )))
             }
         })
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::PerSample => "per-sample",
+            Self::Max => "max",
+            Self::Min => "min",
+            Self::Most => "most",
+            Self::Random => "random",
+        }
     }
 
     /// The branch of every sample after the reduction. `k` is the number of branches (for
