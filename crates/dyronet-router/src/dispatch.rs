@@ -167,6 +167,8 @@ struct StreamState {
     next: u64,
     /// Per branch: the frame index its buffer holds and the PAFPN outputs.
     buffers: Vec<Option<(u64, [Tensor; 3])>>,
+    /// The router's 100×100 resize of the latest frame (`[1, 3, 100, 100]`).
+    resized: Option<Tensor>,
 }
 
 /// The dispatcher over a loaded [`Bank`].
@@ -323,13 +325,31 @@ impl<'b> Dispatcher<'b> {
                 let r = self.bank.router.as_ref().ok_or_else(|| {
                     RouterError::Config("policy router: the bank has no router".into())
                 })?;
-                let prev: Vec<Tensor> = batch
-                    .iter()
-                    .zip(&cur)
-                    .map(|(f, x)| past_of(&self.streams[&f.stream], x, 0))
-                    .collect();
-                let input = match self.bank.feed {
-                    FrameFeed::Paper => r.net.input(&Tensor::cat(&cur, 0), &Tensor::cat(&prev, 0)),
+                let out = match self.bank.feed {
+                    FrameFeed::Paper => {
+                        // Resize each frame once (kept for the next frame) and build the router
+                        // input at 100×100: no full-size difference image.
+                        let mut rc = Vec::with_capacity(batch.len());
+                        let mut rp = Vec::with_capacity(batch.len());
+                        for (f, x) in batch.iter().zip(&cur) {
+                            let st = self.streams.get_mut(&f.stream).ok_or_else(|| {
+                                RouterError::Config("internal: stream state missing".into())
+                            })?;
+                            let now = tch::no_grad(|| r.net.resize(x));
+                            let before = match (&st.resized, st.past.front()) {
+                                (Some(t), _) => t.shallow_clone(),
+                                (None, Some(p)) => tch::no_grad(|| r.net.resize(p)),
+                                (None, None) => now.shallow_clone(),
+                            };
+                            st.resized = Some(now.shallow_clone());
+                            rc.push(now);
+                            rp.push(before);
+                        }
+                        tch::no_grad(|| {
+                            r.net
+                                .forward_frames(&Tensor::cat(&rc, 0), &Tensor::cat(&rp, 0))
+                        })
+                    }
                     FrameFeed::Upstream => {
                         let tuple_bank = self.bank.branches.iter().any(|b| {
                             matches!(
@@ -358,10 +378,9 @@ impl<'b> Dispatcher<'b> {
                                 }
                             })
                             .collect::<Result<Vec<_>, _>>()?;
-                        Tensor::cat(&parts, 0)
+                        tch::no_grad(|| r.net.forward(&Tensor::cat(&parts, 0)))
                     }
                 };
-                let out = tch::no_grad(|| r.net.forward(&input));
                 let p: Vec<f32> = Vec::<f32>::try_from(out.probs.contiguous().view(-1))?;
                 for (b, slot) in probs.iter_mut().enumerate() {
                     *slot = Some(p[b * k..(b + 1) * k].to_vec());

@@ -203,8 +203,24 @@ impl SpeedRouter {
 
     /// # Shapes
     /// router input `[B, C, H, W]` (any H, W; C = [`RouterInput::channels`]) → [`RouterOutput`].
+    /// This is upstream's order of operations (difference at full size, then resize).
     pub fn forward(&self, input: &Tensor) -> RouterOutput {
-        let resized = self.resize(&input.to_kind(Kind::Float));
+        self.forward_resized(self.resize(&input.to_kind(Kind::Float)))
+    }
+
+    /// The router from frames already resized to 100×100 ([`Self::resize`] of I_t and I_{t−1},
+    /// each `[B, 3, 100, 100]`): the input is built at 100×100 (ΔI = R(I_t) − R(I_{t−1})).
+    ///
+    /// The resize is linear, so this equals [`Self::forward`] on the full-size input up to float
+    /// rounding (≈1e-5 relative), and per frame only I_t needs resizing (R(I_{t−1}) is the
+    /// previous frame's): the router never touches a full-size difference image. The dispatcher
+    /// routes this way.
+    pub fn forward_frames(&self, cur_resized: &Tensor, prev_resized: &Tensor) -> RouterOutput {
+        self.forward_resized(self.input(cur_resized, prev_resized))
+    }
+
+    /// Conv, pool, flatten, linear and softmax on a resized router input `[B, C, 100, 100]`.
+    pub fn forward_resized(&self, resized: Tensor) -> RouterOutput {
         let features = self
             .conv
             .forward(&resized)
@@ -220,9 +236,10 @@ impl SpeedRouter {
         }
     }
 
-    /// Route frames t (`cur`) against t−1 (`prev`): the per-sample argmax and the probabilities.
+    /// Route full-size frames t (`cur`) against t−1 (`prev`), each `[B, 3, H, W]`: the
+    /// per-sample argmax and the probabilities (through [`Self::forward_frames`]).
     pub fn route(&self, cur: &Tensor, prev: &Tensor) -> (Vec<usize>, Tensor) {
-        let out = tch::no_grad(|| self.forward(&self.input(cur, prev)));
+        let out = tch::no_grad(|| self.forward_frames(&self.resize(cur), &self.resize(prev)));
         (out.argmax(), out.probs)
     }
 }

@@ -545,10 +545,16 @@ fn router_policy_routes_on_the_frame_difference_and_mean_diff_on_its_sign() {
     // Frame 0 is its own t−1 (ΔI = 0); frame 1 sees ΔI = t − t−1.
     for (out, prev) in [(&first[0], &t1), (&second[0], &t1)] {
         let cur = if out.frame_index == 0 { &t1 } else { &t };
-        let o = tch::no_grad(|| r.forward(&(cur - prev).unsqueeze(0)));
-        let p = Vec::<f32>::try_from(o.probs.view(-1)).expect("probs");
-        assert_eq!(out.probs.as_deref(), Some(p.as_slice()));
+        let (c, p) = (cur.unsqueeze(0), prev.unsqueeze(0));
+        // Exactly the resize-then-difference form…
+        let o = tch::no_grad(|| r.forward_frames(&r.resize(&c), &r.resize(&p)));
+        let want = Vec::<f32>::try_from(o.probs.view(-1)).expect("probs");
+        assert_eq!(out.probs.as_deref(), Some(want.as_slice()));
         assert_eq!(out.branch, o.argmax()[0]);
+        // …which is upstream's difference-then-resize up to rounding.
+        let up = tch::no_grad(|| r.forward(&(&c - &p)));
+        assert_close("probs vs upstream order", &o.probs, &up.probs);
+        assert_eq!(up.argmax(), o.argmax());
     }
     // E[ΔI] sign: brighter next frame → the larger branch (by parameters), darker → the smaller.
     let larger = if bank.branches[0].num_params() > bank.branches[1].num_params() {

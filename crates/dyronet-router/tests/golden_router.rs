@@ -236,6 +236,16 @@ fn router_matches_upstream_on_every_case() {
                         own.logits.equal(&o.logits),
                         "{what}: paper input vs tensor6"
                     );
+                    // The dispatcher's form (resize each frame, difference at 100×100) equals
+                    // upstream's up to rounding and routes identically.
+                    let fast = tch::no_grad(|| r.forward_frames(&r.resize(cur), &r.resize(prev)));
+                    assert_close(
+                        &format!("{what} logits (resize first)"),
+                        &fast.logits,
+                        &float(&tens, &format!("{q}.logits")),
+                        1e-4,
+                    );
+                    assert_eq!(fast.argmax(), am, "{what} argmax (resize first)");
                 }
                 checked += 1;
             }
