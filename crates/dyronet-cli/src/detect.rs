@@ -37,13 +37,9 @@ pub struct DetectArgs {
     /// With --bank --streaming: a StreamYOLO branch whose feature buffer is stale (it did not run
     /// on the previous frame) recomputes the support features from the stored raw frame
     /// (recompute, exact) or uses the current frame as support (current-frame, cheaper).
-    #[arg(
-        long,
-        default_value = "recompute",
-        value_name = "RULE",
-        requires = "bank"
-    )]
-    pub stale_buffer: String,
+    /// Default: the bank's `stale_buffer`, else recompute.
+    #[arg(long, value_name = "RULE", requires = "bank")]
+    pub stale_buffer: Option<String>,
     /// With --bank: write the branch chosen for every frame as JSON lines (image_id, sequence,
     /// frame, branch, name, router probabilities).
     #[arg(long, value_name = "LOG.jsonl", requires = "bank")]
@@ -145,7 +141,7 @@ fn load_single(a: &DetectArgs, weights: &Path, h: usize, w: usize) -> anyhow::Re
 /// What runs on the frames: one detector, or a bank through the dispatcher.
 enum Engine<'b> {
     Single {
-        det: Detector,
+        det: Box<Detector>,
         streaming: bool,
         /// t-1, t-2, ... (most recent first)
         past: Vec<Tensor>,
@@ -225,7 +221,10 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
             let policy = Policy::parse(&a.policy)?;
             let mode = if a.streaming {
                 Mode::Streaming {
-                    stale: StaleBuffer::parse(&a.stale_buffer)?,
+                    stale: match &a.stale_buffer {
+                        Some(s) => StaleBuffer::parse(s)?,
+                        None => bank.stale_buffer,
+                    },
                 }
             } else {
                 Mode::Offline
@@ -257,7 +256,7 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
             }
         }
         (None, Some(weights)) => Engine::Single {
-            det: load_single(a, weights, h, w)?,
+            det: Box::new(load_single(a, weights, h, w)?),
             streaming: a.streaming,
             past: Vec::new(),
             buffer: None,

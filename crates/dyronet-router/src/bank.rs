@@ -6,6 +6,7 @@
 //! # checkpoint = "dyronet.pth"        # optional: an upstream DyRoNet checkpoint (branch-indexed keys)
 //! # lora_checkpoint = "lora.pth"      # optional: an upstream DyRoNet LoRA checkpoint
 //! # strict = true                     # false = upstream's strict=False (skipped keys are reported)
+//! # stale_buffer = "recompute"        # streaming: recompute | current-frame (stale StreamYOLO buffer)
 //!
 //! [router]
 //! weights = "router.safetensors"      # keys speed_detector.*; optional (see below)
@@ -46,6 +47,7 @@ use dyronet_nn::LoadReport;
 use serde::Deserialize;
 use tch::{nn, Device};
 
+use crate::dispatch::StaleBuffer;
 use crate::router::{BatchRule, FrameFeed, RouterConfig, RouterInput, SpeedRouter};
 use crate::RouterError;
 
@@ -62,6 +64,10 @@ pub struct BankFile {
     /// Strict loading (default): every variable must be found with the right shape.
     #[serde(default = "yes")]
     pub strict: bool,
+    /// Streaming mode: what a StreamYOLO branch with a stale feature buffer does
+    /// (`recompute` from the stored raw frame, default, or `current-frame`).
+    #[serde(default)]
+    pub stale_buffer: StaleBuffer,
     #[serde(default)]
     pub router: RouterSection,
     #[serde(default)]
@@ -149,7 +155,7 @@ impl BankFile {
                 message: format!("branch {i}: {m}"),
             })?;
             if let Some(l) = &b.lora {
-                if l.rank <= 0 || !(l.alpha > 0.0) {
+                if l.rank <= 0 || l.alpha.is_nan() || l.alpha <= 0.0 {
                     return Err(RouterError::Bank {
                         path: origin.to_string(),
                         message: format!(
@@ -272,6 +278,7 @@ pub struct Bank {
     pub router_config: RouterConfig,
     pub feed: FrameFeed,
     pub batch_rule: BatchRule,
+    pub stale_buffer: StaleBuffer,
 }
 
 impl Bank {
@@ -427,6 +434,7 @@ impl Bank {
             router_config,
             feed: cfg.router.feed,
             batch_rule: cfg.router.batch_rule,
+            stale_buffer: cfg.stale_buffer,
         })
     }
 
@@ -781,7 +789,7 @@ mod tests {
         // A gap in the branch indices is an error.
         let gap = ck_from(vec![("head.1.x.weight".into(), t(0.0))]);
         assert!(split_upstream(&gap)
-            .unwrap_err()
+            .expect_err("must fail")
             .contains("no key for branch 0"));
         assert!(split_upstream(&ck_from(vec![("head.stems.0.w".into(), t(0.0))])).is_err());
     }
@@ -821,21 +829,37 @@ mod tests {
     #[test]
     fn bank_file_errors_are_clear() {
         let one = "[[branch]]\nfamily = \"streamyolo\"\nscale = \"s\"\n";
-        let e = BankFile::parse(one, "b.toml").unwrap_err().to_string();
+        let e = BankFile::parse(one, "b.toml")
+            .expect_err("must fail")
+            .to_string();
         assert!(e.contains("at least 2"), "{e}");
         let bad = format!("{one}[[branch]]\nfamily = \"yolov8\"\nscale = \"s\"\n");
-        let e = BankFile::parse(&bad, "b.toml").unwrap_err().to_string();
+        let e = BankFile::parse(&bad, "b.toml")
+            .expect_err("must fail")
+            .to_string();
         assert!(e.contains("branch 1") && e.contains("yolov8"), "{e}");
         let typo = format!("{one}{one}[router]\ninptu = \"diff\"\n");
-        let e = BankFile::parse(&typo, "b.toml").unwrap_err().to_string();
+        let e = BankFile::parse(&typo, "b.toml")
+            .expect_err("must fail")
+            .to_string();
         assert!(e.contains("inptu"), "{e}");
         let input = format!("{one}{one}[router]\ninput = \"flow\"\n");
-        let e = BankFile::parse(&input, "b.toml").unwrap_err().to_string();
+        let e = BankFile::parse(&input, "b.toml")
+            .expect_err("must fail")
+            .to_string();
         assert!(e.contains("flow"), "{e}");
         let ok = format!(
             "{one}[[branch]]\nfamily = \"longshortnet\"\nscale = \"m\"\nlora = {{ rank = 32, alpha = 2 }}\n[router]\ninput = \"concat\"\nbatch_rule = \"max\"\n"
         );
         let f = BankFile::parse(&ok, "b.toml").expect("parse");
+        assert_eq!(f.stale_buffer, StaleBuffer::Recompute);
+        let sb = format!("stale_buffer = \"current-frame\"\n{ok}");
+        let g = BankFile::parse(&sb, "b.toml").expect("parse");
+        assert_eq!(g.stale_buffer, StaleBuffer::CurrentFrame);
+        let e = BankFile::parse(&format!("stale_buffer = \"lazy\"\n{ok}"), "b.toml")
+            .expect_err("must fail")
+            .to_string();
+        assert!(e.contains("lazy"), "{e}");
         assert_eq!(f.router.input, RouterInput::Concat);
         assert_eq!(f.router.batch_rule, BatchRule::Max);
         let l = f.branch[1].lora.as_ref().expect("lora");

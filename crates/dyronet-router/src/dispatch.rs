@@ -90,7 +90,8 @@ impl Policy {
 }
 
 /// What a StreamYOLO branch does when its feature buffer does not hold frame t−1.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[serde(rename_all = "kebab-case")]
 pub enum StaleBuffer {
     /// Recompute the support features from the stored raw frame t−1 (exact; default).
     #[default]

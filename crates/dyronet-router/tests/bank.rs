@@ -23,14 +23,13 @@ use dyronet_router::{Bank, Dispatcher, FrameIn, Mode, Policy, Routed};
 use serde_json::Value;
 use tch::{Device, Kind, Tensor};
 
-/// The first fixture directory whose manifest names this family at nano scale.
-
 /// One intra-op thread: the tests run in parallel on a small shared machine, where libtorch's
 /// default thread pool oversubscribes the cores (10× slower).
 fn one_thread() {
     tch::set_num_threads(1);
 }
 
+/// The first fixture directory whose manifest names this family at nano scale.
 fn model_fixture(family: &str) -> (PathBuf, Value) {
     let root = fixtures::root();
     let rd = std::fs::read_dir(&root)
@@ -422,10 +421,10 @@ fn lora_branch_reproduces_the_upstream_lora_output() {
         let out = d
             .step(vec![input(0, frame(&x, 0, 0)), input(1, frame(&x, 1, 0))])
             .expect("t");
-        for b in 0..2 {
+        for (b, o) in out.iter().enumerate() {
             assert_close(
                 &format!("{what} sample {b}"),
-                &out[b].decoded,
+                &o.decoded,
                 &want.get(b as i64),
             );
         }
