@@ -582,9 +582,56 @@ fn router_policy_routes_on_the_frame_difference_and_mean_diff_on_its_sign() {
     )
     .expect("dispatcher");
     let mut seen = [0usize; 2];
+    let mut picks = Vec::new();
     for s in 0..16 {
         let out = d.step(vec![input(s, t1.shallow_clone())]).expect("random");
         seen[out[0].branch] += 1;
+        picks.push(out[0].branch);
     }
     assert!(seen[0] > 0 && seen[1] > 0, "{seen:?}");
+    // The same seed gives the same choices.
+    let mut again =
+        Dispatcher::new(&bank, Policy::Random { seed: 7 }, Mode::Offline).expect("dispatcher");
+    let replay: Vec<usize> = (0..16)
+        .map(|s| {
+            again
+                .step(vec![input(s, t1.shallow_clone())])
+                .expect("random")[0]
+                .branch
+        })
+        .collect();
+    assert_eq!(picks, replay);
+}
+
+#[test]
+fn upstream_feed_shows_a_longshortnet_bank_the_raw_previous_frame() {
+    one_thread();
+    // SPEC F1: with `feed = "upstream"` a bank holding LongShortNet branches feeds the router
+    // x1[:, :3] = I_{t−1} itself at evaluation, not a difference.
+    let dir = tmpdir("feed");
+    let rdir = fixtures::root().join("router");
+    let (_, rm) = manifest_of(&rdir).unwrap_or_else(|e| panic!("{e}"));
+    let k2 = rdir.join(rm["weights"]["files"]["k2"].as_str().expect("k2"));
+    let p = write_bank(
+        &dir,
+        &format!(
+            "[router]\nweights = \"{}\"\nfeed = \"upstream\"\n",
+            k2.display()
+        ),
+    );
+    let bank = Bank::load(&p, Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+    let r = &bank.router.as_ref().expect("router").net;
+    let x = tensor(&fx("streamyolo").tensors, "input");
+    let (t, t1) = (frame(&x, 0, 0), frame(&x, 0, 3));
+    let mut d = Dispatcher::new(&bank, Policy::Router, Mode::Offline).expect("dispatcher");
+    d.step(vec![input(0, t1.shallow_clone())]).expect("t-1");
+    let out = d.step(vec![input(0, t.shallow_clone())]).expect("t");
+    let raw = tch::no_grad(|| r.forward(&t1.unsqueeze(0)));
+    let want = Vec::<f32>::try_from(raw.probs.view(-1)).expect("probs");
+    assert_eq!(out[0].probs.as_deref(), Some(want.as_slice()));
+    let diff = tch::no_grad(|| r.forward(&(&t - &t1).unsqueeze(0)));
+    assert!(
+        max_diff(&raw.probs, &diff.probs) > 1e-3,
+        "the two feeds must differ here"
+    );
 }
