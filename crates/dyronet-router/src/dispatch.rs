@@ -13,6 +13,10 @@
 //!   stored raw frame t−1 (exact: the output equals the offline one, at one extra backbone pass),
 //!   [`StaleBuffer::CurrentFrame`] uses the current frame as support (SPEC §6.3's cheaper rule).
 //!   Other families run on the stored raw frames in either mode.
+//! * The router ([`Policy::Router`], `feed = "paper"`) resizes each frame to 100×100 once and keeps
+//!   it per stream, so ΔI_t is formed at 100×100 ([`crate::SpeedRouter::forward_frames`]; equal
+//!   to upstream's difference-then-resize up to float rounding). `feed = "upstream"` runs
+//!   upstream's exact slicing at full size instead.
 
 use std::collections::{BTreeMap, VecDeque};
 use std::time::Instant;
