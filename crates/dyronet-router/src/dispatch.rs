@@ -51,7 +51,7 @@ pub enum Policy {
     Fixed(usize),
     /// Uniform per sample from a seeded PRNG.
     Random { seed: u64 },
-    /// 𝔼[ΔI_t] sign: m = mean of ΔI_t over 3·H·W in f64, |m| < 1e-6 → 0; the largest branch
+    /// 𝔼\[ΔI_t\] sign: m = mean of ΔI_t over 3·H·W in f64, |m| < 1e-6 → 0; the largest branch
     /// (by parameter count) when m > 0, else the smallest (SPEC §2.3).
     MeanDiff,
     /// A per-sample callback (the upper-bound oracle).
