@@ -234,16 +234,15 @@ def latency(h, w, runs, threads):
         v.sort()
         return v[len(v) // 2], v[0]
 
-    sy = StreamYOLO(0.33, 0.5, 8).eval()
-    buf = sy.streaming(x3, None)[1] if True else None
-    with torch.no_grad():
-        buf = sy.streaming(x3, None)[1]
+    res = {}
+    for name, d, wd in (("s", 0.33, 0.5), ("m", 0.67, 0.75), ("l", 1.0, 1.0)):
+        sy = StreamYOLO(d, wd, 8).eval()
+        with torch.no_grad():
+            buf = sy.streaming(x3, None)[1]
+        res[f"streamyolo-{name} offline"] = t(lambda: sy(x6))
+        res[f"streamyolo-{name} streaming"] = t(lambda: sy.streaming(x3, buf))
     ls = LongShortNet(0.33, 0.5, 8, [((64, 128, 256), 1)], [((21, 42, 85), 3)]).eval()
-    res = {
-        "streamyolo-s offline": t(lambda: sy(x6)),
-        "streamyolo-s streaming": t(lambda: sy.streaming(x3, buf)),
-        "longshortnet-s offline": t(lambda: ls(x3, x9)),
-    }
+    res["longshortnet-s offline"] = t(lambda: ls(x3, x9))
     print(json.dumps(res))
 
 
