@@ -8,9 +8,9 @@ mod detect;
 mod eval;
 mod models;
 mod report;
+mod router;
 mod stream;
 mod train;
-mod router;
 
 use clap::{Parser, Subcommand};
 

@@ -195,6 +195,8 @@ pub struct RunConfig {
     /// libtorch intra-op threads (0 = libtorch's default, one per core). Results depend on the
     /// thread count only through float summation order; a resumed run uses the recipe's value.
     pub threads: usize,
+    /// Evaluate once before the first iteration (the baseline of a fine-tuning run).
+    pub eval_at_start: bool,
 }
 
 impl Default for RunConfig {
@@ -205,6 +207,7 @@ impl Default for RunConfig {
             eval_every: 0,
             workers: 2,
             threads: 0,
+            eval_at_start: false,
         }
     }
 }

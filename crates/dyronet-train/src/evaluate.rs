@@ -62,19 +62,15 @@ pub fn detect_frames(
     Ok(out)
 }
 
-/// Offline-proxy COCO summary of `model` on the first `limit` validation frames (0 = all).
-pub fn proxy_ap(model: &Model, val: &FrameSet, limit: usize) -> Result<Summary, String> {
-    let n = if limit == 0 {
-        val.len()
-    } else {
-        limit.min(val.len())
-    };
-    let positions: Vec<usize> = (0..n).collect();
-    let dets = detect_frames(model, val, &positions, 8, 0.01, 0.65)?;
+/// Offline-proxy COCO summary of `model` on the validation frames at `positions` (sorted image
+/// positions; the GT is restricted to those images).
+pub fn proxy_ap(model: &Model, val: &FrameSet, positions: &[usize]) -> Result<Summary, String> {
+    let dets = detect_frames(model, val, positions, 8, 0.01, 0.65)?;
     let mut gt = val.gt.clone();
-    if n < gt.images.len() {
-        let keep: std::collections::HashSet<i64> = gt.images[..n].iter().map(|i| i.id).collect();
-        gt.images.truncate(n);
+    if positions.len() < gt.images.len() {
+        let keep: std::collections::HashSet<i64> =
+            positions.iter().map(|&i| gt.images[i].id).collect();
+        gt.images.retain(|im| keep.contains(&im.id));
         gt.annotations.retain(|a| keep.contains(&a.image_id));
     }
     let (scored, _) = rekey(&gt, &dets, &ProxyRule::Clean).map_err(|e| e.to_string())?;

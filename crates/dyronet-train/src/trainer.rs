@@ -269,14 +269,26 @@ pub fn train(
         past,
         n_slots,
         flip_mode,
-        candidate,
+        &candidate,
     )
     .map_err(TrainError::Setup)?;
+    // Validation frames: the recipe's subset (if any), then the first `val_frames` of those.
     let val_limit = cfg.data.val_frames;
+    let has_subset = cfg.data.subset.is_some();
     let val = FrameSet::load(&cfg.data.root, &cfg.data.val, (h, w), |_, i| {
-        val_limit == 0 || i < val_limit
+        has_subset || val_limit == 0 || i < val_limit
     })
     .map_err(TrainError::Setup)?;
+    let mut val_positions: Vec<usize> = (0..val.len()).filter(|&i| candidate(&val.gt, i)).collect();
+    if val_limit > 0 {
+        val_positions.truncate(val_limit);
+    }
+    if val_positions.is_empty() {
+        return Err(TrainError::Setup(format!(
+            "no validation frame in {} matches the subset",
+            cfg.data.val
+        )));
+    }
 
     // Optimiser, schedule, EMA.
     let bs = cfg.optim.batch_size;
@@ -382,6 +394,31 @@ pub fn train(
     let mut plan_epoch = u64::MAX;
     let mut plan: Vec<(usize, bool)> = Vec::new();
     let ckpt_every = cfg.run.checkpoint_every.max(1);
+    if cfg.run.eval_at_start && iter == 0 {
+        let e = evaluate_point(
+            &vs,
+            ema.as_ref(),
+            &eval_vs,
+            &eval_model,
+            &val,
+            &val_positions,
+            0,
+            0,
+            t0,
+        )?;
+        record_eval(&mut metrics, obs, &e)?;
+        evals.push(e);
+    }
+    // LoRA: the frozen base must come out bit-identical.
+    let frozen: Vec<(String, Tensor)> = if lora.is_some() {
+        vs.variables()
+            .into_iter()
+            .filter(|(k, t)| !t.requires_grad() && !k.contains("running_"))
+            .map(|(k, t)| (k, t.detach().copy()))
+            .collect()
+    } else {
+        Vec::new()
+    };
     while iter < total {
         let epoch = iter / per_epoch;
         let in_epoch = (iter % per_epoch) as usize;
@@ -444,29 +481,18 @@ pub fn train(
         let eval_now =
             epoch_end || (cfg.run.eval_every > 0 && iter.is_multiple_of(cfg.run.eval_every));
         if eval_now {
-            let live: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
-            copy_named(&eval_vs, &live);
-            if let Some(e) = &ema {
-                copy_named(&eval_vs, e.state());
-            }
-            let s = proxy_ap(&eval_model, &val, val_limit).map_err(TrainError::Setup)?;
-            let e = EvalPoint {
+            let e = evaluate_point(
+                &vs,
+                ema.as_ref(),
+                &eval_vs,
+                &eval_model,
+                &val,
+                &val_positions,
                 iter,
                 epoch,
-                elapsed_s: t0.elapsed().as_secs_f64(),
-                ap: s.stats[0],
-                ap50: s.stats[1],
-                ap75: s.stats[2],
-                stats: s.stats,
-            };
-            writeln!(
-                metrics,
-                "{}",
-                serde_json::json!({"kind": "eval", "iter": iter, "epoch": epoch,
-                    "elapsed_s": e.elapsed_s, "ap": e.ap, "ap50": e.ap50, "ap75": e.ap75, "stats": e.stats})
-            )
-            .map_err(io)?;
-            obs.evaluation(&e);
+                t0,
+            )?;
+            record_eval(&mut metrics, obs, &e)?;
             evals.push(e);
             export_weights(run_dir, &eval_vs, eval_lora.as_ref(), lora_bias)?;
         }
@@ -479,6 +505,25 @@ pub fn train(
         }
     }
     metrics.flush().map_err(io)?;
+    if !frozen.is_empty() {
+        let live = vs.variables();
+        let changed: Vec<&str> = frozen
+            .iter()
+            .filter(|(k, t)| live.get(k).is_none_or(|v| !v.equal(t)))
+            .map(|(k, _)| k.as_str())
+            .collect();
+        if changed.is_empty() {
+            obs.message(&format!(
+                "LoRA: all {} frozen base tensors are bit-identical to their initial values",
+                frozen.len()
+            ));
+        } else {
+            return Err(TrainError::Setup(format!(
+                "LoRA: frozen tensors changed: {}",
+                changed.join(", ")
+            )));
+        }
+    }
     Ok(RunSummary {
         iters: iter,
         evals,
@@ -486,6 +531,52 @@ pub fn train(
         trainable_params,
         total_params,
     })
+}
+
+/// Evaluate the EMA (else live) weights on the validation positions.
+#[allow(clippy::too_many_arguments)]
+fn evaluate_point(
+    vs: &nn::VarStore,
+    ema: Option<&Ema>,
+    eval_vs: &nn::VarStore,
+    eval_model: &Model,
+    val: &FrameSet,
+    positions: &[usize],
+    iter: u64,
+    epoch: u64,
+    t0: Instant,
+) -> Result<EvalPoint, TrainError> {
+    let live: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+    copy_named(eval_vs, &live);
+    if let Some(e) = ema {
+        copy_named(eval_vs, e.state());
+    }
+    let s = proxy_ap(eval_model, val, positions).map_err(TrainError::Setup)?;
+    Ok(EvalPoint {
+        iter,
+        epoch,
+        elapsed_s: t0.elapsed().as_secs_f64(),
+        ap: s.stats[0],
+        ap50: s.stats[1],
+        ap75: s.stats[2],
+        stats: s.stats,
+    })
+}
+
+fn record_eval(
+    metrics: &mut std::fs::File,
+    obs: &mut dyn Observer,
+    e: &EvalPoint,
+) -> Result<(), TrainError> {
+    writeln!(
+        metrics,
+        "{}",
+        serde_json::json!({"kind": "eval", "iter": e.iter, "epoch": e.epoch,
+            "elapsed_s": e.elapsed_s, "ap": e.ap, "ap50": e.ap50, "ap75": e.ap75, "stats": e.stats})
+    )
+    .map_err(io)?;
+    obs.evaluation(e);
+    Ok(())
 }
 
 /// Copy `values` into the same-named variables of `vs` (missing names are skipped).
