@@ -1,12 +1,14 @@
 #!/usr/bin/env bash
-# Benchmark: CPU forward latency at batch 1 (default 600x960) of StreamYOLO-S offline and streaming
-# and LongShortNet-S: dyronet (libtorch via tch) vs PyTorch 2.11 running our own torch.nn
-# definitions (bench/pt_models.py, proven faithful first: the fixture checkpoints reproduce the
-# fixture outputs). Same thread count, sequential runs, median and minimum.
+# Benchmark: CPU forward latency at batch 1 (default 600x960) of StreamYOLO-S offline and streaming,
+# LongShortNet-S and DAMO-StreamNet-S: dyronet (libtorch via tch) vs PyTorch 2.11 running our own
+# torch.nn definitions (bench/pt_models.py, proven faithful first: the fixture checkpoints reproduce
+# the fixture outputs; DAMO's deformable convolution is torchvision's deform_conv2d there). Same
+# thread count, sequential runs, median and minimum; DAMO also gets a per-stage breakdown on both sides.
 #
 #   bash bench/detector_latency.sh [--size 600x960] [--runs 10] [--threads 2]
 #
-# Installs torch==2.11.0 (with its dependencies, several GB), numpy and safetensors into bench/.venv-pt.
+# Installs torch==2.11.0 (with its dependencies, several GB), torchvision==0.26.0 (its matching
+# release, for deform_conv2d), numpy and safetensors into bench/.venv-pt.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SIZE=600x960; RUNS=10; THREADS=2
@@ -20,13 +22,15 @@ while [ $# -gt 0 ]; do
 done
 H="${SIZE%x*}"; W="${SIZE#*x}"
 FIX="${DYRONET_FIXTURES:-../shared/fixtures}"
-VENV=bench/.venv-pt
+VENV="${VENV:-bench/.venv-pt}"
 if [ ! -x "$VENV/bin/python" ]; then python3 -m venv "$VENV"; echo '*' > "$VENV/.gitignore"; fi
 "$VENV/bin/python" -c "import torch, safetensors, numpy" 2>/dev/null || "$VENV/bin/pip" install -q torch==2.11.0 numpy safetensors
+"$VENV/bin/python" -c "import torchvision" 2>/dev/null || "$VENV/bin/pip" install -q torchvision==0.26.0 --no-deps
 "$VENV/bin/python" bench/pt_models.py check "$FIX"
 bash scripts/setup-libtorch.sh
 . .venv-torch/env.sh
 cargo build --release -q -p dyronet-detectors --example latency
+mkdir -p bench/out
 echo "== dyronet (libtorch 2.11 via tch)"
 OMP_NUM_THREADS=$THREADS target/release/examples/latency --size "$SIZE" --runs "$RUNS" --threads "$THREADS" | tee bench/out/latency_rust.txt
 echo "== PyTorch 2.11 (own torch.nn definitions)"

@@ -1,6 +1,7 @@
-"""Our own torch.nn definitions of YOLOX / StreamYOLO / LongShortNet (written from SPEC §3, not
-copied), used only as the PyTorch side of bench/detector_latency.sh. `check` proves them faithful:
-the fixture checkpoints load strictly and reproduce the fixture's `decoded` tensors.
+"""Our own torch.nn definitions of YOLOX / StreamYOLO / LongShortNet / DAMO-StreamNet (written from
+SPEC §3, not copied), used only as the PyTorch side of bench/detector_latency.sh. `check` proves them
+faithful: the fixture checkpoints load strictly and reproduce the fixture's `decoded` tensors. The
+DAMO deformable convolution is torchvision's `deform_conv2d` (the fixture's reference op).
 
 Usage: python pt_models.py check FIXTURES_ROOT
        python pt_models.py latency H W RUNS THREADS
@@ -193,6 +194,151 @@ class LongShortNet(nn.Module):
         return self.head([torch.cat([s[l], j[l](lo[l])], 1) + feats[0][l] for l in range(3)])
 
 
+class ConvBN(nn.Module):
+    def __init__(self, cin, cout, k):
+        super().__init__()
+        self.conv = nn.Conv2d(cin, cout, k, 1, (k - 1) // 2, bias=False)
+        self.bn = nn.BatchNorm2d(cout, eps=1e-3, momentum=0.03)
+
+    def forward(self, x):
+        return self.bn(self.conv(x))
+
+
+class RepConv(nn.Module):
+    def __init__(self, cin, cout):
+        super().__init__()
+        self.rbr_dense, self.rbr_1x1 = ConvBN(cin, cout, 3), ConvBN(cin, cout, 1)
+
+    def forward(self, x):
+        return F.silu(self.rbr_dense(x) + self.rbr_1x1(x))
+
+
+class DCN(nn.Module):
+    """mmcv DeformConv2dPack(cin, cout, 3, 1, 1) on torchvision's deform_conv2d (DCNv1, no mask)."""
+
+    def __init__(self, cin, cout):
+        super().__init__()
+        self.weight = nn.Parameter(torch.zeros(cout, cin, 3, 3))
+        self.conv_offset = nn.Conv2d(cin, 18, 3, 1, 1, bias=True)
+
+    def forward(self, x):
+        from torchvision.ops import deform_conv2d
+        return deform_conv2d(x, self.conv_offset(x), self.weight, padding=(1, 1))
+
+
+class DCNBlock(nn.Module):
+    def __init__(self, mid, ratio):
+        super().__init__()
+        hid = int(mid * ratio)
+        self.conv2, self.conv1 = RepConv(mid, hid), DCN(hid, mid)
+
+    def forward(self, x):
+        return x + self.conv1(self.conv2(x))
+
+
+class CSPStage(nn.Module):
+    def __init__(self, cin, ratio, cout, n=3):
+        super().__init__()
+        first = cout // 2
+        mid = cout - first
+        self.conv1, self.conv2 = BaseConv(cin, first, 1), BaseConv(cin, mid, 1)
+        self.convs = nn.Sequential(*[DCNBlock(mid, ratio) for _ in range(n)])
+        self.conv3 = BaseConv(first + mid * n, cout, 1)
+
+    def forward(self, x):
+        outs, y = [self.conv1(x)], self.conv2(x)
+        for b in self.convs:
+            y = b(y)
+            outs.append(y)
+        return self.conv3(torch.cat(outs, 1))
+
+
+class GiraffeNeckV2(nn.Module):
+    def __init__(self, c, ratio):
+        super().__init__()
+        c3, c4, c5 = c
+        self.bu_conv13 = BaseConv(c4, c4, 3, 2)
+        self.merge_3 = CSPStage(c4 + c5, ratio, c5)
+        self.bu_conv24 = BaseConv(c3, c3, 3, 2)
+        self.merge_4 = CSPStage(c3 + c4 + c5, ratio, c4)
+        self.merge_5 = CSPStage(c4 + c3, ratio, c3)
+        self.bu_conv57 = BaseConv(c3, c3, 3, 2)
+        self.merge_7 = CSPStage(c3 + c4, ratio, c4)
+        self.bu_conv46, self.bu_conv76 = BaseConv(c4, c4, 3, 2), BaseConv(c4, c4, 3, 2)
+        self.merge_6 = CSPStage(c4 + c4 + c5, ratio, c5)
+
+    def forward(self, feats):
+        x2, x1, x0 = feats
+        x3 = self.merge_3(torch.cat([x0, self.bu_conv13(x1)], 1))
+        x4 = self.merge_4(torch.cat([x1, self.bu_conv24(x2), F.interpolate(x3, size=x1.shape[2:], mode="nearest")], 1))
+        x5 = self.merge_5(torch.cat([x2, F.interpolate(x4, size=x2.shape[2:], mode="nearest")], 1))
+        x7 = self.merge_7(torch.cat([x4, self.bu_conv57(x5)], 1))
+        x6 = self.merge_6(torch.cat([x3, self.bu_conv46(x4), self.bu_conv76(x7)], 1))
+        return x5, x7, x6
+
+
+class DamoBackboneNeck(nn.Module):
+    def __init__(self, d, w, ratio):
+        super().__init__()
+        self.backbone = Darknet(d, w)
+        self.neck = GiraffeNeckV2([int(256 * w), int(512 * w), int(1024 * w)], ratio)
+
+    def pan(self, x):
+        return self.neck(self.backbone(x))
+
+
+class DamoStreamNet(LongShortNet):
+    """LongShortNet's branches and long_fusion on the CSPDarknet + GiraffeNeckV2 backbone-neck."""
+
+    def __init__(self, d, w, nc, short, long, ratio):
+        super().__init__(d, w, nc, short, long)
+        self.backbone = DamoBackboneNeck(d, w, ratio)
+        self.timing = None
+
+    def forward(self, short, long):
+        if self.timing is None:
+            return super().forward(short, long)
+        tm = self.timing
+        frames = [short] + [long[:, 3 * i:3 * i + 3] for i in range(long.shape[1] // 3)]
+        feats = []
+        for f in frames:
+            s = time.perf_counter()
+            d = self.backbone.backbone(f)
+            tm["darknet"] += time.perf_counter() - s
+            s = time.perf_counter()
+            feats.append(self.backbone.neck(d))
+            tm["neck"] += time.perf_counter() - s
+        s = time.perf_counter()
+        sb, lo = self.branch(self.short_backbone, self.short, feats[:1]), self.branch(self.long_backbone, self.long, feats[1:])
+        j = (self.jian2, self.jian1, self.jian0)
+        out = self.head([torch.cat([sb[l], j[l](lo[l])], 1) + feats[0][l] for l in range(3)])
+        tm["fusion+head"] += time.perf_counter() - s
+        return out
+
+
+def check_damo(root):
+    """The DAMO nano fixture: strict load, decoded output and the stand-alone DCN case."""
+    from safetensors.torch import load_file
+    from torchvision.ops import deform_conv2d
+    name = "damo_streamnet_nano"
+    m = json.load(open(f"{root}/{name}/{name}.manifest.json"))
+    g = lambda cfg: [(tuple(c), n) for c, n in cfg["out_channels"]]
+    model = DamoStreamNet(m["depth"], m["width"], m["num_classes"], g(m["short_cfg"]), g(m["long_cfg"]), m["neck_cfg"]["hidden_ratio"])
+    sd = torch.load(f"{root}/{name}/{name}.pth", weights_only=True)["model"]
+    model.load_state_dict(sd, strict=True)
+    model.eval()
+    t = load_file(f"{root}/{name}/{m['tensors_file']}")
+    with torch.no_grad():
+        out = model(t["input.short"].float(), t["input.long"].float())
+        x = t["dcn_op.input"]
+        off = F.conv2d(x, t["dcn_op.conv_offset.weight"], t["dcn_op.conv_offset.bias"], padding=1)
+        op = deform_conv2d(x, off, t["dcn_op.weight"], padding=(1, 1))
+    err = (out - t["decoded"]).abs().max().item()
+    err_op = (op - t["dcn_op.output"]).abs().max().item()
+    print(f"{name}: our torch.nn model reproduces the fixture's decoded output, max abs err {err:.3e}; stand-alone DCN {err_op:.3e}")
+    assert err < 1e-2 and err_op < 1e-4, name
+
+
 def check(root):
     from safetensors.torch import load_file
     for name in ("streamyolo_nano", "streamyolo_s", "longshortnet_nano"):
@@ -215,6 +361,7 @@ def check(root):
         err = (out - t["decoded"]).abs().max().item()
         print(f"{name}: our torch.nn model reproduces the fixture's decoded output, max abs err {err:.3e}")
         assert err < 1e-2, name
+    check_damo(root)
 
 
 def latency(h, w, runs, threads):
@@ -244,6 +391,27 @@ def latency(h, w, runs, threads):
         "streamyolo-s streaming": t(lambda: sy.streaming(x3, buf)),
         "longshortnet-s offline": t(lambda: ls(x3, x9)),
     }
+    dm = DamoStreamNet(0.33, 0.5, 8, [((64, 128, 256), 1)], [((21, 42, 85), 3)], 0.75).eval()
+    res["damo-s offline"] = t(lambda: dm(x3, x9))
+    # Where the time goes (4 backbone-neck passes per call), on stderr: the stdout is the table's JSON.
+    dm.timing = {"darknet": 0.0, "neck": 0.0, "fusion+head": 0.0}
+    DCN.spent = 0.0
+    orig = DCN.forward
+
+    def timed(self, x):
+        s = time.perf_counter()
+        y = orig(self, x)
+        DCN.spent += time.perf_counter() - s
+        return y
+
+    DCN.forward = timed
+    with torch.no_grad():
+        for _ in range(runs):
+            dm(x3, x9)
+    DCN.forward = orig
+    stages = {k: v * 1e3 / runs for k, v in dm.timing.items()}
+    stages["of which DCN (offset conv + deform_conv2d)"] = DCN.spent * 1e3 / runs
+    print("damo-s offline, mean ms per call by stage: " + json.dumps({k: round(v, 1) for k, v in stages.items()}), file=sys.stderr)
     print(json.dumps(res))
 
 

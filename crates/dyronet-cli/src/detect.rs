@@ -18,8 +18,9 @@ pub struct DetectArgs {
     /// Checkpoint (.pth or .safetensors); the family, scale and classes are detected from it.
     #[arg(long, value_name = "CKPT")]
     pub weights: PathBuf,
-    /// Expected model, e.g. streamyolo-s, longshortnet-m, yolox-l: an error if the checkpoint is
-    /// something else (the model itself is always built from what the checkpoint contains).
+    /// Expected model, e.g. streamyolo-s, longshortnet-m, yolox-l, damo-s: an error if the
+    /// checkpoint is something else (the model itself is always built from what the checkpoint
+    /// contains).
     #[arg(long, value_name = "FAMILY-SCALE")]
     pub model: Option<String>,
     /// A directory of frames (.jpg/.png, sorted by name, one sequence).
@@ -84,6 +85,14 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
             report.describe()
         ));
     }
+    if !report.ignored.is_empty() {
+        eprintln!(
+            "{}: set aside {} distillation-teacher tensors (backbone_t.* / head_t.*; not used for \
+             inference)",
+            a.weights.display(),
+            report.ignored.len()
+        );
+    }
     eprintln!(
         "{}: {} (depth {}, width {}), {} classes, input {h}x{w}{}",
         a.weights.display(),
@@ -101,8 +110,11 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
             _ => "custom",
         };
         let have = format!("{}-{scale}", det.spec.family.name());
+        let fits = want.rsplit_once('-').is_some_and(|(f, s)| {
+            det.spec.family.matches_name(f) && s.eq_ignore_ascii_case(scale)
+        });
         anyhow::ensure!(
-            want.eq_ignore_ascii_case(&have),
+            fits,
             "--model {want}: {} is a {have} checkpoint (depth {}, width {})",
             a.weights.display(),
             det.spec.scale.depth,

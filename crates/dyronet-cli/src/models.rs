@@ -139,8 +139,21 @@ fn detect(ck: &dyronet_ckpt::Checkpoint) -> String {
         (Some(w), n) => format!("custom (width {w}, {n} bottleneck(s) in dark2)"),
         (None, _) => "unknown".into(),
     };
+    let teacher = ck
+        .tensors
+        .iter()
+        .filter(|(k, _)| dyronet_detectors::damo::is_teacher_key(k))
+        .count();
+    let teacher = if teacher > 0 {
+        format!(
+            "; plus {teacher} distillation-teacher tensors (backbone_t.* / head_t.*, a StreamYOLO \
+             \"still\" model; set aside when the student loads)"
+        )
+    } else {
+        String::new()
+    };
     format!(
-        "{family}, scale {scale}, {} classes",
+        "{family}, scale {scale}, {} classes{teacher}",
         classes.map_or("?".into(), |c| c.to_string())
     )
 }

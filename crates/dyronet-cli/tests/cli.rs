@@ -571,3 +571,60 @@ fn detect_on_a_synthetic_split_feeds_eval() {
         stderr(&o)
     );
 }
+
+#[test]
+fn damo_streamnet_checkpoint_is_inspected_and_runs() {
+    let weights = fixtures::root().join("damo_streamnet_nano/damo_streamnet_nano.pth");
+    let w = weights.to_str().expect("utf8");
+    let o = dyronet(&["weights", "inspect", w]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("detected: damo_streamnet, scale custom (width 0.125")
+            && stdout(&o).contains("8 classes"),
+        "{}",
+        stdout(&o)
+    );
+    let dir = tmpdir("detect-damo");
+    let root = dir.join("world");
+    let o = dyronet(&[
+        "data", "synth", "--out", root.to_str().expect("utf8"), "--sequences", "1", "--frames",
+        "3", "--size", "128x192", "--force",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let ann = root.join("Argoverse-HD/annotations/val.json");
+    let out = dir.join("dets.json");
+    let args = |model: Option<&'static str>| {
+        let mut a = vec![
+            "detect".to_string(),
+            "--weights".into(),
+            w.into(),
+            "--annotations".into(),
+            ann.display().to_string(),
+            "--root".into(),
+            root.display().to_string(),
+            "--size".into(),
+            "128x192".into(),
+            "--out".into(),
+            out.display().to_string(),
+        ];
+        if let Some(m) = model {
+            a.extend(["--model".to_string(), m.to_string()]);
+        }
+        a
+    };
+    let run = |a: Vec<String>| dyronet(&a.iter().map(String::as_str).collect::<Vec<_>>());
+    let o = run(args(None));
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("damo_streamnet (depth 0.33, width 0.125), 8 classes"),
+        "{}",
+        stderr(&o)
+    );
+    assert!(read_json(&out).as_array().is_some_and(|a| !a.is_empty()));
+    let o = run(args(Some("damo-s")));
+    assert!(
+        !o.status.success() && stderr(&o).contains("is a damo_streamnet-custom checkpoint"),
+        "{}",
+        stderr(&o)
+    );
+}

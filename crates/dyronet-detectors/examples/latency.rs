@@ -1,5 +1,6 @@
 //! Forward latency on CPU at batch 1 (weights do not change the cost, so the models are built with
-//! their default initialisation): StreamYOLO S offline and streaming, LongShortNet S, YOLOX S.
+//! their default initialisation): StreamYOLO S offline and streaming, LongShortNet S, YOLOX S,
+//! DAMO-StreamNet S (two-branch and fused RepConv, with a per-stage breakdown).
 //!
 //! ```text
 //! . .venv-torch/env.sh && cargo run --release -p dyronet-detectors --example latency -- [--size 600x960] [--runs 10] [--threads 2]
@@ -8,6 +9,7 @@
 
 use std::time::Instant;
 
+use dyronet_detectors::damo::{DamoConfig, DamoStreamNet};
 use dyronet_detectors::longshort::{LongShortConfig, LongShortNet};
 use dyronet_detectors::streamyolo::StreamYolo;
 use dyronet_detectors::yolox::Yolox;
@@ -84,4 +86,57 @@ fn main() {
     let yx = Yolox::new(&vs.root(), Scale::S, 8);
     let (m, n) = time(runs, || drop(tch::no_grad(|| yx.forward_all(&x3, false))));
     println!("yolox-s                                    {m:8.1} {n:8.1}");
+    let vs = nn::VarStore::new(Device::Cpu);
+    let (s, cfg) = DamoConfig::preset("s").expect("preset");
+    let mut dm = DamoStreamNet::new(&vs.root(), s, 8, cfg);
+    let (m, n) = time(runs, || drop(tch::no_grad(|| dm.forward(&x3, &x9, false))));
+    println!("damo-s offline (4 passes)                 {m:8.1} {n:8.1}");
+    damo_stages(&dm, &x3, runs);
+    dm.fuse_repconv();
+    let (m, n) = time(runs, || drop(tch::no_grad(|| dm.forward(&x3, &x9, false))));
+    println!("damo-s fused (RepConv fused, 4 passes)    {m:8.1} {n:8.1}");
+}
+
+/// Where DAMO-StreamNet's time goes, per backbone-neck pass and for fusion + head (median ms),
+/// and the 15 deformable convolutions of one pass timed alone (offset conv + sampling + matmul)
+/// on the shapes a traced pass records.
+fn damo_stages(dm: &DamoStreamNet, x3: &Tensor, runs: usize) {
+    let d = tch::no_grad(|| dm.darknet.forward_t(x3, false));
+    let (darknet, _) = time(runs, || drop(tch::no_grad(|| dm.darknet.forward_t(x3, false))));
+    let (neck, _) = time(runs, || drop(tch::no_grad(|| dm.neck.forward_t(&d, false, None))));
+    let feats = tch::no_grad(|| dm.features(x3, false));
+    let frames = || -> Vec<[Tensor; 3]> {
+        (0..4)
+            .map(|_| std::array::from_fn(|l| feats[l].shallow_clone()))
+            .collect()
+    };
+    let (head, _) = time(runs, || drop(tch::no_grad(|| dm.fuse_and_head(frames(), false))));
+    let mut trace = Vec::new();
+    tch::no_grad(|| drop(dm.neck.forward_t(&d, false, Some(&mut trace))));
+    let opts = (Kind::Float, Device::Cpu);
+    let layers: Vec<(Tensor, Tensor, Tensor)> = trace
+        .iter()
+        .map(|(_, [x, _, out])| {
+            let hid = x.size()[1];
+            (
+                x.shallow_clone(),
+                Tensor::randn([18, hid, 3, 3], opts) * 0.01,
+                Tensor::randn([out.size()[1], hid, 3, 3], opts),
+            )
+        })
+        .collect();
+    let g = dyronet_nn::dcn::DeformGeometry::default();
+    let (dcn, _) = time(runs, || {
+        tch::no_grad(|| {
+            for (x, ow, w) in &layers {
+                let off = x.conv2d(ow, None::<Tensor>, [1], [1], [1], 1);
+                drop(dyronet_nn::dcn::deform_conv2d(x, &off, w, g));
+            }
+        })
+    });
+    println!(
+        "  damo-s stages (median ms): darknet {darknet:.1} and neck {neck:.1} per frame (x4), \
+         fusion+head {head:.1}; the neck's {} DCNs alone {dcn:.1} per frame",
+        layers.len()
+    );
 }

@@ -1,8 +1,10 @@
 //! Detector families on libtorch with the upstream checkpoint key layouts (SPEC §3).
 //!
 //! * [`yolox`]: CSPDarknet, PAFPN and the YOLOX / TAL head (same modules in every family).
+//! * [`damo`]: DAMO-StreamNet (GiraffeNeckV2 with RepConv + deformable convolution).
 //! * Raw outputs → [`yolox::decode`] → [`postprocess`] are three functions.
 
+pub mod damo;
 pub mod longshort;
 pub mod postprocess;
 pub mod scale;

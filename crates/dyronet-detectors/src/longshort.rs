@@ -63,15 +63,15 @@ impl LongShortConfig {
     }
 }
 
-/// One branch: `group_{j}_jian{2,1,0}` per group.
+/// One branch: `group_{j}_jian{2,1,0}` per group (also DAMO-StreamNet's).
 #[derive(Debug)]
-struct Branch {
+pub(crate) struct Branch {
     /// Per group: (jian per level in stride order, number of frames).
     groups: Vec<([BaseConv; 3], usize)>,
 }
 
 impl Branch {
-    fn new(p: &nn::Path, groups: &Groups, c_in: [i64; 3]) -> Self {
+    pub(crate) fn new(p: &nn::Path, groups: &Groups, c_in: [i64; 3]) -> Self {
         let groups = groups
             .iter()
             .enumerate()
@@ -95,7 +95,7 @@ impl Branch {
     }
 
     /// `feats[f]` are the backbone-neck outputs of the branch's frames in order.
-    fn forward_t(&self, feats: &[[Tensor; 3]], train: bool) -> [Tensor; 3] {
+    pub(crate) fn forward_t(&self, feats: &[[Tensor; 3]], train: bool) -> [Tensor; 3] {
         std::array::from_fn(|l| {
             let mut parts = Vec::new();
             let mut f = 0;

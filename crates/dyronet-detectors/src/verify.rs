@@ -14,6 +14,7 @@ use serde::Serialize;
 use serde_json::Value;
 use tch::{nn, Device, Kind, Tensor};
 
+use crate::damo::{split_teacher, DamoConfig, DamoStreamNet, NeckConfig};
 use crate::longshort::{Groups, LongShortConfig, LongShortNet, MergeForm};
 use crate::postprocess::postprocess;
 use crate::streamyolo::StreamYolo;
@@ -21,7 +22,7 @@ use crate::yolox::{LevelRaw, Yolox};
 use crate::Scale;
 
 /// The families this crate can verify.
-pub const FAMILIES: [&str; 3] = ["yolox", "streamyolo", "longshortnet"];
+pub const FAMILIES: [&str; 4] = ["yolox", "streamyolo", "longshortnet", "damo"];
 
 /// One compared tensor or detection set.
 #[derive(Debug, Clone, Serialize)]
@@ -151,15 +152,29 @@ struct Run<'a> {
     conf: f32,
     nms: f64,
     checks: Vec<Check>,
+    /// Appended to the check names (a second pass of the same model in another form).
+    suffix: &'static str,
+    /// Stored tensors consumed as inputs of a check (not outputs to compare).
+    used: Vec<String>,
 }
 
 impl Run<'_> {
+    /// Compare only the leading batch elements the file stores (DAMO stores some intermediates
+    /// for batch element 0 only).
+    fn compare_lead(&mut self, key: &str, ours: &Tensor) {
+        let n = self.tf.get(key).and_then(|t| t.shape.first().copied());
+        match n {
+            Some(n) if (n as i64) < ours.size()[0] => self.compare(key, &ours.narrow(0, 0, n as i64)),
+            _ => self.compare(key, ours),
+        }
+    }
+
     fn compare(&mut self, key: &str, ours: &Tensor) {
         let Some(want) = self.tf.get(key) else { return };
         let want = tensor(want);
         if ours.size() != want.size() {
             self.checks.push(Check {
-                name: key.into(),
+                name: format!("{key}{}", self.suffix),
                 max_abs_err: f64::INFINITY,
                 max_rel_err: f64::INFINITY,
                 ok: false,
@@ -171,7 +186,7 @@ impl Run<'_> {
         let ok = bool::try_from(d.le_tensor(&(want.abs() * 1e-4 + 1e-3)).all()).unwrap_or(false);
         let rel = (&d / (want.abs() + 1e-6)).max().double_value(&[]);
         self.checks.push(Check {
-            name: key.into(),
+            name: format!("{key}{}", self.suffix),
             max_abs_err: d.max().double_value(&[]),
             max_rel_err: rel,
             ok,
@@ -204,7 +219,7 @@ impl Run<'_> {
         let dets = postprocess(&pred, self.nc, self.conf, self.nms, false);
         let w = want.to_f32();
         let mut check = Check {
-            name: key.into(),
+            name: format!("{key}{}", self.suffix),
             max_abs_err: 0.0,
             max_rel_err: 0.0,
             ok: true,
@@ -258,6 +273,138 @@ fn groups_of(v: &Value) -> Result<Groups, VerifyError> {
         .collect()
 }
 
+/// LongShortNet's branch layout and fusion from a manifest (`short_cfg`, `long_cfg`, `yolox_cfg`).
+fn longshort_of(m: &Value) -> Result<LongShortConfig, VerifyError> {
+    let merge = match str_of(m, &["yolox_cfg", "merge_form"])? {
+        "long_fusion" => MergeForm::LongFusion,
+        "pure_concat" => MergeForm::PureConcat,
+        "add" => MergeForm::Add,
+        other => {
+            return Err(VerifyError::Fixture(format!(
+                "merge_form {other:?} is not supported"
+            )))
+        }
+    };
+    Ok(LongShortConfig {
+        short: groups_of(field(m, &["short_cfg", "out_channels"])?)?,
+        long: groups_of(field(m, &["long_cfg", "out_channels"])?)?,
+        merge,
+        shortcut: field(m, &["yolox_cfg", "with_short_cut"])?
+            .as_bool()
+            .unwrap_or(true),
+    })
+}
+
+/// DAMO-StreamNet: the frame-t backbone-neck, both branches, the fused neck, the 15 DCNs' stored
+/// input/offset/output, the head and detections; the stand-alone DCN case (`dcn_op.*`); then the
+/// same model with every RepConv fused into one 3×3 conv, compared again (names end in
+/// `(RepConv fused)`). A distillation teacher in the weights file is set aside.
+fn verify_damo(
+    run: &mut Run<'_>,
+    m: &Value,
+    ck: &Checkpoint,
+    scale: Scale,
+    nc: i64,
+) -> Result<(), VerifyError> {
+    let nc_ = |k: &str| field(m, &["neck_cfg", k]);
+    let ints = |v: &Value| -> Result<[i64; 3], VerifyError> {
+        let x: Vec<i64> = v
+            .as_array()
+            .map(|a| a.iter().filter_map(Value::as_i64).collect())
+            .unwrap_or_default();
+        <[i64; 3]>::try_from(x)
+            .map_err(|_| VerifyError::Fixture("neck_cfg channels must be [c3, c4, c5]".into()))
+    };
+    let channels = ints(nc_("in_channels")?)?;
+    if ints(nc_("out_channels")?)? != channels {
+        return Err(VerifyError::Fixture(
+            "GiraffeNeckV2 with out_channels != in_channels is not supported".into(),
+        ));
+    }
+    let block = nc_("block_name")?.as_str().unwrap_or_default();
+    if block != "BasicBlock_3x3_Reverse" || nc_("dcn")?.as_bool() != Some(true) {
+        return Err(VerifyError::Fixture(format!(
+            "neck blocks {block:?} with dcn = {}: only BasicBlock_3x3_Reverse with DCN is built",
+            nc_("dcn")?
+        )));
+    }
+    if nc_("spp")?.as_bool() == Some(true) {
+        return Err(VerifyError::Fixture("GiraffeNeckV2 with spp is not built".into()));
+    }
+    let depth = f64_of(m, &["neck_cfg", "depth"])?;
+    let cfg = DamoConfig {
+        longshort: longshort_of(m)?,
+        neck: NeckConfig {
+            channels,
+            blocks: (3.0 * depth).round() as usize,
+            hidden_ratio: f64_of(m, &["neck_cfg", "hidden_ratio"])?,
+        },
+    };
+    let mut vs = nn::VarStore::new(Device::Cpu);
+    let mut model = DamoStreamNet::new(&vs.root(), scale, nc, cfg);
+    let (student, _teacher) = split_teacher(ck);
+    dyronet_nn::load_checkpoint(&mut vs, &student, true)?;
+    let tf = run.tf;
+    let input = |k: &str| {
+        tf.get(k)
+            .map(tensor)
+            .ok_or_else(|| VerifyError::Fixture(format!("tensors file has no {k}")))
+    };
+    let (short, long) = (input("input.short")?, input("input.long")?);
+    let o = tch::no_grad(|| model.forward_traced(&short, &long));
+    for (f, feats) in o.frames.iter().enumerate() {
+        let tag = if f == 0 {
+            "t".to_string()
+        } else {
+            format!("t-{f}")
+        };
+        for (n, x) in OUT.iter().zip(feats) {
+            run.compare_lead(&format!("backbone_neck.frame[{tag}].{n}"), x);
+        }
+    }
+    for (prefix, t) in [
+        ("short_branch.", &o.short),
+        ("long_branch.", &o.long),
+        ("neck.", &o.fused),
+    ] {
+        for (n, x) in OUT.iter().zip(t) {
+            run.compare_lead(&format!("{prefix}{n}"), x);
+        }
+    }
+    for (name, [i, off, out]) in &o.dcn {
+        run.compare_lead(&format!("dcn[{name}].input"), i);
+        run.compare_lead(&format!("dcn[{name}].offset"), off);
+        run.compare_lead(&format!("dcn[{name}].output"), out);
+    }
+    run.compare_head(&o.raw, &o.undecoded, &o.decoded);
+    // The stand-alone DCN: offsets by its conv_offset, then the deformable convolution.
+    if tf.get("dcn_op.input").is_some() {
+        let keys = ["dcn_op.weight", "dcn_op.conv_offset.weight", "dcn_op.conv_offset.bias"];
+        let x = input("dcn_op.input")?;
+        let [w, ow, ob] = keys.map(|k| input(k));
+        let (w, ow, ob) = (w?, ow?, ob?);
+        let g = dyronet_nn::dcn::DeformGeometry::default();
+        let off = x.conv2d(&ow, Some(&ob), [g.stride], [g.padding], [g.dilation], 1);
+        let y = dyronet_nn::dcn::deform_conv2d(&x, &off, &w, g);
+        run.compare("dcn_op.offset", &off);
+        run.compare("dcn_op.output", &y);
+        run.used.extend(keys.map(String::from));
+    }
+    // Inference-time re-parameterisation must not change anything.
+    let fused = model.fuse_repconv();
+    if fused == 0 {
+        return Err(VerifyError::Fixture("no RepConv to fuse".into()));
+    }
+    run.suffix = " (RepConv fused)";
+    let o = tch::no_grad(|| model.forward(&short, &long, false));
+    for (n, x) in OUT.iter().zip(&o.frames[0]) {
+        run.compare_lead(&format!("backbone_neck.frame[t].{n}"), x);
+    }
+    run.compare_head(&o.raw, &o.undecoded, &o.decoded);
+    run.suffix = "";
+    Ok(())
+}
+
 /// Verify the fixture in `dir` (manifest `m`) with its weights file `weights` (a file name in `dir`).
 pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyError> {
     let family = str_of(m, &["family"])?.to_string();
@@ -274,6 +421,8 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
         conf: f64_of(m, &["postprocess", "conf_thre"])? as f32,
         nms: f64_of(m, &["postprocess", "nms_thre"])?,
         checks: Vec::new(),
+        suffix: "",
+        used: Vec::new(),
     };
     let input = |k: &str| {
         tf.get(k)
@@ -320,25 +469,7 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
             }
         }
         "longshortnet" => {
-            let merge = match str_of(m, &["yolox_cfg", "merge_form"])? {
-                "long_fusion" => MergeForm::LongFusion,
-                "pure_concat" => MergeForm::PureConcat,
-                "add" => MergeForm::Add,
-                other => {
-                    return Err(VerifyError::Fixture(format!(
-                        "merge_form {other:?} is not supported"
-                    )))
-                }
-            };
-            let cfg = LongShortConfig {
-                short: groups_of(field(m, &["short_cfg", "out_channels"])?)?,
-                long: groups_of(field(m, &["long_cfg", "out_channels"])?)?,
-                merge,
-                shortcut: field(m, &["yolox_cfg", "with_short_cut"])?
-                    .as_bool()
-                    .unwrap_or(true),
-            };
-            let model = LongShortNet::new(&vs.root(), scale, nc, cfg);
+            let model = LongShortNet::new(&vs.root(), scale, nc, longshort_of(m)?);
             dyronet_nn::load_checkpoint(&mut vs, &ck, true)?;
             let (short, long) = (input("input.short")?, input("input.long")?);
             let o = tch::no_grad(|| model.forward(&short, &long, false));
@@ -353,6 +484,7 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
             run.compare3("neck.", OUT, &o.fused);
             run.compare_head(&o.raw, &o.undecoded, &o.decoded);
         }
+        "damo" => verify_damo(&mut run, m, &ck, scale, nc)?,
         other => {
             return Err(VerifyError::Fixture(format!(
                 "family {other:?} is not built yet (known: {FAMILIES:?})"
@@ -370,6 +502,7 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
                 && !k.ends_with(".input")
                 && !k.starts_with("loss.")
                 && !compared.contains(k)
+                && !run.used.iter().any(|u| u == k)
         })
         .map(str::to_string)
         .collect();

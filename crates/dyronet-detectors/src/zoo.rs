@@ -4,6 +4,7 @@
 use dyronet_ckpt::Checkpoint;
 use tch::{nn, Device, Tensor};
 
+use crate::damo::{is_teacher_key, split_teacher, DamoConfig, DamoStreamNet, NeckConfig};
 use crate::longshort::{LongShortConfig, LongShortNet, MergeForm};
 use crate::streamyolo::StreamYolo;
 use crate::yolox::Yolox;
@@ -27,6 +28,13 @@ impl Family {
             Self::DamoStreamNet => "damo_streamnet",
         }
     }
+
+    /// Whether `s` names this family (`damo` and `damo-streamnet` are accepted for DAMO-StreamNet,
+    /// as the fixtures and key lists call it `damo`).
+    pub fn matches_name(self, s: &str) -> bool {
+        let s = s.to_ascii_lowercase().replace('-', "_");
+        s == self.name() || (self == Self::DamoStreamNet && s == "damo")
+    }
 }
 
 /// Everything needed to build a model for a checkpoint.
@@ -35,8 +43,10 @@ pub struct ModelSpec {
     pub family: Family,
     pub scale: Scale,
     pub num_classes: i64,
-    /// LongShortNet only.
+    /// LongShortNet and DAMO-StreamNet: the branch layout.
     pub longshort: Option<LongShortConfig>,
+    /// DAMO-StreamNet only: the GiraffeNeckV2 settings.
+    pub neck: Option<NeckConfig>,
 }
 
 impl ModelSpec {
@@ -81,7 +91,7 @@ impl ModelSpec {
             .get("head.cls_preds.0.weight")
             .ok_or("no head.cls_preds.0.weight")?
             .shape[0] as i64;
-        let longshort = if family == Family::LongShortNet {
+        let longshort = if matches!(family, Family::LongShortNet | Family::DamoStreamNet) {
             let groups = |branch: &str| -> Vec<[i64; 3]> {
                 (0..)
                     .map_while(|j| {
@@ -113,13 +123,55 @@ impl ModelSpec {
         } else {
             None
         };
+        let scale = Scale { depth, width };
+        let neck = if family == Family::DamoStreamNet {
+            Some(damo_neck(ck, scale)?)
+        } else {
+            None
+        };
         Ok(Self {
             family,
-            scale: Scale { depth, width },
+            scale,
             num_classes,
             longshort,
+            neck,
         })
     }
+}
+
+/// GiraffeNeckV2 settings from a DAMO-StreamNet state_dict: channels from the scale, blocks per
+/// stage from `merge_3.convs.*`, the hidden ratio from the RepConv shapes (`hid = int(mid·r)`, the
+/// released 0.75 or 1.0, checked on every stage).
+fn damo_neck(ck: &Checkpoint, s: Scale) -> Result<NeckConfig, String> {
+    let blocks = (0..)
+        .take_while(|i| {
+            ck.get(&format!("backbone.neck.merge_3.convs.{i}.conv1.weight"))
+                .is_some()
+        })
+        .count();
+    let shapes: Vec<(i64, i64)> = ["merge_3", "merge_4", "merge_5", "merge_7", "merge_6"]
+        .iter()
+        .map(|m| {
+            let k = format!("backbone.neck.{m}.convs.0.conv2.rbr_dense.conv.weight");
+            ck.get(&k)
+                .map(|t| (t.shape[0] as i64, t.shape[1] as i64))
+                .ok_or(format!("no {k}"))
+        })
+        .collect::<Result<_, _>>()?;
+    let ratio = [0.75, 1.0, 0.5]
+        .into_iter()
+        .find(|r| {
+            shapes
+                .iter()
+                .all(|&(hid, mid)| (mid as f64 * r) as i64 == hid)
+        })
+        .ok_or(format!(
+            "GiraffeNeckV2 hidden ratio: RepConv (hid, mid) shapes {shapes:?} fit none of 0.75, 1.0, 0.5"
+        ))?;
+    Ok(NeckConfig {
+        blocks,
+        ..NeckConfig::for_scale(s, ratio)
+    })
 }
 
 /// A built model of any family.
@@ -128,6 +180,7 @@ pub enum Model {
     Yolox(Yolox),
     StreamYolo(StreamYolo),
     LongShortNet(LongShortNet),
+    DamoStreamNet(DamoStreamNet),
 }
 
 /// A model with its weights.
@@ -140,6 +193,8 @@ pub struct Detector {
 
 impl Detector {
     /// Build the model the checkpoint describes and load it (strictly unless `strict = false`).
+    /// A DAMO-StreamNet distillation teacher (`backbone_t.*`, `head_t.*`) is set aside and listed
+    /// in the report's `ignored` (see [`crate::damo::load_teacher`] to build it).
     pub fn from_checkpoint(
         ck: &Checkpoint,
         strict: bool,
@@ -158,9 +213,25 @@ impl Detector {
                 spec.num_classes,
                 spec.longshort.clone().ok_or("no branch layout")?,
             )),
-            Family::DamoStreamNet => return Err("DAMO-StreamNet is not built yet".into()),
+            Family::DamoStreamNet => Model::DamoStreamNet(DamoStreamNet::new(
+                &vs.root(),
+                spec.scale,
+                spec.num_classes,
+                DamoConfig {
+                    longshort: spec.longshort.clone().ok_or("no branch layout")?,
+                    neck: spec.neck.ok_or("no neck layout")?,
+                },
+            )),
         };
-        let report = dyronet_nn::load_checkpoint(&mut vs, ck, strict).map_err(|e| e.to_string())?;
+        let (student, _teacher) = split_teacher(ck);
+        let mut report =
+            dyronet_nn::load_checkpoint(&mut vs, &student, strict).map_err(|e| e.to_string())?;
+        report.ignored = ck
+            .tensors
+            .iter()
+            .map(|(k, _)| k.clone())
+            .filter(|k| is_teacher_key(k))
+            .collect();
         Ok((Self { spec, model, vs }, report))
     }
 
@@ -170,6 +241,7 @@ impl Detector {
             Model::Yolox(_) => 0,
             Model::StreamYolo(_) => 1,
             Model::LongShortNet(m) => m.config.long_frames(),
+            Model::DamoStreamNet(m) => m.config.longshort.long_frames(),
         }
     }
 
@@ -193,6 +265,10 @@ impl Detector {
             }
             Model::LongShortNet(m) => {
                 let long: Vec<Tensor> = (0..m.config.long_frames()).map(get).collect();
+                m.forward(frame, &Tensor::cat(&long, 1), false).decoded
+            }
+            Model::DamoStreamNet(m) => {
+                let long: Vec<Tensor> = (0..m.config.longshort.long_frames()).map(get).collect();
                 m.forward(frame, &Tensor::cat(&long, 1), false).decoded
             }
         })

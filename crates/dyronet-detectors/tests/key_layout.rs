@@ -1,10 +1,13 @@
 //! The Rust models reproduce the upstream state_dict key/shape lists exactly
-//! (`state_dict_keys/<family>_<scale>.keys.json`, discovered by file; DAMO lists are skipped until
-//! that family is built here).
+//! (`state_dict_keys/<family>_<scale>.keys.json`, discovered by file). DAMO-StreamNet lists hold
+//! the distillation teacher too (`backbone_t.*`, `head_t.*`, never part of the student model): the
+//! student part is compared exactly, and the teacher part against our StreamYOLO built at the
+//! teacher's scale, renamed as `damo::split_teacher` renames it.
 
 use std::collections::BTreeMap;
 
 use dyronet_data::fixtures;
+use dyronet_detectors::damo::{is_teacher_key, DamoConfig, DamoStreamNet};
 use dyronet_detectors::longshort::{LongShortConfig, LongShortNet};
 use dyronet_detectors::streamyolo::StreamYolo;
 use dyronet_detectors::yolox::Yolox;
@@ -28,6 +31,12 @@ fn model_keys(
             nc,
             LongShortConfig::preset(scale_name)?,
         )),
+        "damo" => {
+            let (preset_scale, cfg) = DamoConfig::preset(scale_name)?;
+            assert_eq!(preset_scale, s, "damo {scale_name}: preset scale vs key list");
+            drop(DamoStreamNet::new(&vs.root(), s, nc, cfg))
+        }
+        "damo_teacher" => drop(StreamYolo::new(&vs.root(), s, nc)),
         _ => return None,
     }
     Some(
@@ -60,7 +69,7 @@ fn key_layouts_match_upstream() {
             eprintln!("skipping {} (family {family} not built yet)", f.display());
             continue;
         };
-        let want: BTreeMap<String, Vec<i64>> = d["keys"]
+        let all: BTreeMap<String, Vec<i64>> = d["keys"]
             .as_array()
             .expect("keys")
             .iter()
@@ -82,6 +91,27 @@ fn key_layouts_match_upstream() {
                 )
             })
             .collect();
+        let (want, teacher): (BTreeMap<_, _>, BTreeMap<_, _>) =
+            all.into_iter().partition(|(k, _)| !is_teacher_key(k));
+        if family == "damo" {
+            // The teacher is StreamYOLO-L (8 classes) under backbone_t / head_t.
+            assert!(!teacher.is_empty(), "{}: no teacher keys", f.display());
+            let renamed: BTreeMap<String, Vec<i64>> = teacher
+                .into_iter()
+                .map(|(k, v)| {
+                    let k = k
+                        .strip_prefix("backbone_t.")
+                        .map(|r| format!("backbone.{r}"))
+                        .or_else(|| k.strip_prefix("head_t.").map(|r| format!("head.{r}")))
+                        .unwrap_or(k);
+                    (k, v)
+                })
+                .collect();
+            let ours_t = model_keys("damo_teacher", "l", Scale::L, 8).expect("teacher");
+            assert_eq!(ours_t, renamed, "{}: teacher keys", f.display());
+        } else {
+            assert!(teacher.is_empty(), "{}: teacher keys in a {family} list", f.display());
+        }
         let missing: Vec<&String> = want.keys().filter(|k| !ours.contains_key(*k)).collect();
         let extra: Vec<&String> = ours.keys().filter(|k| !want.contains_key(*k)).collect();
         let shape: Vec<String> = want
@@ -105,5 +135,5 @@ fn key_layouts_match_upstream() {
         );
         checked += 1;
     }
-    assert!(checked >= 9, "only {checked} key lists checked");
+    assert!(checked >= 12, "only {checked} key lists checked");
 }

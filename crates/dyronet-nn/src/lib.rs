@@ -1,15 +1,20 @@
 //! Building blocks on libtorch through `tch` (pinned 0.24 / libtorch 2.11), mirroring YOLOX 0.3.0
-//! `yolox/models/network_blocks.py` (SPEC §3.1). Variable names are the PyTorch state_dict keys:
+//! `yolox/models/network_blocks.py` (SPEC §3.1), DAMO-YOLO's `ConvBNAct` / `RepConv` ([`rep`]) and
+//! mmcv's deformable convolution v1 built from libtorch ops ([`dcn`]). Variable names are the PyTorch state_dict keys:
 //! each block is created on a `nn::Path` named like the upstream attribute.
 //!
 //! BatchNorm uses eps 1e-3 and momentum 0.03 (set by every upstream Exp's `init_yolo`, not stored in
 //! checkpoints). Mode is an argument: `forward_t(x, train)`.
 
 pub mod blocks;
+pub mod dcn;
 pub mod load;
+pub mod rep;
 
 pub use blocks::{BaseConv, Bottleneck, CspLayer, Focus, SppBottleneck};
+pub use dcn::{deform_conv2d, DeformConv2d, DeformGeometry};
 pub use load::{load_checkpoint, LoadReport, NnError};
+pub use rep::{ConvBn, ConvBnAct, RepConv};
 
 #[cfg(test)]
 mod tests {

@@ -24,6 +24,10 @@ pub struct LoadReport {
     pub unexpected: Vec<String>,
     /// `key: checkpoint shape vs model shape`.
     pub shape_mismatch: Vec<String>,
+    /// Checkpoint entries set aside before loading because they belong to another model stored in
+    /// the same file (DAMO-StreamNet's distillation teacher `backbone_t.*` / `head_t.*`): reported,
+    /// never an error.
+    pub ignored: Vec<String>,
 }
 
 impl LoadReport {
