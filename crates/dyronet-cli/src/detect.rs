@@ -110,9 +110,9 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
             _ => "custom",
         };
         let have = format!("{}-{scale}", det.spec.family.name());
-        let fits = want.rsplit_once('-').is_some_and(|(f, s)| {
-            det.spec.family.matches_name(f) && s.eq_ignore_ascii_case(scale)
-        });
+        let fits = want
+            .rsplit_once('-')
+            .is_some_and(|(f, s)| det.spec.family.matches_name(f) && s.eq_ignore_ascii_case(scale));
         anyhow::ensure!(
             fits,
             "--model {want}: {} is a {have} checkpoint (depth {}, width {})",

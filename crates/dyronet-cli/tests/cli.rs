@@ -587,8 +587,17 @@ fn damo_streamnet_checkpoint_is_inspected_and_runs() {
     let dir = tmpdir("detect-damo");
     let root = dir.join("world");
     let o = dyronet(&[
-        "data", "synth", "--out", root.to_str().expect("utf8"), "--sequences", "1", "--frames",
-        "3", "--size", "128x192", "--force",
+        "data",
+        "synth",
+        "--out",
+        root.to_str().expect("utf8"),
+        "--sequences",
+        "1",
+        "--frames",
+        "3",
+        "--size",
+        "128x192",
+        "--force",
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let ann = root.join("Argoverse-HD/annotations/val.json");

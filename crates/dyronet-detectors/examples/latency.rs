@@ -102,15 +102,21 @@ fn main() {
 /// on the shapes a traced pass records.
 fn damo_stages(dm: &DamoStreamNet, x3: &Tensor, runs: usize) {
     let d = tch::no_grad(|| dm.darknet.forward_t(x3, false));
-    let (darknet, _) = time(runs, || drop(tch::no_grad(|| dm.darknet.forward_t(x3, false))));
-    let (neck, _) = time(runs, || drop(tch::no_grad(|| dm.neck.forward_t(&d, false, None))));
+    let (darknet, _) = time(runs, || {
+        drop(tch::no_grad(|| dm.darknet.forward_t(x3, false)))
+    });
+    let (neck, _) = time(runs, || {
+        drop(tch::no_grad(|| dm.neck.forward_t(&d, false, None)))
+    });
     let feats = tch::no_grad(|| dm.features(x3, false));
     let frames = || -> Vec<[Tensor; 3]> {
         (0..4)
             .map(|_| std::array::from_fn(|l| feats[l].shallow_clone()))
             .collect()
     };
-    let (head, _) = time(runs, || drop(tch::no_grad(|| dm.fuse_and_head(frames(), false))));
+    let (head, _) = time(runs, || {
+        drop(tch::no_grad(|| dm.fuse_and_head(frames(), false)))
+    });
     let mut trace = Vec::new();
     tch::no_grad(|| drop(dm.neck.forward_t(&d, false, Some(&mut trace))));
     let opts = (Kind::Float, Device::Cpu);

@@ -129,13 +129,7 @@ impl CspStage {
             convs: (0..cfg.blocks)
                 .map(|i| DcnBlock::new(&(&cp / i), mid, cfg.hidden_ratio))
                 .collect(),
-            conv3: ConvBnAct::new(
-                &(p / "conv3"),
-                first + mid * cfg.blocks as i64,
-                c_out,
-                1,
-                1,
-            ),
+            conv3: ConvBnAct::new(&(p / "conv3"), first + mid * cfg.blocks as i64, c_out, 1, 1),
         }
     }
 
@@ -175,7 +169,8 @@ impl GiraffeNeckV2 {
     pub fn new(p: &nn::Path, cfg: NeckConfig) -> Self {
         let [c3, c4, c5] = cfg.channels;
         let down = |name: &str, c: i64| ConvBnAct::new(&(p / name), c, c, 3, 2);
-        let stage = |name: &str, c_in: i64, c_out: i64| CspStage::new(&(p / name), c_in, c_out, &cfg);
+        let stage =
+            |name: &str, c_in: i64, c_out: i64| CspStage::new(&(p / name), c_in, c_out, &cfg);
         Self {
             bu_conv13: down("bu_conv13", c4),
             merge_3: stage("merge_3", c4 + c5, c5),
@@ -205,7 +200,10 @@ impl GiraffeNeckV2 {
             (s[2], s[3])
         };
         let x3 = self.merge_3.forward_t(
-            &Tensor::cat(&[x0.shallow_clone(), self.bu_conv13.forward_t(x1, train)], 1),
+            &Tensor::cat(
+                &[x0.shallow_clone(), self.bu_conv13.forward_t(x1, train)],
+                1,
+            ),
             train,
             trace.as_deref_mut(),
         );
@@ -229,7 +227,10 @@ impl GiraffeNeckV2 {
             trace.as_deref_mut(),
         );
         let x7 = self.merge_7.forward_t(
-            &Tensor::cat(&[x4.shallow_clone(), self.bu_conv57.forward_t(&x5, train)], 1),
+            &Tensor::cat(
+                &[x4.shallow_clone(), self.bu_conv57.forward_t(&x5, train)],
+                1,
+            ),
             train,
             trace.as_deref_mut(),
         );

@@ -164,7 +164,9 @@ impl Run<'_> {
     fn compare_lead(&mut self, key: &str, ours: &Tensor) {
         let n = self.tf.get(key).and_then(|t| t.shape.first().copied());
         match n {
-            Some(n) if (n as i64) < ours.size()[0] => self.compare(key, &ours.narrow(0, 0, n as i64)),
+            Some(n) if (n as i64) < ours.size()[0] => {
+                self.compare(key, &ours.narrow(0, 0, n as i64))
+            }
             _ => self.compare(key, ours),
         }
     }
@@ -329,7 +331,9 @@ fn verify_damo(
         )));
     }
     if nc_("spp")?.as_bool() == Some(true) {
-        return Err(VerifyError::Fixture("GiraffeNeckV2 with spp is not built".into()));
+        return Err(VerifyError::Fixture(
+            "GiraffeNeckV2 with spp is not built".into(),
+        ));
     }
     let depth = f64_of(m, &["neck_cfg", "depth"])?;
     let cfg = DamoConfig {
@@ -379,7 +383,11 @@ fn verify_damo(
     run.compare_head(&o.raw, &o.undecoded, &o.decoded);
     // The stand-alone DCN: offsets by its conv_offset, then the deformable convolution.
     if tf.get("dcn_op.input").is_some() {
-        let keys = ["dcn_op.weight", "dcn_op.conv_offset.weight", "dcn_op.conv_offset.bias"];
+        let keys = [
+            "dcn_op.weight",
+            "dcn_op.conv_offset.weight",
+            "dcn_op.conv_offset.bias",
+        ];
         let x = input("dcn_op.input")?;
         let [w, ow, ob] = keys.map(|k| input(k));
         let (w, ow, ob) = (w?, ow?, ob?);

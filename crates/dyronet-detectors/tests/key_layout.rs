@@ -33,7 +33,10 @@ fn model_keys(
         )),
         "damo" => {
             let (preset_scale, cfg) = DamoConfig::preset(scale_name)?;
-            assert_eq!(preset_scale, s, "damo {scale_name}: preset scale vs key list");
+            assert_eq!(
+                preset_scale, s,
+                "damo {scale_name}: preset scale vs key list"
+            );
             drop(DamoStreamNet::new(&vs.root(), s, nc, cfg))
         }
         "damo_teacher" => drop(StreamYolo::new(&vs.root(), s, nc)),
@@ -110,7 +113,11 @@ fn key_layouts_match_upstream() {
             let ours_t = model_keys("damo_teacher", "l", Scale::L, 8).expect("teacher");
             assert_eq!(ours_t, renamed, "{}: teacher keys", f.display());
         } else {
-            assert!(teacher.is_empty(), "{}: teacher keys in a {family} list", f.display());
+            assert!(
+                teacher.is_empty(),
+                "{}: teacher keys in a {family} list",
+                f.display()
+            );
         }
         let missing: Vec<&String> = want.keys().filter(|k| !ours.contains_key(*k)).collect();
         let extra: Vec<&String> = ours.keys().filter(|k| !want.contains_key(*k)).collect();

@@ -47,11 +47,16 @@ fn out_len(n: i64, k: i64, g: DeformGeometry) -> i64 {
 /// # Panics
 /// When the shapes do not fit each other (a programming error of the caller).
 pub fn deform_conv2d(x: &Tensor, offset: &Tensor, weight: &Tensor, g: DeformGeometry) -> Tensor {
-    let (b, c, h, w) = x.size4().expect("deform_conv2d: input must be [B, C, H, W]");
+    let (b, c, h, w) = x
+        .size4()
+        .expect("deform_conv2d: input must be [B, C, H, W]");
     let (o, ci, kh, kw) = weight
         .size4()
         .expect("deform_conv2d: weight must be [O, C, kh, kw]");
-    assert_eq!(ci, c, "deform_conv2d: weight has {ci} input channels, x has {c}");
+    assert_eq!(
+        ci, c,
+        "deform_conv2d: weight has {ci} input channels, x has {c}"
+    );
     let (ho, wo) = (out_len(h, kh, g), out_len(w, kw, g));
     let k = kh * kw;
     assert_eq!(

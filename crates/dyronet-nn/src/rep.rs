@@ -111,9 +111,7 @@ impl RepConv {
                 assert!(!train, "RepConv: fused blocks are for inference only");
                 x.conv2d(w, Some(b), [self.stride], [1], [1], 1).silu()
             }
-            None => {
-                (self.rbr_dense.forward_t(x, train) + self.rbr_1x1.forward_t(x, train)).silu()
-            }
+            None => (self.rbr_dense.forward_t(x, train) + self.rbr_1x1.forward_t(x, train)).silu(),
         }
     }
 }

@@ -23,7 +23,14 @@ fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
 /// The DCNv1 rule written as loops (mmcv `deformable_im2col` / torchvision `bilinear_interpolate`):
 /// tap (i, j) of output (h, w) samples `(h·s − pad + i·dil + Δy, w·s − pad + j·dil + Δx)`; zero if
 /// y ≤ −1, y ≥ H, x ≤ −1 or x ≥ W; otherwise the in-map neighbours of the 4 are weighted.
-fn reference(x: &[f64], xs: [usize; 4], off: &[f64], wt: &[f64], ws: [usize; 4], g: DeformGeometry) -> (Vec<f64>, [usize; 4]) {
+fn reference(
+    x: &[f64],
+    xs: [usize; 4],
+    off: &[f64],
+    wt: &[f64],
+    ws: [usize; 4],
+    g: DeformGeometry,
+) -> (Vec<f64>, [usize; 4]) {
     let [b, c, h, w] = xs;
     let [o, _, kh, kw] = ws;
     let (s, p, d) = (g.stride as i64, g.padding as i64, g.dilation as i64);
@@ -48,7 +55,8 @@ fn reference(x: &[f64], xs: [usize; 4], off: &[f64], wt: &[f64], ws: [usize; 4],
                         let py = (oy as i64 * s - p + i as i64 * d) as f64 + dy;
                         let px = (ox as i64 * s - p + j as i64 * d) as f64 + dx;
                         for ch in 0..c {
-                            let v = if py <= -1.0 || px <= -1.0 || py >= h as f64 || px >= w as f64 {
+                            let v = if py <= -1.0 || px <= -1.0 || py >= h as f64 || px >= w as f64
+                            {
                                 0.0
                             } else {
                                 let (y0, x0) = (py.floor() as i64, px.floor() as i64);
@@ -133,7 +141,10 @@ fn integer_offsets_equal_shifted_conv() {
             .conv2d(&wt, None::<Tensor>, [1], [0], [1], 1)
             .narrow(2, p - 1 + dy, h)
             .narrow(3, p - 1 + dx, w);
-        let e = max_abs(&deform_conv2d(&x, &off, &wt, DeformGeometry::default()), &want);
+        let e = max_abs(
+            &deform_conv2d(&x, &off, &wt, DeformGeometry::default()),
+            &want,
+        );
         assert!(e < 1e-4, "shift ({dy}, {dx}): max abs err {e}");
     }
 }
@@ -166,7 +177,10 @@ fn random_offsets_match_plain_loop_reference() {
         let want = ref_tensor(&x, &off, &w, g);
         let e = max_abs(&ours.to_kind(Kind::Double), &want);
         let mag = want.abs().max().double_value(&[]);
-        assert!(e < 1e-5 * (1.0 + mag), "seed {seed}: max abs err {e} (max |out| {mag})");
+        assert!(
+            e < 1e-5 * (1.0 + mag),
+            "seed {seed}: max abs err {e} (max |out| {mag})"
+        );
         // Float64 through the same libtorch path agrees to float64 precision.
         let e64 = max_abs(
             &deform_conv2d(
@@ -223,7 +237,10 @@ fn gradients_match_finite_differences() {
             let an = g.flatten(0, -1).double_value(&[i]);
             worst = worst.max((fd - an).abs() / (1.0 + fd.abs()));
         }
-        assert!(worst < 1e-6, "tensor {which}: worst relative gradient error {worst}");
+        assert!(
+            worst < 1e-6,
+            "tensor {which}: worst relative gradient error {worst}"
+        );
     }
 }
 
@@ -264,8 +281,12 @@ fn repconv_fused_equals_two_branches() {
             let mut v = bn.running_var.shallow_clone();
             let _ = v.copy_(&(Tensor::rand([7], (Kind::Float, CPU)) + 0.2));
             if let (Some(ws), Some(bs)) = (&bn.ws, &bn.bs) {
-                let _ = ws.shallow_clone().copy_(&Tensor::randn([7], (Kind::Float, CPU)));
-                let _ = bs.shallow_clone().copy_(&Tensor::randn([7], (Kind::Float, CPU)));
+                let _ = ws
+                    .shallow_clone()
+                    .copy_(&Tensor::randn([7], (Kind::Float, CPU)));
+                let _ = bs
+                    .shallow_clone()
+                    .copy_(&Tensor::randn([7], (Kind::Float, CPU)));
             }
         }
     });
