@@ -8,7 +8,8 @@
 #   bash bench/detector_latency.sh [--size 600x960] [--runs 10] [--threads 2]
 #
 # Installs torch==2.11.0 (with its dependencies, several GB), torchvision==0.26.0 (its matching
-# release, for deform_conv2d), numpy and safetensors into bench/.venv-pt.
+# release, for deform_conv2d; its import needs pillow), numpy and safetensors into bench/.venv-pt
+# (VENV=... to use another one).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 SIZE=600x960; RUNS=10; THREADS=2
@@ -25,7 +26,7 @@ FIX="${DYRONET_FIXTURES:-../shared/fixtures}"
 VENV="${VENV:-bench/.venv-pt}"
 if [ ! -x "$VENV/bin/python" ]; then python3 -m venv "$VENV"; echo '*' > "$VENV/.gitignore"; fi
 "$VENV/bin/python" -c "import torch, safetensors, numpy" 2>/dev/null || "$VENV/bin/pip" install -q torch==2.11.0 numpy safetensors
-"$VENV/bin/python" -c "import torchvision" 2>/dev/null || "$VENV/bin/pip" install -q torchvision==0.26.0 --no-deps
+"$VENV/bin/python" -c "import torchvision" 2>/dev/null || "$VENV/bin/pip" install -q --no-deps torchvision==0.26.0 pillow
 "$VENV/bin/python" bench/pt_models.py check "$FIX"
 bash scripts/setup-libtorch.sh
 . .venv-torch/env.sh
