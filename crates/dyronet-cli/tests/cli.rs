@@ -592,7 +592,7 @@ fn damo_streamnet_checkpoint_is_inspected_and_runs() {
         "--out",
         root.to_str().expect("utf8"),
         "--sequences",
-        "1",
+        "2",
         "--frames",
         "3",
         "--size",
