@@ -244,7 +244,7 @@ impl GiraffeNeckV2 {
                 1,
             ),
             train,
-            trace.as_deref_mut(),
+            trace,
         );
         [x5, x7, x6]
     }

@@ -389,7 +389,7 @@ fn verify_damo(
             "dcn_op.conv_offset.bias",
         ];
         let x = input("dcn_op.input")?;
-        let [w, ow, ob] = keys.map(|k| input(k));
+        let [w, ow, ob] = keys.map(input);
         let (w, ow, ob) = (w?, ow?, ob?);
         let g = dyronet_nn::dcn::DeformGeometry::default();
         let off = x.conv2d(&ow, Some(&ob), [g.stride], [g.padding], [g.dilation], 1);

@@ -180,7 +180,8 @@ pub enum Model {
     Yolox(Yolox),
     StreamYolo(StreamYolo),
     LongShortNet(LongShortNet),
-    DamoStreamNet(DamoStreamNet),
+    /// Boxed: by far the largest variant.
+    DamoStreamNet(Box<DamoStreamNet>),
 }
 
 /// A model with its weights.
@@ -213,7 +214,7 @@ impl Detector {
                 spec.num_classes,
                 spec.longshort.clone().ok_or("no branch layout")?,
             )),
-            Family::DamoStreamNet => Model::DamoStreamNet(DamoStreamNet::new(
+            Family::DamoStreamNet => Model::DamoStreamNet(Box::new(DamoStreamNet::new(
                 &vs.root(),
                 spec.scale,
                 spec.num_classes,
@@ -221,7 +222,7 @@ impl Detector {
                     longshort: spec.longshort.clone().ok_or("no branch layout")?,
                     neck: spec.neck.ok_or("no neck layout")?,
                 },
-            )),
+            ))),
         };
         let (student, _teacher) = split_teacher(ck);
         let mut report =

@@ -33,7 +33,7 @@ fn reference(
 ) -> (Vec<f64>, [usize; 4]) {
     let [b, c, h, w] = xs;
     let [o, _, kh, kw] = ws;
-    let (s, p, d) = (g.stride as i64, g.padding as i64, g.dilation as i64);
+    let (s, p, d) = (g.stride, g.padding, g.dilation);
     let ho = ((h as i64 + 2 * p - d * (kh as i64 - 1) - 1) / s + 1) as usize;
     let wo = ((w as i64 + 2 * p - d * (kw as i64 - 1) - 1) / s + 1) as usize;
     let at = |n: usize, ch: usize, y: i64, xx: i64| -> f64 {
@@ -277,15 +277,13 @@ fn repconv_fused_equals_two_branches() {
     tch::no_grad(|| {
         for bn in [&rep.rbr_dense.bn, &rep.rbr_1x1.bn] {
             let mut m = bn.running_mean.shallow_clone();
-            let _ = m.copy_(&Tensor::randn([7], (Kind::Float, CPU)));
+            m.copy_(&Tensor::randn([7], (Kind::Float, CPU)));
             let mut v = bn.running_var.shallow_clone();
-            let _ = v.copy_(&(Tensor::rand([7], (Kind::Float, CPU)) + 0.2));
+            v.copy_(&(Tensor::rand([7], (Kind::Float, CPU)) + 0.2));
             if let (Some(ws), Some(bs)) = (&bn.ws, &bn.bs) {
-                let _ = ws
-                    .shallow_clone()
+                ws.shallow_clone()
                     .copy_(&Tensor::randn([7], (Kind::Float, CPU)));
-                let _ = bs
-                    .shallow_clone()
+                bs.shallow_clone()
                     .copy_(&Tensor::randn([7], (Kind::Float, CPU)));
             }
         }
