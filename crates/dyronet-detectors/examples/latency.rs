@@ -16,8 +16,10 @@ use dyronet_detectors::yolox::Yolox;
 use dyronet_detectors::Scale;
 use tch::{nn, Device, Kind, Tensor};
 
+static WARMUP: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(3);
+
 fn time(runs: usize, mut f: impl FnMut()) -> (f64, f64) {
-    for _ in 0..3 {
+    for _ in 0..WARMUP.load(std::sync::atomic::Ordering::Relaxed) {
         f();
     }
     let mut v: Vec<f64> = (0..runs)
@@ -52,6 +54,13 @@ fn main() {
         .unwrap_or((600, 960));
     let runs: usize = arg("--runs", "10").parse().unwrap_or(10);
     let threads: i32 = arg("--threads", "2").parse().unwrap_or(2);
+    WARMUP.store(
+        arg("--warmup", "3").parse().unwrap_or(3),
+        std::sync::atomic::Ordering::Relaxed,
+    );
+    // --only damo,yolox: run only the models whose name starts with one of these.
+    let only = arg("--only", "");
+    let want = |name: &str| only.is_empty() || only.split(',').any(|p| name.starts_with(p));
     tch::set_num_threads(threads);
     let x3 = Tensor::rand([1, 3, h, w], (Kind::Float, Device::Cpu)) * 255.0;
     let x6 = Tensor::cat(&[x3.shallow_clone(), x3.shallow_clone()], 1);
@@ -60,32 +69,41 @@ fn main() {
         1,
     );
     println!("CPU, batch 1, {h}x{w}, {threads} thread(s), median / min of {runs} runs (ms)");
-    let vs = nn::VarStore::new(Device::Cpu);
-    let sy = StreamYolo::new(&vs.root(), Scale::S, 8);
-    let (m, n) = time(runs, || {
-        drop(tch::no_grad(|| sy.forward_offline(&x6, false)))
-    });
-    println!("streamyolo-s offline (2 backbone passes)  {m:8.1} {n:8.1}");
-    let buf = tch::no_grad(|| sy.forward_streaming(&x3, None, false)).pan_t;
-    let (m, n) = time(runs, || {
-        drop(tch::no_grad(|| {
-            sy.forward_streaming(&x3, Some(&buf), false)
-        }))
-    });
-    println!("streamyolo-s streaming (1 pass + buffer)  {m:8.1} {n:8.1}");
-    let vs = nn::VarStore::new(Device::Cpu);
-    let ls = LongShortNet::new(
-        &vs.root(),
-        Scale::S,
-        8,
-        LongShortConfig::preset("s").expect("preset"),
-    );
-    let (m, n) = time(runs, || drop(tch::no_grad(|| ls.forward(&x3, &x9, false))));
-    println!("longshortnet-s offline (4 passes)         {m:8.1} {n:8.1}");
-    let vs = nn::VarStore::new(Device::Cpu);
-    let yx = Yolox::new(&vs.root(), Scale::S, 8);
-    let (m, n) = time(runs, || drop(tch::no_grad(|| yx.forward_all(&x3, false))));
-    println!("yolox-s                                    {m:8.1} {n:8.1}");
+    if want("streamyolo") {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let sy = StreamYolo::new(&vs.root(), Scale::S, 8);
+        let (m, n) = time(runs, || {
+            drop(tch::no_grad(|| sy.forward_offline(&x6, false)))
+        });
+        println!("streamyolo-s offline (2 backbone passes)  {m:8.1} {n:8.1}");
+        let buf = tch::no_grad(|| sy.forward_streaming(&x3, None, false)).pan_t;
+        let (m, n) = time(runs, || {
+            drop(tch::no_grad(|| {
+                sy.forward_streaming(&x3, Some(&buf), false)
+            }))
+        });
+        println!("streamyolo-s streaming (1 pass + buffer)  {m:8.1} {n:8.1}");
+    }
+    if want("longshortnet") {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let ls = LongShortNet::new(
+            &vs.root(),
+            Scale::S,
+            8,
+            LongShortConfig::preset("s").expect("preset"),
+        );
+        let (m, n) = time(runs, || drop(tch::no_grad(|| ls.forward(&x3, &x9, false))));
+        println!("longshortnet-s offline (4 passes)         {m:8.1} {n:8.1}");
+    }
+    if want("yolox") {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let yx = Yolox::new(&vs.root(), Scale::S, 8);
+        let (m, n) = time(runs, || drop(tch::no_grad(|| yx.forward_all(&x3, false))));
+        println!("yolox-s                                    {m:8.1} {n:8.1}");
+    }
+    if !want("damo") {
+        return;
+    }
     let vs = nn::VarStore::new(Device::Cpu);
     let (s, cfg) = DamoConfig::preset("s").expect("preset");
     let mut dm = DamoStreamNet::new(&vs.root(), s, 8, cfg);
