@@ -44,8 +44,9 @@ pub struct DetectArgs {
     /// frame, branch, name, router probabilities).
     #[arg(long, value_name = "LOG.jsonl", requires = "bank")]
     pub selection_log: Option<PathBuf>,
-    /// Expected model, e.g. streamyolo-s, longshortnet-m, yolox-l: an error if the checkpoint is
-    /// something else (the model itself is always built from what the checkpoint contains).
+    /// Expected model, e.g. streamyolo-s, longshortnet-m, yolox-l, damo-s: an error if the
+    /// checkpoint is something else (the model itself is always built from what the checkpoint
+    /// contains).
     #[arg(long, value_name = "FAMILY-SCALE", conflicts_with = "bank")]
     pub model: Option<String>,
     /// A directory of frames (.jpg/.png, sorted by name, one sequence).
@@ -112,6 +113,14 @@ fn load_single(a: &DetectArgs, weights: &Path, h: usize, w: usize) -> anyhow::Re
             report.describe()
         ));
     }
+    if !report.ignored.is_empty() {
+        eprintln!(
+            "{}: set aside {} distillation-teacher tensors (backbone_t.* / head_t.*; not used for \
+             inference)",
+            weights.display(),
+            report.ignored.len()
+        );
+    }
     eprintln!(
         "{}: {} (depth {}, width {}), {} classes, input {h}x{w}{}",
         weights.display(),
@@ -124,8 +133,11 @@ fn load_single(a: &DetectArgs, weights: &Path, h: usize, w: usize) -> anyhow::Re
     if let Some(want) = &a.model {
         let scale = det.spec.scale.name().unwrap_or("custom");
         let have = format!("{}-{scale}", det.spec.family.name());
+        let fits = want
+            .rsplit_once('-')
+            .is_some_and(|(f, s)| det.spec.family.matches_name(f) && s.eq_ignore_ascii_case(scale));
         anyhow::ensure!(
-            want.eq_ignore_ascii_case(&have),
+            fits,
             "--model {want}: {} is a {have} checkpoint (depth {}, width {})",
             weights.display(),
             det.spec.scale.depth,

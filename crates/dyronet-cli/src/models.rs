@@ -141,8 +141,21 @@ fn detect(ck: &dyronet_ckpt::Checkpoint) -> String {
                 .longshort
                 .map(|c| format!(", fusion {:?}, long groups {:?}", c.merge, c.long))
                 .unwrap_or_default();
+            let teacher = ck
+                .tensors
+                .iter()
+                .filter(|(k, _)| dyronet_detectors::damo::is_teacher_key(k))
+                .count();
+            let teacher = if teacher > 0 {
+                format!(
+                    "; plus {teacher} distillation-teacher tensors (backbone_t.* / head_t.*, a \
+                     StreamYOLO \"still\" model; set aside when the student loads)"
+                )
+            } else {
+                String::new()
+            };
             format!(
-                "{}, scale {scale}, {} classes{layout}",
+                "{}, scale {scale}, {} classes{layout}{teacher}",
                 spec.family.name(),
                 spec.num_classes
             )

@@ -93,6 +93,7 @@ fn single_layers_match_loralib() {
                 k: as_i64(c, "kernel_size"),
                 stride: as_i64(c, "stride"),
                 padding: as_i64(c, "padding"),
+                dilation: as_i64(c, "dilation"),
                 groups: as_i64(c, "groups"),
                 bias: c["bias"].as_bool().expect("bias"),
             };

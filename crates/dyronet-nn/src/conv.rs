@@ -19,6 +19,7 @@ pub struct ConvSpec {
     pub k: i64,
     pub stride: i64,
     pub padding: i64,
+    pub dilation: i64,
     pub groups: i64,
     pub bias: bool,
 }
@@ -32,6 +33,7 @@ impl ConvSpec {
             k,
             stride,
             padding: (k - 1) / 2,
+            dilation: 1,
             groups: 1,
             bias: false,
         }
@@ -43,6 +45,14 @@ impl ConvSpec {
 
     pub fn with_bias(self, bias: bool) -> Self {
         Self { bias, ..self }
+    }
+
+    pub fn with_padding(self, padding: i64) -> Self {
+        Self { padding, ..self }
+    }
+
+    pub fn with_dilation(self, dilation: i64) -> Self {
+        Self { dilation, ..self }
     }
 }
 
@@ -170,7 +180,7 @@ impl Conv2d {
             self.bs.as_ref(),
             [s.stride, s.stride],
             [s.padding, s.padding],
-            [1, 1],
+            [s.dilation, s.dilation],
             s.groups,
         )
     }

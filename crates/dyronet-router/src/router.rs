@@ -156,6 +156,7 @@ impl SpeedRouter {
                 k: 3,
                 stride: 1,
                 padding: 0,
+                dilation: 1,
                 groups: 1,
                 bias: true,
             },

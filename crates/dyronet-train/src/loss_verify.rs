@@ -270,6 +270,15 @@ fn head_outputs(
                 .raw,
                 m.head.strides,
             ),
+            Model::DamoStreamNet(m) => (
+                m.forward(
+                    &input("loss.input.short")?,
+                    &input("loss.input.long")?,
+                    train,
+                )
+                .raw,
+                m.head.strides,
+            ),
         })
     })?;
     HeadOutputs::from_raw(&raw, &strides).map_err(|e| fixture_err(e.to_string()))
