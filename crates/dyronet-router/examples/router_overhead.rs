@@ -104,6 +104,7 @@ fn main() {
             scale,
             num_classes: 8,
             longshort: None,
+            neck: None,
         };
         let det = match Detector::build(&spec, Device::Cpu) {
             Ok(d) => d,
