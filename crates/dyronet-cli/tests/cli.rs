@@ -766,7 +766,7 @@ fn damo_streamnet_checkpoint_is_inspected_and_runs() {
     let o = dyronet(&["weights", "inspect", w]);
     assert!(o.status.success(), "{}", stderr(&o));
     assert!(
-        stdout(&o).contains("detected: damo_streamnet, scale custom (width 0.125")
+        stdout(&o).contains("detected: damo_streamnet, scale custom (depth 0.33, width 0.125)")
             && stdout(&o).contains("8 classes"),
         "{}",
         stdout(&o)
