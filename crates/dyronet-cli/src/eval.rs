@@ -37,6 +37,10 @@ pub enum EvalCommand {
     /// predecessor in its sequence the predictions made on that predecessor. --upstream-quirks
     /// reproduces the upstream evaluator exactly.
     Proxy(ProxyArgs),
+    /// DyRoNet strategies on a model bank (router, fixed:K, random, moe, mean-diff, oracle):
+    /// offline-proxy COCO stats, selection statistics and latency per frame, as the paper's table.
+    #[command(after_long_help = crate::dyronet_cmd::EVAL_HELP)]
+    Dyronet(crate::dyronet_cmd::EvalDyronetArgs),
 }
 
 #[derive(Debug, Args)]
@@ -137,6 +141,7 @@ pub fn run(cmd: EvalCommand) -> anyhow::Result<()> {
         EvalCommand::Coco(a) => coco(&a),
         EvalCommand::Stream(a) => stream_cmd(&a),
         EvalCommand::Proxy(a) => proxy(&a),
+        EvalCommand::Dyronet(a) => crate::dyronet_cmd::run_eval(&a),
     }
 }
 

@@ -5,6 +5,7 @@ mod data_nuscenes;
 mod data_synth;
 mod demo;
 mod detect;
+mod dyronet_cmd;
 mod eval;
 mod models;
 mod report;

@@ -13,6 +13,10 @@ pub enum TrainCommand {
     /// Train or fine-tune one detector (fully or with LoRA) with its family's streaming loss.
     #[command(after_long_help = DETECTOR_HELP)]
     Detector(DetectorArgs),
+    /// DyRoNet: alternating router (E²) and branch (LoRA) epochs over a model bank, and the MoE
+    /// gate baseline.
+    #[command(after_long_help = crate::dyronet_cmd::TRAIN_HELP)]
+    Dyronet(crate::dyronet_cmd::TrainDyronetArgs),
 }
 
 const DETECTOR_HELP: &str = "\
@@ -106,7 +110,10 @@ impl Observer for Cli {
 }
 
 pub fn run(cmd: &TrainCommand) -> anyhow::Result<()> {
-    let TrainCommand::Detector(a) = cmd;
+    let a = match cmd {
+        TrainCommand::Detector(a) => a,
+        TrainCommand::Dyronet(a) => return crate::dyronet_cmd::run_train(a),
+    };
     let (mut cfg, dir, resume) = match (&a.resume, &a.config, &a.out) {
         (Some(dir), _, _) => {
             let p = dir.join("config.toml");

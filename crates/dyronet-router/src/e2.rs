@@ -23,7 +23,7 @@ use tch::{Kind, Tensor};
 use crate::RouterError;
 
 /// How the E² loss is computed from the router output (SPEC F3).
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize, serde::Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum KlVariant {
     /// `KL(onehot ‖ p) = mean_b(−log p_{b,c_b})` on the log-softmax of the logits (the paper's

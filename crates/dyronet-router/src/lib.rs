@@ -7,11 +7,15 @@
 //! * [`bank`]: the TOML bank file, branch loading through the detector zoo, upstream DyRoNet
 //!   checkpoints with branch-indexed keys.
 //! * [`dispatch`]: per-sequence raw-frame history, routing policies, streaming feature buffers.
+//! * [`train`]: alternating router / branch training with E² targets, the MoE gate baseline.
+//! * [`evaluate`]: every routing strategy on a bank, COCO stats, selection, latency, the table.
 
 pub mod bank;
 pub mod dispatch;
 pub mod e2;
+pub mod evaluate;
 pub mod router;
+pub mod train;
 
 pub use bank::{Bank, BankFile, Branch};
 pub use dispatch::{Dispatcher, FrameIn, Mode, Policy, Routed, StaleBuffer};

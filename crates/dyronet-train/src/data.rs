@@ -172,27 +172,33 @@ impl TrainSet {
             .iter()
             .map(|&(i, f)| &self.samples[i][usize::from(f)])
             .collect();
-        let frames = (0..self.slots)
-            .map(|k| {
-                let sel: Vec<(usize, bool)> = chosen
-                    .iter()
-                    .map(|s| {
-                        let k = k.min(s.frames.len() - 1);
-                        (s.frames[k], s.flipped[k])
-                    })
-                    .collect();
-                self.frames.stack(&sel)
-            })
-            .collect();
-        let future = label_tensor(chosen.iter().map(|s| s.future.as_slice()));
-        let current = label_tensor(chosen.iter().map(|s| s.current.as_slice()));
-        Batch {
-            frames,
-            targets: Targets {
-                future,
-                current: Some(current),
-            },
-        }
+        make_batch(&self.frames, &chosen, self.slots)
+    }
+}
+
+/// A batch of samples over `frames`: `slots` input frame slots (t first; a sample with fewer
+/// frames repeats its last one) and the loss targets.
+pub fn make_batch(frames: &FrameSet, chosen: &[&Sample], slots: usize) -> Batch {
+    let inputs = (0..slots)
+        .map(|k| {
+            let sel: Vec<(usize, bool)> = chosen
+                .iter()
+                .map(|s| {
+                    let k = k.min(s.frames.len() - 1);
+                    (s.frames[k], s.flipped[k])
+                })
+                .collect();
+            frames.stack(&sel)
+        })
+        .collect();
+    let future = label_tensor(chosen.iter().map(|s| s.future.as_slice()));
+    let current = label_tensor(chosen.iter().map(|s| s.current.as_slice()));
+    Batch {
+        frames: inputs,
+        targets: Targets {
+            future,
+            current: Some(current),
+        },
     }
 }
 

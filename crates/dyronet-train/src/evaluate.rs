@@ -45,21 +45,60 @@ pub fn detect_frames(
             .collect();
         let decoded = tch::no_grad(|| model.forward_frames(&x, &past, false).1);
         for (b, &i) in chunk.iter().enumerate() {
-            let pred: Vec<f32> = Vec::<f32>::try_from(decoded.get(b as i64).flatten(0, -1))
-                .map_err(|e| e.to_string())?;
-            let r = val.ratios[i];
-            for d in postprocess(&pred, nc, conf, nms, false) {
-                let (x1, y1) = (d.bbox.x1 / r, d.bbox.y1 / r);
-                out.push(Detection {
-                    image_id: gt.images[i].id,
-                    category_id: cat_ids.get(d.class).copied().unwrap_or(d.class as i64),
-                    bbox: [x1, y1, d.bbox.x2 / r - x1, d.bbox.y2 / r - y1],
-                    score: f64::from(d.score()),
-                });
-            }
+            out.extend(frame_detections(
+                &decoded.get(b as i64),
+                val,
+                i,
+                &cat_ids,
+                nc,
+                conf,
+                nms,
+            )?);
         }
     }
     Ok(out)
+}
+
+/// The detections of one decoded head output `[A, 5 + C]` (input pixels) of image position `i`:
+/// postprocessed (score threshold `conf`, class-wise NMS at `nms`) and mapped back to
+/// original-image pixels. `cat_ids` are the dataset's category ids, sorted.
+pub fn frame_detections(
+    decoded: &Tensor,
+    val: &FrameSet,
+    i: usize,
+    cat_ids: &[i64],
+    nc: usize,
+    conf: f32,
+    nms: f64,
+) -> Result<Vec<Detection>, String> {
+    let pred: Vec<f32> = Vec::<f32>::try_from(decoded.flatten(0, -1)).map_err(|e| e.to_string())?;
+    let r = val.ratios[i];
+    Ok(postprocess(&pred, nc, conf, nms, false)
+        .into_iter()
+        .map(|d| {
+            let (x1, y1) = (d.bbox.x1 / r, d.bbox.y1 / r);
+            Detection {
+                image_id: val.gt.images[i].id,
+                category_id: cat_ids.get(d.class).copied().unwrap_or(d.class as i64),
+                bbox: [x1, y1, d.bbox.x2 / r - x1, d.bbox.y2 / r - y1],
+                score: f64::from(d.score()),
+            }
+        })
+        .collect())
+}
+
+/// Offline-proxy COCO summary (clean rule) of detections made on the first `n` image positions
+/// of `val`.
+pub fn proxy_summary(val: &FrameSet, n: usize, dets: &[Detection]) -> Result<Summary, String> {
+    let mut gt = val.gt.clone();
+    if n < gt.images.len() {
+        let keep: std::collections::HashSet<i64> = gt.images[..n].iter().map(|i| i.id).collect();
+        gt.images.truncate(n);
+        gt.annotations.retain(|a| keep.contains(&a.image_id));
+    }
+    let (scored, _) = rekey(&gt, dets, &ProxyRule::Clean).map_err(|e| e.to_string())?;
+    let index = CocoIndex::new(&gt).map_err(|e| e.to_string())?;
+    Ok(Summary::from_eval(&index.evaluate(&scored)))
 }
 
 /// Offline-proxy COCO summary of `model` on the first `limit` validation frames (0 = all).
@@ -71,13 +110,5 @@ pub fn proxy_ap(model: &Model, val: &FrameSet, limit: usize) -> Result<Summary, 
     };
     let positions: Vec<usize> = (0..n).collect();
     let dets = detect_frames(model, val, &positions, 8, 0.01, 0.65)?;
-    let mut gt = val.gt.clone();
-    if n < gt.images.len() {
-        let keep: std::collections::HashSet<i64> = gt.images[..n].iter().map(|i| i.id).collect();
-        gt.images.truncate(n);
-        gt.annotations.retain(|a| keep.contains(&a.image_id));
-    }
-    let (scored, _) = rekey(&gt, &dets, &ProxyRule::Clean).map_err(|e| e.to_string())?;
-    let index = CocoIndex::new(&gt).map_err(|e| e.to_string())?;
-    Ok(Summary::from_eval(&index.evaluate(&scored)))
+    proxy_summary(val, n, &dets)
 }

@@ -1,0 +1,243 @@
+//! `dyronet train dyronet` and `dyronet eval dyronet`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::Args;
+use dyronet_router::evaluate::{evaluate, Gate, Strategy};
+use dyronet_router::train::{train, DyronetConfig, DyronetObserver, Phase};
+use dyronet_router::Bank;
+use dyronet_train::data::FrameSet;
+
+use crate::report::write_json;
+
+pub const TRAIN_HELP: &str = "\
+The config (TOML, see configs/dyronet/*.toml) names the bank file (branches with their weights,
+optional LoRA rank/alpha, router settings), the data, the phases (one per epoch: router | branch
+| moe), the E² options and optionally a latency table [latency_s] (seconds per branch name;
+branches it lacks are measured at the start: median of repeated batch-1 forwards at the input
+size, saved in RUN_DIR/latency.json).
+
+Router epochs: every branch frozen; per sample each branch's detection loss and the latency
+vector give the E² target argmin softmax(latency/τ)·loss; the router trains on KL(onehot ‖ p).
+Branch epochs: the router frozen; each sample trains only its routed branch (LoRA adapters by
+default, every weight with train.finetune = \"full\"). MoE epochs: the gate baseline trains on the
+loss of the weighted mixture of every branch's output.
+
+RUN_DIR receives config.toml, latency.json, metrics.jsonl (per iteration; per epoch the share of
+samples per branch, overall and per motion_state), state.safetensors (after every epoch, atomic)
+and bank.toml + router.safetensors + moe_gate.safetensors + branch<i>.safetensors for
+`dyronet eval dyronet --bank RUN_DIR/bank.toml`. --resume RUN_DIR continues after the last
+completed epoch with the same numbers.
+
+Examples:
+  dyronet train dyronet --config configs/dyronet/fixtures_nano.toml --out runs/dyronet-fix
+  dyronet train dyronet --resume runs/dyronet-fix";
+
+#[derive(Debug, Args)]
+pub struct TrainDyronetArgs {
+    /// The DyRoNet training config (TOML). Not needed with --resume.
+    #[arg(long, value_name = "CONFIG.toml", required_unless_present = "resume")]
+    pub config: Option<PathBuf>,
+    /// Run directory for a new run (must not hold a run already).
+    #[arg(
+        long,
+        value_name = "RUN_DIR",
+        required_unless_present = "resume",
+        conflicts_with = "resume"
+    )]
+    pub out: Option<PathBuf>,
+    /// Continue the run in RUN_DIR after its last completed epoch.
+    #[arg(long, value_name = "RUN_DIR")]
+    pub resume: Option<PathBuf>,
+    /// Override the config's data root.
+    #[arg(long, value_name = "ROOT")]
+    pub root: Option<PathBuf>,
+    /// Override train.max_iters_per_epoch (0 = the whole split).
+    #[arg(long, value_name = "N")]
+    pub max_iters_per_epoch: Option<usize>,
+}
+
+struct Cli;
+
+impl DyronetObserver for Cli {
+    fn message(&mut self, m: &str) {
+        eprintln!("{m}");
+    }
+    fn epoch(&mut self, epoch: usize, phase: Phase, s: &serde_json::Value) {
+        eprintln!(
+            "epoch {epoch} ({}): selection {}",
+            phase.name(),
+            s["selection"]
+        );
+        if let Some(t) = s.get("e2_targets") {
+            eprintln!("  E² targets {t}");
+        }
+    }
+}
+
+pub fn run_train(a: &TrainDyronetArgs) -> anyhow::Result<()> {
+    let (mut cfg, dir, resume) = match (&a.resume, &a.config, &a.out) {
+        (Some(dir), _, _) => (
+            DyronetConfig::read(&dir.join("config.toml"))
+                .with_context(|| format!("{} is not a DyRoNet run directory", dir.display()))?,
+            dir.clone(),
+            true,
+        ),
+        (None, Some(c), Some(out)) => (DyronetConfig::read(c)?, out.clone(), false),
+        _ => anyhow::bail!("give --config CONFIG.toml --out RUN_DIR, or --resume RUN_DIR"),
+    };
+    if let Some(r) = &a.root {
+        cfg.data.root = r.clone();
+    }
+    if let Some(m) = a.max_iters_per_epoch {
+        cfg.train.max_iters_per_epoch = m;
+    }
+    let s = train(&cfg, &dir, resume, None, &mut Cli)?;
+    eprintln!(
+        "done: {} epochs; latency table {:?} s; run directory {} (evaluate with --bank {}/bank.toml)",
+        s.epochs,
+        s.latency_s,
+        dir.display(),
+        dir.display()
+    );
+    Ok(())
+}
+
+pub const EVAL_HELP: &str = "\
+Every branch runs once over the validation frames (through the dispatcher, each with its own
+history); a strategy then picks a branch per frame (router: argmax of the speed router on ΔI;
+fixed:K; random[:SEED]; mean-diff: the largest branch when E[ΔI] > 0, else the smallest; oracle:
+the branch with the lowest detection loss on that frame, an upper bound) or, for moe, mixes every
+branch's decoded output by the gate's softmax weights before NMS. Reported per strategy:
+offline-proxy COCO stats, the share of frames per branch (overall and per motion_state), the mean
+latency per frame including the decision (router / gate / mean difference), and the mean loss of
+what ran (the oracle's criterion). The table follows the paper's Tab. \"inference time\".
+
+Examples:
+  dyronet eval dyronet --bank runs/dyronet/bank.toml --root data/synth --all --json table.json
+  dyronet eval dyronet --bank configs/banks/fixtures_nano.toml --root data/synth --size 64x96 --strategy fixed:1";
+
+#[derive(Debug, Args)]
+pub struct EvalDyronetArgs {
+    /// The bank file (e.g. RUN_DIR/bank.toml written by `dyronet train dyronet`).
+    #[arg(long, value_name = "BANK.toml")]
+    pub bank: PathBuf,
+    /// Dataset root in the Argoverse-HD layout.
+    #[arg(long, value_name = "ROOT")]
+    pub root: PathBuf,
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// router | fixed:K | random[:SEED] | moe | mean-diff | oracle (repeatable).
+    #[arg(long, value_name = "S")]
+    pub strategy: Vec<String>,
+    /// Every strategy the bank supports (moe needs a gate).
+    #[arg(long)]
+    pub all: bool,
+    /// Network input HxW (default: the training run's input when the bank sits in a run
+    /// directory, else 320x512).
+    #[arg(long, value_name = "HxW")]
+    pub size: Option<String>,
+    /// The MoE gate weights (default: moe_gate.safetensors next to the bank file, if present).
+    #[arg(long, value_name = "FILE")]
+    pub moe_gate: Option<PathBuf>,
+    /// Evaluate the first N validation frames (0 = all).
+    #[arg(long, default_value_t = 0, value_name = "N")]
+    pub frames: usize,
+    /// Seed of the random strategy under --all.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// libtorch threads.
+    #[arg(long, default_value_t = 1)]
+    pub threads: i32,
+    /// Write the report (table rows, selection, latencies) as JSON.
+    #[arg(long, value_name = "OUT.json")]
+    pub json: Option<PathBuf>,
+}
+
+fn parse_size(s: &str) -> anyhow::Result<(usize, usize)> {
+    let (h, w) = s
+        .split_once('x')
+        .with_context(|| format!("--size {s:?}: expected HxW, e.g. 320x512"))?;
+    Ok((
+        h.trim().parse().context("--size height")?,
+        w.trim().parse().context("--size width")?,
+    ))
+}
+
+fn default_size(bank: &Path) -> (usize, usize) {
+    let cfg = bank.parent().map(|d| d.join("config.toml"));
+    cfg.and_then(|p| DyronetConfig::read(&p).ok())
+        .map_or((320, 512), |c| (c.data.input[0], c.data.input[1]))
+}
+
+pub fn run_eval(a: &EvalDyronetArgs) -> anyhow::Result<()> {
+    tch::set_num_threads(a.threads.max(1));
+    let bank = Bank::load(&a.bank, tch::Device::Cpu)?;
+    let size = match &a.size {
+        Some(s) => parse_size(s)?,
+        None => default_size(&a.bank),
+    };
+    let gate_path = a.moe_gate.clone().or_else(|| {
+        let p = a.bank.parent()?.join("moe_gate.safetensors");
+        p.exists().then_some(p)
+    });
+    let gate = match &gate_path {
+        Some(p) => Some(
+            Gate::load(p, bank.router_config)
+                .with_context(|| format!("MoE gate {}", p.display()))?,
+        ),
+        None => None,
+    };
+    let mut strategies: Vec<Strategy> = a
+        .strategy
+        .iter()
+        .map(|s| Strategy::parse(s))
+        .collect::<Result<_, _>>()?;
+    if a.all {
+        for s in Strategy::all(bank.k(), bank.router.is_some(), gate.is_some(), a.seed) {
+            if !strategies.contains(&s) {
+                strategies.push(s);
+            }
+        }
+    }
+    if strategies.is_empty() {
+        anyhow::bail!("give --strategy S (router, fixed:K, random, moe, mean-diff, oracle) or --all");
+    }
+    let limit = a.frames;
+    let val = FrameSet::load(&a.root, &a.split, size, |_, i| limit == 0 || i < limit)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("{} split {}", a.root.display(), a.split))?;
+    let report = evaluate(&bank, &val, limit, &strategies, gate.as_ref())?;
+    println!(
+        "{} frames at {}x{}; branch forward ms/frame: {}",
+        report.frames,
+        size.0,
+        size.1,
+        report
+            .branches
+            .iter()
+            .zip(&report.branch_ms)
+            .map(|(b, t)| format!("{b} {t:.2}"))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    if let (Some(r), Some(f)) = (report.router_ms, report.router_overhead) {
+        println!(
+            "router {r:.3} ms/frame = {:.2} % of the fastest branch",
+            100.0 * f
+        );
+    }
+    print!("{}", report.table());
+    for r in &report.results {
+        if let Some(m) = r.selection["by_motion_state"].as_object() {
+            if !m.is_empty() && r.strategy != "moe" {
+                println!("{} by motion_state: {}", r.strategy, serde_json::Value::Object(m.clone()));
+            }
+        }
+    }
+    if let Some(p) = &a.json {
+        write_json(p, &serde_json::to_value(&report)?)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,422 @@
+//! `dyronet eval dyronet`: every routing strategy of the paper on one bank, offline-proxy COCO
+//! stats through `dyronet-eval`, selection statistics, latency per frame including the router,
+//! and the table of the paper's Tab. "inference time".
+//!
+//! Every branch runs once over the validation frames through the [`Dispatcher`] (fixed policy,
+//! so each branch gets its own correct history); its decoded outputs and its mean forward time
+//! per frame are kept. A strategy is then a choice per frame (or, for MoE, a weight vector per
+//! frame): its detections are the chosen branch's (or the weighted mixture's) decoded outputs
+//! after postprocessing, and its latency per frame is the decision cost (router / gate / mean
+//! difference, measured) plus the chosen branch's mean forward time (every branch for MoE).
+
+use std::path::Path;
+use std::time::Instant;
+
+use dyronet_data::samples::SplitMix64;
+use dyronet_data::Detection;
+use dyronet_train::data::FrameSet;
+use dyronet_train::evaluate::{frame_detections, proxy_summary};
+use serde::Serialize;
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::bank::Bank;
+use crate::dispatch::{Dispatcher, FrameIn, Mode, Policy};
+use crate::router::{RouterConfig, SpeedRouter};
+use crate::train::{
+    branch_loss_config, moe_combine, motion_state, per_sample_losses, prev_position,
+    Selection, TrainData,
+};
+use crate::RouterError;
+
+/// A routing strategy.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Strategy {
+    Router,
+    Fixed(usize),
+    Random { seed: u64 },
+    Moe,
+    MeanDiff,
+    Oracle,
+}
+
+impl Strategy {
+    /// `router | fixed:K | random[:SEED] | moe | mean-diff | oracle`.
+    pub fn parse(s: &str) -> Result<Self, RouterError> {
+        let bad = || {
+            RouterError::Config(format!(
+                "strategy {s:?}: expected router, fixed:K, random[:SEED], moe, mean-diff or oracle"
+            ))
+        };
+        Ok(match s {
+            "router" => Self::Router,
+            "random" => Self::Random { seed: 0 },
+            "moe" => Self::Moe,
+            "mean-diff" => Self::MeanDiff,
+            "oracle" => Self::Oracle,
+            _ => {
+                if let Some(k) = s.strip_prefix("fixed:") {
+                    Self::Fixed(k.parse().map_err(|_| bad())?)
+                } else if let Some(seed) = s.strip_prefix("random:") {
+                    Self::Random {
+                        seed: seed.parse().map_err(|_| bad())?,
+                    }
+                } else {
+                    return Err(bad());
+                }
+            }
+        })
+    }
+
+    pub fn name(self) -> String {
+        match self {
+            Self::Router => "router".into(),
+            Self::Fixed(k) => format!("fixed:{k}"),
+            Self::Random { seed } => format!("random:{seed}"),
+            Self::Moe => "moe".into(),
+            Self::MeanDiff => "mean-diff".into(),
+            Self::Oracle => "oracle".into(),
+        }
+    }
+
+    /// Every strategy for a bank of `k` branches (router only with router weights, MoE only with
+    /// a gate).
+    pub fn all(k: usize, router: bool, gate: bool, seed: u64) -> Vec<Self> {
+        let mut v: Vec<Self> = (0..k).map(Self::Fixed).collect();
+        v.push(Self::Random { seed });
+        v.push(Self::MeanDiff);
+        if router {
+            v.push(Self::Router);
+        }
+        if gate {
+            v.push(Self::Moe);
+        }
+        v.push(Self::Oracle);
+        v
+    }
+}
+
+/// A loaded MoE gate (same shape as the router, keys `speed_detector.*`).
+#[derive(Debug)]
+pub struct Gate {
+    pub net: SpeedRouter,
+    pub vs: nn::VarStore,
+}
+
+impl Gate {
+    pub fn load(path: &Path, config: RouterConfig) -> Result<Self, RouterError> {
+        let mut vs = nn::VarStore::new(Device::Cpu);
+        let net = SpeedRouter::new(&vs.root(), config);
+        let ck = dyronet_ckpt::read(path)?;
+        dyronet_nn::load_checkpoint(&mut vs, &ck, true)?;
+        Ok(Self { net, vs })
+    }
+}
+
+/// The result of one strategy.
+#[derive(Debug, Clone, Serialize)]
+pub struct StrategyResult {
+    pub strategy: String,
+    /// Mean milliseconds per frame: decision + branch(es).
+    pub latency_ms: f64,
+    /// Mean milliseconds per frame of the decision alone (router, gate, mean difference).
+    pub decision_ms: f64,
+    /// COCO stats (offline proxy, clean rule).
+    pub stats: [f64; 12],
+    pub selection: serde_json::Value,
+    /// Mean per-frame SP loss of what the strategy ran (the oracle's own criterion); with losses.
+    pub mean_loss: Option<f64>,
+}
+
+/// Everything `dyronet eval dyronet` reports.
+#[derive(Debug, Clone, Serialize)]
+pub struct EvalReport {
+    pub frames: usize,
+    pub branches: Vec<String>,
+    /// Mean forward milliseconds per frame of each branch (through the dispatcher).
+    pub branch_ms: Vec<f64>,
+    pub router_ms: Option<f64>,
+    /// Router time as a fraction of the fastest branch's forward time.
+    pub router_overhead: Option<f64>,
+    pub results: Vec<StrategyResult>,
+}
+
+/// Evaluate `strategies` on the first `limit` frames of `val` (0 = all).
+pub fn evaluate(
+    bank: &Bank,
+    val: &FrameSet,
+    limit: usize,
+    strategies: &[Strategy],
+    gate: Option<&Gate>,
+) -> Result<EvalReport, RouterError> {
+    let k = bank.k();
+    let n = if limit == 0 {
+        val.len()
+    } else {
+        limit.min(val.len())
+    };
+    if n == 0 {
+        return Err(RouterError::Config("no validation frames".into()));
+    }
+    let mut cat_ids: Vec<i64> = val.gt.categories.iter().map(|c| c.id).collect();
+    cat_ids.sort_unstable();
+    let nc = bank.num_classes() as usize;
+    let frame = |i: usize| val.stack(&[(i, false)]);
+    let new_seq = |i: usize| i == 0 || prev_position(val, i) == i;
+
+    // 1. Every branch on every frame through the dispatcher.
+    let mut decoded: Vec<Vec<Tensor>> = Vec::with_capacity(k);
+    let mut branch_ms = Vec::with_capacity(k);
+    for br in 0..k {
+        let mut d = Dispatcher::new(bank, Policy::Fixed(br), Mode::Offline)?;
+        let mut out = Vec::with_capacity(n);
+        for i in 0..n {
+            let r = d.step(vec![FrameIn {
+                stream: 0,
+                frame: frame(i),
+                new_sequence: new_seq(i),
+            }])?;
+            out.extend(r.into_iter().map(|x| x.decoded));
+        }
+        branch_ms.push(d.stats.branch_s / n as f64 * 1e3);
+        decoded.push(out);
+    }
+
+    // 2. Decisions that need a network: router probabilities, gate weights, mean differences.
+    let run_net = |net: &SpeedRouter| -> Result<(Vec<Vec<f32>>, f64), RouterError> {
+        let t0 = Instant::now();
+        let mut probs = Vec::with_capacity(n);
+        let mut prev_r: Option<Tensor> = None;
+        for i in 0..n {
+            let now = tch::no_grad(|| net.resize(&frame(i)));
+            let before = match (&prev_r, new_seq(i)) {
+                (Some(p), false) => p.shallow_clone(),
+                _ => now.shallow_clone(),
+            };
+            let o = tch::no_grad(|| net.forward_frames(&now, &before));
+            probs.push(Vec::<f32>::try_from(o.probs.view(-1))?);
+            prev_r = Some(now);
+        }
+        Ok((probs, t0.elapsed().as_secs_f64() / n as f64 * 1e3))
+    };
+    let router = match &bank.router {
+        Some(r) if strategies.contains(&Strategy::Router) => Some(run_net(&r.net)?),
+        _ => None,
+    };
+    let gated = match gate {
+        Some(g) if strategies.contains(&Strategy::Moe) => Some(run_net(&g.net)?),
+        _ => None,
+    };
+    if strategies.contains(&Strategy::Router) && router.is_none() {
+        return Err(RouterError::Config(
+            "strategy router: the bank has no router weights".into(),
+        ));
+    }
+    if strategies.contains(&Strategy::Moe) && gated.is_none() {
+        return Err(RouterError::Config(
+            "strategy moe: no gate (train one with a \"moe\" phase, or give --moe-gate FILE)"
+                .into(),
+        ));
+    }
+    let params: Vec<i64> = bank.branches.iter().map(|b| b.num_params()).collect();
+    let smallest = (0..k).min_by_key(|&i| (params[i], i)).unwrap_or(0);
+    let largest = (0..k).max_by_key(|&i| (params[i], i)).unwrap_or(0);
+
+    // 3. Per-frame losses of every branch (oracle and the loss column).
+    let losses: Option<Vec<Vec<f32>>> = if strategies.contains(&Strategy::Oracle) {
+        let data = TrainData::new(val, bank)?;
+        let mut m = vec![vec![0f32; k]; n];
+        for (br, b) in bank.branches.iter().enumerate() {
+            let lc = branch_loss_config(
+                b.detector.spec.family,
+                &crate::bank::scale_label(b.detector.spec.scale),
+                b.detector.spec.num_classes,
+                "original",
+            );
+            for start in (0..n).step_by(8) {
+                let items: Vec<(usize, bool)> = (start..(start + 8).min(n)).map(|i| (i, false)).collect();
+                let l = per_sample_losses(&b.detector.model, &data.batch(br, &items), &lc)?;
+                for (j, &(i, _)) in items.iter().enumerate() {
+                    m[i][br] = l[j];
+                }
+            }
+        }
+        Some(m)
+    } else {
+        None
+    };
+
+    // 4. Each strategy.
+    let mut results = Vec::new();
+    for &s in strategies {
+        let mut sel = Selection::new(k);
+        let mut dets: Vec<Detection> = Vec::new();
+        let mut decision_ms = 0.0;
+        let mut branch_total = 0.0;
+        let mut loss_sum = 0.0;
+        let mut rng = SplitMix64::new(match s {
+            Strategy::Random { seed } => seed,
+            _ => 0,
+        });
+        let t_md = Instant::now();
+        let md: Vec<usize> = if s == Strategy::MeanDiff {
+            (0..n)
+                .map(|i| {
+                    let p = prev_position(val, i);
+                    let mut m = (frame(i) - frame(p)).mean(Kind::Double).double_value(&[]);
+                    if m.abs() < 1e-6 {
+                        m = 0.0;
+                    }
+                    if m > 0.0 {
+                        largest
+                    } else {
+                        smallest
+                    }
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
+        if s == Strategy::MeanDiff {
+            decision_ms = t_md.elapsed().as_secs_f64() / n as f64 * 1e3;
+        }
+        for i in 0..n {
+            let motion = motion_state(val, i);
+            let (out, choice) = match s {
+                Strategy::Moe => {
+                    let (w, ms) = gated.as_ref().ok_or_else(|| {
+                        RouterError::Config("internal: gate missing".into())
+                    })?;
+                    decision_ms = *ms;
+                    branch_total += branch_ms.iter().sum::<f64>();
+                    let parts: Vec<Tensor> = (0..k).map(|b| decoded[b][i].shallow_clone()).collect();
+                    let c = argmax(&w[i]);
+                    (moe_combine(&parts, &w[i])?, c)
+                }
+                _ => {
+                    let c = match s {
+                        Strategy::Fixed(b) => {
+                            if b >= k {
+                                return Err(RouterError::Config(format!(
+                                    "fixed:{b}: the bank has {k} branches"
+                                )));
+                            }
+                            b
+                        }
+                        Strategy::Random { .. } => rng.below(k as u64) as usize,
+                        Strategy::MeanDiff => md[i],
+                        Strategy::Router => {
+                            let (p, ms) = router.as_ref().ok_or_else(|| {
+                                RouterError::Config("internal: router missing".into())
+                            })?;
+                            decision_ms = *ms;
+                            argmax(&p[i])
+                        }
+                        Strategy::Oracle => losses.as_ref().map_or(0, |l| argmin(&l[i])),
+                        Strategy::Moe => 0,
+                    };
+                    branch_total += branch_ms[c];
+                    (decoded[c][i].shallow_clone(), c)
+                }
+            };
+            sel.add(choice, motion.as_deref());
+            if let Some(l) = &losses {
+                loss_sum += f64::from(l[i][choice]);
+            }
+            dets.extend(
+                frame_detections(&out, val, i, &cat_ids, nc, 0.01, 0.65)
+                    .map_err(RouterError::Config)?,
+            );
+        }
+        let summary = proxy_summary(val, n, &dets).map_err(RouterError::Config)?;
+        results.push(StrategyResult {
+            strategy: s.name(),
+            latency_ms: decision_ms + branch_total / n as f64,
+            decision_ms,
+            stats: summary.stats,
+            selection: sel.to_json(),
+            mean_loss: losses
+                .as_ref()
+                .filter(|_| s != Strategy::Moe)
+                .map(|_| loss_sum / n as f64),
+        });
+    }
+    let router_ms = router.as_ref().map(|r| r.1);
+    let fastest = branch_ms.iter().copied().fold(f64::INFINITY, f64::min);
+    Ok(EvalReport {
+        frames: n,
+        branches: bank.branches.iter().map(|b| b.name.clone()).collect(),
+        branch_ms,
+        router_ms,
+        router_overhead: router_ms.map(|r| r / fastest),
+        results,
+    })
+}
+
+fn argmax(v: &[f32]) -> usize {
+    let mut b = 0;
+    for (i, &x) in v.iter().enumerate() {
+        if x > v[b] {
+            b = i;
+        }
+    }
+    b
+}
+
+fn argmin(v: &[f32]) -> usize {
+    let mut b = 0;
+    for (i, &x) in v.iter().enumerate() {
+        if x < v[b] {
+            b = i;
+        }
+    }
+    b
+}
+
+impl EvalReport {
+    /// The table in the layout of the paper's Tab. "inference time" (AP columns in %), with the
+    /// share of frames per branch.
+    pub fn table(&self) -> String {
+        let mut s = format!(
+            "{:<12} {:>10} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>9}  share per branch ({})\n",
+            "strategy",
+            "latency ms",
+            "AP",
+            "AP50",
+            "AP75",
+            "APs",
+            "APm",
+            "APl",
+            "mean loss",
+            self.branches.join(", ")
+        );
+        for r in &self.results {
+            let st = |i: usize| 100.0 * r.stats[i];
+            let share: Vec<String> = r.selection["share"]
+                .as_array()
+                .map(|a| {
+                    a.iter()
+                        .map(|v| format!("{:.2}", v.as_f64().unwrap_or(0.0)))
+                        .collect()
+                })
+                .unwrap_or_default();
+            s.push_str(&format!(
+                "{:<12} {:>10.2} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>6.1} {:>9}  {}\n",
+                r.strategy,
+                r.latency_ms,
+                st(0),
+                st(1),
+                st(2),
+                st(3),
+                st(4),
+                st(5),
+                r.mean_loss.map_or("-".into(), |l| format!("{l:.3}")),
+                if r.strategy == "moe" {
+                    "all (weights)".to_string()
+                } else {
+                    share.join(" / ")
+                }
+            ));
+        }
+        s
+    }
+}

@@ -1,0 +1,1159 @@
+//! DyRoNet training (SPEC §1.5, §2.3, §4.7, F2/F3/F10/F12): alternating router and branch epochs
+//! over a model bank, plus the MoE gate baseline, behind `dyronet train dyronet`.
+//!
+//! ```toml
+//! bank = "../banks/fixtures_nano.toml"   # the bank (branches, router settings); relative to this file
+//! [data]
+//! root = "../../data/synth"               # Argoverse-HD layout
+//! input = [320, 512]                      # network input [H, W] (every branch)
+//! [train]
+//! phases = ["router", "branch", "router"] # one entry per epoch: router | branch | moe
+//! batch_size = 4
+//! finetune = "lora"                       # lora (adapters only, SPEC F2) | full
+//! [e2]
+//! time = "table"                          # table | wallclock-unsynced
+//! kl = "paper"                            # paper | upstream-probabilities
+//! target = "paper"                        # paper | streaming-aware
+//! tau_s = 1.0
+//! [latency_s]                             # optional; measured at start when a branch is missing
+//! streamyolo-nano = 0.012
+//! ```
+//!
+//! * **Router epochs**: every branch frozen (inference mode); per sample each branch's SP loss (the
+//!   family's detection loss on that sample, [`dyronet_train::loss`]) and the latency vector give the
+//!   E² target ([`crate::e2`]); the router trains by SGD on the KL loss. Samples are not flipped.
+//! * **Branch epochs**: the router frozen; each sample goes to its routed branch and trains only that
+//!   branch: its LoRA adapters by default (wrapped before the optimiser is built, so `lora_A/B` are
+//!   in it, SPEC F2), or every weight with `finetune = "full"`.
+//! * **MoE epochs** (`moe.gate_training = "mixture"`, SPEC §2.3): a gate of the router's shape gives
+//!   softmax weights; every (frozen) branch runs; the decoded outputs (boxes, sigmoid scores) are
+//!   mixed by the weights and the gate trains on the detection loss of the mixture.
+//!
+//! Run directory: `config.toml` (resolved, absolute paths), `latency.json` (the latency table and
+//! where it came from), `metrics.jsonl` (`train` lines per iteration, `selection` lines per epoch:
+//! share of samples per branch overall and per `motion_state`), `state.safetensors` (atomic
+//! snapshot after every epoch: router, gate, branches, momentum buffers), and the exports
+//! `bank.toml` + `router.safetensors` + `moe_gate.safetensors` + `branch<i>.safetensors` (LoRA
+//! merged, plain keys) for `dyronet eval dyronet --bank RUN/bank.toml`.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use dyronet_data::samples::{epoch_plan, FlipMode, LabelBox, Sample, SampleBuilder, SampleOptions};
+use dyronet_detectors::zoo::{Family, Model};
+use dyronet_nn::load::{from_tensor, to_tensor};
+use dyronet_nn::lora::LoraBias;
+use dyronet_train::data::{label_tensor, make_batch, sample_kind, Batch, FrameSet};
+use dyronet_train::loss::{detection_loss, HeadOutputs, LossConfig, TalParams, Targets};
+use dyronet_train::optim::{Sgd, SgdConfig};
+use serde::{Deserialize, Serialize};
+use tch::{nn, Device, Kind, Tensor};
+
+use crate::bank::{scale_label, Bank, BankFile, LoadedRouter, LoraSection};
+use crate::e2::{self, KlVariant};
+use crate::router::SpeedRouter;
+use crate::RouterError;
+
+/// What an epoch trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Phase {
+    Router,
+    Branch,
+    Moe,
+}
+
+impl Phase {
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Router => "router",
+            Self::Branch => "branch",
+            Self::Moe => "moe",
+        }
+    }
+}
+
+/// Which weights a branch epoch trains.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Finetune {
+    /// The LoRA adapters only (branches without `lora` in the bank get fresh adapters of
+    /// `train.lora_rank` / `train.lora_alpha`).
+    #[default]
+    Lora,
+    /// Every weight of the routed branch.
+    Full,
+}
+
+/// Where the E² latency vector comes from (SPEC F4).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum E2Time {
+    /// The per-branch latency table (`[latency_s]`, or measured at the start of the run).
+    #[default]
+    Table,
+    /// Upstream: the wall-clock seconds of each branch's forward in this very batch (per sample,
+    /// unsynchronised on accelerators), noisy.
+    WallclockUnsynced,
+}
+
+/// Which ground truth each branch's loss is scored against.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum E2Target {
+    /// Frame t+1's labels (the streaming training target), weighted by softmax(latency/τ).
+    #[default]
+    Paper,
+    /// Frame t + max(1, ⌈latency·fps⌉): the frame the branch's output is matched to in streaming.
+    StreamingAware,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DyronetConfig {
+    /// The bank file (relative to the config file).
+    pub bank: PathBuf,
+    pub data: DataSection,
+    #[serde(default)]
+    pub train: TrainSection,
+    #[serde(default)]
+    pub e2: E2Section,
+    /// Latency per branch name in seconds; branches missing here are measured.
+    #[serde(default)]
+    pub latency_s: BTreeMap<String, f64>,
+    #[serde(default)]
+    pub moe: MoeSection,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataSection {
+    pub root: PathBuf,
+    #[serde(default = "default_train")]
+    pub train: String,
+    #[serde(default = "default_val")]
+    pub val: String,
+    pub input: [usize; 2],
+    /// Horizontal flip probability in branch epochs (router and MoE epochs never flip).
+    #[serde(default = "default_flip")]
+    pub flip_p: f64,
+}
+
+fn default_train() -> String {
+    "train".into()
+}
+fn default_val() -> String {
+    "val".into()
+}
+fn default_flip() -> f64 {
+    0.5
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainSection {
+    /// One entry per epoch.
+    pub phases: Vec<Phase>,
+    pub batch_size: usize,
+    /// Iterations per epoch at most (0 = the whole training split).
+    pub max_iters_per_epoch: usize,
+    pub router_lr: f64,
+    pub branch_lr: f64,
+    pub gate_lr: f64,
+    pub momentum: f64,
+    pub weight_decay: f64,
+    pub finetune: Finetune,
+    pub lora_rank: i64,
+    pub lora_alpha: f64,
+    /// Branch epochs: BatchNorm "frozen" (inference statistics, default) or "train".
+    pub bn: String,
+    /// TAL parameters: "original" (the family's released values where known, else upstream
+    /// DyRoNet's) or "dyronet-upstream".
+    pub tal: String,
+    pub seed: u64,
+    /// libtorch threads (0 = libtorch's default).
+    pub threads: usize,
+    /// Repeated forwards per branch when the latency is measured (median).
+    pub latency_repeats: usize,
+}
+
+impl Default for TrainSection {
+    fn default() -> Self {
+        Self {
+            phases: vec![Phase::Router, Phase::Branch, Phase::Router],
+            batch_size: 4,
+            max_iters_per_epoch: 0,
+            router_lr: 0.01,
+            branch_lr: 0.001,
+            gate_lr: 0.01,
+            momentum: 0.9,
+            weight_decay: 5e-4,
+            finetune: Finetune::Lora,
+            lora_rank: 32,
+            lora_alpha: 2.0,
+            bn: "frozen".into(),
+            tal: "original".into(),
+            seed: 0,
+            threads: 1,
+            latency_repeats: 10,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct E2Section {
+    pub time: E2Time,
+    pub kl: KlVariant,
+    pub target: E2Target,
+    /// τ in seconds (the paper: 1 s; see [`crate::e2`] on why the unit matters).
+    pub tau_s: f64,
+    /// Frame rate for `target = "streaming-aware"`.
+    pub fps: f64,
+}
+
+impl Default for E2Section {
+    fn default() -> Self {
+        Self {
+            time: E2Time::Table,
+            kl: KlVariant::Paper,
+            target: E2Target::Paper,
+            tau_s: 1.0,
+            fps: 30.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MoeSection {
+    /// "mixture": the gate trains on the loss of the weighted mixture (the baseline of the tables).
+    pub gate_training: String,
+}
+
+impl Default for MoeSection {
+    fn default() -> Self {
+        Self {
+            gate_training: "mixture".into(),
+        }
+    }
+}
+
+fn cfg_err(m: impl std::fmt::Display) -> RouterError {
+    RouterError::Config(m.to_string())
+}
+
+impl DyronetConfig {
+    /// Read a config; relative paths resolve against its directory (the result holds absolute
+    /// paths, so the run directory's copy works from anywhere).
+    pub fn read(path: &Path) -> Result<Self, RouterError> {
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| cfg_err(format!("{}: cannot read: {e}", path.display())))?;
+        let mut c: Self =
+            toml::from_str(&text).map_err(|e| cfg_err(format!("{}: {e}", path.display())))?;
+        let dir = path.parent().unwrap_or(Path::new("."));
+        let dir = std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf());
+        if c.bank.is_relative() {
+            c.bank = dir.join(&c.bank);
+        }
+        if c.data.root.is_relative() {
+            c.data.root = dir.join(&c.data.root);
+        }
+        c.validate()
+            .map_err(|m| cfg_err(format!("{}: {m}", path.display())))?;
+        Ok(c)
+    }
+
+    pub fn validate(&self) -> Result<(), String> {
+        let t = &self.train;
+        if t.phases.is_empty() {
+            return Err("train.phases is empty (e.g. [\"router\", \"branch\", \"router\"])".into());
+        }
+        if t.batch_size == 0 {
+            return Err("train.batch_size must be at least 1".into());
+        }
+        if t.bn != "frozen" && t.bn != "train" {
+            return Err(format!("train.bn = {:?}: expected frozen or train", t.bn));
+        }
+        if t.tal != "original" && t.tal != "dyronet-upstream" {
+            return Err(format!(
+                "train.tal = {:?}: expected original or dyronet-upstream",
+                t.tal
+            ));
+        }
+        if !(self.e2.tau_s > 0.0) || !(self.e2.fps > 0.0) {
+            return Err("e2.tau_s and e2.fps must be positive".into());
+        }
+        if self.moe.gate_training != "mixture" {
+            return Err(format!(
+                "moe.gate_training = {:?}: only \"mixture\" (SPEC §2.3) is implemented",
+                self.moe.gate_training
+            ));
+        }
+        if let Some((k, v)) = self.latency_s.iter().find(|(_, v)| !(**v > 0.0)) {
+            return Err(format!("latency_s.{k} = {v}: must be positive seconds"));
+        }
+        Ok(())
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).unwrap_or_default()
+    }
+}
+
+/// The loss of a branch's family (SimOTA + TAL for the streaming families).
+pub fn branch_loss_config(family: Family, scale: &str, nc: i64, tal: &str) -> LossConfig {
+    if family == Family::Yolox {
+        return LossConfig::yolox(nc, true);
+    }
+    let p = if tal == "dyronet-upstream" {
+        TalParams::DYRONET_UPSTREAM
+    } else {
+        TalParams::original(family.name(), scale).unwrap_or(TalParams::DYRONET_UPSTREAM)
+    };
+    LossConfig::tal(nc, p)
+}
+
+/// Input frame slots a family reads (t plus its history, at least one past slot).
+pub fn slots_of(model: &Model) -> usize {
+    1 + model.history().max(1)
+}
+
+/// Per-sample detection losses of `model` on `batch` (inference mode, no gradient).
+pub fn per_sample_losses(
+    model: &Model,
+    batch: &Batch,
+    lc: &LossConfig,
+) -> Result<Vec<f32>, RouterError> {
+    let (raw, _) = tch::no_grad(|| model.forward_frames(&batch.frames[0], &batch.frames[1..], false));
+    let strides = model.head().strides;
+    let out = HeadOutputs::from_raw(&raw, &strides).map_err(cfg_err)?;
+    let b = out.preds.size()[0];
+    let mut v = Vec::with_capacity(b as usize);
+    for i in 0..b {
+        let sub = HeadOutputs {
+            preds: out.preds.narrow(0, i, 1),
+            origin_preds: out.origin_preds.narrow(0, i, 1),
+            grid: out.grid.shallow_clone(),
+            strides: out.strides.shallow_clone(),
+        };
+        let t = Targets {
+            future: batch.targets.future.narrow(0, i, 1),
+            current: batch.targets.current.as_ref().map(|c| c.narrow(0, i, 1)),
+        };
+        let l = tch::no_grad(|| detection_loss(&sub, &t, lc)).map_err(cfg_err)?;
+        v.push(l.values().total as f32);
+    }
+    Ok(v)
+}
+
+/// The MoE combination of decoded outputs (SPEC §2.3): `Σ_k w_k · decoded_k`, each `[A, 5 + C]`
+/// (boxes in input pixels, sigmoid scores), before NMS.
+pub fn moe_combine(decoded: &[Tensor], weights: &[f32]) -> Result<Tensor, RouterError> {
+    if decoded.is_empty() || decoded.len() != weights.len() {
+        return Err(RouterError::Shape(format!(
+            "MoE: {} outputs, {} weights",
+            decoded.len(),
+            weights.len()
+        )));
+    }
+    let mut acc = &decoded[0] * f64::from(weights[0]);
+    for (d, &w) in decoded.iter().zip(weights).skip(1) {
+        if d.size() != decoded[0].size() {
+            return Err(RouterError::Shape(format!(
+                "MoE: branch outputs {:?} and {:?} differ (same input size and strides needed)",
+                decoded[0].size(),
+                d.size()
+            )));
+        }
+        acc += d * f64::from(w);
+    }
+    Ok(acc)
+}
+
+/// The training form of [`moe_combine`] on head outputs of a batch: boxes and the L1 regression
+/// mixed linearly, objectness and class scores mixed as probabilities and turned back into logits
+/// (so the loss sees exactly the mixture the inference decodes). `w` is `[B, K]` (with grad).
+pub fn moe_mix_heads(outs: &[HeadOutputs], w: &Tensor) -> HeadOutputs {
+    let mut boxes: Option<Tensor> = None;
+    let mut probs: Option<Tensor> = None;
+    let mut origin: Option<Tensor> = None;
+    for (k, o) in outs.iter().enumerate() {
+        let wk = w.narrow(1, k as i64, 1).unsqueeze(2);
+        let b = o.preds.narrow(2, 0, 4) * &wk;
+        let p = o.preds.narrow(2, 4, o.preds.size()[2] - 4).sigmoid() * &wk;
+        let r = &o.origin_preds * &wk;
+        boxes = Some(boxes.map_or(b.shallow_clone(), |a| a + &b));
+        probs = Some(probs.map_or(p.shallow_clone(), |a| a + &p));
+        origin = Some(origin.map_or(r.shallow_clone(), |a| a + &r));
+    }
+    let eps = 1e-6;
+    let p = probs.unwrap_or_else(|| Tensor::zeros([0], (Kind::Float, Device::Cpu)));
+    let p = p.clamp(eps, 1.0 - eps);
+    let logits = (&p / (p.ones_like() - &p)).log();
+    HeadOutputs {
+        preds: Tensor::cat(
+            &[
+                boxes.unwrap_or_else(|| Tensor::zeros([0], (Kind::Float, Device::Cpu))),
+                logits,
+            ],
+            2,
+        ),
+        origin_preds: origin.unwrap_or_else(|| Tensor::zeros([0], (Kind::Float, Device::Cpu))),
+        grid: outs[0].grid.shallow_clone(),
+        strides: outs[0].strides.shallow_clone(),
+    }
+}
+
+/// Share of samples per branch, overall and per `motion_state` value.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Selection {
+    pub counts: Vec<usize>,
+    pub by_motion_state: BTreeMap<String, Vec<usize>>,
+}
+
+impl Selection {
+    pub fn new(k: usize) -> Self {
+        Self {
+            counts: vec![0; k],
+            by_motion_state: BTreeMap::new(),
+        }
+    }
+
+    pub fn add(&mut self, branch: usize, motion: Option<&str>) {
+        self.counts[branch] += 1;
+        if let Some(m) = motion {
+            let k = self.counts.len();
+            self.by_motion_state
+                .entry(m.to_string())
+                .or_insert_with(|| vec![0; k])[branch] += 1;
+        }
+    }
+
+    fn shares(c: &[usize]) -> Vec<f64> {
+        let n: usize = c.iter().sum();
+        c.iter().map(|&x| x as f64 / n.max(1) as f64).collect()
+    }
+
+    /// `{"share": [...], "by_motion_state": {"state": [...]}, "counts": [...]}`.
+    pub fn to_json(&self) -> serde_json::Value {
+        let by: serde_json::Map<String, serde_json::Value> = self
+            .by_motion_state
+            .iter()
+            .map(|(k, v)| (k.clone(), serde_json::json!(Self::shares(v))))
+            .collect();
+        serde_json::json!({"counts": self.counts, "share": Self::shares(&self.counts), "by_motion_state": by})
+    }
+}
+
+/// The `motion_state` field of image position `i`, when the data has it.
+pub fn motion_state(frames: &FrameSet, i: usize) -> Option<String> {
+    frames.gt.images[i]
+        .extra
+        .get("motion_state")
+        .map(|v| v.as_str().map_or_else(|| v.to_string(), str::to_string))
+}
+
+/// The position of frame t−1 within the sequence (t itself at a sequence start).
+pub fn prev_position(frames: &FrameSet, i: usize) -> usize {
+    let fid = frames.gt.images[i].fid.unwrap_or(0);
+    if fid > 0 && i > 0 {
+        i - 1
+    } else {
+        i
+    }
+}
+
+/// Median wall seconds of `repeats` synchronised forwards of one sample at `input` (after two
+/// warm-up runs). On the CPU every op is synchronous; on CUDA the device is synchronised.
+pub fn measure_latency(model: &Model, input: (usize, usize), repeats: usize) -> f64 {
+    let (h, w) = (input.0 as i64, input.1 as i64);
+    let x = Tensor::full([1, 3, h, w], 114.0, (Kind::Float, Device::Cpu));
+    let past: Vec<Tensor> = (0..model.history()).map(|_| x.shallow_clone()).collect();
+    let mut times = Vec::with_capacity(repeats.max(1));
+    for r in 0..repeats.max(1) + 2 {
+        let t0 = Instant::now();
+        let _ = tch::no_grad(|| model.forward_frames(&x, &past, false).1.sum(Kind::Float));
+        if tch::Cuda::is_available() {
+            tch::Cuda::synchronize(0);
+        }
+        if r >= 2 {
+            times.push(t0.elapsed().as_secs_f64());
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    times[times.len() / 2]
+}
+
+/// What the caller sees while a run goes on.
+pub trait DyronetObserver {
+    fn message(&mut self, _m: &str) {}
+    fn epoch(&mut self, _epoch: usize, _phase: Phase, _summary: &serde_json::Value) {}
+}
+
+/// An observer that ignores everything.
+#[derive(Debug)]
+pub struct Quiet;
+impl DyronetObserver for Quiet {}
+
+/// The end of a run.
+#[derive(Debug, Clone, Serialize)]
+pub struct DyronetSummary {
+    pub epochs: usize,
+    pub latency_s: Vec<f64>,
+    pub selection: Vec<serde_json::Value>,
+}
+
+/// Everything a run trains, built from the config.
+pub struct Trainee {
+    pub bank: Bank,
+    pub gate_vs: nn::VarStore,
+    pub gate: SpeedRouter,
+    pub router_sgd: Sgd,
+    pub gate_sgd: Sgd,
+    pub branch_sgd: Vec<Sgd>,
+    pub loss_cfg: Vec<LossConfig>,
+}
+
+impl std::fmt::Debug for Trainee {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Trainee(K = {})", self.bank.k())
+    }
+}
+
+impl Trainee {
+    /// Load the bank (branches LoRA-wrapped, unmerged, only the adapters trainable, unless
+    /// `finetune = "full"`), a fresh router when the bank has none, the MoE gate and one optimiser
+    /// per trained module, built after the wrapping (SPEC F2).
+    pub fn new(cfg: &DyronetConfig) -> Result<Self, RouterError> {
+        let mut file = BankFile::read(&cfg.bank)?;
+        if cfg.train.finetune == Finetune::Lora {
+            for b in &mut file.branch {
+                if b.lora.is_none() {
+                    b.lora = Some(LoraSection {
+                        rank: cfg.train.lora_rank,
+                        alpha: cfg.train.lora_alpha,
+                        weights: None,
+                    });
+                }
+            }
+        }
+        let dir = cfg.bank.parent().unwrap_or(Path::new("."));
+        let mut bank = Bank::from_config(&file, dir, Device::Cpu)?;
+        if bank.router.is_none() {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let net = SpeedRouter::new(&vs.root(), bank.router_config);
+            bank.router = Some(LoadedRouter {
+                net,
+                vs,
+                source: "fresh".into(),
+            });
+        }
+        let gate_vs = nn::VarStore::new(Device::Cpu);
+        let gate = SpeedRouter::new(&gate_vs.root(), bank.router_config);
+        let sgd_cfg = SgdConfig {
+            momentum: cfg.train.momentum,
+            nesterov: false,
+            weight_decay: cfg.train.weight_decay,
+        };
+        let mut branch_sgd = Vec::new();
+        let mut loss_cfg = Vec::new();
+        for b in &bank.branches {
+            if let Some(set) = &b.lora {
+                set.unmerge();
+                if cfg.train.finetune == Finetune::Lora {
+                    set.mark_only_lora_trainable(&b.detector.vs, LoraBias::None);
+                }
+            }
+            branch_sgd.push(Sgd::new(&b.detector.vs, sgd_cfg));
+            loss_cfg.push(branch_loss_config(
+                b.detector.spec.family,
+                &scale_label(b.detector.spec.scale),
+                b.detector.spec.num_classes,
+                &cfg.train.tal,
+            ));
+        }
+        let router_vs = &bank.router.as_ref().ok_or_else(|| cfg_err("no router"))?.vs;
+        let router_sgd = Sgd::new(router_vs, sgd_cfg);
+        let gate_sgd = Sgd::new(&gate_vs, sgd_cfg);
+        Ok(Self {
+            bank,
+            gate_vs,
+            gate,
+            router_sgd,
+            gate_sgd,
+            branch_sgd,
+            loss_cfg,
+        })
+    }
+
+    fn router(&self) -> Result<&LoadedRouter, RouterError> {
+        self.bank.router.as_ref().ok_or_else(|| cfg_err("no router"))
+    }
+
+    /// Every (prefix, VarStore) of the snapshot.
+    fn stores(&self) -> Result<Vec<(String, &nn::VarStore)>, RouterError> {
+        let mut v = vec![
+            ("router".to_string(), &self.router()?.vs),
+            ("gate".to_string(), &self.gate_vs),
+        ];
+        for (i, b) in self.bank.branches.iter().enumerate() {
+            v.push((format!("branch{i}"), &b.detector.vs));
+        }
+        Ok(v)
+    }
+
+    fn optims(&mut self) -> Vec<(String, &mut Sgd)> {
+        let mut v = vec![
+            ("router".to_string(), &mut self.router_sgd),
+            ("gate".to_string(), &mut self.gate_sgd),
+        ];
+        for (i, s) in self.branch_sgd.iter_mut().enumerate() {
+            v.push((format!("branch{i}"), s));
+        }
+        v
+    }
+
+    /// Write the snapshot atomically.
+    pub fn save(&mut self, path: &Path, epoch: usize) -> Result<(), RouterError> {
+        let mut tensors = Vec::new();
+        for (p, vs) in self.stores()? {
+            let mut vars: Vec<(String, Tensor)> = vs.variables().into_iter().collect();
+            vars.sort_by(|a, b| a.0.cmp(&b.0));
+            for (k, t) in vars {
+                tensors.push((format!("model/{p}/{k}"), from_tensor(&t)));
+            }
+        }
+        for (p, s) in self.optims() {
+            for (k, t) in s.state() {
+                tensors.push((format!("optim/{p}/{k}"), from_tensor(&t)));
+            }
+        }
+        let mut meta = BTreeMap::new();
+        meta.insert("format".into(), "dyronet-dyronet-state/1".into());
+        meta.insert("epochs_done".into(), epoch.to_string());
+        dyronet_ckpt::write_safetensors(path, &tensors, &meta)?;
+        Ok(())
+    }
+
+    /// Restore a snapshot; returns the number of completed epochs.
+    pub fn restore(&mut self, path: &Path) -> Result<usize, RouterError> {
+        let ck = dyronet_ckpt::read(path)?;
+        if ck.meta.get("format").map(String::as_str) != Some("dyronet-dyronet-state/1") {
+            return Err(cfg_err(format!(
+                "{}: not a dyronet DyRoNet-training snapshot",
+                path.display()
+            )));
+        }
+        let mut model: BTreeMap<String, BTreeMap<String, Tensor>> = BTreeMap::new();
+        let mut optim: BTreeMap<String, Vec<(String, Tensor)>> = BTreeMap::new();
+        for (k, t) in &ck.tensors {
+            let (kind, rest) = k.split_once('/').unwrap_or(("", k));
+            let (p, name) = rest.split_once('/').unwrap_or(("", rest));
+            match kind {
+                "model" => {
+                    model
+                        .entry(p.into())
+                        .or_default()
+                        .insert(name.into(), to_tensor(t));
+                }
+                "optim" => optim
+                    .entry(p.into())
+                    .or_default()
+                    .push((name.into(), to_tensor(t))),
+                _ => return Err(cfg_err(format!("{}: unexpected entry {k}", path.display()))),
+            }
+        }
+        for (p, vs) in self.stores()? {
+            let saved = model.remove(&p).unwrap_or_default();
+            let vars = vs.variables();
+            if vars.len() != saved.len() {
+                return Err(cfg_err(format!(
+                    "{}: {p} has {} tensors, the model {}",
+                    path.display(),
+                    saved.len(),
+                    vars.len()
+                )));
+            }
+            tch::no_grad(|| -> Result<(), RouterError> {
+                for (k, v) in vars {
+                    let t = saved.get(&k).ok_or_else(|| {
+                        cfg_err(format!("{}: {p} lacks {k}", path.display()))
+                    })?;
+                    let mut v = v;
+                    v.copy_(t);
+                }
+                Ok(())
+            })?;
+        }
+        for (p, s) in self.optims() {
+            s.load_state(optim.remove(&p).unwrap_or_default())
+                .map_err(cfg_err)?;
+        }
+        ck.meta
+            .get("epochs_done")
+            .and_then(|v| v.parse().ok())
+            .ok_or_else(|| cfg_err(format!("{}: no epochs_done", path.display())))
+    }
+}
+
+/// The samples of every branch by image position (`[plain, flipped]`), the labels of every
+/// position, and the data.
+pub struct TrainData<'f> {
+    pub frames: &'f FrameSet,
+    pub samples: Vec<Vec<[Sample; 2]>>,
+    pub labels: Vec<Vec<LabelBox>>,
+    pub slots: Vec<usize>,
+}
+
+impl std::fmt::Debug for TrainData<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "TrainData({} frames)", self.frames.len())
+    }
+}
+
+impl<'f> TrainData<'f> {
+    pub fn new(frames: &'f FrameSet, bank: &Bank) -> Result<Self, RouterError> {
+        let mut samples = Vec::new();
+        let mut slots = Vec::new();
+        let mut labels = Vec::new();
+        for (k, b) in bank.branches.iter().enumerate() {
+            let opts = SampleOptions {
+                kind: sample_kind(b.detector.spec.family),
+                past_frames: b.detector.history().max(1),
+                stride: 1,
+                input_hw: frames.input,
+                flip_mode: FlipMode::Consistent,
+            };
+            let sb = SampleBuilder::new(&frames.gt, opts).map_err(|e| cfg_err(e.to_string()))?;
+            samples.push(
+                (0..sb.len())
+                    .map(|i| [sb.sample(i, false), sb.sample(i, true)])
+                    .collect(),
+            );
+            if k == 0 {
+                labels = (0..sb.len()).map(|i| sb.labels(i)).collect();
+            }
+            slots.push(slots_of(&b.detector.model));
+        }
+        if frames.is_empty() {
+            return Err(cfg_err("the training split has no frames"));
+        }
+        Ok(Self {
+            frames,
+            samples,
+            labels,
+            slots,
+        })
+    }
+
+    pub fn batch(&self, k: usize, items: &[(usize, bool)]) -> Batch {
+        let chosen: Vec<&Sample> = items
+            .iter()
+            .map(|&(i, f)| &self.samples[k][i][usize::from(f)])
+            .collect();
+        make_batch(self.frames, &chosen, self.slots[k])
+    }
+
+    /// The position `offset` frames after `i` within its sequence (clamped to its last frame).
+    pub fn ahead(&self, i: usize, offset: usize) -> usize {
+        let gt = &self.frames.gt;
+        let sid = gt.images[i].sid;
+        let mut j = i;
+        while j - i < offset && j + 1 < gt.images.len() && gt.images[j + 1].sid == sid {
+            if gt.images[j + 1].fid != gt.images[j].fid.map(|f| f + 1) {
+                break;
+            }
+            j += 1;
+        }
+        j
+    }
+
+    /// Router inputs of the items: frames t and t−1 `[B, 3, H, W]` each.
+    pub fn router_frames(&self, items: &[(usize, bool)]) -> (Tensor, Tensor) {
+        let cur: Vec<(usize, bool)> = items.to_vec();
+        let prev: Vec<(usize, bool)> = items
+            .iter()
+            .map(|&(i, f)| (prev_position(self.frames, i), f))
+            .collect();
+        (self.frames.stack(&cur), self.frames.stack(&prev))
+    }
+}
+
+/// One router step (branches frozen): returns (E² loss, the targets, the router's choices).
+pub fn router_step(
+    t: &mut Trainee,
+    data: &TrainData<'_>,
+    items: &[(usize, bool)],
+    cfg: &DyronetConfig,
+    latency: &[f64],
+) -> Result<(f64, Vec<usize>, Vec<usize>), RouterError> {
+    let k = t.bank.k();
+    let b = items.len();
+    let mut loss = vec![vec![0f32; k]; b];
+    let mut wall = vec![vec![0f32; k]; b];
+    for br in 0..k {
+        let mut batch = data.batch(br, items);
+        if cfg.e2.target == E2Target::StreamingAware {
+            let off = e2::streaming_offset(latency[br], cfg.e2.fps).max(1);
+            let future: Vec<&[LabelBox]> = items
+                .iter()
+                .map(|&(i, _)| data.labels[data.ahead(i, off)].as_slice())
+                .collect();
+            batch.targets.future = label_tensor(future.into_iter());
+        }
+        let t0 = Instant::now();
+        let l = per_sample_losses(&t.bank.branches[br].detector.model, &batch, &t.loss_cfg[br])?;
+        let per = (t0.elapsed().as_secs_f64() / b as f64) as f32;
+        for s in 0..b {
+            loss[s][br] = l[s];
+            wall[s][br] = per;
+        }
+    }
+    let time = match cfg.e2.time {
+        E2Time::Table => e2::time_matrix_from_table(latency, b),
+        E2Time::WallclockUnsynced => wall,
+    };
+    let targets = e2::targets(&loss, &time, cfg.e2.tau_s)?;
+    let (cur, prev) = data.router_frames(items);
+    let r = t.router()?;
+    let out = r.net.forward_frames(&r.net.resize(&cur), &r.net.resize(&prev));
+    let choices = out.argmax();
+    let l = e2::loss(&out.logits, &targets.index, cfg.e2.kl)?;
+    t.router_sgd.zero_grad();
+    l.backward();
+    t.router_sgd.step(cfg.train.router_lr);
+    Ok((l.double_value(&[]), targets.index, choices))
+}
+
+/// One branch step (router frozen): each sample trains its routed branch. Returns the mean loss
+/// over the trained branches and the choices.
+pub fn branch_step(
+    t: &mut Trainee,
+    data: &TrainData<'_>,
+    items: &[(usize, bool)],
+    cfg: &DyronetConfig,
+) -> Result<(f64, Vec<usize>), RouterError> {
+    let (cur, prev) = data.router_frames(items);
+    let choices = {
+        let r = t.router()?;
+        r.net.route(&cur, &prev).0
+    };
+    let train_bn = cfg.train.bn == "train";
+    let mut total = 0.0;
+    let mut n = 0;
+    for br in 0..t.bank.k() {
+        let members: Vec<(usize, bool)> = items
+            .iter()
+            .zip(&choices)
+            .filter(|(_, c)| **c == br)
+            .map(|(it, _)| *it)
+            .collect();
+        if members.is_empty() {
+            continue;
+        }
+        let batch = data.batch(br, &members);
+        let model = &t.bank.branches[br].detector.model;
+        let (raw, _) = model.forward_frames(&batch.frames[0], &batch.frames[1..], train_bn);
+        let strides = model.head().strides;
+        let out = HeadOutputs::from_raw(&raw, &strides).map_err(cfg_err)?;
+        let l = detection_loss(&out, &batch.targets, &t.loss_cfg[br]).map_err(cfg_err)?;
+        let v = l.values().total;
+        if !v.is_finite() {
+            return Err(cfg_err(format!("branch {br}: the loss became {v}")));
+        }
+        t.branch_sgd[br].zero_grad();
+        l.total.backward();
+        t.branch_sgd[br].step(cfg.train.branch_lr);
+        total += v;
+        n += 1;
+    }
+    Ok((total / f64::from(n.max(1)), choices))
+}
+
+/// One MoE gate step (branches frozen): the loss of the mixture. Returns the loss and each
+/// sample's largest-weight branch.
+pub fn moe_step(
+    t: &mut Trainee,
+    data: &TrainData<'_>,
+    items: &[(usize, bool)],
+    cfg: &DyronetConfig,
+) -> Result<(f64, Vec<usize>), RouterError> {
+    let mut outs = Vec::new();
+    let mut targets = None;
+    for br in 0..t.bank.k() {
+        let batch = data.batch(br, items);
+        let model = &t.bank.branches[br].detector.model;
+        let (raw, _) =
+            tch::no_grad(|| model.forward_frames(&batch.frames[0], &batch.frames[1..], false));
+        let strides = model.head().strides;
+        outs.push(HeadOutputs::from_raw(&raw, &strides).map_err(cfg_err)?);
+        if targets.is_none() {
+            targets = Some(batch.targets);
+        }
+    }
+    let targets = targets.ok_or_else(|| cfg_err("empty bank"))?;
+    let (cur, prev) = data.router_frames(items);
+    let g = t
+        .gate
+        .forward_frames(&t.gate.resize(&cur), &t.gate.resize(&prev));
+    let w = g.logits.softmax(1, Kind::Float);
+    let mixed = moe_mix_heads(&outs, &w);
+    let l = detection_loss(&mixed, &targets, &t.loss_cfg[0]).map_err(cfg_err)?;
+    t.gate_sgd.zero_grad();
+    l.total.backward();
+    t.gate_sgd.step(cfg.train.gate_lr);
+    Ok((l.values().total, g.argmax()))
+}
+
+/// The latency table: `[latency_s]` entries, measured for the branches it lacks; a resumed run
+/// reads the table it saved.
+fn latency_table(
+    cfg: &DyronetConfig,
+    bank: &Bank,
+    run_dir: &Path,
+    resume: bool,
+    obs: &mut dyn DyronetObserver,
+) -> Result<Vec<f64>, RouterError> {
+    let path = run_dir.join("latency.json");
+    if resume && path.exists() {
+        let v: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(&path).map_err(|e| cfg_err(format!("{}: {e}", path.display())))?,
+        )
+        .map_err(|e| cfg_err(format!("{}: {e}", path.display())))?;
+        return bank
+            .branches
+            .iter()
+            .map(|b| {
+                v["latency_s"][&b.name]
+                    .as_f64()
+                    .ok_or_else(|| cfg_err(format!("{}: no latency for {}", path.display(), b.name)))
+            })
+            .collect();
+    }
+    let input = (cfg.data.input[0], cfg.data.input[1]);
+    let mut table = serde_json::Map::new();
+    let mut source = serde_json::Map::new();
+    let mut out = Vec::new();
+    for b in &bank.branches {
+        let (s, from) = match cfg.latency_s.get(&b.name) {
+            Some(&s) => (s, "config".to_string()),
+            None => (
+                measure_latency(&b.detector.model, input, cfg.train.latency_repeats),
+                format!(
+                    "measured: median of {} synchronised forwards at {}x{}, batch 1, {} libtorch thread(s)",
+                    cfg.train.latency_repeats.max(1),
+                    input.0,
+                    input.1,
+                    tch::get_num_threads()
+                ),
+            ),
+        };
+        obs.message(&format!("latency {}: {:.2} ms ({from})", b.name, s * 1e3));
+        table.insert(b.name.clone(), serde_json::json!(s));
+        source.insert(b.name.clone(), serde_json::json!(from));
+        out.push(s);
+    }
+    let text = serde_json::to_string_pretty(&serde_json::json!({"latency_s": table, "source": source}))
+        .unwrap_or_default();
+    dyronet_ckpt::write_atomic(&path, text.as_bytes()).map_err(|e| cfg_err(e.to_string()))?;
+    Ok(out)
+}
+
+/// Write `bank.toml`, `router.safetensors`, `moe_gate.safetensors` and `branch<i>.safetensors`
+/// (LoRA merged, plain keys).
+pub fn export(t: &Trainee, run_dir: &Path) -> Result<(), RouterError> {
+    let meta = BTreeMap::new();
+    let write = |name: &str, vars: Vec<(String, Tensor)>| -> Result<(), RouterError> {
+        let mut vars = vars;
+        vars.sort_by(|a, b| a.0.cmp(&b.0));
+        let raw: Vec<(String, dyronet_ckpt::RawTensor)> =
+            vars.iter().map(|(k, v)| (k.clone(), from_tensor(v))).collect();
+        dyronet_ckpt::write_safetensors(&run_dir.join(name), &raw, &meta)?;
+        Ok(())
+    };
+    write(
+        "router.safetensors",
+        t.router()?.vs.variables().into_iter().collect(),
+    )?;
+    write(
+        "moe_gate.safetensors",
+        t.gate_vs.variables().into_iter().collect(),
+    )?;
+    let rc = t.bank.router_config;
+    let mut toml = format!(
+        "# Written by `dyronet train dyronet`: the trained bank (LoRA merged into the weights).\n\
+         # dyronet eval dyronet --bank {}/bank.toml --root ROOT --all\n\n[router]\n\
+         weights = \"router.safetensors\"\ninput = \"{}\"\nantialias = {}\nfeed = \"{}\"\nbatch_rule = \"{}\"\n",
+        run_dir.display(),
+        rc.input.name(),
+        rc.antialias,
+        t.bank.feed.name(),
+        t.bank.batch_rule.name()
+    );
+    for (i, b) in t.bank.branches.iter().enumerate() {
+        let vars = match &b.lora {
+            Some(set) => set.merged_state(&b.detector.vs),
+            None => b.detector.vs.variables().into_iter().collect(),
+        };
+        write(&format!("branch{i}.safetensors"), vars)?;
+        toml.push_str(&format!(
+            "\n[[branch]]\nname = \"{}\"\nfamily = \"{}\"\nscale = \"{}\"\nweights = \"branch{i}.safetensors\"\n",
+            b.name,
+            b.detector.spec.family.name(),
+            scale_label(b.detector.spec.scale)
+        ));
+    }
+    dyronet_ckpt::write_atomic(&run_dir.join("bank.toml"), toml.as_bytes())
+        .map_err(|e| cfg_err(e.to_string()))
+}
+
+/// Keep the metrics lines of epochs `< epochs_done`.
+fn truncate_metrics(path: &Path, epochs_done: usize) -> Result<(), RouterError> {
+    let Ok(text) = std::fs::read_to_string(path) else {
+        return Ok(());
+    };
+    let mut s: String = text
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["epoch"].as_u64())
+                .is_some_and(|e| (e as usize) < epochs_done)
+        })
+        .collect::<Vec<_>>()
+        .join("\n");
+    if !s.is_empty() {
+        s.push('\n');
+    }
+    dyronet_ckpt::write_atomic(path, s.as_bytes()).map_err(|e| cfg_err(e.to_string()))
+}
+
+/// Train by `cfg` into `run_dir`. With `resume` the run continues after its last completed epoch.
+/// `stop_after` ends the run after that many epochs (a test of resume; `None` = every phase).
+pub fn train(
+    cfg: &DyronetConfig,
+    run_dir: &Path,
+    resume: bool,
+    stop_after: Option<usize>,
+    obs: &mut dyn DyronetObserver,
+) -> Result<DyronetSummary, RouterError> {
+    cfg.validate().map_err(cfg_err)?;
+    let io = |e: std::io::Error| cfg_err(format!("{}: {e}", run_dir.display()));
+    std::fs::create_dir_all(run_dir).map_err(io)?;
+    let state_path = run_dir.join("state.safetensors");
+    let metrics_path = run_dir.join("metrics.jsonl");
+    if !resume && (state_path.exists() || metrics_path.exists()) {
+        return Err(cfg_err(format!(
+            "{} already holds a run: continue it with --resume, or choose a new directory",
+            run_dir.display()
+        )));
+    }
+    dyronet_ckpt::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes()).map_err(io)?;
+    if cfg.train.threads > 0 {
+        tch::set_num_threads(cfg.train.threads as i32);
+    }
+    tch::manual_seed(cfg.train.seed as i64);
+    let mut t = Trainee::new(cfg)?;
+    let k = t.bank.k();
+    obs.message(&format!(
+        "bank {}: {} branches ({}), router {}",
+        cfg.bank.display(),
+        k,
+        t.bank
+            .branches
+            .iter()
+            .map(|b| format!(
+                "{}: {} params, {} LoRA",
+                b.name,
+                b.num_params(),
+                b.lora_params()
+            ))
+            .collect::<Vec<_>>()
+            .join("; "),
+        t.router()?.source
+    ));
+    let latency = latency_table(cfg, &t.bank, run_dir, resume, obs)?;
+    let input = (cfg.data.input[0], cfg.data.input[1]);
+    let frames = FrameSet::load(&cfg.data.root, &cfg.data.train, input, |_, _| true).map_err(cfg_err)?;
+    let data = TrainData::new(&frames, &t.bank)?;
+    let n = data.frames.len();
+    let bs = cfg.train.batch_size;
+    let mut per_epoch = n / bs;
+    if cfg.train.max_iters_per_epoch > 0 {
+        per_epoch = per_epoch.min(cfg.train.max_iters_per_epoch);
+    }
+    if per_epoch == 0 {
+        return Err(cfg_err(format!(
+            "{n} training frames are fewer than one batch of {bs}"
+        )));
+    }
+    let mut start = 0;
+    if resume {
+        if state_path.exists() {
+            start = t.restore(&state_path)?;
+            obs.message(&format!("resumed after epoch {start}"));
+        }
+        truncate_metrics(&metrics_path, start)?;
+    }
+    let mut metrics = std::fs::OpenOptions::new()
+        .create(true)
+        .append(true)
+        .open(&metrics_path)
+        .map_err(io)?;
+    let t0 = Instant::now();
+    let end = stop_after.map_or(cfg.train.phases.len(), |s| s.min(cfg.train.phases.len()));
+    let mut selection = Vec::new();
+    for (epoch, &phase) in cfg.train.phases.iter().enumerate().take(end).skip(start) {
+        let flip = if phase == Phase::Branch { cfg.data.flip_p } else { 0.0 };
+        let plan = epoch_plan(n, cfg.train.seed, epoch as u64, true, flip);
+        let mut sel = Selection::new(k);
+        let mut target_sel = Selection::new(k);
+        for it in 0..per_epoch {
+            let items = &plan[it * bs..(it + 1) * bs];
+            let (loss, choices, targets) = match phase {
+                Phase::Router => {
+                    let (l, tg, c) = router_step(&mut t, &data, items, cfg, &latency)?;
+                    (l, c, Some(tg))
+                }
+                Phase::Branch => {
+                    let (l, c) = branch_step(&mut t, &data, items, cfg)?;
+                    (l, c, None)
+                }
+                Phase::Moe => {
+                    let (l, c) = moe_step(&mut t, &data, items, cfg)?;
+                    (l, c, None)
+                }
+            };
+            for (s, &(pos, _)) in items.iter().enumerate() {
+                let m = motion_state(data.frames, pos);
+                sel.add(choices[s], m.as_deref());
+                if let Some(tg) = &targets {
+                    target_sel.add(tg[s], m.as_deref());
+                }
+            }
+            let line = serde_json::json!({"kind": "train", "epoch": epoch, "phase": phase.name(),
+                "iter": it, "loss": loss, "choices": choices, "targets": targets,
+                "elapsed_s": t0.elapsed().as_secs_f64()});
+            writeln!(metrics, "{line}").map_err(io)?;
+        }
+        let mut summary = serde_json::json!({"kind": "selection", "epoch": epoch, "phase": phase.name(),
+            "selection": sel.to_json()});
+        if phase == Phase::Router {
+            summary["e2_targets"] = target_sel.to_json();
+        }
+        writeln!(metrics, "{summary}").map_err(io)?;
+        metrics.flush().map_err(io)?;
+        obs.epoch(epoch, phase, &summary);
+        selection.push(summary);
+        export(&t, run_dir)?;
+        t.save(&state_path, epoch + 1)?;
+    }
+    Ok(DyronetSummary {
+        epochs: end,
+        latency_s: latency,
+        selection,
+    })
+}
