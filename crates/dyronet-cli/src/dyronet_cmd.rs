@@ -202,7 +202,9 @@ pub fn run_eval(a: &EvalDyronetArgs) -> anyhow::Result<()> {
         }
     }
     if strategies.is_empty() {
-        anyhow::bail!("give --strategy S (router, fixed:K, random, moe, mean-diff, oracle) or --all");
+        anyhow::bail!(
+            "give --strategy S (router, fixed:K, random, moe, mean-diff, oracle) or --all"
+        );
     }
     let limit = a.frames;
     let val = FrameSet::load(&a.root, &a.split, size, |_, i| limit == 0 || i < limit)
@@ -232,7 +234,11 @@ pub fn run_eval(a: &EvalDyronetArgs) -> anyhow::Result<()> {
     for r in &report.results {
         if let Some(m) = r.selection["by_motion_state"].as_object() {
             if !m.is_empty() && r.strategy != "moe" {
-                println!("{} by motion_state: {}", r.strategy, serde_json::Value::Object(m.clone()));
+                println!(
+                    "{} by motion_state: {}",
+                    r.strategy,
+                    serde_json::Value::Object(m.clone())
+                );
             }
         }
     }

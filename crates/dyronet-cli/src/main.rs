@@ -9,9 +9,9 @@ mod dyronet_cmd;
 mod eval;
 mod models;
 mod report;
+mod router;
 mod stream;
 mod train;
-mod router;
 
 use clap::{Parser, Subcommand};
 

@@ -23,8 +23,8 @@ use crate::bank::Bank;
 use crate::dispatch::{Dispatcher, FrameIn, Mode, Policy};
 use crate::router::{RouterConfig, SpeedRouter};
 use crate::train::{
-    branch_loss_config, moe_combine, motion_state, per_sample_losses, prev_position,
-    Selection, TrainData,
+    branch_loss_config, moe_combine, motion_state, per_sample_losses, prev_position, Selection,
+    TrainData,
 };
 use crate::RouterError;
 
@@ -233,7 +233,8 @@ pub fn evaluate(
                 "original",
             );
             for start in (0..n).step_by(8) {
-                let items: Vec<(usize, bool)> = (start..(start + 8).min(n)).map(|i| (i, false)).collect();
+                let items: Vec<(usize, bool)> =
+                    (start..(start + 8).min(n)).map(|i| (i, false)).collect();
                 let l = per_sample_losses(&b.detector.model, &data.batch(br, &items), &lc)?;
                 for (j, &(i, _)) in items.iter().enumerate() {
                     m[i][br] = l[j];
@@ -283,12 +284,13 @@ pub fn evaluate(
             let motion = motion_state(val, i);
             let (out, choice) = match s {
                 Strategy::Moe => {
-                    let (w, ms) = gated.as_ref().ok_or_else(|| {
-                        RouterError::Config("internal: gate missing".into())
-                    })?;
+                    let (w, ms) = gated
+                        .as_ref()
+                        .ok_or_else(|| RouterError::Config("internal: gate missing".into()))?;
                     decision_ms = *ms;
                     branch_total += branch_ms.iter().sum::<f64>();
-                    let parts: Vec<Tensor> = (0..k).map(|b| decoded[b][i].shallow_clone()).collect();
+                    let parts: Vec<Tensor> =
+                        (0..k).map(|b| decoded[b][i].shallow_clone()).collect();
                     let c = argmax(&w[i]);
                     (moe_combine(&parts, &w[i])?, c)
                 }

@@ -185,9 +185,10 @@ impl Default for TrainSection {
             phases: vec![Phase::Router, Phase::Branch, Phase::Router],
             batch_size: 4,
             max_iters_per_epoch: 0,
-            router_lr: 0.01,
+            // ΔI is unnormalised (±255): the router's features are large, so its steps must be small.
+            router_lr: 1e-5,
             branch_lr: 0.001,
-            gate_lr: 0.01,
+            gate_lr: 1e-5,
             momentum: 0.9,
             weight_decay: 5e-4,
             finetune: Finetune::Lora,
@@ -327,7 +328,8 @@ pub fn per_sample_losses(
     batch: &Batch,
     lc: &LossConfig,
 ) -> Result<Vec<f32>, RouterError> {
-    let (raw, _) = tch::no_grad(|| model.forward_frames(&batch.frames[0], &batch.frames[1..], false));
+    let (raw, _) =
+        tch::no_grad(|| model.forward_frames(&batch.frames[0], &batch.frames[1..], false));
     let strides = model.head().strides;
     let out = HeadOutputs::from_raw(&raw, &strides).map_err(cfg_err)?;
     let b = out.preds.size()[0];
@@ -590,7 +592,10 @@ impl Trainee {
     }
 
     fn router(&self) -> Result<&LoadedRouter, RouterError> {
-        self.bank.router.as_ref().ok_or_else(|| cfg_err("no router"))
+        self.bank
+            .router
+            .as_ref()
+            .ok_or_else(|| cfg_err("no router"))
     }
 
     /// Every (prefix, VarStore) of the snapshot.
@@ -679,9 +684,9 @@ impl Trainee {
             }
             tch::no_grad(|| -> Result<(), RouterError> {
                 for (k, v) in vars {
-                    let t = saved.get(&k).ok_or_else(|| {
-                        cfg_err(format!("{}: {p} lacks {k}", path.display()))
-                    })?;
+                    let t = saved
+                        .get(&k)
+                        .ok_or_else(|| cfg_err(format!("{}: {p} lacks {k}", path.display())))?;
                     let mut v = v;
                     v.copy_(t);
                 }
@@ -819,7 +824,9 @@ pub fn router_step(
     let targets = e2::targets(&loss, &time, cfg.e2.tau_s)?;
     let (cur, prev) = data.router_frames(items);
     let r = t.router()?;
-    let out = r.net.forward_frames(&r.net.resize(&cur), &r.net.resize(&prev));
+    let out = r
+        .net
+        .forward_frames(&r.net.resize(&cur), &r.net.resize(&prev));
     let choices = out.argmax();
     let l = e2::loss(&out.logits, &targets.index, cfg.e2.kl)?;
     t.router_sgd.zero_grad();
@@ -920,16 +927,17 @@ fn latency_table(
     let path = run_dir.join("latency.json");
     if resume && path.exists() {
         let v: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(&path).map_err(|e| cfg_err(format!("{}: {e}", path.display())))?,
+            &std::fs::read_to_string(&path)
+                .map_err(|e| cfg_err(format!("{}: {e}", path.display())))?,
         )
         .map_err(|e| cfg_err(format!("{}: {e}", path.display())))?;
         return bank
             .branches
             .iter()
             .map(|b| {
-                v["latency_s"][&b.name]
-                    .as_f64()
-                    .ok_or_else(|| cfg_err(format!("{}: no latency for {}", path.display(), b.name)))
+                v["latency_s"][&b.name].as_f64().ok_or_else(|| {
+                    cfg_err(format!("{}: no latency for {}", path.display(), b.name))
+                })
             })
             .collect();
     }
@@ -956,8 +964,9 @@ fn latency_table(
         source.insert(b.name.clone(), serde_json::json!(from));
         out.push(s);
     }
-    let text = serde_json::to_string_pretty(&serde_json::json!({"latency_s": table, "source": source}))
-        .unwrap_or_default();
+    let text =
+        serde_json::to_string_pretty(&serde_json::json!({"latency_s": table, "source": source}))
+            .unwrap_or_default();
     dyronet_ckpt::write_atomic(&path, text.as_bytes()).map_err(|e| cfg_err(e.to_string()))?;
     Ok(out)
 }
@@ -969,8 +978,10 @@ pub fn export(t: &Trainee, run_dir: &Path) -> Result<(), RouterError> {
     let write = |name: &str, vars: Vec<(String, Tensor)>| -> Result<(), RouterError> {
         let mut vars = vars;
         vars.sort_by(|a, b| a.0.cmp(&b.0));
-        let raw: Vec<(String, dyronet_ckpt::RawTensor)> =
-            vars.iter().map(|(k, v)| (k.clone(), from_tensor(v))).collect();
+        let raw: Vec<(String, dyronet_ckpt::RawTensor)> = vars
+            .iter()
+            .map(|(k, v)| (k.clone(), from_tensor(v)))
+            .collect();
         dyronet_ckpt::write_safetensors(&run_dir.join(name), &raw, &meta)?;
         Ok(())
     };
@@ -1051,7 +1062,8 @@ pub fn train(
             run_dir.display()
         )));
     }
-    dyronet_ckpt::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes()).map_err(io)?;
+    dyronet_ckpt::write_atomic(&run_dir.join("config.toml"), cfg.to_toml().as_bytes())
+        .map_err(io)?;
     if cfg.train.threads > 0 {
         tch::set_num_threads(cfg.train.threads as i32);
     }
@@ -1077,7 +1089,8 @@ pub fn train(
     ));
     let latency = latency_table(cfg, &t.bank, run_dir, resume, obs)?;
     let input = (cfg.data.input[0], cfg.data.input[1]);
-    let frames = FrameSet::load(&cfg.data.root, &cfg.data.train, input, |_, _| true).map_err(cfg_err)?;
+    let frames =
+        FrameSet::load(&cfg.data.root, &cfg.data.train, input, |_, _| true).map_err(cfg_err)?;
     let data = TrainData::new(&frames, &t.bank)?;
     let n = data.frames.len();
     let bs = cfg.train.batch_size;
@@ -1107,7 +1120,11 @@ pub fn train(
     let end = stop_after.map_or(cfg.train.phases.len(), |s| s.min(cfg.train.phases.len()));
     let mut selection = Vec::new();
     for (epoch, &phase) in cfg.train.phases.iter().enumerate().take(end).skip(start) {
-        let flip = if phase == Phase::Branch { cfg.data.flip_p } else { 0.0 };
+        let flip = if phase == Phase::Branch {
+            cfg.data.flip_p
+        } else {
+            0.0
+        };
         let plan = epoch_plan(n, cfg.train.seed, epoch as u64, true, flip);
         let mut sel = Selection::new(k);
         let mut target_sel = Selection::new(k);

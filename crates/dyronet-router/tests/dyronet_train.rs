@@ -23,6 +23,10 @@ fn fixture(rel: &str) -> PathBuf {
     p
 }
 
+/// libtorch's generator is global: tests that initialise models (fresh router, LoRA `lora_A`) run
+/// one at a time so that every run sees the generator its seed set.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 /// A fresh directory with the world, the bank and a config.
 fn setup(name: &str, extra: &str) -> (PathBuf, DyronetConfig) {
     tch::set_num_threads(1);
@@ -77,12 +81,20 @@ fn changed(a: &BTreeMap<String, Tensor>, vs: &tch::nn::VarStore) -> Vec<String> 
 
 #[test]
 fn router_step_changes_only_the_router() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let (_dir, cfg) = setup("router-step", "");
     let mut t = Trainee::new(&cfg).expect("trainee");
     let frames = FrameSet::load(&cfg.data.root, "train", (64, 96), |_, _| true).expect("frames");
     let data = TrainData::new(&frames, &t.bank).expect("data");
     let before_router = values(&t.bank.router.as_ref().expect("router").vs);
-    let before_branches: Vec<_> = t.bank.branches.iter().map(|b| values(&b.detector.vs)).collect();
+    let before_branches: Vec<_> = t
+        .bank
+        .branches
+        .iter()
+        .map(|b| values(&b.detector.vs))
+        .collect();
     let before_gate = values(&t.gate_vs);
     let items = [(3usize, false), (5, false)];
     let (loss, targets, choices) =
@@ -97,19 +109,31 @@ fn router_step_changes_only_the_router() {
         "every router tensor moves (conv and linear, weight and bias): {r:?}"
     );
     for (b, before) in t.bank.branches.iter().zip(&before_branches) {
-        assert!(changed(before, &b.detector.vs).is_empty(), "branch {} changed", b.name);
+        assert!(
+            changed(before, &b.detector.vs).is_empty(),
+            "branch {} changed",
+            b.name
+        );
     }
     assert!(changed(&before_gate, &t.gate_vs).is_empty());
 }
 
 #[test]
 fn branch_step_trains_only_the_routed_branch_adapters() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let (_dir, cfg) = setup("branch-step", "");
     let mut t = Trainee::new(&cfg).expect("trainee");
     let frames = FrameSet::load(&cfg.data.root, "train", (64, 96), |_, _| true).expect("frames");
     let data = TrainData::new(&frames, &t.bank).expect("data");
     let before_router = values(&t.bank.router.as_ref().expect("router").vs);
-    let before: Vec<_> = t.bank.branches.iter().map(|b| values(&b.detector.vs)).collect();
+    let before: Vec<_> = t
+        .bank
+        .branches
+        .iter()
+        .map(|b| values(&b.detector.vs))
+        .collect();
     let items = [(4usize, false), (6, true)];
     let (loss, choices) = branch_step(&mut t, &data, &items, &cfg).expect("branch step");
     assert!(loss.is_finite() && loss > 0.0);
@@ -119,7 +143,10 @@ fn branch_step_trains_only_the_routed_branch_adapters() {
         if choices.contains(&k) {
             assert!(!c.is_empty(), "routed branch {k} did not train");
             let base: Vec<&String> = c.iter().filter(|n| !n.contains("lora_")).collect();
-            assert!(base.is_empty(), "base weights of branch {k} changed: {base:?}");
+            assert!(
+                base.is_empty(),
+                "base weights of branch {k} changed: {base:?}"
+            );
             assert!(c.iter().any(|n| n.ends_with("lora_B")));
         } else {
             assert!(c.is_empty(), "branch {k} was not routed but changed: {c:?}");
@@ -157,6 +184,9 @@ fn metrics_without_time(dir: &Path) -> Vec<serde_json::Value> {
 
 #[test]
 fn resume_reproduces_the_metrics() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let (dir, cfg) = setup("resume", "phases = [\"router\", \"branch\", \"router\"]");
     let full = dir.join("full");
     train(&cfg, &full, false, None, &mut Quiet).expect("full run");
@@ -171,11 +201,16 @@ fn resume_reproduces_the_metrics() {
     assert_eq!(a, b);
     let sel: Vec<&serde_json::Value> = a.iter().filter(|v| v["kind"] == "selection").collect();
     assert_eq!(sel.len(), 3);
-    assert!(sel[0]["selection"]["by_motion_state"].as_object().is_some_and(|m| !m.is_empty()));
+    assert!(sel[0]["selection"]["by_motion_state"]
+        .as_object()
+        .is_some_and(|m| !m.is_empty()));
 }
 
 #[test]
 fn eval_runs_every_strategy_and_the_oracle_bounds_fixed_branches() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
     let (dir, cfg) = setup("eval", "phases = [\"router\", \"moe\"]");
     let run = dir.join("run");
     train(&cfg, &run, false, None, &mut Quiet).expect("run");
@@ -206,7 +241,11 @@ fn eval_runs_every_strategy_and_the_oracle_bounds_fixed_branches() {
             .iter()
             .filter_map(serde_json::Value::as_f64)
             .sum();
-        assert!((share - 1.0).abs() < 1e-9, "{}: shares sum to {share}", x.strategy);
+        assert!(
+            (share - 1.0).abs() < 1e-9,
+            "{}: shares sum to {share}",
+            x.strategy
+        );
     }
     assert_eq!(r.results[1].selection["share"][1].as_f64(), Some(1.0));
     // MoE pays for every branch.
