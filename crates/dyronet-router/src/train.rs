@@ -284,7 +284,8 @@ impl DyronetConfig {
                 t.tal
             ));
         }
-        if !(self.e2.tau_s > 0.0) || !(self.e2.fps > 0.0) {
+        let positive = |x: f64| x.is_finite() && x > 0.0;
+        if !positive(self.e2.tau_s) || !positive(self.e2.fps) {
             return Err("e2.tau_s and e2.fps must be positive".into());
         }
         if self.moe.gate_training != "mixture" {
@@ -293,7 +294,7 @@ impl DyronetConfig {
                 self.moe.gate_training
             ));
         }
-        if let Some((k, v)) = self.latency_s.iter().find(|(_, v)| !(**v > 0.0)) {
+        if let Some((k, v)) = self.latency_s.iter().find(|(_, v)| !positive(**v)) {
             return Err(format!("latency_s.{k} = {v}: must be positive seconds"));
         }
         Ok(())
