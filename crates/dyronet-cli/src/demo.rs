@@ -16,9 +16,26 @@ const RESULTS: &str = include_str!("../../../examples/stream_3seq/results.json")
 
 #[derive(Debug, Args)]
 pub struct DemoArgs {
-    /// Also write all three evaluations as JSON to this file.
+    /// Also write all three evaluations of the embedded example as JSON to this file.
     #[arg(long, value_name = "OUT.json")]
     pub json: Option<PathBuf>,
+    /// Output folder of the streaming comparison: the generated world, profile.json,
+    /// summary.txt / summary.json, sap.png, latency.png, choice_*.png and frames/.
+    #[arg(long, default_value = "runs/demo", value_name = "DIR")]
+    pub out: PathBuf,
+    /// Branch weights of the streaming comparison (a StreamYOLO checkpoint, run at two input
+    /// sizes). Default: the bundled examples/weights/streamyolo_nano_synth.safetensors.
+    #[arg(long, value_name = "CKPT")]
+    pub weights: Option<PathBuf>,
+    /// A tiny setting (2 sequences x 24 frames at 160x256, 3 latency runs) for tests.
+    #[arg(long)]
+    pub quick: bool,
+    /// Timed latency runs per branch (default 20, 3 with --quick).
+    #[arg(long)]
+    pub runs: Option<usize>,
+    /// Only the embedded-example evaluation (no world, no networks).
+    #[arg(long)]
+    pub no_stream: bool,
 }
 
 pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
@@ -80,6 +97,15 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
             "proxy_clean": summary_json(&s_proxy, &names),
         });
         write_json(out, &v)?;
+    }
+    if !a.no_stream {
+        println!("\n4. DyRoNet strategies under simulated streaming on a generated synthetic world");
+        crate::demo_stream::run(&crate::demo_stream::StreamDemo {
+            out: a.out.clone(),
+            weights: a.weights.clone(),
+            quick: a.quick,
+            runs: a.runs.unwrap_or(if a.quick { 3 } else { 20 }),
+        })?;
     }
     Ok(())
 }

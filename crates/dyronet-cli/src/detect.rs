@@ -90,7 +90,7 @@ pub struct DetectArgs {
     pub non_strict: bool,
 }
 
-fn parse_size(s: &str) -> anyhow::Result<(usize, usize)> {
+pub fn parse_size(s: &str) -> anyhow::Result<(usize, usize)> {
     let (h, w) = s
         .split_once('x')
         .with_context(|| format!("--size {s:?}: expected HxW, e.g. 600x960"))?;

@@ -1,14 +1,19 @@
 //! `dyronet`: DyRoNet streaming perception in one binary.
 
+mod bench;
 mod data;
 mod data_nuscenes;
 mod data_synth;
 mod demo;
+mod demo_stream;
 mod detect;
+mod live;
 mod eval;
 mod models;
+mod plot;
 mod report;
 mod stream;
+mod stream_run;
 mod train;
 mod router;
 
@@ -45,15 +50,20 @@ enum Command {
     /// Checkpoint tools.
     #[command(subcommand)]
     Weights(models::WeightsCommand),
-    /// Streaming runs: simulate one from cached per-frame detections of every branch.
+    /// Streaming runs: simulate one from cached per-frame detections of every branch, or run a bank
+    /// live on a split (simulated clock with measured latencies, or real time).
     #[command(subcommand)]
     Stream(stream::StreamCommand),
     /// DyRoNet model banks: K branches (any family and scale, optionally LoRA) and the speed
     /// router. Run a bank on frames with `dyronet detect --bank BANK.toml`.
     #[command(subcommand)]
     Router(router::RouterCommand),
+    /// Benchmarks: per-branch latency profiles of a bank on this machine.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
     /// Run the embedded example end to end (no files needed): sAP of a 3-sequence streaming run,
-    /// the offline AP of the same outputs and the next-frame proxy.
+    /// the offline AP of the same outputs and the next-frame proxy; then every DyRoNet strategy
+    /// under simulated streaming on a generated synthetic world with the bundled weights.
     Demo(demo::DemoArgs),
 }
 
@@ -82,6 +92,7 @@ fn main() -> std::process::ExitCode {
         Command::Stream(c) => stream::run(c),
         Command::Train(c) => train::run(&c),
         Command::Router(c) => router::run(&c),
+        Command::Bench(c) => bench::run(&c),
     };
     match res {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -41,6 +41,14 @@ pub enum StreamCommand {
     /// completion time. The output file is what `dyronet eval stream` scores.
     #[command(after_long_help = EXAMPLES)]
     Simulate(SimulateArgs),
+    /// Run a bank live on an Argoverse-HD split: the scheduler picks the frames, the strategy
+    /// picks a branch per frame, and only that branch runs on that frame (with the true previous
+    /// frames as history). On the simulated clock the time a frame takes is drawn from a latency
+    /// profile (`dyronet bench latency`), so the run is reproducible and matches
+    /// `stream simulate` on the same detections; on the real-time clock each sequence is
+    /// preloaded and played at --fps while the detector takes the latest frame.
+    #[command(after_long_help = crate::stream_run::RUN_EXAMPLES)]
+    Run(crate::stream_run::RunArgs),
 }
 
 #[derive(Debug, Args)]
@@ -113,6 +121,7 @@ pub struct SimulateArgs {
 pub fn run(cmd: StreamCommand) -> anyhow::Result<()> {
     match cmd {
         StreamCommand::Simulate(a) => simulate_cmd(&a),
+        StreamCommand::Run(a) => crate::stream_run::run(&a),
     }
 }
 

@@ -45,7 +45,7 @@ const GT: &str = r#"{"images": [{"id": 1, "width": 100, "height": 100}, {"id": 2
 
 #[test]
 fn demo_runs_on_the_embedded_example() {
-    let o = dyronet(&["demo"]);
+    let o = dyronet(&["demo", "--no-stream"]);
     assert!(o.status.success(), "{}", stderr(&o));
     let s = stdout(&o);
     // The streaming case is the fixture case_3seq_30fps: sAP 0.1930 per pycocotools/sAP toolkit.

@@ -31,7 +31,7 @@ pub use policy::{
 pub use runtime::{RuntimeModel, RuntimeSampler, RuntimeSource};
 pub use schedule::Schedule;
 pub use sim::{
-    run_realtime, simulate, Branch, Outcome, RealtimeOptions, SequenceTrace, SimOptions,
+    run_realtime, simulate, simulate_with, Branch, OutputSource, Outcome, RealtimeOptions, SequenceTrace, SimOptions,
     Simulation, Step, Timed,
 };
 

@@ -6,7 +6,7 @@
 //! runtime and emits the branch's cached detections of the input frame. The result is the
 //! streaming results file that `dyronet_eval::stream` scores, plus a per-frame trace.
 
-use dyronet_data::{CocoGt, SequenceOutputs, StreamResults};
+use dyronet_data::{CocoGt, SequenceOutputs, StreamOutput, StreamResults};
 use serde::Serialize;
 
 use crate::cache::DetectionCache;
@@ -139,9 +139,38 @@ fn check_options(opts: &SimOptions) -> Result<(), StreamError> {
     Ok(())
 }
 
+/// Where the output of a processed frame comes from: the cached detections of the chosen branch
+/// ([`simulate`]) or a detector run on demand ([`simulate_with`]: `dyronet stream run`).
+pub trait OutputSource {
+    /// The output of `branch` on frame `frame` (image `image_id`) of sequence `sequence_index`.
+    /// Called once per emitted output, in frame order within a sequence, sequences in order.
+    fn output(
+        &mut self,
+        branch: usize,
+        sequence_index: usize,
+        frame: usize,
+        image_id: i64,
+    ) -> Result<StreamOutput, StreamError>;
+}
+
+/// The cached detections of every branch.
+struct CacheSource<'a>(&'a [Branch]);
+
+impl OutputSource for CacheSource<'_> {
+    fn output(
+        &mut self,
+        branch: usize,
+        _sequence_index: usize,
+        _frame: usize,
+        image_id: i64,
+    ) -> Result<StreamOutput, StreamError> {
+        Ok(self.0[branch].detections.output(image_id))
+    }
+}
+
 /// Mutable state shared by the sequences of one simulation.
 struct Run<'a> {
-    branches: &'a [Branch],
+    n_branches: usize,
     names: Vec<String>,
     means: Vec<f64>,
     samplers: Vec<RuntimeSampler>,
@@ -179,13 +208,12 @@ impl Run<'_> {
             branches: &self.names,
         };
         let b = self.policy.choose(&ctx)?;
-        if b >= self.branches.len() {
+        if b >= self.n_branches {
             return Err(StreamError::Policy {
                 policy: self.policy.name(),
                 message: format!(
                     "chose branch {b} for sequence \"{}\" frame {k}, but there are only {} branches",
-                    c.seq,
-                    self.branches.len()
+                    c.seq, self.n_branches
                 ),
             });
         }
@@ -318,20 +346,52 @@ pub fn simulate(
     features: &dyn FrameFeatures,
     opts: &SimOptions,
 ) -> Result<Simulation, StreamError> {
+    let names: Vec<String> = branches.iter().map(|b| b.name.clone()).collect();
+    let runtimes: Vec<RuntimeModel> = branches.iter().map(|b| b.runtime.clone()).collect();
+    simulate_with(
+        gt,
+        &names,
+        &runtimes,
+        policy,
+        features,
+        &mut CacheSource(branches),
+        opts,
+    )
+}
+
+/// [`simulate`] with the outputs taken from `source` (a detector run on demand on exactly the
+/// frames the schedule processes) instead of cached detections. `names` and `runtimes` are per
+/// branch. The schedule, clock and runtime draws are those of [`simulate`].
+pub fn simulate_with(
+    gt: &CocoGt,
+    names: &[String],
+    runtimes: &[RuntimeModel],
+    policy: &mut dyn Policy,
+    features: &dyn FrameFeatures,
+    source: &mut dyn OutputSource,
+    opts: &SimOptions,
+) -> Result<Simulation, StreamError> {
     check_options(opts)?;
-    if branches.is_empty() {
+    if names.is_empty() {
         return Err(StreamError::invalid("no branches to simulate"));
     }
-    for b in branches {
-        b.runtime.validate(&b.name)?;
+    if names.len() != runtimes.len() {
+        return Err(StreamError::invalid(format!(
+            "{} branch names but {} runtime models",
+            names.len(),
+            runtimes.len()
+        )));
+    }
+    for (n, r) in names.iter().zip(runtimes) {
+        r.validate(n)?;
     }
     let frames = gt.frames_by_sequence("annotations")?;
     let seqs = gt.sequences.clone().unwrap_or_default();
     let mut run = Run {
-        branches,
-        names: branches.iter().map(|b| b.name.clone()).collect(),
-        means: branches.iter().map(|b| b.runtime.mean_s()).collect(),
-        samplers: branches.iter().map(|b| b.runtime.sampler()).collect(),
+        n_branches: names.len(),
+        names: names.to_vec(),
+        means: runtimes.iter().map(RuntimeModel::mean_s).collect(),
+        samplers: runtimes.iter().map(RuntimeModel::sampler).collect(),
         policy,
         features,
         fps: opts.fps,
@@ -354,20 +414,23 @@ pub fn simulate(
             } => run.single_gpu(&c, det_stride, dynamic)?,
             Schedule::InfiniteGpu => run.infinite_gpu(&c)?,
         };
-        let mut emitted: Vec<&Step> = steps
-            .iter()
-            .filter(|s| s.outcome == Outcome::Emitted)
-            .collect();
+        // Outputs in frame order (the order a live detector computes them).
+        let mut emitted: Vec<(&Step, StreamOutput)> = Vec::new();
+        for s in steps.iter().filter(|s| s.outcome == Outcome::Emitted) {
+            let o = source.output(s.branch, sid, s.frame, image_ids[s.frame])?;
+            emitted.push((s, o));
+        }
         // Stable: equal finishing times keep frame order (upstream's argsort is unstable).
-        emitted.sort_by(|a, b| a.finish_s.partial_cmp(&b.finish_s).expect("finite times"));
+        emitted.sort_by(|a, b| {
+            a.0.finish_s
+                .partial_cmp(&b.0.finish_s)
+                .expect("finite times")
+        });
         let out = SequenceOutputs {
-            timestamps: emitted.iter().filter_map(|s| s.finish_s).collect(),
-            input_fidx: emitted.iter().map(|s| s.frame as i64).collect(),
-            runtime: Some(emitted.iter().filter_map(|s| s.runtime_s).collect()),
-            results: emitted
-                .iter()
-                .map(|s| branches[s.branch].detections.output(image_ids[s.frame]))
-                .collect(),
+            timestamps: emitted.iter().filter_map(|s| s.0.finish_s).collect(),
+            input_fidx: emitted.iter().map(|s| s.0.frame as i64).collect(),
+            runtime: Some(emitted.iter().filter_map(|s| s.0.runtime_s).collect()),
+            results: emitted.into_iter().map(|s| s.1).collect(),
         };
         results.insert(seq.clone(), out);
         traces.push(SequenceTrace {
@@ -632,6 +695,55 @@ mod tests {
             o.input_fidx.len()
         );
         assert!(s.outputs_per_branch().iter().all(|&n| n > 0));
+    }
+
+    #[test]
+    fn on_demand_source_is_asked_for_exactly_the_emitted_frames() {
+        // A source that records its calls and answers with the frame index as the score.
+        struct Rec(Vec<(usize, usize, usize)>);
+        impl OutputSource for Rec {
+            fn output(
+                &mut self,
+                b: usize,
+                sid: usize,
+                k: usize,
+                _id: i64,
+            ) -> Result<StreamOutput, StreamError> {
+                self.0.push((b, sid, k));
+                Ok(StreamOutput {
+                    bboxes_ltrb: vec![[0.0, 0.0, 1.0, 1.0]],
+                    scores: vec![k as f64],
+                    labels: vec![b as i64],
+                })
+            }
+        }
+        let g = gt(&[20, 9]);
+        let names = vec!["fast".to_string(), "slow".to_string()];
+        let rts = vec![RuntimeModel::constant(0.02), RuntimeModel::constant(0.07)];
+        let mut p = FnPolicy::new("alt", |c: &FrameContext<'_>| c.frame % 2);
+        let mut src = Rec(Vec::new());
+        let s = simulate_with(&g, &names, &rts, &mut p, &NoFeatures, &mut src, &SimOptions::default())
+            .expect("sim");
+        let want: Vec<(usize, usize, usize)> = s
+            .traces
+            .iter()
+            .enumerate()
+            .flat_map(|(sid, t)| {
+                t.steps
+                    .iter()
+                    .filter(|st| st.outcome == Outcome::Emitted)
+                    .map(move |st| (st.branch, sid, st.frame))
+            })
+            .collect();
+        assert_eq!(src.0, want);
+        assert!(src.0.iter().any(|c| c.0 == 1) && src.0.iter().any(|c| c.0 == 0));
+        for (seq, o) in &s.results {
+            let scores: Vec<f64> = o.results.iter().map(|r| r.scores[0]).collect();
+            let fidx: Vec<f64> = o.input_fidx.iter().map(|&k| k as f64).collect();
+            assert_eq!(scores, fidx, "{seq}: each output is the source's answer for its frame");
+        }
+        // Mismatched names and runtimes are an error.
+        assert!(simulate_with(&g, &names, &rts[..1], &mut FixedPolicy(0), &NoFeatures, &mut src, &SimOptions::default()).is_err());
     }
 
     #[test]

@@ -1,0 +1,396 @@
+//! The streaming part of `dyronet demo`: a small synthetic world generated on the fly, the bundled
+//! StreamYOLO-nano weights as two branches (two input sizes), latency profiles measured on this
+//! machine, and every strategy under simulated streaming, scored with the true sAP protocol.
+
+use std::cell::RefCell;
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+use std::rc::Rc;
+use std::time::Instant;
+
+use anyhow::Context;
+use dyronet_data::synth::{self, SynthConfig};
+use dyronet_data::{CocoGt, StreamOutput};
+use dyronet_detectors::zoo::Detector;
+use dyronet_eval::stream::StreamOptions;
+use dyronet_stream::{
+    simulate_with, NoFeatures, OutputSource, Outcome, Schedule, SimOptions, StreamError,
+};
+use serde_json::{json, Value};
+use tch::Device;
+
+use crate::bench::profile;
+use crate::eval::stream_eval;
+use crate::live::{strategy, Frames, LiveBranch, LiveSource, Loader};
+use crate::plot;
+use crate::report::write_json;
+use crate::stream_run::runtimes_from_profile;
+
+/// The bundled weights (repository-relative; the build's copy is the fallback).
+pub const BUNDLED_WEIGHTS: &str = "examples/weights/streamyolo_nano_synth.safetensors";
+
+/// Settings of the streaming comparison.
+#[derive(Debug, Clone)]
+pub struct StreamDemo {
+    pub out: PathBuf,
+    pub weights: Option<PathBuf>,
+    pub quick: bool,
+    pub runs: usize,
+}
+
+/// Memoised outputs: a strategy sweep runs each (branch, frame) once.
+struct Memo<'a> {
+    live: LiveSource<'a>,
+    memo: HashMap<(usize, usize, usize), StreamOutput>,
+    runs: usize,
+}
+
+impl OutputSource for Memo<'_> {
+    fn output(
+        &mut self,
+        branch: usize,
+        sid: usize,
+        frame: usize,
+        image_id: i64,
+    ) -> Result<StreamOutput, StreamError> {
+        if let Some(o) = self.memo.get(&(branch, sid, frame)) {
+            return Ok(o.clone());
+        }
+        let o = self.live.output(branch, sid, frame, image_id)?;
+        self.runs += 1;
+        self.memo.insert((branch, sid, frame), o.clone());
+        Ok(o)
+    }
+}
+
+fn weights_path(w: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
+    if let Some(p) = w {
+        anyhow::ensure!(p.is_file(), "--weights {}: no such file", p.display());
+        return Ok(p.clone());
+    }
+    let here = PathBuf::from(BUNDLED_WEIGHTS);
+    if here.is_file() {
+        return Ok(here);
+    }
+    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(BUNDLED_WEIGHTS);
+    anyhow::ensure!(
+        built.is_file(),
+        "the bundled weights {BUNDLED_WEIGHTS} are missing (run from the repository root, or give --weights)"
+    );
+    Ok(built)
+}
+
+pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
+    let t0 = Instant::now();
+    tch::set_num_threads(1);
+    std::fs::create_dir_all(&d.out).with_context(|| format!("cannot create {}", d.out.display()))?;
+    // 1. The world.
+    let (seqs, frames, h, w) = if d.quick { (2, 24, 160, 256) } else { (4, 120, 320, 512) };
+    let cfg = SynthConfig {
+        sequences: seqs,
+        frames,
+        width: w,
+        height: h,
+        seed: 2026,
+        split_ratio: 0.0,
+        jpeg_quality: 88,
+    };
+    let root = d.out.join("world");
+    let s = synth::generate(&cfg, &root, true, &|_: synth::Progress| {})
+        .with_context(|| format!("generating the synthetic world in {}", root.display()))?;
+    eprintln!(
+        "demo: synthetic world: {} frames at {h}x{w} (seed {}), {} val sequences, in {:.1} s",
+        s.frames,
+        cfg.seed,
+        cfg.sequences - cfg.train_count(),
+        t0.elapsed().as_secs_f64()
+    );
+    let ann = synth::annotation_path(&root, "val");
+    let gt = CocoGt::read(&ann)?;
+    // 2. The branches: the bundled nano at two input sizes.
+    let wp = weights_path(&d.weights)?;
+    let ck = dyronet_ckpt::read(&wp)?;
+    let (det, _) = Detector::from_checkpoint(&ck, true, Device::Cpu)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", wp.display()))?;
+    let sizes = if d.quick {
+        [(96, 160), (160, 256)]
+    } else {
+        [(192, 320), (320, 512)]
+    };
+    let names: Vec<String> = sizes
+        .iter()
+        .map(|(bh, bw)| format!("nano-{bh}x{bw}"))
+        .collect();
+    eprintln!("demo: branches {} from {}", names.join(", "), wp.display());
+    // 3. Latency profile on this machine.
+    let bl: Vec<(&str, &Detector, (usize, usize))> = names
+        .iter()
+        .zip(sizes)
+        .map(|(n, s)| (n.as_str(), &det, s))
+        .collect();
+    let prof = profile(&bl, None, d.runs, 2, 1, 0.01)?;
+    write_json(&d.out.join("profile.json"), &prof)?;
+    // 4. Every strategy under simulated streaming.
+    let frames_t = Frames::of(&gt, &ann, &root)?;
+    let loader = Rc::new(RefCell::new(Loader::new(frames_t)));
+    let mut memo = Memo {
+        live: LiveSource {
+            loader: loader.clone(),
+            branches: names
+                .iter()
+                .zip(sizes)
+                .map(|(n, s)| LiveBranch {
+                    name: n.clone(),
+                    det: &det,
+                    size: s,
+                })
+                .collect(),
+            conf: 0.01,
+            nms: 0.65,
+            log: Vec::new(),
+            keep_log: false,
+        },
+        memo: HashMap::new(),
+        runs: 0,
+    };
+    // Equal parameter counts: mean-diff's "largest" is the last (full-size) branch.
+    let params = vec![1i64; names.len()];
+    let mut strategies: Vec<String> = (0..names.len()).map(|i| format!("fixed:{i}")).collect();
+    strategies.extend(["random".to_string(), "mean-diff".to_string()]);
+    let motion: HashMap<i64, String> = gt
+        .images
+        .iter()
+        .map(|im| {
+            let m = im.extra.get("motion_state").and_then(Value::as_str).unwrap_or("?");
+            (im.id, m.to_string())
+        })
+        .collect();
+    let speed: HashMap<i64, f64> = gt
+        .images
+        .iter()
+        .map(|im| (im.id, im.extra.get("ego_speed_mps").and_then(Value::as_f64).unwrap_or(f64::NAN)))
+        .collect();
+    let seq_ids: Vec<Vec<i64>> = loader
+        .borrow()
+        .frames
+        .seqs
+        .iter()
+        .map(|s| s.iter().map(|f| f.0).collect())
+        .collect();
+    let mut rows = Vec::new();
+    let mut sims = BTreeMap::new();
+    for st in &strategies {
+        let label = match st.strip_prefix("fixed:").and_then(|k| k.parse::<usize>().ok()) {
+            Some(i) => format!("fixed:{}", names[i]),
+            None => st.clone(),
+        };
+        let mut pol = strategy(st, &names, &params, None, &loader, sizes[1])?;
+        let runtimes = runtimes_from_profile(&prof, "profile", &names, st == "mean-diff", 0)?;
+        let sim = simulate_with(
+            &gt,
+            &names,
+            &runtimes,
+            pol.as_mut(),
+            &NoFeatures,
+            &mut memo,
+            &SimOptions {
+                fps: 30.0,
+                schedule: Schedule::latest(),
+            },
+        )?;
+        let ev = stream_eval(&gt, &sim.results, &StreamOptions::default(), &label)?;
+        let per = sim.outputs_per_branch();
+        let n = sim.outputs().max(1) as f64;
+        // Shares per motion state.
+        let mut by_state: BTreeMap<String, Vec<usize>> = BTreeMap::new();
+        for (tr, ids) in sim.traces.iter().zip(&seq_ids) {
+            for s in tr.steps.iter().filter(|s| s.outcome == Outcome::Emitted) {
+                let m = motion.get(&ids[s.frame]).cloned().unwrap_or_default();
+                by_state.entry(m).or_insert_with(|| vec![0; names.len()])[s.branch] += 1;
+            }
+        }
+        let st_json: serde_json::Map<String, Value> = by_state
+            .iter()
+            .map(|(m, c)| {
+                let t = c.iter().sum::<usize>().max(1) as f64;
+                (m.clone(), json!(c.iter().map(|&x| x as f64 / t).collect::<Vec<_>>()))
+            })
+            .collect();
+        let s = &ev.summary.stats;
+        rows.push(json!({
+            "strategy": label.clone(),
+            "sap": s[0], "sap50": s[1], "sap75": s[2], "saps": s[3], "sapm": s[4], "sapl": s[5],
+            "mean_latency_ms": sim.mean_runtime_s().map(|r| r * 1e3),
+            "outputs": sim.outputs(),
+            "shares": per.iter().map(|&x| x as f64 / n).collect::<Vec<_>>(),
+            "shares_by_motion_state": st_json,
+        }));
+        eprintln!(
+            "demo: {label:<22} sAP {:.4}  mean latency {:.1} ms  ({:.0} s so far, {} network runs)",
+            s[0],
+            sim.mean_runtime_s().unwrap_or(f64::NAN) * 1e3,
+            t0.elapsed().as_secs_f64(),
+            memo.runs
+        );
+        sims.insert(label, sim);
+    }
+    // 5. Table, JSON, plots, frames.
+    let mut txt = String::new();
+    txt += &format!(
+        "Streaming comparison on a synthetic world ({} val sequences x {frames} frames at {h}x{w}, 30 fps),\n",
+        cfg.sequences - cfg.train_count()
+    );
+    txt += &format!(
+        "simulated clock with latencies measured here (1 libtorch thread), scheduler latest, eta 0.\nBranches: {}.\n\n",
+        names.join(", ")
+    );
+    txt += &format!(
+        "{:<22} {:>8} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}  {}\n",
+        "strategy", "lat ms", "sAP", "sAP50", "sAP75", "sAPs", "sAPm", "sAPl", "share per branch"
+    );
+    for r in &rows {
+        let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
+        let shares: Vec<String> = r["shares"]
+            .as_array()
+            .map(|a| a.iter().map(|x| format!("{:.0}%", x.as_f64().unwrap_or(0.0) * 100.0)).collect())
+            .unwrap_or_default();
+        txt += &format!(
+            "{:<22} {:>8.1} {:>7.4} {:>7.4} {:>7.4} {:>7.4} {:>7.4} {:>7.4}  {}\n",
+            r["strategy"].as_str().unwrap_or(""),
+            f("mean_latency_ms"),
+            f("sap"),
+            f("sap50"),
+            f("sap75"),
+            f("saps"),
+            f("sapm"),
+            f("sapl"),
+            shares.join(" / ")
+        );
+    }
+    txt += "\nShare of the full-size branch per motion state:\n";
+    for r in &rows {
+        let by: Vec<String> = r["shares_by_motion_state"]
+            .as_object()
+            .map(|m| {
+                m.iter()
+                    .map(|(k, v)| format!("{k} {:.0}%", v[names.len() - 1].as_f64().unwrap_or(0.0) * 100.0))
+                    .collect()
+            })
+            .unwrap_or_default();
+        txt += &format!("  {:<22} {}\n", r["strategy"].as_str().unwrap_or(""), by.join(", "));
+    }
+    std::fs::write(d.out.join("summary.txt"), &txt)
+        .with_context(|| format!("cannot write {}", d.out.join("summary.txt").display()))?;
+    let labels: Vec<String> = rows.iter().map(|r| r["strategy"].as_str().unwrap_or("").to_uppercase()).collect();
+    let saps: Vec<f64> = rows.iter().map(|r| r["sap"].as_f64().unwrap_or(0.0)).collect();
+    plot::bar_chart("SAP PER STRATEGY (SIMULATED STREAMING)", &labels, &saps, &d.out.join("sap.png"))?;
+    let series: Vec<(String, Vec<f64>)> = names
+        .iter()
+        .map(|n| {
+            let v: Vec<f64> = prof["branches"][n]["samples_s"]
+                .as_array()
+                .map(|a| a.iter().filter_map(Value::as_f64).map(|x| x * 1e3).collect())
+                .unwrap_or_default();
+            (n.to_uppercase(), v)
+        })
+        .collect();
+    plot::histograms("FORWARD LATENCY PER BRANCH", &series, &d.out.join("latency.png"))?;
+    let seq_names = gt.sequences.clone().unwrap_or_default();
+    for st in ["mean-diff", "random"] {
+        let Some(sim) = sims.get(st) else { continue };
+        let tl: Vec<plot::TimelineRow> = sim
+            .traces
+            .iter()
+            .zip(&seq_ids)
+            .enumerate()
+            .map(|(i, (tr, ids))| plot::TimelineRow {
+                label: format!("SEQ {i}"),
+                motion: ids.iter().map(|id| motion.get(id).cloned().unwrap_or_default()).collect(),
+                chosen: tr
+                    .steps
+                    .iter()
+                    .filter(|s| s.outcome == Outcome::Emitted)
+                    .map(|s| (s.frame, s.branch))
+                    .collect(),
+            })
+            .collect();
+        let up: Vec<String> = names.iter().map(|n| n.to_uppercase()).collect();
+        plot::timeline(
+            &format!("BRANCH CHOICE OVER TIME: {}", st.to_uppercase()),
+            &up,
+            &tl,
+            &d.out.join(format!("choice_{st}.png")),
+        )?;
+    }
+    // Annotated frames: a few outputs of the mean-diff run.
+    let fdir = d.out.join("frames");
+    std::fs::create_dir_all(&fdir).with_context(|| format!("cannot create {}", fdir.display()))?;
+    let mut written = Vec::new();
+    if let Some(sim) = sims.get("mean-diff") {
+        let tr = &sim.traces[0];
+        let em: Vec<_> = tr.steps.iter().filter(|s| s.outcome == Outcome::Emitted).collect();
+        for j in 0..4usize.min(em.len()) {
+            let s = em[j * em.len() / 4.min(em.len())];
+            let id = seq_ids[0][s.frame];
+            let o = memo.output(s.branch, 0, s.frame, id)?;
+            let path = loader.borrow().frames.seqs[0][s.frame].1.clone();
+            let p = fdir.join(format!("seq0_frame{:03}.png", s.frame));
+            annotate(
+                &path,
+                &o,
+                &format!(
+                    "{} F{} {} EGO {:.1} M/S {}",
+                    seq_names.first().map(|x| &x[..x.len().min(8)]).unwrap_or(""),
+                    s.frame,
+                    names[s.branch],
+                    speed.get(&id).copied().unwrap_or(f64::NAN),
+                    motion.get(&id).map(String::as_str).unwrap_or("")
+                ),
+                &p,
+            )?;
+            written.push(p.display().to_string());
+        }
+    }
+    let summary = json!({
+        "world": {"sequences": cfg.sequences, "val_sequences": cfg.sequences - cfg.train_count(), "frames": frames, "size": [h, w], "seed": cfg.seed},
+        "weights": wp.display().to_string(),
+        "branches": names,
+        "scheduler": "latest",
+        "clock": "simulated",
+        "strategies": rows,
+        "profile": "profile.json",
+        "frames": written,
+        "seconds": t0.elapsed().as_secs_f64(),
+    });
+    write_json(&d.out.join("summary.json"), &summary)?;
+    println!("\n{txt}");
+    println!(
+        "wrote {}/summary.{{txt,json}}, sap.png, latency.png, choice_*.png, frames/, profile.json ({:.0} s)",
+        d.out.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(summary)
+}
+
+fn annotate(path: &Path, o: &StreamOutput, text: &str, out: &Path) -> anyhow::Result<()> {
+    use dyronet_data::synth::{font, preview::class_colour, raster::Canvas};
+    let img = dyronet_data::preprocess::decode_file(path)?;
+    let mut cv = Canvas::new(img.width, img.height);
+    for (px, bgr) in cv.rgb.chunks_exact_mut(3).zip(img.data.chunks_exact(3)) {
+        px.copy_from_slice(&[bgr[2], bgr[1], bgr[0]]);
+    }
+    for ((b, &s), &l) in o.bboxes_ltrb.iter().zip(&o.scores).zip(&o.labels) {
+        if s < 0.3 {
+            continue;
+        }
+        let cl = |v: f64, hi: usize| v.round().clamp(-1.0, hi as f64) as i64;
+        let (x0, y0, x1, y1) = (cl(b[0], img.width), cl(b[1], img.height), cl(b[2], img.width), cl(b[3], img.height));
+        if x1 <= x0 || y1 <= y0 {
+            continue;
+        }
+        cv.outline(x0, y0, x1, y1, 1, class_colour(l));
+    }
+    cv.fill_rect(0.0, 0.0, img.width as f32, 12.0, [0, 0, 0], 0);
+    font::draw_text(&mut cv, 2, 3, text, 1, [255, 255, 255]);
+    plot::save_png(&cv, out)
+}

@@ -1,0 +1,250 @@
+//! `dyronet bench latency`, `dyronet stream run` (simulated and real-time clocks) and the
+//! streaming demo, on a tiny synthetic world and a bank of two fixture nano models.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use dyronet_data::fixtures;
+use serde_json::Value;
+
+fn dyronet(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dyronet"))
+        .args(args)
+        .env("COLUMNS", "100")
+        .output()
+        .expect("run dyronet")
+}
+
+fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+fn ok(args: &[&str]) -> Output {
+    let o = dyronet(args);
+    assert!(o.status.success(), "dyronet {args:?}:\n{}", stderr(&o));
+    o
+}
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dyronet-run-test-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&d).expect("tmp");
+    d
+}
+
+fn read_json(p: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
+}
+
+fn s(p: &Path) -> &str {
+    p.to_str().expect("utf8")
+}
+
+/// A world of `seqs` val sequences (plus one train) × `frames` at 64×96, and a bank of two
+/// fixture StreamYOLO-nano branches ("a", "b") with the fixture router.
+fn setup(name: &str, seqs: usize, frames: usize) -> (PathBuf, PathBuf, PathBuf) {
+    let dir = tmpdir(name);
+    let root = dir.join("world");
+    ok(&[
+        "data", "synth", "--out", s(&root), "--sequences", &(seqs + 1).to_string(), "--frames",
+        &frames.to_string(), "--size", "64x96", "--split-ratio", "0", "--force",
+    ]);
+    let w = fixtures::root().join("streamyolo_nano/streamyolo_nano.safetensors");
+    let r = fixtures::root().join("router/speed_detector_k2.safetensors");
+    assert!(w.is_file(), "fixture {} is missing", w.display());
+    assert!(r.is_file(), "fixture {} is missing", r.display());
+    let bank = dir.join("bank.toml");
+    std::fs::write(
+        &bank,
+        format!(
+            "[router]\nweights = {r:?}\n\n[[branch]]\nname = \"a\"\nfamily = \"streamyolo\"\nscale = \"nano\"\nweights = {w:?}\n\n[[branch]]\nname = \"b\"\nfamily = \"streamyolo\"\nscale = \"nano\"\nweights = {w:?}\n"
+        ),
+    )
+    .expect("bank");
+    (dir, root, bank)
+}
+
+#[test]
+fn bench_latency_writes_a_valid_profile() {
+    let (dir, _root, bank) = setup("bench", 1, 2);
+    let out = dir.join("profile.json");
+    let o = ok(&[
+        "bench", "latency", "--bank", s(&bank), "--size", "64x96", "--runs", "4", "--warmup",
+        "1", "--out", s(&out),
+    ]);
+    assert!(stderr(&o).contains("forward (streaming, 64x96)"), "{}", stderr(&o));
+    let p = read_json(&out);
+    for name in ["a", "b"] {
+        let e = &p["branches"][name];
+        let v: Vec<f64> = e["samples_s"]
+            .as_array()
+            .expect("samples")
+            .iter()
+            .map(|x| x.as_f64().expect("number"))
+            .collect();
+        assert_eq!(v.len(), 4, "{name}: one sample per run");
+        assert!(v.iter().all(|&x| x > 0.0 && x < 10.0), "{name}: {v:?}");
+        let (lo, hi) = (
+            v.iter().copied().fold(f64::INFINITY, f64::min),
+            v.iter().copied().fold(0.0, f64::max),
+        );
+        let med = e["median_s"].as_f64().expect("median");
+        let p90 = e["p90_s"].as_f64().expect("p90");
+        assert!(lo <= med && med <= p90 && p90 <= hi, "{name}: {lo} {med} {p90} {hi}");
+        assert_eq!(e["mode"], "streaming");
+    }
+    assert_eq!(p["router"]["rule"], "router");
+    assert!(p["router"]["median_s"].as_f64().expect("router") > 0.0);
+    assert!(p["postprocess"]["samples_s"].as_array().expect("post").len() == 8);
+    assert_eq!(p["threads"], 1);
+    assert_eq!(p["size"], serde_json::json!([64, 96]));
+    // `stream simulate` reads it as a runtime profile.
+    let ann = dir.join("world/Argoverse-HD/annotations/val.json");
+    let dets = dir.join("empty.json");
+    std::fs::write(&dets, "[]").expect("dets");
+    ok(&[
+        "stream", "simulate", "--annotations", s(&ann), "--dets", &format!("a={}", s(&dets)),
+        "--runtime", &format!("a={}", s(&out)), "--out", s(&dir.join("r.json")),
+    ]);
+}
+
+#[test]
+fn simulated_run_equals_simulate_on_cached_offline_detections() {
+    let (dir, root, bank) = setup("sim", 2, 12);
+    let ann = root.join("Argoverse-HD/annotations/val.json");
+    // Offline detections of branch a on every frame, through the dispatcher.
+    let dets = dir.join("dets_a.json");
+    ok(&[
+        "detect", "--bank", s(&bank), "--policy", "fixed:0", "--annotations", s(&ann), "--root",
+        s(&root), "--size", "64x96", "--out", s(&dets),
+    ]);
+    // An empirical profile (drawn with seeds 0 and 1, as both commands do).
+    let prof = dir.join("prof.json");
+    std::fs::write(
+        &prof,
+        r#"{"branches": {"a": {"samples_s": [0.05, 0.021, 0.09]}, "b": {"samples_s": [0.5]}}}"#,
+    )
+    .expect("profile");
+    let sim = dir.join("sim.json");
+    ok(&[
+        "stream", "simulate", "--annotations", s(&ann), "--dets", &format!("a={}", s(&dets)),
+        "--runtime", &format!("a={}", s(&prof)), "--out", s(&sim),
+    ]);
+    let live = dir.join("live.json");
+    ok(&[
+        "stream", "run", "--bank", s(&bank), "--root", s(&root), "--strategy", "fixed:0",
+        "--profile", s(&prof), "--size", "64x96", "--out", s(&live),
+    ]);
+    let (a, b) = (read_json(&sim), read_json(&live));
+    let (a, b) = (a.as_object().expect("obj"), b.as_object().expect("obj"));
+    assert_eq!(a.keys().collect::<Vec<_>>(), b.keys().collect::<Vec<_>>());
+    let mut outputs = 0;
+    for (seq, x) in a {
+        let y = &b[seq];
+        for k in ["timestamps", "input_fidx", "runtime"] {
+            assert_eq!(x[k], y[k], "{seq}: {k}");
+        }
+        let (xr, yr) = (x["results"].as_array().expect("r"), y["results"].as_array().expect("r"));
+        assert_eq!(xr.len(), yr.len());
+        outputs += xr.len();
+        for (i, (p, q)) in xr.iter().zip(yr).enumerate() {
+            assert_eq!(p["scores"], q["scores"], "{seq} output {i}");
+            assert_eq!(p["labels"], q["labels"], "{seq} output {i}");
+            let flat = |v: &Value| -> Vec<f64> {
+                v["bboxes"]
+                    .as_array()
+                    .or_else(|| v["bboxes_ltrb"].as_array())
+                    .expect("boxes")
+                    .iter()
+                    .flat_map(|b| b.as_array().expect("box").iter().map(|c| c.as_f64().expect("f")))
+                    .collect()
+            };
+            let (fp, fq) = (flat(p), flat(q));
+            assert_eq!(fp.len(), fq.len());
+            // COCO ltwh round trip of the cached list: equal up to the last bits.
+            for (u, v) in fp.iter().zip(&fq) {
+                assert!((u - v).abs() <= 1e-9 * u.abs().max(1.0), "{seq} output {i}: {u} vs {v}");
+            }
+        }
+    }
+    assert!(outputs > 4, "the run emitted outputs");
+    // Scored the same way.
+    let sap = |r: &Path| {
+        let j = dir.join("ev.json");
+        ok(&["eval", "stream", "--annotations", s(&ann), "--results", s(r), "--json", s(&j)]);
+        read_json(&j)
+    };
+    assert_eq!(sap(&sim)["stats"], sap(&live)["stats"]);
+    // The router strategy runs (the fixture router) and writes a trace with both branches legal.
+    let tr = dir.join("trace.json");
+    ok(&[
+        "stream", "run", "--bank", s(&bank), "--root", s(&root), "--strategy", "router",
+        "--runtime", "0.04", "--scheduler", "dynamic", "--size", "64x96", "--out",
+        s(&dir.join("router.json")), "--trace", s(&tr),
+    ]);
+    let t = read_json(&tr);
+    assert!(t["traces"][0]["steps"].as_array().is_some_and(|a| !a.is_empty()));
+}
+
+#[test]
+fn realtime_smoke() {
+    let (dir, root, bank) = setup("rt", 1, 30);
+    let ann = root.join("Argoverse-HD/annotations/val.json");
+    let out = dir.join("rt.json");
+    ok(&[
+        "stream", "run", "--bank", s(&bank), "--root", s(&root), "--strategy", "random:3",
+        "--clock", "realtime", "--size", "64x96", "--out", s(&out),
+    ]);
+    let v = read_json(&out);
+    let seqs = v.as_object().expect("obj");
+    assert_eq!(seqs.len(), 1);
+    let o = seqs.values().next().expect("seq");
+    let ts: Vec<f64> = o["timestamps"].as_array().expect("ts").iter().map(|x| x.as_f64().expect("f")).collect();
+    let k: Vec<i64> = o["input_fidx"].as_array().expect("k").iter().map(|x| x.as_i64().expect("i")).collect();
+    assert!(!ts.is_empty(), "at least the first frame completes within 30 frames (1 s)");
+    assert!(ts.windows(2).all(|w| w[0] < w[1]), "{ts:?}");
+    assert!(ts.iter().all(|&t| t > 0.0 && t < 1.0), "{ts:?}");
+    assert!(k.windows(2).all(|w| w[0] < w[1]) && k.iter().all(|&i| (0..30).contains(&i)), "{k:?}");
+    ok(&["eval", "stream", "--annotations", s(&ann), "--results", s(&out)]);
+    // infinite GPUs need the simulated clock
+    let o = dyronet(&[
+        "stream", "run", "--bank", s(&bank), "--root", s(&root), "--clock", "realtime",
+        "--scheduler", "infinite", "--out", s(&out),
+    ]);
+    assert!(!o.status.success() && stderr(&o).contains("--clock simulated"), "{}", stderr(&o));
+}
+
+#[test]
+fn quick_demo_writes_every_file() {
+    let dir = tmpdir("demo");
+    let out = dir.join("demo");
+    let o = ok(&["demo", "--quick", "--out", s(&out)]);
+    let text = String::from_utf8_lossy(&o.stdout).into_owned();
+    for f in [
+        "summary.txt",
+        "summary.json",
+        "profile.json",
+        "sap.png",
+        "latency.png",
+        "choice_mean-diff.png",
+        "choice_random.png",
+    ] {
+        let p = out.join(f);
+        assert!(p.is_file() && std::fs::metadata(&p).expect("meta").len() > 100, "{} missing", p.display());
+    }
+    let png = std::fs::read(out.join("sap.png")).expect("png");
+    assert_eq!(&png[1..4], b"PNG");
+    let frames = std::fs::read_dir(out.join("frames")).expect("frames").count();
+    assert!(frames >= 1, "annotated frames");
+    let sm = read_json(&out.join("summary.json"));
+    let rows = sm["strategies"].as_array().expect("rows");
+    let names: Vec<&str> = rows.iter().map(|r| r["strategy"].as_str().expect("name")).collect();
+    assert_eq!(names, ["fixed:nano-96x160", "fixed:nano-160x256", "random", "mean-diff"]);
+    for r in rows {
+        let sh: f64 = r["shares"].as_array().expect("shares").iter().map(|x| x.as_f64().expect("f")).sum();
+        assert!((sh - 1.0).abs() < 1e-9, "{r}");
+        assert!(r["sap"].as_f64().is_some_and(|x| (0.0..=1.0).contains(&x)) || r["sap"].as_f64() == Some(-1.0));
+    }
+    // Fixed strategies use one branch only.
+    assert_eq!(rows[0]["shares"], serde_json::json!([1.0, 0.0]));
+    assert!(text.contains("sAP50"), "{text}");
+}
