@@ -74,7 +74,11 @@ pub fn run(c: &BenchCommand) -> anyhow::Result<()> {
                 .collect();
             let p = profile(&dets, Some(&bank), a.runs, a.warmup, a.threads, a.conf)?;
             write_json(&a.out, &p)?;
-            eprintln!("wrote the latency profile of {} to {}", names.join(", "), a.out.display());
+            eprintln!(
+                "wrote the latency profile of {} to {}",
+                names.join(", "),
+                a.out.display()
+            );
             Ok(())
         }
     }
@@ -154,8 +158,7 @@ pub fn profile(
         let decoded = det.detect(&x, &past).get(0);
         let nc = det.spec.num_classes as usize;
         let post = time_it(runs, warmup, || {
-            let pred: Vec<f32> =
-                Vec::<f32>::try_from(decoded.flatten(0, -1)).unwrap_or_default();
+            let pred: Vec<f32> = Vec::<f32>::try_from(decoded.flatten(0, -1)).unwrap_or_default();
             let _ = postprocess(&pred, nc, conf, 0.65, false);
         });
         let mut e = stats(&fwd);

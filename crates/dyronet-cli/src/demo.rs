@@ -99,7 +99,9 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
         write_json(out, &v)?;
     }
     if !a.no_stream {
-        println!("\n4. DyRoNet strategies under simulated streaming on a generated synthetic world");
+        println!(
+            "\n4. DyRoNet strategies under simulated streaming on a generated synthetic world"
+        );
         crate::demo_stream::run(&crate::demo_stream::StreamDemo {
             out: a.out.clone(),
             weights: a.weights.clone(),

@@ -14,7 +14,7 @@ use dyronet_data::{CocoGt, StreamOutput};
 use dyronet_detectors::zoo::Detector;
 use dyronet_eval::stream::StreamOptions;
 use dyronet_stream::{
-    simulate_with, NoFeatures, OutputSource, Outcome, Schedule, SimOptions, StreamError,
+    simulate_with, NoFeatures, Outcome, OutputSource, Schedule, SimOptions, StreamError,
 };
 use serde_json::{json, Value};
 use tch::Device;
@@ -72,7 +72,9 @@ fn weights_path(w: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
     if here.is_file() {
         return Ok(here);
     }
-    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("../..").join(BUNDLED_WEIGHTS);
+    let built = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../..")
+        .join(BUNDLED_WEIGHTS);
     anyhow::ensure!(
         built.is_file(),
         "the bundled weights {BUNDLED_WEIGHTS} are missing (run from the repository root, or give --weights)"
@@ -83,9 +85,14 @@ fn weights_path(w: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
 pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let t0 = Instant::now();
     tch::set_num_threads(1);
-    std::fs::create_dir_all(&d.out).with_context(|| format!("cannot create {}", d.out.display()))?;
+    std::fs::create_dir_all(&d.out)
+        .with_context(|| format!("cannot create {}", d.out.display()))?;
     // 1. The world.
-    let (seqs, frames, h, w) = if d.quick { (2, 24, 160, 256) } else { (4, 120, 320, 512) };
+    let (seqs, frames, h, w) = if d.quick {
+        (2, 24, 160, 256)
+    } else {
+        (4, 120, 320, 512)
+    };
     let cfg = SynthConfig {
         sequences: seqs,
         frames,
@@ -161,14 +168,26 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         .images
         .iter()
         .map(|im| {
-            let m = im.extra.get("motion_state").and_then(Value::as_str).unwrap_or("?");
+            let m = im
+                .extra
+                .get("motion_state")
+                .and_then(Value::as_str)
+                .unwrap_or("?");
             (im.id, m.to_string())
         })
         .collect();
     let speed: HashMap<i64, f64> = gt
         .images
         .iter()
-        .map(|im| (im.id, im.extra.get("ego_speed_mps").and_then(Value::as_f64).unwrap_or(f64::NAN)))
+        .map(|im| {
+            (
+                im.id,
+                im.extra
+                    .get("ego_speed_mps")
+                    .and_then(Value::as_f64)
+                    .unwrap_or(f64::NAN),
+            )
+        })
         .collect();
     let seq_ids: Vec<Vec<i64>> = loader
         .borrow()
@@ -180,7 +199,10 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let mut rows = Vec::new();
     let mut sims = BTreeMap::new();
     for st in &strategies {
-        let label = match st.strip_prefix("fixed:").and_then(|k| k.parse::<usize>().ok()) {
+        let label = match st
+            .strip_prefix("fixed:")
+            .and_then(|k| k.parse::<usize>().ok())
+        {
             Some(i) => format!("fixed:{}", names[i]),
             None => st.clone(),
         };
@@ -213,7 +235,10 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             .iter()
             .map(|(m, c)| {
                 let t = c.iter().sum::<usize>().max(1) as f64;
-                (m.clone(), json!(c.iter().map(|&x| x as f64 / t).collect::<Vec<_>>()))
+                (
+                    m.clone(),
+                    json!(c.iter().map(|&x| x as f64 / t).collect::<Vec<_>>()),
+                )
             })
             .collect();
         let s = &ev.summary.stats;
@@ -252,7 +277,11 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
         let shares: Vec<String> = r["shares"]
             .as_array()
-            .map(|a| a.iter().map(|x| format!("{:.0}%", x.as_f64().unwrap_or(0.0) * 100.0)).collect())
+            .map(|a| {
+                a.iter()
+                    .map(|x| format!("{:.0}%", x.as_f64().unwrap_or(0.0) * 100.0))
+                    .collect()
+            })
             .unwrap_or_default();
         txt += &format!(
             "{:<22} {:>8.1} {:>7.4} {:>7.4} {:>7.4} {:>7.4} {:>7.4} {:>7.4}  {}\n",
@@ -273,28 +302,57 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             .as_object()
             .map(|m| {
                 m.iter()
-                    .map(|(k, v)| format!("{k} {:.0}%", v[names.len() - 1].as_f64().unwrap_or(0.0) * 100.0))
+                    .map(|(k, v)| {
+                        format!(
+                            "{k} {:.0}%",
+                            v[names.len() - 1].as_f64().unwrap_or(0.0) * 100.0
+                        )
+                    })
                     .collect()
             })
             .unwrap_or_default();
-        txt += &format!("  {:<22} {}\n", r["strategy"].as_str().unwrap_or(""), by.join(", "));
+        txt += &format!(
+            "  {:<22} {}\n",
+            r["strategy"].as_str().unwrap_or(""),
+            by.join(", ")
+        );
     }
     std::fs::write(d.out.join("summary.txt"), &txt)
         .with_context(|| format!("cannot write {}", d.out.join("summary.txt").display()))?;
-    let labels: Vec<String> = rows.iter().map(|r| r["strategy"].as_str().unwrap_or("").to_uppercase()).collect();
-    let saps: Vec<f64> = rows.iter().map(|r| r["sap"].as_f64().unwrap_or(0.0)).collect();
-    plot::bar_chart("SAP PER STRATEGY (SIMULATED STREAMING)", &labels, &saps, &d.out.join("sap.png"))?;
+    let labels: Vec<String> = rows
+        .iter()
+        .map(|r| r["strategy"].as_str().unwrap_or("").to_uppercase())
+        .collect();
+    let saps: Vec<f64> = rows
+        .iter()
+        .map(|r| r["sap"].as_f64().unwrap_or(0.0))
+        .collect();
+    plot::bar_chart(
+        "SAP PER STRATEGY (SIMULATED STREAMING)",
+        &labels,
+        &saps,
+        &d.out.join("sap.png"),
+    )?;
     let series: Vec<(String, Vec<f64>)> = names
         .iter()
         .map(|n| {
             let v: Vec<f64> = prof["branches"][n]["samples_s"]
                 .as_array()
-                .map(|a| a.iter().filter_map(Value::as_f64).map(|x| x * 1e3).collect())
+                .map(|a| {
+                    a.iter()
+                        .filter_map(Value::as_f64)
+                        .map(|x| x * 1e3)
+                        .collect()
+                })
                 .unwrap_or_default();
             (n.to_uppercase(), v)
         })
         .collect();
-    plot::histograms("FORWARD LATENCY PER BRANCH", &series, &d.out.join("latency.png"))?;
+    plot::histograms(
+        "FORWARD LATENCY PER BRANCH",
+        &series,
+        &d.out.join("latency.png"),
+    )?;
     let seq_names = gt.sequences.clone().unwrap_or_default();
     for st in ["mean-diff", "random"] {
         let Some(sim) = sims.get(st) else { continue };
@@ -305,7 +363,10 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             .enumerate()
             .map(|(i, (tr, ids))| plot::TimelineRow {
                 label: format!("SEQ {i}"),
-                motion: ids.iter().map(|id| motion.get(id).cloned().unwrap_or_default()).collect(),
+                motion: ids
+                    .iter()
+                    .map(|id| motion.get(id).cloned().unwrap_or_default())
+                    .collect(),
                 chosen: tr
                     .steps
                     .iter()
@@ -328,7 +389,11 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let mut written = Vec::new();
     if let Some(sim) = sims.get("mean-diff") {
         let tr = &sim.traces[0];
-        let em: Vec<_> = tr.steps.iter().filter(|s| s.outcome == Outcome::Emitted).collect();
+        let em: Vec<_> = tr
+            .steps
+            .iter()
+            .filter(|s| s.outcome == Outcome::Emitted)
+            .collect();
         for j in 0..4usize.min(em.len()) {
             let s = em[j * em.len() / 4.min(em.len())];
             let id = seq_ids[0][s.frame];
@@ -340,7 +405,10 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
                 &o,
                 &format!(
                     "{} F{} {} EGO {:.1} M/S {}",
-                    seq_names.first().map(|x| &x[..x.len().min(8)]).unwrap_or(""),
+                    seq_names
+                        .first()
+                        .map(|x| &x[..x.len().min(8)])
+                        .unwrap_or(""),
                     s.frame,
                     names[s.branch],
                     speed.get(&id).copied().unwrap_or(f64::NAN),
@@ -384,7 +452,12 @@ fn annotate(path: &Path, o: &StreamOutput, text: &str, out: &Path) -> anyhow::Re
             continue;
         }
         let cl = |v: f64, hi: usize| v.round().clamp(-1.0, hi as f64) as i64;
-        let (x0, y0, x1, y1) = (cl(b[0], img.width), cl(b[1], img.height), cl(b[2], img.width), cl(b[3], img.height));
+        let (x0, y0, x1, y1) = (
+            cl(b[0], img.width),
+            cl(b[1], img.height),
+            cl(b[2], img.width),
+            cl(b[3], img.height),
+        );
         if x1 <= x0 || y1 <= y0 {
             continue;
         }

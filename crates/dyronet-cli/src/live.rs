@@ -15,9 +15,7 @@ use dyronet_detectors::postprocess::{postprocess, Det};
 use dyronet_detectors::zoo::Detector;
 use dyronet_router::router::{upstream_router_input, UpstreamInput};
 use dyronet_router::{Bank, FrameFeed};
-use dyronet_stream::{
-    FixedPolicy, FrameContext, OutputSource, Policy, RandomPolicy, StreamError,
-};
+use dyronet_stream::{FixedPolicy, FrameContext, OutputSource, Policy, RandomPolicy, StreamError};
 use tch::{Kind, Tensor};
 
 /// The frames of a split, per sequence in annotation order: (image id, file).
@@ -90,7 +88,13 @@ impl Loader {
     }
 
     /// Frame `k` of sequence `sid` letterboxed to `h`×`w`.
-    pub fn get(&mut self, sid: usize, k: usize, h: usize, w: usize) -> Result<Prepared, StreamError> {
+    pub fn get(
+        &mut self,
+        sid: usize,
+        k: usize,
+        h: usize,
+        w: usize,
+    ) -> Result<Prepared, StreamError> {
         let key = (sid, k, h, w);
         if let Some((t, r)) = self.cache.get(&key) {
             return Ok((t.shallow_clone(), *r));
@@ -186,9 +190,11 @@ impl OutputSource for LiveSource<'_> {
 pub fn to_output(dets: &[Det], cat_ids: &[i64]) -> StreamOutput {
     let mut o = StreamOutput::default();
     for d in dets {
-        o.bboxes_ltrb.push([d.bbox.x1, d.bbox.y1, d.bbox.x2, d.bbox.y2]);
+        o.bboxes_ltrb
+            .push([d.bbox.x1, d.bbox.y1, d.bbox.x2, d.bbox.y2]);
         o.scores.push(f64::from(d.score()));
-        o.labels.push(cat_ids.get(d.class).copied().unwrap_or(d.class as i64));
+        o.labels
+            .push(cat_ids.get(d.class).copied().unwrap_or(d.class as i64));
     }
     o
 }
@@ -238,14 +244,12 @@ impl Policy for FramePolicy<'_> {
                         tch::no_grad(|| r.net.forward_frames(&r.net.resize(&x), &r.net.resize(&p)))
                     }
                     FrameFeed::Upstream => {
-                        let input = upstream_router_input(UpstreamInput::Tensor(&Tensor::cat(
-                            &[x, p],
-                            1,
-                        )))
-                        .map_err(|e| StreamError::Policy {
-                            policy: self.name.clone(),
-                            message: e.to_string(),
-                        })?;
+                        let input =
+                            upstream_router_input(UpstreamInput::Tensor(&Tensor::cat(&[x, p], 1)))
+                                .map_err(|e| StreamError::Policy {
+                                    policy: self.name.clone(),
+                                    message: e.to_string(),
+                                })?;
                         tch::no_grad(|| r.net.forward(&input))
                     }
                 };
@@ -276,7 +280,10 @@ pub fn strategy<'b>(
         let i = match k.parse::<usize>() {
             Ok(i) => i,
             Err(_) => names.iter().position(|n| n == k).with_context(|| {
-                format!("--strategy {spec}: no branch \"{k}\" (branches: {})", names.join(", "))
+                format!(
+                    "--strategy {spec}: no branch \"{k}\" (branches: {})",
+                    names.join(", ")
+                )
             })?,
         };
         anyhow::ensure!(
@@ -291,9 +298,9 @@ pub fn strategy<'b>(
         return Ok(Box::new(RandomPolicy::new(0)));
     }
     if let Some(s) = spec.strip_prefix("random:") {
-        let seed = s
-            .parse::<u32>()
-            .with_context(|| format!("--strategy {spec}: the seed must be an integer in 0..2^32"))?;
+        let seed = s.parse::<u32>().with_context(|| {
+            format!("--strategy {spec}: the seed must be an integer in 0..2^32")
+        })?;
         return Ok(Box::new(RandomPolicy::new(seed)));
     }
     let rule = match spec {

@@ -7,15 +7,15 @@ mod data_synth;
 mod demo;
 mod demo_stream;
 mod detect;
-mod live;
 mod eval;
+mod live;
 mod models;
 mod plot;
 mod report;
+mod router;
 mod stream;
 mod stream_run;
 mod train;
-mod router;
 
 use clap::{Parser, Subcommand};
 

@@ -33,7 +33,12 @@ fn frame(w: usize, h: usize, title: &str) -> Canvas {
 }
 
 /// Axis box and horizontal grid lines with labels; returns the plot area (x0, y0, x1, y1).
-fn axes(cv: &mut Canvas, vmax: f64, ticks: usize, fmt: &dyn Fn(f64) -> String) -> (f32, f32, f32, f32) {
+fn axes(
+    cv: &mut Canvas,
+    vmax: f64,
+    ticks: usize,
+    fmt: &dyn Fn(f64) -> String,
+) -> (f32, f32, f32, f32) {
     let (x0, y0, x1, y1) = (70.0, 40.0, cv.w as f32 - 20.0, cv.h as f32 - 60.0);
     for t in 0..=ticks {
         let v = vmax * t as f64 / ticks as f64;
@@ -41,7 +46,14 @@ fn axes(cv: &mut Canvas, vmax: f64, ticks: usize, fmt: &dyn Fn(f64) -> String) -
         cv.fill_rect(x0, y, x1, y + 1.0, GREY, 0);
         let s = fmt(v);
         let tw = text_width(&s, 1);
-        draw_text(cv, (x0 as usize).saturating_sub(tw + 6), (y as usize).saturating_sub(3), &s, 1, BLACK);
+        draw_text(
+            cv,
+            (x0 as usize).saturating_sub(tw + 6),
+            (y as usize).saturating_sub(3),
+            &s,
+            1,
+            BLACK,
+        );
     }
     cv.fill_rect(x0, y0, x0 + 1.0, y1, BLACK, 0);
     cv.fill_rect(x0, y1, x1, y1 + 1.0, BLACK, 0);
@@ -49,18 +61,37 @@ fn axes(cv: &mut Canvas, vmax: f64, ticks: usize, fmt: &dyn Fn(f64) -> String) -
 }
 
 /// A bar per label (value printed on top).
-pub fn bar_chart(title: &str, labels: &[String], values: &[f64], path: &Path) -> anyhow::Result<()> {
+pub fn bar_chart(
+    title: &str,
+    labels: &[String],
+    values: &[f64],
+    path: &Path,
+) -> anyhow::Result<()> {
     let mut cv = frame(120 + 130 * labels.len().max(1), 420, title);
     let vmax = values.iter().copied().fold(0.0f64, f64::max).max(1e-9) * 1.15;
-    let (x0, y0, x1, y1) = axes(&mut cv, vmax, 5, &|v| format!("{v:.3}"));
+    let (x0, y0, x1, y1) = axes(&mut cv, vmax, 5, &|v| format!("{v:.4}"));
     let slot = (x1 - x0) / labels.len().max(1) as f32;
     for (i, (l, &v)) in labels.iter().zip(values).enumerate() {
         let bx = x0 + slot * i as f32 + slot * 0.2;
         let top = y1 - (y1 - y0) * (v / vmax) as f32;
         cv.fill_rect(bx, top, bx + slot * 0.6, y1, PALETTE[i % PALETTE.len()], 0);
         let s = format!("{v:.4}");
-        draw_text(&mut cv, bx as usize, (top as usize).saturating_sub(12), &s, 1, BLACK);
-        draw_text(&mut cv, (x0 + slot * i as f32) as usize + 2, y1 as usize + 8, l, 1, BLACK);
+        draw_text(
+            &mut cv,
+            bx as usize,
+            (top as usize).saturating_sub(12),
+            &s,
+            1,
+            BLACK,
+        );
+        draw_text(
+            &mut cv,
+            (x0 + slot * i as f32) as usize + 2,
+            y1 as usize + 8,
+            l,
+            1,
+            BLACK,
+        );
     }
     save_png(&cv, path)
 }
@@ -71,7 +102,11 @@ pub fn histograms(title: &str, series: &[(String, Vec<f64>)], path: &Path) -> an
     let all: Vec<f64> = series.iter().flat_map(|s| s.1.iter().copied()).collect();
     let lo = all.iter().copied().fold(f64::INFINITY, f64::min);
     let hi = all.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    let (lo, hi) = if lo.is_finite() && hi > lo { (lo, hi) } else { (0.0, 1.0) };
+    let (lo, hi) = if lo.is_finite() && hi > lo {
+        (lo, hi)
+    } else {
+        (0.0, 1.0)
+    };
     let bins = 30usize;
     let bw = (hi - lo) / bins as f64;
     let counts: Vec<Vec<usize>> = series
@@ -99,9 +134,23 @@ pub fn histograms(title: &str, series: &[(String, Vec<f64>)], path: &Path) -> an
     for t in 0..=5 {
         let v = lo + (hi - lo) * t as f64 / 5.0;
         let x = x0 + (x1 - x0) * t as f32 / 5.0;
-        draw_text(&mut cv, x as usize, y1 as usize + 6, &format!("{v:.1}"), 1, BLACK);
+        draw_text(
+            &mut cv,
+            x as usize,
+            y1 as usize + 6,
+            &format!("{v:.1}"),
+            1,
+            BLACK,
+        );
     }
-    draw_text(&mut cv, (x1 as usize).saturating_sub(60), y1 as usize + 22, "ms", 1, BLACK);
+    draw_text(
+        &mut cv,
+        (x1 as usize).saturating_sub(60),
+        y1 as usize + 22,
+        "ms",
+        1,
+        BLACK,
+    );
     for (si, (name, s)) in series.iter().enumerate() {
         let y = 44 + 14 * si;
         let c = PALETTE[si % PALETTE.len()];
@@ -109,7 +158,14 @@ pub fn histograms(title: &str, series: &[(String, Vec<f64>)], path: &Path) -> an
         let mut sorted = s.clone();
         sorted.sort_by(f64::total_cmp);
         let med = sorted.get(sorted.len() / 2).copied().unwrap_or(f64::NAN);
-        draw_text(&mut cv, x1 as usize - 234, y, &format!("{name} (median {med:.1} ms)"), 1, BLACK);
+        draw_text(
+            &mut cv,
+            x1 as usize - 234,
+            y,
+            &format!("{name} (median {med:.1} ms)"),
+            1,
+            BLACK,
+        );
     }
     save_png(&cv, path)
 }
@@ -124,7 +180,12 @@ pub struct TimelineRow {
 
 /// Per sequence: a band coloured by motion state (stop / straight / turning) and, above it, a tick
 /// per processed frame at the height of its branch.
-pub fn timeline(title: &str, branches: &[String], rows: &[TimelineRow], path: &Path) -> anyhow::Result<()> {
+pub fn timeline(
+    title: &str,
+    branches: &[String],
+    rows: &[TimelineRow],
+    path: &Path,
+) -> anyhow::Result<()> {
     let row_h = 30 + 14 * branches.len();
     let w = 900usize;
     let mut cv = frame(w, 70 + row_h * rows.len().max(1) + 30, title);
@@ -144,12 +205,26 @@ pub fn timeline(title: &str, branches: &[String], rows: &[TimelineRow], path: &P
         let fx = |f: usize| x0 + (x1 - x0) * f as f32 / n;
         for (bi, b) in branches.iter().enumerate() {
             let y = top + 14.0 * bi as f32;
-            draw_text(&mut cv, 8, y as usize + 16, b, 1, PALETTE[bi % PALETTE.len()]);
+            draw_text(
+                &mut cv,
+                8,
+                y as usize + 16,
+                b,
+                1,
+                PALETTE[bi % PALETTE.len()],
+            );
             cv.fill_rect(x0, y + 19.0, x1, y + 20.0, GREY, 0);
         }
         for &(f, b) in &r.chosen {
             let y = top + 14.0 * b as f32 + 14.0;
-            cv.fill_rect(fx(f), y, fx(f) + 2.0, y + 11.0, PALETTE[b % PALETTE.len()], 0);
+            cv.fill_rect(
+                fx(f),
+                y,
+                fx(f) + 2.0,
+                y + 11.0,
+                PALETTE[b % PALETTE.len()],
+                0,
+            );
         }
         let band = top + 14.0 * branches.len() as f32 + 14.0;
         for (f, m) in r.motion.iter().enumerate() {
@@ -160,7 +235,14 @@ pub fn timeline(title: &str, branches: &[String], rows: &[TimelineRow], path: &P
     let mut lx = 150;
     draw_text(&mut cv, 8, ly, "motion state:", 1, BLACK);
     for m in ["stop", "straight", "turning"] {
-        cv.fill_rect(lx as f32, ly as f32, lx as f32 + 10.0, ly as f32 + 8.0, motion_colour(m), 0);
+        cv.fill_rect(
+            lx as f32,
+            ly as f32,
+            lx as f32 + 10.0,
+            ly as f32 + 8.0,
+            motion_colour(m),
+            0,
+        );
         draw_text(&mut cv, lx + 14, ly, m, 1, BLACK);
         lx += 110;
     }

@@ -99,7 +99,12 @@ pub fn runtimes_from_profile(
     with_router: bool,
     seed: u32,
 ) -> anyhow::Result<Vec<RuntimeModel>> {
-    let median = |key: &str| profile.get(key).and_then(|v| v.get("median_s")).and_then(Value::as_f64);
+    let median = |key: &str| {
+        profile
+            .get(key)
+            .and_then(|v| v.get("median_s"))
+            .and_then(Value::as_f64)
+    };
     let extra = median("postprocess").unwrap_or(0.0)
         + if with_router {
             median("router").unwrap_or(0.0)

@@ -45,8 +45,19 @@ fn setup(name: &str, seqs: usize, frames: usize) -> (PathBuf, PathBuf, PathBuf) 
     let dir = tmpdir(name);
     let root = dir.join("world");
     ok(&[
-        "data", "synth", "--out", s(&root), "--sequences", &(seqs + 1).to_string(), "--frames",
-        &frames.to_string(), "--size", "64x96", "--split-ratio", "0", "--force",
+        "data",
+        "synth",
+        "--out",
+        s(&root),
+        "--sequences",
+        &(seqs + 1).to_string(),
+        "--frames",
+        &frames.to_string(),
+        "--size",
+        "64x96",
+        "--split-ratio",
+        "0",
+        "--force",
     ]);
     let w = fixtures::root().join("streamyolo_nano/streamyolo_nano.safetensors");
     let r = fixtures::root().join("router/speed_detector_k2.safetensors");
@@ -56,7 +67,7 @@ fn setup(name: &str, seqs: usize, frames: usize) -> (PathBuf, PathBuf, PathBuf) 
     std::fs::write(
         &bank,
         format!(
-            "[router]\nweights = {r:?}\n\n[[branch]]\nname = \"a\"\nfamily = \"streamyolo\"\nscale = \"nano\"\nweights = {w:?}\n\n[[branch]]\nname = \"b\"\nfamily = \"streamyolo\"\nscale = \"nano\"\nweights = {w:?}\n"
+            "[router]\nweights = {r:?}\n\n[[branch]]\nname = \"a\"\nfamily = \"streamyolo\"\nscale = \"0.33x0.25\"\nweights = {w:?}\n\n[[branch]]\nname = \"b\"\nfamily = \"streamyolo\"\nscale = \"0.33x0.25\"\nweights = {w:?}\n"
         ),
     )
     .expect("bank");
@@ -68,10 +79,24 @@ fn bench_latency_writes_a_valid_profile() {
     let (dir, _root, bank) = setup("bench", 1, 2);
     let out = dir.join("profile.json");
     let o = ok(&[
-        "bench", "latency", "--bank", s(&bank), "--size", "64x96", "--runs", "4", "--warmup",
-        "1", "--out", s(&out),
+        "bench",
+        "latency",
+        "--bank",
+        s(&bank),
+        "--size",
+        "64x96",
+        "--runs",
+        "4",
+        "--warmup",
+        "1",
+        "--out",
+        s(&out),
     ]);
-    assert!(stderr(&o).contains("forward (streaming, 64x96)"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("forward (streaming, 64x96)"),
+        "{}",
+        stderr(&o)
+    );
     let p = read_json(&out);
     for name in ["a", "b"] {
         let e = &p["branches"][name];
@@ -89,12 +114,21 @@ fn bench_latency_writes_a_valid_profile() {
         );
         let med = e["median_s"].as_f64().expect("median");
         let p90 = e["p90_s"].as_f64().expect("p90");
-        assert!(lo <= med && med <= p90 && p90 <= hi, "{name}: {lo} {med} {p90} {hi}");
+        assert!(
+            lo <= med && med <= p90 && p90 <= hi,
+            "{name}: {lo} {med} {p90} {hi}"
+        );
         assert_eq!(e["mode"], "streaming");
     }
     assert_eq!(p["router"]["rule"], "router");
     assert!(p["router"]["median_s"].as_f64().expect("router") > 0.0);
-    assert!(p["postprocess"]["samples_s"].as_array().expect("post").len() == 8);
+    assert!(
+        p["postprocess"]["samples_s"]
+            .as_array()
+            .expect("post")
+            .len()
+            == 8
+    );
     assert_eq!(p["threads"], 1);
     assert_eq!(p["size"], serde_json::json!([64, 96]));
     // `stream simulate` reads it as a runtime profile.
@@ -102,8 +136,16 @@ fn bench_latency_writes_a_valid_profile() {
     let dets = dir.join("empty.json");
     std::fs::write(&dets, "[]").expect("dets");
     ok(&[
-        "stream", "simulate", "--annotations", s(&ann), "--dets", &format!("a={}", s(&dets)),
-        "--runtime", &format!("a={}", s(&out)), "--out", s(&dir.join("r.json")),
+        "stream",
+        "simulate",
+        "--annotations",
+        s(&ann),
+        "--dets",
+        &format!("a={}", s(&dets)),
+        "--runtime",
+        &format!("a={}", s(&out)),
+        "--out",
+        s(&dir.join("r.json")),
     ]);
 }
 
@@ -113,10 +155,27 @@ fn simulated_run_equals_simulate_on_cached_offline_detections() {
     let ann = root.join("Argoverse-HD/annotations/val.json");
     // Offline detections of branch a on every frame, through the dispatcher.
     let dets = dir.join("dets_a.json");
-    ok(&[
-        "detect", "--bank", s(&bank), "--policy", "fixed:0", "--annotations", s(&ann), "--root",
-        s(&root), "--size", "64x96", "--out", s(&dets),
-    ]);
+    // One libtorch thread, as `stream run` uses: multi-threaded reductions round differently.
+    let o = Command::new(env!("CARGO_BIN_EXE_dyronet"))
+        .env("OMP_NUM_THREADS", "1")
+        .args([
+            "detect",
+            "--bank",
+            s(&bank),
+            "--policy",
+            "fixed:0",
+            "--annotations",
+            s(&ann),
+            "--root",
+            s(&root),
+            "--size",
+            "64x96",
+            "--out",
+            s(&dets),
+        ])
+        .output()
+        .expect("run dyronet");
+    assert!(o.status.success(), "{}", stderr(&o));
     // An empirical profile (drawn with seeds 0 and 1, as both commands do).
     let prof = dir.join("prof.json");
     std::fs::write(
@@ -126,13 +185,33 @@ fn simulated_run_equals_simulate_on_cached_offline_detections() {
     .expect("profile");
     let sim = dir.join("sim.json");
     ok(&[
-        "stream", "simulate", "--annotations", s(&ann), "--dets", &format!("a={}", s(&dets)),
-        "--runtime", &format!("a={}", s(&prof)), "--out", s(&sim),
+        "stream",
+        "simulate",
+        "--annotations",
+        s(&ann),
+        "--dets",
+        &format!("a={}", s(&dets)),
+        "--runtime",
+        &format!("a={}", s(&prof)),
+        "--out",
+        s(&sim),
     ]);
     let live = dir.join("live.json");
     ok(&[
-        "stream", "run", "--bank", s(&bank), "--root", s(&root), "--strategy", "fixed:0",
-        "--profile", s(&prof), "--size", "64x96", "--out", s(&live),
+        "stream",
+        "run",
+        "--bank",
+        s(&bank),
+        "--root",
+        s(&root),
+        "--strategy",
+        "fixed:0",
+        "--profile",
+        s(&prof),
+        "--size",
+        "64x96",
+        "--out",
+        s(&live),
     ]);
     let (a, b) = (read_json(&sim), read_json(&live));
     let (a, b) = (a.as_object().expect("obj"), b.as_object().expect("obj"));
@@ -143,7 +222,10 @@ fn simulated_run_equals_simulate_on_cached_offline_detections() {
         for k in ["timestamps", "input_fidx", "runtime"] {
             assert_eq!(x[k], y[k], "{seq}: {k}");
         }
-        let (xr, yr) = (x["results"].as_array().expect("r"), y["results"].as_array().expect("r"));
+        let (xr, yr) = (
+            x["results"].as_array().expect("r"),
+            y["results"].as_array().expect("r"),
+        );
         assert_eq!(xr.len(), yr.len());
         outputs += xr.len();
         for (i, (p, q)) in xr.iter().zip(yr).enumerate() {
@@ -155,14 +237,22 @@ fn simulated_run_equals_simulate_on_cached_offline_detections() {
                     .or_else(|| v["bboxes_ltrb"].as_array())
                     .expect("boxes")
                     .iter()
-                    .flat_map(|b| b.as_array().expect("box").iter().map(|c| c.as_f64().expect("f")))
+                    .flat_map(|b| {
+                        b.as_array()
+                            .expect("box")
+                            .iter()
+                            .map(|c| c.as_f64().expect("f"))
+                    })
                     .collect()
             };
             let (fp, fq) = (flat(p), flat(q));
             assert_eq!(fp.len(), fq.len());
             // COCO ltwh round trip of the cached list: equal up to the last bits.
             for (u, v) in fp.iter().zip(&fq) {
-                assert!((u - v).abs() <= 1e-9 * u.abs().max(1.0), "{seq} output {i}: {u} vs {v}");
+                assert!(
+                    (u - v).abs() <= 1e-9 * u.abs().max(1.0),
+                    "{seq} output {i}: {u} vs {v}"
+                );
             }
         }
     }
@@ -170,19 +260,45 @@ fn simulated_run_equals_simulate_on_cached_offline_detections() {
     // Scored the same way.
     let sap = |r: &Path| {
         let j = dir.join("ev.json");
-        ok(&["eval", "stream", "--annotations", s(&ann), "--results", s(r), "--json", s(&j)]);
+        ok(&[
+            "eval",
+            "stream",
+            "--annotations",
+            s(&ann),
+            "--results",
+            s(r),
+            "--json",
+            s(&j),
+        ]);
         read_json(&j)
     };
     assert_eq!(sap(&sim)["stats"], sap(&live)["stats"]);
     // The router strategy runs (the fixture router) and writes a trace with both branches legal.
     let tr = dir.join("trace.json");
     ok(&[
-        "stream", "run", "--bank", s(&bank), "--root", s(&root), "--strategy", "router",
-        "--runtime", "0.04", "--scheduler", "dynamic", "--size", "64x96", "--out",
-        s(&dir.join("router.json")), "--trace", s(&tr),
+        "stream",
+        "run",
+        "--bank",
+        s(&bank),
+        "--root",
+        s(&root),
+        "--strategy",
+        "router",
+        "--runtime",
+        "0.04",
+        "--scheduler",
+        "dynamic",
+        "--size",
+        "64x96",
+        "--out",
+        s(&dir.join("router.json")),
+        "--trace",
+        s(&tr),
     ]);
     let t = read_json(&tr);
-    assert!(t["traces"][0]["steps"].as_array().is_some_and(|a| !a.is_empty()));
+    assert!(t["traces"][0]["steps"]
+        .as_array()
+        .is_some_and(|a| !a.is_empty()));
 }
 
 #[test]
@@ -191,26 +307,75 @@ fn realtime_smoke() {
     let ann = root.join("Argoverse-HD/annotations/val.json");
     let out = dir.join("rt.json");
     ok(&[
-        "stream", "run", "--bank", s(&bank), "--root", s(&root), "--strategy", "random:3",
-        "--clock", "realtime", "--size", "64x96", "--out", s(&out),
+        "stream",
+        "run",
+        "--bank",
+        s(&bank),
+        "--root",
+        s(&root),
+        "--strategy",
+        "random:3",
+        "--clock",
+        "realtime",
+        "--size",
+        "64x96",
+        "--out",
+        s(&out),
     ]);
     let v = read_json(&out);
     let seqs = v.as_object().expect("obj");
     assert_eq!(seqs.len(), 1);
     let o = seqs.values().next().expect("seq");
-    let ts: Vec<f64> = o["timestamps"].as_array().expect("ts").iter().map(|x| x.as_f64().expect("f")).collect();
-    let k: Vec<i64> = o["input_fidx"].as_array().expect("k").iter().map(|x| x.as_i64().expect("i")).collect();
-    assert!(!ts.is_empty(), "at least the first frame completes within 30 frames (1 s)");
+    let ts: Vec<f64> = o["timestamps"]
+        .as_array()
+        .expect("ts")
+        .iter()
+        .map(|x| x.as_f64().expect("f"))
+        .collect();
+    let k: Vec<i64> = o["input_fidx"]
+        .as_array()
+        .expect("k")
+        .iter()
+        .map(|x| x.as_i64().expect("i"))
+        .collect();
+    assert!(
+        !ts.is_empty(),
+        "at least the first frame completes within 30 frames (1 s)"
+    );
     assert!(ts.windows(2).all(|w| w[0] < w[1]), "{ts:?}");
     assert!(ts.iter().all(|&t| t > 0.0 && t < 1.0), "{ts:?}");
-    assert!(k.windows(2).all(|w| w[0] < w[1]) && k.iter().all(|&i| (0..30).contains(&i)), "{k:?}");
-    ok(&["eval", "stream", "--annotations", s(&ann), "--results", s(&out)]);
+    assert!(
+        k.windows(2).all(|w| w[0] < w[1]) && k.iter().all(|&i| (0..30).contains(&i)),
+        "{k:?}"
+    );
+    ok(&[
+        "eval",
+        "stream",
+        "--annotations",
+        s(&ann),
+        "--results",
+        s(&out),
+    ]);
     // infinite GPUs need the simulated clock
     let o = dyronet(&[
-        "stream", "run", "--bank", s(&bank), "--root", s(&root), "--clock", "realtime",
-        "--scheduler", "infinite", "--out", s(&out),
+        "stream",
+        "run",
+        "--bank",
+        s(&bank),
+        "--root",
+        s(&root),
+        "--clock",
+        "realtime",
+        "--scheduler",
+        "infinite",
+        "--out",
+        s(&out),
     ]);
-    assert!(!o.status.success() && stderr(&o).contains("--clock simulated"), "{}", stderr(&o));
+    assert!(
+        !o.status.success() && stderr(&o).contains("--clock simulated"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
@@ -229,20 +394,45 @@ fn quick_demo_writes_every_file() {
         "choice_random.png",
     ] {
         let p = out.join(f);
-        assert!(p.is_file() && std::fs::metadata(&p).expect("meta").len() > 100, "{} missing", p.display());
+        assert!(
+            p.is_file() && std::fs::metadata(&p).expect("meta").len() > 100,
+            "{} missing",
+            p.display()
+        );
     }
     let png = std::fs::read(out.join("sap.png")).expect("png");
     assert_eq!(&png[1..4], b"PNG");
-    let frames = std::fs::read_dir(out.join("frames")).expect("frames").count();
+    let frames = std::fs::read_dir(out.join("frames"))
+        .expect("frames")
+        .count();
     assert!(frames >= 1, "annotated frames");
     let sm = read_json(&out.join("summary.json"));
     let rows = sm["strategies"].as_array().expect("rows");
-    let names: Vec<&str> = rows.iter().map(|r| r["strategy"].as_str().expect("name")).collect();
-    assert_eq!(names, ["fixed:nano-96x160", "fixed:nano-160x256", "random", "mean-diff"]);
+    let names: Vec<&str> = rows
+        .iter()
+        .map(|r| r["strategy"].as_str().expect("name"))
+        .collect();
+    assert_eq!(
+        names,
+        [
+            "fixed:nano-96x160",
+            "fixed:nano-160x256",
+            "random",
+            "mean-diff"
+        ]
+    );
     for r in rows {
-        let sh: f64 = r["shares"].as_array().expect("shares").iter().map(|x| x.as_f64().expect("f")).sum();
+        let sh: f64 = r["shares"]
+            .as_array()
+            .expect("shares")
+            .iter()
+            .map(|x| x.as_f64().expect("f"))
+            .sum();
         assert!((sh - 1.0).abs() < 1e-9, "{r}");
-        assert!(r["sap"].as_f64().is_some_and(|x| (0.0..=1.0).contains(&x)) || r["sap"].as_f64() == Some(-1.0));
+        assert!(
+            r["sap"].as_f64().is_some_and(|x| (0.0..=1.0).contains(&x))
+                || r["sap"].as_f64() == Some(-1.0)
+        );
     }
     // Fixed strategies use one branch only.
     assert_eq!(rows[0]["shares"], serde_json::json!([1.0, 0.0]));

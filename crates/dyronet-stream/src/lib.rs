@@ -31,8 +31,8 @@ pub use policy::{
 pub use runtime::{RuntimeModel, RuntimeSampler, RuntimeSource};
 pub use schedule::Schedule;
 pub use sim::{
-    run_realtime, simulate, simulate_with, Branch, OutputSource, Outcome, RealtimeOptions, SequenceTrace, SimOptions,
-    Simulation, Step, Timed,
+    run_realtime, simulate, simulate_with, Branch, Outcome, OutputSource, RealtimeOptions,
+    SequenceTrace, SimOptions, Simulation, Step, Timed,
 };
 
 /// Every way building or running a streaming simulation can fail.

@@ -722,8 +722,16 @@ mod tests {
         let rts = vec![RuntimeModel::constant(0.02), RuntimeModel::constant(0.07)];
         let mut p = FnPolicy::new("alt", |c: &FrameContext<'_>| c.frame % 2);
         let mut src = Rec(Vec::new());
-        let s = simulate_with(&g, &names, &rts, &mut p, &NoFeatures, &mut src, &SimOptions::default())
-            .expect("sim");
+        let s = simulate_with(
+            &g,
+            &names,
+            &rts,
+            &mut p,
+            &NoFeatures,
+            &mut src,
+            &SimOptions::default(),
+        )
+        .expect("sim");
         let want: Vec<(usize, usize, usize)> = s
             .traces
             .iter()
@@ -740,10 +748,22 @@ mod tests {
         for (seq, o) in &s.results {
             let scores: Vec<f64> = o.results.iter().map(|r| r.scores[0]).collect();
             let fidx: Vec<f64> = o.input_fidx.iter().map(|&k| k as f64).collect();
-            assert_eq!(scores, fidx, "{seq}: each output is the source's answer for its frame");
+            assert_eq!(
+                scores, fidx,
+                "{seq}: each output is the source's answer for its frame"
+            );
         }
         // Mismatched names and runtimes are an error.
-        assert!(simulate_with(&g, &names, &rts[..1], &mut FixedPolicy(0), &NoFeatures, &mut src, &SimOptions::default()).is_err());
+        assert!(simulate_with(
+            &g,
+            &names,
+            &rts[..1],
+            &mut FixedPolicy(0),
+            &NoFeatures,
+            &mut src,
+            &SimOptions::default()
+        )
+        .is_err());
     }
 
     #[test]
