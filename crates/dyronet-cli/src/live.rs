@@ -42,7 +42,7 @@ impl Frames {
                         Ok((
                             gt.images[i].id,
                             layout
-                                .image_path(&gt, i)
+                                .image_path(gt, i)
                                 .with_context(|| format!("images[{i}] names no file"))?,
                         ))
                     })
