@@ -1,16 +1,21 @@
 //! `dyronet`: DyRoNet streaming perception in one binary.
 
+mod bench;
 mod data;
 mod data_nuscenes;
 mod data_synth;
 mod demo;
+mod demo_stream;
 mod detect;
 mod dyronet_cmd;
 mod eval;
+mod live;
 mod models;
+mod plot;
 mod report;
 mod router;
 mod stream;
+mod stream_run;
 mod train;
 
 use clap::{Parser, Subcommand};
@@ -46,15 +51,20 @@ enum Command {
     /// Checkpoint tools.
     #[command(subcommand)]
     Weights(models::WeightsCommand),
-    /// Streaming runs: simulate one from cached per-frame detections of every branch.
+    /// Streaming runs: simulate one from cached per-frame detections of every branch, or run a bank
+    /// live on a split (simulated clock with measured latencies, or real time).
     #[command(subcommand)]
     Stream(stream::StreamCommand),
     /// DyRoNet model banks: K branches (any family and scale, optionally LoRA) and the speed
     /// router. Run a bank on frames with `dyronet detect --bank BANK.toml`.
     #[command(subcommand)]
     Router(router::RouterCommand),
+    /// Benchmarks: per-branch latency profiles of a bank on this machine.
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
     /// Run the embedded example end to end (no files needed): sAP of a 3-sequence streaming run,
-    /// the offline AP of the same outputs and the next-frame proxy.
+    /// the offline AP of the same outputs and the next-frame proxy; then every DyRoNet strategy
+    /// under simulated streaming on a generated synthetic world with the bundled weights.
     Demo(demo::DemoArgs),
 }
 
@@ -83,6 +93,7 @@ fn main() -> std::process::ExitCode {
         Command::Stream(c) => stream::run(c),
         Command::Train(c) => train::run(&c),
         Command::Router(c) => router::run(&c),
+        Command::Bench(c) => bench::run(&c),
     };
     match res {
         Ok(()) => std::process::ExitCode::SUCCESS,
