@@ -1,6 +1,8 @@
 """Our own torch.nn definitions of YOLOX / StreamYOLO / LongShortNet (written from SPEC §3, not
-copied), used only as the PyTorch side of bench/detector_latency.sh. `check` proves them faithful:
-the fixture checkpoints load strictly and reproduce the fixture's `decoded` tensors.
+copied), used only as the PyTorch side of bench/detector_latency.sh and bench/train_step.sh (with the
+depthwise-separable convs of the nano scale and the training outputs of the head for bench/pt_train.py).
+`check` proves them faithful: the fixture checkpoints load strictly and reproduce the fixture's `decoded`
+tensors.
 
 Usage: python pt_models.py check FIXTURES_ROOT
        python pt_models.py latency H W RUNS THREADS
@@ -15,13 +17,28 @@ import torch.nn.functional as F
 
 
 class BaseConv(nn.Module):
-    def __init__(self, cin, cout, k, s=1):
+    def __init__(self, cin, cout, k, s=1, groups=1):
         super().__init__()
-        self.conv = nn.Conv2d(cin, cout, k, s, (k - 1) // 2, bias=False)
+        self.conv = nn.Conv2d(cin, cout, k, s, (k - 1) // 2, groups=groups, bias=False)
         self.bn = nn.BatchNorm2d(cout, eps=1e-3, momentum=0.03)
 
     def forward(self, x):
         return F.silu(self.bn(self.conv(x)))
+
+
+class DWConv(nn.Module):
+    """Depthwise-separable k x k conv of the depthwise (nano) scale: dconv (groups = cin) then pconv 1x1."""
+
+    def __init__(self, cin, cout, k, s=1):
+        super().__init__()
+        self.dconv, self.pconv = BaseConv(cin, cin, k, s, groups=cin), BaseConv(cin, cout, 1)
+
+    def forward(self, x):
+        return self.pconv(self.dconv(x))
+
+
+def Conv(cin, cout, k, s=1, dw=False):
+    return DWConv(cin, cout, k, s) if dw else BaseConv(cin, cout, k, s)
 
 
 class Focus(nn.Module):
@@ -34,10 +51,10 @@ class Focus(nn.Module):
 
 
 class Bottleneck(nn.Module):
-    def __init__(self, cin, cout, shortcut, e=1.0):
+    def __init__(self, cin, cout, shortcut, e=1.0, dw=False):
         super().__init__()
         h = int(cout * e)
-        self.conv1, self.conv2 = BaseConv(cin, h, 1), BaseConv(h, cout, 3)
+        self.conv1, self.conv2 = BaseConv(cin, h, 1), Conv(h, cout, 3, 1, dw)
         self.res = shortcut and cin == cout
 
     def forward(self, x):
@@ -46,11 +63,11 @@ class Bottleneck(nn.Module):
 
 
 class CSPLayer(nn.Module):
-    def __init__(self, cin, cout, n, shortcut=True):
+    def __init__(self, cin, cout, n, shortcut=True, dw=False):
         super().__init__()
         h = int(cout * 0.5)
         self.conv1, self.conv2, self.conv3 = BaseConv(cin, h, 1), BaseConv(cin, h, 1), BaseConv(2 * h, cout, 1)
-        self.m = nn.Sequential(*[Bottleneck(h, h, shortcut) for _ in range(n)])
+        self.m = nn.Sequential(*[Bottleneck(h, h, shortcut, dw=dw) for _ in range(n)])
 
     def forward(self, x):
         return self.conv3(torch.cat([self.m(self.conv1(x)), self.conv2(x)], 1))
@@ -67,14 +84,14 @@ class SPP(nn.Module):
 
 
 class Darknet(nn.Module):
-    def __init__(self, d, w):
+    def __init__(self, d, w, dw=False):
         super().__init__()
         b, n = int(64 * w), max(round(3 * d), 1)
         self.stem = Focus(3, b)
-        self.dark2 = nn.Sequential(BaseConv(b, 2 * b, 3, 2), CSPLayer(2 * b, 2 * b, n))
-        self.dark3 = nn.Sequential(BaseConv(2 * b, 4 * b, 3, 2), CSPLayer(4 * b, 4 * b, 3 * n))
-        self.dark4 = nn.Sequential(BaseConv(4 * b, 8 * b, 3, 2), CSPLayer(8 * b, 8 * b, 3 * n))
-        self.dark5 = nn.Sequential(BaseConv(8 * b, 16 * b, 3, 2), SPP(16 * b, 16 * b), CSPLayer(16 * b, 16 * b, n, False))
+        self.dark2 = nn.Sequential(Conv(b, 2 * b, 3, 2, dw), CSPLayer(2 * b, 2 * b, n, dw=dw))
+        self.dark3 = nn.Sequential(Conv(2 * b, 4 * b, 3, 2, dw), CSPLayer(4 * b, 4 * b, 3 * n, dw=dw))
+        self.dark4 = nn.Sequential(Conv(4 * b, 8 * b, 3, 2, dw), CSPLayer(8 * b, 8 * b, 3 * n, dw=dw))
+        self.dark5 = nn.Sequential(Conv(8 * b, 16 * b, 3, 2, dw), SPP(16 * b, 16 * b), CSPLayer(16 * b, 16 * b, n, False, dw))
 
     def forward(self, x):
         x = self.dark2(self.stem(x))
@@ -86,18 +103,18 @@ class Darknet(nn.Module):
 class PAFPN(nn.Module):
     """Holds the darknet as `backbone` and the eight PAFPN modules (YOLOPAFPN layout)."""
 
-    def __init__(self, d, w):
+    def __init__(self, d, w, dw=False):
         super().__init__()
         c0, c1, c2, n = int(256 * w), int(512 * w), int(1024 * w), round(3 * d)
-        self.backbone = Darknet(d, w)
+        self.backbone = Darknet(d, w, dw)
         self.lateral_conv0 = BaseConv(c2, c1, 1)
-        self.C3_p4 = CSPLayer(2 * c1, c1, n, False)
+        self.C3_p4 = CSPLayer(2 * c1, c1, n, False, dw)
         self.reduce_conv1 = BaseConv(c1, c0, 1)
-        self.C3_p3 = CSPLayer(2 * c0, c0, n, False)
-        self.bu_conv2 = BaseConv(c0, c0, 3, 2)
-        self.C3_n3 = CSPLayer(2 * c0, c1, n, False)
-        self.bu_conv1 = BaseConv(c1, c1, 3, 2)
-        self.C3_n4 = CSPLayer(2 * c1, c2, n, False)
+        self.C3_p3 = CSPLayer(2 * c0, c0, n, False, dw)
+        self.bu_conv2 = Conv(c0, c0, 3, 2, dw)
+        self.C3_n3 = CSPLayer(2 * c0, c1, n, False, dw)
+        self.bu_conv1 = Conv(c1, c1, 3, 2, dw)
+        self.C3_n4 = CSPLayer(2 * c1, c2, n, False, dw)
 
     def pan(self, x):
         x2, x1, x0 = self.backbone(x)
@@ -111,13 +128,13 @@ class PAFPN(nn.Module):
 
 
 class Head(nn.Module):
-    def __init__(self, w, nc):
+    def __init__(self, w, nc, dw=False):
         super().__init__()
         ch = int(256 * w)
         cin = [int(256 * w), int(512 * w), int(1024 * w)]
         self.stems = nn.ModuleList([BaseConv(c, ch, 1) for c in cin])
-        self.cls_convs = nn.ModuleList([nn.Sequential(BaseConv(ch, ch, 3), BaseConv(ch, ch, 3)) for _ in cin])
-        self.reg_convs = nn.ModuleList([nn.Sequential(BaseConv(ch, ch, 3), BaseConv(ch, ch, 3)) for _ in cin])
+        self.cls_convs = nn.ModuleList([nn.Sequential(Conv(ch, ch, 3, 1, dw), Conv(ch, ch, 3, 1, dw)) for _ in cin])
+        self.reg_convs = nn.ModuleList([nn.Sequential(Conv(ch, ch, 3, 1, dw), Conv(ch, ch, 3, 1, dw)) for _ in cin])
         self.cls_preds = nn.ModuleList([nn.Conv2d(ch, nc, 1) for _ in cin])
         self.reg_preds = nn.ModuleList([nn.Conv2d(ch, 4, 1) for _ in cin])
         self.obj_preds = nn.ModuleList([nn.Conv2d(ch, 1, 1) for _ in cin])
@@ -136,14 +153,33 @@ class Head(nn.Module):
         o, g, s = torch.cat(outs, 1), torch.cat(grids)[None], torch.cat(strides)[None]
         return torch.cat([(o[..., :2] + g) * s, o[..., 2:4].exp() * s, o[..., 4:]], -1)
 
+    def forward_train(self, feats):
+        """Training outputs (what the loss takes): preds [B, A, 5 + C] = decoded (cx, cy, w, h), raw obj
+        and cls logits; origin_preds [B, A, 4] = raw regression; grid [A, 2] (gx, gy); strides [A]."""
+        outs, regs, grids, strides = [], [], [], []
+        for k, (x, s) in enumerate(zip(feats, (8, 16, 32))):
+            x = self.stems[k](x)
+            c, r = self.cls_convs[k](x), self.reg_convs[k](x)
+            reg = self.reg_preds[k](r)
+            o = torch.cat([reg, self.obj_preds[k](r), self.cls_preds[k](c)], 1)
+            b, ch, h, w = o.shape
+            outs.append(o.flatten(2).permute(0, 2, 1))
+            regs.append(reg.flatten(2).permute(0, 2, 1))
+            gy, gx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+            grids.append(torch.stack([gx, gy], 2).reshape(-1, 2).float())
+            strides.append(torch.full((h * w,), float(s)))
+        o, g, s = torch.cat(outs, 1), torch.cat(grids), torch.cat(strides)
+        preds = torch.cat([(o[..., :2] + g) * s[:, None], o[..., 2:4].exp() * s[:, None], o[..., 4:]], -1)
+        return preds, torch.cat(regs, 1), g, s
+
 
 class StreamYOLO(nn.Module):
-    def __init__(self, d, w, nc):
+    def __init__(self, d, w, nc, dw=False):
         super().__init__()
-        self.backbone = PAFPN(d, w)
+        self.backbone = PAFPN(d, w, dw)
         c0, c1, c2 = int(256 * w), int(512 * w), int(1024 * w)
         self.backbone.jian2, self.backbone.jian1, self.backbone.jian0 = BaseConv(c0, c0 // 2, 1), BaseConv(c1, c1 // 2, 1), BaseConv(c2, c2 // 2, 1)
-        self.head = Head(w, nc)
+        self.head = Head(w, nc, dw)
 
     def fuse(self, pt, ps):
         j = (self.backbone.jian2, self.backbone.jian1, self.backbone.jian0)
@@ -152,6 +188,11 @@ class StreamYOLO(nn.Module):
     def forward(self, x):
         pt, ps = self.backbone.pan(x[:, :3]), self.backbone.pan(x[:, 3:])
         return self.head(self.fuse(pt, ps))
+
+    def forward_train(self, x):
+        """Offline training forward on [B, 6, H, W] (frame t, then t-1): see Head.forward_train."""
+        pt, ps = self.backbone.pan(x[:, :3]), self.backbone.pan(x[:, 3:])
+        return self.head.forward_train(self.fuse(pt, ps))
 
     def streaming(self, frame, buffer):
         pt = self.backbone.pan(frame)
