@@ -268,7 +268,9 @@ def timing(dump, name, threads, iters, warmup):
         opt.step()
         t5 = time.perf_counter()
         if it == 0:
-            first = {k: (float(v) if torch.is_tensor(v) else v) for k, v in losses.items() if k != "num_gt"}
+            first = {k: (float(v.detach()) if torch.is_tensor(v) else v) for k, v in losses.items() if k != "num_gt"}
+        if it == 1:
+            first["after_step"] = float(losses["total"].detach())
         if it >= warmup:
             for i, v in enumerate((t5 - t0, t2 - t1, t3 - t2, t4 - t3, (t1 - t0) + (t5 - t4))):
                 parts[i].append(v * 1e3)

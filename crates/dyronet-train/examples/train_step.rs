@@ -49,7 +49,7 @@ fn labels(b: usize, h: f64, w: f64, nc: i64) -> (Tensor, Tensor) {
     let mut cur = vec![0f32; b * MAX_LABELS * 5];
     for i in 0..b {
         let n = 5 + (7 * i + 3) % 11;
-        let mut put = |buf: &mut Vec<f32>, j: usize, row: [f64; 5]| {
+        let put = |buf: &mut Vec<f32>, j: usize, row: [f64; 5]| {
             let o = (i * MAX_LABELS + j) * 5;
             for (k, v) in row.iter().enumerate() {
                 buf[o + k] = *v as f32;
@@ -180,6 +180,7 @@ fn main() {
         let strides = model.head().strides;
         let mut parts: [Vec<f64>; 5] = Default::default();
         let mut first = None;
+        let mut second = None;
         for it in 0..warmup + iters {
             let t0 = Instant::now();
             sgd.zero_grad();
@@ -201,6 +202,8 @@ fn main() {
             let t5 = Instant::now();
             if it == 0 {
                 first = Some(loss.values());
+            } else if it == 1 {
+                second = Some(loss.values().total);
             }
             if it >= warmup {
                 let ms = |a: Instant, b: Instant| (b - a).as_secs_f64() * 1e3;
@@ -233,6 +236,7 @@ fn main() {
                 "first_loss": {
                     "total": first.total, "iou": first.iou, "obj": first.obj,
                     "cls": first.cls, "l1": first.l1, "num_fg": first.num_fg,
+                    "after_step": second,
                 },
             })
         );
