@@ -150,8 +150,7 @@ fn main() {
                 }
             }
         });
-        let x = (Tensor::rand([batch as i64, 6, h, w], (Kind::Float, Device::Cpu)) * 255.0)
-            .floor();
+        let x = (Tensor::rand([batch as i64, 6, h, w], (Kind::Float, Device::Cpu)) * 255.0).floor();
         let (future, current) = labels(batch, h as f64, w as f64, nc);
         if let Some(dir) = &dump {
             std::fs::create_dir_all(dir).unwrap_or_else(|e| {
@@ -172,7 +171,10 @@ fn main() {
             future,
             current: Some(current),
         };
-        let loss_cfg = LossConfig::tal(nc, TalParams::original("streamyolo", name).unwrap_or(TalParams::DYRONET_UPSTREAM));
+        let loss_cfg = LossConfig::tal(
+            nc,
+            TalParams::original("streamyolo", name).unwrap_or(TalParams::DYRONET_UPSTREAM),
+        );
         let mut sgd = Sgd::new(&vs, SgdConfig::default());
         let lr = 0.001 / 64.0 * batch as f64;
         let frame = x.narrow(1, 0, 3);
