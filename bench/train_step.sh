@@ -31,7 +31,7 @@ VENV="${DYRONET_PT_VENV:-bench/.venv-pt}"
 if [ ! -x "$VENV/bin/python" ]; then python3 -m venv "$VENV"; echo '*' > "$VENV/.gitignore"; fi
 "$VENV/bin/python" -c "import torch, safetensors, numpy" 2>/dev/null || "$VENV/bin/pip" install -q torch==2.11.0 numpy safetensors
 TORCH_VENV="${DYRONET_TORCH_VENV:-.venv-torch}"
-DYRONET_TORCH_VENV="$TORCH_VENV" bash scripts/setup-libtorch.sh
+[ -f "$TORCH_VENV/env.sh" ] || DYRONET_TORCH_VENV="$TORCH_VENV" bash scripts/setup-libtorch.sh
 . "$TORCH_VENV/env.sh"
 TARGET="${CARGO_TARGET_DIR:-target}"
 cargo build --release -q -p dyronet-train --example train_step
@@ -40,12 +40,14 @@ OUT=bench/out/train_step; mkdir -p "$OUT"; rm -f "$OUT"/*.jsonl
 echo "== PyTorch loss against the loss fixtures"
 OMP_NUM_THREADS=1 "$VENV/bin/python" bench/pt_train.py check "$FIX" | tee "$OUT/check.txt"
 
+# Interleaved (dyronet then PyTorch, per model and thread count) so that a change of machine load
+# hits both sides alike.
 for T in $THREADS; do
-  echo "== $T thread(s): dyronet (libtorch 2.11 via tch)"
-  OMP_NUM_THREADS=$T "$TARGET/release/examples/train_step" --models "$MODELS" --size "$SIZE" --batch "$BATCH" \
-    --iters "$ITERS" --warmup "$WARMUP" --threads "$T" --dump "$OUT" | tee -a "$OUT/rust.jsonl"
-  echo "== $T thread(s): PyTorch 2.11 (own torch.nn model and loss)"
   for M in ${MODELS//,/ }; do
+    echo "== $M, $T thread(s): dyronet (libtorch 2.11 via tch)"
+    OMP_NUM_THREADS=$T "$TARGET/release/examples/train_step" --models "$M" --size "$SIZE" --batch "$BATCH" \
+      --iters "$ITERS" --warmup "$WARMUP" --threads "$T" --dump "$OUT" | tee -a "$OUT/rust.jsonl"
+    echo "== $M, $T thread(s): PyTorch 2.11 (own torch.nn model and loss)"
     OMP_NUM_THREADS=$T "$VENV/bin/python" bench/pt_train.py time "$OUT/$M.safetensors" "$M" "$T" "$ITERS" "$WARMUP" \
       | tee -a "$OUT/pt.jsonl"
   done

@@ -114,6 +114,9 @@ impl Sgd {
             nesterov,
             weight_decay,
         } = self.config;
+        // Scaled adds as fused addcmul with a 0-dim factor (one pass over memory each, like torch's
+        // `add(other, alpha)`), instead of a separate multiply and add.
+        let factor = |v: f64, p: &Tensor| Tensor::scalar_tensor(v, (p.kind(), p.device()));
         tch::no_grad(|| {
             for (name, group, p) in &mut self.params {
                 let g = p.grad();
@@ -121,7 +124,7 @@ impl Sgd {
                     continue;
                 }
                 let mut d_p = if *group == Group::Decay && weight_decay != 0.0 {
-                    &g + &*p * weight_decay
+                    g.addcmul(&*p, &factor(weight_decay, p))
                 } else {
                     g.shallow_clone()
                 };
@@ -137,9 +140,13 @@ impl Sgd {
                             buf
                         }
                     };
-                    d_p = if nesterov { d_p + &buf * momentum } else { buf };
+                    d_p = if nesterov {
+                        d_p.addcmul(&buf, &factor(momentum, p))
+                    } else {
+                        buf
+                    };
                 }
-                let _ = p.g_sub_(&(d_p * lr));
+                let _ = p.addcmul_(&d_p, &factor(-lr, p));
             }
         });
     }
