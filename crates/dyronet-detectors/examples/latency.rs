@@ -70,21 +70,21 @@ fn main() {
     );
     println!("CPU, batch 1, {h}x{w}, {threads} thread(s), median / min of {runs} runs (ms)");
     if want("streamyolo") {
-      for (name, scale) in [("s", Scale::S), ("m", Scale::M), ("l", Scale::L)] {
-        let vs = nn::VarStore::new(Device::Cpu);
-        let sy = StreamYolo::new(&vs.root(), scale, 8);
-        let (m, n) = time(runs, || {
-            drop(tch::no_grad(|| sy.forward_offline(&x6, false)))
-        });
-        println!("streamyolo-{name} offline (2 backbone passes)  {m:8.1} {n:8.1}");
-        let buf = tch::no_grad(|| sy.forward_streaming(&x3, None, false)).pan_t;
-        let (m, n) = time(runs, || {
-            drop(tch::no_grad(|| {
-                sy.forward_streaming(&x3, Some(&buf), false)
-            }))
-        });
-        println!("streamyolo-{name} streaming (1 pass + buffer)  {m:8.1} {n:8.1}");
-      }
+        for (name, scale) in [("s", Scale::S), ("m", Scale::M), ("l", Scale::L)] {
+            let vs = nn::VarStore::new(Device::Cpu);
+            let sy = StreamYolo::new(&vs.root(), scale, 8);
+            let (m, n) = time(runs, || {
+                drop(tch::no_grad(|| sy.forward_offline(&x6, false)))
+            });
+            println!("streamyolo-{name} offline (2 backbone passes)  {m:8.1} {n:8.1}");
+            let buf = tch::no_grad(|| sy.forward_streaming(&x3, None, false)).pan_t;
+            let (m, n) = time(runs, || {
+                drop(tch::no_grad(|| {
+                    sy.forward_streaming(&x3, Some(&buf), false)
+                }))
+            });
+            println!("streamyolo-{name} streaming (1 pass + buffer)  {m:8.1} {n:8.1}");
+        }
     }
     if want("longshortnet") {
         let vs = nn::VarStore::new(Device::Cpu);

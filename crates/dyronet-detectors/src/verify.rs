@@ -112,6 +112,33 @@ pub fn manifest_of(dir: &Path) -> Result<(PathBuf, Value), VerifyError> {
     Ok((p.clone(), v))
 }
 
+/// Every sub-directory of `root` (sorted) whose manifest has `"fixture": fixture`, with its
+/// manifest. Errors when `root` cannot be read or none is found (tests must fail, not skip).
+pub fn fixtures_of_kind(root: &Path, fixture: &str) -> Result<Vec<(PathBuf, Value)>, String> {
+    let rd =
+        std::fs::read_dir(root).map_err(|e| format!("fixtures root {}: {e}", root.display()))?;
+    let mut dirs: Vec<PathBuf> = rd
+        .filter_map(Result::ok)
+        .map(|e| e.path())
+        .filter(|p| p.is_dir())
+        .collect();
+    dirs.sort();
+    let found: Vec<(PathBuf, Value)> = dirs
+        .into_iter()
+        .filter_map(|d| {
+            let (_, m) = manifest_of(&d).ok()?;
+            (m["fixture"].as_str() == Some(fixture)).then_some((d, m))
+        })
+        .collect();
+    if found.is_empty() {
+        return Err(format!(
+            "no {fixture} fixture (a *.manifest.json with \"fixture\": \"{fixture}\") under {}",
+            root.display()
+        ));
+    }
+    Ok(found)
+}
+
 fn field<'a>(m: &'a Value, path: &[&str]) -> Result<&'a Value, VerifyError> {
     let mut v = m;
     for k in path {

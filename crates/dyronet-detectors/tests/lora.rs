@@ -10,7 +10,7 @@ use dyronet_ckpt::Checkpoint;
 use dyronet_data::fixtures;
 use dyronet_detectors::postprocess::postprocess;
 use dyronet_detectors::streamyolo::StreamYolo;
-use dyronet_detectors::verify::manifest_of;
+use dyronet_detectors::verify::{fixtures_of_kind, manifest_of};
 use dyronet_detectors::Scale;
 use dyronet_nn::conv::{Conv2d, ConvSpec};
 use dyronet_nn::load::to_tensor;
@@ -20,28 +20,7 @@ use serde_json::Value;
 use tch::{nn, Device, Kind, Tensor};
 
 fn lora_fixtures() -> Vec<(PathBuf, Value)> {
-    let root = fixtures::root();
-    let rd = std::fs::read_dir(&root)
-        .unwrap_or_else(|e| panic!("fixtures root {}: {e}", root.display()));
-    let mut dirs: Vec<PathBuf> = rd
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .filter(|p| p.is_dir())
-        .collect();
-    dirs.sort();
-    let found: Vec<(PathBuf, Value)> = dirs
-        .into_iter()
-        .filter_map(|d| {
-            let (_, m) = manifest_of(&d).ok()?;
-            (m["fixture"].as_str() == Some("lora")).then_some((d, m))
-        })
-        .collect();
-    assert!(
-        !found.is_empty(),
-        "no LoRA fixture (a *.manifest.json with \"fixture\": \"lora\") under {}",
-        root.display()
-    );
-    found
+    fixtures_of_kind(&fixtures::root(), "lora").unwrap_or_else(|e| panic!("{e}"))
 }
 
 fn read(dir: &Path, file: &str) -> Checkpoint {

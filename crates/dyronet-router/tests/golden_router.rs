@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use dyronet_ckpt::Checkpoint;
 use dyronet_data::fixtures;
 use dyronet_data::samples::SplitMix64;
-use dyronet_detectors::verify::manifest_of;
+use dyronet_detectors::verify::fixtures_of_kind;
 use dyronet_nn::load::to_tensor;
 use dyronet_router::e2::{self, KlVariant};
 use dyronet_router::router::{upstream_router_input, UpstreamInput};
@@ -23,28 +23,7 @@ fn one_thread() {
 }
 
 fn router_fixtures() -> Vec<(PathBuf, Value)> {
-    let root = fixtures::root();
-    let rd = std::fs::read_dir(&root)
-        .unwrap_or_else(|e| panic!("fixtures root {}: {e}", root.display()));
-    let mut dirs: Vec<PathBuf> = rd
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .filter(|p| p.is_dir())
-        .collect();
-    dirs.sort();
-    let found: Vec<(PathBuf, Value)> = dirs
-        .into_iter()
-        .filter_map(|d| {
-            let (_, m) = manifest_of(&d).ok()?;
-            (m["fixture"].as_str() == Some("router")).then_some((d, m))
-        })
-        .collect();
-    assert!(
-        !found.is_empty(),
-        "no router fixture (a *.manifest.json with \"fixture\": \"router\") under {}",
-        root.display()
-    );
-    found
+    fixtures_of_kind(&fixtures::root(), "router").unwrap_or_else(|e| panic!("{e}"))
 }
 
 fn read(dir: &Path, file: &str) -> Checkpoint {

@@ -191,7 +191,7 @@ fn gradients_flow_through_nano_models() {
                     future: get("loss.targets.future"),
                     current: Some(get("loss.targets.current")),
                 },
-            ),            // DAMO fixtures carry no loss data (the loss needs the distillation teacher).
+            ), // DAMO fixtures carry no loss data (the loss needs the distillation teacher).
             Model::DamoStreamNet(_) => continue,
         };
         // Levels that hold foreground anchors: only their class branch and reg_preds see the
