@@ -5,7 +5,6 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Args;
-use dyronet_data::argoverse::Layout;
 use dyronet_data::preprocess::{decode_file, letterbox};
 use dyronet_data::{CocoGt, Detection};
 use dyronet_detectors::postprocess::postprocess;
@@ -308,30 +307,8 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
                 )
             }
             (None, Some(ann), Some(root)) => {
-                let gt = CocoGt::read(ann)?;
-                let layout = Layout {
-                    annotations: ann.clone(),
-                    image_root: root.join("Argoverse-1.1").join("tracking"),
-                };
-                let frames = gt.frames_by_sequence(&ann.display().to_string())?;
-                let seqs = frames
-                    .iter()
-                    .map(|f| {
-                        f.iter()
-                            .map(|&i| {
-                                Ok((
-                                    gt.images[i].id,
-                                    layout
-                                        .image_path(&gt, i)
-                                        .with_context(|| format!("images[{i}] names no file"))?,
-                                ))
-                            })
-                            .collect::<anyhow::Result<Vec<_>>>()
-                    })
-                    .collect::<anyhow::Result<Vec<_>>>()?;
-                let mut cats: Vec<i64> = gt.categories.iter().map(|c| c.id).collect();
-                cats.sort_unstable();
-                (seqs, cats)
+                let f = crate::live::Frames::of(&CocoGt::read(ann)?, ann, root)?;
+                (f.seqs, f.cat_ids)
             }
             _ => anyhow::bail!("give --frames DIR, or --annotations ANN.json with --root ROOT"),
         };
