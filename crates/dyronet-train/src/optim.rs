@@ -199,11 +199,11 @@ mod tests {
 
     /// Our SGD against libtorch's own `torch::optim::SGD` (through tch) on the same problem.
     fn compare(with_bias: bool, wd: f64) {
-        tch::manual_seed(11);
+        // The global libtorch RNG is shared with tests running on other threads, so both stores
+        // get their values from one draw: the second is a copy of the first, not a re-seeded draw.
         let x = Tensor::randn([5, 4], (Kind::Float, Device::Cpu));
         let make = || {
             let vs = nn::VarStore::new(Device::Cpu);
-            tch::manual_seed(5);
             let root = vs.root();
             let _w = (&root / "lin").randn("weight", &[3, 4], 0.0, 0.5);
             if with_bias {
@@ -212,7 +212,8 @@ mod tests {
             vs
         };
         let ours_vs = make();
-        let ref_vs = make();
+        let mut ref_vs = make();
+        ref_vs.copy(&ours_vs).expect("copy");
         let cfg = SgdConfig {
             momentum: 0.9,
             nesterov: true,
