@@ -106,6 +106,31 @@ impl RawTensor {
         }
     }
 
+    /// This tensor with its floating-point values stored as `dtype` (F32 or F16); integer and
+    /// boolean tensors are returned unchanged.
+    pub fn with_float_dtype(&self, dtype: DType) -> Self {
+        let is_float = matches!(
+            self.dtype,
+            DType::F32 | DType::F64 | DType::F16 | DType::BF16
+        );
+        if !is_float || self.dtype == dtype {
+            return self.clone();
+        }
+        let v = self.to_f32();
+        let data = match dtype {
+            DType::F16 => v
+                .iter()
+                .flat_map(|&x| f32_to_f16(x).to_le_bytes())
+                .collect(),
+            _ => return Self::from_f32(v, self.shape.clone()),
+        };
+        Self {
+            dtype,
+            shape: self.shape.clone(),
+            data,
+        }
+    }
+
     pub fn numel(&self) -> usize {
         self.shape.iter().product()
     }
@@ -146,6 +171,44 @@ impl RawTensor {
             DType::U8 | DType::Bool => d.iter().map(|&b| f32::from(b)).collect(),
         }
     }
+}
+
+/// IEEE half precision bits of `x`, rounded to nearest, ties to even (overflow → ±inf, NaN kept
+/// quiet), as `torch.Tensor.half()` converts.
+pub fn f32_to_f16(x: f32) -> u16 {
+    let b = x.to_bits();
+    let sign = ((b >> 16) & 0x8000) as u16;
+    let exp = ((b >> 23) & 0xff) as i32;
+    let man = b & 0x7f_ffff;
+    if exp == 0xff {
+        return sign | 0x7c00 | if man != 0 { 0x200 | (man >> 13) as u16 } else { 0 };
+    }
+    // Round `m` right by `shift` bits, ties to even.
+    let round = |m: u32, shift: u32| -> u32 {
+        let q = m >> shift;
+        let rem = m & ((1 << shift) - 1);
+        let half = 1 << (shift - 1);
+        if rem > half || (rem == half && q & 1 == 1) {
+            q + 1
+        } else {
+            q
+        }
+    };
+    let e = exp - 127 + 15;
+    if e >= 0x1f {
+        return sign | 0x7c00;
+    }
+    if e <= 0 {
+        // Half subnormal (or zero): units of 2^-24; the implicit bit is explicit here.
+        let shift = (126 - exp) as u32;
+        if shift > 25 {
+            return sign;
+        }
+        return sign | round(man | 0x80_0000, shift) as u16;
+    }
+    // Normal: a mantissa carry rolls into the exponent (and up to inf) by itself.
+    let v = ((e as u32) << 10) + round(man, 13);
+    sign | v.min(0x7c00) as u16
 }
 
 fn f16_to_f32(h: u16) -> f32 {
@@ -370,4 +433,56 @@ pub fn write_safetensors(
         path: path.display().to_string(),
         source,
     })
+}
+
+#[cfg(test)]
+mod half_tests {
+    use super::*;
+
+    /// Every finite and infinite half value survives f16 → f32 → f16 (NaNs stay NaN).
+    #[test]
+    fn every_half_round_trips() {
+        for h in 0..=u16::MAX {
+            let x = f16_to_f32(h);
+            let back = f32_to_f16(x);
+            if x.is_nan() {
+                assert!(f16_to_f32(back).is_nan(), "{h:#06x}");
+            } else {
+                assert_eq!(back, h, "{h:#06x} -> {x} -> {back:#06x}");
+            }
+        }
+    }
+
+    /// Round to nearest, ties to even; overflow to inf; underflow to (signed) zero.
+    #[test]
+    fn rounding_cases() {
+        let ulp = 2f32.powi(-10);
+        assert_eq!(f32_to_f16(1.0 + ulp / 2.0), 0x3c00); // tie → even (1.0)
+        assert_eq!(f32_to_f16(1.0 + 1.5 * ulp), 0x3c02); // tie → even (1 + 2 ulp)
+        assert_eq!(f32_to_f16(1.0 + 0.51 * ulp), 0x3c01);
+        assert_eq!(f32_to_f16(65504.0), 0x7bff);
+        assert_eq!(f32_to_f16(65519.0), 0x7bff);
+        assert_eq!(f32_to_f16(65520.0), 0x7c00);
+        assert_eq!(f32_to_f16(-1e10), 0xfc00);
+        assert_eq!(f32_to_f16(2f32.powi(-24)), 0x0001); // smallest subnormal
+        assert_eq!(f32_to_f16(2f32.powi(-25)), 0x0000); // tie → even (0)
+        assert_eq!(f32_to_f16(1.5 * 2f32.powi(-24)), 0x0002); // tie → even
+        assert_eq!(f32_to_f16(-1e-30), 0x8000);
+        assert_eq!(f32_to_f16(2f32.powi(-14) * (1.0 - 2f32.powi(-12))), 0x0400); // rounds up to normal
+    }
+
+    #[test]
+    fn with_float_dtype_keeps_integers() {
+        let f = RawTensor::from_f32(vec![0.1, -2.5, 3.0], vec![3]);
+        let h = f.with_float_dtype(DType::F16);
+        assert_eq!((h.dtype, h.data.len()), (DType::F16, 6));
+        assert_eq!(h.to_f32()[1..], [-2.5, 3.0]);
+        assert!((h.to_f32()[0] - 0.1).abs() < 1e-4);
+        let i = RawTensor {
+            dtype: DType::I64,
+            shape: vec![],
+            data: 7i64.to_le_bytes().to_vec(),
+        };
+        assert_eq!(i.with_float_dtype(DType::F16).dtype, DType::I64);
+    }
 }

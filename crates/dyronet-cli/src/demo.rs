@@ -23,10 +23,13 @@ pub struct DemoArgs {
     /// summary.txt / summary.json, sap.png, latency.png, choice_*.png and frames/.
     #[arg(long, default_value = "runs/demo", value_name = "DIR")]
     pub out: PathBuf,
-    /// Branch weights of the streaming comparison (a StreamYOLO checkpoint, run at two input
-    /// sizes). Default: the bundled examples/weights/streamyolo_nano_synth.safetensors.
-    #[arg(long, value_name = "CKPT")]
-    pub weights: Option<PathBuf>,
+    /// The bank of the streaming comparison (branches, router and, as moe_gate.safetensors next
+    /// to it, the MoE gate; every branch runs at the world's size). Default: the bundled
+    /// examples/bank/bank.toml (StreamYOLO-nano + -tiny, router and gate trained on the
+    /// synthetic world; see examples/bank/README.md), or a `dyronet train dyronet` run's
+    /// RUN/bank.toml.
+    #[arg(long, value_name = "BANK.toml")]
+    pub bank: Option<PathBuf>,
     /// A tiny setting (2 sequences x 24 frames at 160x256, 3 latency runs) for tests.
     #[arg(long)]
     pub quick: bool,
@@ -104,7 +107,7 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
         );
         crate::demo_stream::run(&crate::demo_stream::StreamDemo {
             out: a.out.clone(),
-            weights: a.weights.clone(),
+            bank: a.bank.clone(),
             quick: a.quick,
             runs: a.runs.unwrap_or(if a.quick { 3 } else { 20 }),
         })?;

@@ -1,6 +1,7 @@
 //! The streaming part of `dyronet demo`: a small synthetic world generated on the fly, the bundled
-//! StreamYOLO-nano weights as two branches (two input sizes), latency profiles measured on this
-//! machine, and every strategy under simulated streaming, scored with the true sAP protocol.
+//! DyRoNet bank (StreamYOLO-nano and -tiny trained on the synthetic world, the trained speed
+//! router and the MoE gate), latency profiles measured on this machine, and every strategy under
+//! simulated streaming, scored with the true sAP protocol.
 
 use std::cell::RefCell;
 use std::collections::{BTreeMap, HashMap};
@@ -12,6 +13,7 @@ use anyhow::Context;
 use dyronet_data::synth::{self, SynthConfig};
 use dyronet_data::{CocoGt, StreamOutput};
 use dyronet_detectors::zoo::Detector;
+use dyronet_router::Bank;
 use dyronet_eval::stream::StreamOptions;
 use dyronet_stream::{
     simulate_with, NoFeatures, Outcome, OutputSource, Schedule, SimOptions, StreamError,
@@ -24,16 +26,16 @@ use crate::eval::stream_eval;
 use crate::live::{strategy, Frames, LiveBranch, LiveSource, Loader};
 use crate::plot;
 use crate::report::write_json;
-use crate::stream_run::runtimes_from_profile;
+use crate::stream_run::{load_gate, moe_runtime_from_profile, runtimes_from_profile};
 
-/// The bundled weights (repository-relative; the build's copy is the fallback).
-pub const BUNDLED_WEIGHTS: &str = "examples/weights/streamyolo_nano_synth.safetensors";
+/// The bundled bank (repository-relative; the build's copy is the fallback).
+pub const BUNDLED_BANK: &str = "examples/bank/bank.toml";
 
 /// Settings of the streaming comparison.
 #[derive(Debug, Clone)]
 pub struct StreamDemo {
     pub out: PathBuf,
-    pub weights: Option<PathBuf>,
+    pub bank: Option<PathBuf>,
     pub quick: bool,
     pub runs: usize,
 }
@@ -63,21 +65,21 @@ impl OutputSource for Memo<'_> {
     }
 }
 
-fn weights_path(w: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
-    if let Some(p) = w {
-        anyhow::ensure!(p.is_file(), "--weights {}: no such file", p.display());
+fn bank_path(b: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
+    if let Some(p) = b {
+        anyhow::ensure!(p.is_file(), "--bank {}: no such file", p.display());
         return Ok(p.clone());
     }
-    let here = PathBuf::from(BUNDLED_WEIGHTS);
+    let here = PathBuf::from(BUNDLED_BANK);
     if here.is_file() {
         return Ok(here);
     }
     let built = Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../..")
-        .join(BUNDLED_WEIGHTS);
+        .join(BUNDLED_BANK);
     anyhow::ensure!(
         built.is_file(),
-        "the bundled weights {BUNDLED_WEIGHTS} are missing (run from the repository root, or give --weights)"
+        "the bundled bank {BUNDLED_BANK} is missing (run from the repository root, or give --bank)"
     );
     Ok(built)
 }
@@ -114,28 +116,37 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     );
     let ann = synth::annotation_path(&root, "val");
     let gt = CocoGt::read(&ann)?;
-    // 2. The branches: the bundled nano at two input sizes.
-    let wp = weights_path(&d.weights)?;
-    let ck = dyronet_ckpt::read(&wp)?;
-    let (det, _) = Detector::from_checkpoint(&ck, true, Device::Cpu)
-        .map_err(|e| anyhow::anyhow!("{}: {e}", wp.display()))?;
-    let sizes = if d.quick {
-        [(96, 160), (160, 256)]
+    // 2. The bank: branches, router and (when present) the MoE gate, every branch at one size.
+    let bp = bank_path(&d.bank)?;
+    let bank = Bank::load(&bp, Device::Cpu).with_context(|| format!("bank {}", bp.display()))?;
+    let gate_file = bp
+        .parent()
+        .unwrap_or(Path::new("."))
+        .join("moe_gate.safetensors");
+    let gate = if gate_file.is_file() {
+        Some(load_gate(Some(&gate_file), &bp, &bank)?)
     } else {
-        [(192, 320), (320, 512)]
+        None
     };
-    let names: Vec<String> = sizes
-        .iter()
-        .map(|(bh, bw)| format!("nano-{bh}x{bw}"))
-        .collect();
-    eprintln!("demo: branches {} from {}", names.join(", "), wp.display());
+    let size = if d.quick { (160, 256) } else { (h, w) };
+    let names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
+    let k = names.len();
+    eprintln!(
+        "demo: bank {}: branches {} at {}x{}, router {}, MoE gate {}",
+        bp.display(),
+        names.join(", "),
+        size.0,
+        size.1,
+        if bank.router.is_some() { "yes" } else { "no" },
+        if gate.is_some() { "yes" } else { "no" }
+    );
     // 3. Latency profile on this machine.
-    let bl: Vec<(&str, &Detector, (usize, usize))> = names
+    let bl: Vec<(&str, &Detector, (usize, usize))> = bank
+        .branches
         .iter()
-        .zip(sizes)
-        .map(|(n, s)| (n.as_str(), &det, s))
+        .map(|b| (b.name.as_str(), &b.detector, size))
         .collect();
-    let prof = profile(&bl, None, d.runs, 2, 1, 0.01)?;
+    let prof = profile(&bl, Some(&bank), d.runs, 2, 1, 0.01)?;
     write_json(&d.out.join("profile.json"), &prof)?;
     // 4. Every strategy under simulated streaming.
     let frames_t = Frames::of(&gt, &ann, &root)?;
@@ -143,15 +154,16 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let mut memo = Memo {
         live: LiveSource {
             loader: loader.clone(),
-            branches: names
+            branches: bank
+                .branches
                 .iter()
-                .zip(sizes)
-                .map(|(n, s)| LiveBranch {
-                    name: n.clone(),
-                    det: &det,
-                    size: s,
+                .map(|b| LiveBranch {
+                    name: b.name.clone(),
+                    det: &b.detector,
+                    size,
                 })
                 .collect(),
+            moe: gate.as_ref().map(|g| &g.net),
             conf: 0.01,
             nms: 0.65,
             log: Vec::new(),
@@ -160,10 +172,20 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         memo: HashMap::new(),
         runs: 0,
     };
-    // Equal parameter counts: mean-diff's "largest" is the last (full-size) branch.
-    let params = vec![1i64; names.len()];
-    let mut strategies: Vec<String> = (0..names.len()).map(|i| format!("fixed:{i}")).collect();
+    let params: Vec<i64> = bank.branches.iter().map(|b| b.num_params()).collect();
+    let (_, largest) = crate::live::smallest_largest(&params);
+    let mut strategies: Vec<String> = (0..k).map(|i| format!("fixed:{i}")).collect();
     strategies.extend(["random".to_string(), "mean-diff".to_string()]);
+    if bank.router.is_some() {
+        strategies.push("router".into());
+    }
+    if gate.is_some() {
+        strategies.push("moe".into());
+    }
+    // The simulator's branch list for moe: the bank's, plus the mixture as one more "branch"
+    // (only there: random draws from the list it is given).
+    let mut moe_names = names.clone();
+    moe_names.push("moe".into());
     let motion: HashMap<i64, String> = gt
         .images
         .iter()
@@ -206,11 +228,18 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             Some(i) => format!("fixed:{}", names[i]),
             None => st.clone(),
         };
-        let mut pol = strategy(st, &names, &params, None, &loader, sizes[1])?;
-        let runtimes = runtimes_from_profile(&prof, "profile", &names, st == "mean-diff", 0)?;
+        let mut pol = strategy(st, &names, &params, Some(&bank), &loader, size)?;
+        let frame_rule = st == "mean-diff" || st == "router";
+        let mut runtimes = runtimes_from_profile(&prof, "profile", &names, frame_rule, 0)?;
+        let sim_names = if st == "moe" {
+            runtimes.push(moe_runtime_from_profile(&prof, "profile", &names, 0)?);
+            &moe_names
+        } else {
+            &names
+        };
         let sim = simulate_with(
             &gt,
-            &names,
+            sim_names,
             &runtimes,
             pol.as_mut(),
             &NoFeatures,
@@ -228,7 +257,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         for (tr, ids) in sim.traces.iter().zip(&seq_ids) {
             for s in tr.steps.iter().filter(|s| s.outcome == Outcome::Emitted) {
                 let m = motion.get(&ids[s.frame]).cloned().unwrap_or_default();
-                by_state.entry(m).or_insert_with(|| vec![0; names.len()])[s.branch] += 1;
+                by_state.entry(m).or_insert_with(|| vec![0; k + 1])[s.branch] += 1;
             }
         }
         let st_json: serde_json::Map<String, Value> = by_state
@@ -266,8 +295,11 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         cfg.sequences - cfg.train_count()
     );
     txt += &format!(
-        "simulated clock with latencies measured here (1 libtorch thread), scheduler latest, eta 0.\nBranches: {}.\n\n",
-        names.join(", ")
+        "simulated clock with latencies measured here (1 libtorch thread), scheduler latest, eta 0.\nBank {}: branches {} at {}x{}; moe runs every branch (share column \"moe\").\n\n",
+        bp.display(),
+        names.join(", "),
+        size.0,
+        size.1
     );
     txt += &format!(
         "{:<22} {:>8} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}  {}\n",
@@ -296,7 +328,26 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             shares.join(" / ")
         );
     }
-    txt += "\nShare of the full-size branch per motion state:\n";
+    if let Some(router) = rows.iter().find(|r| r["strategy"] == "router") {
+        let mine = router["sap"].as_f64().unwrap_or(f64::NAN);
+        let vs: Vec<String> = rows
+            .iter()
+            .filter(|r| r["strategy"] != "router")
+            .map(|r| {
+                let other = r["sap"].as_f64().unwrap_or(f64::NAN);
+                format!(
+                    "{} {:+.4}",
+                    r["strategy"].as_str().unwrap_or(""),
+                    mine - other
+                )
+            })
+            .collect();
+        txt += &format!(
+            "\nsAP of the router minus each other strategy (> 0: the router is better): {}.\n",
+            vs.join(", ")
+        );
+    }
+    txt += &format!("\nShare of the largest branch ({}) per motion state:\n", names[largest]);
     for r in &rows {
         let by: Vec<String> = r["shares_by_motion_state"]
             .as_object()
@@ -305,7 +356,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
                     .map(|(k, v)| {
                         format!(
                             "{k} {:.0}%",
-                            v[names.len() - 1].as_f64().unwrap_or(0.0) * 100.0
+                            v[largest].as_f64().unwrap_or(0.0) * 100.0
                         )
                     })
                     .collect()
@@ -354,7 +405,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         &d.out.join("latency.png"),
     )?;
     let seq_names = gt.sequences.clone().unwrap_or_default();
-    for st in ["mean-diff", "random"] {
+    for st in ["router", "mean-diff", "random"] {
         let Some(sim) = sims.get(st) else { continue };
         let tl: Vec<plot::TimelineRow> = sim
             .traces
@@ -383,11 +434,11 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             &d.out.join(format!("choice_{st}.png")),
         )?;
     }
-    // Annotated frames: a few outputs of the mean-diff run.
+    // Annotated frames: a few outputs of the router run (mean-diff without a router).
     let fdir = d.out.join("frames");
     std::fs::create_dir_all(&fdir).with_context(|| format!("cannot create {}", fdir.display()))?;
     let mut written = Vec::new();
-    if let Some(sim) = sims.get("mean-diff") {
+    if let Some(sim) = sims.get("router").or_else(|| sims.get("mean-diff")) {
         let tr = &sim.traces[0];
         let em: Vec<_> = tr
             .steps
@@ -421,7 +472,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     }
     let summary = json!({
         "world": {"sequences": cfg.sequences, "val_sequences": cfg.sequences - cfg.train_count(), "frames": frames, "size": [h, w], "seed": cfg.seed},
-        "weights": wp.display().to_string(),
+        "bank": bp.display().to_string(),
         "branches": names,
         "scheduler": "latest",
         "clock": "simulated",

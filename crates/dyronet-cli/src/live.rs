@@ -14,7 +14,8 @@ use dyronet_data::{CocoGt, StreamOutput};
 use dyronet_detectors::postprocess::{postprocess, Det};
 use dyronet_detectors::zoo::Detector;
 use dyronet_router::router::{upstream_router_input, UpstreamInput};
-use dyronet_router::{Bank, FrameFeed};
+use dyronet_router::train::moe_combine;
+use dyronet_router::{Bank, FrameFeed, SpeedRouter};
 use dyronet_stream::{FixedPolicy, FrameContext, OutputSource, Policy, RandomPolicy, StreamError};
 use tch::{Kind, Tensor};
 
@@ -132,9 +133,14 @@ pub struct LiveBranch<'b> {
 /// as history (the sequence start repeats the first frame, as the dispatcher does), so the output
 /// equals the branch's offline output on that frame whatever ran before. StreamYOLO branches
 /// therefore recompute the support features (the dispatcher's exact `recompute` rule).
+///
+/// With a MoE gate, branch index `branches.len()` is the MoE baseline (SPEC §2.3): every branch
+/// runs on the frame and their decoded outputs are mixed by the gate's softmax on ΔI_t before NMS.
 pub struct LiveSource<'b> {
     pub loader: Rc<RefCell<Loader>>,
     pub branches: Vec<LiveBranch<'b>>,
+    /// The MoE gate (a router-shaped network trained by a `moe` phase of `dyronet train dyronet`).
+    pub moe: Option<&'b SpeedRouter>,
     pub conf: f32,
     pub nms: f64,
     /// Per emitted output: (sequence, frame, branch, detections in original pixels).
@@ -143,21 +149,48 @@ pub struct LiveSource<'b> {
 }
 
 impl LiveSource<'_> {
-    /// Run branch `b` on frame `k` of sequence `sid`: decoded detections in original pixels.
+    /// The branch index of the MoE baseline (one past the last branch).
+    pub fn moe_index(&self) -> usize {
+        self.branches.len()
+    }
+
+    /// Run branch `b` on frame `k` of sequence `sid` (or the MoE mixture for
+    /// [`Self::moe_index`]): detections in original pixels.
     pub fn detect(&mut self, b: usize, sid: usize, k: usize) -> Result<Vec<Det>, StreamError> {
-        let br = &self.branches[b];
+        if b == self.moe_index() {
+            return self.detect_moe(sid, k);
+        }
+        let br = self
+            .branches
+            .get(b)
+            .ok_or_else(|| StreamError::invalid(format!("no branch {b}")))?;
         let (h, w) = br.size;
+        let (x, r, past) = self.frame_and_history(sid, k, (h, w), br.det.history())?;
+        let decoded = br.det.detect(&x, &past).get(0);
+        self.finish(&decoded, br.det.spec.num_classes, r)
+    }
+
+    /// Frame `k` at `size`, its resize ratio and the frames k−1, …, k−`history` (clamped at 0).
+    fn frame_and_history(
+        &self,
+        sid: usize,
+        k: usize,
+        (h, w): (usize, usize),
+        history: usize,
+    ) -> Result<(Tensor, f64, Vec<Tensor>), StreamError> {
         let mut ld = self.loader.borrow_mut();
         let (x, r) = ld.get(sid, k, h, w)?;
-        let past = (1..=br.det.history())
+        let past = (1..=history)
             .map(|j| ld.get(sid, k.saturating_sub(j), h, w).map(|p| p.0))
             .collect::<Result<Vec<_>, _>>()?;
-        drop(ld);
-        let decoded = br.det.detect(&x, &past).get(0);
+        Ok((x, r, past))
+    }
+
+    /// Decoded `[A, 5 + C]` → NMS → boxes in original pixels.
+    fn finish(&self, decoded: &Tensor, nc: i64, r: f64) -> Result<Vec<Det>, StreamError> {
         let pred: Vec<f32> = Vec::<f32>::try_from(decoded.flatten(0, -1))
             .map_err(|e| StreamError::invalid(format!("libtorch: {e}")))?;
-        let nc = br.det.spec.num_classes as usize;
-        let mut dets = postprocess(&pred, nc, self.conf, self.nms, false);
+        let mut dets = postprocess(&pred, nc as usize, self.conf, self.nms, false);
         for d in &mut dets {
             d.bbox.x1 /= r;
             d.bbox.y1 /= r;
@@ -165,6 +198,43 @@ impl LiveSource<'_> {
             d.bbox.y2 /= r;
         }
         Ok(dets)
+    }
+
+    /// The MoE baseline on frame `k`: every branch's decoded output weighted by the gate's softmax
+    /// on ΔI_t (frame k minus the true frame k−1), summed, then NMS.
+    fn detect_moe(&mut self, sid: usize, k: usize) -> Result<Vec<Det>, StreamError> {
+        let moe_err = |m: String| StreamError::Policy {
+            policy: "moe".into(),
+            message: m,
+        };
+        let gate = self
+            .moe
+            .ok_or_else(|| moe_err("no MoE gate was given".into()))?;
+        let first = self
+            .branches
+            .first()
+            .ok_or_else(|| moe_err("the bank has no branches".into()))?;
+        let size = first.size;
+        if let Some(b) = self.branches.iter().find(|b| b.size != size) {
+            return Err(moe_err(format!(
+                "the MoE mixture needs one input size for every branch ({} runs at {:?}, {} at {:?})",
+                first.name, size, b.name, b.size
+            )));
+        }
+        let history = self.branches.iter().map(|b| b.det.history()).max().unwrap_or(0);
+        let (x, r, past) = self.frame_and_history(sid, k, size, history.max(1))?;
+        let decoded: Vec<Tensor> = self
+            .branches
+            .iter()
+            .map(|b| b.det.detect(&x, &past[..b.det.history()]).get(0))
+            .collect();
+        let probs = tch::no_grad(|| gate.forward_frames(&gate.resize(&x), &gate.resize(&past[0])))
+            .probs
+            .view(-1);
+        let weights = Vec::<f32>::try_from(&probs)
+            .map_err(|e| StreamError::invalid(format!("libtorch: {e}")))?;
+        let mixed = moe_combine(&decoded, &weights).map_err(|e| moe_err(e.to_string()))?;
+        self.finish(&mixed, first.det.spec.num_classes, r)
     }
 }
 
@@ -267,7 +337,8 @@ pub fn smallest_largest(params: &[i64]) -> (usize, usize) {
     (smallest, largest)
 }
 
-/// Build a strategy: `router`, `fixed:K` (index or branch name), `random[:SEED]`, `mean-diff`.
+/// Build a strategy: `router`, `fixed:K` (index or branch name), `random[:SEED]`, `mean-diff`,
+/// `moe` (branch index `names.len()`: the caller's [`LiveSource`] needs a gate).
 pub fn strategy<'b>(
     spec: &str,
     names: &[String],
@@ -297,6 +368,10 @@ pub fn strategy<'b>(
     if spec == "random" {
         return Ok(Box::new(RandomPolicy::new(0)));
     }
+    if spec == "moe" {
+        // The caller's source mixes every branch for the index one past the last (LiveSource).
+        return Ok(Box::new(FixedPolicy(names.len())));
+    }
     if let Some(s) = spec.strip_prefix("random:") {
         let seed = s.parse::<u32>().with_context(|| {
             format!("--strategy {spec}: the seed must be an integer in 0..2^32")
@@ -317,7 +392,7 @@ pub fn strategy<'b>(
             FrameRule::Router(bank)
         }
         _ => anyhow::bail!(
-            "--strategy \"{spec}\": expected router, fixed:K, random, random:SEED or mean-diff"
+            "--strategy \"{spec}\": expected router, fixed:K, random, random:SEED, mean-diff or moe"
         ),
     };
     Ok(Box::new(FramePolicy {

@@ -1,4 +1,4 @@
-//! `dyronet verify` and `dyronet weights inspect`.
+//! `dyronet verify`, `dyronet weights inspect` and `dyronet weights convert`.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -30,6 +30,24 @@ pub enum WeightsCommand {
     /// List a checkpoint's tensors (.pth or .safetensors): keys, shapes, dtypes, element counts,
     /// and the family and scale its keys and shapes indicate. Nothing in the file is executed.
     Inspect(InspectArgs),
+    /// Rewrite a checkpoint (.pth or .safetensors) as .safetensors with the same keys, optionally
+    /// storing floating-point tensors as float16 (half the size; every loader here reads it back
+    /// as float32). The .pth's scalar entries (start_epoch, best_ap, ...) become metadata; the
+    /// optimizer state is dropped. Nothing in the input is executed.
+    #[command(after_long_help = "Examples:
+  dyronet weights convert streamyolo_s.pth streamyolo_s.safetensors
+  dyronet weights convert runs/tiny/model.safetensors tiny_f16.safetensors --dtype f16")]
+    Convert(ConvertArgs),
+}
+
+#[derive(Debug, Args)]
+pub struct ConvertArgs {
+    pub input: PathBuf,
+    /// Output .safetensors (written atomically; an existing file is replaced).
+    pub output: PathBuf,
+    /// Floating-point storage: keep (as in the input), f32 or f16.
+    #[arg(long, default_value = "keep", value_parser = ["keep", "f32", "f16"])]
+    pub dtype: String,
 }
 
 #[derive(Debug, Args)]
@@ -163,8 +181,40 @@ fn detect(ck: &dyronet_ckpt::Checkpoint) -> String {
     }
 }
 
+fn run_convert(a: &ConvertArgs) -> anyhow::Result<()> {
+    let ck = dyronet_ckpt::read(&a.input)?;
+    let dtype = match a.dtype.as_str() {
+        "f16" => Some(dyronet_ckpt::DType::F16),
+        "f32" => Some(dyronet_ckpt::DType::F32),
+        _ => None,
+    };
+    let tensors: Vec<(String, dyronet_ckpt::RawTensor)> = ck
+        .tensors
+        .iter()
+        .map(|(k, t)| (k.clone(), dtype.map_or_else(|| t.clone(), |d| t.with_float_dtype(d))))
+        .collect();
+    let mut meta = ck.meta.clone();
+    meta.remove("optimizer");
+    meta.insert("converted_from".into(), a.input.display().to_string());
+    dyronet_ckpt::write_safetensors(&a.output, &tensors, &meta)?;
+    let bytes = |p: &std::path::Path| std::fs::metadata(p).map(|m| m.len()).unwrap_or(0);
+    println!(
+        "{} -> {}: {} tensors, {} floating-point elements, {:.1} MB -> {:.1} MB",
+        a.input.display(),
+        a.output.display(),
+        tensors.len(),
+        ck.num_float_elements(),
+        bytes(&a.input) as f64 / 1e6,
+        bytes(&a.output) as f64 / 1e6
+    );
+    Ok(())
+}
+
 pub fn run_weights(cmd: &WeightsCommand) -> anyhow::Result<()> {
-    let WeightsCommand::Inspect(a) = cmd;
+    let a = match cmd {
+        WeightsCommand::Inspect(a) => a,
+        WeightsCommand::Convert(c) => return run_convert(c),
+    };
     let ck = dyronet_ckpt::read(&a.checkpoint)?;
     let fmt = match &ck.format {
         Format::Pth { container: Some(c) } => {

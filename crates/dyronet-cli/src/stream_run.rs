@@ -40,10 +40,11 @@ pub struct RunArgs {
     /// Split: ROOT/Argoverse-HD/annotations/SPLIT.json.
     #[arg(long, default_value = "val")]
     pub split: String,
-    /// router, fixed:K (index or branch name), random[:SEED] (numpy-compatible seeded draws) or
+    /// router, fixed:K (index or branch name), random[:SEED] (numpy-compatible seeded draws),
     /// mean-diff (the largest branch when the mean frame difference is positive, else the
-    /// smallest). The router and mean-diff look at ΔI_t between the frame and the true previous
-    /// frame of the sequence.
+    /// smallest) or moe (every branch runs; decoded outputs mixed by the gate's softmax before
+    /// NMS; its runtime is the sum of the branches'). The router, mean-diff and the gate look at
+    /// ΔI_t between the frame and the true previous frame of the sequence.
     #[arg(long, default_value = "router")]
     pub strategy: String,
     /// simulated: the branches run on exactly the frames the scheduler picks, and the clock
@@ -82,6 +83,10 @@ pub struct RunArgs {
     /// Streaming results to write (what `dyronet eval stream` reads).
     #[arg(long, value_name = "RESULTS.json")]
     pub out: PathBuf,
+    /// The MoE gate of `--strategy moe` (default: moe_gate.safetensors next to the bank file, as
+    /// `dyronet train dyronet` writes it).
+    #[arg(long, value_name = "GATE.safetensors")]
+    pub moe_gate: Option<PathBuf>,
     /// Simulated clock: also write the per-frame trace.
     #[arg(long, value_name = "TRACE.json")]
     pub trace: Option<PathBuf>,
@@ -126,6 +131,58 @@ pub fn runtimes_from_profile(
             Ok(m)
         })
         .collect()
+}
+
+/// The MoE baseline's runtime model: every branch runs on the frame, so its samples are the
+/// element-wise sums of the branches' forward samples (as many as the shortest list), plus the
+/// median decode/NMS and the median router time (the gate has the router's architecture).
+pub fn moe_runtime_from_profile(
+    profile: &Value,
+    origin: &str,
+    names: &[String],
+    seed: u32,
+) -> anyhow::Result<RuntimeModel> {
+    let median = |key: &str| {
+        profile
+            .get(key)
+            .and_then(|v| v.get("median_s"))
+            .and_then(Value::as_f64)
+            .unwrap_or(0.0)
+    };
+    let extra = median("postprocess") + median("router");
+    let per = names
+        .iter()
+        .map(|n| samples_from_json(profile, n, origin))
+        .collect::<Result<Vec<_>, _>>()?;
+    let len = per.iter().map(Vec::len).min().unwrap_or(0);
+    let sums: Vec<f64> = (0..len)
+        .map(|i| per.iter().map(|s| s[i]).sum::<f64>() + extra)
+        .collect();
+    let m = RuntimeModel::empirical(sums, seed.wrapping_add(names.len() as u32));
+    m.validate("moe")?;
+    Ok(m)
+}
+
+/// The MoE gate of a bank: `explicit`, else moe_gate.safetensors next to the bank file.
+pub fn load_gate(
+    explicit: Option<&std::path::Path>,
+    bank_file: &std::path::Path,
+    bank: &Bank,
+) -> anyhow::Result<dyronet_router::evaluate::Gate> {
+    let p = match explicit {
+        Some(p) => p.to_path_buf(),
+        None => bank_file
+            .parent()
+            .unwrap_or(std::path::Path::new("."))
+            .join("moe_gate.safetensors"),
+    };
+    anyhow::ensure!(
+        p.is_file(),
+        "the MoE baseline needs a gate: {} does not exist (train one with a \"moe\" phase of `dyronet train dyronet`, or give --moe-gate FILE)",
+        p.display()
+    );
+    dyronet_router::evaluate::Gate::load(&p, bank.router_config)
+        .with_context(|| format!("MoE gate {}", p.display()))
 }
 
 /// Realtime: every sequence preloaded, played at `fps` on the wall clock.
@@ -207,6 +264,17 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
     let names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
     let params: Vec<i64> = bank.branches.iter().map(|b| b.num_params()).collect();
     let loader = Rc::new(RefCell::new(Loader::new(frames)));
+    let is_moe = a.strategy == "moe";
+    let gate = if is_moe {
+        Some(load_gate(a.moe_gate.as_deref(), &a.bank, &bank)?)
+    } else {
+        None
+    };
+    // The MoE baseline is one more (virtual) branch: the mixture of all of them.
+    let mut names = names;
+    if is_moe {
+        names.push("moe".into());
+    }
     let mut source = LiveSource {
         loader: loader.clone(),
         branches: bank
@@ -218,12 +286,14 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
                 size: (h, w),
             })
             .collect(),
+        moe: gate.as_ref().map(|g| &g.net),
         conf: a.conf,
         nms: a.nms,
         log: Vec::new(),
         keep_log: false,
     };
-    let mut policy = strategy(&a.strategy, &names, &params, Some(&bank), &loader, (h, w))?;
+    let k = bank.k();
+    let mut policy = strategy(&a.strategy, &names[..k], &params, Some(&bank), &loader, (h, w))?;
     eprintln!(
         "stream run: {} ({} sequences, {} frames), branches {}, strategy {}, clock {}",
         ann.display(),
@@ -253,8 +323,13 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
             (Some(p), _) => {
                 let v: Value = dyronet_data::json::read(p)?;
                 let frame_rule = a.strategy == "router" || a.strategy == "mean-diff";
-                runtimes_from_profile(&v, &p.display().to_string(), &names, frame_rule, a.seed)
-                    .with_context(|| format!("--profile {}", p.display()))?
+                let origin = p.display().to_string();
+                let mut r = runtimes_from_profile(&v, &origin, &names[..k], frame_rule, a.seed)
+                    .with_context(|| format!("--profile {}", p.display()))?;
+                if is_moe {
+                    r.push(moe_runtime_from_profile(&v, &origin, &names[..k], a.seed)?);
+                }
+                r
             }
             (None, Some(r)) => names.iter().map(|_| RuntimeModel::constant(r)).collect(),
             (None, None) => anyhow::bail!(

@@ -503,6 +503,33 @@ fn verify_and_inspect_a_model_fixture() {
         stdout(&o),
         stderr(&o)
     );
+    // Conversion: .pth → .safetensors keeps every tensor exactly (verify passes on it); f16
+    // halves the floating-point bytes and stays within half precision of the original.
+    let conv = tmpdir("convert");
+    let pth = dir.join("yolox_nano.pth").display().to_string();
+    let same = conv.join("same.safetensors").display().to_string();
+    let half = conv.join("half.safetensors").display().to_string();
+    let o = dyronet(&["weights", "convert", &pth, &same]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = dyronet(&["weights", "convert", &pth, &half, "--dtype", "f16"]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let a = dyronet_ckpt::read(Path::new(&pth)).expect("pth");
+    let b = dyronet_ckpt::read(Path::new(&same)).expect("same");
+    let c = dyronet_ckpt::read(Path::new(&half)).expect("half");
+    assert_eq!(a.tensors.len(), b.tensors.len());
+    assert_eq!(a.tensors.len(), c.tensors.len());
+    for ((ka, ta), ((kb, tb), (kc, tc))) in a.tensors.iter().zip(b.tensors.iter().zip(&c.tensors)) {
+        assert_eq!((ka, &ta.shape, &ta.data), (kb, &tb.shape, &tb.data));
+        assert_eq!((ka, &ta.shape), (kc, &tc.shape));
+        if ta.dtype == dyronet_ckpt::DType::F32 {
+            assert_eq!(tc.dtype, dyronet_ckpt::DType::F16, "{kc}");
+            for (x, y) in ta.to_f32().iter().zip(tc.to_f32()) {
+                assert!((x - y).abs() <= x.abs() * 1e-3 + 1e-7, "{kc}: {x} vs {y}");
+            }
+        } else {
+            assert_eq!(ta.data, tc.data, "{kc}");
+        }
+    }
     // A directory without a manifest, and a file that is not a checkpoint, are clear errors.
     let o = dyronet(&["verify", &tmpdir("empty-fixture").display().to_string()]);
     assert!(

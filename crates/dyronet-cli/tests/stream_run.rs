@@ -299,6 +299,88 @@ fn simulated_run_equals_simulate_on_cached_offline_detections() {
     assert!(t["traces"][0]["steps"]
         .as_array()
         .is_some_and(|a| !a.is_empty()));
+    moe_over_identical_branches(&dir, &root, &bank, &prof);
+}
+
+/// MoE over two identical branches: the gate-weighted mixture equals the branch up to the float
+/// rounding of Σ w_k = 1; its runtime is the sum of the branches' (first samples 0.05 + 0.5).
+fn moe_over_identical_branches(dir: &Path, root: &Path, bank: &Path, prof: &Path) {
+    let gate = fixtures::root().join("router/speed_detector_k2.safetensors");
+    let run = |strategy: &str, timing: [&str; 2], out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "stream",
+            "run",
+            "--bank",
+            s(bank),
+            "--root",
+            s(root),
+            "--strategy",
+            strategy,
+            timing[0],
+            timing[1],
+            "--size",
+            "64x96",
+            "--out",
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        dyronet(&args)
+    };
+    let (fixed, moe) = (dir.join("fixed.json"), dir.join("moe.json"));
+    let gate_args = ["--moe-gate", s(&gate)];
+    assert!(run("fixed:0", ["--runtime", "0.04"], &fixed, &[]).status.success());
+    let o = run("moe", ["--runtime", "0.04"], &moe, &gate_args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (a, b) = (read_json(&fixed), read_json(&moe));
+    let mut boxes = 0;
+    for (seq, x) in a.as_object().expect("obj") {
+        let y = &b[seq];
+        assert_eq!(x["input_fidx"], y["input_fidx"], "{seq}");
+        for (p, q) in x["results"]
+            .as_array()
+            .expect("r")
+            .iter()
+            .zip(y["results"].as_array().expect("r"))
+        {
+            assert_eq!(p["labels"], q["labels"], "{seq}");
+            let f = |v: &Value, k: &str| -> Vec<f64> {
+                let mut out = Vec::new();
+                let mut stack = vec![v[k].clone()];
+                while let Some(e) = stack.pop() {
+                    match e {
+                        Value::Array(a) => stack.extend(a.into_iter().rev()),
+                        Value::Number(n) => out.push(n.as_f64().expect("f")),
+                        _ => {}
+                    }
+                }
+                out
+            };
+            let key = if p["bboxes"].is_null() { "bboxes_ltrb" } else { "bboxes" };
+            for k in ["scores", key] {
+                let (u, v) = (f(p, k), f(q, k));
+                assert_eq!(u.len(), v.len(), "{seq} {k}");
+                boxes += u.len();
+                for (x, y) in u.iter().zip(&v) {
+                    assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "{seq} {k}: {x} vs {y}");
+                }
+            }
+        }
+    }
+    assert!(boxes > 0, "the branch detected something to compare");
+    let o = run("moe", ["--profile", s(prof)], &moe, &gate_args);
+    assert!(o.status.success(), "{}", stderr(&o));
+    for (seq, y) in read_json(&moe).as_object().expect("obj") {
+        for r in y["runtime"].as_array().expect("runtime") {
+            assert!((r.as_f64().expect("f") - 0.55).abs() < 1e-12, "{seq}: {r}");
+        }
+    }
+    // Without a gate: a clear error.
+    let o = run("moe", ["--runtime", "0.04"], &moe, &[]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("needs a gate"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 #[test]
@@ -390,6 +472,7 @@ fn quick_demo_writes_every_file() {
         "profile.json",
         "sap.png",
         "latency.png",
+        "choice_router.png",
         "choice_mean-diff.png",
         "choice_random.png",
     ] {
@@ -415,10 +498,12 @@ fn quick_demo_writes_every_file() {
     assert_eq!(
         names,
         [
-            "fixed:nano-96x160",
-            "fixed:nano-160x256",
+            "fixed:nano",
+            "fixed:tiny",
             "random",
-            "mean-diff"
+            "mean-diff",
+            "router",
+            "moe"
         ]
     );
     for r in rows {
@@ -434,7 +519,9 @@ fn quick_demo_writes_every_file() {
                 || r["sap"].as_f64() == Some(-1.0)
         );
     }
-    // Fixed strategies use one branch only.
+    // Fixed strategies use one branch only; MoE runs the mixture (the virtual third branch).
     assert_eq!(rows[0]["shares"], serde_json::json!([1.0, 0.0]));
+    assert_eq!(rows[5]["shares"], serde_json::json!([0.0, 0.0, 1.0]));
+    assert!(text.contains("sAP of the router minus each other strategy"), "{text}");
     assert!(text.contains("sAP50"), "{text}");
 }
