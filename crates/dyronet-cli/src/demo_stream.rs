@@ -13,6 +13,7 @@ use anyhow::Context;
 use dyronet_data::synth::{self, SynthConfig};
 use dyronet_data::{CocoGt, StreamOutput};
 use dyronet_detectors::zoo::Detector;
+use dyronet_router::evaluate::{evaluate, Strategy};
 use dyronet_router::Bank;
 use dyronet_eval::stream::StreamOptions;
 use dyronet_stream::{
@@ -368,6 +369,28 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             by.join(", ")
         );
     }
+    // 6. The paper's metric for the same bank: the offline next-frame proxy of every strategy
+    // (every frame processed, no latency), through `eval dyronet`'s evaluation.
+    let val = dyronet_train::data::FrameSet::load(&root, "val", size, |_, _| true)
+        .map_err(anyhow::Error::msg)
+        .with_context(|| format!("{} split val", root.display()))?;
+    let offline_strategies: Vec<Strategy> = Strategy::all(k, bank.router.is_some(), gate.is_some(), 0);
+    let offline = evaluate(&bank, &val, 0, &offline_strategies, gate.as_ref())?;
+    txt += &format!(
+        "\nOffline next-frame proxy (the paper's metric: frame t's output scored on frame t+1, every frame processed; AP in %):\n{}",
+        offline.table()
+    );
+    if let (Some(r), Some(f)) = (offline.router_ms, offline.router_overhead) {
+        txt += &format!(
+            "router {r:.3} ms/frame = {:.2} % of the fastest branch's forward\n",
+            100.0 * f
+        );
+    }
+    eprintln!(
+        "demo: offline proxy of {} strategies ({:.0} s so far)",
+        offline_strategies.len(),
+        t0.elapsed().as_secs_f64()
+    );
     std::fs::write(d.out.join("summary.txt"), &txt)
         .with_context(|| format!("cannot write {}", d.out.join("summary.txt").display()))?;
     let labels: Vec<String> = rows
@@ -477,6 +500,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         "scheduler": "latest",
         "clock": "simulated",
         "strategies": rows,
+        "offline_proxy": serde_json::to_value(&offline)?,
         "profile": "profile.json",
         "frames": written,
         "seconds": t0.elapsed().as_secs_f64(),
