@@ -181,7 +181,13 @@ pub fn f32_to_f16(x: f32) -> u16 {
     let exp = ((b >> 23) & 0xff) as i32;
     let man = b & 0x7f_ffff;
     if exp == 0xff {
-        return sign | 0x7c00 | if man != 0 { 0x200 | (man >> 13) as u16 } else { 0 };
+        return sign
+            | 0x7c00
+            | if man != 0 {
+                0x200 | (man >> 13) as u16
+            } else {
+                0
+            };
     }
     // Round `m` right by `shift` bits, ties to even.
     let round = |m: u32, shift: u32| -> u32 {
@@ -468,7 +474,8 @@ mod half_tests {
         assert_eq!(f32_to_f16(2f32.powi(-25)), 0x0000); // tie → even (0)
         assert_eq!(f32_to_f16(1.5 * 2f32.powi(-24)), 0x0002); // tie → even
         assert_eq!(f32_to_f16(-1e-30), 0x8000);
-        assert_eq!(f32_to_f16(2f32.powi(-14) * (1.0 - 2f32.powi(-12))), 0x0400); // rounds up to normal
+        assert_eq!(f32_to_f16(2f32.powi(-14) * (1.0 - 2f32.powi(-12))), 0x0400);
+        // rounds up to normal
     }
 
     #[test]

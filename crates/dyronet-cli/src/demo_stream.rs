@@ -13,9 +13,9 @@ use anyhow::Context;
 use dyronet_data::synth::{self, SynthConfig};
 use dyronet_data::{CocoGt, StreamOutput};
 use dyronet_detectors::zoo::Detector;
+use dyronet_eval::stream::StreamOptions;
 use dyronet_router::evaluate::{evaluate, Strategy};
 use dyronet_router::Bank;
-use dyronet_eval::stream::StreamOptions;
 use dyronet_stream::{
     simulate_with, NoFeatures, Outcome, OutputSource, Schedule, SimOptions, StreamError,
 };
@@ -348,18 +348,16 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             vs.join(", ")
         );
     }
-    txt += &format!("\nShare of the largest branch ({}) per motion state:\n", names[largest]);
+    txt += &format!(
+        "\nShare of the largest branch ({}) per motion state:\n",
+        names[largest]
+    );
     for r in &rows {
         let by: Vec<String> = r["shares_by_motion_state"]
             .as_object()
             .map(|m| {
                 m.iter()
-                    .map(|(k, v)| {
-                        format!(
-                            "{k} {:.0}%",
-                            v[largest].as_f64().unwrap_or(0.0) * 100.0
-                        )
-                    })
+                    .map(|(k, v)| format!("{k} {:.0}%", v[largest].as_f64().unwrap_or(0.0) * 100.0))
                     .collect()
             })
             .unwrap_or_default();
@@ -374,7 +372,8 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let val = dyronet_train::data::FrameSet::load(&root, "val", size, |_, _| true)
         .map_err(anyhow::Error::msg)
         .with_context(|| format!("{} split val", root.display()))?;
-    let offline_strategies: Vec<Strategy> = Strategy::all(k, bank.router.is_some(), gate.is_some(), 0);
+    let offline_strategies: Vec<Strategy> =
+        Strategy::all(k, bank.router.is_some(), gate.is_some(), 0);
     let offline = evaluate(&bank, &val, 0, &offline_strategies, gate.as_ref())?;
     txt += &format!(
         "\nOffline next-frame proxy (the paper's metric: frame t's output scored on frame t+1, every frame processed; AP in %):\n{}",
@@ -440,6 +439,10 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
                 motion: ids
                     .iter()
                     .map(|id| motion.get(id).cloned().unwrap_or_default())
+                    .collect(),
+                speed: ids
+                    .iter()
+                    .map(|id| speed.get(id).copied().unwrap_or(f64::NAN))
                     .collect(),
                 chosen: tr
                     .steps

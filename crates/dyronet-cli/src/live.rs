@@ -221,7 +221,12 @@ impl LiveSource<'_> {
                 first.name, size, b.name, b.size
             )));
         }
-        let history = self.branches.iter().map(|b| b.det.history()).max().unwrap_or(0);
+        let history = self
+            .branches
+            .iter()
+            .map(|b| b.det.history())
+            .max()
+            .unwrap_or(0);
         let (x, r, past) = self.frame_and_history(sid, k, size, history.max(1))?;
         let decoded: Vec<Tensor> = self
             .branches

@@ -191,7 +191,12 @@ fn run_convert(a: &ConvertArgs) -> anyhow::Result<()> {
     let tensors: Vec<(String, dyronet_ckpt::RawTensor)> = ck
         .tensors
         .iter()
-        .map(|(k, t)| (k.clone(), dtype.map_or_else(|| t.clone(), |d| t.with_float_dtype(d))))
+        .map(|(k, t)| {
+            (
+                k.clone(),
+                dtype.map_or_else(|| t.clone(), |d| t.with_float_dtype(d)),
+            )
+        })
         .collect();
     let mut meta = ck.meta.clone();
     meta.remove("optimizer");

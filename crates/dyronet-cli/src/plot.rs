@@ -175,18 +175,26 @@ pub fn histograms(title: &str, series: &[(String, Vec<f64>)], path: &Path) -> an
 pub struct TimelineRow {
     pub label: String,
     pub motion: Vec<String>,
+    /// Ego speed per frame (m/s; NaN where unknown), drawn as a curve under the motion band.
+    pub speed: Vec<f64>,
     pub chosen: Vec<(usize, usize)>,
 }
 
-/// Per sequence: a band coloured by motion state (stop / straight / turning) and, above it, a tick
-/// per processed frame at the height of its branch.
+/// Per sequence: a band coloured by motion state (stop / straight / turning), under it the ego
+/// speed curve (one scale for every row, its maximum printed), and above it a tick per processed
+/// frame at the height of its branch.
 pub fn timeline(
     title: &str,
     branches: &[String],
     rows: &[TimelineRow],
     path: &Path,
 ) -> anyhow::Result<()> {
-    let row_h = 30 + 14 * branches.len();
+    let row_h = 56 + 14 * branches.len();
+    let vmax = rows
+        .iter()
+        .flat_map(|r| r.speed.iter().copied())
+        .filter(|v| v.is_finite())
+        .fold(0.0f64, f64::max);
     let w = 900usize;
     let mut cv = frame(w, 70 + row_h * rows.len().max(1) + 30, title);
     let motion_colour = |m: &str| -> Rgb {
@@ -230,6 +238,21 @@ pub fn timeline(
         for (f, m) in r.motion.iter().enumerate() {
             cv.fill_rect(fx(f), band, fx(f + 1), band + 10.0, motion_colour(m), 0);
         }
+        if vmax > 0.0 {
+            let (sy0, sy1) = (band + 14.0, band + 36.0);
+            draw_text(&mut cv, 8, sy0 as usize + 8, "EGO SPEED", 1, BLACK);
+            cv.fill_rect(x0, sy1, x1, sy1 + 1.0, GREY, 0);
+            let y = |v: f64| sy1 - (sy1 - sy0) * (v / vmax) as f32;
+            for (f, win) in r.speed.windows(2).enumerate() {
+                if win[0].is_finite() && win[1].is_finite() {
+                    let (xa, xb) = (
+                        fx(f) + 0.5 * (fx(f + 1) - fx(f)),
+                        fx(f + 1) + 0.5 * (fx(f + 2) - fx(f + 1)),
+                    );
+                    cv.blend_line(xa, y(win[0]), xb, y(win[1]), BLACK, 1.0);
+                }
+            }
+        }
     }
     let ly = cv.h - 22;
     let mut lx = 150;
@@ -247,5 +270,15 @@ pub fn timeline(
         lx += 110;
     }
     draw_text(&mut cv, lx + 20, ly, "x: frame index", 1, BLACK);
+    if vmax > 0.0 {
+        draw_text(
+            &mut cv,
+            lx + 150,
+            ly,
+            &format!("speed curve top = {vmax:.1} M/S"),
+            1,
+            BLACK,
+        );
+    }
     save_png(&cv, path)
 }

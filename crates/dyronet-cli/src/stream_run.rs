@@ -293,7 +293,14 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
         keep_log: false,
     };
     let k = bank.k();
-    let mut policy = strategy(&a.strategy, &names[..k], &params, Some(&bank), &loader, (h, w))?;
+    let mut policy = strategy(
+        &a.strategy,
+        &names[..k],
+        &params,
+        Some(&bank),
+        &loader,
+        (h, w),
+    )?;
     eprintln!(
         "stream run: {} ({} sequences, {} frames), branches {}, strategy {}, clock {}",
         ann.display(),

@@ -328,7 +328,9 @@ fn moe_over_identical_branches(dir: &Path, root: &Path, bank: &Path, prof: &Path
     };
     let (fixed, moe) = (dir.join("fixed.json"), dir.join("moe.json"));
     let gate_args = ["--moe-gate", s(&gate)];
-    assert!(run("fixed:0", ["--runtime", "0.04"], &fixed, &[]).status.success());
+    assert!(run("fixed:0", ["--runtime", "0.04"], &fixed, &[])
+        .status
+        .success());
     let o = run("moe", ["--runtime", "0.04"], &moe, &gate_args);
     assert!(o.status.success(), "{}", stderr(&o));
     let (a, b) = (read_json(&fixed), read_json(&moe));
@@ -355,13 +357,20 @@ fn moe_over_identical_branches(dir: &Path, root: &Path, bank: &Path, prof: &Path
                 }
                 out
             };
-            let key = if p["bboxes"].is_null() { "bboxes_ltrb" } else { "bboxes" };
+            let key = if p["bboxes"].is_null() {
+                "bboxes_ltrb"
+            } else {
+                "bboxes"
+            };
             for k in ["scores", key] {
                 let (u, v) = (f(p, k), f(q, k));
                 assert_eq!(u.len(), v.len(), "{seq} {k}");
                 boxes += u.len();
                 for (x, y) in u.iter().zip(&v) {
-                    assert!((x - y).abs() <= 1e-4 * x.abs().max(1.0), "{seq} {k}: {x} vs {y}");
+                    assert!(
+                        (x - y).abs() <= 1e-4 * x.abs().max(1.0),
+                        "{seq} {k}: {x} vs {y}"
+                    );
                 }
             }
         }
@@ -522,6 +531,9 @@ fn quick_demo_writes_every_file() {
     // Fixed strategies use one branch only; MoE runs the mixture (the virtual third branch).
     assert_eq!(rows[0]["shares"], serde_json::json!([1.0, 0.0]));
     assert_eq!(rows[5]["shares"], serde_json::json!([0.0, 0.0, 1.0]));
-    assert!(text.contains("sAP of the router minus each other strategy"), "{text}");
+    assert!(
+        text.contains("sAP of the router minus each other strategy"),
+        "{text}"
+    );
     assert!(text.contains("sAP50"), "{text}");
 }
