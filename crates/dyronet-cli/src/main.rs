@@ -1,5 +1,6 @@
 //! `dyronet`: DyRoNet streaming perception in one binary.
 
+mod analyze;
 mod bench;
 mod data;
 mod data_nuscenes;
@@ -66,6 +67,11 @@ enum Command {
     /// the offline AP of the same outputs and the next-frame proxy; then every DyRoNet strategy
     /// under simulated streaming on a generated synthetic world with the bundled weights.
     Demo(demo::DemoArgs),
+    /// Analyses of the paper's appendix on any split in the Argoverse-HD layout: per-clip factors
+    /// against sAP (weather, time of day, motion, object count, small objects) and the mean
+    /// frame-difference curves (Fig. 3); tables, JSON and PNG plots.
+    #[command(subcommand)]
+    Analyze(analyze::AnalyzeCommand),
 }
 
 fn main() -> std::process::ExitCode {
@@ -94,6 +100,7 @@ fn main() -> std::process::ExitCode {
         Command::Train(c) => train::run(&c),
         Command::Router(c) => router::run(&c),
         Command::Bench(c) => bench::run(&c),
+        Command::Analyze(c) => analyze::run(&c),
     };
     match res {
         Ok(()) => std::process::ExitCode::SUCCESS,

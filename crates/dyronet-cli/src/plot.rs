@@ -249,3 +249,455 @@ pub fn timeline(
     draw_text(&mut cv, lx + 20, ly, "x: frame index", 1, BLACK);
     save_png(&cv, path)
 }
+
+/// Ten distinguishable series colours (matplotlib's tab10); the first six are [`PALETTE`].
+const SERIES: [Rgb; 10] = [
+    [31, 119, 180],
+    [255, 127, 14],
+    [44, 160, 44],
+    [214, 39, 40],
+    [148, 103, 189],
+    [140, 86, 75],
+    [227, 119, 194],
+    [127, 127, 127],
+    [188, 189, 34],
+    [23, 190, 207],
+];
+
+/// The colour of series (or group) `i`.
+pub fn series_colour(i: usize) -> Rgb {
+    SERIES[i % SERIES.len()]
+}
+
+/// Optional settings of [`line_chart_with`] and [`scatter_with`]; `Default` gives what
+/// [`line_chart`] and [`scatter`] draw.
+#[derive(Debug, Clone, Default)]
+pub struct ChartOptions {
+    /// Canvas size in pixels (default 900 x 480).
+    pub size: Option<(usize, usize)>,
+    /// Scatter only: the colour group of each point (an index into `legend`). Default: every
+    /// point its own colour, and no legend.
+    pub groups: Option<Vec<usize>>,
+    /// Scatter only: the names of the colour groups, drawn as a legend.
+    pub legend: Vec<String>,
+    /// Scatter only: do not write each point's label beside it.
+    pub no_point_labels: bool,
+    /// Fixed y range `(lo, hi)` instead of one fitted to the data.
+    pub y_range: Option<(f64, f64)>,
+}
+
+/// Tick values for an axis covering `[lo, hi]`: about `target` steps of 1, 2 or 5 times a power of
+/// ten. Returns the widened range (a whole number of steps) and the ticks in it.
+fn nice_ticks(lo: f64, hi: f64, target: usize) -> ((f64, f64), Vec<f64>) {
+    let (mut lo, mut hi) = if lo.is_finite() && hi.is_finite() && lo <= hi {
+        (lo, hi)
+    } else {
+        (0.0, 1.0)
+    };
+    if hi - lo < 1e-12 * lo.abs().max(1.0) {
+        let pad = if lo == 0.0 { 1.0 } else { lo.abs() * 0.1 };
+        lo -= pad;
+        hi += pad;
+    }
+    let raw = (hi - lo) / target.max(1) as f64;
+    let mag = 10f64.powf(raw.log10().floor());
+    let step = [1.0, 2.0, 5.0, 10.0]
+        .into_iter()
+        .map(|k| k * mag)
+        .find(|&s| s >= raw)
+        .unwrap_or(10.0 * mag);
+    let a = (lo / step).floor();
+    let b = (hi / step).ceil();
+    let ticks = (0..=((b - a) as usize))
+        .map(|i| (a + i as f64) * step)
+        .collect();
+    ((a * step, b * step), ticks)
+}
+
+/// A tick label with as many decimals as the step needs.
+fn tick_label(v: f64, step: f64) -> String {
+    let decimals = if step > 0.0 && step.is_finite() {
+        (-step.log10().floor()).clamp(0.0, 6.0) as usize
+    } else {
+        2
+    };
+    // "-0.0" reads badly.
+    let v = if v.abs() < step * 1e-9 { 0.0 } else { v };
+    format!("{v:.decimals$}")
+}
+
+/// Pixel mapping of one plot area.
+struct Plot {
+    x0: f32,
+    y0: f32,
+    x1: f32,
+    y1: f32,
+    xr: (f64, f64),
+    yr: (f64, f64),
+}
+
+impl Plot {
+    fn px(&self, x: f64) -> f32 {
+        self.x0 + (self.x1 - self.x0) * ((x - self.xr.0) / (self.xr.1 - self.xr.0)) as f32
+    }
+    fn py(&self, y: f64) -> f32 {
+        self.y1 - (self.y1 - self.y0) * ((y - self.yr.0) / (self.yr.1 - self.yr.0)) as f32
+    }
+}
+
+/// Range of the finite values of `v` (`None` when there are none).
+fn finite_range(v: impl Iterator<Item = f64>) -> Option<(f64, f64)> {
+    v.filter(|x| x.is_finite()).fold(None, |r, x| match r {
+        None => Some((x, x)),
+        Some((a, b)) => Some((a.min(x), b.max(x))),
+    })
+}
+
+/// Title, numbered x and y axes with grid lines, and axis labels in the rectangle
+/// `(left, top, right, bottom)` of `cv`; returns the plot area's mapping.
+#[allow(clippy::too_many_arguments)]
+fn xy_axes(
+    cv: &mut Canvas,
+    rect: (f32, f32, f32, f32),
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    xr: Option<(f64, f64)>,
+    yr: Option<(f64, f64)>,
+) -> Plot {
+    let (l, t, r, b) = rect;
+    draw_text(cv, l as usize + 10, t as usize + 6, title, 2, BLACK);
+    let (x0, y0, x1, y1) = (l + 80.0, t + 44.0, r - 20.0, b - 46.0);
+    let (xr0, xr1) = xr.unwrap_or((0.0, 1.0));
+    let (yr0, yr1) = yr.unwrap_or((0.0, 1.0));
+    let (xr, xt) = nice_ticks(xr0, xr1, 8);
+    let (yr, yt) = nice_ticks(yr0, yr1, 6);
+    let p = Plot {
+        x0,
+        y0,
+        x1,
+        y1,
+        xr,
+        yr,
+    };
+    let ystep = yt.get(1).map_or(1.0, |v| v - yt[0]);
+    for &v in &yt {
+        let y = p.py(v).round();
+        cv.fill_rect(x0, y, x1, y + 1.0, GREY, 0);
+        let s = tick_label(v, ystep);
+        let tw = text_width(&s, 1);
+        draw_text(
+            cv,
+            (x0 as usize).saturating_sub(tw + 6),
+            (y as usize).saturating_sub(3),
+            &s,
+            1,
+            BLACK,
+        );
+    }
+    let xstep = xt.get(1).map_or(1.0, |v| v - xt[0]);
+    for &v in &xt {
+        let x = p.px(v).round();
+        cv.fill_rect(x, y0, x + 1.0, y1, [230, 230, 230], 0);
+        cv.fill_rect(x, y1, x + 1.0, y1 + 5.0, BLACK, 0);
+        let s = tick_label(v, xstep);
+        let tw = text_width(&s, 1);
+        draw_text(
+            cv,
+            (x as usize).saturating_sub(tw / 2),
+            y1 as usize + 9,
+            &s,
+            1,
+            BLACK,
+        );
+    }
+    cv.fill_rect(x0, y0, x0 + 1.0, y1 + 1.0, BLACK, 0);
+    cv.fill_rect(x0, y1, x1, y1 + 1.0, BLACK, 0);
+    let xw = text_width(x_label, 1);
+    draw_text(
+        cv,
+        ((x0 + x1) as usize / 2).saturating_sub(xw / 2),
+        y1 as usize + 24,
+        x_label,
+        1,
+        BLACK,
+    );
+    draw_text(cv, l as usize + 10, y0 as usize - 16, y_label, 1, BLACK);
+    p
+}
+
+/// A legend, one coloured swatch and name per entry, from the top-right corner of the plot area
+/// downwards (at most as many entries as fit; the rest are counted).
+fn legend(cv: &mut Canvas, p: &Plot, names: &[(String, Rgb)]) {
+    if names.is_empty() {
+        return;
+    }
+    let w = names
+        .iter()
+        .map(|(n, _)| text_width(n, 1))
+        .max()
+        .unwrap_or(0)
+        + 24;
+    let fit = (((p.y1 - p.y0) as usize).saturating_sub(8) / 13).max(1);
+    let shown = if names.len() > fit {
+        fit - 1
+    } else {
+        names.len()
+    };
+    let lx = (p.x1 as usize).saturating_sub(w + 4);
+    let rows = shown + usize::from(shown < names.len());
+    cv.fill_rect(
+        lx as f32,
+        p.y0 + 2.0,
+        p.x1 - 2.0,
+        p.y0 + 8.0 + 13.0 * rows as f32,
+        WHITE,
+        0,
+    );
+    for (i, (name, c)) in names.iter().take(shown).enumerate() {
+        let y = p.y0 as usize + 6 + 13 * i;
+        cv.fill_rect(
+            lx as f32 + 4.0,
+            y as f32,
+            lx as f32 + 14.0,
+            y as f32 + 7.0,
+            *c,
+            0,
+        );
+        draw_text(cv, lx + 18, y, name, 1, BLACK);
+    }
+    if shown < names.len() {
+        let y = p.y0 as usize + 6 + 13 * shown;
+        let s = format!("+{} more", names.len() - shown);
+        draw_text(cv, lx + 18, y, &s, 1, BLACK);
+    }
+}
+
+/// Draw one line chart into the rectangle `rect` of `cv` (used for multi-panel figures).
+///
+/// Points with a non-finite coordinate break the line; a series with one point is drawn as a dot.
+pub fn draw_line_panel(
+    cv: &mut Canvas,
+    rect: (f32, f32, f32, f32),
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+    opts: &ChartOptions,
+) {
+    let xr = finite_range(series.iter().flat_map(|s| s.1.iter().map(|p| p.0)));
+    let yr = opts
+        .y_range
+        .or_else(|| finite_range(series.iter().flat_map(|s| s.1.iter().map(|p| p.1))));
+    let p = xy_axes(cv, rect, title, x_label, y_label, xr, yr);
+    for (si, (_, pts)) in series.iter().enumerate() {
+        let c = series_colour(si);
+        let ok = |q: &(f64, f64)| q.0.is_finite() && q.1.is_finite();
+        for w in pts.windows(2) {
+            if ok(&w[0]) && ok(&w[1]) {
+                let (ax, ay) = (p.px(w[0].0), p.py(w[0].1));
+                let (bx, by) = (p.px(w[1].0), p.py(w[1].1));
+                cv.blend_line(ax, ay, bx, by, c, 1.0);
+                cv.blend_line(ax, ay + 1.0, bx, by + 1.0, c, 1.0);
+            }
+        }
+        if pts.len() == 1 && ok(&pts[0]) {
+            let (x, y) = (p.px(pts[0].0), p.py(pts[0].1));
+            cv.fill_rect(x - 2.0, y - 2.0, x + 3.0, y + 3.0, c, 0);
+        }
+    }
+    let names: Vec<(String, Rgb)> = series
+        .iter()
+        .enumerate()
+        .map(|(i, s)| (s.0.clone(), series_colour(i)))
+        .collect();
+    legend(cv, &p, &names);
+}
+
+/// A line chart: one coloured line per named series of (x, y) points, numbered axes, a legend.
+#[allow(dead_code)] // for the demo's frame-difference curves; tested below
+pub fn line_chart(
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+    path: &Path,
+) -> anyhow::Result<()> {
+    line_chart_with(
+        title,
+        x_label,
+        y_label,
+        series,
+        &ChartOptions::default(),
+        path,
+    )
+}
+
+/// [`line_chart`] with options.
+pub fn line_chart_with(
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(String, Vec<(f64, f64)>)],
+    opts: &ChartOptions,
+    path: &Path,
+) -> anyhow::Result<()> {
+    let (w, h) = opts.size.unwrap_or((900, 480));
+    let mut cv = Canvas::new(w, h);
+    cv.clear(WHITE);
+    draw_line_panel(
+        &mut cv,
+        (0.0, 0.0, w as f32, h as f32),
+        title,
+        x_label,
+        y_label,
+        series,
+        opts,
+    );
+    save_png(&cv, path)
+}
+
+/// A scatter plot of labelled points `(label, x, y)`: a dot per point with its label beside it,
+/// numbered axes. Points with a non-finite coordinate are left out.
+#[allow(dead_code)] // for the demo's "sAP vs latency per strategy"; tested below
+pub fn scatter(
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    points: &[(String, f64, f64)],
+    path: &Path,
+) -> anyhow::Result<()> {
+    scatter_with(
+        title,
+        x_label,
+        y_label,
+        points,
+        &ChartOptions::default(),
+        path,
+    )
+}
+
+/// [`scatter`] with options (colour groups and their legend, no point labels, size).
+pub fn scatter_with(
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    points: &[(String, f64, f64)],
+    opts: &ChartOptions,
+    path: &Path,
+) -> anyhow::Result<()> {
+    let (w, h) = opts.size.unwrap_or((900, 480));
+    let mut cv = Canvas::new(w, h);
+    cv.clear(WHITE);
+    let ok = |q: &&(String, f64, f64)| q.1.is_finite() && q.2.is_finite();
+    let xr = finite_range(points.iter().filter(ok).map(|p| p.1));
+    let yr = opts
+        .y_range
+        .or_else(|| finite_range(points.iter().filter(ok).map(|p| p.2)));
+    // Room for the labels: widen the fitted ranges a little.
+    let pad = |r: Option<(f64, f64)>| {
+        r.map(|(a, b)| {
+            let m = ((b - a) * 0.05).max(1e-9);
+            (a - m, b + m)
+        })
+    };
+    let p = xy_axes(
+        &mut cv,
+        (0.0, 0.0, w as f32, h as f32),
+        title,
+        x_label,
+        y_label,
+        pad(xr),
+        if opts.y_range.is_some() { yr } else { pad(yr) },
+    );
+    for (i, q) in points.iter().enumerate() {
+        if !ok(&q) {
+            continue;
+        }
+        let g = opts
+            .groups
+            .as_ref()
+            .and_then(|g| g.get(i).copied())
+            .unwrap_or(i);
+        let c = series_colour(g);
+        let (x, y) = (p.px(q.1), p.py(q.2));
+        cv.fill_ellipse(x, y, 3.5, 3.5, c, 0);
+        if !opts.no_point_labels {
+            // Right of the dot, or left of it where the label would leave the canvas.
+            let tw = text_width(&q.0, 1) as f32;
+            let lx = if x + 6.0 + tw > w as f32 - 2.0 {
+                (x - 6.0 - tw).max(0.0)
+            } else {
+                x + 6.0
+            };
+            draw_text(
+                &mut cv,
+                lx as usize,
+                (y as usize).saturating_sub(3),
+                &q.0,
+                1,
+                c,
+            );
+        }
+    }
+    let names: Vec<(String, Rgb)> = opts
+        .legend
+        .iter()
+        .enumerate()
+        .map(|(i, n)| (n.clone(), series_colour(i)))
+        .collect();
+    legend(&mut cv, &p, &names);
+    save_png(&cv, path)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ticks_are_round_and_cover_the_range() {
+        let ((lo, hi), t) = nice_ticks(0.13, 0.92, 5);
+        assert_eq!((lo, hi), (0.0, 1.0));
+        assert_eq!(t.len(), 6);
+        assert!((t[1] - 0.2).abs() < 1e-12);
+        let ((lo, hi), t) = nice_ticks(-3.0, 47.0, 5);
+        assert_eq!((lo, hi), (-10.0, 50.0));
+        assert_eq!(t.first().copied(), Some(-10.0));
+        // A constant range is widened instead of dividing by zero.
+        let ((lo, hi), _) = nice_ticks(5.0, 5.0, 5);
+        assert!(lo < 5.0 && hi > 5.0);
+        assert_eq!(tick_label(0.25, 0.05), "0.25");
+        assert_eq!(tick_label(-1e-17, 0.5), "0.0");
+        assert_eq!(tick_label(40.0, 10.0), "40");
+    }
+
+    #[test]
+    fn charts_draw_their_series() {
+        let dir = std::env::temp_dir().join(format!("dyronet-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("test step");
+        let p = dir.join("line.png");
+        let series = vec![
+            (
+                "a".to_string(),
+                vec![(0.0, 0.0), (1.0, 2.0), (2.0, f64::NAN), (3.0, 1.0)],
+            ),
+            ("b".to_string(), vec![(0.0, 1.0)]),
+        ];
+        line_chart("T", "X", "Y", &series, &p).expect("test step");
+        let img = image::open(&p).expect("test step").to_rgb8();
+        assert_eq!(img.dimensions(), (900, 480));
+        let has = |c: Rgb| img.pixels().any(|px| px.0 == c);
+        assert!(has(series_colour(0)) && has(series_colour(1)));
+        let p = dir.join("scatter.png");
+        let pts = vec![
+            ("p".to_string(), 1.0, 2.0),
+            ("q".to_string(), 3.0, f64::INFINITY),
+        ];
+        scatter("S", "X", "Y", &pts, &p).expect("test step");
+        let img = image::open(&p).expect("test step").to_rgb8();
+        assert!(img.pixels().any(|px| px.0 == series_colour(0)));
+        // The non-finite point is left out.
+        assert!(!img.pixels().any(|px| px.0 == series_colour(1)));
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
