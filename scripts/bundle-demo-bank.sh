@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Copy a trained DyRoNet run (`dyronet train dyronet --out RUN`) into assets/bank/, the bank that
+# `dyronet demo` loads by default: branch weights stored as float16 (`dyronet weights convert`),
+# the router and the MoE gate as they are, a bank.toml with relative paths, and the recipes that
+# produced them. Idempotent; run from the repository root with the libtorch environment sourced:
+#   bash scripts/bundle-demo-bank.sh runs/dyronet_streaming
+set -euo pipefail
+run=${1:?usage: bundle-demo-bank.sh RUN_DIR}
+out=assets/bank
+bin=${DYRONET_BIN:-target/release/dyronet}
+[ -f "$run/bank.toml" ] || { echo "$run/bank.toml not found: is $run a finished 'dyronet train dyronet' run?" >&2; exit 1; }
+[ -x "$bin" ] || { echo "$bin not found: cargo build --release -p dyronet-cli first (or set DYRONET_BIN)" >&2; exit 1; }
+mkdir -p "$out"
+n=0
+while [ -f "$run/branch$n.safetensors" ]; do
+  "$bin" weights convert "$run/branch$n.safetensors" "$out/branch$n.safetensors" --dtype f16
+  n=$((n + 1))
+done
+cp "$run/router.safetensors" "$out/router.safetensors"
+cp "$run/moe_gate.safetensors" "$out/moe_gate.safetensors"
+# The run's bank.toml names files relative to the run directory: the same names are used here.
+grep -v '^# dyronet eval dyronet' "$run/bank.toml" | sed '1s|.*|# The demo bank, copied from a `dyronet train dyronet` run by scripts/bundle-demo-bank.sh (branches as float16).|' > "$out/bank.toml"
+cp "$run/config.toml" "$out/dyronet.recipe.toml"
+echo "bundled $n branches, router and gate from $run into $out"
