@@ -426,6 +426,91 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         &series,
         &d.out.join("latency.png"),
     )?;
+    let points: Vec<(String, f64, f64)> = rows
+        .iter()
+        .map(|r| {
+            (
+                r["strategy"].as_str().unwrap_or("").to_uppercase(),
+                r["mean_latency_ms"].as_f64().unwrap_or(0.0),
+                r["sap"].as_f64().unwrap_or(0.0),
+            )
+        })
+        .collect();
+    plot::scatter(
+        "SAP VS MEAN LATENCY PER STRATEGY (SIMULATED STREAMING)",
+        "MEAN LATENCY MS",
+        "SAP",
+        &points,
+        &d.out.join("sap_vs_latency.png"),
+    )?;
+    // What the router answers to: its probability of the largest branch on every frame (ΔI_t
+    // against the true previous frame), beside the ego speed scaled to [0, 1].
+    if let Some(r) = &bank.router {
+        let vmax = speed
+            .values()
+            .copied()
+            .filter(|v| v.is_finite())
+            .fold(0.0f64, f64::max)
+            .max(1e-9);
+        let mut series = Vec::new();
+        for (i, ids) in seq_ids.iter().enumerate() {
+            let mut p = Vec::with_capacity(ids.len());
+            for f in 0..ids.len() {
+                let mut ld = loader.borrow_mut();
+                let (x, _) = ld.get(i, f, size.0, size.1)?;
+                let (q, _) = ld.get(i, f.saturating_sub(1), size.0, size.1)?;
+                drop(ld);
+                let o = tch::no_grad(|| r.net.forward_frames(&r.net.resize(&x), &r.net.resize(&q)));
+                let probs = Vec::<f32>::try_from(o.probs.view(-1))?;
+                p.push((f as f64, f64::from(probs[largest])));
+            }
+            series.push((format!("P {} SEQ {i}", names[largest].to_uppercase()), p));
+            let v: Vec<(f64, f64)> = ids
+                .iter()
+                .enumerate()
+                .filter_map(|(f, id)| {
+                    let x = speed.get(id).copied()?;
+                    x.is_finite().then_some((f as f64, x / vmax))
+                })
+                .collect();
+            series.push((format!("SPEED SEQ {i}"), v));
+        }
+        plot::line_chart(
+            &format!(
+                "ROUTER P({}) PER FRAME, EGO SPEED / {vmax:.1} M/S",
+                names[largest].to_uppercase()
+            ),
+            "FRAME",
+            "P / SPEED",
+            &series,
+            &d.out.join("router_probability.png"),
+        )?;
+    }
+    // The paper's Fig. 3: mean frame-difference curves at full size, 200², 100² and 50².
+    let fd_sizes = [None, Some(200), Some(100), Some(50)];
+    let curves = loader
+        .borrow()
+        .frames
+        .seqs
+        .iter()
+        .enumerate()
+        .map(|(i, sq)| {
+            let paths: Vec<PathBuf> = sq.iter().map(|f| f.1.clone()).collect();
+            Ok((format!("SEQ {i}"), crate::analyze::frame_diff_curves(&paths, &fd_sizes)?))
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    crate::analyze::frame_diff_plot(
+        "MEAN FRAME DIFFERENCE (SIGNED) PER FRAME",
+        &curves,
+        crate::analyze::DiffValue::Signed,
+        &d.out.join("frame_diff.png"),
+    )?;
+    crate::analyze::frame_diff_plot(
+        "MEAN ABSOLUTE FRAME DIFFERENCE PER FRAME",
+        &curves,
+        crate::analyze::DiffValue::Abs,
+        &d.out.join("frame_diff_abs.png"),
+    )?;
     let seq_names = gt.sequences.clone().unwrap_or_default();
     for st in ["router", "mean-diff", "random"] {
         let Some(sim) = sims.get(st) else { continue };
@@ -511,7 +596,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     write_json(&d.out.join("summary.json"), &summary)?;
     println!("\n{txt}");
     println!(
-        "wrote {}/summary.{{txt,json}}, sap.png, latency.png, choice_*.png, frames/, profile.json ({:.0} s)",
+        "wrote {}/summary.{{txt,json}}, sap.png, sap_vs_latency.png, latency.png, frame_diff*.png, router_probability.png, choice_*.png, frames/, profile.json ({:.0} s)",
         d.out.display(),
         t0.elapsed().as_secs_f64()
     );

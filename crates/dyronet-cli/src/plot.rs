@@ -548,7 +548,6 @@ pub fn draw_line_panel(
 }
 
 /// A line chart: one coloured line per named series of (x, y) points, numbered axes, a legend.
-#[allow(dead_code)] // for the demo's frame-difference curves; tested below
 pub fn line_chart(
     title: &str,
     x_label: &str,
@@ -592,7 +591,6 @@ pub fn line_chart_with(
 
 /// A scatter plot of labelled points `(label, x, y)`: a dot per point with its label beside it,
 /// numbered axes. Points with a non-finite coordinate are left out.
-#[allow(dead_code)] // for the demo's "sAP vs latency per strategy"; tested below
 pub fn scatter(
     title: &str,
     x_label: &str,
