@@ -496,7 +496,10 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         .enumerate()
         .map(|(i, sq)| {
             let paths: Vec<PathBuf> = sq.iter().map(|f| f.1.clone()).collect();
-            Ok((format!("SEQ {i}"), crate::analyze::frame_diff_curves(&paths, &fd_sizes)?))
+            Ok((
+                format!("SEQ {i}"),
+                crate::analyze::frame_diff_curves(&paths, &fd_sizes)?,
+            ))
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     crate::analyze::frame_diff_plot(

@@ -16,9 +16,9 @@ use tch::{nn, Device, Kind, Tensor};
 
 use crate::damo::{split_teacher, DamoConfig, DamoStreamNet, NeckConfig};
 use crate::longshort::{Groups, LongShortConfig, LongShortNet, MergeForm};
-use crate::postprocess::postprocess;
+use crate::postprocess::{postprocess, Det};
 use crate::streamyolo::StreamYolo;
-use crate::yolox::{LevelRaw, Yolox};
+use crate::yolox::{decoded_tolerance, LevelRaw, Yolox};
 use crate::Scale;
 
 /// The families this crate can verify.
@@ -201,6 +201,12 @@ impl Run<'_> {
     fn compare(&mut self, key: &str, ours: &Tensor) {
         let Some(want) = self.tf.get(key) else { return };
         let want = tensor(want);
+        let tol = want.abs() * RTOL + ATOL;
+        self.compare_within(key, ours, &want, &tol);
+    }
+
+    /// `ours` against `want` element-wise within `tol` (same shape).
+    fn compare_within(&mut self, key: &str, ours: &Tensor, want: &Tensor, tol: &Tensor) {
         if ours.size() != want.size() {
             self.checks.push(Check {
                 name: format!("{key}{}", self.suffix),
@@ -211,16 +217,34 @@ impl Run<'_> {
             });
             return;
         }
-        let d = (ours - &want).abs();
-        let ok = bool::try_from(d.le_tensor(&(want.abs() * 1e-4 + 1e-3)).all()).unwrap_or(false);
+        let d = (ours - want).abs();
+        let over = d.gt_tensor(tol);
+        let bad = over.sum(Kind::Int64).int64_value(&[]);
+        let nan = d.isnan().any().int64_value(&[]) != 0;
         let rel = (&d / (want.abs() + 1e-6)).max().double_value(&[]);
         self.checks.push(Check {
             name: format!("{key}{}", self.suffix),
             max_abs_err: d.max().double_value(&[]),
             max_rel_err: rel,
-            ok,
-            note: None,
+            ok: bad == 0 && !nan,
+            note: (bad > 0).then(|| format!("{bad} of {} values outside tolerance", d.numel())),
         });
+    }
+
+    /// A decoded tensor, within the undecoded tolerance carried through decode
+    /// ([`decoded_tolerance`]); returns that tolerance (for the detections), if the file has `key`.
+    fn compare_decoded(&mut self, key: &str, ours: &Tensor, raw: &[LevelRaw]) -> Option<Tensor> {
+        let want = tensor(self.tf.get(key)?);
+        let hw: Vec<(i64, i64)> = raw
+            .iter()
+            .map(|l| {
+                let s = l.reg.size();
+                (s[2], s[3])
+            })
+            .collect();
+        let tol = decoded_tolerance(&want, &hw, &STRIDES[..hw.len()], ATOL, RTOL);
+        self.compare_within(key, ours, &want, &tol);
+        Some(tol)
     }
 
     fn compare3(&mut self, prefix: &str, names: [&str; 3], t: &[Tensor; 3]) {
@@ -236,15 +260,28 @@ impl Run<'_> {
             self.compare(&format!("head.raw.level{k}.cls_logits"), &l.cls);
         }
         self.compare("head.undecoded", und);
-        self.compare("decoded", dec);
+        let tol = self.compare_decoded("decoded", dec, raw);
         for i in 0..dec.size()[0] {
-            self.compare_detections(&format!("detections.b{i}"), &dec.get(i));
+            let t = tol.as_ref().map(|t| t.get(i));
+            self.compare_detections(&format!("detections.b{i}"), &dec.get(i), t.as_ref());
         }
     }
 
-    fn compare_detections(&mut self, key: &str, decoded_one: &Tensor) {
+    /// Post-processed detections of one image against the stored rows: the same number of rows,
+    /// the same classes, in the same order except that rows whose values agree within tolerance
+    /// may trade places (two scores equal to float32 rounding sort either way). A row's tolerance
+    /// is its anchor's decoded tolerance `decoded_tol` (`[A, 5 + C]`) carried through
+    /// cxcywh → xyxy; without it, `ATOL + RTOL·|value|`.
+    fn compare_detections(
+        &mut self,
+        key: &str,
+        decoded_one: &Tensor,
+        decoded_tol: Option<&Tensor>,
+    ) {
         let Some(want) = self.tf.get(key) else { return };
         let pred: Vec<f32> = Vec::<f32>::try_from(decoded_one.flatten(0, -1)).unwrap_or_default();
+        let tol: Option<Vec<f32>> =
+            decoded_tol.and_then(|t| Vec::<f32>::try_from(t.flatten(0, -1)).ok());
         let dets = postprocess(&pred, self.nc, self.conf, self.nms, false);
         let w = want.to_f32();
         let mut check = Check {
@@ -257,28 +294,85 @@ impl Run<'_> {
         if dets.len() * 7 != w.len() {
             check.ok = false;
             check.note = Some(format!("{} rows, expected {}", dets.len(), w.len() / 7));
-        } else {
-            for (j, (d, r)) in dets.iter().zip(w.chunks_exact(7)).enumerate() {
-                let row = d.row();
-                for (c, (a, b)) in row.iter().zip(r).enumerate() {
-                    let e = f64::from((a - b).abs());
-                    check.max_abs_err = check.max_abs_err.max(e);
-                    check.max_rel_err = check.max_rel_err.max(e / (f64::from(b.abs()) + 1e-6));
-                    let bad = if c == 6 {
-                        a != b
-                    } else {
-                        (a - b).abs() > 1e-3 + 1e-4 * b.abs()
-                    };
-                    if bad && check.ok {
-                        check.ok = false;
-                        check.note = Some(format!("row {j}: {row:?} vs {r:?}"));
-                    }
-                }
+            self.checks.push(check);
+            return;
+        }
+        let width = 5 + self.nc;
+        let row_tol = |d: &Det| -> [f32; 7] {
+            let plain = |v: f32| (ATOL + RTOL * f64::from(v.abs())) as f32;
+            let r = d.row();
+            let anchor = tol.as_ref().and_then(|t| {
+                let a = pred.chunks_exact(width).position(|p| {
+                    p[4] == d.obj
+                        && p[5 + d.class] == d.class_conf
+                        && (f64::from(p[0] - p[2] / 2.0) - d.bbox.x1).abs() < 1e-9
+                        && (f64::from(p[1] - p[3] / 2.0) - d.bbox.y1).abs() < 1e-9
+                })?;
+                Some(&t[a * width..(a + 1) * width])
+            });
+            match anchor {
+                Some(t) => [
+                    t[0] + t[2] / 2.0,
+                    t[1] + t[3] / 2.0,
+                    t[0] + t[2] / 2.0,
+                    t[1] + t[3] / 2.0,
+                    t[4],
+                    t[5 + d.class],
+                    0.0,
+                ]
+                .map(|x| x * 1.0001),
+                None => [0, 1, 2, 3, 4, 5, 6].map(|c| if c == 6 { 0.0 } else { plain(r[c]) }),
             }
+        };
+        let within = |d: &Det, r: &[f32]| {
+            let (row, t) = (d.row(), row_tol(d));
+            row.iter().zip(r).zip(t).all(|((a, b), t)| {
+                (a - b).abs() <= t.max((ATOL + RTOL * f64::from(b.abs())) as f32)
+            })
+        };
+        let mut used = vec![false; dets.len()];
+        let mut swaps = 0usize;
+        for (j, r) in w.chunks_exact(7).enumerate() {
+            // The row in place, else a neighbour within tolerance (a near-tie sorted the other way).
+            let lo = j.saturating_sub(SWAP_WINDOW);
+            let hi = (j + SWAP_WINDOW + 1).min(dets.len());
+            let k = std::iter::once(j)
+                .chain(lo..hi)
+                .find(|&k| !used[k] && within(&dets[k], r));
+            let k = match k {
+                Some(k) => k,
+                None => {
+                    if check.ok {
+                        check.ok = false;
+                        check.note = Some(format!("row {j}: {:?} vs {r:?}", dets[j].row()));
+                    }
+                    j
+                }
+            };
+            if k != j {
+                swaps += 1;
+            }
+            used[k] = true;
+            for (a, b) in dets[k].row().iter().zip(r) {
+                let e = f64::from((a - b).abs());
+                check.max_abs_err = check.max_abs_err.max(e);
+                check.max_rel_err = check.max_rel_err.max(e / (f64::from(b.abs()) + 1e-6));
+            }
+        }
+        if check.ok && swaps > 0 {
+            check.note = Some(format!("{swaps} near-tied rows in the other order"));
         }
         self.checks.push(check);
     }
 }
+
+/// Element tolerance of the parity checks: `|ours − upstream| ≤ ATOL + RTOL·|upstream|`.
+pub const ATOL: f64 = 1e-3;
+pub const RTOL: f64 = 1e-4;
+/// The head's strides, level by level.
+const STRIDES: [i64; 3] = [8, 16, 32];
+/// How far apart (in rank) two near-tied detections may trade places.
+const SWAP_WINDOW: usize = 3;
 
 fn groups_of(v: &Value) -> Result<Groups, VerifyError> {
     let bad =
@@ -498,9 +592,15 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
                 };
                 let o =
                     tch::no_grad(|| model.forward_streaming(&tensor(x), buffer.as_ref(), false));
-                run.compare(&format!("stream.step{step}.decoded"), &o.decoded);
+                let tol =
+                    run.compare_decoded(&format!("stream.step{step}.decoded"), &o.decoded, &o.raw);
                 run.compare3(&format!("stream.step{step}.buffer_"), OUT, &o.pan_t);
-                run.compare_detections(&format!("stream.step{step}.detections"), &o.decoded.get(0));
+                let tol = tol.map(|t| t.get(0));
+                run.compare_detections(
+                    &format!("stream.step{step}.detections"),
+                    &o.decoded.get(0),
+                    tol.as_ref(),
+                );
                 buffer = Some(o.pan_t);
             }
         }

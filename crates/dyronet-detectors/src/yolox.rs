@@ -235,26 +235,56 @@ pub fn undecoded(raw: &[LevelRaw]) -> Tensor {
 /// Decode `undecoded` outputs: cx = (x + gx)·s, cy = (y + gy)·s, w = exp(w)·s, h = exp(h)·s.
 /// `hw` are the level sizes in stride order.
 pub fn decode(undecoded: &Tensor, hw: &[(i64, i64)], strides: &[i64]) -> Tensor {
-    let mut grids = Vec::new();
-    let mut ss = Vec::new();
-    for (&(h, w), &s) in hw.iter().zip(strides) {
-        let ys = Tensor::arange(h, (Kind::Float, undecoded.device()));
-        let xs = Tensor::arange(w, (Kind::Float, undecoded.device()));
-        let gy = ys.unsqueeze(1).expand([h, w], false);
-        let gx = xs.unsqueeze(0).expand([h, w], false);
-        grids.push(Tensor::stack(&[gx, gy], 2).reshape([h * w, 2]));
-        ss.push(Tensor::full(
-            [h * w, 1],
-            s as f64,
-            (Kind::Float, undecoded.device()),
-        ));
-    }
-    let grid = Tensor::cat(&grids, 0).unsqueeze(0);
-    let stride = Tensor::cat(&ss, 0).unsqueeze(0);
+    let (grid, stride) = grid_and_stride(hw, strides, undecoded.device());
     let xy = (undecoded.narrow(2, 0, 2) + grid) * &stride;
     let wh = undecoded.narrow(2, 2, 2).exp() * &stride;
     let rest = undecoded.narrow(2, 4, undecoded.size()[2] - 4);
     Tensor::cat(&[xy, wh, rest], 2)
+}
+
+/// The anchor grid `[1, A, 2]` (x, y cell indices) and stride `[1, A, 1]` of levels `hw`.
+fn grid_and_stride(hw: &[(i64, i64)], strides: &[i64], device: tch::Device) -> (Tensor, Tensor) {
+    let mut grids = Vec::new();
+    let mut ss = Vec::new();
+    for (&(h, w), &s) in hw.iter().zip(strides) {
+        let ys = Tensor::arange(h, (Kind::Float, device));
+        let xs = Tensor::arange(w, (Kind::Float, device));
+        let gy = ys.unsqueeze(1).expand([h, w], false);
+        let gx = xs.unsqueeze(0).expand([h, w], false);
+        grids.push(Tensor::stack(&[gx, gy], 2).reshape([h * w, 2]));
+        ss.push(Tensor::full([h * w, 1], s as f64, (Kind::Float, device)));
+    }
+    (
+        Tensor::cat(&grids, 0).unsqueeze(0),
+        Tensor::cat(&ss, 0).unsqueeze(0),
+    )
+}
+
+/// How far a decoded tensor `[B, A, 5 + C]` may lie from `reference` when every undecoded value
+/// may be off by `atol + rtol·|raw|`: that bound carried through [`decode`]. The centre is
+/// `(raw + grid)·stride`, so it may be off by `stride·(atol + rtol·|raw|)`; the size is
+/// `exp(raw)·stride`, so it may be off by `size·(exp(atol + rtol·|raw|) − 1)` (a float32 rounding
+/// of the logit becomes a relative error of the box size). The raw values are recovered from
+/// `reference`. Objectness and class channels keep `atol + rtol·|value|` (decode leaves logits
+/// alone, and a sigmoid only shrinks differences). No element's tolerance is below
+/// `atol + rtol·|value|`.
+pub fn decoded_tolerance(
+    reference: &Tensor,
+    hw: &[(i64, i64)],
+    strides: &[i64],
+    atol: f64,
+    rtol: f64,
+) -> Tensor {
+    let r = reference.to_kind(Kind::Float);
+    let (grid, stride) = grid_and_stride(hw, strides, r.device());
+    let plain = r.abs() * rtol + atol;
+    let raw_xy = r.narrow(2, 0, 2) / &stride - grid;
+    let tol_xy = (raw_xy.abs() * rtol + atol) * &stride;
+    let wh = r.narrow(2, 2, 2);
+    let raw_wh = (&wh / &stride).clamp_min(1e-30).log();
+    let tol_wh = wh.abs() * ((raw_wh.abs() * rtol + atol).exp() - 1.0);
+    let rest = plain.narrow(2, 4, r.size()[2] - 4);
+    Tensor::cat(&[tol_xy, tol_wh, rest], 2).maximum(&plain)
 }
 
 /// Plain YOLOX (`YOLOX:yolox/models/yolox.py`): `backbone` = YOLOPAFPN (holding `backbone` =
@@ -299,5 +329,37 @@ impl Yolox {
             undecoded: und,
             decoded,
         }
+    }
+}
+
+#[cfg(test)]
+mod tolerance_tests {
+    use super::*;
+
+    /// A perturbation of the undecoded values inside the raw tolerance stays inside the decoded
+    /// tolerance; three times the raw tolerance does not.
+    #[test]
+    fn decoded_tolerance_carries_the_raw_bound() {
+        let hw = [(2i64, 3i64), (1, 2)];
+        let strides = [8i64, 16];
+        let (atol, rtol) = (1e-3, 1e-4);
+        // Deterministic values in [-2, 2] for the 8 anchors × (4 box + obj + 1 class).
+        let raw = ((Tensor::arange(48, (Kind::Float, tch::Device::Cpu)) * 0.37).sin() * 2.0)
+            .reshape([1, 8, 6]);
+        let reference = decode(&raw, &hw, &strides);
+        let tol = decoded_tolerance(&reference, &hw, &strides, atol, rtol);
+        let bound = raw.abs() * rtol + atol;
+        let inside = decode(&(&raw + &bound * 0.9), &hw, &strides);
+        let d = (&inside - &reference).abs();
+        assert!(bool::try_from(d.le_tensor(&tol).all()).unwrap());
+        let outside = decode(&(&raw + &bound * 3.0), &hw, &strides);
+        let d = (&outside - &reference).abs();
+        // Every box channel (centre and size) is pushed out of tolerance.
+        let box_out = d.narrow(2, 0, 4).gt_tensor(&tol.narrow(2, 0, 4));
+        assert!(bool::try_from(box_out.all()).unwrap());
+        // A large box's size may be off by far more than 1e-3 + 1e-4·size, a small centre's by
+        // more than 1e-3.
+        let plain = reference.abs() * rtol + atol;
+        assert!(bool::try_from(tol.gt_tensor(&plain).any()).unwrap());
     }
 }

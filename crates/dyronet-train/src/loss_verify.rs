@@ -150,6 +150,41 @@ impl Checker<'_> {
         Ok(())
     }
 
+    /// `ours` against the stored values, element by element within `tol`.
+    fn values_within(
+        &mut self,
+        key: &str,
+        tag: &str,
+        ours: &[f64],
+        tol: &[f64],
+    ) -> Result<(), VerifyError> {
+        let want = self.stored(key)?;
+        if want.len() != ours.len() || tol.len() != ours.len() {
+            self.push(
+                key,
+                tag,
+                f64::INFINITY,
+                f64::INFINITY,
+                false,
+                Some(format!("{} values, expected {}", ours.len(), want.len())),
+            );
+            return Ok(());
+        }
+        let (mut abs, mut rel, mut bad) = (0f64, 0f64, 0usize);
+        for ((&a, &b), &t) in ours.iter().zip(&want).zip(tol) {
+            let b = f64::from(b);
+            let d = (a - b).abs();
+            abs = abs.max(d);
+            rel = rel.max(if b == 0.0 { d } else { d / b.abs() });
+            if d > t || d.is_nan() {
+                bad += 1;
+            }
+        }
+        let note = (bad > 0).then(|| format!("{bad} of {} differ", want.len()));
+        self.push(key, tag, abs, rel, bad == 0, note);
+        Ok(())
+    }
+
     fn assignments(
         &mut self,
         out: &LossOutput,
@@ -457,7 +492,11 @@ pub fn verify_loss(dir: &Path, m: &Value, weights: &str) -> Result<LossCheck, Ve
     let flat = |t: &Tensor| {
         Vec::<f64>::try_from(&t.flatten(0, -1).to_kind(Kind::Double)).unwrap_or_default()
     };
-    ck.values("loss.head_train_outputs", tag, &flat(&h.preds), 1e-3, 1e-4)?;
+    // The training outputs are decoded boxes (objectness and class logits): the tolerance of the
+    // undecoded values carried through decode.
+    let want = input("loss.head_train_outputs")?;
+    let tol = dyronet_detectors::yolox::decoded_tolerance(&want, &level_hw, &strides, 1e-3, 1e-4);
+    ck.values_within("loss.head_train_outputs", tag, &flat(&h.preds), &flat(&tol))?;
     ck.values("loss.origin_preds", tag, &flat(&h.origin_preds), 1e-3, 1e-4)?;
     let mut first = true;
     for v in variants.iter().filter(|v| v.bn_eval) {
