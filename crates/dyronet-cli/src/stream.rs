@@ -95,9 +95,10 @@ pub struct SimulateArgs {
     /// dynamic+stride:N, or infinite (every frame on its own GPU).
     #[arg(long, default_value = "latest", value_parser = clap::value_parser!(Schedule))]
     pub scheduler: Schedule,
-    /// Frame rate of the stream.
-    #[arg(long, default_value_t = 30.0)]
-    pub fps: f64,
+    /// Frame rate of the stream [default: the annotation file's "fps" (12 for a converted
+    /// nuScenes-H split), else 30 (Argoverse-HD)].
+    #[arg(long)]
+    pub fps: Option<f64>,
     /// Streaming results to write ({sequence: {timestamps, input_fidx, runtime, results}}).
     #[arg(long, value_name = "RESULTS.json")]
     pub out: PathBuf,
@@ -215,6 +216,14 @@ fn build_policy(spec: Option<&str>, names: &[String]) -> anyhow::Result<Box<dyn 
 
 fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
     let gt = CocoGt::read(&a.annotations)?;
+    let fps = match a.fps {
+        Some(f) => f,
+        None => dyronet_data::argoverse::stated_fps(&a.annotations)?.unwrap_or(30.0),
+    };
+    anyhow::ensure!(
+        fps > 0.0 && fps.is_finite(),
+        "--fps must be positive, got {fps}"
+    );
     // Branches in --dets order.
     let mut names: Vec<String> = Vec::new();
     let mut caches = Vec::new();
@@ -287,7 +296,7 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| format!("fixed:{}", names[0]));
     let opts = SimOptions {
-        fps: a.fps,
+        fps: fps,
         schedule: a.scheduler,
     };
     let sim = simulate(&gt, &branches, policy.as_mut(), &NoFeatures, &opts)?;
@@ -296,7 +305,7 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
     println!(
         "simulated {} sequence(s), {frames} frames at {} fps, scheduler {}, strategy {}",
         sim.traces.len(),
-        a.fps,
+        fps,
         a.scheduler,
         strategy
     );
@@ -334,7 +343,7 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
             &gt,
             &sim.results,
             &StreamOptions {
-                fps: a.fps,
+                fps: fps,
                 eta: a.eta,
                 ..StreamOptions::default()
             },

@@ -69,9 +69,10 @@ pub struct RunArgs {
     /// Network input size HxW.
     #[arg(long, default_value = "600x960")]
     pub size: String,
-    /// Frame rate of the stream.
-    #[arg(long, default_value_t = 30.0)]
-    pub fps: f64,
+    /// Frame rate of the stream [default: the annotation file's "fps" (12 for a converted
+    /// nuScenes-H split), else 30 (Argoverse-HD)].
+    #[arg(long)]
+    pub fps: Option<f64>,
     /// Score threshold and NMS IoU of the decoded outputs.
     #[arg(long, default_value_t = 0.01)]
     pub conf: f32,
@@ -259,6 +260,14 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.threads);
     let ann = dyronet_data::synth::annotation_path(&a.root, &a.split);
     let gt = CocoGt::read(&ann)?;
+    let fps = match a.fps {
+        Some(f) => f,
+        None => dyronet_data::argoverse::stated_fps(&ann)?.unwrap_or(30.0),
+    };
+    anyhow::ensure!(
+        fps > 0.0 && fps.is_finite(),
+        "--fps must be positive, got {fps}"
+    );
     let frames = Frames::of(&gt, &ann, &a.root)?;
     let bank = Bank::load(&a.bank, Device::Cpu)?;
     let names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
@@ -316,7 +325,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
                 det_stride,
                 dynamic,
             } => RealtimeOptions {
-                fps: a.fps,
+                fps: fps,
                 det_stride,
                 dynamic,
             },
@@ -344,7 +353,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
             ),
         };
         let opts = SimOptions {
-            fps: a.fps,
+            fps: fps,
             schedule: a.scheduler,
         };
         let sim = simulate_with(
@@ -373,7 +382,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
             &gt,
             &results,
             &StreamOptions {
-                fps: a.fps,
+                fps: fps,
                 ..StreamOptions::default()
             },
             &a.out.display().to_string(),

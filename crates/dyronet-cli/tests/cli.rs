@@ -747,6 +747,55 @@ fn stream_simulate_reproduces_upstream_and_feeds_eval() {
     );
 }
 
+/// The stream's frame rate comes from the annotation file's "fps" (a converted nuScenes-H split
+/// states 12) unless --fps is given; 30 when the file states none.
+#[test]
+fn stream_simulate_takes_the_annotated_frame_rate() {
+    let dir = tmpdir("simulate-fps");
+    let sim = fixtures::root().join("streaming_sim/stream1");
+    let mut gt = read_json(&sim.join("annotations.json"));
+    gt["fps"] = serde_json::json!(12.0);
+    let ann = write(&dir, "ann12.json", &gt.to_string());
+    let dets = format!("det={}", sim.join("offline_dets.json").display());
+    let out = dir.join("r.json").display().to_string();
+    let run = |extra: &[&str]| {
+        let mut args = vec![
+            "stream",
+            "simulate",
+            "--annotations",
+            &ann,
+            "--dets",
+            &dets,
+            "--runtime",
+            "0.1",
+            "--out",
+            &out,
+        ];
+        args.extend_from_slice(extra);
+        let o = dyronet(&args);
+        assert!(o.status.success(), "{}", stderr(&o));
+        (stdout(&o), read_json(std::path::Path::new(&out)))
+    };
+    let (text, r12) = run(&[]);
+    assert!(text.contains("at 12 fps"), "{text}");
+    let (text, r30) = run(&["--fps", "30"]);
+    assert!(text.contains("at 30 fps"), "{text}");
+    // A 100 ms detector: frame 0 is done at 0.1 s, when the latest frame is 1 at 12 fps and 3 at
+    // 30 fps; so it processes every 2nd frame at 12 fps and every 3rd at 30.
+    let first_seq = |r: &serde_json::Value| r.as_object().expect("seq").values().next().cloned();
+    let (s12, s30) = (first_seq(&r12).expect("seq"), first_seq(&r30).expect("seq"));
+    assert_eq!(s12["input_fidx"][1], 1, "{}", s12["input_fidx"]);
+    assert_eq!(s30["input_fidx"][1], 3, "{}", s30["input_fidx"]);
+    let n = |r: &serde_json::Value| -> usize {
+        r.as_object()
+            .expect("sequences")
+            .values()
+            .map(|s| s["timestamps"].as_array().expect("ts").len())
+            .sum()
+    };
+    assert!(n(&r12) > n(&r30), "{} vs {}", n(&r12), n(&r30));
+}
+
 #[test]
 fn stream_simulate_rejects_bad_arguments() {
     let dir = tmpdir("simulate-bad");
