@@ -11,6 +11,7 @@ use dyronet_data::fixtures;
 use dyronet_detectors::postprocess::postprocess;
 use dyronet_detectors::streamyolo::StreamYolo;
 use dyronet_detectors::verify::{fixtures_of_kind, manifest_of};
+use dyronet_detectors::yolox::decoded_tolerance;
 use dyronet_detectors::Scale;
 use dyronet_nn::conv::{Conv2d, ConvSpec};
 use dyronet_nn::load::to_tensor;
@@ -282,9 +283,26 @@ fn end_to_end_lora_checkpoint_reproduces_upstream() {
         );
         set.merge();
         let decoded = tch::no_grad(|| model.forward_offline(&x, false).decoded);
-        let d = max_abs(&decoded, &get(&expected, "e2e.decoded"));
+        let want_dec = get(&expected, "e2e.decoded");
+        let d = max_abs(&decoded, &want_dec);
         eprintln!("e2e decoded max abs err {d:e}");
-        assert!(d <= 1e-3, "decoded off by {d}");
+        // The element bound 1e-3 + 1e-4·|raw| on the undecoded values, carried through decode
+        // (exp makes a float32 rounding of a size logit a relative error of the box size).
+        let (h, w) = (x.size()[2], x.size()[3]);
+        let hw: Vec<(i64, i64)> = [8i64, 16, 32]
+            .iter()
+            .map(|s| ((h + s - 1) / s, (w + s - 1) / s))
+            .collect();
+        let tol = decoded_tolerance(&want_dec, &hw, &[8, 16, 32], 1e-3, 1e-4);
+        let over = (&decoded - &want_dec)
+            .abs()
+            .gt_tensor(&tol)
+            .sum(tch::Kind::Int64);
+        assert_eq!(over.int64_value(&[]), 0, "decoded off by up to {d}");
+        // A detection box is centre ± size / 2 of some anchor: bounded by the largest centre
+        // tolerance plus half the largest size tolerance.
+        let tmax = |c: i64| tol.narrow(2, c, 2).max().double_value(&[]);
+        let box_tol = tmax(0) + tmax(2) / 2.0;
         for b in 0..2i64 {
             let want = get(&expected, &format!("e2e.detections.b{b}"));
             let rows: Vec<f32> = Vec::<f32>::try_from(decoded.get(b).flatten(0, -1)).expect("f32");
@@ -296,8 +314,13 @@ fn end_to_end_lora_checkpoint_reproduces_upstream() {
             );
             let ours = Tensor::from_slice(&dets.iter().flat_map(|d| d.row()).collect::<Vec<f32>>())
                 .reshape([-1, 7]);
-            let dd = max_abs(&ours, &want);
-            assert!(dd <= 1e-3, "image {b}: detections off by {dd}");
+            let dd = max_abs(&ours.narrow(1, 0, 4), &want.narrow(1, 0, 4));
+            assert!(
+                dd <= box_tol,
+                "image {b}: boxes off by {dd} (bound {box_tol})"
+            );
+            let ds = max_abs(&ours.narrow(1, 4, 3), &want.narrow(1, 4, 3));
+            assert!(ds <= 1e-3, "image {b}: scores/classes off by {ds}");
         }
 
         // Hand-merged plain model: same numbers.

@@ -175,11 +175,14 @@ fn router_matches_upstream_on_every_case() {
                     &float(&tens, &format!("{q}.logits")),
                     1e-5,
                 );
+                // Softmax moves no probability by more than the largest logit difference, so
+                // the logits' bound carries over (1e-6 was tighter than that; this CPU's float32
+                // rounding reached 1.2e-6).
                 assert_close(
                     &format!("{what} softmax"),
                     &o.probs,
                     &float(&tens, &format!("{q}.softmax")),
-                    1e-6,
+                    1e-5,
                 );
                 let am: Vec<usize> = ints(&get(&tens, &format!("{q}.argmax")))
                     .into_iter()
