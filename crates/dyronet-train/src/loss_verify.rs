@@ -122,32 +122,12 @@ impl Checker<'_> {
         abs_tol: f64,
         rel_tol: f64,
     ) -> Result<(), VerifyError> {
-        let want = self.stored(key)?;
-        if want.len() != ours.len() {
-            self.push(
-                key,
-                tag,
-                f64::INFINITY,
-                f64::INFINITY,
-                false,
-                Some(format!("{} values, expected {}", ours.len(), want.len())),
-            );
-            return Ok(());
-        }
-        let (mut abs, mut rel, mut ok, mut bad) = (0f64, 0f64, true, 0usize);
-        for (&a, &b) in ours.iter().zip(&want) {
-            let b = f64::from(b);
-            let d = (a - b).abs();
-            abs = abs.max(d);
-            rel = rel.max(if b == 0.0 { d } else { d / b.abs() });
-            if d > abs_tol + rel_tol * b.abs() || d.is_nan() {
-                ok = false;
-                bad += 1;
-            }
-        }
-        let note = (!ok).then(|| format!("{bad} of {} differ", want.len()));
-        self.push(key, tag, abs, rel, ok, note);
-        Ok(())
+        let tol: Vec<f64> = self
+            .stored(key)?
+            .iter()
+            .map(|&b| abs_tol + rel_tol * f64::from(b).abs())
+            .collect();
+        self.values_within(key, tag, ours, &tol)
     }
 
     /// `ours` against the stored values, element by element within `tol`.
