@@ -108,6 +108,14 @@ impl RawTensor {
 
     /// This tensor with its floating-point values stored as `dtype` (F32 or F16); integer and
     /// boolean tensors are returned unchanged.
+    /// A floating-point tensor (f32, f64, f16, bf16)?
+    pub fn is_float(&self) -> bool {
+        matches!(
+            self.dtype,
+            DType::F32 | DType::F64 | DType::F16 | DType::BF16
+        )
+    }
+
     pub fn with_float_dtype(&self, dtype: DType) -> Self {
         let is_float = matches!(
             self.dtype,

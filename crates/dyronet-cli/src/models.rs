@@ -189,16 +189,36 @@ fn run_convert(a: &ConvertArgs) -> anyhow::Result<()> {
         "f32" => Some(dyronet_ckpt::DType::F32),
         _ => None,
     };
+    // A tensor with finite values beyond float16's range (|x| > 65504, e.g. a BatchNorm running
+    // variance) would turn into infinities: it stays in its own precision.
+    let mut kept = Vec::new();
     let tensors: Vec<(String, dyronet_ckpt::RawTensor)> = ck
         .tensors
         .iter()
         .map(|(k, t)| {
-            (
-                k.clone(),
-                dtype.map_or_else(|| t.clone(), |d| t.with_float_dtype(d)),
-            )
+            let out = match dtype {
+                None => t.clone(),
+                Some(dyronet_ckpt::DType::F16)
+                    if t.is_float()
+                        && t.to_f32()
+                            .iter()
+                            .any(|x| x.is_finite() && x.abs() > 65504.0) =>
+                {
+                    kept.push(k.clone());
+                    t.clone()
+                }
+                Some(d) => t.with_float_dtype(d),
+            };
+            (k.clone(), out)
         })
         .collect();
+    if !kept.is_empty() {
+        eprintln!(
+            "kept {} tensor(s) in their own precision: values beyond float16's range (|x| > 65504): {}",
+            kept.len(),
+            kept.join(", ")
+        );
+    }
     let mut meta = ck.meta.clone();
     meta.remove("optimizer");
     meta.insert("converted_from".into(), a.input.display().to_string());

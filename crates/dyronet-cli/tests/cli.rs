@@ -530,6 +530,54 @@ fn verify_and_inspect_a_model_fixture() {
             assert_eq!(ta.data, tc.data, "{kc}");
         }
     }
+    // A tensor beyond float16's range (a large BN running variance) stays float32, reported.
+    let big = conv.join("big.safetensors");
+    dyronet_ckpt::write_safetensors(
+        &big,
+        &[
+            (
+                "bn.running_var".to_string(),
+                dyronet_ckpt::RawTensor::from_f32(vec![1.0, 70000.0], vec![2]),
+            ),
+            (
+                "conv.weight".to_string(),
+                dyronet_ckpt::RawTensor::from_f32(vec![0.5, -0.25], vec![2]),
+            ),
+        ],
+        &Default::default(),
+    )
+    .expect("write");
+    let big_half = conv.join("big_half.safetensors");
+    let o = dyronet(&[
+        "weights",
+        "convert",
+        &big.display().to_string(),
+        &big_half.display().to_string(),
+        "--dtype",
+        "f16",
+    ]);
+    assert!(
+        o.status.success() && stderr(&o).contains("bn.running_var"),
+        "{}",
+        stderr(&o)
+    );
+    let h = dyronet_ckpt::read(&big_half).expect("big_half");
+    let dt: std::collections::HashMap<&str, dyronet_ckpt::DType> = h
+        .tensors
+        .iter()
+        .map(|(k, t)| (k.as_str(), t.dtype))
+        .collect();
+    assert_eq!(dt["bn.running_var"], dyronet_ckpt::DType::F32);
+    assert_eq!(dt["conv.weight"], dyronet_ckpt::DType::F16);
+    assert_eq!(
+        h.tensors
+            .iter()
+            .find(|(k, _)| k == "bn.running_var")
+            .expect("var")
+            .1
+            .to_f32(),
+        vec![1.0, 70000.0]
+    );
     // A directory without a manifest, and a file that is not a checkpoint, are clear errors.
     let o = dyronet(&["verify", &tmpdir("empty-fixture").display().to_string()]);
     assert!(
