@@ -296,7 +296,7 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
         .clone()
         .unwrap_or_else(|| format!("fixed:{}", names[0]));
     let opts = SimOptions {
-        fps: fps,
+        fps,
         schedule: a.scheduler,
     };
     let sim = simulate(&gt, &branches, policy.as_mut(), &NoFeatures, &opts)?;
@@ -343,7 +343,7 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
             &gt,
             &sim.results,
             &StreamOptions {
-                fps: fps,
+                fps,
                 eta: a.eta,
                 ..StreamOptions::default()
             },

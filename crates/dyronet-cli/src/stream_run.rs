@@ -325,7 +325,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
                 det_stride,
                 dynamic,
             } => RealtimeOptions {
-                fps: fps,
+                fps,
                 det_stride,
                 dynamic,
             },
@@ -353,7 +353,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
             ),
         };
         let opts = SimOptions {
-            fps: fps,
+            fps,
             schedule: a.scheduler,
         };
         let sim = simulate_with(
@@ -382,7 +382,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
             &gt,
             &results,
             &StreamOptions {
-                fps: fps,
+                fps,
                 ..StreamOptions::default()
             },
             &a.out.display().to_string(),

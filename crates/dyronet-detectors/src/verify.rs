@@ -18,7 +18,7 @@ use crate::damo::{split_teacher, DamoConfig, DamoStreamNet, NeckConfig};
 use crate::longshort::{Groups, LongShortConfig, LongShortNet, MergeForm};
 use crate::postprocess::{postprocess, Det};
 use crate::streamyolo::StreamYolo;
-use crate::yolox::{decoded_tolerance, LevelRaw, Yolox};
+use crate::yolox::{decoded_tolerance, level_hw, LevelRaw, Yolox};
 use crate::Scale;
 
 /// The families this crate can verify.
@@ -235,13 +235,7 @@ impl Run<'_> {
     /// ([`decoded_tolerance`]); returns that tolerance (for the detections), if the file has `key`.
     fn compare_decoded(&mut self, key: &str, ours: &Tensor, raw: &[LevelRaw]) -> Option<Tensor> {
         let want = tensor(self.tf.get(key)?);
-        let hw: Vec<(i64, i64)> = raw
-            .iter()
-            .map(|l| {
-                let s = l.reg.size();
-                (s[2], s[3])
-            })
-            .collect();
+        let hw = level_hw(raw);
         let tol = decoded_tolerance(&want, &hw, &STRIDES[..hw.len()], ATOL, RTOL);
         self.compare_within(key, ours, &want, &tol);
         Some(tol)

@@ -242,6 +242,16 @@ pub fn decode(undecoded: &Tensor, hw: &[(i64, i64)], strides: &[i64]) -> Tensor 
     Tensor::cat(&[xy, wh, rest], 2)
 }
 
+/// The `(h, w)` of each level's raw head output.
+pub fn level_hw(raw: &[LevelRaw]) -> Vec<(i64, i64)> {
+    raw.iter()
+        .map(|l| {
+            let s = l.reg.size();
+            (s[2], s[3])
+        })
+        .collect()
+}
+
 /// The anchor grid `[1, A, 2]` (x, y cell indices) and stride `[1, A, 1]` of levels `hw`.
 fn grid_and_stride(hw: &[(i64, i64)], strides: &[i64], device: tch::Device) -> (Tensor, Tensor) {
     let mut grids = Vec::new();
@@ -351,15 +361,15 @@ mod tolerance_tests {
         let bound = raw.abs() * rtol + atol;
         let inside = decode(&(&raw + &bound * 0.9), &hw, &strides);
         let d = (&inside - &reference).abs();
-        assert!(bool::try_from(d.le_tensor(&tol).all()).unwrap());
+        assert!(bool::try_from(d.le_tensor(&tol).all()).expect("bool"));
         let outside = decode(&(&raw + &bound * 3.0), &hw, &strides);
         let d = (&outside - &reference).abs();
         // Every box channel (centre and size) is pushed out of tolerance.
         let box_out = d.narrow(2, 0, 4).gt_tensor(&tol.narrow(2, 0, 4));
-        assert!(bool::try_from(box_out.all()).unwrap());
+        assert!(bool::try_from(box_out.all()).expect("bool"));
         // A large box's size may be off by far more than 1e-3 + 1e-4·size, a small centre's by
         // more than 1e-3.
         let plain = reference.abs() * rtol + atol;
-        assert!(bool::try_from(tol.gt_tensor(&plain).any()).unwrap());
+        assert!(bool::try_from(tol.gt_tensor(&plain).any()).expect("bool"));
     }
 }

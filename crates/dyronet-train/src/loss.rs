@@ -136,13 +136,7 @@ impl HeadOutputs {
             )));
         }
         let device = raw[0].reg.device();
-        let hw: Vec<(i64, i64)> = raw
-            .iter()
-            .map(|l| {
-                let s = l.reg.size();
-                (s[2], s[3])
-            })
-            .collect();
+        let hw = dyronet_detectors::yolox::level_hw(raw);
         let mut outs = Vec::new();
         let mut origs = Vec::new();
         for l in raw {
