@@ -9,6 +9,8 @@
 
 use serde::{Deserialize, Serialize};
 
+pub mod matching;
+
 /// A COCO box: left, top, width, height (pixels).
 #[derive(Debug, Clone, Copy, PartialEq, Default, Serialize, Deserialize)]
 pub struct Ltwh {
