@@ -1,5 +1,6 @@
 //! `dyronet data check | synth | preview | convert-nuscenes`.
 
+use std::collections::BTreeMap;
 use std::io::IsTerminal;
 use std::path::PathBuf;
 
@@ -15,9 +16,15 @@ pub enum DataCommand {
     ///
     /// Fails, naming the file and entry, on: missing image files, ids that are not the list
     /// position, sid out of range, sequences not contiguous or frames out of fid order, boxes
-    /// outside the image or with non-positive size, unknown categories, duplicate ids, and (with
-    /// --decode) unreadable, truncated or mis-sized images. Reports sequences, frames, boxes per
-    /// class, boxes per frame and the small-object share (area < 1 % of the frame).
+    /// entirely outside the image or with non-positive size, unknown categories, duplicate ids,
+    /// and (with --decode) unreadable, truncated or mis-sized images. Boxes partly outside the
+    /// image (objects entering the frame, truncated vehicles: common in real annotations) are a
+    /// warning with a count, a failure with --strict. Reports sequences, frames, boxes per class,
+    /// boxes per frame and the small-object share (area < 1 % of the frame).
+    ///
+    /// Examples:
+    ///   dyronet data check --root data/synth --split val --decode
+    ///   dyronet data check --annotations ann.json --no-files --strict --json report.json
     Check(CheckArgs),
     /// Generate the synthetic driving world in the Argoverse-HD layout.
     Synth(data_synth::SynthArgs),
@@ -48,9 +55,12 @@ pub struct CheckArgs {
     /// Do not look at the image files at all (annotation checks only).
     #[arg(long, conflicts_with = "decode")]
     pub no_files: bool,
-    /// Pixels a box may extend beyond the image before it counts as outside.
+    /// Pixels a box may extend beyond the image before it counts as partly outside.
     #[arg(long, default_value_t = 0.0)]
     pub box_tolerance: f64,
+    /// Boxes partly outside the image are failures, not warnings.
+    #[arg(long)]
+    pub strict: bool,
     /// At most this many messages per kind of problem.
     #[arg(long, default_value_t = 20)]
     pub max_listed: usize,
@@ -107,6 +117,7 @@ fn check(a: &CheckArgs) -> anyhow::Result<()> {
         files: !a.no_files,
         decode: a.decode,
         box_tolerance_px: a.box_tolerance,
+        strict: a.strict,
         max_listed: a.max_listed,
     };
     let tty = std::io::stderr().is_terminal();
@@ -165,20 +176,29 @@ fn check(a: &CheckArgs) -> anyhow::Result<()> {
     if let Some(out) = &a.json {
         write_json(out, &serde_json::to_value(&r)?)?;
     }
+    let list = |what: &str, listed: &BTreeMap<String, Vec<String>>, more: &BTreeMap<String, usize>| {
+        for (kind, msgs) in listed {
+            let more = more.get(kind).copied().unwrap_or(0);
+            eprintln!("{what}: {kind} ({} case(s))", msgs.len() + more);
+            for m in msgs {
+                eprintln!("  {m}");
+            }
+            if more > 0 {
+                eprintln!("  ... and {more} more");
+            }
+        }
+    };
+    list("warning", &r.warnings, &r.warnings_not_listed);
     let n = r.problem_count();
+    let w = r.warning_count();
     if n == 0 {
-        println!("OK: no problems found");
+        if w == 0 {
+            println!("OK: no problems found");
+        } else {
+            println!("OK: no problems found ({w} warning(s); --strict makes them failures)");
+        }
         return Ok(());
     }
-    for (kind, msgs) in &r.problems {
-        let more = r.problems_not_listed.get(kind).copied().unwrap_or(0);
-        eprintln!("problem: {kind} ({} case(s))", msgs.len() + more);
-        for m in msgs {
-            eprintln!("  {m}");
-        }
-        if more > 0 {
-            eprintln!("  ... and {more} more");
-        }
-    }
+    list("problem", &r.problems, &r.problems_not_listed);
     anyhow::bail!("{n} problem(s) in {}", r.annotations)
 }

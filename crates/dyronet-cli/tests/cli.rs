@@ -421,9 +421,17 @@ fn data_check_reports_problems_and_fails() {
         e.contains("id is not the list position") && e.contains("images[1] (id 5)"),
         "{e}"
     );
+    // The box (x 60 + w 20 > width 64) extends past the edge: a warning, a failure with --strict.
     assert!(
-        e.contains("box outside the image") && e.contains("annotations[0]"),
+        e.contains("warning: box partly outside the image (1 case(s))")
+            && e.contains("annotations[0]"),
         "{e}"
+    );
+    let strict = dyronet(&["data", "check", "--annotations", &ann, "--no-files", "--strict"]);
+    assert!(
+        stderr(&strict).contains("problem: box partly outside the image"),
+        "{}",
+        stderr(&strict)
     );
     assert!(
         stdout(&o).contains("sequences 1  frames 2  boxes 1"),

@@ -52,6 +52,51 @@ fn convert_nuscenes_then_check_and_evaluate() {
     let want_boxes = m["record_counts"]["h12_default_cam_front.json"]
         .as_u64()
         .expect("count");
+    let want_frames = m["record_counts"]["h12_cam_front_frames.json"]
+        .as_u64()
+        .expect("frame count");
+    let want_scenes = m["scenes"].as_array().expect("scenes").len();
+    // What the devkit dropped, from its own per-box diagnostics (CAM_FRONT, the default camera).
+    let diagnostics = read_json(&case.join("diagnostics.json"));
+    let status_count = |status: &str| {
+        diagnostics
+            .as_array()
+            .expect("diagnostics")
+            .iter()
+            .filter(|d| d["channel"] == "CAM_FRONT" && d["status"] == status)
+            .count()
+    };
+    let no_front = status_count("dropped_no_corner_in_front");
+    let outside = status_count("dropped_hull_outside_image");
+    assert_eq!(
+        status_count("kept") as u64,
+        want_boxes,
+        "the fixture's diagnostics and record counts agree"
+    );
+    // The frame rate: the mean interval of the exported CAM_FRONT frames, scene by scene.
+    let frames_file = read_json(&case.join("expected/h12_cam_front_frames.json"));
+    let mut by_scene: std::collections::BTreeMap<&str, Vec<f64>> = Default::default();
+    for f in frames_file.as_array().expect("frames") {
+        by_scene
+            .entry(f["scene_name"].as_str().expect("scene_name"))
+            .or_default()
+            .push(f["sample_data_timestamp"].as_f64().expect("timestamp"));
+    }
+    let gaps: Vec<f64> = by_scene
+        .values_mut()
+        .flat_map(|t| {
+            t.sort_by(f64::total_cmp);
+            t.windows(2).map(|w| w[1] - w[0]).collect::<Vec<_>>()
+        })
+        .collect();
+    let hz = 1e6 * gaps.len() as f64 / gaps.iter().sum::<f64>();
+    let want_fps = hz.round();
+    assert!(
+        (hz - want_fps).abs() <= 0.03 * want_fps,
+        "the fixture's frames are {hz} Hz, not a whole rate"
+    );
+    // Boxes where the devkit crashes (a degenerate hull): the manifest's coverage counts them.
+    let degenerate = m["coverage"]["crash_configs"].as_u64().expect("crash_configs");
     let dir = tmpdir("convert");
     let out = dir.join("out");
     let dataroot = case.join("dataroot");
@@ -69,12 +114,16 @@ fn convert_nuscenes_then_check_and_evaluate() {
     assert!(o.status.success(), "{}", stderr(&o));
     let s = stdout(&o);
     assert!(
-        s.contains(&format!("scenes 2  frames 26  boxes {want_boxes}")),
+        s.contains(&format!(
+            "scenes {want_scenes}  frames {want_frames}  boxes {want_boxes}"
+        )),
         "{s}"
     );
-    assert!(s.contains("frame rate 12 Hz"), "{s}");
+    assert!(s.contains(&format!("frame rate {want_fps} Hz")), "{s}");
     assert!(
-        s.contains("dropped: 34 no corner in front, 152 hull outside the image, 0 degenerate"),
+        s.contains(&format!(
+            "dropped: {no_front} no corner in front, {outside} hull outside the image, {degenerate} degenerate"
+        )),
         "{s}"
     );
     // A second run refuses to overwrite, --force replaces.
@@ -122,9 +171,9 @@ fn convert_nuscenes_then_check_and_evaluate() {
     assert!(o.status.success(), "{}", stderr(&o));
     assert_eq!(read_json(&res)["stats"][0].as_f64(), Some(1.0));
 
-    // Streaming: output j (the boxes of frame j) is ready exactly at j / 12 s. At the file's
-    // 12 FPS every frame is paired with its own boxes (sAP 1); assuming 30 FPS would pair
-    // frames with older outputs.
+    // Streaming: output j (the boxes of frame j) is ready exactly at j / fps s. At the file's
+    // frame rate (12 FPS on nuScenes-H) every frame is paired with its own boxes (sAP 1);
+    // assuming 30 FPS would pair frames with older outputs.
     let images = gt["images"].as_array().expect("images");
     let seqs = gt["sequences"].as_array().expect("sequences");
     let mut results = serde_json::Map::new();
@@ -165,7 +214,7 @@ fn convert_nuscenes_then_check_and_evaluate() {
         results.insert(
             name.as_str().expect("name").to_string(),
             json!({
-                "timestamps": (0..n).map(|j| j as f64 / 12.0).collect::<Vec<_>>(),
+                "timestamps": (0..n).map(|j| j as f64 / want_fps).collect::<Vec<_>>(),
                 "input_fidx": (0..n).collect::<Vec<_>>(),
                 "results": outs,
             }),
@@ -186,7 +235,7 @@ fn convert_nuscenes_then_check_and_evaluate() {
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
     let r = read_json(&sres);
-    assert_eq!(r["fps"].as_f64(), Some(12.0));
+    assert_eq!(r["fps"].as_f64(), Some(want_fps));
     assert_eq!(r["stats"][0].as_f64(), Some(1.0), "{r}");
     let o = dyronet(&[
         "eval",

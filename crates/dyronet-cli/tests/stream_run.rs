@@ -5,6 +5,7 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 use dyronet_data::fixtures;
+use dyronet_geom::matching::{compare, Detection, Rules};
 use serde_json::Value;
 
 fn dyronet(args: &[&str]) -> Output {
@@ -302,6 +303,34 @@ fn simulated_run_equals_simulate_on_cached_offline_detections() {
     moe_over_identical_branches(&dir, &root, &bank, &prof);
 }
 
+/// One streaming output (`bboxes_ltrb`, `scores`, `labels`) as detections, each value within
+/// 1e-4 + 1e-4·|v|.
+fn output_detections(v: &Value) -> Vec<Detection> {
+    let num = |e: &Value| e.as_f64().expect("number");
+    let boxes = v["bboxes_ltrb"].as_array().expect("boxes");
+    let scores = v["scores"].as_array().expect("scores");
+    let labels = v["labels"].as_array().expect("labels");
+    assert!(
+        boxes.len() == scores.len() && scores.len() == labels.len(),
+        "{v}"
+    );
+    boxes
+        .iter()
+        .zip(scores)
+        .zip(labels)
+        .map(|((b, s), l)| {
+            let b: Vec<f64> = b.as_array().expect("box").iter().map(num).collect();
+            Detection::new(
+                l.as_i64().expect("label"),
+                [b[0], b[1], b[2], b[3]],
+                num(s),
+                1e-4,
+                1e-4,
+            )
+        })
+        .collect()
+}
+
 /// MoE over two identical branches: the gate-weighted mixture equals the branch up to the float
 /// rounding of Σ w_k = 1; its runtime is the sum of the branches' (first samples 0.05 + 0.5).
 fn moe_over_identical_branches(dir: &Path, root: &Path, bank: &Path, prof: &Path) {
@@ -335,44 +364,22 @@ fn moe_over_identical_branches(dir: &Path, root: &Path, bank: &Path, prof: &Path
     assert!(o.status.success(), "{}", stderr(&o));
     let (a, b) = (read_json(&fixed), read_json(&moe));
     let mut boxes = 0;
+    // Matched sets (the mixture equals the branch only up to float rounding, so a near-tie at the
+    // score threshold, in NMS or between two classes may come out either way).
+    let rules = Rules::default(); // stream run's --conf 0.01 --nms 0.65, class-aware
     for (seq, x) in a.as_object().expect("obj") {
         let y = &b[seq];
         assert_eq!(x["input_fidx"], y["input_fidx"], "{seq}");
-        for (p, q) in x["results"]
-            .as_array()
-            .expect("r")
-            .iter()
-            .zip(y["results"].as_array().expect("r"))
-        {
-            assert_eq!(p["labels"], q["labels"], "{seq}");
-            let f = |v: &Value, k: &str| -> Vec<f64> {
-                let mut out = Vec::new();
-                let mut stack = vec![v[k].clone()];
-                while let Some(e) = stack.pop() {
-                    match e {
-                        Value::Array(a) => stack.extend(a.into_iter().rev()),
-                        Value::Number(n) => out.push(n.as_f64().expect("f")),
-                        _ => {}
-                    }
-                }
-                out
-            };
-            let key = if p["bboxes"].is_null() {
-                "bboxes_ltrb"
-            } else {
-                "bboxes"
-            };
-            for k in ["scores", key] {
-                let (u, v) = (f(p, k), f(q, k));
-                assert_eq!(u.len(), v.len(), "{seq} {k}");
-                boxes += u.len();
-                for (x, y) in u.iter().zip(&v) {
-                    assert!(
-                        (x - y).abs() <= 1e-4 * x.abs().max(1.0),
-                        "{seq} {k}: {x} vs {y}"
-                    );
-                }
-            }
+        let (xr, yr) = (
+            x["results"].as_array().expect("r"),
+            y["results"].as_array().expect("r"),
+        );
+        assert_eq!(xr.len(), yr.len(), "{seq}: outputs");
+        for (i, (p, q)) in xr.iter().zip(yr).enumerate() {
+            let (want, ours) = (output_detections(p), output_detections(q));
+            boxes += want.len();
+            let r = compare(&ours, &want, &rules);
+            r.assert_ok(&format!("{seq} output {i}: MoE over identical branches vs fixed:0"));
         }
     }
     assert!(boxes > 0, "the branch detected something to compare");

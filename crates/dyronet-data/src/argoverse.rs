@@ -78,6 +78,10 @@ pub struct CheckReport {
     pub problems: BTreeMap<String, Vec<String>>,
     /// Problems not listed because a kind had more than [`CheckOptions::max_listed`].
     pub problems_not_listed: BTreeMap<String, usize>,
+    /// Warnings (not failures), grouped by kind, listed as problems are: boxes partly outside the
+    /// image unless [`CheckOptions::strict`].
+    pub warnings: BTreeMap<String, Vec<String>>,
+    pub warnings_not_listed: BTreeMap<String, usize>,
 }
 
 impl CheckReport {
@@ -86,16 +90,33 @@ impl CheckReport {
             + self.problems_not_listed.values().sum::<usize>()
     }
 
+    /// Warnings of every kind, listed or not.
+    pub fn warning_count(&self) -> usize {
+        self.warnings.values().map(Vec::len).sum::<usize>()
+            + self.warnings_not_listed.values().sum::<usize>()
+    }
+
     fn push(&mut self, kind: &str, max: usize, msg: String) {
-        let v = self.problems.entry(kind.to_string()).or_default();
-        if v.len() < max {
-            v.push(msg);
-        } else {
-            *self
-                .problems_not_listed
-                .entry(kind.to_string())
-                .or_default() += 1;
-        }
+        push_listed(&mut self.problems, &mut self.problems_not_listed, kind, max, msg);
+    }
+
+    fn warn(&mut self, kind: &str, max: usize, msg: String) {
+        push_listed(&mut self.warnings, &mut self.warnings_not_listed, kind, max, msg);
+    }
+}
+
+fn push_listed(
+    listed: &mut BTreeMap<String, Vec<String>>,
+    not_listed: &mut BTreeMap<String, usize>,
+    kind: &str,
+    max: usize,
+    msg: String,
+) {
+    let v = listed.entry(kind.to_string()).or_default();
+    if v.len() < max {
+        v.push(msg);
+    } else {
+        *not_listed.entry(kind.to_string()).or_default() += 1;
     }
 }
 
@@ -106,8 +127,12 @@ pub struct CheckOptions {
     pub files: bool,
     /// Decode every image fully (catches unreadable and truncated files, and size mismatches).
     pub decode: bool,
-    /// Boxes may extend this many pixels beyond the image before they count as outside.
+    /// Boxes may extend this many pixels beyond the image before they count as partly outside.
     pub box_tolerance_px: f64,
+    /// Boxes partly outside the image are problems instead of warnings. (Real annotations have
+    /// them routinely: objects entering the frame, truncated vehicles.) A box entirely outside the
+    /// image is always a problem.
+    pub strict: bool,
     /// At most this many messages per problem kind are listed.
     pub max_listed: usize,
 }
@@ -118,10 +143,14 @@ impl Default for CheckOptions {
             files: true,
             decode: false,
             box_tolerance_px: 0.0,
+            strict: false,
             max_listed: 20,
         }
     }
 }
+
+/// The kind of a box that extends past the image edge (a warning unless [`CheckOptions::strict`]).
+pub const PARTLY_OUTSIDE: &str = "box partly outside the image";
 
 /// Read the annotation file without failing on the problems the checker reports itself.
 pub fn read_unvalidated(path: &Path) -> Result<CocoGt, DataError> {
@@ -328,12 +357,19 @@ pub fn check_gt(
             im.width.unwrap_or(f64::INFINITY),
             im.height.unwrap_or(f64::INFINITY),
         );
-        if x < -tol || y < -tol || x + w > iw + tol || y + h > ih + tol {
+        if x >= iw || y >= ih || x + w <= 0.0 || y + h <= 0.0 {
             r.push(
                 "box outside the image",
                 max,
-                format!("{at}: bbox {:?} exceeds the {iw}x{ih} image", a.bbox),
+                format!("{at}: bbox {:?} lies entirely outside the {iw}x{ih} image", a.bbox),
             );
+        } else if x < -tol || y < -tol || x + w > iw + tol || y + h > ih + tol {
+            let msg = format!("{at}: bbox {:?} extends past the {iw}x{ih} image", a.bbox);
+            if opts.strict {
+                r.push(PARTLY_OUTSIDE, max, msg);
+            } else {
+                r.warn(PARTLY_OUTSIDE, max, msg);
+            }
         }
         if a.area.is_none() {
             r.push(

@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use dyronet_data::argoverse::{check, CheckOptions, CheckReport, Layout};
+use dyronet_data::argoverse::{check, CheckOptions, CheckReport, Layout, PARTLY_OUTSIDE};
 use dyronet_data::{fixtures, CocoGt};
 use serde_json::{json, Value};
 
@@ -170,9 +170,10 @@ fn sequence_not_contiguous() {
 
 #[test]
 fn box_outside_and_non_positive() {
+    // x 70 > width 64: no pixel of the box is in the image.
     expect_problem(
         "outside",
-        |_, v| v["annotations"][1]["bbox"] = json!([50.0, 5.0, 20.0, 10.0]),
+        |_, v| v["annotations"][1]["bbox"] = json!([70.0, 5.0, 20.0, 10.0]),
         false,
         "box outside the image",
         "annotations[1]",
@@ -184,6 +185,37 @@ fn box_outside_and_non_positive() {
         "non-positive box size",
         "annotations[3]",
     );
+}
+
+/// A box extending past the edge (x 50 + w 20 = 70 > 64) is a warning by default, a problem with
+/// `strict`, and neither within a 6 px tolerance.
+#[test]
+fn box_partly_outside_is_a_warning_unless_strict() {
+    let root = tmp("partly");
+    let mut v = make_set(&root);
+    v["annotations"][1]["bbox"] = json!([50.0, 5.0, 20.0, 10.0]);
+    write_ann(&root, &v);
+    let layout = Layout::argoverse(&root, "val");
+    let with = |strict: bool, tol: f64| {
+        let opts = CheckOptions {
+            strict,
+            box_tolerance_px: tol,
+            files: false,
+            ..CheckOptions::default()
+        };
+        check(&layout, &opts, &|_, _| {}).expect("check runs")
+    };
+    let r = with(false, 0.0);
+    assert_eq!(r.problem_count(), 0, "{:?}", r.problems);
+    assert_eq!(r.warning_count(), 1, "{:?}", r.warnings);
+    let w = &r.warnings[PARTLY_OUTSIDE];
+    assert!(w[0].contains("annotations[1]") && w[0].contains("64x40"), "{w:?}");
+    assert_eq!(r.boxes, 6, "the box is still counted");
+    let r = with(true, 0.0);
+    assert_eq!((r.problem_count(), r.warning_count()), (1, 0));
+    assert!(r.problems[PARTLY_OUTSIDE][0].contains("annotations[1]"));
+    let r = with(true, 6.0);
+    assert_eq!((r.problem_count(), r.warning_count()), (0, 0));
 }
 
 #[test]

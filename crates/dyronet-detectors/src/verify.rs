@@ -2,14 +2,16 @@
 //! it on the stored inputs and compare **every** stored output tensor (features, fused neck, raw
 //! head, undecoded, decoded, post-processed detections, StreamYOLO streaming steps).
 //!
-//! Tolerance: |a − b| ≤ 1e-3 + 1e-4·|b| per element; detections: same count, classes and order,
-//! values within the same tolerance. Stored tensors that are inputs (`input*`, `*.input`) or loss data
+//! Tolerance: |a − b| ≤ 1e-3 + 1e-4·|b| per element; detections: matched sets (same classes,
+//! values within the tolerance carried through decode; near-ties in order, at the score threshold
+//! or at NMS explained by the sets' own evidence, [`dyronet_geom::matching`]). Stored tensors that are inputs (`input*`, `*.input`) or loss data
 //! (`loss.*`, checked by the training crate) are skipped by name; any other stored tensor this code
 //! does not produce is a failure.
 
 use std::path::{Path, PathBuf};
 
 use dyronet_ckpt::{Checkpoint, RawTensor};
+use dyronet_geom::matching::{compare, DetTol, Detection, Rules};
 use serde::Serialize;
 use serde_json::Value;
 use tch::{nn, Device, Kind, Tensor};
@@ -261,11 +263,11 @@ impl Run<'_> {
         }
     }
 
-    /// Post-processed detections of one image against the stored rows: the same number of rows,
-    /// the same classes, in the same order except that rows whose values agree within tolerance
-    /// may trade places (two scores equal to float32 rounding sort either way). A row's tolerance
-    /// is its anchor's decoded tolerance `decoded_tol` (`[A, 5 + C]`) carried through
-    /// cxcywh → xyxy; without it, `ATOL + RTOL·|value|`.
+    /// Post-processed detections of one image against the stored rows, as matched sets
+    /// ([`dyronet_geom::matching::compare`]): same class, box and scores within tolerance; rows in
+    /// another order only where near-tied, rows on one side only where the score threshold or an
+    /// NMS near-tie explains them. A row's tolerance is its anchor's decoded tolerance
+    /// `decoded_tol` (`[A, 5 + C]`) carried through cxcywh → xyxy; without it, `ATOL + RTOL·|value|`.
     fn compare_detections(
         &mut self,
         key: &str,
@@ -277,87 +279,89 @@ impl Run<'_> {
         let tol: Option<Vec<f32>> =
             decoded_tol.and_then(|t| Vec::<f32>::try_from(t.flatten(0, -1)).ok());
         let dets = postprocess(&pred, self.nc, self.conf, self.nms, false);
-        let w = want.to_f32();
-        let mut check = Check {
-            name: format!("{key}{}", self.suffix),
-            max_abs_err: 0.0,
-            max_rel_err: 0.0,
-            ok: true,
-            note: None,
-        };
-        if dets.len() * 7 != w.len() {
-            check.ok = false;
-            check.note = Some(format!("{} rows, expected {}", dets.len(), w.len() / 7));
-            self.checks.push(check);
-            return;
-        }
         let width = 5 + self.nc;
-        let row_tol = |d: &Det| -> [f32; 7] {
-            let plain = |v: f32| (ATOL + RTOL * f64::from(v.abs())) as f32;
-            let r = d.row();
-            let anchor = tol.as_ref().and_then(|t| {
-                let a = pred.chunks_exact(width).position(|p| {
-                    p[4] == d.obj
-                        && p[5 + d.class] == d.class_conf
-                        && (f64::from(p[0] - p[2] / 2.0) - d.bbox.x1).abs() < 1e-9
-                        && (f64::from(p[1] - p[3] / 2.0) - d.bbox.y1).abs() < 1e-9
-                })?;
-                Some(&t[a * width..(a + 1) * width])
-            });
-            match anchor {
-                Some(t) => [
-                    t[0] + t[2] / 2.0,
-                    t[1] + t[3] / 2.0,
-                    t[0] + t[2] / 2.0,
-                    t[1] + t[3] / 2.0,
-                    t[4],
-                    t[5 + d.class],
-                    0.0,
-                ]
-                .map(|x| x * 1.0001),
-                None => [0, 1, 2, 3, 4, 5, 6].map(|c| if c == 6 { 0.0 } else { plain(r[c]) }),
-            }
-        };
-        let within = |d: &Det, r: &[f32]| {
-            let (row, t) = (d.row(), row_tol(d));
-            row.iter().zip(r).zip(t).all(|((a, b), t)| {
-                (a - b).abs() <= t.max((ATOL + RTOL * f64::from(b.abs())) as f32)
-            })
-        };
-        let mut used = vec![false; dets.len()];
-        let mut swaps = 0usize;
-        for (j, r) in w.chunks_exact(7).enumerate() {
-            // The row in place, else a neighbour within tolerance (a near-tie sorted the other way).
-            let lo = j.saturating_sub(SWAP_WINDOW);
-            let hi = (j + SWAP_WINDOW + 1).min(dets.len());
-            let k = std::iter::once(j)
-                .chain(lo..hi)
-                .find(|&k| !used[k] && within(&dets[k], r));
-            let k = match k {
-                Some(k) => k,
-                None => {
-                    if check.ok {
-                        check.ok = false;
-                        check.note = Some(format!("row {j}: {:?} vs {r:?}", dets[j].row()));
+        let ours: Vec<Detection> = dets
+            .iter()
+            .map(|d| {
+                let mut m = detection_of(d, ATOL, RTOL);
+                let anchor = tol.as_ref().and_then(|t| {
+                    let a = pred.chunks_exact(width).position(|p| {
+                        p[4] == d.obj
+                            && p[5 + d.class] == d.class_conf
+                            && (f64::from(p[0] - p[2] / 2.0) - d.bbox.x1).abs() < 1e-9
+                            && (f64::from(p[1] - p[3] / 2.0) - d.bbox.y1).abs() < 1e-9
+                    })?;
+                    Some(&t[a * width..(a + 1) * width])
+                });
+                if let Some(t) = anchor {
+                    let t = |c: usize| f64::from(t[c]) * 1.0001;
+                    let (cx, cy) = (t(0) + t(2) / 2.0, t(1) + t(3) / 2.0);
+                    for (k, v) in [cx, cy, cx, cy].into_iter().enumerate() {
+                        m.tol.bbox[k] = m.tol.bbox[k].max(v);
                     }
-                    j
+                    let (to, tc) = (t(4), t(5 + d.class));
+                    m.tol.extra[0] = m.tol.extra[0].max(to);
+                    m.tol.extra[1] = m.tol.extra[1].max(tc);
+                    let (o, c) = (f64::from(d.obj), f64::from(d.class_conf));
+                    m.tol.score = m.tol.score.max(to * c + tc * o + to * tc);
                 }
-            };
-            if k != j {
-                swaps += 1;
-            }
-            used[k] = true;
-            for (a, b) in dets[k].row().iter().zip(r) {
-                let e = f64::from((a - b).abs());
-                check.max_abs_err = check.max_abs_err.max(e);
-                check.max_rel_err = check.max_rel_err.max(e / (f64::from(b.abs()) + 1e-6));
-            }
-        }
-        if check.ok && swaps > 0 {
-            check.note = Some(format!("{swaps} near-tied rows in the other order"));
-        }
-        self.checks.push(check);
+                m
+            })
+            .collect();
+        let want = detections_of_rows(&want.to_f32(), ATOL, RTOL);
+        let r = compare(&ours, &want, &self.match_rules());
+        self.checks.push(Check {
+            name: format!("{key}{}", self.suffix),
+            max_abs_err: r.max_abs_err,
+            max_rel_err: r.max_rel_err,
+            ok: r.ok(),
+            note: (!r.ok() || r.tolerated() > 0).then(|| r.summary()),
+        });
     }
+
+    /// What a tie may explain in this fixture's post-processing.
+    fn match_rules(&self) -> Rules {
+        Rules {
+            score_threshold: Some(f64::from(self.conf)),
+            nms_iou: Some(self.nms),
+            class_agnostic: false,
+            ..Rules::default()
+        }
+    }
+}
+
+/// A post-processed detection for [`dyronet_geom::matching::compare`]: score obj·class_conf,
+/// objectness and class confidence as extra values, each within `atol + rtol·|v|`.
+pub fn detection_of(d: &Det, atol: f64, rtol: f64) -> Detection {
+    let b = d.bbox;
+    let mut m = Detection {
+        class: d.class as i64,
+        bbox: [b.x1, b.y1, b.x2, b.y2],
+        score: f64::from(d.obj) * f64::from(d.class_conf),
+        extra: vec![f64::from(d.obj), f64::from(d.class_conf)],
+        tol: DetTol::default(),
+    };
+    m.tol = DetTol::relative(&m, atol, rtol);
+    m
+}
+
+/// YOLOX output rows `(x1, y1, x2, y2, obj, class_conf, class)` as detections (see
+/// [`detection_of`]).
+pub fn detections_of_rows(rows: &[f32], atol: f64, rtol: f64) -> Vec<Detection> {
+    rows.chunks_exact(7)
+        .map(|r| {
+            let f = |c: usize| f64::from(r[c]);
+            let mut m = Detection {
+                class: r[6] as i64,
+                bbox: [f(0), f(1), f(2), f(3)],
+                score: f(4) * f(5),
+                extra: vec![f(4), f(5)],
+                tol: DetTol::default(),
+            };
+            m.tol = DetTol::relative(&m, atol, rtol);
+            m
+        })
+        .collect()
 }
 
 /// Element tolerance of the parity checks: `|ours − upstream| ≤ ATOL + RTOL·|upstream|`.
@@ -365,8 +369,6 @@ pub const ATOL: f64 = 1e-3;
 pub const RTOL: f64 = 1e-4;
 /// The head's strides, level by level.
 const STRIDES: [i64; 3] = [8, 16, 32];
-/// How far apart (in rank) two near-tied detections may trade places.
-const SWAP_WINDOW: usize = 3;
 
 fn groups_of(v: &Value) -> Result<Groups, VerifyError> {
     let bad =

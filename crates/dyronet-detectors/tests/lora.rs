@@ -10,7 +10,8 @@ use dyronet_ckpt::Checkpoint;
 use dyronet_data::fixtures;
 use dyronet_detectors::postprocess::postprocess;
 use dyronet_detectors::streamyolo::StreamYolo;
-use dyronet_detectors::verify::{fixtures_of_kind, manifest_of};
+use dyronet_detectors::verify::{detection_of, detections_of_rows, fixtures_of_kind, manifest_of};
+use dyronet_geom::matching::{compare, Detection, Rules};
 use dyronet_detectors::yolox::decoded_tolerance;
 use dyronet_detectors::Scale;
 use dyronet_nn::conv::{Conv2d, ConvSpec};
@@ -307,20 +308,25 @@ fn end_to_end_lora_checkpoint_reproduces_upstream() {
             let want = get(&expected, &format!("e2e.detections.b{b}"));
             let rows: Vec<f32> = Vec::<f32>::try_from(decoded.get(b).flatten(0, -1)).expect("f32");
             let dets = postprocess(&rows, 8, 0.01, 0.65, false);
-            assert_eq!(
-                dets.len() as i64,
-                want.size()[0],
-                "image {b}: detection count"
-            );
-            let ours = Tensor::from_slice(&dets.iter().flat_map(|d| d.row()).collect::<Vec<f32>>())
-                .reshape([-1, 7]);
-            let dd = max_abs(&ours.narrow(1, 0, 4), &want.narrow(1, 0, 4));
-            assert!(
-                dd <= box_tol,
-                "image {b}: boxes off by {dd} (bound {box_tol})"
-            );
-            let ds = max_abs(&ours.narrow(1, 4, 3), &want.narrow(1, 4, 3));
-            assert!(ds <= 1e-3, "image {b}: scores/classes off by {ds}");
+            // Matched sets: boxes within the carried bound, objectness, class confidence and
+            // score within 1e-3 + 1e-4·|v|; near-ties explained by the sets' own evidence.
+            let ours: Vec<Detection> = dets
+                .iter()
+                .map(|d| {
+                    let mut m = detection_of(d, 1e-3, 1e-4);
+                    m.tol.bbox = [box_tol; 4];
+                    m
+                })
+                .collect();
+            let want_rows: Vec<f32> = Vec::<f32>::try_from(want.flatten(0, -1)).expect("f32");
+            let rules = Rules {
+                score_threshold: Some(0.01),
+                nms_iou: Some(0.65),
+                ..Rules::default()
+            };
+            let r = compare(&ours, &detections_of_rows(&want_rows, 1e-3, 1e-4), &rules);
+            eprintln!("image {b}: {}", r.summary());
+            r.assert_ok(&format!("image {b}: detections (box bound {box_tol})"));
         }
 
         // Hand-merged plain model: same numbers.

@@ -159,6 +159,11 @@ impl MatchReport {
         self.failures.is_empty()
     }
 
+    /// How many differences a tie explained (swapped pairs, one-sided entries, class ties).
+    pub fn tolerated(&self) -> usize {
+        self.near_tied_swaps + self.one_sided.len() + self.class_ties.len()
+    }
+
     /// One line: the failures, or what was tolerated.
     pub fn summary(&self) -> String {
         if !self.ok() {
