@@ -19,6 +19,32 @@ use serde_json::Value;
 
 const TOL: f64 = 1e-6;
 
+/// The frame rate of exported frames (`scene_name`, `sample_data_timestamp` in µs): one over the
+/// mean interval within scenes, which must be a whole rate to 3 % (nuScenes-H 12 Hz, keyframes
+/// 2 Hz).
+fn whole_rate<'a>(frames: impl Iterator<Item = &'a Value>) -> f64 {
+    let mut by_scene: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
+    for f in frames {
+        by_scene
+            .entry(f["scene_name"].as_str().expect("scene_name").to_string())
+            .or_default()
+            .push(f["sample_data_timestamp"].as_f64().expect("timestamp"));
+    }
+    let gaps: Vec<f64> = by_scene
+        .values_mut()
+        .flat_map(|t| {
+            t.sort_by(f64::total_cmp);
+            t.windows(2).map(|w| w[1] - w[0]).collect::<Vec<_>>()
+        })
+        .collect();
+    let hz = 1e6 * gaps.len() as f64 / gaps.iter().sum::<f64>();
+    assert!(
+        (hz - hz.round()).abs() <= 0.03 * hz.round(),
+        "frames at {hz} Hz: not a whole rate"
+    );
+    hz.round()
+}
+
 fn cases() -> Vec<PathBuf> {
     let root = fixtures::root();
     let rd = std::fs::read_dir(&root).unwrap_or_else(|e| {
@@ -386,7 +412,12 @@ fn converted_splits_pass_the_checker_and_keep_every_cam_front_record() {
                     assert_eq!(seqs[sid], s(&fr["scene_name"]));
                     assert_eq!(im["width"].as_f64(), fr["width"].as_f64());
                 }
-                assert_eq!(gt["fps"].as_f64(), Some(12.0), "{}", ef.path.display());
+                assert_eq!(
+                    gt["fps"].as_f64(),
+                    Some(whole_rate(frames.iter())),
+                    "{}",
+                    ef.path.display()
+                );
             } else {
                 // Plain nuScenes: the 2 Hz keyframes only.
                 let kf = frames
@@ -394,7 +425,15 @@ fn converted_splits_pass_the_checker_and_keep_every_cam_front_record() {
                     .filter(|f| s(&f["filename"]).starts_with("samples/"))
                     .count();
                 assert_eq!(images.len(), kf);
-                assert_eq!(gt["fps"].as_f64(), Some(2.0), "{}", ef.path.display());
+                let keyframes = frames
+                    .iter()
+                    .filter(|f| s(&f["filename"]).starts_with("samples/"));
+                assert_eq!(
+                    gt["fps"].as_f64(),
+                    Some(whole_rate(keyframes)),
+                    "{}",
+                    ef.path.display()
+                );
             }
             let mut fid_prev: Option<(u64, u64)> = None;
             for im in images {

@@ -389,6 +389,50 @@ pub fn compare(ours: &[Detection], want: &[Detection], rules: &Rules) -> MatchRe
     r
 }
 
+/// Row-wise argmax of `ours` against `want` (`[rows, k]` row-major scores, logits or
+/// probabilities that agree within `tol` per element): each row's argmax must be the same unless
+/// the two competing entries are within `2·tol` of each other **in both** (a near-tie, either
+/// argmax is right). Returns the number of rows decided by a near-tie, or which rows disagree.
+pub fn argmax_agreement(ours: &[f64], want: &[f64], k: usize, tol: f64) -> Result<usize, String> {
+    if ours.len() != want.len() || k == 0 || ours.len() % k != 0 {
+        return Err(format!(
+            "shapes differ: {} vs {} values in rows of {k}",
+            ours.len(),
+            want.len()
+        ));
+    }
+    let first_max = |row: &[f64]| {
+        let mut best = 0;
+        for (j, &x) in row.iter().enumerate() {
+            if x > row[best] {
+                best = j;
+            }
+        }
+        best
+    };
+    let mut ties = 0;
+    let mut bad = Vec::new();
+    for (r, (o, w)) in ours.chunks_exact(k).zip(want.chunks_exact(k)).enumerate() {
+        let (a, b) = (first_max(o), first_max(w));
+        if a == b {
+            continue;
+        }
+        if (o[a] - o[b]).abs() <= 2.0 * tol && (w[a] - w[b]).abs() <= 2.0 * tol {
+            ties += 1;
+        } else {
+            bad.push(format!(
+                "row {r}: argmax {a} ({:.6} vs {:.6}) where expected {b} ({:.6} vs {:.6})",
+                o[a], o[b], w[b], w[a]
+            ));
+        }
+    }
+    if bad.is_empty() {
+        Ok(ties)
+    } else {
+        Err(bad.join("; "))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -493,6 +537,21 @@ mod tests {
         let a: Vec<Detection> = (0..20).map(|k| det(k, 30.0 * k as f64, 0.9)).collect();
         let b: Vec<Detection> = a.iter().map(|d| Detection { class: d.class + 1, ..d.clone() }).collect();
         assert!(!compare(&a, &b, &rules()).ok());
+    }
+
+    #[test]
+    fn argmax_agrees_or_is_near_tied() {
+        let want = [0.1, 0.5, 0.4, 0.9, 0.05, 0.05];
+        assert_eq!(argmax_agreement(&want, &want, 3, 1e-5), Ok(0));
+        // Row 0 near-tied (0.5 vs 0.5 + 1e-6): either argmax.
+        let a = [0.1, 0.5, 0.5 + 1e-6, 0.9, 0.05, 0.05];
+        let b = [0.1, 0.5 + 1e-6, 0.5, 0.9, 0.05, 0.05];
+        assert_eq!(argmax_agreement(&a, &b, 3, 1e-5), Ok(1));
+        // A clear difference fails and names the row.
+        let c = [0.1, 0.4, 0.5, 0.9, 0.05, 0.05];
+        let e = argmax_agreement(&c, &want, 3, 1e-5).expect_err("differs");
+        assert!(e.starts_with("row 0"), "{e}");
+        assert!(argmax_agreement(&want[..3], &want, 3, 1e-5).is_err());
     }
 
     #[test]

@@ -16,6 +16,7 @@ use dyronet_ckpt::Checkpoint;
 use dyronet_data::fixtures;
 use dyronet_detectors::verify::manifest_of;
 use dyronet_detectors::zoo::{Detector, Family};
+use dyronet_geom::matching::argmax_agreement;
 use dyronet_nn::load::to_tensor;
 use dyronet_router::bank::{join_upstream, save_safetensors, split_upstream};
 use dyronet_router::dispatch::{OracleQuery, StaleBuffer};
@@ -82,6 +83,22 @@ struct Fx {
     dir: PathBuf,
     weights: PathBuf,
     tensors: Checkpoint,
+    manifest: Value,
+}
+
+impl Fx {
+    /// The bank's `scale = "DEPTHxWIDTH"` of this fixture's model (its manifest's multipliers).
+    fn scale(&self) -> String {
+        let f = |k: &str| self.manifest[k].as_f64().unwrap_or_else(|| panic!("manifest {k}"));
+        format!("{}x{}", f("depth"), f("width"))
+    }
+
+    /// Past frames the model reads: LongShortNet's long frames, StreamYOLO's one previous frame.
+    fn history(&self) -> usize {
+        self.manifest["long_cfg"]["frame_num"]
+            .as_u64()
+            .map_or(1, |n| n as usize)
+    }
 }
 
 fn fx(family: &str) -> Fx {
@@ -92,6 +109,7 @@ fn fx(family: &str) -> Fx {
         weights: dir.join(w),
         tensors: read(&dir.join(t)),
         dir,
+        manifest: m,
     }
 }
 
@@ -112,6 +130,14 @@ fn assert_close(what: &str, a: &Tensor, b: &Tensor) {
     );
 }
 
+fn f64s(t: &Tensor) -> Vec<f64> {
+    Vec::<f64>::try_from(t.to_kind(tch::Kind::Double).contiguous().view(-1)).expect("f64")
+}
+
+fn k_of(t: &Tensor) -> usize {
+    t.size()[1] as usize
+}
+
 fn max_diff(a: &Tensor, b: &Tensor) -> f64 {
     (a - b).abs().max().double_value(&[])
 }
@@ -122,8 +148,10 @@ fn write_bank(dir: &Path, extra: &str) -> PathBuf {
     std::fs::copy(&sy.weights, dir.join("syolo.pth")).expect("copy");
     std::fs::copy(&lsn.weights, dir.join("lsn.pth")).expect("copy");
     let text = format!(
-        "[[branch]]\nfamily = \"streamyolo\"\nscale = \"0.33x0.25\"\nweights = \"syolo.pth\"\n\n\
-         [[branch]]\nfamily = \"longshortnet\"\nscale = \"0.33x0.25\"\nweights = \"lsn.pth\"\n{extra}"
+        "[[branch]]\nfamily = \"streamyolo\"\nscale = \"{}\"\nweights = \"syolo.pth\"\n\n\
+         [[branch]]\nfamily = \"longshortnet\"\nscale = \"{}\"\nweights = \"lsn.pth\"\n{extra}",
+        sy.scale(),
+        lsn.scale()
     );
     let p = dir.join("bank.toml");
     std::fs::write(&p, text).expect("write");
@@ -164,9 +192,10 @@ fn toml_bank_loads_and_each_branch_reproduces_upstream() {
     assert_eq!(bank.k(), 2);
     assert_eq!(bank.branches[0].detector.spec.family, Family::StreamYolo);
     assert_eq!(bank.branches[1].detector.spec.family, Family::LongShortNet);
-    assert_eq!(bank.branches[0].history(), 1);
-    assert_eq!(bank.branches[1].history(), 3);
-    assert_eq!(bank.max_history(), 3);
+    let (sy, lsn) = (fx("streamyolo"), fx("longshortnet"));
+    assert_eq!(bank.branches[0].history(), sy.history());
+    assert_eq!(bank.branches[1].history(), lsn.history());
+    assert_eq!(bank.max_history(), sy.history().max(lsn.history()));
     assert!(bank.router.is_none());
     for (b, f) in bank.branches.iter().zip(["streamyolo", "longshortnet"]) {
         assert_eq!(
@@ -175,16 +204,14 @@ fn toml_bank_loads_and_each_branch_reproduces_upstream() {
             "{f} params"
         );
         assert!(b.report.is_exact());
-        assert_eq!(b.name, format!("{f}-0.33x0.25"));
+        assert_eq!(b.name, format!("{f}-{}", fx(f).scale()));
     }
     // Each branch alone on its fixture input.
-    let sy = fx("streamyolo");
     let x = tensor(&sy.tensors, "input");
     let out = bank.branches[0]
         .detector
         .detect(&x.narrow(1, 0, 3), &[x.narrow(1, 3, 3)]);
     assert_close("streamyolo decoded", &out, &tensor(&sy.tensors, "decoded"));
-    let lsn = fx("longshortnet");
     let (s, l) = (
         tensor(&lsn.tensors, "input.short"),
         tensor(&lsn.tensors, "input.long"),
@@ -211,9 +238,11 @@ fn bad_banks_fail_with_clear_errors() {
             .to_string()
     };
     let two = |a: &str, b: &str| format!("[[branch]]\n{a}\n\n[[branch]]\n{b}\n");
-    let lsn = "family = \"longshortnet\"\nscale = \"0.33x0.25\"\nweights = \"lsn.pth\"";
+    // The fixtures' own multipliers (both nano fixtures: one scale string each).
+    let (ssc, lsc) = (fx("streamyolo").scale(), fx("longshortnet").scale());
+    let lsn = &format!("family = \"longshortnet\"\nscale = \"{lsc}\"\nweights = \"lsn.pth\"");
     let e = try_bank(&two(
-        "family = \"longshortnet\"\nscale = \"0.33x0.25\"\nweights = \"syolo.pth\"",
+        &format!("family = \"longshortnet\"\nscale = \"{ssc}\"\nweights = \"syolo.pth\""),
         lsn,
     ));
     assert!(
@@ -224,13 +253,13 @@ fn bad_banks_fail_with_clear_errors() {
         "family = \"streamyolo\"\nscale = \"s\"\nweights = \"syolo.pth\"",
         lsn,
     ));
-    assert!(e.contains("scale 0.33x0.25") && e.contains("\"s\""), "{e}");
+    assert!(e.contains(&format!("scale {ssc}")) && e.contains("\"s\""), "{e}");
     let e = try_bank(&two(
-        "family = \"streamyolo\"\nscale = \"0.33x0.25\"\nweights = \"nope.pth\"",
+        &format!("family = \"streamyolo\"\nscale = \"{ssc}\"\nweights = \"nope.pth\""),
         lsn,
     ));
     assert!(e.contains("nope.pth"), "{e}");
-    let e = try_bank(&two("family = \"streamyolo\"\nscale = \"0.33x0.25\"", lsn));
+    let e = try_bank(&two(&format!("family = \"streamyolo\"\nscale = \"{ssc}\""), lsn));
     assert!(e.contains("no weights"), "{e}");
     // Router weights of the wrong K.
     let (rdir, rm) = {
@@ -243,7 +272,7 @@ fn bad_banks_fail_with_clear_errors() {
     let e = try_bank(&format!(
         "{}[router]\nweights = \"{}\"\n",
         two(
-            "family = \"streamyolo\"\nscale = \"0.33x0.25\"\nweights = \"syolo.pth\"",
+            &format!("family = \"streamyolo\"\nscale = \"{ssc}\"\nweights = \"syolo.pth\""),
             lsn
         ),
         k3.display()
@@ -503,9 +532,13 @@ fn upstream_checkpoint_splits_round_trips_and_loads() {
     // As a file, loaded as a bank (branches from the checkpoint, router too).
     let dir = tmpdir("upstream");
     save_safetensors(&joined, &dir.join("dyronet.safetensors")).expect("save");
-    let text = "checkpoint = \"dyronet.safetensors\"\n\n\
-                [[branch]]\nfamily = \"streamyolo\"\nscale = \"0.33x0.25\"\n\n\
-                [[branch]]\nfamily = \"longshortnet\"\nscale = \"0.33x0.25\"\n";
+    let text = format!(
+        "checkpoint = \"dyronet.safetensors\"\n\n\
+         [[branch]]\nfamily = \"streamyolo\"\nscale = \"{}\"\n\n\
+         [[branch]]\nfamily = \"longshortnet\"\nscale = \"{}\"\n",
+        fx("streamyolo").scale(),
+        fx("longshortnet").scale()
+    );
     std::fs::write(dir.join("bank.toml"), text).expect("write");
     let bank = Bank::load(&dir.join("bank.toml"), Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
     assert!(bank.router.is_some());
@@ -553,7 +586,11 @@ fn router_policy_routes_on_the_frame_difference_and_mean_diff_on_its_sign() {
         // …which is upstream's difference-then-resize up to rounding.
         let up = tch::no_grad(|| r.forward(&(&c - &p)));
         assert_close("probs vs upstream order", &o.probs, &up.probs);
-        assert_eq!(up.argmax(), o.argmax());
+        // Two float computations: the same branch unless the two probabilities are near-tied.
+        let tol = 1e-4 * up.probs.abs().max().double_value(&[]).max(1.0);
+        if let Err(e) = argmax_agreement(&f64s(&o.probs), &f64s(&up.probs), k_of(&o.probs), tol) {
+            panic!("argmax vs upstream order: {e}");
+        }
     }
     // E[ΔI] sign: brighter next frame → the larger branch (by parameters), darker → the smaller.
     let larger = if bank.branches[0].num_params() > bank.branches[1].num_params() {

@@ -9,6 +9,7 @@ use dyronet_ckpt::Checkpoint;
 use dyronet_data::fixtures;
 use dyronet_data::samples::SplitMix64;
 use dyronet_detectors::verify::fixtures_of_kind;
+use dyronet_geom::matching::argmax_agreement;
 use dyronet_nn::load::to_tensor;
 use dyronet_router::e2::{self, KlVariant};
 use dyronet_router::router::{upstream_router_input, UpstreamInput};
@@ -47,6 +48,10 @@ fn assert_close(what: &str, a: &Tensor, b: &Tensor, tol: f64) {
     let scale = b.abs().max().double_value(&[]).max(1.0);
     let d = (a - b).abs().max().double_value(&[]);
     assert!(d <= tol * scale, "{what}: max abs diff {d} (scale {scale})");
+}
+
+fn f64s(t: &Tensor) -> Vec<f64> {
+    Vec::<f64>::try_from(t.to_kind(Kind::Double).contiguous().view(-1)).expect("f64")
 }
 
 fn ints(t: &Tensor) -> Vec<i64> {
@@ -188,12 +193,18 @@ fn router_matches_upstream_on_every_case() {
                     .into_iter()
                     .map(|x| x as usize)
                     .collect();
-                assert_eq!(o.argmax(), am, "{what} argmax");
-                assert_eq!(
-                    o.argmax(),
-                    usizes(&expect["argmax"]),
-                    "{what} manifest argmax"
-                );
+                assert_eq!(am, usizes(&expect["argmax"]), "{what}: fixture argmax");
+                // The argmax of logits within 1e-5 is the fixture's unless two logits are
+                // near-tied; then the batch rules below may pick either and are not compared.
+                let want_logits = float(&tens, &format!("{q}.logits"));
+                let ltol = 1e-5 * want_logits.abs().max().double_value(&[]).max(1.0);
+                let tied = argmax_agreement(&f64s(&o.logits), &f64s(&want_logits), k as usize, ltol)
+                    .unwrap_or_else(|e| panic!("{what} argmax: {e}"));
+                if tied == 0 {
+                    assert_eq!(o.argmax(), am, "{what} argmax");
+                } else {
+                    eprintln!("{what}: {tied} near-tied rows, batch rules not compared");
+                }
                 let mut rng = SplitMix64::new(0);
                 for (rule, key) in [
                     (BatchRule::Max, "batch_branch_max"),
@@ -206,7 +217,7 @@ fn router_matches_upstream_on_every_case() {
                         as usize;
                     let got = rule.apply(&o.argmax(), k as usize, &mut rng);
                     assert!(
-                        got.iter().all(|&g| g == want),
+                        tied > 0 || got.iter().all(|&g| g == want),
                         "{what} {key}: {got:?} vs {want}"
                     );
                 }
@@ -227,7 +238,12 @@ fn router_matches_upstream_on_every_case() {
                         &float(&tens, &format!("{q}.logits")),
                         1e-4,
                     );
-                    assert_eq!(fast.argmax(), am, "{what} argmax (resize first)");
+                    let ftol = 1e-4 * want_logits.abs().max().double_value(&[]).max(1.0);
+                    if let Err(e) =
+                        argmax_agreement(&f64s(&fast.logits), &f64s(&want_logits), k as usize, ftol)
+                    {
+                        panic!("{what} argmax (resize first): {e}");
+                    }
                 }
                 checked += 1;
             }

@@ -383,18 +383,19 @@ fn sub_frame_latency_with_eta_minus_one_is_the_offline_ap() {
     let mut n = 0;
     for case in sim_cases() {
         let want = f64s(&case.schedules["offline_ap_stats"]);
+        // The case's frame rate (its schedules'), and runtimes well under one frame of it.
+        let fps = case.schedules["schedules"][0]["fps"]
+            .as_f64()
+            .expect("schedules[0].fps");
         for schedule in [Schedule::latest(), Schedule::InfiniteGpu] {
-            for rt in [1e-6, 0.02] {
+            for rt in [1e-6, 0.6 / fps] {
                 n += 1;
                 let sim = simulate(
                     &case.gt,
                     &one_branch(&case.cache, RuntimeModel::constant(rt)),
                     &mut FixedPolicy(0),
                     &NoFeatures,
-                    &SimOptions {
-                        fps: 30.0,
-                        schedule,
-                    },
+                    &SimOptions { fps, schedule },
                 )
                 .expect("sim");
                 let ev = stream::evaluate(
