@@ -39,6 +39,48 @@ fn read_json(p: &Path) -> Value {
     serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
 }
 
+/// A fixture's number as a command-line argument or as the CLI prints an f64 (`{}`: the shortest
+/// text that reads back as the same value, e.g. 30.0 -> "30", 0.1 -> "0.1").
+fn num(v: &Value, what: &str) -> String {
+    v.as_f64()
+        .unwrap_or_else(|| panic!("fixture {what} is not a number: {v}"))
+        .to_string()
+}
+
+/// A fixture's non-negative integer (a count, a class number, a seed).
+fn int(v: &Value, what: &str) -> u64 {
+    v.as_u64()
+        .unwrap_or_else(|| panic!("fixture {what} is not a non-negative integer: {v}"))
+}
+
+/// A model fixture's manifest (`<dir>/<dir name>.manifest.json`).
+fn manifest(dir: &Path) -> Value {
+    let name = dir.file_name().expect("dir name").to_string_lossy();
+    read_json(&dir.join(format!("{name}.manifest.json")))
+}
+
+/// How `weights inspect` names a checkpoint whose scale is no preset: "detected: <family>, scale
+/// custom (depth D, width W), N classes", with depth, width and classes from the manifest.
+fn inspect_line(family: &str, m: &Value) -> String {
+    format!(
+        "detected: {family}, scale custom (depth {}, width {}), {} classes",
+        num(&m["depth"], "depth"),
+        num(&m["width"], "width"),
+        int(&m["num_classes"], "num_classes")
+    )
+}
+
+/// How `detect` names a model in its log line: "<family> (depth D, width W), N classes", with
+/// depth, width and classes from the fixture's manifest.
+fn detect_line(family: &str, m: &Value) -> String {
+    format!(
+        "{family} (depth {}, width {}), {} classes",
+        num(&m["depth"], "depth"),
+        num(&m["width"], "width"),
+        int(&m["num_classes"], "num_classes")
+    )
+}
+
 const GT: &str = r#"{"images": [{"id": 1, "width": 100, "height": 100}, {"id": 2}],
  "annotations": [{"id": 1, "image_id": 1, "category_id": 3, "bbox": [10, 10, 20, 20], "area": 400, "iscrowd": 0}],
  "categories": [{"id": 3, "name": "car"}]}"#;
@@ -104,30 +146,42 @@ fn eval_coco_json_equals_pycocotools_on_every_fixture_case() {
 #[test]
 fn eval_stream_and_proxy_json_match_fixtures() {
     let dir = tmpdir("stream");
-    let case = fixtures::root().join("streaming_sap/stream1_rt0.1");
     let out = dir.join("s.json");
-    let o = dyronet(&[
-        "eval",
-        "stream",
-        "--annotations",
-        &case.join("annotations.json").display().to_string(),
-        "--results",
-        &case.join("results.json").display().to_string(),
-        "--fps",
-        "30",
-        "--eta",
-        "0",
-        "--json",
-        &out.display().to_string(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let got = read_json(&out);
-    let want = read_json(&case.join("expected.json"));
-    assert_eq!(got["assoc"], want["assoc"]);
-    assert!(
-        (got["stats"][0].as_f64().expect("f") - want["stats"][0].as_f64().expect("f")).abs()
-            <= 1e-12
-    );
+    // Every streaming_sap case, at the frame rate and query offset its expected.json states.
+    for case in fixtures::cases("streaming_sap", "expected.json").unwrap_or_else(|e| panic!("{e}"))
+    {
+        let want = read_json(&case.join("expected.json"));
+        let o = dyronet(&[
+            "eval",
+            "stream",
+            "--annotations",
+            &case.join("annotations.json").display().to_string(),
+            "--results",
+            &case.join("results.json").display().to_string(),
+            "--fps",
+            &num(&want["fps"], "fps"),
+            "--eta",
+            &num(&want["eta"], "eta"),
+            "--json",
+            &out.display().to_string(),
+        ]);
+        assert!(o.status.success(), "{}: {}", case.display(), stderr(&o));
+        let got = read_json(&out);
+        assert_eq!(got["assoc"], want["assoc"], "{}", case.display());
+        let (g, w) = (
+            got["stats"].as_array().expect("stats"),
+            want["stats"].as_array().expect("stats"),
+        );
+        assert_eq!(g.len(), w.len(), "{}", case.display());
+        for (i, (g, w)) in g.iter().zip(w).enumerate() {
+            let (g, w) = (g.as_f64().expect("f"), w.as_f64().expect("f"));
+            assert!(
+                (g - w).abs() <= 1e-12,
+                "{} stat {i}: {g} vs {w}",
+                case.display()
+            );
+        }
+    }
 
     let case = fixtures::root().join("offline_proxy/stream1_forecast");
     let out = dir.join("p.json");
@@ -427,7 +481,14 @@ fn data_check_reports_problems_and_fails() {
             && e.contains("annotations[0]"),
         "{e}"
     );
-    let strict = dyronet(&["data", "check", "--annotations", &ann, "--no-files", "--strict"]);
+    let strict = dyronet(&[
+        "data",
+        "check",
+        "--annotations",
+        &ann,
+        "--no-files",
+        "--strict",
+    ]);
     assert!(
         stderr(&strict).contains("problem: box partly outside the image"),
         "{}",
@@ -472,32 +533,64 @@ fn verify_and_inspect_a_model_fixture() {
         stdout(&o)
     );
     let v = read_json(&out);
-    // Per weights file (pth, safetensors): the model report and the loss report.
+    // Per weights file the manifest names and the directory holds (pth, safetensors): the model
+    // report and the loss report.
+    let m = manifest(&dir);
+    let weights: Vec<&str> = ["pth", "safetensors"]
+        .iter()
+        .filter_map(|k| m["checkpoint"][*k].as_str())
+        .filter(|w| dir.join(w).is_file())
+        .collect();
+    let variants = m["loss"]["variants"]
+        .as_object()
+        .expect("manifest loss.variants");
+    assert!(
+        !weights.is_empty() && !variants.is_empty(),
+        "{}",
+        dir.display()
+    );
+    let family = m["family"].as_str().expect("manifest family");
     let reports = v.as_array().cloned().unwrap_or_default();
-    assert_eq!(reports.len(), 4, "pth and safetensors, model and loss");
     assert_eq!(
+        reports.len(),
+        2 * weights.len(),
+        "model and loss report per weights file {weights:?}"
+    );
+    let loss_family = format!("{family} loss");
+    let reported = |fam: &str| -> Vec<String> {
         reports
             .iter()
-            .filter(|r| r["family"] == "yolox loss")
-            .count(),
-        2
-    );
-    assert!(
-        stdout(&o).contains("bn_eval__l1_on.total_loss [stored head]"),
-        "{}",
-        stdout(&o)
-    );
+            .filter(|r| r["family"] == fam)
+            .map(|r| r["weights"].as_str().expect("weights").to_string())
+            .collect()
+    };
+    assert_eq!(reported(family), weights, "model reports");
+    assert_eq!(reported(&loss_family), weights, "loss reports");
+    // Every loss variant is checked: bn_eval ones on the stored head outputs and on the model,
+    // bn_train ones on the model with batch statistics.
+    for name in variants.keys() {
+        let tags: &[&str] = if name.starts_with("bn_eval") {
+            &["[stored head]", "[model]"]
+        } else {
+            &["[model, BN batch statistics]"]
+        };
+        for tag in tags {
+            let line = format!("{name}.total_loss {tag}");
+            assert!(
+                stdout(&o).contains(&line),
+                "missing {line:?}:\n{}",
+                stdout(&o)
+            );
+        }
+    }
     let o = dyronet(&[
         "weights",
         "inspect",
-        &dir.join("yolox_nano.pth").display().to_string(),
+        &dir.join(weights[0]).display().to_string(),
     ]);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(
-        stdout(&o).contains("detected: yolox") && stdout(&o).contains("80 classes"),
-        "{}",
-        stdout(&o)
-    );
+    let line = inspect_line(family, &m);
+    assert!(stdout(&o).contains(&line), "{line:?}:\n{}", stdout(&o));
     let o = dyronet(&[
         "verify",
         &fixtures::root()
@@ -623,6 +716,10 @@ fn detect_on_a_synthetic_split_feeds_eval() {
     let ann = root.join("Argoverse-HD/annotations/val.json");
     let out = dir.join("dets.json");
     let weights = fixtures::root().join("streamyolo_nano/streamyolo_nano.pth");
+    let model_line = detect_line(
+        "streamyolo",
+        &manifest(&fixtures::root().join("streamyolo_nano")),
+    );
     let drawn = dir.join("drawn");
     let drawn_arg = drawn.display().to_string();
     for extra in [
@@ -646,8 +743,8 @@ fn detect_on_a_synthetic_split_feeds_eval() {
         let o = dyronet(&args);
         assert!(o.status.success(), "{}", stderr(&o));
         assert!(
-            stderr(&o).contains("streamyolo (depth 0.33, width 0.25), 8 classes"),
-            "{}",
+            stderr(&o).contains(&model_line),
+            "{model_line:?}:\n{}",
             stderr(&o)
         );
         let dets = read_json(&out);
@@ -710,97 +807,204 @@ fn detect_on_a_synthetic_split_feeds_eval() {
     );
 }
 
-/// `stream simulate` on the streaming_sim fixture: the constant-runtime run is byte-for-byte the
-/// upstream results file of the matching streaming_sap case and `eval stream` scores it as
-/// upstream; an empirical profile with the upstream seed reproduces the upstream dynamic schedule.
+/// `stream simulate` on the streaming_sim fixture: every constant-runtime streaming_sap case over
+/// the same ground truth is reproduced byte-for-byte by a run at the case's runtime and frame rate,
+/// and `eval stream` scores it as upstream; every upstream schedule of `schedules.json` (constant
+/// runtimes, perf factors, strides, dynamic, infinite GPUs, empirical profiles drawn with the
+/// upstream seed) is reproduced and scored as upstream.
 #[test]
 fn stream_simulate_reproduces_upstream_and_feeds_eval() {
     let dir = tmpdir("simulate");
     let sim = fixtures::root().join("streaming_sim/stream1");
+    let gt = read_json(&sim.join("annotations.json"));
     let ann = sim.join("annotations.json").display().to_string();
     let dets = format!("det={}", sim.join("offline_dets.json").display());
     let out = dir.join("results.json");
-    let o = dyronet(&[
-        "stream",
-        "simulate",
-        "--annotations",
-        &ann,
-        "--dets",
-        &dets,
-        "--runtime",
-        "0.1",
-        "--out",
-        &out.display().to_string(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    assert!(stdout(&o).contains("outputs 150"), "{}", stdout(&o));
-    let case = fixtures::root().join("streaming_sap/stream1_rt0.1");
-    assert_eq!(read_json(&out), read_json(&case.join("results.json")));
+    let out_arg = out.display().to_string();
     let ev = dir.join("ev.json");
-    let o = dyronet(&[
-        "eval",
-        "stream",
-        "--annotations",
-        &ann,
-        "--results",
-        &out.display().to_string(),
-        "--json",
-        &ev.display().to_string(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let (got, want) = (read_json(&ev), read_json(&case.join("expected.json")));
-    assert_eq!(got["assoc"], want["assoc"]);
-    for i in 0..12 {
+    let ev_arg = ev.display().to_string();
+    // `eval stream` of the run just written, compared with a fixture's {stats, assoc}.
+    let eval_matches = |annotations: &str, fps: &str, eta: &str, want: &Value, what: &str| {
+        let o = dyronet(&[
+            "eval",
+            "stream",
+            "--annotations",
+            annotations,
+            "--results",
+            &out_arg,
+            "--fps",
+            fps,
+            "--eta",
+            eta,
+            "--json",
+            &ev_arg,
+        ]);
+        assert!(o.status.success(), "{what}: {}", stderr(&o));
+        let got = read_json(&ev);
+        assert_eq!(got["assoc"], want["assoc"], "{what}");
         let (g, w) = (
-            got["stats"][i].as_f64().expect("f"),
-            want["stats"][i].as_f64().expect("f"),
+            got["stats"].as_array().expect("stats"),
+            want["stats"].as_array().expect("stats"),
         );
-        assert!((g - w).abs() <= 1e-12, "stat {i}: {g} vs {w}");
+        assert_eq!(g.len(), w.len(), "{what}");
+        for (i, (g, w)) in g.iter().zip(w).enumerate() {
+            let (g, w) = (g.as_f64().expect("f"), w.as_f64().expect("f"));
+            assert!((g - w).abs() <= 1e-12, "{what} stat {i}: {g} vs {w}");
+        }
+    };
+    // How the CLI prints the number of emitted outputs.
+    let outputs_line = |n: u64| format!("outputs {n}  mean runtime");
+
+    let mut n_cases = 0;
+    for case in fixtures::cases("streaming_sap", "expected.json").unwrap_or_else(|e| panic!("{e}"))
+    {
+        let want = read_json(&case.join("expected.json"));
+        if want["runtime_const"].is_null() || read_json(&case.join("annotations.json")) != gt {
+            continue;
+        }
+        n_cases += 1;
+        let what = case.display().to_string();
+        let fps = num(&want["fps"], "fps");
+        let o = dyronet(&[
+            "stream",
+            "simulate",
+            "--annotations",
+            &ann,
+            "--dets",
+            &dets,
+            "--runtime",
+            &num(&want["runtime_const"], "runtime_const"),
+            "--fps",
+            &fps,
+            "--out",
+            &out_arg,
+        ]);
+        assert!(o.status.success(), "{what}: {}", stderr(&o));
+        let n: u64 = want["num_outputs_per_sequence"]
+            .as_object()
+            .expect("num_outputs_per_sequence")
+            .values()
+            .map(|v| int(v, "num_outputs_per_sequence"))
+            .sum();
+        let line = outputs_line(n);
+        assert!(
+            stdout(&o).contains(&line),
+            "{what}: {line:?}:\n{}",
+            stdout(&o)
+        );
+        assert_eq!(
+            read_json(&out),
+            read_json(&case.join("results.json")),
+            "{what}"
+        );
+        let case_ann = case.join("annotations.json").display().to_string();
+        eval_matches(&case_ann, &fps, &num(&want["eta"], "eta"), &want, &what);
     }
+    assert!(
+        n_cases > 0,
+        "no constant-runtime streaming_sap case over {ann}"
+    );
 
     let schedules = read_json(&sim.join("schedules.json"));
-    let sc = schedules["schedules"]
-        .as_array()
-        .expect("schedules")
-        .iter()
-        .find(|s| s["name"] == "empirical_seed3_dynamic")
-        .expect("empirical_seed3_dynamic schedule");
-    let profile = write(
-        &dir,
-        "profile.json",
-        &serde_json::json!({"samples_s": sc["runtime"]["empirical_samples"]}).to_string(),
-    );
+    let schedules = schedules["schedules"].as_array().expect("schedules");
+    assert!(!schedules.is_empty(), "schedules.json lists no schedule");
     let trace = dir.join("trace.json");
-    let o = dyronet(&[
-        "stream",
-        "simulate",
-        "--annotations",
-        &ann,
-        "--dets",
-        &dets,
-        "--runtime",
-        &format!("det={profile}"),
-        "--seed",
-        "3",
-        "--scheduler",
-        "dynamic",
-        "--out",
-        &out.display().to_string(),
-        "--trace",
-        &trace.display().to_string(),
-    ]);
-    assert!(o.status.success(), "{}", stderr(&o));
-    let got = read_json(&out);
-    for (seq, e) in sc["expected"]["sequences"].as_object().expect("sequences") {
-        for key in ["timestamps", "input_fidx", "runtime"] {
-            assert_eq!(got[seq][key], e[key], "{seq} {key}");
+    let trace_arg = trace.display().to_string();
+    for sc in schedules {
+        let name = sc["name"].as_str().expect("schedule name");
+        let scheduler = match sc["mode"].as_str() {
+            Some("infinite_gpu") => "infinite".to_string(),
+            Some("single_gpu") => {
+                let stride = int(&sc["det_stride"], "det_stride");
+                let dynamic = sc["dynamic_schedule"].as_bool().expect("dynamic_schedule");
+                match (stride, dynamic) {
+                    (1, false) => "latest".to_string(),
+                    (1, true) => "dynamic".to_string(),
+                    (n, false) => format!("stride:{n}"),
+                    (n, true) => format!("dynamic+stride:{n}"),
+                }
+            }
+            m => panic!("{name}: unknown mode {m:?}"),
+        };
+        let rt = &sc["runtime"];
+        let (runtime, seed) = match rt["kind"].as_str() {
+            Some("const") => (num(&rt["value"], "runtime.value"), None),
+            Some("sequence") => {
+                let profile = write(
+                    &dir,
+                    "profile.json",
+                    &serde_json::json!({"samples_s": rt["empirical_samples"]}).to_string(),
+                );
+                (
+                    format!("det={profile}"),
+                    Some(int(&rt["seed"], "runtime.seed").to_string()),
+                )
+            }
+            k => panic!("{name}: unknown runtime kind {k:?}"),
+        };
+        let fps = num(&sc["fps"], "fps");
+        let perf = num(&sc["perf_factor"], "perf_factor");
+        let mut args = vec![
+            "stream",
+            "simulate",
+            "--annotations",
+            &ann,
+            "--dets",
+            &dets,
+            "--runtime",
+            &runtime,
+            "--perf-factor",
+            &perf,
+            "--scheduler",
+            &scheduler,
+            "--fps",
+            &fps,
+            "--out",
+            &out_arg,
+            "--trace",
+            &trace_arg,
+        ];
+        if let Some(seed) = &seed {
+            args.extend(["--seed", seed.as_str()]);
         }
+        let o = dyronet(&args);
+        assert!(o.status.success(), "{name}: {}", stderr(&o));
+        let got = read_json(&out);
+        let expected = sc["expected"]["sequences"].as_object().expect("sequences");
+        let keys = |m: &serde_json::Map<String, Value>| {
+            m.keys().cloned().collect::<std::collections::BTreeSet<_>>()
+        };
+        assert_eq!(
+            got.as_object().map(keys),
+            Some(keys(expected)),
+            "{name}: sequences"
+        );
+        for (seq, e) in expected {
+            for key in ["timestamps", "input_fidx", "runtime"] {
+                assert_eq!(got[seq][key], e[key], "{name} {seq} {key}");
+            }
+        }
+        let n: u64 = expected
+            .values()
+            .map(|e| e["timestamps"].as_array().expect("timestamps").len() as u64)
+            .sum();
+        let line = outputs_line(n);
+        assert!(
+            stdout(&o).contains(&line),
+            "{name}: {line:?}:\n{}",
+            stdout(&o)
+        );
+        if seed.is_some() {
+            // One draw per processed frame, the last one of a sequence included.
+            let t = read_json(&trace);
+            assert_eq!(
+                t["draws"][0].as_u64(),
+                Some(rt["sequence"].as_array().expect("sequence").len() as u64),
+                "{name}: draws"
+            );
+        }
+        eval_matches(&ann, &fps, "0", &sc["expected"]["sap_eta0"], name);
     }
-    let t = read_json(&trace);
-    assert_eq!(
-        t["draws"][0].as_u64(),
-        Some(sc["runtime"]["sequence"].as_array().expect("seq").len() as u64)
-    );
 }
 
 /// The stream's frame rate comes from the annotation file's "fps" (a converted nuScenes-H split
@@ -893,16 +1097,14 @@ fn stream_simulate_rejects_bad_arguments() {
 }
 #[test]
 fn damo_streamnet_checkpoint_is_inspected_and_runs() {
-    let weights = fixtures::root().join("damo_streamnet_nano/damo_streamnet_nano.pth");
+    let fixture = fixtures::root().join("damo_streamnet_nano");
+    let m = manifest(&fixture);
+    let weights = fixture.join(m["checkpoint"]["pth"].as_str().expect("checkpoint.pth"));
     let w = weights.to_str().expect("utf8");
     let o = dyronet(&["weights", "inspect", w]);
     assert!(o.status.success(), "{}", stderr(&o));
-    assert!(
-        stdout(&o).contains("detected: damo_streamnet, scale custom (depth 0.33, width 0.125)")
-            && stdout(&o).contains("8 classes"),
-        "{}",
-        stdout(&o)
-    );
+    let line = inspect_line("damo_streamnet", &m);
+    assert!(stdout(&o).contains(&line), "{line:?}:\n{}", stdout(&o));
     let dir = tmpdir("detect-damo");
     let root = dir.join("world");
     let o = dyronet(&[
@@ -943,9 +1145,10 @@ fn damo_streamnet_checkpoint_is_inspected_and_runs() {
     let run = |a: Vec<String>| dyronet(&a.iter().map(String::as_str).collect::<Vec<_>>());
     let o = run(args(None));
     assert!(o.status.success(), "{}", stderr(&o));
+    let model_line = detect_line("damo_streamnet", &m);
     assert!(
-        stderr(&o).contains("damo_streamnet (depth 0.33, width 0.125), 8 classes"),
-        "{}",
+        stderr(&o).contains(&model_line),
+        "{model_line:?}:\n{}",
         stderr(&o)
     );
     assert!(read_json(&out).as_array().is_some_and(|a| !a.is_empty()));

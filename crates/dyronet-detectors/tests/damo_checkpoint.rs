@@ -9,8 +9,10 @@
 use dyronet_ckpt::Checkpoint;
 use dyronet_data::fixtures;
 use dyronet_detectors::damo::{load_teacher, split_teacher};
-use dyronet_detectors::longshort::MergeForm;
+use dyronet_detectors::longshort::{Groups, MergeForm};
+use dyronet_detectors::verify::manifest_of;
 use dyronet_detectors::zoo::{Detector, Family, Model, ModelSpec};
+use serde_json::Value;
 use tch::{Device, Kind};
 
 fn ckpt(dir: &str, file: &str) -> Checkpoint {
@@ -22,20 +24,83 @@ fn damo() -> Checkpoint {
     ckpt("damo_streamnet_nano", "damo_streamnet_nano.pth")
 }
 
+/// The DAMO fixture's manifest.
+fn damo_manifest() -> Value {
+    let dir = fixtures::root().join("damo_streamnet_nano");
+    manifest_of(&dir).unwrap_or_else(|e| panic!("{e}")).1
+}
+
+/// The manifest value at `path` (it must exist).
+fn at<'a>(m: &'a Value, path: &[&str]) -> &'a Value {
+    let v = path.iter().fold(m, |v, k| &v[*k]);
+    assert!(!v.is_null(), "manifest has no {}", path.join("."));
+    v
+}
+
+fn f64_at(m: &Value, path: &[&str]) -> f64 {
+    at(m, path)
+        .as_f64()
+        .unwrap_or_else(|| panic!("manifest {} is not a number", path.join(".")))
+}
+
+fn i64_at(m: &Value, path: &[&str]) -> i64 {
+    at(m, path)
+        .as_i64()
+        .unwrap_or_else(|| panic!("manifest {} is not an integer", path.join(".")))
+}
+
+/// `[c3, c4, c5]` from a manifest array.
+fn channels(v: &Value) -> [i64; 3] {
+    let c: Vec<i64> = v
+        .as_array()
+        .expect("channel list")
+        .iter()
+        .map(|c| c.as_i64().expect("channel"))
+        .collect();
+    <[i64; 3]>::try_from(c).expect("three channel counts")
+}
+
+/// A branch's `out_channels`: `[[[c3, c4, c5], n], ...]`.
+fn groups(v: &Value) -> Groups {
+    v.as_array()
+        .expect("groups")
+        .iter()
+        .map(|g| {
+            let n = g[1].as_u64().expect("group size") as usize;
+            (channels(&g[0]), n)
+        })
+        .collect()
+}
+
 #[test]
 fn damo_layout_is_detected_from_keys() {
+    let m = damo_manifest();
     let spec = ModelSpec::from_checkpoint(&damo()).expect("spec");
     assert_eq!(spec.family, Family::DamoStreamNet);
-    assert_eq!((spec.scale.depth, spec.scale.width), (0.33, 0.125));
-    assert_eq!(spec.num_classes, 8);
+    assert_eq!(
+        (spec.scale.depth, spec.scale.width),
+        (f64_at(&m, &["depth"]), f64_at(&m, &["width"]))
+    );
+    assert_eq!(spec.num_classes, i64_at(&m, &["num_classes"]));
     let ls = spec.longshort.expect("branches");
-    assert_eq!(ls.short, vec![([16, 32, 64], 1)]);
-    assert_eq!(ls.long, vec![([5, 10, 21], 3)]);
-    assert_eq!(ls.merge, MergeForm::LongFusion);
+    assert_eq!(ls.short, groups(at(&m, &["short_cfg", "out_channels"])));
+    assert_eq!(ls.long, groups(at(&m, &["long_cfg", "out_channels"])));
+    let merge = match at(&m, &["yolox_cfg", "merge_form"]).as_str() {
+        Some("long_fusion") => MergeForm::LongFusion,
+        Some("pure_concat") => MergeForm::PureConcat,
+        Some("concat") => MergeForm::Concat,
+        Some("add") => MergeForm::Add,
+        other => panic!("manifest merge_form {other:?}"),
+    };
+    assert_eq!(ls.merge, merge);
     let neck = spec.neck.expect("neck");
-    assert_eq!(neck.channels, [32, 64, 128]);
-    assert_eq!(neck.blocks, 3);
-    assert_eq!(neck.hidden_ratio, 0.75);
+    let in_channels = channels(at(&m, &["neck_cfg", "in_channels"]));
+    assert_eq!(channels(at(&m, &["neck_cfg", "out_channels"])), in_channels);
+    assert_eq!(neck.channels, in_channels);
+    // GiraffeNeckV2: each CSPStage has round(3·depth) blocks.
+    let blocks = (3.0 * f64_at(&m, &["neck_cfg", "depth"])).round() as usize;
+    assert_eq!(neck.blocks, blocks);
+    assert_eq!(neck.hidden_ratio, f64_at(&m, &["neck_cfg", "hidden_ratio"]));
     assert!(Family::DamoStreamNet.matches_name("damo"));
     assert!(Family::DamoStreamNet.matches_name("DAMO-StreamNet"));
     assert!(!Family::LongShortNet.matches_name("damo"));
@@ -72,7 +137,26 @@ fn teacher_keys_are_accepted_and_reported() {
     assert!(report.ignored.is_empty() && report.is_exact());
     let (student, teacher) = split_teacher(&damo());
     assert!(teacher.is_none());
-    assert_eq!(student.tensors.len(), 717);
+    let m = damo_manifest();
+    let sd = at(&m, &["state_dict"]);
+    assert_eq!(
+        student.tensors.len() as i64,
+        i64_at(sd, &["num_keys"]),
+        "the saved file's keys (manifest state_dict.num_keys)"
+    );
+    let mut want: Vec<&str> = at(sd, &["keys"])
+        .as_array()
+        .expect("keys")
+        .iter()
+        .map(|k| k["key"].as_str().expect("key"))
+        .collect();
+    let mut got: Vec<&str> = student.tensors.iter().map(|(k, _)| k.as_str()).collect();
+    want.sort_unstable();
+    got.sort_unstable();
+    assert_eq!(
+        got, want,
+        "the student keys are the manifest's state_dict keys"
+    );
 }
 
 #[test]

@@ -11,9 +11,9 @@ use dyronet_data::fixtures;
 use dyronet_detectors::postprocess::postprocess;
 use dyronet_detectors::streamyolo::StreamYolo;
 use dyronet_detectors::verify::{detection_of, detections_of_rows, fixtures_of_kind, manifest_of};
-use dyronet_geom::matching::{compare, Detection, Rules};
 use dyronet_detectors::yolox::decoded_tolerance;
 use dyronet_detectors::Scale;
+use dyronet_geom::matching::{compare, Detection, Rules};
 use dyronet_nn::conv::{Conv2d, ConvSpec};
 use dyronet_nn::load::to_tensor;
 use dyronet_nn::load_checkpoint;
@@ -44,6 +44,63 @@ fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
 fn as_i64(v: &Value, k: &str) -> i64 {
     v[k].as_i64()
         .unwrap_or_else(|| panic!("manifest case field {k}"))
+}
+
+/// The manifest of the model fixture that holds `ckpt_rel` (a path relative to `dir`), and that
+/// fixture's directory.
+fn base_fixture(dir: &Path, ckpt_rel: &str) -> (PathBuf, Value) {
+    let base_dir = dir
+        .join(ckpt_rel)
+        .parent()
+        .expect("checkpoint directory")
+        .to_path_buf();
+    let (_, bm) = manifest_of(&base_dir).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(bm["family"].as_str(), Some("streamyolo"), "{ckpt_rel}");
+    (base_dir, bm)
+}
+
+/// The model scale and class count a model fixture's manifest states.
+fn scale_and_classes(bm: &Value) -> (Scale, i64) {
+    let num = |k: &str| bm[k].as_f64().unwrap_or_else(|| panic!("manifest {k}"));
+    let scale = Scale {
+        depth: num("depth"),
+        width: num("width"),
+        depthwise: bm["depthwise"].as_bool().unwrap_or(false),
+    };
+    (scale, as_i64(bm, "num_classes"))
+}
+
+/// A small deterministic generator (SplitMix64): the tests' random values do not come from
+/// libtorch's global RNG, which the tests running in parallel threads share.
+struct Rng(u64);
+
+impl Rng {
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1).
+    fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// Standard normal (Box–Muller).
+    fn normal(&mut self) -> f64 {
+        let u1 = 1.0 - self.uniform();
+        let u2 = self.uniform();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+
+    /// A float32 tensor of `shape` whose values are `f(self)`, in row-major order.
+    fn tensor(&mut self, shape: &[i64], mut f: impl FnMut(&mut Self) -> f64) -> Tensor {
+        let n: i64 = shape.iter().product();
+        let v: Vec<f32> = (0..n).map(|_| f(self) as f32).collect();
+        Tensor::from_slice(&v).reshape(shape)
+    }
 }
 
 /// Copy named tensors into the variables of `vs` (every listed key must exist).
@@ -148,8 +205,10 @@ fn key_list(v: &Value) -> BTreeMap<String, Vec<i64>> {
         .collect()
 }
 
-fn streamyolo_nano(vs: &nn::VarStore, spec: &LoraSpec) -> (StreamYolo, LoraSet) {
-    build_with_lora(spec, || StreamYolo::new(&vs.root(), Scale::NANO_FIXTURE, 8))
+/// The StreamYOLO-nano of the base model manifest `bm`, LoRA-wrapped by `spec`.
+fn streamyolo_nano(vs: &nn::VarStore, bm: &Value, spec: &LoraSpec) -> (StreamYolo, LoraSet) {
+    let (scale, nc) = scale_and_classes(bm);
+    build_with_lora(spec, || StreamYolo::new(&vs.root(), scale, nc))
 }
 
 #[test]
@@ -171,9 +230,13 @@ fn wrapped_streamyolo_nano_key_layout_matches_dyronet() {
             .collect();
         assert!(ranks.contains(&key_rank));
         let all = key_list(&j["state_dict"]);
+        let base = m["base_checkpoint_for_whole_model"]
+            .as_str()
+            .expect("base_checkpoint_for_whole_model");
+        let (_, bm) = base_fixture(&dir, base);
         for rank in ranks {
             let vs = nn::VarStore::new(Device::Cpu);
-            let (_model, set) = streamyolo_nano(&vs, &LoraSpec::with_rank(rank));
+            let (_model, set) = streamyolo_nano(&vs, &bm, &LoraSpec::with_rank(rank));
             assert_eq!(
                 set.len() as i64,
                 j["num_conv2d_wrapped"].as_i64().expect("n")
@@ -256,10 +319,18 @@ fn end_to_end_lora_checkpoint_reproduces_upstream() {
         let lora_ck = read(&dir, e["lora_checkpoint"].as_str().expect("lora ckpt"));
         let expected = read(&dir, e["tensors_file"].as_str().expect("tensors"));
         // The input of the base model's fixture (a sibling of the base checkpoint).
-        let base_dir = dir.join(base_path);
-        let base_dir = base_dir.parent().expect("dir");
-        let (_, bm) = manifest_of(base_dir).unwrap_or_else(|e| panic!("{e}"));
-        let inputs = read(base_dir, bm["tensors_file"].as_str().expect("tensors_file"));
+        let (base_dir, bm) = base_fixture(&dir, base_path);
+        let (scale, nc) = scale_and_classes(&bm);
+        let pp = |k: &str| {
+            bm["postprocess"][k]
+                .as_f64()
+                .unwrap_or_else(|| panic!("manifest postprocess.{k}"))
+        };
+        let (conf, nms) = (pp("conf_thre"), pp("nms_thre"));
+        let inputs = read(
+            &base_dir,
+            bm["tensors_file"].as_str().expect("tensors_file"),
+        );
         let x = get(&inputs, "input").to_kind(Kind::Float);
 
         let mut vs = nn::VarStore::new(Device::Cpu);
@@ -268,7 +339,7 @@ fn end_to_end_lora_checkpoint_reproduces_upstream() {
             alpha,
             ..LoraSpec::default()
         };
-        let (model, set) = streamyolo_nano(&vs, &spec);
+        let (model, set) = streamyolo_nano(&vs, &bm, &spec);
         let r1 = load_checkpoint(&mut vs, &set.wrap_checkpoint_keys(&base), false).expect("base");
         assert!(r1.unexpected.is_empty() && r1.shape_mismatch.is_empty());
         assert!(
@@ -307,7 +378,7 @@ fn end_to_end_lora_checkpoint_reproduces_upstream() {
         for b in 0..2i64 {
             let want = get(&expected, &format!("e2e.detections.b{b}"));
             let rows: Vec<f32> = Vec::<f32>::try_from(decoded.get(b).flatten(0, -1)).expect("f32");
-            let dets = postprocess(&rows, 8, 0.01, 0.65, false);
+            let dets = postprocess(&rows, nc as usize, conf as f32, nms, false);
             // Matched sets: boxes within the carried bound, objectness, class confidence and
             // score within 1e-3 + 1e-4·|v|; near-ties explained by the sets' own evidence.
             let ours: Vec<Detection> = dets
@@ -320,8 +391,8 @@ fn end_to_end_lora_checkpoint_reproduces_upstream() {
                 .collect();
             let want_rows: Vec<f32> = Vec::<f32>::try_from(want.flatten(0, -1)).expect("f32");
             let rules = Rules {
-                score_threshold: Some(0.01),
-                nms_iou: Some(0.65),
+                score_threshold: Some(conf),
+                nms_iou: Some(nms),
                 ..Rules::default()
             };
             let r = compare(&ours, &detections_of_rows(&want_rows, 1e-3, 1e-4), &rules);
@@ -332,7 +403,7 @@ fn end_to_end_lora_checkpoint_reproduces_upstream() {
         // Hand-merged plain model: same numbers.
         let merged = set.merged_state(&vs);
         let plain_vs = nn::VarStore::new(Device::Cpu);
-        let plain = StreamYolo::new(&plain_vs.root(), Scale::NANO_FIXTURE, 8);
+        let plain = StreamYolo::new(&plain_vs.root(), scale, nc);
         let mut vars = plain_vs.variables();
         for (k, _) in &merged {
             assert!(
@@ -360,22 +431,33 @@ fn end_to_end_lora_checkpoint_reproduces_upstream() {
 /// frozen parameter.
 #[test]
 fn lora_invariants() {
-    tch::manual_seed(3);
-    let x = Tensor::rand([1, 6, 64, 96], (Kind::Float, Device::Cpu)) * 255.0;
+    // Every random value from a local generator (the global RNG is shared with parallel tests).
+    let mut rng = Rng(3);
+    let x = rng.tensor(&[1, 6, 64, 96], |r| r.uniform() * 255.0);
     // Realistic weights (a random-init network's deep activations vanish): the base checkpoint of
     // the end-to-end case.
     let (dir, m) = lora_fixtures().remove(0);
-    let base = read(
-        &dir,
-        m["end_to_end"]["base_checkpoint"].as_str().expect("base"),
-    );
+    let base_path = m["end_to_end"]["base_checkpoint"].as_str().expect("base");
+    let base = read(&dir, base_path);
+    let (_, bm) = base_fixture(&dir, base_path);
+    let (scale, nc) = scale_and_classes(&bm);
     let mut plain_vs = nn::VarStore::new(Device::Cpu);
-    let plain = StreamYolo::new(&plain_vs.root(), Scale::NANO_FIXTURE, 8);
+    let plain = StreamYolo::new(&plain_vs.root(), scale, nc);
     load_checkpoint(&mut plain_vs, &base, true).expect("base loads");
     let rank = 4;
     let mut vs = nn::VarStore::new(Device::Cpu);
-    let (model, set) = streamyolo_nano(&vs, &LoraSpec::with_rank(rank));
+    let (model, set) = streamyolo_nano(&vs, &bm, &LoraSpec::with_rank(rank));
     load_checkpoint(&mut vs, &set.wrap_checkpoint_keys(&base), false).expect("wrapped loads");
+    // lora_A as loralib initialises it (kaiming_uniform(a = √5): uniform ±1/√fan_in), from the
+    // local generator; lora_B stays zero.
+    tch::no_grad(|| {
+        for l in &set.layers {
+            let s = l.a.size();
+            let bound = 1.0 / (s[1] as f64).sqrt();
+            let a = rng.tensor(&s, |r| (2.0 * r.uniform() - 1.0) * bound);
+            l.a.shallow_clone().copy_(&a);
+        }
+    });
     let y0 = tch::no_grad(|| plain.forward_offline(&x, false).decoded);
     let y1 = tch::no_grad(|| model.forward_offline(&x, false).decoded);
     assert_eq!(
@@ -408,8 +490,8 @@ fn lora_invariants() {
     // Give B values, then unmerged = merged.
     tch::no_grad(|| {
         for l in &set.layers {
-            let mut b = l.b.shallow_clone();
-            b.copy_(&(Tensor::randn_like(&l.b) * 0.05));
+            let b = rng.tensor(&l.b.size(), |r| r.normal() * 0.05);
+            l.b.shallow_clone().copy_(&b);
         }
     });
     // Compared on the raw class logits (the decoded boxes of a random model saturate).

@@ -6,7 +6,7 @@ use dyronet_detectors::longshort::{LongShortConfig, LongShortNet, MergeForm};
 use dyronet_detectors::yolox::Yolox;
 use dyronet_detectors::zoo::{Detector, Family, ModelSpec};
 use dyronet_detectors::Scale;
-use tch::{nn, Device, Kind, Tensor};
+use tch::{nn, Device, Tensor};
 
 fn param_count(vs: &nn::VarStore) -> i64 {
     vs.trainable_variables()
@@ -25,6 +25,18 @@ fn as_checkpoint(vs: &nn::VarStore, name: &str) -> dyronet_ckpt::Checkpoint {
     let ck = dyronet_ckpt::read(&path).expect("read back");
     let _ = std::fs::remove_file(&path);
     ck
+}
+
+/// A deterministic image-like input `[1, c, h, w]` in 0..255 (no RNG: smooth waves per channel).
+fn pattern(c: i64, h: i64, w: i64) -> Tensor {
+    let v: Vec<f32> = (0..c * h * w)
+        .map(|i| {
+            let (ch, y, x) = (i / (h * w), (i / w) % h, i % w);
+            let t = 0.37 * x as f32 + 0.23 * y as f32 + 1.1 * ch as f32;
+            127.5 + 100.0 * t.sin() + 27.0 * (0.61 * (x * y) as f32).cos()
+        })
+        .collect();
+    Tensor::from_slice(&v).reshape([1, c, h, w])
 }
 
 /// The YOLOX README's model table: YOLOX-Nano 0.91 M and YOLOX-Tiny 5.06 M parameters (COCO, 80
@@ -79,7 +91,7 @@ fn depthwise_checkpoints_are_detected_and_run() {
     assert_eq!(spec.scale, Scale::NANO);
     let (det, report) = Detector::from_checkpoint(&ck, true, Device::Cpu).expect("load");
     assert!(report.is_exact());
-    let x = Tensor::rand([1, 3, 64, 96], (Kind::Float, Device::Cpu)) * 255.0;
+    let x = pattern(3, 64, 96);
     let out = tch::no_grad(|| det.detect(&x, &[]));
     // 8×12 + 4×6 + 2×3 anchors, 5 + 8 channels.
     assert_eq!(out.size(), [1, 126, 13]);
@@ -112,8 +124,8 @@ fn tiny_config(merge: MergeForm, shortcut: bool) -> LongShortConfig {
 /// the released default).
 #[test]
 fn longshort_fusion_variants_build_run_and_round_trip() {
-    let x = Tensor::rand([1, 3, 64, 64], (Kind::Float, Device::Cpu)) * 255.0;
-    let long = Tensor::rand([1, 9, 64, 64], (Kind::Float, Device::Cpu)) * 255.0;
+    let x = pattern(3, 64, 64);
+    let long = pattern(9, 64, 64);
     for merge in [
         MergeForm::PureConcat,
         MergeForm::LongFusion,
@@ -121,12 +133,21 @@ fn longshort_fusion_variants_build_run_and_round_trip() {
         MergeForm::Add,
     ] {
         let mut outs = Vec::new();
+        let mut first: Option<nn::VarStore> = None;
         for shortcut in [true, false] {
             let cfg = tiny_config(merge, shortcut);
-            let vs = nn::VarStore::new(Device::Cpu);
-            // Same weights for both shortcut settings.
-            tch::manual_seed(7);
+            let mut vs = nn::VarStore::new(Device::Cpu);
             let m = LongShortNet::new(&vs.root(), Scale::NANO_FIXTURE, 8, cfg.clone());
+            // Same weights for both shortcut settings: the second model gets the first's values
+            // (the shortcut has no parameters, so both have the same variables).
+            if let Some(vs1) = &first {
+                vs.copy(vs1).expect("same variables");
+                let (a, b) = (vs1.variables(), vs.variables());
+                assert_eq!(a.len(), b.len());
+                for (k, t) in &a {
+                    assert!(t.equal(&b[k]), "{merge:?}: {k} differs after the copy");
+                }
+            }
             let o = tch::no_grad(|| m.forward(&x, &long, false));
             for (k, f) in o.fused.iter().enumerate() {
                 assert_eq!(f.size()[1], [64, 128, 256][k], "{merge:?} level {k}");
@@ -143,10 +164,32 @@ fn longshort_fusion_variants_build_run_and_round_trip() {
             assert_eq!(got.merge, merge);
             assert_eq!(got.short, cfg.short);
             assert_eq!(got.long, cfg.long);
-            outs.push(o.fused);
+            outs.push((o.fused, o.frames));
+            first.get_or_insert(vs);
         }
-        // The shortcut adds the short frame's backbone-neck output: the two settings differ.
-        let d = (&outs[0][0] - &outs[1][0]).abs().max().double_value(&[]);
+        // The shortcut adds the short frame's backbone-neck output: the two settings differ, by
+        // exactly that output (same weights, same input).
+        let ((with, frames), (without, frames_without)) = (&outs[0], &outs[1]);
+        let d = (&with[0] - &without[0]).abs().max().double_value(&[]);
         assert!(d > 0.0, "{merge:?}: shortcut made no difference");
+        for k in 0..3 {
+            assert!(
+                frames[0][k].equal(&frames_without[0][k]),
+                "{merge:?} level {k}: the backbone-neck differs between the two models"
+            );
+            let added = &with[k] - &without[k];
+            let want = &frames[0][k];
+            let e = (&added - want).abs().max().double_value(&[]);
+            assert!(
+                want.abs().max().double_value(&[]) > 0.0,
+                "{merge:?} level {k}: zero backbone-neck output"
+            );
+            // (a + f) − a = f up to float32 rounding of the sums' magnitude.
+            let mag = with[k].abs().max().double_value(&[]);
+            assert!(
+                e <= 1e-5 * (1.0 + mag),
+                "{merge:?} level {k}: shortcut on − off differs from the frame-t features by {e}"
+            );
+        }
     }
 }

@@ -7,6 +7,9 @@
 //!   DCNv1 sampling rule;
 //! * gradients for input, offsets and weight = central finite differences (float64);
 //! * RepConv fused into one 3×3 conv = the two-branch form in eval mode.
+//!
+//! Random inputs come from [`Rng`], a generator local to each test: libtorch's global RNG is
+//! shared by the tests running in parallel threads, so its values are not reproducible here.
 
 use dyronet_nn::dcn::{deform_conv2d, DeformConv2d, DeformGeometry};
 use dyronet_nn::rep::RepConv;
@@ -14,6 +17,83 @@ use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
 const CPU: Device = Device::Cpu;
+
+/// SplitMix64: a small deterministic generator, one per test (independent of libtorch's RNG).
+struct Rng(u64);
+
+impl Rng {
+    fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+
+    /// Uniform in [0, 1).
+    fn uniform(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+
+    /// Standard normal (Box–Muller).
+    fn normal(&mut self) -> f64 {
+        let u1 = 1.0 - self.uniform();
+        let u2 = self.uniform();
+        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+    }
+
+    /// A tensor of `shape` and `kind` whose values are `f(self)`, in row-major order.
+    fn tensor(&mut self, shape: &[i64], kind: Kind, mut f: impl FnMut(&mut Self) -> f64) -> Tensor {
+        let n: i64 = shape.iter().product();
+        let v: Vec<f64> = (0..n).map(|_| f(self)).collect();
+        Tensor::from_slice(&v).reshape(shape).to_kind(kind)
+    }
+
+    /// Standard normal values (like `Tensor::randn`).
+    fn randn(&mut self, shape: &[i64], kind: Kind) -> Tensor {
+        self.tensor(shape, kind, Self::normal)
+    }
+
+    /// Uniform values in [0, 1) (like `Tensor::rand`).
+    fn rand(&mut self, shape: &[i64], kind: Kind) -> Tensor {
+        self.tensor(shape, kind, Self::uniform)
+    }
+}
+
+/// How many of the taps that offsets `off` (`[B, 2·kh·kw, Ho, Wo]`, float64 values) move sample
+/// outside an `h × w` map (`y ≤ −1`, `y ≥ h`, `x ≤ −1` or `x ≥ w`), and how many taps there are.
+fn taps_outside(
+    off: &[f64],
+    os: [usize; 4],
+    kh: usize,
+    kw: usize,
+    h: usize,
+    w: usize,
+    g: DeformGeometry,
+) -> (usize, usize) {
+    let [b, _, ho, wo] = os;
+    let (s, p, d) = (g.stride, g.padding, g.dilation);
+    let mut outside = 0;
+    for n in 0..b {
+        for oy in 0..ho {
+            for ox in 0..wo {
+                for i in 0..kh {
+                    for j in 0..kw {
+                        let k = i * kw + j;
+                        let dy = off[((n * 2 * kh * kw + 2 * k) * ho + oy) * wo + ox];
+                        let dx = off[((n * 2 * kh * kw + 2 * k + 1) * ho + oy) * wo + ox];
+                        let py = (oy as i64 * s - p + i as i64 * d) as f64 + dy;
+                        let px = (ox as i64 * s - p + j as i64 * d) as f64 + dx;
+                        if py <= -1.0 || px <= -1.0 || py >= h as f64 || px >= w as f64 {
+                            outside += 1;
+                        }
+                    }
+                }
+            }
+        }
+    }
+    (outside, b * ho * wo * kh * kw)
+}
 
 fn max_abs(a: &Tensor, b: &Tensor) -> f64 {
     assert_eq!(a.size(), b.size());
@@ -95,9 +175,9 @@ fn ref_tensor(x: &Tensor, off: &Tensor, w: &Tensor, g: DeformGeometry) -> Tensor
 
 #[test]
 fn zero_offsets_equal_plain_conv() {
-    tch::manual_seed(1);
-    let x = Tensor::randn([2, 5, 7, 9], (Kind::Float, CPU));
-    let w = Tensor::randn([4, 5, 3, 3], (Kind::Float, CPU));
+    let mut rng = Rng(1);
+    let x = rng.randn(&[2, 5, 7, 9], Kind::Float);
+    let w = rng.randn(&[4, 5, 3, 3], Kind::Float);
     let off = Tensor::zeros([2, 18, 7, 9], (Kind::Float, CPU));
     let y = deform_conv2d(&x, &off, &w, DeformGeometry::default());
     let want = x.conv2d(&w, None::<Tensor>, [1], [1], [1], 1);
@@ -107,14 +187,14 @@ fn zero_offsets_equal_plain_conv() {
 
 #[test]
 fn zero_offsets_equal_plain_conv_strided_dilated() {
-    tch::manual_seed(2);
+    let mut rng = Rng(2);
     let g = DeformGeometry {
         stride: 2,
         padding: 2,
         dilation: 2,
     };
-    let x = Tensor::randn([1, 3, 11, 8], (Kind::Float, CPU));
-    let w = Tensor::randn([2, 3, 3, 3], (Kind::Float, CPU));
+    let x = rng.randn(&[1, 3, 11, 8], Kind::Float);
+    let w = rng.randn(&[2, 3, 3, 3], Kind::Float);
     let want = x.conv2d(&w, None::<Tensor>, [2], [2], [2], 1);
     let off = Tensor::zeros([1, 18, want.size()[2], want.size()[3]], (Kind::Float, CPU));
     let e = max_abs(&deform_conv2d(&x, &off, &w, g), &want);
@@ -123,10 +203,10 @@ fn zero_offsets_equal_plain_conv_strided_dilated() {
 
 #[test]
 fn integer_offsets_equal_shifted_conv() {
-    tch::manual_seed(3);
+    let mut rng = Rng(3);
     let (h, w) = (8i64, 10i64);
-    let x = Tensor::randn([2, 4, h, w], (Kind::Float, CPU));
-    let wt = Tensor::randn([3, 4, 3, 3], (Kind::Float, CPU));
+    let x = rng.randn(&[2, 4, h, w], Kind::Float);
+    let wt = rng.randn(&[3, 4, 3, 3], Kind::Float);
     for (dy, dx) in [(1i64, 0i64), (0, -2), (-3, 2), (2, 5), (0, 0), (-9, 0)] {
         // Every tap moved by (dy, dx) = the conv of x'(y, x) = x(y + dy, x + dx), zero outside.
         let off = Tensor::zeros([2, 9, 2, h, w], (Kind::Float, CPU));
@@ -167,12 +247,26 @@ fn random_offsets_match_plain_loop_reference() {
         ),
         (7, [1, 1, 1, 4], 2, 0.7, DeformGeometry::default()),
     ] {
-        tch::manual_seed(seed);
-        let x = Tensor::randn(xs, (Kind::Float, CPU));
-        let w = Tensor::randn([o, xs[1], 3, 3], (Kind::Float, CPU));
+        let mut rng = Rng(seed);
+        let x = rng.randn(&xs, Kind::Float);
+        let w = rng.randn(&[o, xs[1], 3, 3], Kind::Float);
         let ho = (xs[2] + 2 * g.padding - 2 - 1) / g.stride + 1;
         let wo = (xs[3] + 2 * g.padding - 2 - 1) / g.stride + 1;
-        let off = Tensor::randn([xs[0], 18, ho, wo], (Kind::Float, CPU)) * scale;
+        let off = rng.randn(&[xs[0], 18, ho, wo], Kind::Float) * scale;
+        // The case exercises the zero-outside rule and the in-map bilinear rule.
+        let (out, all) = taps_outside(
+            &vec_of(&off),
+            dims(&off),
+            3,
+            3,
+            xs[2] as usize,
+            xs[3] as usize,
+            g,
+        );
+        assert!(
+            0 < out && out < all,
+            "seed {seed}: {out} of {all} taps outside the map"
+        );
         let ours = deform_conv2d(&x, &off, &w, g);
         let want = ref_tensor(&x, &off, &w, g);
         let e = max_abs(&ours.to_kind(Kind::Double), &want);
@@ -197,16 +291,36 @@ fn random_offsets_match_plain_loop_reference() {
 
 #[test]
 fn gradients_match_finite_differences() {
-    tch::manual_seed(8);
-    let opts = (Kind::Double, CPU);
-    let x = Tensor::randn([1, 2, 4, 5], opts).set_requires_grad(true);
-    let w = Tensor::randn([2, 2, 3, 3], opts).set_requires_grad(true);
-    // Fractional offsets away from integer points (the bilinear kernel is not differentiable
-    // there), some taps outside the map.
-    let off = (Tensor::randn([1, 18, 4, 5], opts) * 1.3)
-        .detach()
+    let mut rng = Rng(8);
+    let x = rng
+        .randn(&[1, 2, 4, 5], Kind::Double)
         .set_requires_grad(true);
-    let probe = Tensor::randn([1, 2, 4, 5], opts);
+    let w = rng
+        .randn(&[2, 2, 3, 3], Kind::Double)
+        .set_requires_grad(true);
+    // Fractional offsets away from integer points (the bilinear kernel is not differentiable
+    // there): N(0, 1.3²) draws with the fractional part squeezed into [0.1, 0.9), so every
+    // sampling point (an integer grid position plus the offset) is ≥ 0.1 from a kink, far beyond
+    // the finite-difference step. Some taps are outside the map.
+    let off = rng
+        .tensor(&[1, 18, 4, 5], Kind::Double, |r| {
+            let v = r.normal() * 1.3;
+            let fl = v.floor();
+            fl + 0.1 + 0.8 * (v - fl)
+        })
+        .set_requires_grad(true);
+    let ov = vec_of(&off);
+    let min_frac = ov
+        .iter()
+        .map(|v| (v - v.round()).abs())
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        min_frac >= 0.1 - 1e-12,
+        "an offset is {min_frac} from an integer"
+    );
+    let (out, all) = taps_outside(&ov, dims(&off), 3, 3, 4, 5, DeformGeometry::default());
+    assert!(0 < out && out < all, "{out} of {all} taps outside the map");
+    let probe = rng.randn(&[1, 2, 4, 5], Kind::Double);
     let loss = |x: &Tensor, off: &Tensor, w: &Tensor| {
         (deform_conv2d(x, off, w, DeformGeometry::default()) * &probe).sum(Kind::Double)
     };
@@ -262,7 +376,7 @@ fn deform_conv_pack_has_mmcv_keys_and_starts_as_a_plain_conv() {
             ("conv1.weight".to_string(), vec![4, 6, 3, 3]),
         ]
     );
-    let x = Tensor::randn([1, 6, 5, 6], (Kind::Float, CPU));
+    let x = Rng(10).randn(&[1, 6, 5, 6], Kind::Float);
     let want = x.conv2d(&dcn.weight, None::<Tensor>, [1], [1], [1], 1);
     let e = max_abs(&tch::no_grad(|| dcn.forward(&x)), &want);
     assert!(e < 1e-5, "{e}");
@@ -270,25 +384,30 @@ fn deform_conv_pack_has_mmcv_keys_and_starts_as_a_plain_conv() {
 
 #[test]
 fn repconv_fused_equals_two_branches() {
-    tch::manual_seed(9);
+    let mut rng = Rng(9);
     let vs = nn::VarStore::new(CPU);
     let mut rep = RepConv::new(&(vs.root() / "conv2"), 5, 7, 1);
-    // Non-trivial BN statistics and affine parameters.
+    // Conv weights as PyTorch's default init draws them (uniform ±1/√fan_in), non-trivial BN
+    // statistics and affine parameters; all from the local generator.
     tch::no_grad(|| {
-        for bn in [&rep.rbr_dense.bn, &rep.rbr_1x1.bn] {
+        for cb in [&rep.rbr_dense, &rep.rbr_1x1] {
+            let ws = cb.conv.ws.size();
+            let bound = 1.0 / ((ws[1] * ws[2] * ws[3]) as f64).sqrt();
+            let w = rng.tensor(&ws, Kind::Float, |r| (2.0 * r.uniform() - 1.0) * bound);
+            cb.conv.ws.shallow_clone().copy_(&w);
+            let bn = &cb.bn;
             let mut m = bn.running_mean.shallow_clone();
-            m.copy_(&Tensor::randn([7], (Kind::Float, CPU)));
+            m.copy_(&rng.randn(&[7], Kind::Float));
             let mut v = bn.running_var.shallow_clone();
-            v.copy_(&(Tensor::rand([7], (Kind::Float, CPU)) + 0.2));
-            if let (Some(ws), Some(bs)) = (&bn.ws, &bn.bs) {
-                ws.shallow_clone()
-                    .copy_(&Tensor::randn([7], (Kind::Float, CPU)));
-                bs.shallow_clone()
-                    .copy_(&Tensor::randn([7], (Kind::Float, CPU)));
-            }
+            v.copy_(&(rng.rand(&[7], Kind::Float) + 0.2));
+            let (Some(ws), Some(bs)) = (&bn.ws, &bn.bs) else {
+                panic!("BN without affine parameters");
+            };
+            ws.shallow_clone().copy_(&rng.randn(&[7], Kind::Float));
+            bs.shallow_clone().copy_(&rng.randn(&[7], Kind::Float));
         }
     });
-    let x = Tensor::randn([2, 5, 6, 9], (Kind::Float, CPU));
+    let x = rng.randn(&[2, 5, 6, 9], Kind::Float);
     let two = tch::no_grad(|| rep.forward_t(&x, false));
     rep.fuse();
     assert!(rep.is_fused());
