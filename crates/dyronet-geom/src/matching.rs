@@ -178,10 +178,7 @@ impl MatchReport {
         }
         let n = |t: Tie| self.one_sided.iter().filter(|e| e.2 == t).count();
         if n(Tie::ScoreThreshold) > 0 {
-            parts.push(format!(
-                "{} at the score threshold",
-                n(Tie::ScoreThreshold)
-            ));
+            parts.push(format!("{} at the score threshold", n(Tie::ScoreThreshold)));
         }
         if n(Tie::Nms) > 0 {
             parts.push(format!("{} NMS near-ties", n(Tie::Nms)));
@@ -298,20 +295,23 @@ pub fn compare(ours: &[Detection], want: &[Detection], rules: &Rules) -> MatchRe
             Side::Ours => (want, Side::Want),
             Side::Want => (ours, Side::Ours),
         };
-        other.iter().enumerate().any(|(k, d)| {
-            if !rules.class_agnostic && d.class != e.class {
-                return false;
-            }
-            let iou = iou_xyxy(d.xyxy(), e.xyxy());
-            let tied_score = close(d.score, e.score, d.tol.score, e.tol.score);
-            let different_box = distance(d, e) > SAME_BOX;
-            iou > thr - rules.iou_tol
-                && (d.score >= e.score || tied_score)
-                && ((iou - thr).abs() <= rules.iou_tol
-                    || (tied_score && different_box)
-                    || (is_unmatched(other_side, k) && different_box))
-        })
-        .then_some(Tie::Nms)
+        other
+            .iter()
+            .enumerate()
+            .any(|(k, d)| {
+                if !rules.class_agnostic && d.class != e.class {
+                    return false;
+                }
+                let iou = iou_xyxy(d.xyxy(), e.xyxy());
+                let tied_score = close(d.score, e.score, d.tol.score, e.tol.score);
+                let different_box = distance(d, e) > SAME_BOX;
+                iou > thr - rules.iou_tol
+                    && (d.score >= e.score || tied_score)
+                    && ((iou - thr).abs() <= rules.iou_tol
+                        || (tied_score && different_box)
+                        || (is_unmatched(other_side, k) && different_box))
+            })
+            .then_some(Tie::Nms)
     };
     for (side, list, set) in [
         (Side::Ours, &unmatched_ours, ours),
@@ -394,7 +394,7 @@ pub fn compare(ours: &[Detection], want: &[Detection], rules: &Rules) -> MatchRe
 /// the two competing entries are within `2·tol` of each other **in both** (a near-tie, either
 /// argmax is right). Returns the number of rows decided by a near-tie, or which rows disagree.
 pub fn argmax_agreement(ours: &[f64], want: &[f64], k: usize, tol: f64) -> Result<usize, String> {
-    if ours.len() != want.len() || k == 0 || ours.len() % k != 0 {
+    if ours.len() != want.len() || k == 0 || !ours.len().is_multiple_of(k) {
         return Err(format!(
             "shapes differ: {} vs {} values in rows of {k}",
             ours.len(),
@@ -495,25 +495,25 @@ mod tests {
         // Two same-class boxes with IoU 0.8 and near-tied scores: either one survives NMS.
         let x = det(3, 0.0, 0.6);
         let y = det(3, 2.2, 0.6 - 1e-5);
-        let r = compare(&[x.clone()], &[y.clone()], &rules());
+        let r = compare(std::slice::from_ref(&x), std::slice::from_ref(&y), &rules());
         assert!(r.ok(), "{}", r.summary());
         assert_eq!(r.one_sided.len(), 2);
         // The same with scores far apart: a real difference.
         let y = det(3, 2.2, 0.4);
-        assert!(!compare(&[x.clone()], &[y], &rules()).ok());
+        assert!(!compare(std::slice::from_ref(&x), &[y], &rules()).ok());
         // IoU at the threshold: one run suppresses the lower box, the other keeps it.
         let hi = det(4, 0.0, 0.9);
         let w = 20.0 * (1.0 - 0.65) / (1.0 + 0.65); // shift giving IoU = 0.65 exactly
         let lo = det(4, w, 0.3);
         let iou = iou_xyxy(hi.xyxy(), lo.xyxy());
         assert!((iou - 0.65).abs() < 1e-9, "{iou}");
-        let r = compare(&[hi.clone(), lo.clone()], &[hi.clone()], &rules());
+        let r = compare(&[hi.clone(), lo], std::slice::from_ref(&hi), &rules());
         assert!(r.ok(), "{}", r.summary());
         // Clearly above the threshold, the lower box cannot be present on one side only.
         let lo = det(4, 1.0, 0.3);
         assert!(!compare(&[hi.clone(), lo], &[hi], &rules()).ok());
         // Another class never suppresses under class-aware NMS.
-        let r = compare(&[x.clone()], &[det(5, 2.2, 0.6 - 1e-5)], &rules());
+        let r = compare(&[x], &[det(5, 2.2, 0.6 - 1e-5)], &rules());
         assert!(!r.ok());
     }
 
@@ -535,7 +535,13 @@ mod tests {
         assert!(!compare(&a, &b, &strict).ok());
         // Every class shifted: a systematic error, not ties.
         let a: Vec<Detection> = (0..20).map(|k| det(k, 30.0 * k as f64, 0.9)).collect();
-        let b: Vec<Detection> = a.iter().map(|d| Detection { class: d.class + 1, ..d.clone() }).collect();
+        let b: Vec<Detection> = a
+            .iter()
+            .map(|d| Detection {
+                class: d.class + 1,
+                ..d.clone()
+            })
+            .collect();
         assert!(!compare(&a, &b, &rules()).ok());
     }
 
