@@ -176,18 +176,19 @@ fn check(a: &CheckArgs) -> anyhow::Result<()> {
     if let Some(out) = &a.json {
         write_json(out, &serde_json::to_value(&r)?)?;
     }
-    let list = |what: &str, listed: &BTreeMap<String, Vec<String>>, more: &BTreeMap<String, usize>| {
-        for (kind, msgs) in listed {
-            let more = more.get(kind).copied().unwrap_or(0);
-            eprintln!("{what}: {kind} ({} case(s))", msgs.len() + more);
-            for m in msgs {
-                eprintln!("  {m}");
+    let list =
+        |what: &str, listed: &BTreeMap<String, Vec<String>>, more: &BTreeMap<String, usize>| {
+            for (kind, msgs) in listed {
+                let more = more.get(kind).copied().unwrap_or(0);
+                eprintln!("{what}: {kind} ({} case(s))", msgs.len() + more);
+                for m in msgs {
+                    eprintln!("  {m}");
+                }
+                if more > 0 {
+                    eprintln!("  ... and {more} more");
+                }
             }
-            if more > 0 {
-                eprintln!("  ... and {more} more");
-            }
-        }
-    };
+        };
     list("warning", &r.warnings, &r.warnings_not_listed);
     let n = r.problem_count();
     let w = r.warning_count();

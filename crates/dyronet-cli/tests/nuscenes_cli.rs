@@ -96,7 +96,9 @@ fn convert_nuscenes_then_check_and_evaluate() {
         "the fixture's frames are {hz} Hz, not a whole rate"
     );
     // Boxes where the devkit crashes (a degenerate hull): the manifest's coverage counts them.
-    let degenerate = m["coverage"]["crash_configs"].as_u64().expect("crash_configs");
+    let degenerate = m["coverage"]["crash_configs"]
+        .as_u64()
+        .expect("crash_configs");
     let dir = tmpdir("convert");
     let out = dir.join("out");
     let dataroot = case.join("dataroot");

@@ -379,7 +379,9 @@ fn moe_over_identical_branches(dir: &Path, root: &Path, bank: &Path, prof: &Path
             let (want, ours) = (output_detections(p), output_detections(q));
             boxes += want.len();
             let r = compare(&ours, &want, &rules);
-            r.assert_ok(&format!("{seq} output {i}: MoE over identical branches vs fixed:0"));
+            r.assert_ok(&format!(
+                "{seq} output {i}: MoE over identical branches vs fixed:0"
+            ));
         }
     }
     assert!(boxes > 0, "the branch detected something to compare");

@@ -97,11 +97,23 @@ impl CheckReport {
     }
 
     fn push(&mut self, kind: &str, max: usize, msg: String) {
-        push_listed(&mut self.problems, &mut self.problems_not_listed, kind, max, msg);
+        push_listed(
+            &mut self.problems,
+            &mut self.problems_not_listed,
+            kind,
+            max,
+            msg,
+        );
     }
 
     fn warn(&mut self, kind: &str, max: usize, msg: String) {
-        push_listed(&mut self.warnings, &mut self.warnings_not_listed, kind, max, msg);
+        push_listed(
+            &mut self.warnings,
+            &mut self.warnings_not_listed,
+            kind,
+            max,
+            msg,
+        );
     }
 }
 
@@ -361,7 +373,10 @@ pub fn check_gt(
             r.push(
                 "box outside the image",
                 max,
-                format!("{at}: bbox {:?} lies entirely outside the {iw}x{ih} image", a.bbox),
+                format!(
+                    "{at}: bbox {:?} lies entirely outside the {iw}x{ih} image",
+                    a.bbox
+                ),
             );
         } else if x < -tol || y < -tol || x + w > iw + tol || y + h > ih + tol {
             let msg = format!("{at}: bbox {:?} extends past the {iw}x{ih} image", a.bbox);

@@ -209,7 +209,10 @@ fn box_partly_outside_is_a_warning_unless_strict() {
     assert_eq!(r.problem_count(), 0, "{:?}", r.problems);
     assert_eq!(r.warning_count(), 1, "{:?}", r.warnings);
     let w = &r.warnings[PARTLY_OUTSIDE];
-    assert!(w[0].contains("annotations[1]") && w[0].contains("64x40"), "{w:?}");
+    assert!(
+        w[0].contains("annotations[1]") && w[0].contains("64x40"),
+        "{w:?}"
+    );
     assert_eq!(r.boxes, 6, "the box is still counted");
     let r = with(true, 0.0);
     assert_eq!((r.problem_count(), r.warning_count()), (1, 0));

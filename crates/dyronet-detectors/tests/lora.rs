@@ -18,6 +18,7 @@ use dyronet_nn::conv::{Conv2d, ConvSpec};
 use dyronet_nn::load::to_tensor;
 use dyronet_nn::load_checkpoint;
 use dyronet_nn::lora::{build_with_lora, LoraBias, LoraSet, LoraSpec};
+use dyronet_nn::seeded::Seeded;
 use serde_json::Value;
 use tch::{nn, Device, Kind, Tensor};
 
@@ -68,39 +69,6 @@ fn scale_and_classes(bm: &Value) -> (Scale, i64) {
         depthwise: bm["depthwise"].as_bool().unwrap_or(false),
     };
     (scale, as_i64(bm, "num_classes"))
-}
-
-/// A small deterministic generator (SplitMix64): the tests' random values do not come from
-/// libtorch's global RNG, which the tests running in parallel threads share.
-struct Rng(u64);
-
-impl Rng {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-
-    /// Standard normal (Box–Muller).
-    fn normal(&mut self) -> f64 {
-        let u1 = 1.0 - self.uniform();
-        let u2 = self.uniform();
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-    }
-
-    /// A float32 tensor of `shape` whose values are `f(self)`, in row-major order.
-    fn tensor(&mut self, shape: &[i64], mut f: impl FnMut(&mut Self) -> f64) -> Tensor {
-        let n: i64 = shape.iter().product();
-        let v: Vec<f32> = (0..n).map(|_| f(self) as f32).collect();
-        Tensor::from_slice(&v).reshape(shape)
-    }
 }
 
 /// Copy named tensors into the variables of `vs` (every listed key must exist).
@@ -432,8 +400,8 @@ fn end_to_end_lora_checkpoint_reproduces_upstream() {
 #[test]
 fn lora_invariants() {
     // Every random value from a local generator (the global RNG is shared with parallel tests).
-    let mut rng = Rng(3);
-    let x = rng.tensor(&[1, 6, 64, 96], |r| r.uniform() * 255.0);
+    let mut rng = Seeded(3);
+    let x = rng.tensor(&[1, 6, 64, 96], Kind::Float, |r| r.uniform() * 255.0);
     // Realistic weights (a random-init network's deep activations vanish): the base checkpoint of
     // the end-to-end case.
     let (dir, m) = lora_fixtures().remove(0);
@@ -454,7 +422,7 @@ fn lora_invariants() {
         for l in &set.layers {
             let s = l.a.size();
             let bound = 1.0 / (s[1] as f64).sqrt();
-            let a = rng.tensor(&s, |r| (2.0 * r.uniform() - 1.0) * bound);
+            let a = rng.tensor(&s, Kind::Float, |r| (2.0 * r.uniform() - 1.0) * bound);
             l.a.shallow_clone().copy_(&a);
         }
     });
@@ -490,7 +458,7 @@ fn lora_invariants() {
     // Give B values, then unmerged = merged.
     tch::no_grad(|| {
         for l in &set.layers {
-            let b = rng.tensor(&l.b.size(), |r| r.normal() * 0.05);
+            let b = rng.tensor(&l.b.size(), Kind::Float, |r| r.normal() * 0.05);
             l.b.shallow_clone().copy_(&b);
         }
     });

@@ -12,6 +12,7 @@ pub mod dcn;
 pub mod load;
 pub mod lora;
 pub mod rep;
+pub mod seeded;
 
 pub use blocks::{BaseConv, Bottleneck, Conv, CspLayer, DwConv, Focus, SppBottleneck};
 pub use conv::{Conv2d, ConvSpec};

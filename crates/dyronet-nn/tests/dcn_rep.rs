@@ -8,57 +8,16 @@
 //! * gradients for input, offsets and weight = central finite differences (float64);
 //! * RepConv fused into one 3×3 conv = the two-branch form in eval mode.
 //!
-//! Random inputs come from [`Rng`], a generator local to each test: libtorch's global RNG is
+//! Random inputs come from [`Seeded`], a generator local to each test: libtorch's global RNG is
 //! shared by the tests running in parallel threads, so its values are not reproducible here.
 
 use dyronet_nn::dcn::{deform_conv2d, DeformConv2d, DeformGeometry};
 use dyronet_nn::rep::RepConv;
+use dyronet_nn::seeded::Seeded;
 use tch::nn::{self, Module};
 use tch::{Device, Kind, Tensor};
 
 const CPU: Device = Device::Cpu;
-
-/// SplitMix64: a small deterministic generator, one per test (independent of libtorch's RNG).
-struct Rng(u64);
-
-impl Rng {
-    fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-
-    /// Uniform in [0, 1).
-    fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-
-    /// Standard normal (Box–Muller).
-    fn normal(&mut self) -> f64 {
-        let u1 = 1.0 - self.uniform();
-        let u2 = self.uniform();
-        (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-    }
-
-    /// A tensor of `shape` and `kind` whose values are `f(self)`, in row-major order.
-    fn tensor(&mut self, shape: &[i64], kind: Kind, mut f: impl FnMut(&mut Self) -> f64) -> Tensor {
-        let n: i64 = shape.iter().product();
-        let v: Vec<f64> = (0..n).map(|_| f(self)).collect();
-        Tensor::from_slice(&v).reshape(shape).to_kind(kind)
-    }
-
-    /// Standard normal values (like `Tensor::randn`).
-    fn randn(&mut self, shape: &[i64], kind: Kind) -> Tensor {
-        self.tensor(shape, kind, Self::normal)
-    }
-
-    /// Uniform values in [0, 1) (like `Tensor::rand`).
-    fn rand(&mut self, shape: &[i64], kind: Kind) -> Tensor {
-        self.tensor(shape, kind, Self::uniform)
-    }
-}
 
 /// How many of the taps that offsets `off` (`[B, 2·kh·kw, Ho, Wo]`, float64 values) move sample
 /// outside an `h × w` map (`y ≤ −1`, `y ≥ h`, `x ≤ −1` or `x ≥ w`), and how many taps there are.
@@ -175,7 +134,7 @@ fn ref_tensor(x: &Tensor, off: &Tensor, w: &Tensor, g: DeformGeometry) -> Tensor
 
 #[test]
 fn zero_offsets_equal_plain_conv() {
-    let mut rng = Rng(1);
+    let mut rng = Seeded(1);
     let x = rng.randn(&[2, 5, 7, 9], Kind::Float);
     let w = rng.randn(&[4, 5, 3, 3], Kind::Float);
     let off = Tensor::zeros([2, 18, 7, 9], (Kind::Float, CPU));
@@ -187,7 +146,7 @@ fn zero_offsets_equal_plain_conv() {
 
 #[test]
 fn zero_offsets_equal_plain_conv_strided_dilated() {
-    let mut rng = Rng(2);
+    let mut rng = Seeded(2);
     let g = DeformGeometry {
         stride: 2,
         padding: 2,
@@ -203,7 +162,7 @@ fn zero_offsets_equal_plain_conv_strided_dilated() {
 
 #[test]
 fn integer_offsets_equal_shifted_conv() {
-    let mut rng = Rng(3);
+    let mut rng = Seeded(3);
     let (h, w) = (8i64, 10i64);
     let x = rng.randn(&[2, 4, h, w], Kind::Float);
     let wt = rng.randn(&[3, 4, 3, 3], Kind::Float);
@@ -247,7 +206,7 @@ fn random_offsets_match_plain_loop_reference() {
         ),
         (7, [1, 1, 1, 4], 2, 0.7, DeformGeometry::default()),
     ] {
-        let mut rng = Rng(seed);
+        let mut rng = Seeded(seed);
         let x = rng.randn(&xs, Kind::Float);
         let w = rng.randn(&[o, xs[1], 3, 3], Kind::Float);
         let ho = (xs[2] + 2 * g.padding - 2 - 1) / g.stride + 1;
@@ -291,7 +250,7 @@ fn random_offsets_match_plain_loop_reference() {
 
 #[test]
 fn gradients_match_finite_differences() {
-    let mut rng = Rng(8);
+    let mut rng = Seeded(8);
     let x = rng
         .randn(&[1, 2, 4, 5], Kind::Double)
         .set_requires_grad(true);
@@ -376,7 +335,7 @@ fn deform_conv_pack_has_mmcv_keys_and_starts_as_a_plain_conv() {
             ("conv1.weight".to_string(), vec![4, 6, 3, 3]),
         ]
     );
-    let x = Rng(10).randn(&[1, 6, 5, 6], Kind::Float);
+    let x = Seeded(10).randn(&[1, 6, 5, 6], Kind::Float);
     let want = x.conv2d(&dcn.weight, None::<Tensor>, [1], [1], [1], 1);
     let e = max_abs(&tch::no_grad(|| dcn.forward(&x)), &want);
     assert!(e < 1e-5, "{e}");
@@ -384,7 +343,7 @@ fn deform_conv_pack_has_mmcv_keys_and_starts_as_a_plain_conv() {
 
 #[test]
 fn repconv_fused_equals_two_branches() {
-    let mut rng = Rng(9);
+    let mut rng = Seeded(9);
     let vs = nn::VarStore::new(CPU);
     let mut rep = RepConv::new(&(vs.root() / "conv2"), 5, 7, 1);
     // Conv weights as PyTorch's default init draws them (uniform ±1/√fan_in), non-trivial BN

@@ -89,7 +89,11 @@ struct Fx {
 impl Fx {
     /// The bank's `scale = "DEPTHxWIDTH"` of this fixture's model (its manifest's multipliers).
     fn scale(&self) -> String {
-        let f = |k: &str| self.manifest[k].as_f64().unwrap_or_else(|| panic!("manifest {k}"));
+        let f = |k: &str| {
+            self.manifest[k]
+                .as_f64()
+                .unwrap_or_else(|| panic!("manifest {k}"))
+        };
         format!("{}x{}", f("depth"), f("width"))
     }
 
@@ -253,13 +257,19 @@ fn bad_banks_fail_with_clear_errors() {
         "family = \"streamyolo\"\nscale = \"s\"\nweights = \"syolo.pth\"",
         lsn,
     ));
-    assert!(e.contains(&format!("scale {ssc}")) && e.contains("\"s\""), "{e}");
+    assert!(
+        e.contains(&format!("scale {ssc}")) && e.contains("\"s\""),
+        "{e}"
+    );
     let e = try_bank(&two(
         &format!("family = \"streamyolo\"\nscale = \"{ssc}\"\nweights = \"nope.pth\""),
         lsn,
     ));
     assert!(e.contains("nope.pth"), "{e}");
-    let e = try_bank(&two(&format!("family = \"streamyolo\"\nscale = \"{ssc}\""), lsn));
+    let e = try_bank(&two(
+        &format!("family = \"streamyolo\"\nscale = \"{ssc}\""),
+        lsn,
+    ));
     assert!(e.contains("no weights"), "{e}");
     // Router weights of the wrong K.
     let (rdir, rm) = {

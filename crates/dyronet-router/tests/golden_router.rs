@@ -198,8 +198,9 @@ fn router_matches_upstream_on_every_case() {
                 // near-tied; then the batch rules below may pick either and are not compared.
                 let want_logits = float(&tens, &format!("{q}.logits"));
                 let ltol = 1e-5 * want_logits.abs().max().double_value(&[]).max(1.0);
-                let tied = argmax_agreement(&f64s(&o.logits), &f64s(&want_logits), k as usize, ltol)
-                    .unwrap_or_else(|e| panic!("{what} argmax: {e}"));
+                let tied =
+                    argmax_agreement(&f64s(&o.logits), &f64s(&want_logits), k as usize, ltol)
+                        .unwrap_or_else(|e| panic!("{what} argmax: {e}"));
                 if tied == 0 {
                     assert_eq!(o.argmax(), am, "{what} argmax");
                 } else {

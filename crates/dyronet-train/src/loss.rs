@@ -717,6 +717,7 @@ pub fn detection_loss(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use dyronet_nn::seeded::Seeded;
 
     fn t(v: &[f32], shape: &[i64]) -> Tensor {
         Tensor::from_slice(v).reshape(shape)
@@ -811,63 +812,18 @@ mod tests {
         assert_eq!(vec_i64(&a.classes), vec![1]);
     }
 
-    /// SplitMix64 (Steele, Lea & Flood 2014): a fixed stream of numbers owned by the test.
-    /// libtorch's generator is process-global and the tests run in parallel threads, so
-    /// `manual_seed` + `randn` would give each test whatever another test left behind.
-    struct SplitMix64(u64);
-
-    impl SplitMix64 {
-        fn next_u64(&mut self) -> u64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            z ^ (z >> 31)
-        }
-
-        /// Uniform in (0, 1).
-        fn uniform(&mut self) -> f64 {
-            ((self.next_u64() >> 11) as f64 + 0.5) / (1u64 << 53) as f64
-        }
-
-        /// `shape` standard normal values (Box–Muller).
-        fn normal(&mut self, shape: &[i64]) -> Tensor {
-            let n: i64 = shape.iter().product();
-            let v: Vec<f32> = (0..n)
-                .map(|_| {
-                    let (u1, u2) = (self.uniform(), self.uniform());
-                    ((-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
-                })
-                .collect();
-            t(&v, shape)
-        }
-    }
-
-    /// The reference outputs of SplitMix64 from state 0 (Vigna's `splitmix64.c`).
-    #[test]
-    fn splitmix64_is_the_reference_stream() {
-        let mut r = SplitMix64(0);
-        let v: Vec<u64> = (0..3).map(|_| r.next_u64()).collect();
-        assert_eq!(
-            v,
-            [
-                0xE220_A839_7B1D_CDAF,
-                0x6E78_9E6A_A1B9_65F4,
-                0x06C4_5D18_8009_454F
-            ]
-        );
-    }
-
     /// Head outputs of `b` images over a 4×4 (stride 8) and a 2×2 (stride 16) level, from a fixed
     /// pseudo-random stream: raw regression N(0, 0.3²), logits N(0, 1).
     fn random_outputs(b: i64, nc: i64) -> HeadOutputs {
-        let mut rng = SplitMix64(7);
+        // A fixed stream owned by the test: libtorch's generator is process-global and the
+        // tests run in parallel threads.
+        let mut rng = Seeded(7);
         let a = 16 + 4;
         let (grid, strides) = anchors(&[(4, 4), (2, 2)], &[8, 16], Device::Cpu);
-        let raw = rng.normal(&[b, a, 4]) * 0.3;
+        let raw = rng.randn(&[b, a, 4], Kind::Float) * 0.3;
         let xy = (raw.narrow(2, 0, 2) + grid.unsqueeze(0)) * strides.view([1, -1, 1]);
         let wh = raw.narrow(2, 2, 2).exp() * strides.view([1, -1, 1]);
-        let logits = rng.normal(&[b, a, 1 + nc]);
+        let logits = rng.randn(&[b, a, 1 + nc], Kind::Float);
         HeadOutputs {
             preds: Tensor::cat(&[xy, wh, logits], 2),
             origin_preds: raw,

@@ -1757,6 +1757,7 @@ pub fn verify_loss(dir: &Path, m: &Value, weights: &str) -> Result<LossCheck, Ve
 mod tests {
     use super::*;
     use crate::loss::{anchors, simota};
+    use dyronet_nn::seeded::Seeded;
 
     /// Evidence over candidates 10, 11, … from cost intervals `[g][n]` and the possible k.
     fn evidence(cost: &[&[(f64, f64)]], k: &[(usize, usize)]) -> Evidence {
@@ -1884,46 +1885,31 @@ mod tests {
         assert!(compare_assignment(Some(&ev), &ours, &ours).is_empty());
     }
 
-    /// A fixed pseudo-random stream (SplitMix64), independent of libtorch's global generator.
-    struct Rng(u64);
-
-    impl Rng {
-        fn next(&mut self) -> f64 {
-            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-            let mut z = self.0;
-            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-            ((z ^ (z >> 31)) >> 11) as f64 / (1u64 << 53) as f64
-        }
-
-        /// Uniform in [lo, hi).
-        fn range(&mut self, lo: f64, hi: f64) -> f32 {
-            (lo + (hi - lo) * self.next()) as f32
-        }
-    }
-
     /// Two images on a 4×4 (stride 8) and a 2×2 (stride 16) level, 3 classes: head outputs with
     /// boxes near their anchors, and 3 + 2 GTs.
     fn random_case(seed: u64) -> (HeadOutputs, Targets) {
-        let mut r = Rng(seed);
+        // A fixed stream (not libtorch's process-global generator).
+        let mut r = Seeded(seed);
         let (b, nc) = (2i64, 3i64);
         let (grid, strides) = anchors(&[(4, 4), (2, 2)], &[8, 16], Device::Cpu);
         let a = 20;
-        let raw: Vec<f32> = (0..b * a * 4).map(|_| r.range(-0.5, 0.5)).collect();
+        let raw: Vec<f32> = (0..b * a * 4).map(|_| r.range(-0.5, 0.5) as f32).collect();
         let raw = Tensor::from_slice(&raw).reshape([b, a, 4]);
         let xy = (raw.narrow(2, 0, 2) + grid.unsqueeze(0)) * strides.view([1, -1, 1]);
         let wh = (raw.narrow(2, 2, 2) + 0.5).exp() * strides.view([1, -1, 1]);
-        let logits: Vec<f32> = (0..b * a * (1 + nc)).map(|_| r.range(-3.0, 3.0)).collect();
+        let logits: Vec<f32> = (0..b * a * (1 + nc))
+            .map(|_| r.range(-3.0, 3.0) as f32)
+            .collect();
         let logits = Tensor::from_slice(&logits).reshape([b, a, 1 + nc]);
         let mut fut = vec![0f32; (b * 4 * 5) as usize];
         for (img, n) in [(0usize, 3usize), (1, 2)] {
             for g in 0..n {
                 let row = &mut fut[(img * 4 + g) * 5..][..5];
                 row[0] = (g % 3) as f32;
-                row[1] = r.range(6.0, 26.0);
-                row[2] = r.range(6.0, 26.0);
-                row[3] = r.range(6.0, 20.0);
-                row[4] = r.range(6.0, 20.0);
+                row[1] = r.range(6.0, 26.0) as f32;
+                row[2] = r.range(6.0, 26.0) as f32;
+                row[3] = r.range(6.0, 20.0) as f32;
+                row[4] = r.range(6.0, 20.0) as f32;
             }
         }
         let h = HeadOutputs {
