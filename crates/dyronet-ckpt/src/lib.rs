@@ -7,6 +7,8 @@
 //!   the `torch.*Storage` types). Any other global is rejected with an error naming it: loading never
 //!   executes anything from the file. Storages come from `archive/data/<key>`.
 //! * `.safetensors`.
+//! * The sAP toolkit's per-sequence streaming results (`<seq>.pkl`, numpy arrays inside): read by
+//!   the same restricted machine with the numpy allowlist only, and written ([`sap`]).
 //!
 //! The result is a [`Checkpoint`]: named tensors ([`RawTensor`]: dtype, shape, contiguous
 //! little-endian bytes) in file order, plus the container's scalar metadata (`start_epoch`, ...).
@@ -15,6 +17,7 @@
 
 pub mod pickle;
 pub mod safetensors;
+pub mod sap;
 
 use std::collections::BTreeMap;
 use std::io::Read;
@@ -295,6 +298,8 @@ pub enum CkptError {
     Format { path: String, message: String },
     #[error("{path}: refusing to load: the pickle references the global `{global}`, which is not a tensor-rebuild function (only plain data, collections.OrderedDict, torch._utils._rebuild_tensor_v2 / _rebuild_parameter and torch.*Storage are allowed; loading must never run code from the file)")]
     ForbiddenGlobal { path: String, global: String },
+    #[error("{path}: refusing to load: the pickle references the global `{global}`, which is not a numpy array-rebuild function (only plain data, numpy.core.multiarray._reconstruct, numpy.ndarray and numpy.dtype are allowed; loading must never run code from the file)")]
+    ForbiddenNumpyGlobal { path: String, global: String },
 }
 
 /// Read a `.pth` or `.safetensors` file (detected from its content, not its name).

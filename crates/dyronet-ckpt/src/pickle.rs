@@ -1,9 +1,17 @@
-//! A restricted pickle machine (protocols 2–5) that rebuilds a `torch.save` payload without running
-//! anything from it.
+//! A restricted pickle machine (protocols 2–5) that rebuilds a `torch.save` payload, or a pickle of
+//! plain data and numpy arrays (the sAP toolkit's per-sequence results), without running anything
+//! from it.
 //!
 //! Objects live in an arena so that memoised containers mutated later (`EMPTY_DICT`, `BINPUT`,
-//! `SETITEMS`) behave as in Python. Only plain data and the allowlisted globals exist; `REDUCE` is
-//! evaluated for those globals only, and `NEWOBJ`, `INST`, `OBJ`, `EXT*` are refused.
+//! `SETITEMS`, `BUILD`) behave as in Python. Only plain data and the globals of one allowlist
+//! ([`Allow`]) exist; `REDUCE` is evaluated for those globals only, and `NEWOBJ`, `INST`, `OBJ`,
+//! `EXT*` are refused.
+//!
+//! numpy arrays (allowlist [`Allow::Numpy`]) are pickled as
+//! `_reconstruct(ndarray, (0,), b'b')` followed by `BUILD (version, shape, dtype, fortran, data)`,
+//! and their dtype as `dtype('f4', False, True)` followed by `BUILD (3, '<', None, None, None, -1,
+//! -1, 0)`; the machine applies both states, so an array comes out as a [`RawTensor`] in C order,
+//! little-endian, whatever the order and byte order it was written in.
 
 use std::collections::{BTreeMap, HashMap};
 
@@ -20,6 +28,17 @@ pub enum PickleError {
     },
 }
 
+/// Which globals a pickle may name. Everything else is refused with [`PickleError::Forbidden`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Allow {
+    /// `torch.save` payloads: `collections.OrderedDict`, `torch._utils._rebuild_tensor_v2`,
+    /// `torch._utils._rebuild_parameter` and the `torch.*Storage` types.
+    Torch,
+    /// numpy arrays: `numpy.core.multiarray._reconstruct` (numpy 2 spells the module
+    /// `numpy._core.multiarray`), `numpy.ndarray` and `numpy.dtype`; nothing else.
+    Numpy,
+}
+
 /// Allowlisted callables and classes.
 #[derive(Debug, Clone, PartialEq)]
 enum Global {
@@ -27,6 +46,37 @@ enum Global {
     RebuildTensorV2,
     RebuildParameter,
     Storage(DType),
+    /// `numpy.core.multiarray._reconstruct`
+    NpReconstruct,
+    /// `numpy.ndarray` (only as `_reconstruct`'s first argument)
+    NpNdarray,
+    /// `numpy.dtype`
+    NpDtype,
+}
+
+/// A numpy dtype as rebuilt from `dtype(descr, False, True)` and its `BUILD` state.
+#[derive(Debug, Clone, PartialEq)]
+pub struct NpDtype {
+    /// The descriptor string without byte order (`f4`, `i8`, `b1`, `O8`).
+    pub descr: String,
+    /// `None` for object arrays.
+    pub dtype: Option<DType>,
+    /// From the state's byte-order field (`>`); `<`, `|` and `=` are little-endian.
+    pub big_endian: bool,
+}
+
+/// A numpy array. `_reconstruct` makes an [`NdArray::Empty`] one; its `BUILD` state fills it.
+#[derive(Debug, Clone, PartialEq)]
+pub enum NdArray {
+    /// Reconstructed, state not applied yet.
+    Empty,
+    /// A numeric or boolean array: C order, little-endian.
+    Numeric(RawTensor),
+    /// An object array (`dtype('O')`): its shape and its items (arena indices) in C order.
+    Objects {
+        shape: Vec<usize>,
+        items: Vec<usize>,
+    },
 }
 
 /// A tensor reference before its storage bytes are read.
@@ -137,6 +187,10 @@ pub enum Value {
         numel: usize,
     },
     Tensor(TensorRef),
+    /// A numpy array ([`Allow::Numpy`]).
+    NdArray(NdArray),
+    /// A numpy dtype ([`Allow::Numpy`]).
+    NpDtype(NpDtype),
 }
 
 /// Opaque handle to an allowlisted global (kept private).
@@ -171,11 +225,28 @@ impl Graph {
             Value::Global(_) => "global".into(),
             Value::Storage { .. } => "storage".into(),
             Value::Tensor(t) => format!("tensor{:?}", t.size),
+            Value::NdArray(NdArray::Numeric(t)) => {
+                format!("ndarray{:?} {}", t.shape, t.dtype.torch_name())
+            }
+            Value::NdArray(NdArray::Objects { shape, .. }) => format!("ndarray{shape:?} object"),
+            Value::NdArray(NdArray::Empty) => "ndarray (no state)".into(),
+            Value::NpDtype(d) => format!("dtype({})", d.descr),
         }
     }
 }
 
-fn resolve_global(module: &str, name: &str) -> Result<Global, PickleError> {
+fn resolve_global(module: &str, name: &str, allow: Allow) -> Result<Global, PickleError> {
+    let forbidden = || PickleError::Forbidden(format!("{module}.{name}"));
+    if allow == Allow::Numpy {
+        return match (module, name) {
+            ("numpy.core.multiarray" | "numpy._core.multiarray", "_reconstruct") => {
+                Ok(Global::NpReconstruct)
+            }
+            ("numpy", "ndarray") => Ok(Global::NpNdarray),
+            ("numpy", "dtype") => Ok(Global::NpDtype),
+            _ => Err(forbidden()),
+        };
+    }
     let g = match (module, name) {
         ("collections", "OrderedDict") => Global::OrderedDict,
         ("torch._utils", "_rebuild_tensor_v2") => Global::RebuildTensorV2,
@@ -191,9 +262,9 @@ fn resolve_global(module: &str, name: &str) -> Result<Global, PickleError> {
             "CharStorage" => DType::I8,
             "ByteStorage" => DType::U8,
             "BoolStorage" => DType::Bool,
-            _ => return Err(PickleError::Forbidden(format!("{module}.{name}"))),
+            _ => return Err(forbidden()),
         }),
-        _ => return Err(PickleError::Forbidden(format!("{module}.{name}"))),
+        _ => return Err(forbidden()),
     };
     Ok(g)
 }
@@ -205,6 +276,7 @@ struct Machine<'a> {
     stack: Vec<usize>,
     marks: Vec<usize>,
     memo: HashMap<u64, usize>,
+    allow: Allow,
 }
 
 /// At most this many objects (a guard against hostile inputs).
@@ -368,7 +440,151 @@ impl<'a> Machine<'a> {
                 _ => self.err("_rebuild_parameter without a tensor"),
             },
             Global::Storage(_) => self.err("storage types cannot be called"),
+            Global::NpReconstruct => {
+                // _reconstruct(ndarray, (0,), b'b'): an empty array of the base class; BUILD fills it.
+                match a.first().map(|&x| &self.arena[x]) {
+                    Some(Value::Global(GlobalRef(Global::NpNdarray))) => {
+                        Ok(Value::NdArray(NdArray::Empty))
+                    }
+                    _ => self.err("_reconstruct is only allowed for numpy.ndarray"),
+                }
+            }
+            Global::NpNdarray => self.err("numpy.ndarray cannot be called directly"),
+            Global::NpDtype => {
+                let Some(Value::Str(descr)) = a.first().map(|&x| &self.arena[x]) else {
+                    return self.err("numpy.dtype needs a descriptor string");
+                };
+                let descr = descr.clone();
+                let dtype = match descr.as_str() {
+                    "f8" => Some(DType::F64),
+                    "f4" => Some(DType::F32),
+                    "f2" => Some(DType::F16),
+                    "i8" => Some(DType::I64),
+                    "i4" => Some(DType::I32),
+                    "i2" => Some(DType::I16),
+                    "i1" => Some(DType::I8),
+                    "u1" => Some(DType::U8),
+                    "b1" => Some(DType::Bool),
+                    "O8" | "O4" => None,
+                    _ => {
+                        return self.err(format!(
+                            "numpy dtype {descr:?} is not supported (float16/32/64, int8/16/32/64, uint8, bool, object)"
+                        ))
+                    }
+                };
+                Ok(Value::NpDtype(NpDtype {
+                    descr,
+                    dtype,
+                    big_endian: false,
+                }))
+            }
         }
+    }
+
+    /// `BUILD` on a numpy dtype: `(version, byteorder, subarray, names, fields, elsize,
+    /// alignment, flags[, metadata])`.
+    fn build_dtype(&mut self, target: usize, state: usize) -> Result<(), PickleError> {
+        let Value::Tuple(st) = self.arena[state].clone() else {
+            return self.err("numpy dtype state is not a tuple");
+        };
+        if st.len() < 5 {
+            return self.err("numpy dtype state is too short");
+        }
+        let order = match &self.arena[st[1]] {
+            Value::Str(s) => s.clone(),
+            other => return self.err(format!("numpy dtype byte order is {other:?}")),
+        };
+        let big_endian = match order.as_str() {
+            ">" => true,
+            "<" | "|" | "=" => false,
+            _ => return self.err(format!("numpy dtype byte order {order:?}")),
+        };
+        if st[2..5].iter().any(|&i| self.arena[i] != Value::None) {
+            return self.err("structured numpy dtypes (subarray / fields) are not supported");
+        }
+        match &mut self.arena[target] {
+            Value::NpDtype(d) => d.big_endian = big_endian,
+            _ => return self.err("BUILD target is not a dtype"),
+        }
+        Ok(())
+    }
+
+    /// `BUILD` on a reconstructed array: `([version,] shape, dtype, is_fortran, data)`; `data` is
+    /// the raw bytes (in the array's memory order) or, for object arrays, a list of the items.
+    fn build_array(&mut self, target: usize, state: usize) -> Result<(), PickleError> {
+        let Value::Tuple(st) = self.arena[state].clone() else {
+            return self.err("ndarray state is not a tuple");
+        };
+        let st: &[usize] = match st.len() {
+            5 => &st[1..],
+            4 => &st,
+            n => return self.err(format!("ndarray state has {n} items, expected 4 or 5")),
+        };
+        let shape = self.usize_tuple(st[0])?;
+        let Value::NpDtype(dt) = self.arena[st[1]].clone() else {
+            return self.err("ndarray state without a numpy dtype");
+        };
+        let fortran = match &self.arena[st[2]] {
+            Value::Bool(b) => *b,
+            Value::Int(v) => *v != 0,
+            other => return self.err(format!("ndarray fortran flag is {other:?}")),
+        };
+        let numel = shape
+            .iter()
+            .try_fold(1usize, |a, &d| a.checked_mul(d))
+            .filter(|&n| n <= MAX_OBJECTS.saturating_mul(16))
+            .ok_or(PickleError::Malformed {
+                offset: self.pos,
+                message: format!("ndarray shape {shape:?} is too large"),
+            })?;
+        let value = match dt.dtype {
+            None => {
+                let Value::List(items) = self.arena[st[3]].clone() else {
+                    return self.err("object ndarray data is not a list");
+                };
+                if items.len() != numel {
+                    return self.err(format!(
+                        "object ndarray of shape {shape:?} has {} items",
+                        items.len()
+                    ));
+                }
+                let items = if fortran {
+                    fortran_to_c(&shape, &items, 1)
+                } else {
+                    items
+                };
+                NdArray::Objects { shape, items }
+            }
+            Some(dtype) => {
+                let Value::Bytes(raw) = &self.arena[st[3]] else {
+                    return self.err("ndarray data is not bytes");
+                };
+                let es = dtype.size();
+                if raw.len() != numel * es {
+                    return self.err(format!(
+                        "ndarray of shape {shape:?} dtype {} needs {} bytes, has {}",
+                        dt.descr,
+                        numel * es,
+                        raw.len()
+                    ));
+                }
+                let mut data = raw.clone();
+                if dt.big_endian && es > 1 {
+                    for c in data.chunks_exact_mut(es) {
+                        c.reverse();
+                    }
+                }
+                if fortran {
+                    data = fortran_to_c(&shape, &data, es);
+                }
+                NdArray::Numeric(RawTensor { dtype, shape, data })
+            }
+        };
+        match &mut self.arena[target] {
+            Value::NdArray(a) => *a = value,
+            _ => return self.err("BUILD target is not an array"),
+        }
+        Ok(())
     }
 
     fn persistent_load(&mut self, pid: usize) -> Result<Value, PickleError> {
@@ -597,7 +813,7 @@ impl<'a> Machine<'a> {
                 b'c' => {
                     let module = self.line()?.to_string();
                     let name = self.line()?.to_string();
-                    let g = resolve_global(&module, &name)?;
+                    let g = resolve_global(&module, &name, self.allow)?;
                     self.push(Value::Global(GlobalRef(g)))?;
                 }
                 0x93 => {
@@ -608,7 +824,7 @@ impl<'a> Machine<'a> {
                     else {
                         return self.err("STACK_GLOBAL needs two strings");
                     };
-                    let g = resolve_global(&m, &n)?;
+                    let g = resolve_global(&m, &n, self.allow)?;
                     self.push(Value::Global(GlobalRef(g)))?;
                 }
                 b'R' => {
@@ -618,23 +834,39 @@ impl<'a> Machine<'a> {
                     self.push(v)?;
                 }
                 b'b' => {
-                    // BUILD: state for an allowlisted object (e.g. OrderedDict attributes) is ignored.
-                    self.pop()?;
-                    self.top()?;
+                    // BUILD: numpy arrays and dtypes take their state; the state of any other
+                    // allowlisted object (e.g. OrderedDict attributes) is ignored.
+                    let state = self.pop()?;
+                    let target = self.top()?;
+                    match &self.arena[target] {
+                        Value::NdArray(NdArray::Empty) => self.build_array(target, state)?,
+                        Value::NdArray(_) => return self.err("BUILD applied twice to an array"),
+                        Value::NpDtype(_) => self.build_dtype(target, state)?,
+                        _ => {}
+                    }
                 }
                 b'Q' => {
                     let pid = self.pop()?;
                     let v = self.persistent_load(pid)?;
                     self.push(v)?;
                 }
-                _ => return self.err(format!("opcode 0x{op:02x} is not allowed in a checkpoint")),
+                _ => {
+                    return self.err(format!(
+                        "opcode 0x{op:02x} is not allowed by the restricted unpickler"
+                    ))
+                }
             }
         }
     }
 }
 
-/// Unpickle `data` with the restricted machine.
+/// Unpickle a `torch.save` payload (`data.pkl`) with the restricted machine ([`Allow::Torch`]).
 pub fn load(data: &[u8]) -> Result<Graph, PickleError> {
+    load_with(data, Allow::Torch)
+}
+
+/// Unpickle `data` allowing only the globals of `allow`.
+pub fn load_with(data: &[u8], allow: Allow) -> Result<Graph, PickleError> {
     Machine {
         data,
         pos: 0,
@@ -642,8 +874,35 @@ pub fn load(data: &[u8]) -> Result<Graph, PickleError> {
         stack: Vec::new(),
         marks: Vec::new(),
         memo: HashMap::new(),
+        allow,
     }
     .run()
+}
+
+/// Reorder `items` (elements of `es` bytes, or arena indices with `es = 1`) of a Fortran-order
+/// array of `shape` into C order.
+fn fortran_to_c<T: Copy>(shape: &[usize], items: &[T], es: usize) -> Vec<T> {
+    let numel: usize = shape.iter().product();
+    let mut out = Vec::with_capacity(items.len());
+    let mut idx = vec![0usize; shape.len()];
+    for _ in 0..numel {
+        // Fortran offset: the first axis varies fastest.
+        let mut off = 0usize;
+        let mut mul = 1usize;
+        for (&i, &d) in idx.iter().zip(shape) {
+            off += i * mul;
+            mul *= d;
+        }
+        out.extend_from_slice(&items[off * es..(off + 1) * es]);
+        for ax in (0..idx.len()).rev() {
+            idx[ax] += 1;
+            if idx[ax] < shape[ax] {
+                break;
+            }
+            idx[ax] = 0;
+        }
+    }
+    out
 }
 
 /// Find the state_dict in an unpickled `torch.save` payload: the root dict itself when its values

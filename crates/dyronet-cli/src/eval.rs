@@ -26,9 +26,13 @@ pub enum EvalCommand {
     /// Streaming AP: pair every annotated frame with the latest output finished by (i - eta) / fps,
     /// then COCO-evaluate the whole annotation file.
     ///
-    /// ANN needs "sequences" and per-image "sid" (Argoverse-HD layout). RESULTS maps each sequence
-    /// name to {timestamps, input_fidx, results: [{bboxes_ltrb, scores, labels}]}. Prints the 12
-    /// stats, the per-class AP and the association diagnostics (miss, in_time, mismatch).
+    /// ANN needs "sequences" and per-image "sid" (Argoverse-HD layout). RESULTS is a results.json
+    /// mapping each sequence name to {timestamps, input_fidx, results: [{bboxes_ltrb, scores,
+    /// labels}]}, or an sAP-toolkit results directory (one <seq>.pkl per sequence, as mtli/sAP's
+    /// streaming runs and `stream simulate|run --out-sap` write them; read without running
+    /// anything from the files: only plain data and numpy arrays). Prints the 12 stats, the
+    /// per-class AP and the association diagnostics (miss, in_time, mismatch).
+    #[command(after_long_help = STREAM_EXAMPLES)]
     Stream(StreamArgs),
     /// The offline next-frame proxy the StreamYOLO / LongShortNet / DAMO-StreamNet / DyRoNet papers
     /// report: predictions made on input frame t are scored against frame t+1.
@@ -42,6 +46,11 @@ pub enum EvalCommand {
     #[command(after_long_help = crate::dyronet_cmd::EVAL_HELP)]
     Dyronet(crate::dyronet_cmd::EvalDyronetArgs),
 }
+
+const STREAM_EXAMPLES: &str = "Examples:
+  dyronet eval stream --annotations val.json --results results.json --json sap.json
+  # an sAP-toolkit output directory (mtli/sAP det/rt_det.py --out-dir DIR, or --out-sap DIR)
+  dyronet eval stream --annotations val.json --results DIR";
 
 #[derive(Debug, Args)]
 pub struct Common {
@@ -88,8 +97,9 @@ pub struct StreamArgs {
     /// Annotations with sequences (Argoverse-HD layout).
     #[arg(long, value_name = "ANN.json")]
     pub annotations: PathBuf,
-    /// Timestamped per-sequence outputs (results.json layout).
-    #[arg(long, value_name = "RESULTS.json")]
+    /// Timestamped per-sequence outputs: a results.json file, or a directory with one
+    /// <seq>.pkl per annotated sequence (sAP toolkit layout).
+    #[arg(long, value_name = "RESULTS.json|DIR")]
     pub results: PathBuf,
     /// Frame rate of the annotated stream [default: the annotation file's "fps" (12 for a
     /// converted nuScenes-H split), else 30 (Argoverse-HD)].
@@ -261,9 +271,56 @@ pub fn print_assoc(ev: &StreamEvaluation) {
     );
 }
 
+/// Streaming results from a results.json file or an sAP-toolkit directory (`<seq>.pkl` for the
+/// annotations' sequences).
+pub fn read_stream_results(
+    path: &Path,
+    gt: &CocoGt,
+) -> anyhow::Result<dyronet_data::StreamResults> {
+    if !path.is_dir() {
+        return Ok(read_results(path)?);
+    }
+    let seqs = gt.sequences.as_deref().unwrap_or_default();
+    let (results, notes) = dyronet_ckpt::sap::read_dir(path, seqs)?;
+    for n in &notes {
+        warn(n);
+    }
+    eprintln!(
+        "read {} sequence pickle(s) from {}",
+        results.len(),
+        path.display()
+    );
+    Ok(results)
+}
+
+/// Write `results` as an sAP-toolkit results directory (one `<seq>.pkl` per sequence of the
+/// results and of the annotations).
+pub fn write_sap_dir(
+    dir: &Path,
+    results: &dyronet_data::StreamResults,
+    gt: &CocoGt,
+) -> anyhow::Result<()> {
+    let seqs = gt.sequences.as_deref().unwrap_or_default();
+    let report = dyronet_ckpt::sap::write_dir(dir, results, seqs)?;
+    if !report.empty.is_empty() {
+        warn(&format!(
+            "{} sequence(s) without outputs written as empty pickles: {}",
+            report.empty.len(),
+            report.empty.join(", ")
+        ));
+    }
+    eprintln!(
+        "wrote {} ({} <seq>.pkl, {})",
+        dir.display(),
+        report.files.len(),
+        report.types.describe()
+    );
+    Ok(())
+}
+
 fn stream_cmd(a: &StreamArgs) -> anyhow::Result<()> {
     let gt = CocoGt::read(&a.annotations)?;
-    let results = read_results(&a.results)?;
+    let results = read_stream_results(&a.results, &gt)?;
     let fps = match a.fps {
         Some(f) => f,
         None => dyronet_data::argoverse::stated_fps(&a.annotations)?.unwrap_or(30.0),

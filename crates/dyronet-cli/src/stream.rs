@@ -14,7 +14,7 @@ use dyronet_stream::{
 };
 use serde_json::{json, Value};
 
-use crate::eval::{print_assoc, stream_eval};
+use crate::eval::{print_assoc, stream_eval, write_sap_dir};
 use crate::report::{print_summary, write_json};
 
 const EXAMPLES: &str = "Examples:
@@ -25,7 +25,11 @@ const EXAMPLES: &str = "Examples:
   dyronet stream simulate --annotations val.json --dets s=s.json --dets l=l.json \\
       --runtime s=0.021 --runtime l=profile.json --strategy random:1 --scheduler dynamic \\
       --out results.json
-  dyronet eval stream --annotations val.json --results results.json";
+  dyronet eval stream --annotations val.json --results results.json
+  # also in the sAP toolkit's layout (DIR/<seq>.pkl), for mtli/sAP det/streaming_eval.py
+  dyronet stream simulate --annotations val.json --dets yolox=dets.json --runtime 0.05 \\
+      --out results.json --out-sap DIR
+  dyronet eval stream --annotations val.json --results DIR";
 
 #[derive(Debug, Subcommand)]
 pub enum StreamCommand {
@@ -102,6 +106,12 @@ pub struct SimulateArgs {
     /// Streaming results to write ({sequence: {timestamps, input_fidx, runtime, results}}).
     #[arg(long, value_name = "RESULTS.json")]
     pub out: PathBuf,
+    /// Also write the run in the sAP toolkit's layout: one DIR/<seq>.pkl per sequence
+    /// ({results_parsed, timestamps, input_fidx, runtime} with numpy arrays, as mtli/sAP's
+    /// streaming runs write them), for its det/streaming_eval.py --result-dir DIR or `dyronet eval
+    /// stream --results DIR`.
+    #[arg(long, value_name = "DIR")]
+    pub out_sap: Option<PathBuf>,
     /// Also write the per-frame trace: every candidate frame with the chosen branch, start,
     /// runtime, finish and outcome (emitted, skipped_dynamic, skipped_stride, over_ran).
     #[arg(long, value_name = "TRACE.json")]
@@ -324,6 +334,9 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
         );
     }
     write_json(&a.out, &serde_json::to_value(&sim.results)?)?;
+    if let Some(dir) = &a.out_sap {
+        write_sap_dir(dir, &sim.results, &gt)?;
+    }
     if let Some(t) = &a.trace {
         let mut v = serde_json::to_value(&sim)?;
         if let Some(m) = v.as_object_mut() {

@@ -18,7 +18,7 @@ use dyronet_stream::{
 use serde_json::Value;
 use tch::Device;
 
-use crate::eval::{print_assoc, stream_eval};
+use crate::eval::{print_assoc, stream_eval, write_sap_dir};
 use crate::live::{strategy, Frames, LiveBranch, LiveSource, Loader};
 use crate::report::{print_summary, write_json};
 
@@ -27,7 +27,10 @@ pub const RUN_EXAMPLES: &str = "Examples:
   dyronet stream run --bank bank.toml --root ROOT --split val --strategy router \\
       --profile profile.json --scheduler dynamic --out results.json --evaluate
   dyronet stream run --bank bank.toml --root ROOT --strategy fixed:0 --clock realtime --out rt.json
-  dyronet eval stream --annotations ROOT/Argoverse-HD/annotations/val.json --results results.json";
+  dyronet eval stream --annotations ROOT/Argoverse-HD/annotations/val.json --results results.json
+  # also in the sAP toolkit's layout (DIR/<seq>.pkl), for mtli/sAP det/streaming_eval.py
+  dyronet stream run --bank bank.toml --root ROOT --strategy router --runtime 0.03 \\
+      --out results.json --out-sap DIR";
 
 #[derive(Debug, Args)]
 pub struct RunArgs {
@@ -84,6 +87,11 @@ pub struct RunArgs {
     /// Streaming results to write (what `dyronet eval stream` reads).
     #[arg(long, value_name = "RESULTS.json")]
     pub out: PathBuf,
+    /// Also write the run in the sAP toolkit's layout: one DIR/<seq>.pkl per sequence (numpy
+    /// arrays, as mtli/sAP's streaming runs write them), for its det/streaming_eval.py
+    /// --result-dir DIR or `dyronet eval stream --results DIR`.
+    #[arg(long, value_name = "DIR")]
+    pub out_sap: Option<PathBuf>,
     /// The MoE gate of `--strategy moe` (default: moe_gate.safetensors next to the bank file, as
     /// `dyronet train dyronet` writes it).
     #[arg(long, value_name = "GATE.safetensors")]
@@ -372,6 +380,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
         sim.results
     };
     write_json(&a.out, &serde_json::to_value(&results)?)?;
+    if let Some(dir) = &a.out_sap {
+        write_sap_dir(dir, &results, &gt)?;
+    }
     eprintln!(
         "wrote {} ({} frames decoded)",
         a.out.display(),
