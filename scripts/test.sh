@@ -19,7 +19,11 @@ cargo test --workspace "$@"
 passes="${DYRONET_TEST_ISA_PASSES:-auto}"
 has_avx512=0
 grep -qw avx512f /proc/cpuinfo 2>/dev/null && has_avx512=1
-if [ "$passes" = default ] || { [ "$passes" = auto ] && [ "$has_avx512" = 0 ]; }; then
+if [ "$passes" = default ]; then
+  echo "== test pass 2 skipped (DYRONET_TEST_ISA_PASSES=default)" >&2
+  exit 0
+fi
+if [ "$passes" = auto ] && [ "$has_avx512" = 0 ]; then
   echo "== test pass 2 skipped: this CPU has no AVX-512 (an AVX2 cap would change nothing)" >&2
   exit 0
 fi

@@ -29,6 +29,8 @@ pub enum DataCommand {
     /// Generate the synthetic driving world in the Argoverse-HD layout.
     Synth(data_synth::SynthArgs),
     /// Tile a few frames of one sequence with their boxes and metadata into a PNG.
+    #[command(after_long_help = "Example:
+  dyronet data preview --root data/synth --split val --sequence 0 --out preview.png --frames 6")]
     Preview(data_synth::PreviewArgs),
     /// Convert nuScenes / nuScenes-H 3D boxes of one camera to 2D (the devkit's export rule) in the
     /// Argoverse-HD layout.

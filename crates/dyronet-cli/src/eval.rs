@@ -22,6 +22,9 @@ pub enum EvalCommand {
     /// GT is a COCO detection file (Argoverse-HD files work as they are); DETS is a JSON list of
     /// {image_id, category_id, bbox: [x, y, w, h], score}. An empty list evaluates as "no
     /// detections" (pycocotools crashes there).
+    #[command(after_long_help = "Examples:
+  dyronet eval coco --gt data/synth/Argoverse-HD/annotations/val.json --dets dets.json
+  dyronet eval coco --gt val.json --dets dets.json --lenient --json coco.json")]
     Coco(CocoArgs),
     /// Streaming AP: pair every annotated frame with the latest output finished by (i - eta) / fps,
     /// then COCO-evaluate the whole annotation file.
@@ -40,6 +43,9 @@ pub enum EvalCommand {
     /// DETS are keyed by the *input* image id. The default (clean) rule gives every frame that has a
     /// predecessor in its sequence the predictions made on that predecessor. --upstream-quirks
     /// reproduces the upstream evaluator exactly.
+    #[command(after_long_help = "Examples:
+  dyronet eval proxy --annotations data/synth/Argoverse-HD/annotations/val.json --dets dets.json
+  dyronet eval proxy --annotations val.json --dets dets.json --upstream-quirks --json proxy.json")]
     Proxy(ProxyArgs),
     /// DyRoNet strategies on a model bank (router, fixed:K, random, moe, mean-diff, oracle):
     /// offline-proxy COCO stats, selection statistics and latency per frame, as the paper's table.

@@ -21,56 +21,123 @@ mod train;
 
 use clap::{Parser, Subcommand};
 
-/// DyRoNet streaming perception: evaluation (COCO AP identical to pycocotools, streaming AP, the
-/// offline next-frame proxy), and, as the project grows, detectors, router, training and streaming.
+/// DyRoNet streaming perception in one binary: streaming detectors that load the official
+/// checkpoints, the speed router and LoRA branches, training, simulated and real-time streaming, and
+/// the evaluation truth (COCO AP identical to pycocotools, streaming AP, the offline proxy).
 #[derive(Debug, Parser)]
-#[command(name = "dyronet", version, about, long_about = None, propagate_version = true)]
+#[command(
+    name = "dyronet",
+    version,
+    about,
+    long_about = None,
+    propagate_version = true,
+    after_help = WORKFLOW
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
 }
 
+/// The workflow, shown under the top-level help.
+const WORKFLOW: &str = "Workflow (`dyronet <command> --help` has examples for each step):
+  data synth | data convert-nuscenes   a dataset in the Argoverse-HD layout (or bring Argoverse-HD)
+  data check --root R --decode         statistics and problems, named by file and entry
+  train detector --config C --out D    one branch (full or LoRA); `train dyronet` trains the router
+  bench latency --bank B --out P       per-branch latency profile of this machine
+  stream run --bank B --profile P      a bank under the streaming protocol -> results.json
+  eval stream | eval coco | eval proxy streaming AP, COCO AP, the offline next-frame proxy
+  analyze factors | analyze frame-diff the paper's appendix analyses
+  demo                                 all of it on the embedded example and the bundled bank";
+
 #[derive(Debug, Subcommand)]
 enum Command {
     /// Datasets: check an Argoverse-HD (or COCO video) set, generate the synthetic driving world,
     /// preview a sequence, convert nuScenes(-H) to 2D.
-    #[command(subcommand)]
+    #[command(
+        subcommand,
+        after_long_help = "Examples:
+  dyronet data synth --out data/synth --sequences 10 --frames 300 --size 320x512
+  dyronet data check --root data/synth --split val --decode"
+    )]
     Data(data::DataCommand),
     /// Evaluate detections: COCO AP, streaming AP (sAP) or the offline next-frame proxy.
-    #[command(subcommand)]
+    #[command(
+        subcommand,
+        after_long_help = "Examples:
+  dyronet eval coco --gt val.json --dets dets.json
+  dyronet eval stream --annotations val.json --results results.json"
+    )]
     Eval(eval::EvalCommand),
     /// Run a detector checkpoint, or a DyRoNet bank (--bank), on frames (a directory, or an
     /// Argoverse-HD split) and write COCO results in original-image pixels, ready for `dyronet eval`.
+    #[command(after_long_help = "Examples:
+  dyronet detect --weights runs/nano/model.safetensors --frames my_frames/ --size 320x512 --out dets.json --draw drawn/
+  dyronet detect --weights streamyolo_s.pth --annotations data/Argoverse-HD/annotations/val.json --root data --streaming --out dets.json
+  dyronet detect --bank examples/bank/bank.toml --policy router --annotations A.json --root R --size 320x512 --out dets.json")]
     Detect(detect::DetectArgs),
     /// Check a model fixture: rebuild the model its manifest names, load its checkpoint(s), run the
     /// stored inputs and compare every stored tensor with the upstream PyTorch outputs; where the
     /// manifest has loss data, also the SimOTA assignments and every loss component.
+    #[command(after_long_help = "Examples:
+  dyronet verify ../shared/fixtures/streamyolo_nano
+  dyronet verify ../shared/fixtures/yolox_nano --weights my_yolox_nano.pth --json report.json")]
     Verify(models::VerifyArgs),
     /// Training: one detector (full or LoRA fine-tuning) with its family's streaming loss.
-    #[command(subcommand)]
+    #[command(
+        subcommand,
+        after_long_help = "Examples:
+  dyronet train detector --config configs/train/streamyolo_nano_synth.toml --out runs/nano
+  dyronet train dyronet --config configs/dyronet/synth_nano_tiny_streaming.toml --out runs/dyronet"
+    )]
     Train(train::TrainCommand),
     /// Checkpoint tools.
-    #[command(subcommand)]
+    #[command(
+        subcommand,
+        after_long_help = "Examples:
+  dyronet weights inspect streamyolo_s.pth
+  dyronet weights convert streamyolo_s.pth streamyolo_s.safetensors"
+    )]
     Weights(models::WeightsCommand),
     /// Streaming runs: simulate one from cached per-frame detections of every branch, or run a bank
     /// live on a split (simulated clock with measured latencies, or real time).
-    #[command(subcommand)]
+    #[command(
+        subcommand,
+        after_long_help = "Examples:
+  dyronet stream run --bank examples/bank/bank.toml --root data/synth --size 320x512 --strategy router --profile profile.json --out r.json --evaluate"
+    )]
     Stream(stream::StreamCommand),
     /// DyRoNet model banks: K branches (any family and scale, optionally LoRA) and the speed
     /// router. Run a bank on frames with `dyronet detect --bank BANK.toml`.
-    #[command(subcommand)]
+    #[command(
+        subcommand,
+        after_long_help = "Example:
+  dyronet router inspect examples/bank/bank.toml"
+    )]
     Router(router::RouterCommand),
     /// Benchmarks: per-branch latency profiles of a bank on this machine.
-    #[command(subcommand)]
+    #[command(
+        subcommand,
+        after_long_help = "Example:
+  dyronet bench latency --bank examples/bank/bank.toml --size 320x512 --out profile.json"
+    )]
     Bench(bench::BenchCommand),
     /// Run the embedded example end to end (no files needed): sAP of a 3-sequence streaming run,
     /// the offline AP of the same outputs and the next-frame proxy; then every DyRoNet strategy
     /// under simulated streaming on a generated synthetic world with the bundled weights.
+    #[command(after_long_help = "Examples:
+  dyronet demo                       # about 6 minutes on 2 cores; writes runs/demo/
+  dyronet demo --quick --out /tmp/demo
+  dyronet demo --bank runs/dyronet/bank.toml")]
     Demo(demo::DemoArgs),
     /// Analyses of the paper's appendix on any split in the Argoverse-HD layout: per-clip factors
     /// against sAP (weather, time of day, motion, object count, small objects) and the mean
     /// frame-difference curves (Fig. 3); tables, JSON and PNG plots.
-    #[command(subcommand)]
+    #[command(
+        subcommand,
+        after_long_help = "Examples:
+  dyronet analyze frame-diff --root data/synth --split val --out runs/frame_diff
+  dyronet analyze factors --root data/synth --split val --results router=r.json --out runs/factors"
+    )]
     Analyze(analyze::AnalyzeCommand),
 }
 

@@ -29,6 +29,9 @@ pub struct VerifyArgs {
 pub enum WeightsCommand {
     /// List a checkpoint's tensors (.pth or .safetensors): keys, shapes, dtypes, element counts,
     /// and the family and scale its keys and shapes indicate. Nothing in the file is executed.
+    #[command(after_long_help = "Examples:
+  dyronet weights inspect streamyolo_s.pth
+  dyronet weights inspect runs/nano/model.safetensors --all")]
     Inspect(InspectArgs),
     /// Rewrite a checkpoint (.pth or .safetensors) as .safetensors with the same keys, optionally
     /// storing floating-point tensors as float16 (half the size; every loader here reads it back

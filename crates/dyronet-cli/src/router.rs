@@ -12,6 +12,8 @@ use tch::Device;
 pub enum RouterCommand {
     /// Load a bank file and print its branches (family, scale, classes, history, parameters,
     /// LoRA) and the router layout. Every checkpoint is loaded, so this also checks the bank.
+    #[command(after_long_help = "Example:
+  dyronet router inspect examples/bank/bank.toml")]
     Inspect(InspectArgs),
 }
 

@@ -438,11 +438,24 @@ fn help_snapshots() {
             }
         }
     }
+    let readme = readme_commands();
+    let mut helps: Vec<(Vec<String>, String)> = Vec::new();
     for (name, args) in all {
         let args: Vec<&str> = args.iter().map(String::as_str).collect();
         let o = dyronet(&args);
         assert!(o.status.success());
         let got = stdout(&o);
+        // Every command teaches by example (the top-level help shows the workflow).
+        if !(got.contains("Example") || (name == "dyronet" && got.contains("Workflow"))) {
+            fails.push(format!("{name}: --help has no example"));
+        }
+        helps.push((
+            args[..args.len() - 1]
+                .iter()
+                .map(|a| a.to_string())
+                .collect(),
+            got.clone(),
+        ));
         let path = snaps.join(format!("{name}.txt"));
         if std::env::var_os("UPDATE_SNAPSHOTS").is_some() {
             std::fs::create_dir_all(&snaps).expect("mkdir");
@@ -457,7 +470,62 @@ fn help_snapshots() {
             Err(e) => fails.push(format!("{name}: snapshot {} missing ({e})", path.display())),
         }
     }
+    // README's command list against the help: each listed command exists and each of its
+    // options is one the command's help names; each leaf command is listed.
+    for (line, cmd, flags) in &readme {
+        let Some((_, help)) = helps.iter().find(|(p, _)| p == cmd) else {
+            fails.push(format!("README lists `{line}`: no such command"));
+            continue;
+        };
+        for f in flags {
+            if !help.contains(f.as_str()) {
+                fails.push(format!("README: `{}` has no option {f}", cmd.join(" ")));
+            }
+        }
+    }
+    for (path, help) in &helps {
+        let leaf = !help.contains("Commands:");
+        if leaf && !path.is_empty() && !readme.iter().any(|(_, c, _)| c == path) {
+            fails.push(format!(
+                "README's command list lacks `dyronet {}`",
+                path.join(" ")
+            ));
+        }
+    }
     assert!(fails.is_empty(), "{}", fails.join("\n"));
+}
+
+/// The README's "## Commands" block: each `dyronet ...` line as (line, command path, options).
+fn readme_commands() -> Vec<(String, Vec<String>, Vec<String>)> {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../README.md");
+    let text = std::fs::read_to_string(&p).expect("README.md");
+    let block = text
+        .split("## Commands")
+        .nth(1)
+        .and_then(|t| t.split("```sh").nth(1))
+        .and_then(|t| t.split("```").next())
+        .expect("README.md has a ## Commands section with a sh block");
+    block
+        .lines()
+        .filter_map(|l| l.trim().strip_prefix("dyronet "))
+        .map(|rest| {
+            let words: Vec<&str> = rest.split_whitespace().collect();
+            let cmd: Vec<String> = words
+                .iter()
+                .take_while(|w| {
+                    !w.starts_with('-') && w.chars().all(|c| c.is_ascii_lowercase() || c == '-')
+                })
+                .map(|w| w.to_string())
+                .collect();
+            let mut flags: Vec<String> = rest
+                .split(|c: char| !(c.is_ascii_alphanumeric() || c == '-'))
+                .filter(|w| w.starts_with("--") && w.len() > 2)
+                .map(str::to_string)
+                .collect();
+            flags.dedup();
+            (format!("dyronet {rest}"), cmd, flags)
+        })
+        .collect()
 }
 
 #[test]
