@@ -134,8 +134,10 @@ fn finish(a: &VerifyArgs, reports: &[dyronet_detectors::verify::Report]) -> anyh
     anyhow::ensure!(bad == 0, "{bad} check(s) failed");
     println!(
         "OK: every stored tensor within tolerance (|a-b| <= 1e-3 + 1e-4|b|; decoded boxes: that bound \
-         on the undecoded values carried through decode; detections: same rows, near-ties in either \
-         order; loss: SimOTA assignments identical, components within 1e-4 relative)"
+         on the undecoded values carried through decode; detections: matched sets, a difference only \
+         where the sets show a near-tie in order, at the threshold, in NMS or between classes; loss: \
+         SimOTA assignments identical except at near-ties our numbers show, components within 1e-4 \
+         relative)"
     );
     Ok(())
 }
