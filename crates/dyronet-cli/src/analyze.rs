@@ -448,15 +448,21 @@ fn frame_diff(a: &FrameDiffArgs) -> anyhow::Result<()> {
     let mut seq_json = Vec::new();
     // Per size: (motion state, ego speed, |dI|) of every frame t >= 1.
     let mut per_frame: Vec<Vec<FrameObs>> = vec![Vec::new(); sizes.len()];
+    let bar = crate::progress::bar(
+        chosen.iter().map(|&sid| files.seqs[sid].len() as u64).sum(),
+        "frame-diff",
+        "frames",
+    );
     for &sid in &chosen {
         let paths: Vec<PathBuf> = files.seqs[sid].iter().map(|(_, p)| p.clone()).collect();
-        eprintln!(
+        bar.println(format!(
             "frame-diff: sequence {sid} \"{}\" ({} frames)",
             names[sid],
             paths.len()
-        );
+        ));
         let curves = frame_diff_curves(&paths, &sizes)
             .with_context(|| format!("sequence {sid} \"{}\" of {}", names[sid], ann.display()))?;
+        bar.inc(paths.len() as u64);
         let pos = &positions[sid];
         let motion: Vec<Option<String>> = pos
             .iter()
@@ -504,6 +510,7 @@ fn frame_diff(a: &FrameDiffArgs) -> anyhow::Result<()> {
         seq_json.push(sj);
         all.push((names[sid].clone(), curves));
     }
+    bar.finish();
 
     // Tables.
     for (which, title) in [
@@ -761,6 +768,11 @@ fn factors(a: &FactorsArgs) -> anyhow::Result<()> {
     }
     let mut all_counts = Vec::new();
     let mut rows = Vec::new();
+    let bar = crate::progress::bar(
+        (positions.len() * runs.len()) as u64,
+        "factors",
+        "evaluations",
+    );
     for (sid, pos) in positions.iter().enumerate() {
         let counts: Vec<f64> = pos
             .iter()
@@ -795,6 +807,7 @@ fn factors(a: &FactorsArgs) -> anyhow::Result<()> {
             })?;
             let v = ev.stats[0];
             sap.insert(rname.clone(), (v >= 0.0).then_some(v));
+            bar.inc(1);
         }
         let ms = mean_std(&counts);
         rows.push(ClipRow {
@@ -812,6 +825,7 @@ fn factors(a: &FactorsArgs) -> anyhow::Result<()> {
             no_outputs,
         });
     }
+    bar.finish();
 
     // Correlation of object count and sAP, per results file.
     let mut corr = BTreeMap::new();

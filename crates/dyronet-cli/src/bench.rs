@@ -12,6 +12,7 @@ use dyronet_router::{Bank, FrameFeed};
 use serde_json::{json, Map, Value};
 use tch::{Device, Kind, Tensor};
 
+use crate::progress::Bar;
 use crate::report::write_json;
 
 const EXAMPLES: &str = "Examples:
@@ -106,15 +107,18 @@ pub fn stats(samples: &[f64]) -> Value {
     })
 }
 
-fn time_it(runs: usize, warmup: usize, mut f: impl FnMut()) -> Vec<f64> {
+fn time_it(runs: usize, warmup: usize, bar: &Bar, mut f: impl FnMut()) -> Vec<f64> {
     for _ in 0..warmup {
         f();
+        bar.inc(1);
     }
     (0..runs)
         .map(|_| {
             let t = Instant::now();
             f();
-            t.elapsed().as_secs_f64()
+            let dt = t.elapsed().as_secs_f64();
+            bar.inc(1);
+            dt
         })
         .collect()
 }
@@ -134,7 +138,14 @@ pub fn profile(
     let mut out = Map::new();
     let mut post_all = Vec::new();
     let mut sizes = Vec::new();
+    // Every call the timing makes: forward and decode + NMS per branch, then the router.
+    let bar = crate::progress::bar(
+        ((2 * branches.len() + 1) * (runs + warmup)) as u64,
+        "bench",
+        "runs",
+    );
     for (name, det, (h, w)) in branches {
+        bar.set_message(name.to_string());
         let (h, w) = (*h as i64, *w as i64);
         sizes.push(json!([h, w]));
         let x = Tensor::rand([1, 3, h, w], (Kind::Float, Device::Cpu)) * 255.0;
@@ -143,13 +154,13 @@ pub fn profile(
         let (fwd, mode): (Vec<f64>, &str) = match &det.model {
             Model::StreamYolo(m) => {
                 let buf = tch::no_grad(|| m.features(&prev, false).1);
-                let t = time_it(runs, warmup, || {
+                let t = time_it(runs, warmup, &bar, || {
                     let _ = tch::no_grad(|| m.forward_streaming(&x, Some(&buf), false));
                 });
                 (t, "streaming")
             }
             _ => (
-                time_it(runs, warmup, || {
+                time_it(runs, warmup, &bar, || {
                     let _ = det.detect(&x, &past);
                 }),
                 "offline",
@@ -157,7 +168,7 @@ pub fn profile(
         };
         let decoded = det.detect(&x, &past).get(0);
         let nc = det.spec.num_classes as usize;
-        let post = time_it(runs, warmup, || {
+        let post = time_it(runs, warmup, &bar, || {
             let pred: Vec<f32> = Vec::<f32>::try_from(decoded.flatten(0, -1)).unwrap_or_default();
             let _ = postprocess(&pred, nc, conf, 0.65, false);
         });
@@ -167,12 +178,12 @@ pub fn profile(
             m.insert("size".into(), json!([h, w]));
             m.insert("postprocess".into(), stats(&post));
         }
-        eprintln!(
+        bar.println(format!(
             "bench: {name:<24} forward ({mode}, {h}x{w}) median {:.2} ms, p90 {:.2} ms; decode+NMS median {:.2} ms",
             e["median_s"].as_f64().unwrap_or(f64::NAN) * 1e3,
             e["p90_s"].as_f64().unwrap_or(f64::NAN) * 1e3,
             stats(&post)["median_s"].as_f64().unwrap_or(f64::NAN) * 1e3
-        );
+        ));
         post_all.extend(post);
         out.insert((*name).to_string(), e);
     }
@@ -182,9 +193,10 @@ pub fn profile(
         .context("no branches to measure")?;
     let x = Tensor::rand([1, 3, h, w], (Kind::Float, Device::Cpu)) * 255.0;
     let p = Tensor::rand([1, 3, h, w], (Kind::Float, Device::Cpu)) * 255.0;
+    bar.set_message("router");
     let router = match bank.and_then(|b| b.router.as_ref().map(|r| (b, r))) {
         Some((b, r)) => {
-            let t = time_it(runs, warmup, || {
+            let t = time_it(runs, warmup, &bar, || {
                 let _ = tch::no_grad(|| match b.feed {
                     FrameFeed::Paper => r.net.forward_frames(&r.net.resize(&x), &r.net.resize(&p)),
                     FrameFeed::Upstream => r.net.forward(
@@ -198,7 +210,7 @@ pub fn profile(
             e
         }
         None => {
-            let t = time_it(runs, warmup, || {
+            let t = time_it(runs, warmup, &bar, || {
                 let _ = (&x - &p).mean(Kind::Double).double_value(&[]);
             });
             let mut e = stats(&t);
@@ -206,6 +218,7 @@ pub fn profile(
             e
         }
     };
+    bar.finish();
     eprintln!(
         "bench: {:<24} median {:.3} ms",
         format!("router ({})", router["rule"].as_str().unwrap_or("")),

@@ -1,7 +1,6 @@
 //! `dyronet data check | synth | preview | convert-nuscenes`.
 
 use std::collections::BTreeMap;
-use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
@@ -122,19 +121,14 @@ fn check(a: &CheckArgs) -> anyhow::Result<()> {
         strict: a.strict,
         max_listed: a.max_listed,
     };
-    let tty = std::io::stderr().is_terminal();
-    let progress = move |done: usize, total: usize| {
-        if tty {
-            eprint!(
-                "\r{} images {done}/{total}",
-                if opts.decode { "decoding" } else { "checking" }
-            );
-            if done == total {
-                eprintln!();
-            }
-        }
+    let bar = crate::progress::bar(0, if opts.decode { "decode" } else { "check" }, "images");
+    let progress = |done: usize, total: usize| {
+        bar.set_length(total as u64);
+        bar.set_position(done as u64);
     };
-    let r = argoverse::check(&layout, &opts, &progress)?;
+    let r = argoverse::check(&layout, &opts, &progress);
+    bar.finish();
+    let r = r?;
     println!("{}", r.annotations);
     println!(
         "  sequences {}  frames {}  boxes {} ({} crowd)  boxes/frame mean {:.2} max {}",

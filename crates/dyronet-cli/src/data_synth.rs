@@ -1,7 +1,6 @@
 //! `dyronet data synth` and `dyronet data preview`.
 
 use std::path::PathBuf;
-use std::sync::Mutex;
 use std::time::Instant;
 
 use anyhow::Context;
@@ -115,24 +114,14 @@ pub fn run_synth(a: &SynthArgs) -> anyhow::Result<()> {
         jpeg_quality: a.quality,
     };
     let t0 = Instant::now();
-    let last = Mutex::new((Instant::now(), 0usize));
+    let bar = crate::progress::bar((cfg.sequences * cfg.frames) as u64, "synth", "frames");
     let report = |p: Progress| {
-        let Ok(mut l) = last.lock() else { return };
-        let now = Instant::now();
-        if p.done == p.total || now.duration_since(l.0).as_secs_f64() >= 2.0 {
-            let secs = t0.elapsed().as_secs_f64().max(1e-9);
-            eprintln!(
-                "synth: {}/{} frames ({:.0} %), {:.0} frames/s",
-                p.done,
-                p.total,
-                100.0 * p.done as f64 / p.total.max(1) as f64,
-                p.done as f64 / secs
-            );
-            *l = (now, p.done);
-        }
+        bar.set_length(p.total as u64);
+        bar.set_position(p.done as u64);
     };
     let s = synth::generate(&cfg, &a.out, a.force, &report)
         .with_context(|| format!("dyronet data synth --out {}", a.out.display()))?;
+    bar.finish();
     let secs = t0.elapsed().as_secs_f64();
     if a.json {
         let mut v = serde_json::to_value(&s)?;

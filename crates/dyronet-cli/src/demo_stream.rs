@@ -14,7 +14,7 @@ use dyronet_data::synth::{self, SynthConfig};
 use dyronet_data::{CocoGt, StreamOutput};
 use dyronet_detectors::zoo::Detector;
 use dyronet_eval::stream::StreamOptions;
-use dyronet_router::evaluate::{evaluate, Strategy};
+use dyronet_router::evaluate::{evaluate_with_progress, Strategy};
 use dyronet_router::Bank;
 use dyronet_stream::{
     simulate_with, NoFeatures, Outcome, OutputSource, Schedule, SimOptions, StreamError,
@@ -106,15 +106,24 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         jpeg_quality: 88,
     };
     let root = d.out.join("world");
-    let s = synth::generate(&cfg, &root, true, &|_: synth::Progress| {})
-        .with_context(|| format!("generating the synthetic world in {}", root.display()))?;
-    eprintln!(
+    // The overall progress: one unit per stage (world, latency profile, each strategy, offline
+    // proxy, plots and frames); each stage draws its own bar below it.
+    let stages = crate::progress::bar(4, "demo", "stages");
+    stages.set_message("synthetic world");
+    let world_bar = crate::progress::bar((seqs * frames) as u64, "world", "frames");
+    let s = synth::generate(&cfg, &root, true, &|p: synth::Progress| {
+        world_bar.set_position(p.done as u64)
+    });
+    world_bar.finish();
+    let s = s.with_context(|| format!("generating the synthetic world in {}", root.display()))?;
+    stages.inc(1);
+    stages.println(format!(
         "demo: synthetic world: {} frames at {h}x{w} (seed {}), {} val sequences, in {:.1} s",
         s.frames,
         cfg.seed,
         cfg.sequences - cfg.train_count(),
         t0.elapsed().as_secs_f64()
-    );
+    ));
     let ann = synth::annotation_path(&root, "val");
     let gt = CocoGt::read(&ann)?;
     // 2. The bank: branches, router and (when present) the MoE gate, every branch at one size.
@@ -132,7 +141,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let size = if d.quick { (160, 256) } else { (h, w) };
     let names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
     let k = names.len();
-    eprintln!(
+    stages.println(format!(
         "demo: bank {}: branches {} at {}x{}, router {}, MoE gate {}",
         bp.display(),
         names.join(", "),
@@ -140,8 +149,9 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         size.1,
         if bank.router.is_some() { "yes" } else { "no" },
         if gate.is_some() { "yes" } else { "no" }
-    );
+    ));
     // 3. Latency profile on this machine.
+    stages.set_message("latency profile");
     let bl: Vec<(&str, &Detector, (usize, usize))> = bank
         .branches
         .iter()
@@ -149,6 +159,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         .collect();
     let prof = profile(&bl, Some(&bank), d.runs, 2, 1, 0.01)?;
     write_json(&d.out.join("profile.json"), &prof)?;
+    stages.inc(1);
     // 4. Every strategy under simulated streaming.
     let frames_t = Frames::of(&gt, &ann, &root)?;
     let loader = Rc::new(RefCell::new(Loader::new(frames_t)));
@@ -221,6 +232,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         .collect();
     let mut rows = Vec::new();
     let mut sims = BTreeMap::new();
+    stages.set_length(2 + strategies.len() as u64 + 2);
     for st in &strategies {
         let label = match st
             .strip_prefix("fixed:")
@@ -229,6 +241,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             Some(i) => format!("fixed:{}", names[i]),
             None => st.clone(),
         };
+        stages.set_message(format!("strategy {label}"));
         let mut pol = strategy(st, &names, &params, Some(&bank), &loader, size)?;
         let frame_rule = st == "mean-diff" || st == "router";
         let mut runtimes = runtimes_from_profile(&prof, "profile", &names, frame_rule, 0)?;
@@ -238,18 +251,22 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         } else {
             &names
         };
+        let seqs_now = loader.borrow().frames.seqs.clone();
+        let mut tracked = crate::live::WithProgress::new(&mut memo, &seqs_now, &label);
         let sim = simulate_with(
             &gt,
             sim_names,
             &runtimes,
             pol.as_mut(),
             &NoFeatures,
-            &mut memo,
+            &mut tracked,
             &SimOptions {
                 fps: 30.0,
                 schedule: Schedule::latest(),
             },
-        )?;
+        );
+        tracked.bar.finish();
+        let sim = sim?;
         let ev = stream_eval(&gt, &sim.results, &StreamOptions::default(), &label)?;
         let per = sim.outputs_per_branch();
         let n = sim.outputs().max(1) as f64;
@@ -280,13 +297,14 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             "shares": per.iter().map(|&x| x as f64 / n).collect::<Vec<_>>(),
             "shares_by_motion_state": st_json,
         }));
-        eprintln!(
+        stages.inc(1);
+        stages.println(format!(
             "demo: {label:<22} sAP {:.4}  mean latency {:.1} ms  ({:.0} s so far, {} network runs)",
             s[0],
             sim.mean_runtime_s().unwrap_or(f64::NAN) * 1e3,
             t0.elapsed().as_secs_f64(),
             memo.runs
-        );
+        ));
         sims.insert(label, sim);
     }
     // 5. Table, JSON, plots, frames.
@@ -374,7 +392,22 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         .with_context(|| format!("{} split val", root.display()))?;
     let offline_strategies: Vec<Strategy> =
         Strategy::all(k, bank.router.is_some(), gate.is_some(), 0);
-    let offline = evaluate(&bank, &val, 0, &offline_strategies, gate.as_ref())?;
+    stages.set_message("offline proxy");
+    let eval_bar = crate::progress::bar(0, "offline proxy", "frames");
+    let offline = evaluate_with_progress(
+        &bank,
+        &val,
+        0,
+        &offline_strategies,
+        gate.as_ref(),
+        &|d, t| {
+            eval_bar.set_length(t as u64);
+            eval_bar.set_position(d as u64);
+        },
+    );
+    eval_bar.finish();
+    let offline = offline?;
+    stages.inc(1);
     txt += &format!(
         "\nOffline next-frame proxy (the paper's metric: frame t's output scored on frame t+1, every frame processed; AP in %):\n{}",
         offline.table()
@@ -385,11 +418,12 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             100.0 * f
         );
     }
-    eprintln!(
+    stages.println(format!(
         "demo: offline proxy of {} strategies ({:.0} s so far)",
         offline_strategies.len(),
         t0.elapsed().as_secs_f64()
-    );
+    ));
+    stages.set_message("plots and frames");
     std::fs::write(d.out.join("summary.txt"), &txt)
         .with_context(|| format!("cannot write {}", d.out.join("summary.txt").display()))?;
     let labels: Vec<String> = rows
@@ -597,6 +631,8 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         "seconds": t0.elapsed().as_secs_f64(),
     });
     write_json(&d.out.join("summary.json"), &summary)?;
+    stages.inc(1);
+    stages.finish();
     println!("\n{txt}");
     println!(
         "wrote {}/summary.{{txt,json}}, sap.png, sap_vs_latency.png, latency.png, frame_diff*.png, router_probability.png, choice_*.png, frames/, profile.json ({:.0} s)",

@@ -314,8 +314,7 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
         };
     let total: usize = sequences.iter().map(Vec::len).sum();
     let mut out: Vec<Detection> = Vec::new();
-    let mut done = 0usize;
-    let t0 = std::time::Instant::now();
+    let bar = crate::progress::bar(total as u64, "detect", "frames");
     for (si, seq) in sequences.iter().enumerate() {
         for (fi, (image_id, path)) in seq.iter().enumerate() {
             let img = decode_file(path)?;
@@ -336,15 +335,10 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
                     score: f64::from(d.score()),
                 });
             }
-            done += 1;
-            if done.is_multiple_of(50) || done == total {
-                eprintln!(
-                    "detect: {done}/{total} frames ({:.1} frames/s)",
-                    done as f64 / t0.elapsed().as_secs_f64()
-                );
-            }
+            bar.inc(1);
         }
     }
+    bar.finish();
     if let Engine::Bank { disp, log } = &mut engine {
         if let Some(w) = log {
             use std::io::Write;

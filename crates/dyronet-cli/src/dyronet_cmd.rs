@@ -4,7 +4,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Args;
-use dyronet_router::evaluate::{evaluate, Gate, Strategy};
+use dyronet_router::evaluate::{evaluate_with_progress, Gate, Strategy};
 use dyronet_router::train::{train, DyronetConfig, DyronetObserver, Phase};
 use dyronet_router::Bank;
 use dyronet_train::data::FrameSet;
@@ -58,13 +58,30 @@ pub struct TrainDyronetArgs {
     pub max_iters_per_epoch: Option<usize>,
 }
 
-struct Cli;
+/// Progress: one bar per epoch, over its iterations.
+#[derive(Default)]
+struct Cli {
+    bar: Option<(usize, crate::progress::Bar)>,
+}
 
 impl DyronetObserver for Cli {
     fn message(&mut self, m: &str) {
-        eprintln!("{m}");
+        crate::progress::println(m);
+    }
+    fn iteration(&mut self, epoch: usize, phase: Phase, iter: usize, per_epoch: usize, loss: f64) {
+        if self.bar.as_ref().is_none_or(|(e, _)| *e != epoch) {
+            let label = format!("epoch {epoch} ({})", phase.name());
+            self.bar = Some((epoch, crate::progress::bar(per_epoch as u64, &label, "it")));
+        }
+        if let Some((_, b)) = &self.bar {
+            b.set_message(format!("loss {loss:.4}"));
+            b.set_position(iter as u64);
+        }
     }
     fn epoch(&mut self, epoch: usize, phase: Phase, s: &serde_json::Value) {
+        if let Some((_, b)) = self.bar.take() {
+            b.finish();
+        }
         eprintln!(
             "epoch {epoch} ({}): selection {}",
             phase.name(),
@@ -93,7 +110,8 @@ pub fn run_train(a: &TrainDyronetArgs) -> anyhow::Result<()> {
     if let Some(m) = a.max_iters_per_epoch {
         cfg.train.max_iters_per_epoch = m;
     }
-    let s = train(&cfg, &dir, resume, None, &mut Cli)?;
+    let s = train(&cfg, &dir, resume, None, &mut Cli::default())?;
+    crate::results_png::draw(&dir)?;
     eprintln!(
         "done: {} epochs; latency table {:?} s; run directory {} (evaluate with --bank {}/bank.toml)",
         s.epochs,
@@ -210,7 +228,13 @@ pub fn run_eval(a: &EvalDyronetArgs) -> anyhow::Result<()> {
     let val = FrameSet::load(&a.root, &a.split, size, |_, i| limit == 0 || i < limit)
         .map_err(anyhow::Error::msg)
         .with_context(|| format!("{} split {}", a.root.display(), a.split))?;
-    let report = evaluate(&bank, &val, limit, &strategies, gate.as_ref())?;
+    let bar = crate::progress::bar(0, "eval dyronet", "frames");
+    let report = evaluate_with_progress(&bank, &val, limit, &strategies, gate.as_ref(), &|d, t| {
+        bar.set_length(t as u64);
+        bar.set_position(d as u64);
+    });
+    bar.finish();
+    let report = report?;
     println!(
         "{} frames at {}x{}; branch forward ms/frame: {}",
         report.frames,

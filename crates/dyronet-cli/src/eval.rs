@@ -67,9 +67,7 @@ pub struct Common {
     /// instead of stopping at the first one.
     #[arg(long)]
     pub lenient: bool,
-    /// Print only the 12 summary lines.
-    #[arg(long, short)]
-    pub quiet: bool,
+    // Printing only the 12 summary lines is the global `--quiet` (`-q`), see `main.rs`.
 }
 
 #[derive(Debug, Args)]
@@ -234,7 +232,7 @@ fn coco(a: &CocoArgs) -> anyhow::Result<()> {
         t_load.as_secs_f64(),
         (t0.elapsed() - t_load).as_secs_f64()
     );
-    print_or_quiet("COCO bbox evaluation", &s, &gt, a.common.quiet);
+    print_or_quiet("COCO bbox evaluation", &s, &gt, crate::progress::quiet());
     if let Some(out) = &a.common.json {
         let mut m = summary_json(&s, &gt.category_names());
         m.insert("num_images".into(), json!(gt.images.len()));
@@ -342,8 +340,13 @@ fn stream_cmd(a: &StreamArgs) -> anyhow::Result<()> {
         lenient: a.common.lenient,
     };
     let ev = stream_eval(&gt, &results, &opts, &a.results.display().to_string())?;
-    print_or_quiet("streaming AP (sAP)", &ev.summary, &gt, a.common.quiet);
-    if !a.common.quiet {
+    print_or_quiet(
+        "streaming AP (sAP)",
+        &ev.summary,
+        &gt,
+        crate::progress::quiet(),
+    );
+    if !crate::progress::quiet() {
         print_assoc(&ev);
     }
     if let Some(out) = &a.common.json {
@@ -414,8 +417,13 @@ fn proxy(a: &ProxyArgs) -> anyhow::Result<()> {
     };
     let (s, report) = proxy_eval(&gt, &preds, &rule)
         .with_context(|| format!("proxy evaluation of {}", a.dets.display()))?;
-    print_or_quiet("offline next-frame proxy", &s, &gt, a.common.quiet);
-    if !a.common.quiet {
+    print_or_quiet(
+        "offline next-frame proxy",
+        &s,
+        &gt,
+        crate::progress::quiet(),
+    );
+    if !crate::progress::quiet() {
         print_proxy_report(&report);
     }
     if let Some(out) = &a.common.json {

@@ -407,3 +407,44 @@ pub fn strategy<'b>(
         name: spec.to_string(),
     }))
 }
+
+/// An output source that moves a progress bar to the frame of the stream it has reached (frames
+/// of earlier sequences plus this one's frame index): the bar's length is every frame of the split.
+pub struct WithProgress<'s> {
+    pub inner: &'s mut dyn OutputSource,
+    /// Frames before each sequence.
+    pub offsets: Vec<usize>,
+    pub bar: crate::progress::Bar,
+}
+
+impl<'s> WithProgress<'s> {
+    /// `seqs`: the frames of each sequence, as the simulation walks them.
+    pub fn new(inner: &'s mut dyn OutputSource, seqs: &[Vec<(i64, PathBuf)>], label: &str) -> Self {
+        let mut offsets = Vec::with_capacity(seqs.len());
+        let mut n = 0;
+        for s in seqs {
+            offsets.push(n);
+            n += s.len();
+        }
+        Self {
+            inner,
+            offsets,
+            bar: crate::progress::bar(n as u64, label, "frames"),
+        }
+    }
+}
+
+impl OutputSource for WithProgress<'_> {
+    fn output(
+        &mut self,
+        branch: usize,
+        sequence_index: usize,
+        frame: usize,
+        image_id: i64,
+    ) -> Result<StreamOutput, StreamError> {
+        let o = self.inner.output(branch, sequence_index, frame, image_id)?;
+        let before = self.offsets.get(sequence_index).copied().unwrap_or(0);
+        self.bar.set_position((before + frame + 1) as u64);
+        Ok(o)
+    }
+}

@@ -13,7 +13,9 @@ mod eval;
 mod live;
 mod models;
 mod plot;
+mod progress;
 mod report;
+mod results_png;
 mod router;
 mod stream;
 mod stream_run;
@@ -34,6 +36,10 @@ use clap::{Parser, Subcommand};
     after_help = WORKFLOW
 )]
 struct Cli {
+    /// Quiet: no progress bars or progress lines on stderr (results, warnings and errors still
+    /// print); `eval coco | stream | proxy` print only the 12 summary lines.
+    #[arg(long, short, global = true, display_order = 900)]
+    quiet: bool,
     #[command(subcommand)]
     command: Command,
 }
@@ -156,6 +162,7 @@ fn main() -> std::process::ExitCode {
         default_hook(info);
     }));
     let cli = Cli::parse();
+    progress::set_quiet(cli.quiet);
     let res = match cli.command {
         Command::Data(cmd) => data::run(cmd),
         Command::Eval(cmd) => eval::run(cmd),

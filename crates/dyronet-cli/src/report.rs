@@ -48,10 +48,10 @@ pub fn write_json(path: &Path, value: &Value) -> anyhow::Result<()> {
     std::fs::write(&tmp, text + "\n").with_context(|| format!("cannot write {}", tmp.display()))?;
     std::fs::rename(&tmp, path)
         .with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
-    eprintln!("wrote {}", path.display());
+    crate::progress::println(format!("wrote {}", path.display()));
     Ok(())
 }
 
 pub fn warn(msg: &str) {
-    eprintln!("warning: {msg}");
+    crate::progress::println(format!("warning: {msg}"));
 }

@@ -206,6 +206,16 @@ pub fn realtime(
     let names: Vec<String> = source.branches.iter().map(|b| b.name.clone()).collect();
     let mut results = StreamResults::new();
     let n_seq = source.loader.borrow().frames.seqs.len();
+    let all: usize = source
+        .loader
+        .borrow()
+        .frames
+        .seqs
+        .iter()
+        .map(Vec::len)
+        .sum();
+    let bar = crate::progress::bar(all as u64, "realtime", "frames");
+    let mut before = 0usize;
     for sid in 0..n_seq {
         let n = source.loader.borrow().frames.seqs[sid].len();
         let ids: Vec<i64> = source.loader.borrow().frames.seqs[sid]
@@ -241,12 +251,14 @@ pub fn realtime(
             let b = policy.choose(&ctx)?;
             let o = dyronet_stream::OutputSource::output(source, b, sid, k, ids[k])?;
             previous = Some((k, b));
+            bar.set_position((before + k + 1) as u64);
             Ok::<_, dyronet_stream::StreamError>(o)
         })?;
-        eprintln!(
+        before += n;
+        bar.println(format!(
             "realtime: sequence {sid} ({seq}): {} outputs over {n} frames",
             out.len()
-        );
+        ));
         results.insert(
             seq,
             SequenceOutputs {
@@ -260,6 +272,7 @@ pub fn realtime(
         ld.clear();
         ld.capacity = 24;
     }
+    bar.finish();
     Ok(results)
 }
 
@@ -364,15 +377,19 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
             fps,
             schedule: a.scheduler,
         };
+        let seqs = loader.borrow().frames.seqs.clone();
+        let mut tracked = crate::live::WithProgress::new(&mut source, &seqs, "stream run");
         let sim = simulate_with(
             &gt,
             &names,
             &runtimes,
             policy.as_mut(),
             &NoFeatures,
-            &mut source,
+            &mut tracked,
             &opts,
-        )?;
+        );
+        tracked.bar.finish();
+        let sim = sim?;
         report_sim(&sim, &names);
         if let Some(t) = &a.trace {
             write_json(t, &serde_json::to_value(&sim)?)?;

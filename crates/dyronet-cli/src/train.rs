@@ -1,6 +1,6 @@
 //! `dyronet train detector`.
 
-use std::io::{IsTerminal, Write};
+use std::io::IsTerminal;
 use std::path::PathBuf;
 
 use anyhow::Context;
@@ -66,6 +66,8 @@ pub struct DetectorArgs {
 struct Cli {
     tty: bool,
     log_every: u64,
+    /// The terminal bar (ETA, it/s), opened at the first iteration.
+    bar: Option<crate::progress::Bar>,
 }
 
 impl Observer for Cli {
@@ -76,21 +78,23 @@ impl Observer for Cli {
             p.iter, p.total_iters, p.epoch, p.lr, l.total, l.iou, l.obj, l.cls, l.l1, l.fg_per_gt, p.images_per_s
         );
         if self.tty {
-            let width = 24usize;
-            let done = (p.iter as f64 / p.total_iters.max(1) as f64 * width as f64) as usize;
-            let bar: String = "#".repeat(done) + &".".repeat(width - done.min(width));
-            eprint!("\r[{bar}] {line}\x1b[K");
-            let _ = std::io::stderr().flush();
-        } else if p.iter.is_multiple_of(self.log_every.max(1)) || p.iter == p.total_iters {
+            let bar = self.bar.get_or_insert_with(|| {
+                let b = crate::progress::bar(p.total_iters, "train", "it");
+                b.start_at(p.iter.saturating_sub(1));
+                b
+            });
+            // The bar shows "iter i/n" itself.
+            bar.set_message(line.splitn(3, ' ').nth(2).unwrap_or("").to_string());
+            bar.set_position(p.iter);
+        } else if !crate::progress::quiet()
+            && (p.iter.is_multiple_of(self.log_every.max(1)) || p.iter == p.total_iters)
+        {
             eprintln!("{line}");
         }
     }
 
     fn evaluation(&mut self, e: &EvalPoint) {
-        if self.tty {
-            eprintln!();
-        }
-        eprintln!(
+        crate::progress::println(format!(
             "eval @ iter {} (epoch {}, {:.1} min): offline-proxy AP {:.4}, AP50 {:.4}, AP75 {:.4}",
             e.iter,
             e.epoch,
@@ -98,14 +102,11 @@ impl Observer for Cli {
             e.ap,
             e.ap50,
             e.ap75
-        );
+        ));
     }
 
     fn message(&mut self, m: &str) {
-        if self.tty {
-            eprintln!();
-        }
-        eprintln!("{m}");
+        crate::progress::println(m);
     }
 }
 
@@ -138,10 +139,21 @@ pub fn run(cmd: &TrainCommand) -> anyhow::Result<()> {
     let mut obs = Cli {
         tty: std::io::stderr().is_terminal(),
         log_every: a.log_every,
+        bar: None,
     };
-    let s = train(&cfg, &dir, resume, &mut obs)?;
-    if obs.tty {
-        eprintln!();
+    let s = train(
+        &cfg,
+        &dir,
+        resume,
+        &mut crate::results_png::Redraw {
+            inner: &mut obs,
+            run_dir: dir.clone(),
+        },
+    )?;
+    // results.png from the final results.csv (also redrawn at every evaluation).
+    crate::results_png::draw(&dir)?;
+    if let Some(b) = &obs.bar {
+        b.finish();
     }
     eprintln!(
         "done: {} iterations; {} of {} parameters trained; run directory {}",

@@ -148,6 +148,19 @@ pub fn evaluate(
     strategies: &[Strategy],
     gate: Option<&Gate>,
 ) -> Result<EvalReport, RouterError> {
+    evaluate_with_progress(bank, val, limit, strategies, gate, &|_, _| {})
+}
+
+/// [`evaluate`], calling `progress(done, total)` as the work goes: one unit per frame of each
+/// network pass (every branch, the router, the gate, the oracle's losses) and per strategy scored.
+pub fn evaluate_with_progress(
+    bank: &Bank,
+    val: &FrameSet,
+    limit: usize,
+    strategies: &[Strategy],
+    gate: Option<&Gate>,
+    progress: &dyn Fn(usize, usize),
+) -> Result<EvalReport, RouterError> {
     let k = bank.k();
     let n = if limit == 0 {
         val.len()
@@ -157,6 +170,17 @@ pub fn evaluate(
     if n == 0 {
         return Err(RouterError::Config("no validation frames".into()));
     }
+    let has = |s: Strategy| strategies.contains(&s);
+    let total = k * n
+        + usize::from(has(Strategy::Router) && bank.router.is_some()) * n
+        + usize::from(has(Strategy::Moe) && gate.is_some()) * n
+        + usize::from(has(Strategy::Oracle)) * k * n
+        + strategies.len();
+    let done = std::cell::Cell::new(0usize);
+    let step = |units: usize| {
+        done.set(done.get() + units);
+        progress(done.get().min(total), total);
+    };
     let mut cat_ids: Vec<i64> = val.gt.categories.iter().map(|c| c.id).collect();
     cat_ids.sort_unstable();
     let nc = bank.num_classes() as usize;
@@ -176,6 +200,7 @@ pub fn evaluate(
                 new_sequence: new_seq(i),
             }])?;
             out.extend(r.into_iter().map(|x| x.decoded));
+            step(1);
         }
         branch_ms.push(d.stats.branch_s / n as f64 * 1e3);
         decoded.push(out);
@@ -195,6 +220,7 @@ pub fn evaluate(
             let o = tch::no_grad(|| net.forward_frames(&now, &before));
             probs.push(Vec::<f32>::try_from(o.probs.view(-1))?);
             prev_r = Some(now);
+            step(1);
         }
         Ok((probs, t0.elapsed().as_secs_f64() / n as f64 * 1e3))
     };
@@ -239,6 +265,7 @@ pub fn evaluate(
                 for (j, &(i, _)) in items.iter().enumerate() {
                     m[i][br] = l[j];
                 }
+                step(items.len());
             }
         }
         Some(m)
@@ -341,6 +368,7 @@ pub fn evaluate(
                 .filter(|_| s != Strategy::Moe)
                 .map(|_| loss_sum / n as f64),
         });
+        step(1);
     }
     let router_ms = router.as_ref().map(|r| r.1);
     let fastest = branch_ms.iter().copied().fold(f64::INFINITY, f64::min);

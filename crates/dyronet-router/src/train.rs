@@ -34,7 +34,11 @@
 //! share of samples per branch overall and per `motion_state`), `state.safetensors` (atomic
 //! snapshot after every epoch: router, gate, branches, momentum buffers), and the exports
 //! `bank.toml` + `router.safetensors` + `moe_gate.safetensors` + `branch<i>.safetensors` (LoRA
-//! merged, plain keys) for `dyronet eval dyronet --bank RUN/bank.toml`.
+//! merged, plain keys) for `dyronet eval dyronet --bank RUN/bank.toml`. Beside them
+//! `tensorboard/events.out.tfevents.*` (step = training iterations done over the run:
+//! `train/loss_<phase>` per iteration, `selection/share_<branch>` and, for router epochs,
+//! `e2_targets/share_<branch>` per epoch) and `results.csv` (one row per epoch, see
+//! [`dyronet_train::runlog::dyronet_results_csv`]), rewritten after every epoch.
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -48,6 +52,7 @@ use dyronet_nn::lora::LoraBias;
 use dyronet_train::data::{label_tensor, make_batch, sample_kind, Batch, FrameSet};
 use dyronet_train::loss::{detection_loss, HeadOutputs, LossConfig, TalParams, Targets};
 use dyronet_train::optim::{Sgd, SgdConfig};
+use dyronet_train::runlog::{self, EventWriter};
 use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Kind, Tensor};
 
@@ -494,6 +499,16 @@ pub fn measure_latency(model: &Model, input: (usize, usize), repeats: usize) -> 
 pub trait DyronetObserver {
     fn message(&mut self, _m: &str) {}
     fn epoch(&mut self, _epoch: usize, _phase: Phase, _summary: &serde_json::Value) {}
+    /// Iteration `iter` (1-based) of `per_epoch` in `epoch` is done; `loss` is its loss.
+    fn iteration(
+        &mut self,
+        _epoch: usize,
+        _phase: Phase,
+        _iter: usize,
+        _per_epoch: usize,
+        _loss: f64,
+    ) {
+    }
 }
 
 /// An observer that ignores everything.
@@ -1117,6 +1132,14 @@ pub fn train(
         .append(true)
         .open(&metrics_path)
         .map_err(io)?;
+    // TensorBoard step: training iterations done over the run (what metrics.jsonl holds so far).
+    let mut step = runlog::count_train_lines(&std::fs::read_to_string(&metrics_path).map_err(io)?);
+    let mut tb = EventWriter::create(
+        &run_dir.join("tensorboard"),
+        resume.then_some(step as i64 + 1),
+    )
+    .map_err(io)?;
+    let branch_names: Vec<String> = t.bank.branches.iter().map(|b| b.name.clone()).collect();
     let t0 = Instant::now();
     let end = stop_after.map_or(cfg.train.phases.len(), |s| s.min(cfg.train.phases.len()));
     let mut selection = Vec::new();
@@ -1156,6 +1179,10 @@ pub fn train(
                 "iter": it, "loss": loss, "choices": choices, "targets": targets,
                 "elapsed_s": t0.elapsed().as_secs_f64()});
             writeln!(metrics, "{line}").map_err(io)?;
+            step += 1;
+            tb.scalars(step, &[(format!("train/loss_{}", phase.name()), loss)])
+                .map_err(io)?;
+            obs.iteration(epoch, phase, it + 1, per_epoch, loss);
         }
         let mut summary = serde_json::json!({"kind": "selection", "epoch": epoch, "phase": phase.name(),
             "selection": sel.to_json()});
@@ -1164,6 +1191,22 @@ pub fn train(
         }
         writeln!(metrics, "{summary}").map_err(io)?;
         metrics.flush().map_err(io)?;
+        let mut shares: Vec<(String, f64)> = Vec::new();
+        for (group, key) in [("selection", "selection"), ("e2_targets", "e2_targets")] {
+            for (i, b) in branch_names.iter().enumerate() {
+                if let Some(x) = summary[key]["share"][i].as_f64() {
+                    shares.push((format!("{group}/share_{b}"), x));
+                }
+            }
+        }
+        tb.scalars(step, &shares).map_err(io)?;
+        tb.flush().map_err(io)?;
+        let text = std::fs::read_to_string(&metrics_path).map_err(io)?;
+        dyronet_ckpt::write_atomic(
+            &run_dir.join("results.csv"),
+            runlog::dyronet_results_csv(&text, &branch_names).as_bytes(),
+        )
+        .map_err(io)?;
         obs.epoch(epoch, phase, &summary);
         selection.push(summary);
         export(&t, run_dir)?;

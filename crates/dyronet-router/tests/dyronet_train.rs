@@ -85,6 +85,11 @@ fn router_step_changes_only_the_router() {
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
     let (_dir, cfg) = setup("router-step", "");
+    // As `train` does before building the trainee: the router, gate and LoRA initialisations
+    // draw from libtorch's process-global generator, whose state otherwise depends on which
+    // test ran before (a saturated router gave an E² loss of -0 in 1 run of 5). Every test of
+    // this binary that draws from it holds SERIAL, so the seed is this test's own.
+    tch::manual_seed(cfg.train.seed as i64);
     let mut t = Trainee::new(&cfg).expect("trainee");
     let frames = FrameSet::load(&cfg.data.root, "train", (64, 96), |_, _| true).expect("frames");
     let data = TrainData::new(&frames, &t.bank).expect("data");
@@ -124,6 +129,11 @@ fn branch_step_trains_only_the_routed_branch_adapters() {
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
     let (_dir, cfg) = setup("branch-step", "");
+    // As `train` does before building the trainee: the router, gate and LoRA initialisations
+    // draw from libtorch's process-global generator, whose state otherwise depends on which
+    // test ran before (a saturated router gave an E² loss of -0 in 1 run of 5). Every test of
+    // this binary that draws from it holds SERIAL, so the seed is this test's own.
+    tch::manual_seed(cfg.train.seed as i64);
     let mut t = Trainee::new(&cfg).expect("trainee");
     let frames = FrameSet::load(&cfg.data.root, "train", (64, 96), |_, _| true).expect("frames");
     let data = TrainData::new(&frames, &t.bank).expect("data");
@@ -204,6 +214,61 @@ fn resume_reproduces_the_metrics() {
     assert!(sel[0]["selection"]["by_motion_state"]
         .as_object()
         .is_some_and(|m| !m.is_empty()));
+    // results.csv: one row per epoch, the same after the resume (it holds no timing).
+    let csv = std::fs::read_to_string(full.join("results.csv")).expect("results.csv");
+    assert_eq!(
+        csv,
+        std::fs::read_to_string(cut.join("results.csv")).expect("resumed results.csv")
+    );
+    let rows: Vec<Vec<&str>> = csv.lines().map(|l| l.split(',').collect()).collect();
+    assert_eq!(
+        rows[0],
+        [
+            "epoch",
+            "phase",
+            "iter",
+            "loss_router",
+            "loss_branch",
+            "loss_moe",
+            "share_sy",
+            "share_lsn"
+        ]
+    );
+    assert_eq!(rows.len(), 1 + 3);
+    for (e, row) in rows[1..].iter().enumerate() {
+        let phase = ["router", "branch", "router"][e];
+        assert_eq!(
+            row[..3],
+            [e.to_string(), phase.into(), (2 * (e + 1)).to_string()]
+        );
+        let losses: Vec<f64> = a
+            .iter()
+            .filter(|v| v["kind"] == "train" && v["epoch"] == e)
+            .map(|v| v["loss"].as_f64().expect("loss"))
+            .collect();
+        let mean = losses.iter().sum::<f64>() / losses.len() as f64;
+        let col = if phase == "router" { 3 } else { 4 };
+        let got: f64 = row[col].parse().expect("loss");
+        assert!(
+            (got - mean).abs() <= 1e-12 * mean.abs().max(1.0),
+            "{got} vs {mean}"
+        );
+        assert!(row[3..6]
+            .iter()
+            .enumerate()
+            .all(|(i, f)| (i + 3 == col) != f.is_empty()));
+        for (i, f) in row[6..].iter().enumerate() {
+            let want = sel[e]["selection"]["share"][i].as_f64().expect("share");
+            assert_eq!(f.parse::<f64>().expect("share"), want);
+        }
+    }
+    // TensorBoard: one event file per start of training.
+    let files = |d: &Path| {
+        std::fs::read_dir(d.join("tensorboard"))
+            .expect("tb dir")
+            .count()
+    };
+    assert_eq!((files(&full), files(&cut)), (1, 2));
 }
 
 #[test]

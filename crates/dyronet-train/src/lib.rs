@@ -9,6 +9,7 @@
 //!   run exactly.
 //! * [`config`], [`data`], [`evaluate`], [`trainer`]: the detector trainer behind
 //!   `dyronet train detector`.
+//! * [`runlog`]: TensorBoard event files and `results.csv` in a run directory.
 
 pub mod config;
 pub mod data;
@@ -17,6 +18,7 @@ pub mod evaluate;
 pub mod loss;
 pub mod loss_verify;
 pub mod optim;
+pub mod runlog;
 pub mod schedule;
 pub mod state;
 pub mod trainer;

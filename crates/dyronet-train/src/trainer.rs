@@ -9,7 +9,13 @@
 //!   `dyronet detect` / `dyronet verify`-style tools; `lora.safetensors` — the adapters in
 //!   DyRoNet's LoRA-checkpoint layout (LoRA runs only);
 //! * `metrics.jsonl` — one JSON object per logged iteration (`"kind": "train"`) and per
-//!   evaluation (`"kind": "eval"`).
+//!   evaluation (`"kind": "eval"`);
+//! * `tensorboard/events.out.tfevents.*` — the same numbers as TensorBoard scalars with the
+//!   iteration as step (`train/loss_total`, `train/loss_iou`, `train/loss_obj`, `train/loss_cls`,
+//!   `train/loss_l1`, `train/fg_per_gt`, `train/lr`, `train/images_per_s` per iteration;
+//!   `eval/AP`, `eval/AP50`, … the 12 COCO statistics per evaluation); a resumed run adds a file;
+//! * `results.csv` — one row per evaluation (see [`crate::runlog::detector_results_csv`]),
+//!   rewritten from `metrics.jsonl` at every evaluation and at the end.
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -29,6 +35,7 @@ use crate::ema::Ema;
 use crate::evaluate::proxy_ap;
 use crate::loss::{detection_loss, HeadOutputs, LossConfig, LossValues, TalParams};
 use crate::optim::{Sgd, SgdConfig};
+use crate::runlog::{self, EventWriter};
 use crate::schedule::LrSchedule;
 use crate::state::{self, Snapshot};
 
@@ -371,6 +378,12 @@ pub fn train(
         .append(true)
         .open(&metrics_path)
         .map_err(io)?;
+    let mut tb = EventWriter::create(
+        &run_dir.join("tensorboard"),
+        resume.then_some(iter as i64 + 1),
+    )
+    .map_err(io)?;
+    let results_path = run_dir.join("results.csv");
 
     // The evaluation copy of the model (EMA weights go here).
     let eval_vs = nn::VarStore::new(Device::Cpu);
@@ -406,7 +419,13 @@ pub fn train(
             0,
             t0,
         )?;
-        record_eval(&mut metrics, obs, &e)?;
+        record_eval(
+            &mut metrics,
+            &mut tb,
+            (&metrics_path, &results_path),
+            obs,
+            &e,
+        )?;
         evals.push(e);
     }
     // LoRA: the frozen base must come out bit-identical.
@@ -472,6 +491,7 @@ pub fn train(
                 "loss": values, "images_per_s": p.images_per_s, "elapsed_s": p.elapsed_s})
         )
         .map_err(io)?;
+        tb.scalars(iter, &train_scalars(&p)).map_err(io)?;
         obs.iteration(&p);
         if iter.is_multiple_of(20) {
             imgs_since = 0;
@@ -492,12 +512,19 @@ pub fn train(
                 epoch,
                 t0,
             )?;
-            record_eval(&mut metrics, obs, &e)?;
+            record_eval(
+                &mut metrics,
+                &mut tb,
+                (&metrics_path, &results_path),
+                obs,
+                &e,
+            )?;
             evals.push(e);
             export_weights(run_dir, &eval_vs, eval_lora.as_ref(), lora_bias)?;
         }
         if iter.is_multiple_of(ckpt_every) || epoch_end {
             metrics.flush().map_err(io)?;
+            tb.flush().map_err(io)?;
             let mut meta = BTreeMap::new();
             meta.insert("iteration".into(), iter.to_string());
             meta.insert("epoch".into(), epoch.to_string());
@@ -505,6 +532,8 @@ pub fn train(
         }
     }
     metrics.flush().map_err(io)?;
+    tb.flush().map_err(io)?;
+    write_results(&metrics_path, &results_path)?;
     if !frozen.is_empty() {
         let live = vs.variables();
         let changed: Vec<&str> = frozen
@@ -565,6 +594,8 @@ fn evaluate_point(
 
 fn record_eval(
     metrics: &mut std::fs::File,
+    tb: &mut EventWriter,
+    (metrics_path, results_path): (&Path, &Path),
     obs: &mut dyn Observer,
     e: &EvalPoint,
 ) -> Result<(), TrainError> {
@@ -575,8 +606,38 @@ fn record_eval(
             "elapsed_s": e.elapsed_s, "ap": e.ap, "ap50": e.ap50, "ap75": e.ap75, "stats": e.stats})
     )
     .map_err(io)?;
+    let scalars: Vec<(String, f64)> = runlog::COCO_STATS
+        .iter()
+        .zip(e.stats)
+        .map(|(n, v)| (format!("eval/{n}"), v))
+        .collect();
+    tb.scalars(e.iter, &scalars).map_err(io)?;
+    tb.flush().map_err(io)?;
+    // Before the observer hears of it, so that it can draw from an up-to-date results.csv.
+    write_results(metrics_path, results_path)?;
     obs.evaluation(e);
     Ok(())
+}
+
+/// The TensorBoard scalars of one training iteration (tags `train/<results.csv column>`).
+fn train_scalars(p: &Progress) -> Vec<(String, f64)> {
+    let l = &p.loss;
+    let losses = [l.total, l.iou, l.obj, l.cls, l.l1, l.fg_per_gt];
+    let mut v: Vec<(String, f64)> = runlog::DETECTOR_LOSSES
+        .iter()
+        .zip(losses)
+        .map(|((c, _), x)| (format!("train/{c}"), x))
+        .collect();
+    v.push(("train/lr".into(), p.lr));
+    v.push(("train/images_per_s".into(), p.images_per_s));
+    v
+}
+
+/// `results.csv` from what `metrics.jsonl` holds now (written atomically).
+fn write_results(metrics_path: &Path, results_path: &Path) -> Result<(), TrainError> {
+    let text = std::fs::read_to_string(metrics_path).map_err(io)?;
+    dyronet_ckpt::write_atomic(results_path, runlog::detector_results_csv(&text).as_bytes())
+        .map_err(io)
 }
 
 /// Copy `values` into the same-named variables of `vs` (missing names are skipped).
