@@ -25,7 +25,8 @@ default, every weight with train.finetune = \"full\"). MoE epochs: the gate base
 loss of the weighted mixture of every branch's output.
 
 RUN_DIR receives config.toml, latency.json, metrics.jsonl (per iteration; per epoch the share of
-samples per branch, overall and per motion_state), state.safetensors (after every epoch, atomic)
+samples per branch, overall and per motion_state), tensorboard/ (the same as event files),
+results.csv (one row per epoch) and results.png, state.safetensors (after every epoch, atomic)
 and bank.toml + router.safetensors + moe_gate.safetensors + branch<i>.safetensors for
 `dyronet eval dyronet --bank RUN_DIR/bank.toml`. --resume RUN_DIR continues after the last
 completed epoch with the same numbers.

@@ -25,7 +25,10 @@ directory receives config.toml (the resolved recipe), metrics.jsonl (loss compon
 throughput per iteration; offline-proxy AP at every evaluation), state.safetensors (the last
 snapshot, written atomically), model.safetensors (the EMA weights as a plain state_dict, LoRA
 merged: `dyronet detect --weights RUN/model.safetensors`) and, for LoRA runs, lora.safetensors
-(adapters, biases and BatchNorm statistics in DyRoNet's LoRA-checkpoint layout).
+(adapters, biases and BatchNorm statistics in DyRoNet's LoRA-checkpoint layout). Logs people
+already read: tensorboard/ (event files: every loss component, lr, throughput, the 12 COCO stats
+at each evaluation; `tensorboard --logdir RUN/tensorboard`), results.csv (one row per evaluation)
+and results.png (loss, AP and lr curves), redrawn at every evaluation.
 
 An interrupted run (Ctrl-C, kill -9, power loss) continues from its last snapshot with --resume and
 produces exactly the numbers the uninterrupted run would have produced. A NaN/Inf loss stops the
