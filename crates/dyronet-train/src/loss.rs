@@ -24,6 +24,8 @@ pub enum LossError {
     Targets(String),
     #[error("loss config: {0}")]
     Config(String),
+    #[error("loss input: {0}")]
+    NonFinite(String),
 }
 
 /// Trend-aware loss parameters (SPEC §4.4, Tab. 3-1).
@@ -527,6 +529,15 @@ pub fn detection_loss(
             out.origin_preds.size()
         )));
     }
+    // SimOTA on NaN/Inf predictions has no meaning (and libtorch's top-k on them can fail deep
+    // inside): a diverged model is an error the trainer reports, not a panic.
+    let finite = |t: &Tensor| bool::try_from(t.isfinite().all()).unwrap_or(false);
+    if !finite(&out.preds) || !finite(&out.origin_preds) {
+        return Err(LossError::NonFinite(
+            "the head outputs hold NaN or Inf (the weights diverged: lower the learning rate)"
+                .into(),
+        ));
+    }
     if out.grid.size() != [a, 2] || out.strides.size() != [a] {
         return Err(LossError::Shape(format!(
             "anchor grid {:?} / strides {:?} do not match {a} anchors",
@@ -830,6 +841,23 @@ mod tests {
             grid,
             strides,
         }
+    }
+
+    /// Diverged head outputs (a NaN anywhere) are an error naming the cause, not a panic.
+    #[test]
+    fn non_finite_outputs_are_an_error() {
+        let mut out = random_outputs(2, 3);
+        let _ = out.preds.get(1).get(7).get(4).fill_(f64::NAN);
+        let targets = Targets {
+            future: Tensor::zeros([2, 5, 5], (Kind::Float, Device::Cpu)),
+            current: Some(Tensor::zeros([2, 5, 5], (Kind::Float, Device::Cpu))),
+        };
+        let cfg = LossConfig::tal(3, TalParams::DYRONET_UPSTREAM);
+        let e = detection_loss(&out, &targets, &cfg).expect_err("NaN");
+        assert!(matches!(e, LossError::NonFinite(_)), "{e}");
+        assert!(e.to_string().contains("diverged"), "{e}");
+        out.preds = out.preds.nan_to_num(0.0, None, None);
+        assert!(detection_loss(&out, &targets, &cfg).is_ok());
     }
 
     /// No GT anywhere: only objectness (target 0 on every anchor) remains, Σ softplus(obj) / 1.
