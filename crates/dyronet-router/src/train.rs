@@ -260,6 +260,11 @@ impl DyronetConfig {
         let mut c: Self =
             toml::from_str(&text).map_err(|e| cfg_err(format!("{}: {e}", path.display())))?;
         let dir = path.parent().unwrap_or(Path::new("."));
+        let dir = if dir.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            dir
+        };
         let dir = std::fs::canonicalize(dir).unwrap_or_else(|_| dir.to_path_buf());
         if c.bank.is_relative() {
             c.bank = dir.join(&c.bank);

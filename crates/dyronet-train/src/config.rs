@@ -213,12 +213,19 @@ impl Default for RunConfig {
 }
 
 impl TrainConfig {
-    /// Read a recipe; relative paths are resolved against the recipe's directory.
+    /// Read a recipe; relative paths are resolved against the recipe's directory, made absolute
+    /// (the run directory's copy must work from anywhere, e.g. `--resume` from another directory).
     pub fn read(path: &Path) -> Result<Self, String> {
         let text = std::fs::read_to_string(path)
             .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
         let mut c: Self = toml::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
         let base = path.parent().unwrap_or(Path::new("."));
+        let base = std::fs::canonicalize(if base.as_os_str().is_empty() {
+            Path::new(".")
+        } else {
+            base
+        })
+        .unwrap_or_else(|_| base.to_path_buf());
         let abs = |p: &Path| {
             if p.is_absolute() {
                 p.to_path_buf()

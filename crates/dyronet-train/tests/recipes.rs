@@ -21,6 +21,16 @@ fn shipped_recipes_parse() {
     assert!(n >= 4, "only {n} recipes");
 }
 
+/// A recipe named by a relative path (cargo runs tests in the package directory) resolves to
+/// absolute paths, so the run directory's copy works from anywhere (`--resume` elsewhere).
+#[test]
+fn relative_recipe_paths_become_absolute() {
+    let rel = std::path::Path::new("../../configs/train/streamyolo_nano_synth.toml");
+    assert!(rel.is_file(), "tests run in the package directory");
+    let c = TrainConfig::read(rel).unwrap_or_else(|e| panic!("{e}"));
+    assert!(c.data.root.is_absolute(), "{}", c.data.root.display());
+}
+
 #[test]
 fn bad_recipes_are_refused_with_the_field_named() {
     let dir = std::env::temp_dir().join(format!("dyronet-recipe-{}", std::process::id()));
