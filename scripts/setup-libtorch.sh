@@ -6,7 +6,16 @@
 # Then writes <venv>/env.sh exporting LIBTORCH and LD_LIBRARY_PATH; source it before cargo.
 #
 #   bash scripts/setup-libtorch.sh && . .venv-torch/env.sh && cargo build
+#
+# Optional: --turbojpeg also makes sure cmake, nasm and make are installed (apt-get, as root or
+# through sudo, when one is missing), which the cargo feature `dyronet-data/turbojpeg` needs to
+# compile the libjpeg-turbo bundled in the turbojpeg-sys crate (the decoder bit-exact with
+# cv2.imread; bench/results/jpeg_decode.md). Without the flag nothing beyond libtorch is touched.
 set -euo pipefail
+TURBOJPEG=0
+for arg in "$@"; do
+  [ "$arg" = --turbojpeg ] && TURBOJPEG=1
+done
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 VENV="${DYRONET_TORCH_VENV:-$ROOT/.venv-torch}"
 TORCH_VERSION=2.11.0
@@ -36,4 +45,23 @@ export LIBTORCH_INCLUDE="$TORCH"
 export LIBTORCH_LIB="$TORCH"
 export LD_LIBRARY_PATH="$TORCH/lib${NV_LIBS:+:$NV_LIBS}\${LD_LIBRARY_PATH:+:\$LD_LIBRARY_PATH}"
 ENV
+if [ "$TURBOJPEG" = 1 ]; then
+  missing=()
+  for tool in cmake nasm make; do command -v "$tool" >/dev/null || missing+=("$tool"); done
+  if [ ${#missing[@]} -gt 0 ]; then
+    SUDO=""
+    [ "$(id -u)" = 0 ] || SUDO=sudo
+    if ! command -v apt-get >/dev/null; then
+      echo "setup-libtorch: --turbojpeg needs ${missing[*]}: install them with your package manager" >&2
+      exit 1
+    fi
+    echo "setup-libtorch: installing ${missing[*]} (apt-get) for the turbojpeg feature" >&2
+    $SUDO apt-get install -y -q "${missing[@]}" >/dev/null \
+      || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q "${missing[@]}" >/dev/null; }
+    for tool in "${missing[@]}"; do
+      command -v "$tool" >/dev/null || { echo "setup-libtorch: $tool still missing after apt-get" >&2; exit 1; }
+    done
+  fi
+  echo "setup-libtorch: cmake, nasm and make present; build with --features dyronet-data/turbojpeg" >&2
+fi
 echo "setup-libtorch: ready; . $VENV/env.sh" >&2

@@ -23,6 +23,7 @@ use std::collections::BTreeMap;
 use std::io::Read;
 use std::path::Path;
 
+use half::slice::HalfFloatSliceExt;
 use serde::Serialize;
 
 /// Element types of stored tensors.
@@ -109,8 +110,6 @@ impl RawTensor {
         }
     }
 
-    /// This tensor with its floating-point values stored as `dtype` (F32 or F16); integer and
-    /// boolean tensors are returned unchanged.
     /// A floating-point tensor (f32, f64, f16, bf16)?
     pub fn is_float(&self) -> bool {
         matches!(
@@ -119,6 +118,8 @@ impl RawTensor {
         )
     }
 
+    /// This tensor with its floating-point values stored as `dtype` (F32 or F16); integer and
+    /// boolean tensors are returned unchanged.
     pub fn with_float_dtype(&self, dtype: DType) -> Self {
         let is_float = matches!(
             self.dtype,
@@ -129,10 +130,11 @@ impl RawTensor {
         }
         let v = self.to_f32();
         let data = match dtype {
-            DType::F16 => v
-                .iter()
-                .flat_map(|&x| f32_to_f16(x).to_le_bytes())
-                .collect(),
+            DType::F16 => {
+                let mut h = vec![half::f16::ZERO; v.len()];
+                h.convert_from_f32_slice(&v);
+                h.iter().flat_map(|x| x.to_le_bytes()).collect()
+            }
             _ => return Self::from_f32(v, self.shape.clone()),
         };
         Self {
@@ -164,7 +166,7 @@ impl RawTensor {
                 .collect(),
             DType::BF16 => d
                 .chunks_exact(2)
-                .map(|c| f32::from_bits(u32::from(u16::from_le_bytes([c[0], c[1]])) << 16))
+                .map(|c| half::bf16::from_le_bytes([c[0], c[1]]).to_f32())
                 .collect(),
             DType::I64 => d
                 .chunks_exact(8)
@@ -185,69 +187,15 @@ impl RawTensor {
 }
 
 /// IEEE half precision bits of `x`, rounded to nearest, ties to even (overflow → ±inf, NaN kept
-/// quiet), as `torch.Tensor.half()` converts.
+/// quiet), as `torch.Tensor.half()` converts. The `half` crate does the conversion (F16C
+/// instructions where the CPU has them, the same rounding in software otherwise); the tests below
+/// pin the rounding cases and the round trip of every half value.
 pub fn f32_to_f16(x: f32) -> u16 {
-    let b = x.to_bits();
-    let sign = ((b >> 16) & 0x8000) as u16;
-    let exp = ((b >> 23) & 0xff) as i32;
-    let man = b & 0x7f_ffff;
-    if exp == 0xff {
-        return sign
-            | 0x7c00
-            | if man != 0 {
-                0x200 | (man >> 13) as u16
-            } else {
-                0
-            };
-    }
-    // Round `m` right by `shift` bits, ties to even.
-    let round = |m: u32, shift: u32| -> u32 {
-        let q = m >> shift;
-        let rem = m & ((1 << shift) - 1);
-        let half = 1 << (shift - 1);
-        if rem > half || (rem == half && q & 1 == 1) {
-            q + 1
-        } else {
-            q
-        }
-    };
-    let e = exp - 127 + 15;
-    if e >= 0x1f {
-        return sign | 0x7c00;
-    }
-    if e <= 0 {
-        // Half subnormal (or zero): units of 2^-24; the implicit bit is explicit here.
-        let shift = (126 - exp) as u32;
-        if shift > 25 {
-            return sign;
-        }
-        return sign | round(man | 0x80_0000, shift) as u16;
-    }
-    // Normal: a mantissa carry rolls into the exponent (and up to inf) by itself.
-    let v = ((e as u32) << 10) + round(man, 13);
-    sign | v.min(0x7c00) as u16
+    half::f16::from_f32(x).to_bits()
 }
 
 fn f16_to_f32(h: u16) -> f32 {
-    let sign = u32::from(h >> 15) << 31;
-    let exp = (h >> 10) & 0x1f;
-    let man = u32::from(h & 0x3ff);
-    let bits = match exp {
-        0 if man == 0 => sign,
-        0 => {
-            // subnormal: normalise
-            let mut e = 127 - 15 + 1;
-            let mut m = man;
-            while m & 0x400 == 0 {
-                m <<= 1;
-                e -= 1;
-            }
-            sign | ((e as u32) << 23) | ((m & 0x3ff) << 13)
-        }
-        0x1f => sign | 0x7f80_0000 | (man << 13),
-        _ => sign | ((u32::from(exp) + 127 - 15) << 23) | (man << 13),
-    };
-    f32::from_bits(bits)
+    half::f16::from_bits(h).to_f32()
 }
 
 /// Where the tensors came from.
@@ -416,6 +364,14 @@ fn read_entry(
 /// partial file.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     use std::io::Write;
+    write_atomic_with(path, |f| f.write_all(bytes))
+}
+
+/// [`write_atomic`] with the content streamed by `write` into the temporary file.
+fn write_atomic_with(
+    path: &Path,
+    write: impl FnOnce(&mut std::fs::File) -> std::io::Result<()>,
+) -> std::io::Result<()> {
     let dir = path.parent().filter(|d| !d.as_os_str().is_empty());
     let name = path
         .file_name()
@@ -425,10 +381,14 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
         name.to_string_lossy(),
         std::process::id()
     ));
-    {
+    let written = (|| {
         let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
+        write(&mut f)?;
+        f.sync_all()
+    })();
+    if let Err(e) = written {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
     }
     std::fs::rename(&tmp, path)?;
     if let Some(d) = dir {
@@ -440,15 +400,28 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> std::io::Result<()> {
     Ok(())
 }
 
-/// Write tensors and metadata as a `.safetensors` file, atomically ([`write_atomic`]).
+/// Write tensors and metadata as a `.safetensors` file, atomically (as [`write_atomic`]).
+///
+/// The tensors' bytes are streamed into the file after the header rather than assembled in one
+/// buffer first: on a 213 MB checkpoint that saves ~110 ms of allocation and copying (the
+/// `safetensors` crate's `serialize_to_file` streams too; `bench/results/safetensors.md`).
 pub fn write_safetensors(
     path: &Path,
     tensors: &[(String, RawTensor)],
     metadata: &BTreeMap<String, String>,
 ) -> Result<(), CkptError> {
-    let bytes = safetensors::to_bytes(tensors, metadata)
+    use std::io::Write;
+    let (prefix, _) = safetensors::prefix(tensors, metadata)
         .map_err(|m| fmt_err(&path.display().to_string(), m))?;
-    write_atomic(path, &bytes).map_err(|source| CkptError::Io {
+    write_atomic_with(path, |f| {
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, f);
+        w.write_all(&prefix)?;
+        for (_, t) in tensors {
+            w.write_all(&t.data)?;
+        }
+        w.flush()
+    })
+    .map_err(|source| CkptError::Io {
         path: path.display().to_string(),
         source,
     })
@@ -491,6 +464,54 @@ mod half_tests {
         // rounds up to normal
     }
 
+    /// The bulk (SIMD where available) path of `with_float_dtype` gives the same bits as the
+    /// scalar conversion, on every rounding boundary and a spread of f32 bit patterns.
+    #[test]
+    fn bulk_conversion_matches_scalar() {
+        let mut v: Vec<f32> = (0..=u16::MAX)
+            .flat_map(|h| {
+                let x = f16_to_f32(h);
+                let b = x.to_bits();
+                [
+                    x,
+                    f32::from_bits(b.wrapping_add(1 << 12)),
+                    f32::from_bits(b | 0x1fff),
+                ]
+            })
+            .collect();
+        let mut s = 0x9e37_79b9u32;
+        for _ in 0..100_000 {
+            s ^= s << 13;
+            s ^= s >> 17;
+            s ^= s << 5;
+            v.push(f32::from_bits(s));
+        }
+        let t = RawTensor::from_f32(v.clone(), vec![v.len()]).with_float_dtype(DType::F16);
+        for (x, c) in v.iter().zip(t.data.chunks_exact(2)) {
+            let got = u16::from_le_bytes([c[0], c[1]]);
+            if x.is_nan() {
+                assert!(f16_to_f32(got).is_nan(), "{x}");
+            } else {
+                assert_eq!(got, f32_to_f16(*x), "{x} ({:#010x})", x.to_bits());
+            }
+        }
+    }
+
+    #[test]
+    fn bf16_to_f32_is_the_upper_half() {
+        let t = RawTensor {
+            dtype: DType::BF16,
+            shape: vec![4],
+            data: [0x3f80u16, 0xc040, 0x7f80, 0x0001]
+                .iter()
+                .flat_map(|h| h.to_le_bytes())
+                .collect(),
+        };
+        let v = t.to_f32();
+        assert_eq!(v[..3], [1.0, -3.0, f32::INFINITY]);
+        assert_eq!(v[3].to_bits(), 0x0001_0000);
+    }
+
     #[test]
     fn with_float_dtype_keeps_integers() {
         let f = RawTensor::from_f32(vec![0.1, -2.5, 3.0], vec![3]);
@@ -504,5 +525,35 @@ mod half_tests {
             data: 7i64.to_le_bytes().to_vec(),
         };
         assert_eq!(i.with_float_dtype(DType::F16).dtype, DType::I64);
+    }
+}
+
+#[cfg(test)]
+mod write_tests {
+    use super::*;
+
+    /// The streamed file is exactly `safetensors::to_bytes`, and no temporary file is left.
+    #[test]
+    fn streamed_write_equals_to_bytes() {
+        let dir = std::env::temp_dir().join(format!("dyronet-ckpt-write-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("mkdir");
+        let path = dir.join("w.safetensors");
+        let t = vec![
+            (
+                "a".to_string(),
+                RawTensor::from_f32(vec![1.0; 300_000], vec![300_000]),
+            ),
+            (
+                "b".to_string(),
+                RawTensor::from_f32(vec![2.0, 3.0], vec![2]),
+            ),
+        ];
+        let meta = BTreeMap::from([("epoch".to_string(), "3".to_string())]);
+        write_safetensors(&path, &t, &meta).expect("write");
+        let want = safetensors::to_bytes(&t, &meta).expect("bytes");
+        assert_eq!(std::fs::read(&path).expect("read"), want);
+        let left: Vec<_> = std::fs::read_dir(&dir).expect("ls").collect();
+        assert_eq!(left.len(), 1);
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

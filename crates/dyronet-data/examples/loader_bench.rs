@@ -4,7 +4,7 @@
 //! ```text
 //! cargo run --release -p dyronet-data --example loader_bench -- \
 //!     --image IMG.jpg --repeat 200 --workers 2 [--capacity 8] [--size 600x960] \
-//!     [--mode plain|letterbox|resize-only] [--backend jpeg-decoder|zune]
+//!     [--mode plain|letterbox|resize-only] [--backend jpeg-decoder|zune|turbojpeg]
 //! ```
 //!
 //! `plain` / `letterbox` go through the loader and produce CHW float32 tensors. `resize-only`
@@ -57,6 +57,8 @@ fn parse() -> Result<Args, String> {
                 a.backend = match val()?.as_str() {
                     "jpeg-decoder" => JpegBackend::JpegDecoder,
                     "zune" => JpegBackend::Zune,
+                    // Needs `--features turbojpeg`; otherwise every decode reports that.
+                    "turbojpeg" => JpegBackend::TurboJpeg,
                     b => return Err(format!("unknown backend {b}")),
                 }
             }

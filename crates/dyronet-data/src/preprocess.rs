@@ -83,19 +83,46 @@ impl BgrImage {
 // Decoding
 // ---------------------------------------------------------------------------------------------
 
-/// Which JPEG decoder [`decode_bytes_with`] uses. Neither is bit-identical to the libjpeg-turbo
-/// inside OpenCV; measured on the `preprocess` fixtures (q90, 4:2:0):
+/// Which JPEG decoder [`decode_bytes_with`] uses. Measured against `cv2.imread` (OpenCV 5.1.0,
+/// libjpeg-turbo 3.1.2) by `bench/jpeg_decode.sh`, numbers in `bench/results/jpeg_decode.md`:
 ///
-/// * [`JpegBackend::JpegDecoder`] (the `jpeg-decoder` crate, default): 92.4-96.5% of the values
-///   identical to `cv2.imread`, mean abs diff 0.04-0.10, max 3. Its chroma upsampling is the
-///   libjpeg "fancy" (triangle) filter, which is where most of the gap to zune-jpeg comes from.
-/// * [`JpegBackend::Zune`] (zune-jpeg through the `image` crate): 78.6-95.2% identical, mean abs
-///   diff 0.07-0.30, max 10; faster.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+/// * [`JpegBackend::JpegDecoder`] (the `jpeg-decoder` crate, the default without the `turbojpeg`
+///   feature): on colour files 92.4-98.4% of the values identical to `cv2.imread` (92.4-96.5% on
+///   the `preprocess` fixtures, q90 4:2:0, mean abs diff 0.04-0.10), max abs diff 3-4; exact on
+///   the nuScenes grey fixtures. Its chroma upsampling is the libjpeg "fancy" (triangle) filter,
+///   which is where most of the gap to zune-jpeg comes from.
+/// * [`JpegBackend::Zune`] (zune-jpeg through the `image` crate): 78.6-99.7% identical on colour
+///   files, max 13; faster than jpeg-decoder on colour, 5x slower on grey.
+/// * [`JpegBackend::TurboJpeg`] (libjpeg-turbo 3.1 through the `turbojpeg` crate, the library
+///   OpenCV itself decodes with, same default settings: accurate integer IDCT, fancy upsampling):
+///   bit-identical to `cv2.imread` on all 76 measured files (colour 4:2:0 / 4:2:2 / 4:4:4,
+///   progressive, restart markers, grey, odd sizes), and the fastest. Only with the cargo feature
+///   `turbojpeg` (dyronet-data), whose build compiles the bundled libjpeg-turbo with cmake and
+///   nasm; without it this backend returns an error saying so. With the feature it is the
+///   default; the feature is not on by default because cmake and nasm would then be required
+///   build tools for everyone, CI included (see the results file).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum JpegBackend {
-    #[default]
     JpegDecoder,
     Zune,
+    TurboJpeg,
+}
+
+impl Default for JpegBackend {
+    /// [`JpegBackend::TurboJpeg`] when built in (bit-exact with `cv2.imread`), else
+    /// [`JpegBackend::JpegDecoder`] (the closest of the pure-Rust decoders).
+    fn default() -> Self {
+        if Self::TURBOJPEG_AVAILABLE {
+            Self::TurboJpeg
+        } else {
+            Self::JpegDecoder
+        }
+    }
+}
+
+impl JpegBackend {
+    /// Whether [`JpegBackend::TurboJpeg`] is built in (the `turbojpeg` cargo feature).
+    pub const TURBOJPEG_AVAILABLE: bool = cfg!(feature = "turbojpeg");
 }
 
 /// Decodes a JPEG or PNG held in memory into a [`BgrImage`] with the default [`JpegBackend`].
@@ -129,6 +156,7 @@ pub fn decode_bytes_with(
                 JpegBackend::Zune => {
                     decode_with_image_crate(bytes, origin, image::ImageFormat::Jpeg)
                 }
+                JpegBackend::TurboJpeg => decode_turbojpeg(bytes, origin),
             }
         } else if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
             decode_with_image_crate(bytes, origin, image::ImageFormat::Png)
@@ -280,20 +308,96 @@ fn decode_jpeg_decoder(bytes: &[u8], origin: &str) -> Result<BgrImage, DataError
             // OpenCV's CMYK -> BGR for (Adobe, inverted) CMYK JPEGs:
             // channel = k - ((255 - channel) * k >> 8).
             let px = px.get(..n * 4).ok_or_else(short)?;
-            let f = |c: u8, k: u8| {
-                let (c, k) = (u32::from(c), u32::from(k));
-                (k - (((255 - c) * k) >> 8)) as u8
-            };
-            data.extend(
-                px.chunks_exact(4)
-                    .flat_map(|p| [f(p[2], p[3]), f(p[1], p[3]), f(p[0], p[3])]),
-            );
+            data.extend(px.chunks_exact(4).flat_map(cmyk_to_bgr));
         }
     }
     let orientation = dec
         .exif_data()
         .and_then(image::metadata::Orientation::from_exif_chunk)
         .unwrap_or(image::metadata::Orientation::NoTransforms);
+    oriented(h, w, data, orientation, origin)
+}
+
+/// OpenCV's CMYK -> BGR for (Adobe, inverted) CMYK JPEGs, per channel:
+/// `channel = k - ((255 - channel) * k >> 8)`; `px` is C, M, Y, K.
+fn cmyk_to_bgr(px: &[u8]) -> [u8; 3] {
+    let f = |c: u8, k: u8| {
+        let (c, k) = (u32::from(c), u32::from(k));
+        (k - (((255 - c) * k) >> 8)) as u8
+    };
+    [f(px[2], px[3]), f(px[1], px[3]), f(px[0], px[3])]
+}
+
+/// JPEG through libjpeg-turbo (the `turbojpeg` crate), as `cv2.imread` decodes: straight to BGR
+/// (grey expanded to three channels by libjpeg-turbo, as OpenCV asks it to), CMYK / YCCK through
+/// [`cmyk_to_bgr`], then the EXIF orientation.
+#[cfg(feature = "turbojpeg")]
+fn decode_turbojpeg(bytes: &[u8], origin: &str) -> Result<BgrImage, DataError> {
+    use turbojpeg::{Colorspace, PixelFormat};
+    let mut dec =
+        turbojpeg::Decompressor::new().map_err(|e| decode_error(origin, "libjpeg-turbo", &e))?;
+    let head = dec
+        .read_header(bytes)
+        .map_err(|e| decode_error(origin, "header", &e))?;
+    let (h, w) = (head.height, head.width);
+    // The buffer is allocated from the header's size: refuse what cv2.imread refuses
+    // (CV_IO_MAX_IMAGE_PIXELS, 2^30 pixels by default) rather than try a huge allocation.
+    if w.saturating_mul(h) > 1 << 30 {
+        return Err(DataError::invalid(
+            origin,
+            format!("cannot decode image: {w}x{h} exceeds OpenCV's limit of 2^30 pixels"),
+        ));
+    }
+    let cmyk = matches!(head.colorspace, Colorspace::CMYK | Colorspace::YCCK);
+    let format = if cmyk {
+        PixelFormat::CMYK
+    } else {
+        PixelFormat::BGR
+    };
+    let pitch = w * format.size();
+    let mut image = turbojpeg::Image {
+        pixels: vec![0u8; h * pitch],
+        width: w,
+        pitch,
+        height: h,
+        format,
+    };
+    dec.decompress(bytes, image.as_deref_mut())
+        .map_err(|e| decode_error(origin, "data", &e))?;
+    let data = if cmyk {
+        image.pixels.chunks_exact(4).flat_map(cmyk_to_bgr).collect()
+    } else {
+        image.pixels
+    };
+    // libjpeg-turbo does not read EXIF; the orientation comes from jpeg-decoder's header parser
+    // (headers only, no entropy decoding).
+    let mut info = jpeg_decoder::Decoder::new(bytes);
+    let orientation = info
+        .read_info()
+        .ok()
+        .and_then(|()| info.exif_data())
+        .and_then(image::metadata::Orientation::from_exif_chunk)
+        .unwrap_or(image::metadata::Orientation::NoTransforms);
+    oriented(h, w, data, orientation, origin)
+}
+
+#[cfg(not(feature = "turbojpeg"))]
+fn decode_turbojpeg(_bytes: &[u8], origin: &str) -> Result<BgrImage, DataError> {
+    Err(DataError::invalid(
+        origin,
+        "cannot decode image: the turbojpeg JPEG decoder is not built in (build with the cargo \
+         feature `dyronet-data/turbojpeg`, which needs cmake and nasm)",
+    ))
+}
+
+/// An HWC image (any channel order) with an EXIF orientation applied.
+fn oriented(
+    h: usize,
+    w: usize,
+    data: Vec<u8>,
+    orientation: image::metadata::Orientation,
+    origin: &str,
+) -> Result<BgrImage, DataError> {
     if orientation == image::metadata::Orientation::NoTransforms {
         return BgrImage::new(h, w, data);
     }
@@ -846,6 +950,43 @@ mod tests {
         // chunk may be missing: the png crate, like libpng, stops after the last IDAT).
         for n in 0..buf.len() - 12 {
             assert!(decode_bytes(&buf[..n], "cut.png").is_err(), "cut at {n}");
+        }
+    }
+
+    /// A JPEG with an EXIF orientation of 6 ("rotate 90° clockwise to display") comes out rotated,
+    /// the same way through every JPEG backend that is built in.
+    #[test]
+    fn exif_orientation_is_applied_by_every_backend() {
+        let (w, h) = (24usize, 16usize);
+        let rgb: Vec<u8> = (0..w * h)
+            .flat_map(|i| [(i % w * 10) as u8, (i / w * 15) as u8, 128])
+            .collect();
+        let mut plain = Vec::new();
+        crate::synth::jpeg::encode_rgb(&rgb, w, h, 90, &mut plain);
+        // APP1 "Exif\0\0", little-endian TIFF, one IFD entry: Orientation (0x0112) SHORT 1 = 6.
+        let mut exif = b"Exif\0\0II*\0\x08\0\0\0\x01\0\x12\x01\x03\0\x01\0\0\0\x06\0\0\0".to_vec();
+        exif.extend_from_slice(&[0, 0, 0, 0]);
+        let mut rotated = plain[..2].to_vec();
+        rotated.extend_from_slice(&[0xFF, 0xE1]);
+        rotated.extend_from_slice(&u16::try_from(exif.len() + 2).expect("len").to_be_bytes());
+        rotated.extend_from_slice(&exif);
+        rotated.extend_from_slice(&plain[2..]);
+        let mut backends = vec![JpegBackend::JpegDecoder, JpegBackend::Zune];
+        if JpegBackend::TURBOJPEG_AVAILABLE {
+            backends.push(JpegBackend::TurboJpeg);
+        }
+        for b in backends {
+            let up = decode_bytes_with(&plain, "plain.jpg", b).expect("plain");
+            let r = decode_bytes_with(&rotated, "rotated.jpg", b).expect("rotated");
+            assert_eq!((r.height, r.width), (w, h), "{b:?}");
+            // Rotating 90° clockwise: output (y, x) is input (h - 1 - x, y).
+            for y in 0..r.height {
+                for x in 0..r.width {
+                    let o = (y * r.width + x) * 3;
+                    let i = ((h - 1 - x) * w + y) * 3;
+                    assert_eq!(r.data[o..o + 3], up.data[i..i + 3], "{b:?} at ({y}, {x})");
+                }
+            }
         }
     }
 }

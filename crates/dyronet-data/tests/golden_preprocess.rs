@@ -167,7 +167,9 @@ fn jpeg_decode_close_to_libjpeg_turbo() {
         assert_eq!(r.shape, shape(entry), "{key}: stored shape vs manifest");
         let r = r.u8().expect("uint8");
 
-        let ours = decode_bytes(&bytes, jpeg).unwrap_or_else(|e| panic!("{e}"));
+        // jpeg-decoder explicitly: with the `turbojpeg` feature the default is libjpeg-turbo.
+        let ours = decode_bytes_with(&bytes, jpeg, JpegBackend::JpegDecoder)
+            .unwrap_or_else(|e| panic!("{e}"));
         assert_eq!(
             vec![ours.height, ours.width, 3],
             shape(entry),
@@ -177,7 +179,7 @@ fn jpeg_decode_close_to_libjpeg_turbo() {
             decode_bytes_with(&bytes, jpeg, JpegBackend::Zune).unwrap_or_else(|e| panic!("{e}"));
         let zs = decode_zune_scalar(&bytes);
         for (name, data) in [
-            ("jpeg-decoder (default)", &ours.data),
+            ("jpeg-decoder", &ours.data),
             ("image/zune-jpeg", &zune.data),
             ("zune-jpeg scalar, BGR", &zs),
         ] {
@@ -216,6 +218,44 @@ fn jpeg_decode_close_to_libjpeg_turbo() {
     }
     assert!(checked > 0);
     assert!(bad.is_empty(), "{bad:#?}");
+}
+
+/// libjpeg-turbo through the `turbojpeg` crate (cargo feature `turbojpeg`): the decoder OpenCV
+/// uses, with its settings, so every value must equal `cv2.imread`'s. Without the feature the
+/// backend is a clear error.
+#[test]
+fn turbojpeg_decode_bit_exact_with_cv2() {
+    let m = manifest();
+    let refs = npz("jpeg_decode.npz");
+    let mut checked = 0;
+    for (key, _) in cases(&m, "jpeg_decode.npz") {
+        let jpeg = m["sources"][key]["jpeg"]
+            .as_str()
+            .unwrap_or_else(|| panic!("manifest.sources.{key}.jpeg missing"));
+        let bytes = std::fs::read(file(jpeg)).expect("read");
+        let got = decode_bytes_with(&bytes, jpeg, JpegBackend::TurboJpeg);
+        if !JpegBackend::TURBOJPEG_AVAILABLE {
+            let e = got.expect_err("turbojpeg without the feature");
+            assert!(
+                e.to_string().contains("turbojpeg") && e.to_string().contains(jpeg),
+                "{e}"
+            );
+            return;
+        }
+        let got = got.unwrap_or_else(|e| panic!("{e}"));
+        let r = get(&refs, "jpeg_decode.npz", key).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(vec![got.height, got.width, 3], r.shape, "{jpeg}: shape");
+        let st = stats(&got.data, r.u8().expect("uint8"));
+        assert_eq!(
+            st.max,
+            0,
+            "{jpeg}: {:.3}% exact, max abs {}",
+            100.0 * st.exact,
+            st.max
+        );
+        checked += 1;
+    }
+    assert!(checked > 0);
 }
 
 struct Stats {
@@ -327,7 +367,11 @@ fn corrupted_images_never_panic() {
             } else {
                 b.truncate(rnd(b.len()));
             }
-            for backend in [JpegBackend::JpegDecoder, JpegBackend::Zune] {
+            let mut backends = vec![JpegBackend::JpegDecoder, JpegBackend::Zune];
+            if JpegBackend::TURBOJPEG_AVAILABLE {
+                backends.push(JpegBackend::TurboJpeg);
+            }
+            for backend in backends {
                 runs += 1;
                 match decode_bytes_with(&b, name, backend) {
                     Ok(img) => assert_eq!(img.data.len(), img.height * img.width * 3),
