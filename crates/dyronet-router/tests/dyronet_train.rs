@@ -53,7 +53,7 @@ fn setup(name: &str, extra: &str) -> (PathBuf, DyronetConfig) {
     std::fs::write(dir.join("bank.toml"), bank).expect("bank");
     let text = format!(
         "bank = \"bank.toml\"\n[data]\nroot = \"world\"\ninput = [64, 96]\n\
-         [train]\nbatch_size = 2\nmax_iters_per_epoch = 2\nlora_rank = 2\nbranch_lr = 0.01\n{extra}\n\
+         [train]\nbatch_size = 2\nmax_iters_per_epoch = 2\nlora_rank = 2\nbranch_lr = 0.0001\n{extra}\n\
          [latency_s]\nsy = 0.010\nlsn = 0.020\n"
     );
     std::fs::write(dir.join("dyronet.toml"), text).expect("config");
