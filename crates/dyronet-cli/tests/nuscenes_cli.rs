@@ -75,26 +75,8 @@ fn convert_nuscenes_then_check_and_evaluate() {
     );
     // The frame rate: the mean interval of the exported CAM_FRONT frames, scene by scene.
     let frames_file = read_json(&case.join("expected/h12_cam_front_frames.json"));
-    let mut by_scene: std::collections::BTreeMap<&str, Vec<f64>> = Default::default();
-    for f in frames_file.as_array().expect("frames") {
-        by_scene
-            .entry(f["scene_name"].as_str().expect("scene_name"))
-            .or_default()
-            .push(f["sample_data_timestamp"].as_f64().expect("timestamp"));
-    }
-    let gaps: Vec<f64> = by_scene
-        .values_mut()
-        .flat_map(|t| {
-            t.sort_by(f64::total_cmp);
-            t.windows(2).map(|w| w[1] - w[0]).collect::<Vec<_>>()
-        })
-        .collect();
-    let hz = 1e6 * gaps.len() as f64 / gaps.iter().sum::<f64>();
-    let want_fps = hz.round();
-    assert!(
-        (hz - want_fps).abs() <= 0.03 * want_fps,
-        "the fixture's frames are {hz} Hz, not a whole rate"
-    );
+    let want_fps = fixtures::export_frame_rate(frames_file.as_array().expect("frames"))
+        .unwrap_or_else(|e| panic!("{e}"));
     // Boxes where the devkit crashes (a degenerate hull): the manifest's coverage counts them.
     let degenerate = m["coverage"]["crash_configs"]
         .as_u64()

@@ -52,3 +52,39 @@ fn entries(kind: &str, keep: impl Fn(&Path) -> bool, none: &str) -> Result<Vec<P
     }
     Ok(out)
 }
+
+/// The frame rate of a nuScenes fixture's exported frames (`expected/*_frames.json` entries with
+/// `scene_name` and `sample_data_timestamp` in µs): one over the mean interval within scenes,
+/// rounded to the whole rate it must be within 3 % of (nuScenes-H 12 Hz, keyframes 2 Hz). Tests
+/// compare the converter's `fps` with it, computed here from the fixture, not by the converter.
+pub fn export_frame_rate<'a>(
+    frames: impl IntoIterator<Item = &'a serde_json::Value>,
+) -> Result<f64, String> {
+    let mut by_scene: std::collections::BTreeMap<&str, Vec<f64>> = Default::default();
+    for f in frames {
+        let scene = f["scene_name"]
+            .as_str()
+            .ok_or("a frame without scene_name")?;
+        let t = f["sample_data_timestamp"]
+            .as_f64()
+            .ok_or("a frame without sample_data_timestamp")?;
+        by_scene.entry(scene).or_default().push(t);
+    }
+    let gaps: Vec<f64> = by_scene
+        .values_mut()
+        .flat_map(|t| {
+            t.sort_by(f64::total_cmp);
+            t.windows(2).map(|w| w[1] - w[0]).collect::<Vec<_>>()
+        })
+        .collect();
+    if gaps.is_empty() {
+        return Err("no scene has two frames".into());
+    }
+    let hz = 1e6 * gaps.len() as f64 / gaps.iter().sum::<f64>();
+    let whole = hz.round();
+    if whole > 0.0 && (hz - whole).abs() <= 0.03 * whole {
+        Ok(whole)
+    } else {
+        Err(format!("the frames are {hz} Hz, not a whole rate"))
+    }
+}

@@ -19,30 +19,8 @@ use serde_json::Value;
 
 const TOL: f64 = 1e-6;
 
-/// The frame rate of exported frames (`scene_name`, `sample_data_timestamp` in µs): one over the
-/// mean interval within scenes, which must be a whole rate to 3 % (nuScenes-H 12 Hz, keyframes
-/// 2 Hz).
 fn whole_rate<'a>(frames: impl Iterator<Item = &'a Value>) -> f64 {
-    let mut by_scene: std::collections::BTreeMap<String, Vec<f64>> = Default::default();
-    for f in frames {
-        by_scene
-            .entry(f["scene_name"].as_str().expect("scene_name").to_string())
-            .or_default()
-            .push(f["sample_data_timestamp"].as_f64().expect("timestamp"));
-    }
-    let gaps: Vec<f64> = by_scene
-        .values_mut()
-        .flat_map(|t| {
-            t.sort_by(f64::total_cmp);
-            t.windows(2).map(|w| w[1] - w[0]).collect::<Vec<_>>()
-        })
-        .collect();
-    let hz = 1e6 * gaps.len() as f64 / gaps.iter().sum::<f64>();
-    assert!(
-        (hz - hz.round()).abs() <= 0.03 * hz.round(),
-        "frames at {hz} Hz: not a whole rate"
-    );
-    hz.round()
+    fixtures::export_frame_rate(frames).unwrap_or_else(|e| panic!("{e}"))
 }
 
 fn cases() -> Vec<PathBuf> {
