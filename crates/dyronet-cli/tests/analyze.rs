@@ -1,47 +1,18 @@
 //! `dyronet analyze frame-diff` and `dyronet analyze factors` on a tiny synthetic world.
 
+mod common;
+use common::*;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use dyronet_data::argoverse::Layout;
 use dyronet_data::preprocess::decode_file;
 use dyronet_data::CocoGt;
 use serde_json::{json, Value};
 
-fn dyronet(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dyronet"))
-        .args(args)
-        .env("COLUMNS", "100")
-        .output()
-        .expect("run dyronet")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn ok(args: &[&str]) -> Output {
-    let o = dyronet(args);
-    assert!(o.status.success(), "dyronet {args:?}:\n{}", stderr(&o));
-    o
-}
-
 fn fails(args: &[&str]) -> String {
     let o = dyronet(args);
     assert!(!o.status.success(), "dyronet {args:?} should fail");
     stderr(&o)
-}
-
-fn read_json(p: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf8")
 }
 
 /// A world of 3 val sequences (plus one train) x 8 frames at 64x96.

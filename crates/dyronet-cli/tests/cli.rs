@@ -1,27 +1,12 @@
 //! End-to-end tests of the `dyronet` binary: the demo, the three eval commands on fixtures, and
 //! every kind of bad input the evaluation issue names.
 
+mod common;
+use common::*;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use dyronet_data::fixtures;
 use serde_json::Value;
-
-fn dyronet(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dyronet"))
-        .args(args)
-        .env("COLUMNS", "100")
-        .output()
-        .expect("run dyronet")
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
 
 fn tmpdir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("dyronet-cli-test-{}-{name}", std::process::id()));
@@ -33,10 +18,6 @@ fn write(dir: &Path, name: &str, text: &str) -> String {
     let p = dir.join(name);
     std::fs::write(&p, text).expect("write");
     p.display().to_string()
-}
-
-fn read_json(p: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
 }
 
 /// A fixture's number as a command-line argument or as the CLI prints an f64 (`{}`: the shortest

@@ -1,37 +1,18 @@
 //! `dyronet data convert-nuscenes` on the nuScenes-H fixture, then `data check`, `eval coco` and
 //! `eval stream` (which takes the frame rate from the converted file) on its output.
 
+mod common;
+use common::*;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
 
 use dyronet_data::fixtures;
 use serde_json::{json, Value};
-
-fn dyronet(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dyronet"))
-        .args(args)
-        .env("COLUMNS", "100")
-        .output()
-        .expect("run dyronet")
-}
-
-fn stdout(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stdout).into_owned()
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
 
 fn tmpdir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("dyronet-cli-nusc-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).expect("tmp");
     d
-}
-
-fn read_json(p: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
 }
 
 fn p(p: &Path) -> &str {

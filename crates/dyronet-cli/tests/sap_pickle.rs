@@ -1,6 +1,8 @@
 //! sAP-toolkit interop: `eval stream --results DIR` reads a directory of `<seq>.pkl` files (as
 //! mtli/sAP's streaming runs write them), and `stream simulate|run --out-sap DIR` writes one.
 
+mod common;
+use common::*;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -16,29 +18,11 @@ fn dyronet(args: &[&str]) -> Output {
         .expect("run dyronet")
 }
 
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn ok(args: &[&str]) -> Output {
-    let o = dyronet(args);
-    assert!(o.status.success(), "dyronet {args:?}:\n{}", stderr(&o));
-    o
-}
-
 fn tmpdir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("dyronet-sap-test-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).expect("tmp");
     d
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf8")
-}
-
-fn read_json(p: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
 }
 
 /// `eval stream` of `results` (a file or a directory) at the annotation's fps and `eta`, as JSON.

@@ -1,43 +1,19 @@
 //! `dyronet bench latency`, `dyronet stream run` (simulated and real-time clocks) and the
 //! streaming demo, on a tiny synthetic world and a bank of two fixture nano models.
 
+mod common;
+use common::*;
 use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::process::Command;
 
 use dyronet_data::fixtures;
 use dyronet_geom::matching::{compare, Detection, Rules};
 use serde_json::Value;
 
-fn dyronet(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_dyronet"))
-        .args(args)
-        .env("COLUMNS", "100")
-        .output()
-        .expect("run dyronet")
-}
-
-fn stderr(o: &Output) -> String {
-    String::from_utf8_lossy(&o.stderr).into_owned()
-}
-
-fn ok(args: &[&str]) -> Output {
-    let o = dyronet(args);
-    assert!(o.status.success(), "dyronet {args:?}:\n{}", stderr(&o));
-    o
-}
-
 fn tmpdir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("dyronet-run-test-{}-{name}", std::process::id()));
     std::fs::create_dir_all(&d).expect("tmp");
     d
-}
-
-fn read_json(p: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
-}
-
-fn s(p: &Path) -> &str {
-    p.to_str().expect("utf8")
 }
 
 /// A world of `seqs` val sequences (plus one train) × `frames` at 64×96, and a bank of two

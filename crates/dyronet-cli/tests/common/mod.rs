@@ -1,0 +1,39 @@
+//! Helpers the CLI test binaries share: run the binary, read its output and JSON files.
+#![allow(dead_code)] // each test binary uses its own subset
+
+use std::path::Path;
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+/// Run `dyronet ARGS` (help wrapped at 100 columns, as the snapshots are).
+pub fn dyronet(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_dyronet"))
+        .args(args)
+        .env("COLUMNS", "100")
+        .output()
+        .expect("run dyronet")
+}
+
+pub fn stdout(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stdout).into_owned()
+}
+
+pub fn stderr(o: &Output) -> String {
+    String::from_utf8_lossy(&o.stderr).into_owned()
+}
+
+/// Run `dyronet ARGS` and require success (stderr in the message otherwise).
+pub fn ok(args: &[&str]) -> Output {
+    let o = dyronet(args);
+    assert!(o.status.success(), "dyronet {args:?}:\n{}", stderr(&o));
+    o
+}
+
+pub fn read_json(p: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(p).expect("read")).expect("json")
+}
+
+pub fn s(p: &Path) -> &str {
+    p.to_str().expect("utf8 path")
+}
