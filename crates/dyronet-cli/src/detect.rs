@@ -279,6 +279,7 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
         Engine::Bank { disp, .. } => disp.bank.num_classes(),
     };
     // Sequences of (image id, path), and the category id of each class index.
+    let mut names_from_gt: Vec<String> = Vec::new();
     let (sequences, cat_ids): (Vec<Vec<(i64, PathBuf)>>, Vec<i64>) =
         match (&a.frames, &a.annotations, &a.root) {
             (Some(dir), _, _) => {
@@ -307,11 +308,29 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
                 )
             }
             (None, Some(ann), Some(root)) => {
-                let f = crate::live::Frames::of(&CocoGt::read(ann)?, ann, root)?;
+                let gt = CocoGt::read(ann)?;
+                let f = crate::live::Frames::of(&gt, ann, root)?;
+                for &id in &f.cat_ids {
+                    if let Some(c) = gt.categories.iter().find(|c| c.id == id) {
+                        names_from_gt.push(c.name.clone());
+                    }
+                }
                 (f.seqs, f.cat_ids)
             }
             _ => anyhow::bail!("give --frames DIR, or --annotations ANN.json with --root ROOT"),
         };
+    // Class names on the drawn frames: the annotation file's categories, else Argoverse-HD's
+    // eight classes for an 8-class model, else the class index.
+    let class_names: Vec<String> = if names_from_gt.len() == num_classes as usize {
+        names_from_gt
+    } else if num_classes as usize == dyronet_data::argoverse::CLASSES.len() {
+        dyronet_data::argoverse::CLASSES
+            .iter()
+            .map(|c| c.to_string())
+            .collect()
+    } else {
+        (0..num_classes).map(|c| c.to_string()).collect()
+    };
     let total: usize = sequences.iter().map(Vec::len).sum();
     let mut out: Vec<Detection> = Vec::new();
     let bar = crate::progress::bar(total as u64, "detect", "frames");
@@ -324,7 +343,7 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
             let pred: Vec<f32> = Vec::<f32>::try_from(decoded.flatten(0, -1))?;
             let dets = postprocess(&pred, num_classes as usize, a.conf, a.nms, false);
             if let Some(dir) = &a.draw {
-                draw(dir, *image_id, &img, &dets, r, a.draw_conf)?;
+                draw(dir, *image_id, &img, &dets, r, a.draw_conf, &class_names)?;
             }
             for d in dets {
                 let (x1, y1) = (d.bbox.x1 / r, d.bbox.y1 / r);
@@ -373,7 +392,8 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Write `img` with the boxes of `dets` (input pixels, divided by `r`) as `<dir>/<image_id>.jpg`.
+/// Write `img` with the boxes of `dets` (input pixels, divided by `r`) as `<dir>/<image_id>.jpg`,
+/// each labelled with its class name and score.
 fn draw(
     dir: &Path,
     image_id: i64,
@@ -381,6 +401,7 @@ fn draw(
     dets: &[dyronet_detectors::postprocess::Det],
     r: f64,
     min_score: f32,
+    class_names: &[String],
 ) -> anyhow::Result<()> {
     use dyronet_data::synth::{font, jpeg, preview::CLASS_COLOURS, raster::Canvas};
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
@@ -402,7 +423,13 @@ fn draw(
             &mut cv,
             x0.max(0) as usize,
             (y0 - 10).max(0) as usize,
-            &format!("{} {:.2}", d.class, d.score()),
+            &format!(
+                "{} {:.2}",
+                class_names
+                    .get(d.class)
+                    .map_or_else(|| d.class.to_string(), String::clone),
+                d.score()
+            ),
             1,
             c,
         );
