@@ -638,6 +638,33 @@ fn compare_assignment(ev: Option<&Evidence>, ours: &Assign, theirs: &Assign) -> 
 }
 
 /// Anchors of candidates where our outcome is outside the evidence (must be none).
+/// The `near_ties` check of one SimOTA call: passes when our own assignment lies inside the
+/// evidence; the note lists the open decisions (and, given, how many differences were accepted).
+fn near_tie_report(ev: &Evidence, ours: &Assign, accepted: Option<usize>) -> (bool, String) {
+    let bad = self_check(ev, ours);
+    let (ks, open) = ev.open_decisions();
+    let mut note = format!(
+        "{ks} of {} GTs with k undetermined, {} of {} candidates with more than one possible \
+         outcome within tolerance",
+        ev.num_gt(),
+        open.len(),
+        ev.cand.len()
+    );
+    if !open.is_empty() {
+        note += &format!(": {}", open.join("; "));
+    }
+    if let Some(n) = accepted {
+        note += &format!("; {n} difference(s) accepted");
+    }
+    if !bad.is_empty() {
+        note += &format!(
+            "; our own assignment outside the evidence: {}",
+            bad.join("; ")
+        );
+    }
+    (bad.is_empty(), note)
+}
+
 fn self_check(ev: &Evidence, ours: &Assign) -> Vec<String> {
     let mut bad: Vec<String> = ours
         .keys()
@@ -1213,34 +1240,8 @@ impl Checker<'_> {
             self.values(&format!("{p}.gt_matched_classes"), tag, &cls, 0.0, 0.0)?;
             self.values(&format!("{p}.pred_ious"), tag, &ious, iou_abs, iou_rel)?;
             if let Some(ev) = ev {
-                let bad = self_check(ev, &ours);
-                let (ks, open) = ev.open_decisions();
-                let note =
-                    format!(
-                    "{ks} of {} GTs with k undetermined, {} of {} candidates with more than one \
-                     possible outcome within tolerance{}; {accepted} difference(s) accepted{}",
-                    ev.num_gt(),
-                    open.len(),
-                    ev.cand.len(),
-                    if open.is_empty() {
-                        String::new()
-                    } else {
-                        format!(": {}", open.join("; "))
-                    },
-                    if bad.is_empty() {
-                        String::new()
-                    } else {
-                        format!("; our own assignment outside the evidence: {}", bad.join("; "))
-                    }
-                );
-                self.push(
-                    &format!("{p}.near_ties"),
-                    tag,
-                    0.0,
-                    0.0,
-                    bad.is_empty(),
-                    Some(note),
-                );
+                let (ok, note) = near_tie_report(ev, &ours, Some(accepted));
+                self.push(&format!("{p}.near_ties"), tag, 0.0, 0.0, ok, Some(note));
             }
             run.ours.push(ours);
             run.theirs.push(theirs);
@@ -1655,36 +1656,9 @@ pub fn verify_loss(dir: &Path, m: &Value, weights: &str) -> Result<LossCheck, Ve
                 }
                 for (j, e) in ev.iter().enumerate() {
                     if let Some(e) = e {
-                        let bad = self_check(e, &ours[j]);
-                        let (ks, open) = e.open_decisions();
-                        let note = format!(
-                            "{ks} of {} GTs with k undetermined, {} of {} candidates with more \
-                             than one possible outcome within tolerance{}{}",
-                            e.num_gt(),
-                            open.len(),
-                            e.cand.len(),
-                            if open.is_empty() {
-                                String::new()
-                            } else {
-                                format!(": {}", open.join("; "))
-                            },
-                            if bad.is_empty() {
-                                String::new()
-                            } else {
-                                format!(
-                                    "; our own assignment outside the evidence: {}",
-                                    bad.join("; ")
-                                )
-                            }
-                        );
-                        ck.push(
-                            &format!("loss.simota.call{j}.near_ties"),
-                            tag,
-                            0.0,
-                            0.0,
-                            bad.is_empty(),
-                            Some(note),
-                        );
+                        let (ok, note) = near_tie_report(e, &ours[j], None);
+                        let key = format!("loss.simota.call{j}.near_ties");
+                        ck.push(&key, tag, 0.0, 0.0, ok, Some(note));
                     }
                 }
                 (gts, ours, alts)
