@@ -15,9 +15,10 @@ fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
 }
 
-fn synth(out: &Path, extra: &[&str]) -> Output {
-    let mut args = vec![
-        "data",
+/// `dyronet PREFIX synth --out OUT ... EXTRA` (PREFIX is `data` with or without `--quiet`).
+fn synth(prefix: &[&str], out: &Path, extra: &[&str]) -> Output {
+    let mut args = prefix.to_vec();
+    args.extend([
         "synth",
         "--out",
         out.to_str().expect("utf8"),
@@ -28,7 +29,7 @@ fn synth(out: &Path, extra: &[&str]) -> Output {
         "--size",
         "48x64",
         "--json",
-    ];
+    ]);
     args.extend_from_slice(extra);
     let o = dyronet(&args);
     assert!(o.status.success(), "{}", text(&o.stderr));
@@ -49,7 +50,7 @@ fn plain_progress_lines_when_not_a_terminal_and_none_with_quiet() {
     let dir = std::env::temp_dir().join(format!("dyronet-progress-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
 
-    let loud = synth(&dir.join("a"), &[]);
+    let loud = synth(&["data"], &dir.join("a"), &[]);
     let err = text(&loud.stderr);
     // No terminal: no bar drawing (carriage returns, escape sequences), plain lines instead.
     assert!(!err.contains('\r') && !err.contains('\x1b'), "{err:?}");
@@ -69,22 +70,7 @@ fn plain_progress_lines_when_not_a_terminal_and_none_with_quiet() {
 
     // --quiet anywhere (a global flag): no progress; the same stdout.
     for (i, q) in [["--quiet", "data"], ["data", "-q"]].iter().enumerate() {
-        let out = dir.join(format!("q{i}"));
-        let mut args: Vec<&str> = q.to_vec();
-        args.extend([
-            "synth",
-            "--out",
-            out.to_str().expect("utf8"),
-            "--sequences",
-            "2",
-            "--frames",
-            "6",
-            "--size",
-            "48x64",
-            "--json",
-        ]);
-        let o = dyronet(&args);
-        assert!(o.status.success(), "{}", text(&o.stderr));
+        let o = synth(q, &dir.join(format!("q{i}")), &[]);
         assert!(!text(&o.stderr).contains("synth: "), "{}", text(&o.stderr));
         assert_eq!(stable_stdout(&o), stable_stdout(&loud));
     }
@@ -95,7 +81,7 @@ fn plain_progress_lines_when_not_a_terminal_and_none_with_quiet() {
 fn data_check_prints_plain_progress_and_stdout_is_unchanged_by_quiet() {
     let dir = std::env::temp_dir().join(format!("dyronet-progress-check-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
-    synth(&dir, &["--quiet"]);
+    synth(&["data"], &dir, &["--quiet"]);
     let root = dir.to_str().expect("utf8");
     let loud = dyronet(&[
         "data", "check", "--root", root, "--split", "val", "--decode",

@@ -3,28 +3,15 @@
 //! independently of the writer: TFRecord framing with both CRC32Cs checked (a bitwise CRC, not
 //! the `crc32c` crate the writer uses), then the `Event` / `Summary` protobuf decoded by hand.
 
+mod common;
+use common::{command as dyronet, run_ok as ok};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
-use std::process::Command;
-
-fn dyronet() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_dyronet"))
-}
 
 fn tmp(name: &str) -> PathBuf {
     let p = std::env::temp_dir().join(format!("dyronet-logs-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&p);
     p
-}
-
-fn ok(cmd: &mut Command) {
-    let out = cmd.output().expect("run dyronet");
-    assert!(
-        out.status.success(),
-        "{:?} failed:\n{}",
-        cmd,
-        String::from_utf8_lossy(&out.stderr)
-    );
 }
 
 /// CRC-32C (Castagnoli, reflected polynomial 0x82f63b78), one bit at a time.

@@ -2,28 +2,16 @@
 //! reproduces the uninterrupted run exactly (every logged loss, every evaluation, the final
 //! weights), on a tiny synthetic world and a nano model.
 
+mod common;
+use common::{command as dyronet, run_ok as ok};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Stdio;
 use std::time::{Duration, Instant};
-
-fn dyronet() -> Command {
-    Command::new(env!("CARGO_BIN_EXE_dyronet"))
-}
 
 fn tmp(name: &str) -> PathBuf {
     let p = std::env::temp_dir().join(format!("dyronet-resume-{}-{name}", std::process::id()));
     let _ = std::fs::remove_dir_all(&p);
     p
-}
-
-fn ok(cmd: &mut Command) {
-    let out = cmd.output().expect("run dyronet");
-    assert!(
-        out.status.success(),
-        "{:?} failed:\n{}",
-        cmd,
-        String::from_utf8_lossy(&out.stderr)
-    );
 }
 
 /// The deterministic part of metrics.jsonl: every line without its timing fields.

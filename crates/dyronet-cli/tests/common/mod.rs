@@ -15,6 +15,22 @@ pub fn dyronet(args: &[&str]) -> Output {
         .expect("run dyronet")
 }
 
+/// `dyronet` as a command to add arguments and environment to.
+pub fn command() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_dyronet"))
+}
+
+/// Run `cmd` and require success (stderr in the message otherwise).
+pub fn run_ok(cmd: &mut Command) {
+    let out = cmd.output().expect("run dyronet");
+    assert!(
+        out.status.success(),
+        "{:?} failed:\n{}",
+        cmd,
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
 pub fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
