@@ -43,6 +43,38 @@ fn eval_stream(ann: &Path, results: &Path, eta: &str, out: &Path) -> Value {
     read_json(out)
 }
 
+/// `eval stream` of a run's results.json and of its `--out-sap` directory agree on every score
+/// (and on `extra` keys), in `precision` box arithmetic, with detections paired.
+#[allow(clippy::too_many_arguments)]
+fn same_scores(
+    ann: &Path,
+    json: &Path,
+    pkl: &Path,
+    eta: &str,
+    dir: &Path,
+    precision: &str,
+    extra: &[&str],
+    what: &str,
+) {
+    let a = eval_stream(ann, json, eta, &dir.join("a.json"));
+    let b = eval_stream(ann, pkl, eta, &dir.join("b.json"));
+    let keys = [
+        "stats",
+        "assoc",
+        "per_category",
+        "num_paired_detections",
+        "box_precision",
+    ];
+    for key in keys.iter().chain(extra) {
+        assert_eq!(a[key], b[key], "{what}: {key}");
+    }
+    assert_eq!(b["box_precision"], precision, "{what}");
+    assert!(
+        b["num_paired_detections"].as_u64().is_some_and(|n| n > 0),
+        "{what}: {b}"
+    );
+}
+
 fn case() -> PathBuf {
     fixtures::root().join("streaming_sap/case_3seq_30fps")
 }
@@ -111,22 +143,8 @@ fn simulate_writes_a_directory_that_scores_as_its_json() {
         for seq in &seqs {
             assert!(pkl.join(format!("{seq}.pkl")).is_file(), "{seq}.pkl");
         }
-        let a = eval_stream(&ann, &json, eta, &dir.join("a.json"));
-        let b = eval_stream(&ann, &pkl, eta, &dir.join("b.json"));
-        for key in [
-            "stats",
-            "assoc",
-            "per_category",
-            "num_paired_detections",
-            "box_precision",
-        ] {
-            assert_eq!(a[key], b[key], "runtime {runtime}, eta {eta}: {key}");
-        }
-        assert_eq!(b["box_precision"], "f64");
-        assert!(
-            b["num_paired_detections"].as_u64().is_some_and(|n| n > 0),
-            "{b}"
-        );
+        let what = format!("runtime {runtime}, eta {eta}");
+        same_scores(&ann, &json, &pkl, eta, &dir, "f64", &[], &what);
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
@@ -183,22 +201,15 @@ fn stream_run_writes_a_directory_that_scores_as_its_json() {
     ]);
     assert!(stderr(&o).contains("float32 boxes"), "{}", stderr(&o));
     let ann = root.join("Argoverse-HD/annotations/val.json");
-    let a = eval_stream(&ann, &json, "0", &dir.join("a.json"));
-    let b = eval_stream(&ann, &pkl, "0", &dir.join("b.json"));
-    for key in [
-        "stats",
-        "assoc",
-        "per_category",
-        "num_paired_detections",
-        "box_precision",
-        "frames",
-    ] {
-        assert_eq!(a[key], b[key], "{key}");
-    }
-    assert_eq!(b["box_precision"], "f32");
-    assert!(
-        b["num_paired_detections"].as_u64().is_some_and(|n| n > 0),
-        "{b}"
+    same_scores(
+        &ann,
+        &json,
+        &pkl,
+        "0",
+        &dir,
+        "f32",
+        &["frames"],
+        "stream run",
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
