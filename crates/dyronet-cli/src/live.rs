@@ -381,7 +381,7 @@ pub fn strategy<'b>(
         let seed = s.parse::<u32>().with_context(|| {
             format!("--strategy {spec}: the seed must be an integer in 0..2^32")
         })?;
-        return Ok(Box::new(RandomPolicy::new(seed)));
+        return Ok(Box::new(RandomPolicy::new(u64::from(seed))));
     }
     let rule = match spec {
         "mean-diff" => {

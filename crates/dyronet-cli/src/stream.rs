@@ -9,8 +9,8 @@ use dyronet_data::CocoGt;
 use dyronet_eval::stream::StreamOptions;
 use dyronet_stream::runtime::samples_from_file;
 use dyronet_stream::{
-    simulate, Branch, DetectionCache, FixedPolicy, NoFeatures, Policy, RandomPolicy, RuntimeModel,
-    Schedule, SimOptions, TablePolicy,
+    simulate, Branch, BranchRef, DetectionCache, FixedPolicy, NoFeatures, Policy, RandomPolicy,
+    RuntimeModel, Schedule, SimOptions, StrategyKind, StrategySpec, TablePolicy,
 };
 use serde_json::{json, Value};
 
@@ -88,8 +88,9 @@ pub struct SimulateArgs {
     /// across sequences), instead of drawing from them; running out is an error.
     #[arg(long)]
     pub replay_runtimes: bool,
-    /// Branch selection per candidate frame: fixed:NAME, random[:SEED] (uniform, numpy-compatible
-    /// seeded draws; default seed 0) or table:FILE.json (a per-frame oracle or cached router
+    /// Branch selection per candidate frame: fixed:K (index or name), random[:SEED] (uniform per
+    /// frame, keyed by sequence, frame and seed as in every command; default seed 0) or
+    /// table:FILE.json (a per-frame oracle or cached router
     /// decisions: {"<image_id>": "NAME", ..., "default": "NAME"}). Default: fixed on the first
     /// branch.
     #[arg(long, value_name = "STRATEGY")]
@@ -171,57 +172,52 @@ fn runtime_model(
 }
 
 fn build_policy(spec: Option<&str>, names: &[String]) -> anyhow::Result<Box<dyn Policy>> {
-    let index = |n: &str| {
-        names.iter().position(|b| b == n).with_context(|| {
-            format!(
-                "--strategy: no branch \"{n}\" (branches: {})",
-                names.join(", ")
-            )
-        })
-    };
     let Some(spec) = spec else {
         return Ok(Box::new(FixedPolicy(0)));
     };
-    if let Some(n) = spec.strip_prefix("fixed:") {
-        return Ok(Box::new(FixedPolicy(index(n)?)));
-    }
-    if spec == "random" {
-        return Ok(Box::new(RandomPolicy::new(0)));
-    }
-    if let Some(s) = spec.strip_prefix("random:") {
-        let seed = s.parse::<u32>().with_context(|| {
-            format!("--strategy {spec}: the seed must be an integer in 0..2^32")
-        })?;
-        return Ok(Box::new(RandomPolicy::new(seed)));
-    }
-    if let Some(f) = spec.strip_prefix("table:") {
-        let v: Value = dyronet_data::json::read(Path::new(f))?;
-        let m = v
-            .as_object()
-            .with_context(|| format!("{f}: expected an object {{\"<image_id>\": \"NAME\"}}"))?;
-        let mut table = HashMap::new();
-        let mut fallback = None;
-        for (k, b) in m {
-            let b = b
-                .as_str()
-                .with_context(|| format!("{f}: \"{k}\": the value must be a branch name"))?;
-            let bi = index(b).with_context(|| format!("{f}: \"{k}\""))?;
-            if k == "default" {
-                fallback = Some(bi);
-            } else {
-                let id = k
-                    .parse::<i64>()
-                    .with_context(|| format!("{f}: key \"{k}\" is not an image id"))?;
-                table.insert(id, bi);
-            }
+    let spec = StrategySpec::parse(spec)?;
+    spec.check_supported(
+        &[StrategyKind::Fixed, StrategyKind::Random, StrategyKind::Table],
+        "`stream simulate` (cached detections: no frames to route on)",
+    )?;
+    Ok(match spec {
+        StrategySpec::Fixed(b) => Box::new(FixedPolicy(b.resolve(names)?)),
+        StrategySpec::Random { seed } => Box::new(RandomPolicy::new(seed)),
+        StrategySpec::Table(f) => Box::new(table_policy(&f, names)?),
+        other => bail!("internal: strategy {other} passed the check for `stream simulate`"),
+    })
+}
+
+/// `table:FILE.json`: `{"<image_id>": "NAME", ..., "default": "NAME"}`.
+fn table_policy(f: &Path, names: &[String]) -> anyhow::Result<TablePolicy> {
+    let fd = f.display();
+    let v: Value = dyronet_data::json::read(f)?;
+    let m = v
+        .as_object()
+        .with_context(|| format!("{fd}: expected an object {{\"<image_id>\": \"NAME\"}}"))?;
+    let mut table = HashMap::new();
+    let mut fallback = None;
+    for (k, b) in m {
+        let b = b
+            .as_str()
+            .with_context(|| format!("{fd}: \"{k}\": the value must be a branch name"))?;
+        let bi = BranchRef::Name(b.to_string())
+            .resolve(names)
+            .with_context(|| format!("{fd}: \"{k}\""))?;
+        if k == "default" {
+            fallback = Some(bi);
+        } else {
+            let id = k
+                .parse::<i64>()
+                .with_context(|| format!("{fd}: key \"{k}\" is not an image id"))?;
+            table.insert(id, bi);
         }
-        return Ok(Box::new(TablePolicy {
-            name: format!("table:{f}"),
-            table,
-            fallback,
-        }));
     }
-    bail!("--strategy \"{spec}\": expected fixed:NAME, random, random:SEED or table:FILE.json")
+    Ok(TablePolicy {
+        name: format!("table:{fd}"),
+        table,
+        fallback,
+    })
 }
 
 fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {

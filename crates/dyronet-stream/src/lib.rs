@@ -7,7 +7,10 @@
 //! * [`schedule`]: the toolkit's scheduling regimes ([`Schedule`]): latest available frame with
 //!   busy skipping, det-stride, the dynamic "shrinking-tail" rule, infinite GPUs.
 //! * [`policy`]: the [`Policy`] trait that picks a branch per frame, with fixed, seeded random,
-//!   table (oracle) and callback policies.
+//!   table (oracle) and callback policies; [`strategy`]: the one strategy grammar
+//!   ([`StrategySpec`]) and the frame-keyed random choice every command shares.
+//! * [`profile`]: the typed, versioned latency profile ([`LatencyProfile`]) that
+//!   `dyronet bench latency` writes and the simulated clock charges.
 //! * [`sim`]: simulation from cached per-frame detections of every branch ([`simulate`]),
 //!   producing the streaming results file (`dyronet_data::StreamResults`) that the sAP evaluator
 //!   reads, plus a per-frame trace; and [`sim::run_realtime`], the real-time loop over any clock.
@@ -17,10 +20,12 @@
 pub mod cache;
 pub mod clock;
 pub mod policy;
+pub mod profile;
 pub mod rng;
 pub mod runtime;
 pub mod schedule;
 pub mod sim;
+pub mod strategy;
 
 pub use cache::DetectionCache;
 pub use clock::{Clock, SimClock, WallClock};
@@ -28,8 +33,10 @@ pub use policy::{
     FixedPolicy, FnPolicy, FrameContext, FrameFeatures, NoFeatures, Policy, RandomPolicy,
     TablePolicy,
 };
+pub use profile::{BranchLatency, Decision, ForwardMode, LatencyProfile, Timing};
 pub use runtime::{RuntimeModel, RuntimeSampler, RuntimeSource};
 pub use schedule::Schedule;
+pub use strategy::{random_branch, BranchRef, StrategyKind, StrategySpec, STRATEGY_FORMS};
 pub use sim::{
     run_realtime, simulate, simulate_with, Branch, Outcome, OutputSource, RealtimeOptions,
     SequenceTrace, SimOptions, Simulation, Step, Timed,

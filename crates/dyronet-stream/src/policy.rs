@@ -7,7 +7,6 @@
 
 use std::collections::{BTreeMap, HashMap};
 
-use crate::rng::NumpyRandomState;
 use crate::StreamError;
 
 /// What a policy knows about a candidate frame.
@@ -81,26 +80,23 @@ impl Policy for FixedPolicy {
     }
 }
 
-/// A uniformly random branch per candidate frame, from a numpy-compatible seeded generator
-/// (`np.random.RandomState(seed).randint(0, n_branches)` per call), so a run is reproducible.
-#[derive(Debug, Clone)]
+/// A uniformly random branch per frame ([`crate::strategy::random_branch`]): keyed by (seed,
+/// sequence index, frame index), so the same seed picks the same branch for the same frame in
+/// every command and whichever frames the schedule skips.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct RandomPolicy {
-    seed: u32,
-    rng: NumpyRandomState,
+    seed: u64,
 }
 
 impl RandomPolicy {
-    pub fn new(seed: u32) -> Self {
-        Self {
-            seed,
-            rng: NumpyRandomState::new(seed),
-        }
+    pub fn new(seed: u64) -> Self {
+        Self { seed }
     }
 }
 
 impl Policy for RandomPolicy {
     fn name(&self) -> String {
-        format!("random(seed {})", self.seed)
+        format!("random:{}", self.seed)
     }
     fn choose(&mut self, ctx: &FrameContext<'_>) -> Result<usize, StreamError> {
         if ctx.branches.is_empty() {
@@ -109,7 +105,12 @@ impl Policy for RandomPolicy {
                 message: "no branches to choose from".into(),
             });
         }
-        Ok(self.rng.randint(ctx.branches.len()))
+        Ok(crate::strategy::random_branch(
+            self.seed,
+            ctx.sequence_index,
+            ctx.frame,
+            ctx.branches.len(),
+        ))
     }
 }
 
@@ -198,19 +199,21 @@ mod tests {
     }
 
     #[test]
-    fn random_is_seeded_and_covers_every_branch() {
+    fn random_is_keyed_by_the_frame_not_the_call() {
         let b: Vec<String> = ["a", "b", "c"].iter().map(|s| s.to_string()).collect();
-        let draw = |seed| {
-            let mut p = RandomPolicy::new(seed);
-            (0..300)
-                .map(|_| p.choose(&ctx(&b, 0)).expect("choose"))
-                .collect::<Vec<_>>()
+        let at = |frame: usize| FrameContext {
+            frame,
+            ..ctx(&b, 0)
         };
-        let a = draw(7);
-        assert_eq!(a, draw(7));
-        assert_ne!(a, draw(8));
+        let mut p = RandomPolicy::new(7);
+        let every: Vec<usize> = (0..300).map(|f| p.choose(&at(f)).expect("choose")).collect();
+        // Asking only for every third frame (a schedule that skips) gives the same branches.
+        let mut q = RandomPolicy::new(7);
+        for f in (0..300).step_by(3) {
+            assert_eq!(q.choose(&at(f)).expect("choose"), every[f], "frame {f}");
+        }
         for k in 0..3 {
-            let n = a.iter().filter(|&&x| x == k).count();
+            let n = every.iter().filter(|&&x| x == k).count();
             assert!((60..140).contains(&n), "branch {k} chosen {n} / 300 times");
         }
     }

@@ -206,7 +206,8 @@ impl RuntimeSampler {
 ///
 /// * a list of seconds: `[0.031, 0.029, ...]`;
 /// * an object with `samples_s` (or `samples`): `{"samples_s": [...], ...}`;
-/// * a latency profile with one entry per branch: `{"branches": {"<branch>": <either above>}}`;
+/// * a latency profile ([`crate::profile::LatencyProfile`], `dyronet bench latency`): the
+///   branch's forward samples plus its median decode/NMS;
 /// * a streaming results file (`{"<seq>": {"timestamps": ..., "runtime": [...]}}`): the measured
 ///   `runtime` lists of all sequences, in sequence-name order.
 pub fn samples_from_json(
@@ -230,17 +231,9 @@ pub fn samples_from_json(
     match value {
         Value::Array(_) => numbers(value, "the runtime list"),
         Value::Object(m) => {
-            if let Some(b) = m.get("branches") {
-                let bm = b
-                    .as_object()
-                    .ok_or_else(|| bad("\"branches\" must map branch names to samples".into()))?;
-                let entry = bm.get(branch).ok_or_else(|| {
-                    bad(format!(
-                        "no branch \"{branch}\" in \"branches\" (it has: {})",
-                        bm.keys().cloned().collect::<Vec<_>>().join(", ")
-                    ))
-                })?;
-                return samples_from_json(entry, branch, &format!("{origin}: branches.{branch}"));
+            if m.contains_key("format") || m.contains_key("branches") {
+                let p = crate::profile::LatencyProfile::from_json(&value.to_string(), origin)?;
+                return p.branch_samples(branch, None).map_err(|e| bad(e.to_string()));
             }
             for key in ["samples_s", "samples"] {
                 if let Some(v) = m.get(key) {
@@ -262,7 +255,7 @@ pub fn samples_from_json(
                 return Ok(out);
             }
             Err(bad(
-                "expected a list of seconds, {\"samples_s\": [...]}, {\"branches\": {NAME: ...}} or a streaming results file"
+                "expected a list of seconds, {\"samples_s\": [...]}, a latency profile (dyronet bench latency) or a streaming results file"
                     .into(),
             ))
         }
@@ -328,14 +321,38 @@ mod tests {
                 .expect("obj"),
             vec![0.3]
         );
+        // A latency profile: forward + median decode/NMS; a loose {"branches": ...} is refused.
+        let t = |v: &[f64]| crate::profile::Timing::of(v.to_vec());
+        let p = crate::profile::LatencyProfile {
+            format: crate::profile::PROFILE_FORMAT.into(),
+            version: crate::profile::PROFILE_VERSION,
+            device: "cpu".into(),
+            threads: 1,
+            size: [64, 96],
+            runs: 1,
+            warmup: 0,
+            branches: [(
+                "a".to_string(),
+                crate::profile::BranchLatency {
+                    mode: crate::profile::ForwardMode::Offline,
+                    size: [64, 96],
+                    forward: t(&[0.25, 0.5]),
+                    support: None,
+                    postprocess: t(&[0.125]),
+                },
+            )]
+            .into(),
+            router: t(&[0.001]),
+            mean_diff: t(&[0.001]),
+        };
+        let pj = j(&p.to_json());
         assert_eq!(
-            samples_from_json(&j(r#"{"branches": {"a": [0.4], "b": [0.5]}}"#), "b", "f")
-                .expect("br"),
-            vec![0.5]
+            samples_from_json(&pj, "a", "f").expect("profile"),
+            vec![0.375, 0.625]
         );
-        let e =
-            samples_from_json(&j(r#"{"branches": {"a": [0.4]}}"#), "c", "f").expect_err("missing");
+        let e = samples_from_json(&pj, "c", "f").expect_err("missing");
         assert!(e.to_string().contains("it has: a"), "{e}");
+        assert!(samples_from_json(&j(r#"{"branches": {"a": [0.4]}}"#), "a", "f").is_err());
         assert_eq!(
             samples_from_json(
                 &j(r#"{"s2": {"timestamps": [1], "runtime": [0.7]}, "s1": {"timestamps": [1], "runtime": [0.6]}}"#),

@@ -64,9 +64,13 @@ pub struct Step {
     pub branch: usize,
     /// Clock when the frame was considered (single GPU) or started (infinite GPUs).
     pub start_s: f64,
-    /// Drawn runtime, for processed frames.
+    /// Drawn runtime, for processed frames (including `extra_s`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub runtime_s: Option<f64>,
+    /// Of `runtime_s`, the extra work the output source does on this frame beyond the branch's
+    /// forward ([`OutputSource::extra_runtime_s`]: recomputing a stale StreamYOLO buffer).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub extra_s: Option<f64>,
     /// Completion time, for processed frames.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub finish_s: Option<f64>,
@@ -151,6 +155,22 @@ pub trait OutputSource {
         frame: usize,
         image_id: i64,
     ) -> Result<StreamOutput, StreamError>;
+
+    /// The runtime of extra work the source will do when it processes frame `frame` with
+    /// `branch`, given the previous processed frame of the sequence and its branch, beyond what
+    /// the branch's runtime model charges (a StreamYOLO buffer that does not hold frame
+    /// `frame − 1` recomputed from that frame, under the `recompute` rule). The simulated clock
+    /// adds it to the frame's runtime, so the clock pays for what the output costs. Asked once
+    /// per processed frame, in processing order, before [`Self::output`]. Default: none.
+    fn extra_runtime_s(
+        &mut self,
+        _branch: usize,
+        _sequence_index: usize,
+        _frame: usize,
+        _previous: Option<(usize, usize)>,
+    ) -> Result<Option<f64>, StreamError> {
+        Ok(None)
+    }
 }
 
 /// The cached detections of every branch.
@@ -232,6 +252,7 @@ impl Run<'_> {
     fn single_gpu(
         &mut self,
         c: &Candidate<'_>,
+        source: &mut dyn OutputSource,
         det_stride: usize,
         dynamic: bool,
     ) -> Result<Vec<Step>, StreamError> {
@@ -270,6 +291,7 @@ impl Run<'_> {
                 branch: b,
                 start_s,
                 runtime_s: None,
+                extra_s: None,
                 finish_s: None,
                 outcome,
             };
@@ -288,6 +310,9 @@ impl Run<'_> {
                 continue;
             }
             let r = self.draw(b)?;
+            let extra = source.extra_runtime_s(b, c.sid, k, previous)?;
+            // One addition to the clock per frame, as the toolkit does (r + 0 is r).
+            let r = r + extra.unwrap_or(0.0);
             clock.spend(r);
             let finish = clock.now();
             let over = finish >= t_total;
@@ -296,6 +321,7 @@ impl Run<'_> {
                 branch: b,
                 start_s,
                 runtime_s: Some(r),
+                extra_s: extra,
                 finish_s: Some(finish),
                 outcome: if over {
                     Outcome::OverRan
@@ -313,18 +339,25 @@ impl Run<'_> {
 
     /// `sAP:det/srt_det_inf.py`, one sequence: frame ii starts at ii / fps and finishes at
     /// ii / fps + r_ii. Steps are in frame order; outputs are ordered by finishing time.
-    fn infinite_gpu(&mut self, c: &Candidate<'_>) -> Result<Vec<Step>, StreamError> {
+    fn infinite_gpu(
+        &mut self,
+        c: &Candidate<'_>,
+        source: &mut dyn OutputSource,
+    ) -> Result<Vec<Step>, StreamError> {
         let mut steps = Vec::with_capacity(c.n);
         let mut previous = None;
         for ii in 0..c.n {
             let start = ii as f64 / self.fps;
             let b = self.choose(c, ii, start, previous)?;
             let r = self.draw(b)?;
+            let extra = source.extra_runtime_s(b, c.sid, ii, previous)?;
+            let r = r + extra.unwrap_or(0.0);
             steps.push(Step {
                 frame: ii,
                 branch: b,
                 start_s: start,
                 runtime_s: Some(r),
+                extra_s: extra,
                 finish_s: Some(start + r),
                 outcome: Outcome::Emitted,
             });
@@ -411,8 +444,8 @@ pub fn simulate_with(
             Schedule::SingleGpu {
                 det_stride,
                 dynamic,
-            } => run.single_gpu(&c, det_stride, dynamic)?,
-            Schedule::InfiniteGpu => run.infinite_gpu(&c)?,
+            } => run.single_gpu(&c, source, det_stride, dynamic)?,
+            Schedule::InfiniteGpu => run.infinite_gpu(&c, source)?,
         };
         // Outputs in frame order (the order a live detector computes them).
         let mut emitted: Vec<(&Step, StreamOutput)> = Vec::new();
@@ -598,6 +631,92 @@ mod tests {
             s.traces[0].steps.last().map(|st| st.outcome),
             Some(Outcome::OverRan)
         );
+    }
+
+    /// A source that charges 0.05 s of extra work whenever the previous processed frame is not
+    /// frame k − 1 of the same branch (the `recompute` rule of a stale StreamYOLO buffer).
+    struct Recomputing {
+        asked: Vec<(usize, Option<(usize, usize)>)>,
+        emitted: Vec<usize>,
+    }
+
+    impl OutputSource for Recomputing {
+        fn output(
+            &mut self,
+            _branch: usize,
+            _sequence_index: usize,
+            frame: usize,
+            _image_id: i64,
+        ) -> Result<StreamOutput, StreamError> {
+            self.emitted.push(frame);
+            Ok(StreamOutput::default())
+        }
+        fn extra_runtime_s(
+            &mut self,
+            branch: usize,
+            _sequence_index: usize,
+            frame: usize,
+            previous: Option<(usize, usize)>,
+        ) -> Result<Option<f64>, StreamError> {
+            self.asked.push((frame, previous));
+            let fresh = frame == 0 || previous == Some((frame - 1, branch));
+            Ok((!fresh).then_some(0.05))
+        }
+    }
+
+    #[test]
+    fn the_clock_charges_the_sources_extra_work() {
+        // 0.01 s forward: every frame is processed, buffers stay fresh, nothing extra.
+        let g = gt(&[6]);
+        let names = vec!["a".to_string()];
+        let run = |rt: f64, src: &mut Recomputing| {
+            simulate_with(
+                &g,
+                &names,
+                &[RuntimeModel::constant(rt)],
+                &mut FixedPolicy(0),
+                &NoFeatures,
+                src,
+                &SimOptions::default(),
+            )
+            .expect("sim")
+        };
+        let mut src = Recomputing {
+            asked: Vec::new(),
+            emitted: Vec::new(),
+        };
+        let s = run(0.01, &mut src);
+        assert_eq!(s.results["s0"].input_fidx, vec![0, 1, 2, 3, 4, 5]);
+        assert!(s.traces[0].steps.iter().all(|st| st.extra_s.is_none()));
+        // 0.05 s over 8 frames: frames 0 and 1 back to back, then frame 3 after a skip pays
+        // 0.05 s extra (finishing at 0.1 + 0.1), and frame 6 (extra too) over-runs the stream.
+        let g = gt(&[8]);
+        let mut src = Recomputing {
+            asked: Vec::new(),
+            emitted: Vec::new(),
+        };
+        let s = simulate_with(
+            &g,
+            &names,
+            &[RuntimeModel::constant(0.05)],
+            &mut FixedPolicy(0),
+            &NoFeatures,
+            &mut src,
+            &SimOptions::default(),
+        )
+        .expect("sim");
+        let o = &s.results["s0"];
+        assert_eq!(o.input_fidx, vec![0, 1, 3]);
+        assert_eq!(o.runtime, Some(vec![0.05, 0.05, 0.05 + 0.05]));
+        assert_eq!(o.timestamps, vec![0.05, 0.05 + 0.05, 0.1 + (0.05 + 0.05)]);
+        assert_eq!(
+            src.asked,
+            vec![(0, None), (1, Some((0, 0))), (3, Some((1, 0))), (6, Some((3, 0)))]
+        );
+        assert_eq!(src.emitted, vec![0, 1, 3]);
+        let st = &s.traces[0].steps;
+        assert_eq!(st[1].extra_s, None);
+        assert_eq!(st[2].extra_s, Some(0.05));
     }
 
     #[test]

@@ -1,0 +1,287 @@
+//! The one strategy grammar of every command (`--strategy`, `--policy`, `strategies = [...]`) and
+//! the seeded random choice that every command draws the same way.
+//!
+//! ```text
+//! router          the speed router's argmax on ΔI_t
+//! fixed:K         always branch K (an index, or a branch name)
+//! random[:SEED]   a uniform branch per frame, keyed by (sequence, frame) and SEED (default 0)
+//! mean-diff       E[ΔI_t] sign: the largest branch when the mean frame difference is > 0, else the smallest
+//! moe             every branch runs; outputs mixed by the gate's softmax before NMS
+//! oracle          the branch with the lowest loss against the ground truth (offline evaluation)
+//! table:FILE      a branch per image id from a JSON file (cached-detection simulation)
+//! ```
+//!
+//! Each command accepts the subset it can run ([`StrategySpec::check_supported`]) and says which
+//! forms those are when it gets another one.
+
+use std::fmt;
+use std::path::PathBuf;
+use std::str::FromStr;
+
+use dyronet_data::samples::SplitMix64;
+
+use crate::StreamError;
+
+/// A branch named by index or by name.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum BranchRef {
+    Index(usize),
+    Name(String),
+}
+
+impl BranchRef {
+    /// The index of this branch among `names`.
+    pub fn resolve(&self, names: &[String]) -> Result<usize, StreamError> {
+        let bad = |m: String| StreamError::Policy {
+            policy: format!("fixed:{self}"),
+            message: m,
+        };
+        match self {
+            Self::Index(i) if *i < names.len() => Ok(*i),
+            Self::Index(i) => Err(bad(format!(
+                "branch {i} does not exist: there are {} branches (0..{}: {})",
+                names.len(),
+                names.len().saturating_sub(1),
+                names.join(", ")
+            ))),
+            Self::Name(n) => names.iter().position(|b| b == n).ok_or_else(|| {
+                bad(format!(
+                    "no branch \"{n}\" (branches: {})",
+                    names.join(", ")
+                ))
+            }),
+        }
+    }
+}
+
+impl fmt::Display for BranchRef {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Index(i) => write!(f, "{i}"),
+            Self::Name(n) => write!(f, "{n}"),
+        }
+    }
+}
+
+/// The kind of a strategy, without its arguments (what a command supports).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StrategyKind {
+    Router,
+    Fixed,
+    Random,
+    MeanDiff,
+    Moe,
+    Oracle,
+    Table,
+}
+
+impl StrategyKind {
+    /// The form of this kind in the grammar.
+    pub fn form(self) -> &'static str {
+        match self {
+            Self::Router => "router",
+            Self::Fixed => "fixed:K",
+            Self::Random => "random[:SEED]",
+            Self::MeanDiff => "mean-diff",
+            Self::Moe => "moe",
+            Self::Oracle => "oracle",
+            Self::Table => "table:FILE.json",
+        }
+    }
+}
+
+/// A parsed strategy.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum StrategySpec {
+    Router,
+    Fixed(BranchRef),
+    Random { seed: u64 },
+    MeanDiff,
+    Moe,
+    Oracle,
+    Table(PathBuf),
+}
+
+/// Every form of the grammar, for messages.
+pub const STRATEGY_FORMS: &str = "router, fixed:K (a branch index or name), random, random:SEED, mean-diff, moe, oracle or table:FILE.json";
+
+impl StrategySpec {
+    /// Parse one strategy; the error lists every valid form.
+    pub fn parse(s: &str) -> Result<Self, StreamError> {
+        let bad = |why: &str| {
+            StreamError::invalid(format!(
+                "strategy \"{s}\": {why}expected {STRATEGY_FORMS}"
+            ))
+        };
+        let s = s.trim();
+        Ok(match s {
+            "router" => Self::Router,
+            "random" => Self::Random { seed: 0 },
+            "mean-diff" => Self::MeanDiff,
+            "moe" => Self::Moe,
+            "oracle" => Self::Oracle,
+            _ => match s.split_once(':') {
+                Some(("fixed", "")) => return Err(bad("no branch after \"fixed:\"; ")),
+                Some(("fixed", k)) => Self::Fixed(match k.parse::<usize>() {
+                    Ok(i) => BranchRef::Index(i),
+                    Err(_) => BranchRef::Name(k.to_string()),
+                }),
+                Some(("random", seed)) => Self::Random {
+                    seed: seed
+                        .parse()
+                        .map_err(|_| bad("the seed must be an integer in 0..2^64; "))?,
+                },
+                Some(("table", "")) => return Err(bad("no file after \"table:\"; ")),
+                Some(("table", f)) => Self::Table(PathBuf::from(f)),
+                _ => return Err(bad("")),
+            },
+        })
+    }
+
+    pub fn kind(&self) -> StrategyKind {
+        match self {
+            Self::Router => StrategyKind::Router,
+            Self::Fixed(_) => StrategyKind::Fixed,
+            Self::Random { .. } => StrategyKind::Random,
+            Self::MeanDiff => StrategyKind::MeanDiff,
+            Self::Moe => StrategyKind::Moe,
+            Self::Oracle => StrategyKind::Oracle,
+            Self::Table(_) => StrategyKind::Table,
+        }
+    }
+
+    /// Fail unless this strategy's kind is among `supported`; `context` names the command
+    /// (`"stream simulate (cached detections, no frames)"`).
+    pub fn check_supported(
+        &self,
+        supported: &[StrategyKind],
+        context: &str,
+    ) -> Result<(), StreamError> {
+        if supported.contains(&self.kind()) {
+            return Ok(());
+        }
+        let forms: Vec<&str> = supported.iter().map(|k| k.form()).collect();
+        Err(StreamError::invalid(format!(
+            "strategy \"{self}\" is not available in {context}: it takes {}",
+            forms.join(", ")
+        )))
+    }
+
+    /// Whether the strategy looks at the frames (and so is charged the decision's runtime).
+    pub fn looks_at_frames(&self) -> bool {
+        matches!(self, Self::Router | Self::MeanDiff | Self::Moe)
+    }
+}
+
+impl fmt::Display for StrategySpec {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        match self {
+            Self::Router => write!(f, "router"),
+            Self::Fixed(b) => write!(f, "fixed:{b}"),
+            Self::Random { seed } => write!(f, "random:{seed}"),
+            Self::MeanDiff => write!(f, "mean-diff"),
+            Self::Moe => write!(f, "moe"),
+            Self::Oracle => write!(f, "oracle"),
+            Self::Table(p) => write!(f, "table:{}", p.display()),
+        }
+    }
+}
+
+impl FromStr for StrategySpec {
+    type Err = StreamError;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::parse(s)
+    }
+}
+
+/// The random strategy's branch for frame `frame` of sequence `sequence` (their indices): a
+/// uniform draw in `0..k` from SplitMix64 seeded by a hash of (seed, sequence, frame). Keyed by
+/// the frame, not by the number of calls, so the same seed gives the same branch for the same
+/// frame in every command (the dispatcher's stream number plays the sequence's part), whichever
+/// frames a schedule skips. `k` must be > 0.
+pub fn random_branch(seed: u64, sequence: usize, frame: usize, k: usize) -> usize {
+    let mut h = SplitMix64::new(seed);
+    let a = h.next_u64();
+    let mut h = SplitMix64::new(a ^ (sequence as u64).wrapping_mul(0xD6E8_FEB8_6659_FD93));
+    let b = h.next_u64();
+    let mut h = SplitMix64::new(b ^ (frame as u64).wrapping_mul(0xA076_1D64_78BD_642F));
+    h.below(k.max(1) as u64) as usize
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_form_parses_and_prints_back() {
+        for s in [
+            "router",
+            "fixed:0",
+            "fixed:nano",
+            "random:7",
+            "mean-diff",
+            "moe",
+            "oracle",
+            "table:t.json",
+        ] {
+            let p = StrategySpec::parse(s).expect(s);
+            assert_eq!(p.to_string(), s);
+        }
+        assert_eq!(
+            StrategySpec::parse("random").expect("random"),
+            StrategySpec::Random { seed: 0 }
+        );
+        for bad in ["", "fixed:", "random:x", "rooter", "table:", "fixed"] {
+            let e = StrategySpec::parse(bad).expect_err(bad).to_string();
+            assert!(e.contains(STRATEGY_FORMS), "{bad}: {e}");
+        }
+    }
+
+    #[test]
+    fn fixed_resolves_by_index_or_name_with_clear_errors() {
+        let names = vec!["nano".to_string(), "tiny".to_string()];
+        let r = |s: &str| match StrategySpec::parse(s).expect(s) {
+            StrategySpec::Fixed(b) => b.resolve(&names),
+            _ => unreachable!(),
+        };
+        assert_eq!(r("fixed:1").expect("1"), 1);
+        assert_eq!(r("fixed:tiny").expect("tiny"), 1);
+        let e = r("fixed:2").expect_err("2").to_string();
+        assert!(e.contains("2 branches") && e.contains("nano, tiny"), "{e}");
+        let e = r("fixed:small").expect_err("small").to_string();
+        assert!(e.contains("no branch \"small\""), "{e}");
+    }
+
+    #[test]
+    fn unsupported_kind_lists_the_command_forms() {
+        let e = StrategySpec::Router
+            .check_supported(
+                &[StrategyKind::Fixed, StrategyKind::Random],
+                "stream simulate",
+            )
+            .expect_err("router")
+            .to_string();
+        assert!(
+            e.contains("stream simulate") && e.contains("fixed:K, random[:SEED]"),
+            "{e}"
+        );
+    }
+
+    #[test]
+    fn random_is_keyed_by_frame_and_uniform() {
+        // The same (seed, sequence, frame) always gives the same branch, whatever else was drawn.
+        assert_eq!(random_branch(3, 1, 17, 3), random_branch(3, 1, 17, 3));
+        let draws: Vec<usize> = (0..3000).map(|f| random_branch(3, 0, f, 3)).collect();
+        for b in 0..3 {
+            let n = draws.iter().filter(|&&x| x == b).count();
+            assert!((850..1150).contains(&n), "branch {b}: {n} / 3000");
+        }
+        // Seeds and sequences give other draws.
+        let other: Vec<usize> = (0..3000).map(|f| random_branch(4, 0, f, 3)).collect();
+        let seq1: Vec<usize> = (0..3000).map(|f| random_branch(3, 1, f, 3)).collect();
+        let same = |a: &[usize], b: &[usize]| a.iter().zip(b).filter(|(x, y)| x == y).count();
+        assert!(same(&draws, &other) < 1300, "seed 3 vs 4 agree too often");
+        assert!(same(&draws, &seq1) < 1300, "sequence 0 vs 1 agree too often");
+        assert!((0..50).all(|f| random_branch(9, 2, f, 1) == 0));
+    }
+}
