@@ -7,18 +7,17 @@
 //! Checkpoints use the upstream keys (`backbone.backbone.*`, `backbone.neck.*`,
 //! `short_backbone.*`, `long_backbone.*`, `jian{0,1,2}.*`, `head.*`). Official training files may
 //! also hold the frozen distillation teacher (`backbone_t.*`, `head_t.*`, a StreamYOLO-L "still"
-//! model): [`split_teacher`] sets it aside, [`load_teacher`] builds it as a [`StreamYolo`].
+//! model): [`split_teacher`] sets it aside, [`crate::teacher::load_teacher`] builds it as a
+//! [`StreamYolo`](crate::streamyolo::StreamYolo).
 
 use dyronet_ckpt::Checkpoint;
 use dyronet_nn::blocks::{upsample_nearest_to, BaseConv};
 use dyronet_nn::dcn::{DeformConv2d, DeformGeometry};
 use dyronet_nn::rep::{ConvBnAct, RepConv};
-use tch::{nn, Device, Tensor};
+use tch::{nn, Tensor};
 
 use crate::longshort::{Branch, LongShortConfig, MergeForm};
-use crate::streamyolo::StreamYolo;
 use crate::yolox::{CspDarknet, Head, LevelRaw};
-use crate::zoo::{Family, ModelSpec};
 use crate::Scale;
 
 /// GiraffeNeckV2 settings (`neck_cfg` upstream). Input and output channels are equal.
@@ -424,26 +423,4 @@ pub fn split_teacher(ck: &Checkpoint) -> (Checkpoint, Option<Checkpoint>) {
         meta: ck.meta.clone(),
     });
     (student, teacher)
-}
-
-/// The distillation teacher of a DAMO-StreamNet training checkpoint, built as the StreamYOLO
-/// "still" model it is (L in every released config; the scale is read from its keys) and loaded
-/// strictly. Used frozen, in eval mode, on the future frame (SPEC §4.6).
-pub fn load_teacher(
-    ck: &Checkpoint,
-    device: Device,
-) -> Result<(StreamYolo, ModelSpec, nn::VarStore), String> {
-    let (_, teacher) = split_teacher(ck);
-    let t = teacher.ok_or("the checkpoint holds no distillation teacher (backbone_t.* / head_t.*): DAMO's trainer drops it when saving, so only the files written during training carry it")?;
-    let spec = ModelSpec::from_checkpoint(&t).map_err(|e| format!("teacher: {e}"))?;
-    if spec.family != Family::StreamYolo {
-        return Err(format!(
-            "teacher: expected a StreamYOLO layout, found {}",
-            spec.family.name()
-        ));
-    }
-    let mut vs = nn::VarStore::new(device);
-    let model = StreamYolo::new(&vs.root(), spec.scale, spec.num_classes);
-    dyronet_nn::load_checkpoint(&mut vs, &t, true).map_err(|e| format!("teacher: {e}"))?;
-    Ok((model, spec, vs))
 }

@@ -348,7 +348,7 @@ impl Model {
 impl Detector {
     /// Build the model the checkpoint describes and load it (strictly unless `strict = false`).
     /// A DAMO-StreamNet distillation teacher (`backbone_t.*`, `head_t.*`) is set aside and listed
-    /// in the report's `ignored` (see [`crate::damo::load_teacher`] to build it).
+    /// in the report's `ignored` (see [`crate::teacher::load_teacher`] to build it).
     pub fn from_checkpoint(
         ck: &Checkpoint,
         strict: bool,

@@ -8,8 +8,9 @@
 
 use dyronet_ckpt::Checkpoint;
 use dyronet_data::fixtures;
-use dyronet_detectors::damo::{load_teacher, split_teacher};
+use dyronet_detectors::damo::split_teacher;
 use dyronet_detectors::longshort::{Groups, MergeForm};
+use dyronet_detectors::teacher::load_teacher;
 use dyronet_detectors::verify::manifest_of;
 use dyronet_detectors::zoo::{Detector, Family, Model, ModelSpec};
 use serde_json::Value;

@@ -47,8 +47,8 @@ use dyronet_nn::LoadReport;
 use serde::Deserialize;
 use tch::{nn, Device};
 
-use crate::dispatch::StaleBuffer;
 use crate::router::{BatchRule, FrameFeed, RouterConfig, RouterInput, SpeedRouter};
+use crate::stale::StaleBuffer;
 use crate::RouterError;
 
 /// The bank file.

@@ -27,6 +27,7 @@ use tch::{Kind, Tensor};
 
 use crate::bank::Bank;
 use crate::router::{upstream_router_input, FrameFeed, UpstreamInput};
+use crate::stale::StaleBuffer;
 use crate::RouterError;
 
 /// What the oracle callback is asked about one sample.
@@ -90,29 +91,6 @@ impl Policy {
                 _ => return Err(bad()),
             },
         })
-    }
-}
-
-/// What a StreamYOLO branch does when its feature buffer does not hold frame t−1.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum StaleBuffer {
-    /// Recompute the support features from the stored raw frame t−1 (exact; default).
-    #[default]
-    Recompute,
-    /// Use the current frame as its own support (cheaper, SPEC §6.3).
-    CurrentFrame,
-}
-
-impl StaleBuffer {
-    pub fn parse(s: &str) -> Result<Self, RouterError> {
-        match s {
-            "recompute" => Ok(Self::Recompute),
-            "current-frame" => Ok(Self::CurrentFrame),
-            _ => Err(RouterError::Config(format!(
-                "stale_buffer {s:?}: expected recompute or current-frame"
-            ))),
-        }
     }
 }
 

@@ -15,11 +15,13 @@ pub mod dispatch;
 pub mod e2;
 pub mod evaluate;
 pub mod router;
+pub mod stale;
 pub mod train;
 
 pub use bank::{Bank, BankFile, Branch};
-pub use dispatch::{Dispatcher, FrameIn, Mode, Policy, Routed, StaleBuffer};
+pub use dispatch::{Dispatcher, FrameIn, Mode, Policy, Routed};
 pub use router::{BatchRule, FrameFeed, RouterConfig, RouterInput, SpeedRouter};
+pub use stale::StaleBuffer;
 
 /// Errors of the router crate; messages name the file, the field or the shape involved.
 #[derive(Debug, thiserror::Error)]
