@@ -14,11 +14,12 @@ use dyronet_data::synth::{self, SynthConfig};
 use dyronet_data::{CocoGt, StreamOutput};
 use dyronet_detectors::zoo::Detector;
 use dyronet_eval::stream::StreamOptions;
-use dyronet_router::evaluate::{evaluate_with_progress, Strategy};
 use dyronet_router::Bank;
+use dyronet_runtime::evaluate::Strategy;
 use dyronet_stream::{
     simulate_with, NoFeatures, Outcome, OutputSource, Schedule, SimOptions, StreamError,
 };
+use dyronet_train::oracle::evaluate_with_progress;
 use serde_json::{json, Value};
 use tch::Device;
 

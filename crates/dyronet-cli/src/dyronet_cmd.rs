@@ -4,10 +4,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Args;
-use dyronet_router::evaluate::{evaluate_with_progress, Gate, Strategy};
-use dyronet_router::train::{train, DyronetConfig, DyronetObserver, Phase};
 use dyronet_router::Bank;
-use dyronet_train::data::FrameSet;
+use dyronet_runtime::evaluate::{Gate, Strategy};
+use dyronet_runtime::FrameSet;
+use dyronet_train::dyronet::{train, DyronetConfig, DyronetObserver, Phase};
+use dyronet_train::oracle::evaluate_with_progress;
 
 use crate::report::write_json;
 

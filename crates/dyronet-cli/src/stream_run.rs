@@ -177,7 +177,7 @@ pub fn load_gate(
     explicit: Option<&std::path::Path>,
     bank_file: &std::path::Path,
     bank: &Bank,
-) -> anyhow::Result<dyronet_router::evaluate::Gate> {
+) -> anyhow::Result<dyronet_runtime::evaluate::Gate> {
     let p = match explicit {
         Some(p) => p.to_path_buf(),
         None => bank_file
@@ -190,7 +190,7 @@ pub fn load_gate(
         "the MoE baseline needs a gate: {} does not exist (train one with a \"moe\" phase of `dyronet train dyronet`, or give --moe-gate FILE)",
         p.display()
     );
-    dyronet_router::evaluate::Gate::load(&p, bank.router_config)
+    dyronet_runtime::evaluate::Gate::load(&p, bank.router_config)
         .with_context(|| format!("MoE gate {}", p.display()))
 }
 

@@ -1,22 +1,25 @@
 //! DyRoNet itself (SPEC §1.2–1.5, §2.3): the speed router on frame differences, the E² router
-//! supervision, the model bank (K branches of any family and scale, optionally LoRA-adapted) and
-//! the dispatcher that runs only the routed branch per sample while keeping every branch's history.
+//! supervision, the model bank (K branches of any family and scale, optionally LoRA-adapted),
+//! the dispatcher that runs only the routed branch per sample while keeping every branch's history,
+//! and the MoE baseline's gate. Inference only: the crate does not depend on `dyronet-train` (the
+//! DyRoNet trainer is `dyronet_train::dyronet`; running a bank over a split and evaluating every
+//! strategy offline is `dyronet_runtime::evaluate`).
 //!
 //! * [`router`]: upstream `SpeedDetector` (keys `speed_detector.*`), input variants, batch rules.
 //! * [`e2`]: E² targets from a loss matrix and latencies, the KL loss (paper and upstream forms).
 //! * [`bank`]: the TOML bank file, branch loading through the detector zoo, upstream DyRoNet
 //!   checkpoints with branch-indexed keys.
+//! * [`stale`]: what a StreamYOLO branch does when its feature buffer misses frame t−1 (named by
+//!   the bank file, applied by the dispatcher).
 //! * [`dispatch`]: per-sequence raw-frame history, routing policies, streaming feature buffers.
-//! * [`train`]: alternating router / branch training with E² targets, the MoE gate baseline.
-//! * [`evaluate`]: every routing strategy on a bank, COCO stats, selection, latency, the table.
+//! * [`moe`]: the MoE gate and the combination of the branches' decoded outputs by its weights.
 
 pub mod bank;
 pub mod dispatch;
 pub mod e2;
-pub mod evaluate;
+pub mod moe;
 pub mod router;
 pub mod stale;
-pub mod train;
 
 pub use bank::{Bank, BankFile, Branch};
 pub use dispatch::{Dispatcher, FrameIn, Mode, Policy, Routed};

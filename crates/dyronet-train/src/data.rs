@@ -1,111 +1,13 @@
-//! Training and validation data: an Argoverse-HD-layout split, every frame decoded once and
-//! letterboxed to the network input (cached as uint8), samples built by
-//! [`dyronet_data::samples::SampleBuilder`] (upstream edge rules), batches as tensors plus the
-//! loss targets.
+//! Training and validation data: samples built by [`dyronet_data::samples::SampleBuilder`]
+//! (upstream edge rules) over a [`FrameSet`] (the split in memory, from `dyronet-runtime`;
+//! re-exported here), batches as tensors plus the loss targets.
 
-use std::path::Path;
-
-use dyronet_data::argoverse::Layout;
-use dyronet_data::preprocess::{decode_file, letterbox, letterbox_size};
 use dyronet_data::samples::{FlipMode, LabelBox, Sample, SampleBuilder, SampleKind, SampleOptions};
 use dyronet_data::CocoGt;
-use rayon::prelude::*;
+pub use dyronet_runtime::frameset::FrameSet;
 use tch::{Kind, Tensor};
 
 use crate::loss::Targets;
-
-/// One split with its frames in memory.
-#[derive(Debug)]
-pub struct FrameSet {
-    pub gt: CocoGt,
-    /// Letterboxed frames, CHW uint8 at `input`, by image position.
-    frames: Vec<Vec<u8>>,
-    /// Letterbox ratio r per image position (input pixels = original pixels × r).
-    pub ratios: Vec<f64>,
-    /// Resized (unpadded) width per image position.
-    pub resized_w: Vec<usize>,
-    pub input: (usize, usize),
-}
-
-impl FrameSet {
-    /// Read `<root>/Argoverse-HD/annotations/<split>.json` and decode every frame (in parallel).
-    /// `keep(i)` limits which image positions are decoded (others stay empty and must not be
-    /// used).
-    pub fn load(
-        root: &Path,
-        split: &str,
-        input: (usize, usize),
-        keep: impl Fn(&CocoGt, usize) -> bool + Sync,
-    ) -> Result<Self, String> {
-        let layout = Layout::argoverse(root, split);
-        let gt = CocoGt::read(&layout.annotations).map_err(|e| e.to_string())?;
-        let (h, w) = input;
-        type Decoded = Result<(Vec<u8>, f64, usize), String>;
-        let loaded: Vec<Decoded> = (0..gt.images.len())
-            .into_par_iter()
-            .map(|i| {
-                if !keep(&gt, i) {
-                    return Ok((Vec::new(), 0.0, 0));
-                }
-                let path = layout
-                    .image_path(&gt, i)
-                    .ok_or_else(|| format!("{split}: images[{i}] names no file"))?;
-                let img = decode_file(&path).map_err(|e| e.to_string())?;
-                let (chw, r) = letterbox(&img, h, w);
-                let ((_, rw), _) = letterbox_size(img.height, img.width, h, w);
-                Ok((chw.iter().map(|&v| v as u8).collect(), r, rw))
-            })
-            .collect();
-        let mut frames = Vec::with_capacity(loaded.len());
-        let mut ratios = Vec::with_capacity(loaded.len());
-        let mut resized_w = Vec::with_capacity(loaded.len());
-        for l in loaded {
-            let (f, r, rw) = l?;
-            frames.push(f);
-            ratios.push(r);
-            resized_w.push(rw);
-        }
-        Ok(Self {
-            gt,
-            frames,
-            ratios,
-            resized_w,
-            input,
-        })
-    }
-
-    pub fn len(&self) -> usize {
-        self.frames.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.frames.is_empty()
-    }
-
-    /// Frame `i` as float32 CHW, mirrored within its resized width when `flip`.
-    pub fn frame_f32(&self, i: usize, flip: bool) -> Vec<f32> {
-        let (h, w) = self.input;
-        let src = &self.frames[i];
-        let mut out: Vec<f32> = src.iter().map(|&v| f32::from(v)).collect();
-        if flip {
-            let rw = self.resized_w[i].min(w);
-            for row in out.chunks_exact_mut(w).take(3 * h) {
-                row[..rw].reverse();
-            }
-        }
-        out
-    }
-
-    /// Frames as one `[n, 3, H, W]` tensor.
-    pub fn stack(&self, items: &[(usize, bool)]) -> Tensor {
-        let (h, w) = self.input;
-        let mut data = Vec::with_capacity(items.len() * 3 * h * w);
-        for &(i, flip) in items {
-            data.extend(self.frame_f32(i, flip));
-        }
-        Tensor::from_slice(&data).reshape([items.len() as i64, 3, h as i64, w as i64])
-    }
-}
 
 /// The family's sample layout.
 pub fn sample_kind(family: dyronet_detectors::zoo::Family) -> SampleKind {

@@ -8,16 +8,25 @@
 //!   learning-rate schedule, the EMA of the weights, snapshots written atomically that resume a
 //!   run exactly.
 //! * [`config`], [`data`], [`evaluate`], [`trainer`]: the detector trainer behind
-//!   `dyronet train detector`.
+//!   `dyronet train detector` (the split in memory is `dyronet_runtime::FrameSet`, re-exported by
+//!   [`data`]).
+//! * [`dyronet`]: the DyRoNet trainer behind `dyronet train dyronet`: alternating router / branch
+//!   epochs over a `dyronet_router` bank with E² targets, the MoE gate baseline, the export.
+//! * [`oracle`]: the per-frame SP losses of every branch that the oracle strategy of
+//!   `dyronet_runtime::evaluate` needs, and `dyronet eval dyronet`'s evaluation with them.
 //! * [`runlog`]: TensorBoard event files and `results.csv` in a run directory.
+//!
+//! This crate sits above `dyronet-router` and `dyronet-runtime` (neither depends on it).
 
 pub mod config;
 pub mod data;
+pub mod dyronet;
 pub mod ema;
 pub mod evaluate;
 pub mod loss;
 pub mod loss_verify;
 pub mod optim;
+pub mod oracle;
 pub mod runlog;
 pub mod schedule;
 pub mod state;

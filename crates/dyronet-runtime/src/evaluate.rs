@@ -8,25 +8,25 @@
 //! frame): its detections are the chosen branch's (or the weighted mixture's) decoded outputs
 //! after postprocessing, and its latency per frame is the decision cost (router / gate / mean
 //! difference, measured) plus the chosen branch's mean forward time (every branch for MoE).
+//! The oracle's per-frame losses come through [`FrameLosses`] (the training loss lives in
+//! `dyronet-train`, which this crate does not depend on).
 
-use std::path::Path;
 use std::time::Instant;
 
 use dyronet_data::samples::SplitMix64;
 use dyronet_data::Detection;
-use dyronet_train::data::FrameSet;
-use dyronet_train::evaluate::{frame_detections, proxy_summary};
+use dyronet_router::bank::Bank;
+use dyronet_router::dispatch::{Dispatcher, FrameIn, Mode, Policy};
+use dyronet_router::moe::moe_combine;
+pub use dyronet_router::moe::Gate;
+use dyronet_router::router::SpeedRouter;
+use dyronet_router::RouterError;
 use serde::Serialize;
-use tch::{nn, Device, Kind, Tensor};
+use tch::{Kind, Tensor};
 
-use crate::bank::Bank;
-use crate::dispatch::{Dispatcher, FrameIn, Mode, Policy};
-use crate::router::{RouterConfig, SpeedRouter};
-use crate::train::{
-    branch_loss_config, moe_combine, motion_state, per_sample_losses, prev_position, Selection,
-    TrainData,
-};
-use crate::RouterError;
+use crate::frameset::{motion_state, prev_position, FrameSet};
+use crate::offline::{frame_detections, proxy_summary};
+use crate::selection::Selection;
 
 /// A routing strategy.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -95,23 +95,6 @@ impl Strategy {
     }
 }
 
-/// A loaded MoE gate (same shape as the router, keys `speed_detector.*`).
-#[derive(Debug)]
-pub struct Gate {
-    pub net: SpeedRouter,
-    pub vs: nn::VarStore,
-}
-
-impl Gate {
-    pub fn load(path: &Path, config: RouterConfig) -> Result<Self, RouterError> {
-        let mut vs = nn::VarStore::new(Device::Cpu);
-        let net = SpeedRouter::new(&vs.root(), config);
-        let ck = dyronet_ckpt::read(path)?;
-        dyronet_nn::load_checkpoint(&mut vs, &ck, true)?;
-        Ok(Self { net, vs })
-    }
-}
-
 /// The result of one strategy.
 #[derive(Debug, Clone, Serialize)]
 pub struct StrategyResult {
@@ -140,25 +123,33 @@ pub struct EvalReport {
     pub results: Vec<StrategyResult>,
 }
 
-/// Evaluate `strategies` on the first `limit` frames of `val` (0 = all).
-pub fn evaluate(
-    bank: &Bank,
-    val: &FrameSet,
-    limit: usize,
-    strategies: &[Strategy],
-    gate: Option<&Gate>,
-) -> Result<EvalReport, RouterError> {
-    evaluate_with_progress(bank, val, limit, strategies, gate, &|_, _| {})
+/// The per-frame SP losses of every branch, which the oracle strategy minimises and the
+/// `mean_loss` column averages. The loss is the training loss, so its implementation lives above
+/// this crate (`dyronet_train::oracle::SpLosses`).
+pub trait FrameLosses {
+    /// `m[i][k]`: the loss of branch `k` on image position `i` of `val`, for the first `n`
+    /// positions; calls `step(units)` per frame done (one unit per frame and branch).
+    fn frame_losses(
+        &self,
+        bank: &Bank,
+        val: &FrameSet,
+        n: usize,
+        step: &dyn Fn(usize),
+    ) -> Result<Vec<Vec<f32>>, RouterError>;
 }
 
-/// [`evaluate`], calling `progress(done, total)` as the work goes: one unit per frame of each
-/// network pass (every branch, the router, the gate, the oracle's losses) and per strategy scored.
-pub fn evaluate_with_progress(
+/// Evaluate `strategies` on the first `limit` frames of `val` (0 = all), calling
+/// `progress(done, total)` as the work goes: one unit per frame of each network pass (every
+/// branch, the router, the gate, the oracle's losses) and per strategy scored. `loss_source` is
+/// needed by the oracle strategy (and fills the `mean_loss` column); `dyronet_train::oracle::evaluate`
+/// passes the training loss.
+pub fn evaluate_with(
     bank: &Bank,
     val: &FrameSet,
     limit: usize,
     strategies: &[Strategy],
     gate: Option<&Gate>,
+    loss_source: Option<&dyn FrameLosses>,
     progress: &dyn Fn(usize, usize),
 ) -> Result<EvalReport, RouterError> {
     let k = bank.k();
@@ -249,26 +240,13 @@ pub fn evaluate_with_progress(
 
     // 3. Per-frame losses of every branch (oracle and the loss column).
     let losses: Option<Vec<Vec<f32>>> = if strategies.contains(&Strategy::Oracle) {
-        let data = TrainData::new(val, bank)?;
-        let mut m = vec![vec![0f32; k]; n];
-        for (br, b) in bank.branches.iter().enumerate() {
-            let lc = branch_loss_config(
-                b.detector.spec.family,
-                &crate::bank::scale_label(b.detector.spec.scale),
-                b.detector.spec.num_classes,
-                "original",
-            );
-            for start in (0..n).step_by(8) {
-                let items: Vec<(usize, bool)> =
-                    (start..(start + 8).min(n)).map(|i| (i, false)).collect();
-                let l = per_sample_losses(&b.detector.model, &data.batch(br, &items), &lc)?;
-                for (j, &(i, _)) in items.iter().enumerate() {
-                    m[i][br] = l[j];
-                }
-                step(items.len());
-            }
-        }
-        Some(m)
+        let f = loss_source.ok_or_else(|| {
+            RouterError::Config(
+                "strategy oracle: no per-frame losses given (dyronet_train::oracle::SpLosses)"
+                    .into(),
+            )
+        })?;
+        Some(f.frame_losses(bank, val, n, &step)?)
     } else {
         None
     };

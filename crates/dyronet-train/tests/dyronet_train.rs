@@ -5,12 +5,14 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use dyronet_data::synth::{self, SynthConfig};
-use dyronet_router::evaluate::{evaluate, Gate, Strategy};
-use dyronet_router::train::{
-    branch_step, moe_combine, router_step, train, DyronetConfig, Quiet, TrainData, Trainee,
-};
+use dyronet_router::moe::{moe_combine, Gate};
 use dyronet_router::Bank;
-use dyronet_train::data::FrameSet;
+use dyronet_runtime::evaluate::Strategy;
+use dyronet_runtime::FrameSet;
+use dyronet_train::dyronet::{
+    branch_step, router_step, train, DyronetConfig, Quiet, TrainData, Trainee,
+};
+use dyronet_train::oracle::evaluate;
 use tch::Tensor;
 
 fn fixture(rel: &str) -> PathBuf {

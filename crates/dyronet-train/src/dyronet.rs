@@ -20,8 +20,9 @@
 //! ```
 //!
 //! * **Router epochs**: every branch frozen (inference mode); per sample each branch's SP loss (the
-//!   family's detection loss on that sample, [`dyronet_train::loss`]) and the latency vector give the
-//!   E² target ([`crate::e2`]); the router trains by SGD on the KL loss. Samples are not flipped.
+//!   family's detection loss on that sample, [`crate::loss`]) and the latency vector give the
+//!   E² target ([`dyronet_router::e2`]); the router trains by SGD on the KL loss. Samples are not
+//!   flipped.
 //! * **Branch epochs**: the router frozen; each sample goes to its routed branch and trains only that
 //!   branch: its LoRA adapters by default (wrapped before the optimiser is built, so `lora_A/B` are
 //!   in it, SPEC F2), or every weight with `finetune = "full"`.
@@ -38,7 +39,7 @@
 //! `tensorboard/events.out.tfevents.*` (step = training iterations done over the run:
 //! `train/loss_<phase>` per iteration, `selection/share_<branch>` and, for router epochs,
 //! `e2_targets/share_<branch>` per epoch) and `results.csv` (one row per epoch, see
-//! [`dyronet_train::runlog::dyronet_results_csv`]), rewritten after every epoch.
+//! [`crate::runlog::dyronet_results_csv`]), rewritten after every epoch.
 
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -49,17 +50,19 @@ use dyronet_data::samples::{epoch_plan, FlipMode, LabelBox, Sample, SampleBuilde
 use dyronet_detectors::zoo::{Family, Model};
 use dyronet_nn::load::{from_tensor, to_tensor};
 use dyronet_nn::lora::LoraBias;
-use dyronet_train::data::{label_tensor, make_batch, sample_kind, Batch, FrameSet};
-use dyronet_train::loss::{detection_loss, HeadOutputs, LossConfig, TalParams, Targets};
-use dyronet_train::optim::{Sgd, SgdConfig};
-use dyronet_train::runlog::{self, EventWriter};
+use dyronet_router::bank::{scale_label, Bank, BankFile, LoadedRouter, LoraSection};
+use dyronet_router::e2::{self, KlVariant};
+use dyronet_router::router::SpeedRouter;
+use dyronet_router::RouterError;
+use dyronet_runtime::frameset::{motion_state, prev_position, FrameSet};
+use dyronet_runtime::selection::Selection;
 use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Kind, Tensor};
 
-use crate::bank::{scale_label, Bank, BankFile, LoadedRouter, LoraSection};
-use crate::e2::{self, KlVariant};
-use crate::router::SpeedRouter;
-use crate::RouterError;
+use crate::data::{label_tensor, make_batch, sample_kind, Batch};
+use crate::loss::{detection_loss, HeadOutputs, LossConfig, TalParams, Targets};
+use crate::optim::{Sgd, SgdConfig};
+use crate::runlog::{self, EventWriter};
 
 /// What an epoch trains.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -214,7 +217,7 @@ pub struct E2Section {
     pub time: E2Time,
     pub kl: KlVariant,
     pub target: E2Target,
-    /// τ in seconds (the paper: 1 s; see [`crate::e2`] on why the unit matters).
+    /// τ in seconds (the paper: 1 s; see [`dyronet_router::e2`] on why the unit matters).
     pub tau_s: f64,
     /// Frame rate for `target = "streaming-aware"`.
     pub fps: f64,
@@ -362,33 +365,10 @@ pub fn per_sample_losses(
     Ok(v)
 }
 
-/// The MoE combination of decoded outputs (SPEC §2.3): `Σ_k w_k · decoded_k`, each `[A, 5 + C]`
-/// (boxes in input pixels, sigmoid scores), before NMS.
-pub fn moe_combine(decoded: &[Tensor], weights: &[f32]) -> Result<Tensor, RouterError> {
-    if decoded.is_empty() || decoded.len() != weights.len() {
-        return Err(RouterError::Shape(format!(
-            "MoE: {} outputs, {} weights",
-            decoded.len(),
-            weights.len()
-        )));
-    }
-    let mut acc = &decoded[0] * f64::from(weights[0]);
-    for (d, &w) in decoded.iter().zip(weights).skip(1) {
-        if d.size() != decoded[0].size() {
-            return Err(RouterError::Shape(format!(
-                "MoE: branch outputs {:?} and {:?} differ (same input size and strides needed)",
-                decoded[0].size(),
-                d.size()
-            )));
-        }
-        acc += d * f64::from(w);
-    }
-    Ok(acc)
-}
-
-/// The training form of [`moe_combine`] on head outputs of a batch: boxes and the L1 regression
-/// mixed linearly, objectness and class scores mixed as probabilities and turned back into logits
-/// (so the loss sees exactly the mixture the inference decodes). `w` is `[B, K]` (with grad).
+/// The training form of [`moe_combine`](dyronet_router::moe::moe_combine) on head outputs of a
+/// batch: boxes and the L1 regression mixed linearly, objectness and class scores mixed as
+/// probabilities and turned back into logits (so the loss sees exactly the mixture the inference
+/// decodes). `w` is `[B, K]` (with grad).
 pub fn moe_mix_heads(outs: &[HeadOutputs], w: &Tensor) -> HeadOutputs {
     let mut boxes: Option<Tensor> = None;
     let mut probs: Option<Tensor> = None;
@@ -417,65 +397,6 @@ pub fn moe_mix_heads(outs: &[HeadOutputs], w: &Tensor) -> HeadOutputs {
         origin_preds: origin.unwrap_or_else(|| Tensor::zeros([0], (Kind::Float, Device::Cpu))),
         grid: outs[0].grid.shallow_clone(),
         strides: outs[0].strides.shallow_clone(),
-    }
-}
-
-/// Share of samples per branch, overall and per `motion_state` value.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct Selection {
-    pub counts: Vec<usize>,
-    pub by_motion_state: BTreeMap<String, Vec<usize>>,
-}
-
-impl Selection {
-    pub fn new(k: usize) -> Self {
-        Self {
-            counts: vec![0; k],
-            by_motion_state: BTreeMap::new(),
-        }
-    }
-
-    pub fn add(&mut self, branch: usize, motion: Option<&str>) {
-        self.counts[branch] += 1;
-        if let Some(m) = motion {
-            let k = self.counts.len();
-            self.by_motion_state
-                .entry(m.to_string())
-                .or_insert_with(|| vec![0; k])[branch] += 1;
-        }
-    }
-
-    fn shares(c: &[usize]) -> Vec<f64> {
-        let n: usize = c.iter().sum();
-        c.iter().map(|&x| x as f64 / n.max(1) as f64).collect()
-    }
-
-    /// `{"share": [...], "by_motion_state": {"state": [...]}, "counts": [...]}`.
-    pub fn to_json(&self) -> serde_json::Value {
-        let by: serde_json::Map<String, serde_json::Value> = self
-            .by_motion_state
-            .iter()
-            .map(|(k, v)| (k.clone(), serde_json::json!(Self::shares(v))))
-            .collect();
-        serde_json::json!({"counts": self.counts, "share": Self::shares(&self.counts), "by_motion_state": by})
-    }
-}
-
-/// The `motion_state` field of image position `i`, when the data has it.
-pub fn motion_state(frames: &FrameSet, i: usize) -> Option<String> {
-    frames.gt.images[i]
-        .extra
-        .get("motion_state")
-        .map(|v| v.as_str().map_or_else(|| v.to_string(), str::to_string))
-}
-
-/// The position of frame t−1 within the sequence (t itself at a sequence start).
-pub fn prev_position(frames: &FrameSet, i: usize) -> usize {
-    let fid = frames.gt.images[i].fid.unwrap_or(0);
-    if fid > 0 && i > 0 {
-        i - 1
-    } else {
-        i
     }
 }
 

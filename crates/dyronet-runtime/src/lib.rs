@@ -1,0 +1,33 @@
+//! The live/offline path that runs a bank on frames (the crate map's `dyronet-runtime`): it sits
+//! between the model bank and dispatcher of `dyronet-router` and the binary, and does not depend
+//! on `dyronet-train`.
+//!
+//! * [`frameset`]: an Argoverse-HD-layout split with every frame decoded once and letterboxed to
+//!   the network input, plus the per-frame facts a router run reads (`motion_state`, frame t−1).
+//! * [`offline`]: the detections of one decoded head output in original-image pixels, and the
+//!   offline-proxy COCO summary (SPEC §6.4, clean rule) of such detections.
+//! * [`selection`]: the share of frames per branch, overall and per `motion_state`.
+//! * [`evaluate`]: every routing strategy on a bank, COCO stats, selection, latency, the table
+//!   (`dyronet eval dyronet`); the oracle's per-frame losses come from the caller
+//!   ([`evaluate::FrameLosses`]; `dyronet_train::oracle` supplies the training loss).
+
+pub mod evaluate;
+pub mod frameset;
+pub mod offline;
+pub mod selection;
+
+pub use evaluate::{EvalReport, FrameLosses, Strategy, StrategyResult};
+pub use frameset::FrameSet;
+pub use selection::Selection;
+
+/// Errors of the runtime crate; messages name the file, the frame or the branch involved.
+#[derive(Debug, thiserror::Error)]
+pub enum RuntimeError {
+    /// A split, an annotation file or a frame that cannot be read.
+    #[error("{0}")]
+    Frames(String),
+    #[error(transparent)]
+    Router(#[from] dyronet_router::RouterError),
+    #[error("libtorch: {0}")]
+    Torch(#[from] tch::TchError),
+}
