@@ -438,7 +438,7 @@ struct FrameObs(Option<String>, Option<f64>, f64);
 fn frame_diff(a: &FrameDiffArgs) -> anyhow::Result<()> {
     let sizes = parse_sizes(&a.sizes)?;
     let (ann, gt, positions) = read_split(&a.root, &a.split)?;
-    let files = crate::live::Frames::of(&gt, &ann, &a.root)?;
+    let files = dyronet_runtime::frames::SplitFrames::of(&gt, &ann, &a.root)?;
     let names = gt.sequences.clone().unwrap_or_default();
     let chosen = parse_sequences(&a.sequences, names.len(), &ann)?;
     std::fs::create_dir_all(&a.out)

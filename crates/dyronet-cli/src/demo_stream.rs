@@ -12,23 +12,22 @@ use std::time::Instant;
 use anyhow::Context;
 use dyronet_data::synth::{self, SynthConfig};
 use dyronet_data::{CocoGt, StreamOutput};
-use dyronet_detectors::zoo::Detector;
 use dyronet_eval::stream::StreamOptions;
+use dyronet_router::rules::smallest_largest;
 use dyronet_router::Bank;
 use dyronet_runtime::evaluate::Strategy;
-use dyronet_stream::{
-    simulate_with, NoFeatures, Outcome, OutputSource, Schedule, SimOptions, StreamError,
-};
+use dyronet_runtime::frames::{Loader, SplitFrames};
+use dyronet_runtime::live::{build_policy, History, LiveBranch, LiveSource};
+use dyronet_runtime::profiler::{ProfileOptions, ProfiledBranch};
+use dyronet_stream::{simulate_with, NoFeatures, Outcome, Schedule, SimOptions, StrategySpec};
 use dyronet_train::oracle::evaluate_with_progress;
 use serde_json::{json, Value};
 use tch::Device;
 
-use crate::bench::profile;
 use crate::eval::stream_eval;
-use crate::live::{strategy, Frames, LiveBranch, LiveSource, Loader};
 use crate::plot;
 use crate::report::write_json;
-use crate::stream_run::{load_gate, moe_runtime_from_profile, runtimes_from_profile};
+use crate::stream_run::{load_gate, runtimes_from_profile, WithProgress};
 
 /// The bundled bank (repository-relative; the build's copy is the fallback).
 pub const BUNDLED_BANK: &str = "examples/bank/bank.toml";
@@ -40,31 +39,6 @@ pub struct StreamDemo {
     pub bank: Option<PathBuf>,
     pub quick: bool,
     pub runs: usize,
-}
-
-/// Memoised outputs: a strategy sweep runs each (branch, frame) once.
-struct Memo<'a> {
-    live: LiveSource<'a>,
-    memo: HashMap<(usize, usize, usize), StreamOutput>,
-    runs: usize,
-}
-
-impl OutputSource for Memo<'_> {
-    fn output(
-        &mut self,
-        branch: usize,
-        sid: usize,
-        frame: usize,
-        image_id: i64,
-    ) -> Result<StreamOutput, StreamError> {
-        if let Some(o) = self.memo.get(&(branch, sid, frame)) {
-            return Ok(o.clone());
-        }
-        let o = self.live.output(branch, sid, frame, image_id)?;
-        self.runs += 1;
-        self.memo.insert((branch, sid, frame), o.clone());
-        Ok(o)
-    }
 }
 
 fn bank_path(b: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
@@ -153,40 +127,44 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     ));
     // 3. Latency profile on this machine.
     stages.set_message("latency profile");
-    let bl: Vec<(&str, &Detector, (usize, usize))> = bank
+    let bl: Vec<ProfiledBranch<'_>> = bank
         .branches
         .iter()
-        .map(|b| (b.name.as_str(), &b.detector, size))
+        .map(|b| ProfiledBranch {
+            name: &b.name,
+            det: &b.detector,
+            size,
+        })
         .collect();
-    let prof = profile(&bl, Some(&bank), d.runs, 2, 1, 0.01)?;
-    write_json(&d.out.join("profile.json"), &prof)?;
+    let popts = ProfileOptions {
+        runs: d.runs,
+        warmup: 2,
+        ..ProfileOptions::default()
+    };
+    let prof = crate::bench::measure(&bl, &bank, &popts, "bench")?;
+    std::fs::write(d.out.join("profile.json"), prof.to_json())
+        .with_context(|| format!("cannot write {}", d.out.join("profile.json").display()))?;
     stages.inc(1);
     // 4. Every strategy under simulated streaming.
-    let frames_t = Frames::of(&gt, &ann, &root)?;
+    let frames_t = SplitFrames::of(&gt, &ann, &root)?;
     let loader = Rc::new(RefCell::new(Loader::new(frames_t)));
-    let mut memo = Memo {
-        live: LiveSource {
-            loader: loader.clone(),
-            branches: bank
-                .branches
-                .iter()
-                .map(|b| LiveBranch {
-                    name: b.name.clone(),
-                    det: &b.detector,
-                    size,
-                })
-                .collect(),
-            moe: gate.as_ref().map(|g| &g.net),
-            conf: 0.01,
-            nms: 0.65,
-            log: Vec::new(),
-            keep_log: false,
-        },
-        memo: HashMap::new(),
-        runs: 0,
-    };
+    // The SPEC §6.3 (1).5 live history; outputs memoised by what determines them, so the sweep
+    // computes each distinct output once.
+    let history = History::Processed;
+    let live_branches = bank
+        .branches
+        .iter()
+        .map(|b| LiveBranch {
+            name: b.name.clone(),
+            det: &b.detector,
+            size,
+        })
+        .collect();
+    let mut live = LiveSource::new(loader.clone(), live_branches, 0.01, 0.65, history)
+        .with_moe(gate.as_ref().map(|g| &g.net))
+        .memoize();
     let params: Vec<i64> = bank.branches.iter().map(|b| b.num_params()).collect();
-    let (_, largest) = crate::live::smallest_largest(&params);
+    let (_, largest) = smallest_largest(&params);
     let mut strategies: Vec<String> = (0..k).map(|i| format!("fixed:{i}")).collect();
     strategies.extend(["random".to_string(), "mean-diff".to_string()]);
     if bank.router.is_some() {
@@ -243,17 +221,16 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             None => st.clone(),
         };
         stages.set_message(format!("strategy {label}"));
-        let mut pol = strategy(st, &names, &params, Some(&bank), &loader, size)?;
-        let frame_rule = st == "mean-diff" || st == "router";
-        let mut runtimes = runtimes_from_profile(&prof, "profile", &names, frame_rule, 0)?;
-        let sim_names = if st == "moe" {
-            runtimes.push(moe_runtime_from_profile(&prof, "profile", &names, 0)?);
+        let spec = StrategySpec::parse(st)?;
+        let mut pol = build_policy(&spec, &names, &params, Some(&bank), &loader, size, history)?;
+        let (runtimes, _) = runtimes_from_profile(&prof, &names, &spec, false, 0)?;
+        let sim_names = if spec == StrategySpec::Moe {
             &moe_names
         } else {
             &names
         };
         let seqs_now = loader.borrow().frames.seqs.clone();
-        let mut tracked = crate::live::WithProgress::new(&mut memo, &seqs_now, &label);
+        let mut tracked = WithProgress::new(&mut live, &seqs_now, &label);
         let sim = simulate_with(
             &gt,
             sim_names,
@@ -304,7 +281,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             s[0],
             sim.mean_runtime_s().unwrap_or(f64::NAN) * 1e3,
             t0.elapsed().as_secs_f64(),
-            memo.runs
+            live.memoized()
         ));
         sims.insert(label, sim);
     }
@@ -444,14 +421,10 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let series: Vec<(String, Vec<f64>)> = names
         .iter()
         .map(|n| {
-            let v: Vec<f64> = prof["branches"][n]["samples_s"]
-                .as_array()
-                .map(|a| {
-                    a.iter()
-                        .filter_map(Value::as_f64)
-                        .map(|x| x * 1e3)
-                        .collect()
-                })
+            let v: Vec<f64> = prof
+                .branches
+                .get(n)
+                .map(|b| b.forward.samples_s.iter().map(|x| x * 1e3).collect())
                 .unwrap_or_default();
             (n.to_uppercase(), v)
         })
@@ -597,7 +570,15 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         for j in 0..4usize.min(em.len()) {
             let s = em[j * em.len() / 4.min(em.len())];
             let id = seq_ids[0][s.frame];
-            let o = memo.output(s.branch, 0, s.frame, id)?;
+            // The output the run scored for this frame.
+            let seq0 = seq_names.first().cloned().unwrap_or_default();
+            let out = sim.results.get(&seq0).with_context(|| format!("no results for {seq0}"))?;
+            let pos = out
+                .input_fidx
+                .iter()
+                .position(|&f| f == s.frame as i64)
+                .with_context(|| format!("no output of frame {}", s.frame))?;
+            let o = out.results[pos].clone();
             let path = loader.borrow().frames.seqs[0][s.frame].1.clone();
             let p = fdir.join(format!("seq0_frame{:03}.png", s.frame));
             annotate(

@@ -229,7 +229,8 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
     };
     let mut engine = match (&bank, &a.weights) {
         (Some(bank), _) => {
-            let policy = Policy::parse(&a.policy)?;
+            let names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
+            let policy = Policy::parse(&a.policy, &names)?;
             let mode = if a.streaming {
                 Mode::Streaming {
                     stale: match &a.stale_buffer {
@@ -309,7 +310,7 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
             }
             (None, Some(ann), Some(root)) => {
                 let gt = CocoGt::read(ann)?;
-                let f = crate::live::Frames::of(&gt, ann, root)?;
+                let f = dyronet_runtime::frames::SplitFrames::of(&gt, ann, root)?;
                 for &id in &f.cat_ids {
                     if let Some(c) = gt.categories.iter().find(|c| c.id == id) {
                         names_from_gt.push(c.name.clone());

@@ -10,7 +10,6 @@ mod demo_stream;
 mod detect;
 mod dyronet_cmd;
 mod eval;
-mod live;
 mod models;
 mod plot;
 mod progress;

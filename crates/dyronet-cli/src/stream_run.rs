@@ -2,24 +2,26 @@
 //! from a latency profile) or in real time on the wall clock.
 
 use std::cell::RefCell;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::rc::Rc;
 
 use anyhow::Context;
 use clap::Args;
-use dyronet_data::{CocoGt, SequenceOutputs, StreamResults};
+use dyronet_data::{CocoGt, StreamResults};
+use dyronet_detectors::zoo::Model;
 use dyronet_eval::stream::StreamOptions;
+use dyronet_router::moe::Gate;
 use dyronet_router::Bank;
-use dyronet_stream::runtime::samples_from_json;
+use dyronet_runtime::frames::{Loader, SplitFrames};
+use dyronet_runtime::live::{build_policy, History, LiveBranch, LiveSource};
+use dyronet_runtime::realtime::{realtime, RealtimeEvent};
 use dyronet_stream::{
-    run_realtime, simulate_with, FrameContext, NoFeatures, Policy, RealtimeOptions, RuntimeModel,
-    Schedule, SimOptions, Simulation, WallClock,
+    simulate_with, Decision, LatencyProfile, NoFeatures, OutputSource, RealtimeOptions,
+    RuntimeModel, Schedule, SimOptions, Simulation, StrategySpec, StreamError,
 };
-use serde_json::Value;
 use tch::Device;
 
 use crate::eval::{print_assoc, stream_eval, write_sap_dir};
-use crate::live::{strategy, Frames, LiveBranch, LiveSource, Loader};
 use crate::report::{print_summary, write_json};
 
 pub const RUN_EXAMPLES: &str = "Examples:
@@ -43,16 +45,26 @@ pub struct RunArgs {
     /// Split: ROOT/Argoverse-HD/annotations/SPLIT.json.
     #[arg(long, default_value = "val")]
     pub split: String,
-    /// router, fixed:K (index or branch name), random[:SEED] (numpy-compatible seeded draws),
+    /// router, fixed:K (index or branch name), random[:SEED] (a uniform branch per frame, keyed
+    /// by sequence, frame and seed: the same draws as `stream simulate` and `eval dyronet`),
     /// mean-diff (the largest branch when the mean frame difference is positive, else the
     /// smallest) or moe (every branch runs; decoded outputs mixed by the gate's softmax before
     /// NMS; its runtime is the sum of the branches'). The router, mean-diff and the gate look at
-    /// ΔI_t between the frame and the true previous frame of the sequence.
+    /// ΔI_t against the frame --history names.
     #[arg(long, default_value = "router")]
     pub strategy: String,
+    /// processed (SPEC §6.3 (1).5, the live design): ΔI_t against the previous processed frame;
+    /// each StreamYOLO branch reuses the features of the last frame it processed when that is
+    /// the previous processed frame, else the current frame is its own support — the one-pass
+    /// forward the profile times. true-previous: ΔI_t against the true frame t−1 and a StreamYOLO
+    /// buffer that misses t−1 recomputed from it (the output equals the offline one); the
+    /// simulated clock charges that extra backbone pass from the profile's "support" timing.
+    #[arg(long, default_value = "processed", value_parser = ["processed", "true-previous"])]
+    pub history: String,
     /// simulated: the branches run on exactly the frames the scheduler picks, and the clock
     /// advances by runtimes drawn from --profile (branch forward + median decode/NMS, + the
-    /// router's median for router and mean-diff). realtime: each sequence is preloaded and played
+    /// router's median for router, the mean difference's for mean-diff, + a support pass for
+    /// each recomputed buffer under --history true-previous). realtime: each sequence is preloaded and played
     /// at --fps on the wall clock; the detector takes the latest frame (sAP toolkit rt_det.py).
     #[arg(long, default_value = "simulated", value_parser = ["simulated", "realtime"])]
     pub clock: String,
@@ -66,7 +78,8 @@ pub struct RunArgs {
     /// latest, stride:N, dynamic, dynamic+stride:N or infinite (simulated clock only).
     #[arg(long, default_value = "latest", value_parser = clap::value_parser!(Schedule))]
     pub scheduler: Schedule,
-    /// Seed of the empirical runtime draws (branch i draws with SEED + i, as `stream simulate`).
+    /// Seed of the empirical runtime draws: branch i draws with SEED + i (as `stream simulate`),
+    /// the MoE baseline with SEED + K, branch i's support passes with SEED + K + 1 + i.
     #[arg(long, default_value_t = 0)]
     pub seed: u32,
     /// Network input size HxW.
@@ -104,85 +117,50 @@ pub struct RunArgs {
     pub evaluate: bool,
 }
 
-/// Runtime models per branch from a profile: forward samples + the median decode/NMS (+ the
-/// median router time when `with_router`).
+/// The runtime models of a run from a latency profile: per branch (forward + decode + the
+/// strategy's decision rule), then the MoE baseline when `moe`; and per branch the support pass
+/// (StreamYOLO branches, when `support`). Draw seeds as `--seed` says.
 pub fn runtimes_from_profile(
-    profile: &Value,
-    origin: &str,
+    profile: &LatencyProfile,
     names: &[String],
-    with_router: bool,
+    spec: &StrategySpec,
+    support: bool,
     seed: u32,
-) -> anyhow::Result<Vec<RuntimeModel>> {
-    let median = |key: &str| {
-        profile
-            .get(key)
-            .and_then(|v| v.get("median_s"))
-            .and_then(Value::as_f64)
+) -> anyhow::Result<(Vec<RuntimeModel>, Vec<Option<RuntimeModel>>)> {
+    let decision = match spec {
+        StrategySpec::Router => Some(Decision::Router),
+        StrategySpec::MeanDiff => Some(Decision::MeanDiff),
+        _ => None,
     };
-    let extra = median("postprocess").unwrap_or(0.0)
-        + if with_router {
-            median("router").unwrap_or(0.0)
-        } else {
-            0.0
-        };
-    names
+    let k = names.len() as u32;
+    let mut models = names
+        .iter()
+        .enumerate()
+        .map(|(i, n)| profile.branch_model(n, decision, seed.wrapping_add(i as u32)))
+        .collect::<Result<Vec<_>, _>>()?;
+    if *spec == StrategySpec::Moe {
+        models.push(profile.moe_model(names, seed.wrapping_add(k))?);
+    }
+    let supports = names
         .iter()
         .enumerate()
         .map(|(i, n)| {
-            let s = samples_from_json(profile, n, origin)?;
-            let s: Vec<f64> = if extra == 0.0 {
-                s
-            } else {
-                s.iter().map(|v| v + extra).collect()
-            };
-            let m = RuntimeModel::empirical(s, seed.wrapping_add(i as u32));
-            m.validate(n)?;
-            Ok(m)
+            let has = profile.branch(n).map(|b| b.support.is_some()).unwrap_or(false);
+            (support && has)
+                .then(|| profile.support_model(n, seed.wrapping_add(k + 1 + i as u32)))
+                .transpose()
         })
-        .collect()
-}
-
-/// The MoE baseline's runtime model: every branch runs on the frame, so its samples are the
-/// element-wise sums of the branches' forward samples (as many as the shortest list), plus the
-/// median decode/NMS and the median router time (the gate has the router's architecture).
-pub fn moe_runtime_from_profile(
-    profile: &Value,
-    origin: &str,
-    names: &[String],
-    seed: u32,
-) -> anyhow::Result<RuntimeModel> {
-    let median = |key: &str| {
-        profile
-            .get(key)
-            .and_then(|v| v.get("median_s"))
-            .and_then(Value::as_f64)
-            .unwrap_or(0.0)
-    };
-    let extra = median("postprocess") + median("router");
-    let per = names
-        .iter()
-        .map(|n| samples_from_json(profile, n, origin))
         .collect::<Result<Vec<_>, _>>()?;
-    let len = per.iter().map(Vec::len).min().unwrap_or(0);
-    let sums: Vec<f64> = (0..len)
-        .map(|i| per.iter().map(|s| s[i]).sum::<f64>() + extra)
-        .collect();
-    let m = RuntimeModel::empirical(sums, seed.wrapping_add(names.len() as u32));
-    m.validate("moe")?;
-    Ok(m)
+    Ok((models, supports))
 }
 
 /// The MoE gate of a bank: `explicit`, else moe_gate.safetensors next to the bank file.
-pub fn load_gate(
-    explicit: Option<&std::path::Path>,
-    bank_file: &std::path::Path,
-    bank: &Bank,
-) -> anyhow::Result<dyronet_runtime::evaluate::Gate> {
+pub fn load_gate(explicit: Option<&Path>, bank_file: &Path, bank: &Bank) -> anyhow::Result<Gate> {
     let p = match explicit {
         Some(p) => p.to_path_buf(),
         None => bank_file
             .parent()
-            .unwrap_or(std::path::Path::new("."))
+            .unwrap_or(Path::new("."))
             .join("moe_gate.safetensors"),
     };
     anyhow::ensure!(
@@ -190,94 +168,93 @@ pub fn load_gate(
         "the MoE baseline needs a gate: {} does not exist (train one with a \"moe\" phase of `dyronet train dyronet`, or give --moe-gate FILE)",
         p.display()
     );
-    dyronet_runtime::evaluate::Gate::load(&p, bank.router_config)
+    Gate::load(&p, bank.router_config)
         .with_context(|| format!("MoE gate {}", p.display()))
 }
 
-/// Realtime: every sequence preloaded, played at `fps` on the wall clock.
-pub fn realtime(
+/// An output source that moves a progress bar to the frame of the stream it has reached (frames
+/// of earlier sequences plus this one's frame index): the bar's length is every frame of the split.
+pub struct WithProgress<'s> {
+    pub inner: &'s mut dyn OutputSource,
+    /// Frames before each sequence.
+    pub offsets: Vec<usize>,
+    pub bar: crate::progress::Bar,
+}
+
+impl<'s> WithProgress<'s> {
+    /// `seqs`: the frames of each sequence, as the simulation walks them.
+    pub fn new(inner: &'s mut dyn OutputSource, seqs: &[Vec<(i64, PathBuf)>], label: &str) -> Self {
+        let mut offsets = Vec::with_capacity(seqs.len());
+        let mut n = 0;
+        for s in seqs {
+            offsets.push(n);
+            n += s.len();
+        }
+        Self {
+            inner,
+            offsets,
+            bar: crate::progress::bar(n as u64, label, "frames"),
+        }
+    }
+}
+
+impl OutputSource for WithProgress<'_> {
+    fn output(
+        &mut self,
+        branch: usize,
+        sequence_index: usize,
+        frame: usize,
+        image_id: i64,
+    ) -> Result<dyronet_data::StreamOutput, StreamError> {
+        let o = self.inner.output(branch, sequence_index, frame, image_id)?;
+        let before = self.offsets.get(sequence_index).copied().unwrap_or(0);
+        self.bar.set_position((before + frame + 1) as u64);
+        Ok(o)
+    }
+    fn extra_runtime_s(
+        &mut self,
+        branch: usize,
+        sequence_index: usize,
+        frame: usize,
+        previous: Option<(usize, usize)>,
+    ) -> Result<Option<f64>, StreamError> {
+        self.inner
+            .extra_runtime_s(branch, sequence_index, frame, previous)
+    }
+}
+
+/// Realtime: every sequence preloaded, played at `opts.fps` on the wall clock, with a bar.
+fn realtime_with_bar(
     gt: &CocoGt,
     source: &mut LiveSource<'_>,
-    policy: &mut dyn Policy,
+    policy: &mut dyn dyronet_stream::Policy,
     opts: &RealtimeOptions,
     sizes: &[(usize, usize)],
 ) -> anyhow::Result<StreamResults> {
-    let seqs = gt.sequences.clone().unwrap_or_default();
-    let names: Vec<String> = source.branches.iter().map(|b| b.name.clone()).collect();
-    let mut results = StreamResults::new();
-    let n_seq = source.loader.borrow().frames.seqs.len();
-    let all: usize = source
-        .loader
-        .borrow()
-        .frames
-        .seqs
-        .iter()
-        .map(Vec::len)
-        .sum();
+    let all = source.loader.borrow().frames.len();
     let bar = crate::progress::bar(all as u64, "realtime", "frames");
-    let mut before = 0usize;
-    for sid in 0..n_seq {
-        let n = source.loader.borrow().frames.seqs[sid].len();
-        let ids: Vec<i64> = source.loader.borrow().frames.seqs[sid]
-            .iter()
-            .map(|f| f.0)
-            .collect();
-        {
-            let mut ld = source.loader.borrow_mut();
-            ld.capacity = n * sizes.len() + 8;
-            for k in 0..n {
-                for &(h, w) in sizes {
-                    let _ = ld.get(sid, k, h, w)?;
-                }
-            }
+    let mut sid = 0;
+    let r = realtime(gt, source, policy, opts, sizes, &mut |e| match e {
+        RealtimeEvent::Frame { reached } => bar.set_position(reached as u64),
+        RealtimeEvent::SequenceDone {
+            sequence,
+            outputs,
+            frames,
+        } => {
+            bar.println(format!(
+                "realtime: sequence {sid} ({sequence}): {outputs} outputs over {frames} frames"
+            ));
+            sid += 1;
         }
-        let seq = seqs.get(sid).cloned().unwrap_or_default();
-        policy.start_sequence(sid, &seq, n);
-        let mut clock = WallClock::new();
-        let mut previous = None;
-        let out = run_realtime(&mut clock, n, opts, |c, k| {
-            let now = dyronet_stream::Clock::now(c);
-            let ctx = FrameContext {
-                sequence_index: sid,
-                sequence: &seq,
-                frame: k,
-                n_frames: n,
-                image_id: ids[k],
-                time_s: now,
-                previous,
-                features: None,
-                branches: &names,
-            };
-            let b = policy.choose(&ctx)?;
-            let o = dyronet_stream::OutputSource::output(source, b, sid, k, ids[k])?;
-            previous = Some((k, b));
-            bar.set_position((before + k + 1) as u64);
-            Ok::<_, dyronet_stream::StreamError>(o)
-        })?;
-        before += n;
-        bar.println(format!(
-            "realtime: sequence {sid} ({seq}): {} outputs over {n} frames",
-            out.len()
-        ));
-        results.insert(
-            seq,
-            SequenceOutputs {
-                timestamps: out.iter().map(|o| o.timestamp_s).collect(),
-                input_fidx: out.iter().map(|o| o.input_fidx as i64).collect(),
-                runtime: Some(out.iter().map(|o| o.runtime_s).collect()),
-                results: out.into_iter().map(|o| o.output).collect(),
-            },
-        );
-        let mut ld = source.loader.borrow_mut();
-        ld.clear();
-        ld.capacity = 24;
-    }
+    });
     bar.finish();
-    Ok(results)
+    Ok(r?)
 }
 
 pub fn run(a: &RunArgs) -> anyhow::Result<()> {
     let (h, w) = crate::detect::parse_size(&a.size)?;
+    let spec = StrategySpec::parse(&a.strategy)?;
+    let history = History::parse(&a.history)?;
     tch::set_num_threads(a.threads);
     let ann = dyronet_data::synth::annotation_path(&a.root, &a.split);
     let gt = CocoGt::read(&ann)?;
@@ -289,55 +266,48 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
         fps > 0.0 && fps.is_finite(),
         "--fps must be positive, got {fps}"
     );
-    let frames = Frames::of(&gt, &ann, &a.root)?;
+    let frames = SplitFrames::of(&gt, &ann, &a.root)?;
     let bank = Bank::load(&a.bank, Device::Cpu)?;
-    let names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
+    let branch_names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
     let params: Vec<i64> = bank.branches.iter().map(|b| b.num_params()).collect();
     let loader = Rc::new(RefCell::new(Loader::new(frames)));
-    let is_moe = a.strategy == "moe";
+    let is_moe = spec == StrategySpec::Moe;
     let gate = if is_moe {
         Some(load_gate(a.moe_gate.as_deref(), &a.bank, &bank)?)
     } else {
         None
     };
     // The MoE baseline is one more (virtual) branch: the mixture of all of them.
-    let mut names = names;
+    let mut names = branch_names.clone();
     if is_moe {
         names.push("moe".into());
     }
-    let mut source = LiveSource {
-        loader: loader.clone(),
-        branches: bank
-            .branches
-            .iter()
-            .map(|b| LiveBranch {
-                name: b.name.clone(),
-                det: &b.detector,
-                size: (h, w),
-            })
-            .collect(),
-        moe: gate.as_ref().map(|g| &g.net),
-        conf: a.conf,
-        nms: a.nms,
-        log: Vec::new(),
-        keep_log: false,
-    };
-    let k = bank.k();
-    let mut policy = strategy(
-        &a.strategy,
-        &names[..k],
+    let branches = bank
+        .branches
+        .iter()
+        .map(|b| LiveBranch {
+            name: b.name.clone(),
+            det: &b.detector,
+            size: (h, w),
+        })
+        .collect();
+    let mut source = LiveSource::new(loader.clone(), branches, a.conf, a.nms, history)
+        .with_moe(gate.as_ref().map(|g| &g.net));
+    let mut policy = build_policy(
+        &spec,
+        &branch_names,
         &params,
         Some(&bank),
         &loader,
         (h, w),
+        history,
     )?;
     eprintln!(
-        "stream run: {} ({} sequences, {} frames), branches {}, strategy {}, clock {}",
+        "stream run: {} ({} sequences, {} frames), branches {}, strategy {spec}, history {history}, clock {}",
         ann.display(),
         gt.sequences.as_ref().map_or(0, Vec::len),
         gt.images.len(),
         names.join(", "),
-        a.strategy,
         a.clock
     );
     let results = if a.clock == "realtime" {
@@ -354,21 +324,29 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
                 anyhow::bail!("--scheduler infinite needs --clock simulated (one wall clock)")
             }
         };
-        realtime(&gt, &mut source, policy.as_mut(), &opts, &[(h, w)])?
+        realtime_with_bar(&gt, &mut source, policy.as_mut(), &opts, &[(h, w)])?
     } else {
+        let recomputes = history == History::TruePrevious
+            && bank
+                .branches
+                .iter()
+                .any(|b| matches!(b.detector.model, Model::StreamYolo(_)));
         let runtimes = match (&a.profile, a.runtime) {
             (Some(p), _) => {
-                let v: Value = dyronet_data::json::read(p)?;
-                let frame_rule = a.strategy == "router" || a.strategy == "mean-diff";
-                let origin = p.display().to_string();
-                let mut r = runtimes_from_profile(&v, &origin, &names[..k], frame_rule, a.seed)
-                    .with_context(|| format!("--profile {}", p.display()))?;
-                if is_moe {
-                    r.push(moe_runtime_from_profile(&v, &origin, &names[..k], a.seed)?);
-                }
-                r
+                let prof = LatencyProfile::read(p)?;
+                let (models, supports) =
+                    runtimes_from_profile(&prof, &branch_names, &spec, recomputes, a.seed)
+                        .with_context(|| format!("--profile {}", p.display()))?;
+                source = source.with_support(supports);
+                models
             }
-            (None, Some(r)) => names.iter().map(|_| RuntimeModel::constant(r)).collect(),
+            (None, Some(r)) => {
+                anyhow::ensure!(
+                    !recomputes,
+                    "--history true-previous recomputes stale StreamYOLO buffers, an extra backbone pass the clock must charge: give --profile PROFILE.json (dyronet bench latency), which times it"
+                );
+                names.iter().map(|_| RuntimeModel::constant(r)).collect()
+            }
             (None, None) => anyhow::bail!(
                 "--clock simulated needs runtimes: --profile PROFILE.json (dyronet bench latency) or --runtime SECONDS"
             ),
@@ -378,7 +356,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
             schedule: a.scheduler,
         };
         let seqs = loader.borrow().frames.seqs.clone();
-        let mut tracked = crate::live::WithProgress::new(&mut source, &seqs, "stream run");
+        let mut tracked = WithProgress::new(&mut source, &seqs, "stream run");
         let sim = simulate_with(
             &gt,
             &names,
@@ -391,6 +369,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
         tracked.bar.finish();
         let sim = sim?;
         report_sim(&sim, &names);
+        if history == History::TruePrevious {
+            println!("  stale StreamYOLO buffers recomputed: {}", source.recomputed);
+        }
         if let Some(t) = &a.trace {
             write_json(t, &serde_json::to_value(&sim)?)?;
         }

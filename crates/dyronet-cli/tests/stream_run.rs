@@ -51,6 +51,31 @@ fn setup(name: &str, seqs: usize, frames: usize) -> (PathBuf, PathBuf, PathBuf) 
     (dir, root, bank)
 }
 
+/// A latency profile (the `bench latency` layout) with these forward samples per branch, decode
+/// and NMS 1 ms, a support pass of 10 ms, the router 2 ms and the mean difference 0.5 ms.
+fn write_profile(path: &Path, branches: &[(&str, &[f64])]) {
+    let t = |v: &[f64]| {
+        let mut s = v.to_vec();
+        s.sort_by(f64::total_cmp);
+        serde_json::json!({"samples_s": v, "median_s": s[s.len() / 2], "p90_s": s[s.len() - 1],
+            "mean_s": v.iter().sum::<f64>() / v.len() as f64})
+    };
+    let b: serde_json::Map<String, Value> = branches
+        .iter()
+        .map(|(n, f)| {
+            (
+                n.to_string(),
+                serde_json::json!({"mode": "streaming", "size": [64, 96], "forward": t(f),
+                    "support": t(&[0.01]), "postprocess": t(&[0.001])}),
+            )
+        })
+        .collect();
+    let p = serde_json::json!({"format": "dyronet-latency-profile", "version": 1, "device": "cpu",
+        "threads": 1, "size": [64, 96], "runs": 1, "warmup": 0, "branches": b,
+        "router": t(&[0.002]), "mean_diff": t(&[0.0005])});
+    std::fs::write(path, p.to_string()).expect("profile");
+}
+
 #[test]
 fn bench_latency_writes_a_valid_profile() {
     let (dir, _root, bank) = setup("bench", 1, 2);
@@ -75,16 +100,18 @@ fn bench_latency_writes_a_valid_profile() {
         stderr(&o)
     );
     let p = read_json(&out);
-    for name in ["a", "b"] {
-        let e = &p["branches"][name];
+    assert_eq!(p["format"], "dyronet-latency-profile");
+    assert_eq!(p["version"], 1);
+    // One sample per run, ordered statistics.
+    let check = |what: &str, e: &Value| {
         let v: Vec<f64> = e["samples_s"]
             .as_array()
-            .expect("samples")
+            .unwrap_or_else(|| panic!("{what}: samples"))
             .iter()
             .map(|x| x.as_f64().expect("number"))
             .collect();
-        assert_eq!(v.len(), 4, "{name}: one sample per run");
-        assert!(v.iter().all(|&x| x > 0.0 && x < 10.0), "{name}: {v:?}");
+        assert_eq!(v.len(), 4, "{what}: one sample per run");
+        assert!(v.iter().all(|&x| x > 0.0 && x < 10.0), "{what}: {v:?}");
         let (lo, hi) = (
             v.iter().copied().fold(f64::INFINITY, f64::min),
             v.iter().copied().fold(0.0, f64::max),
@@ -93,19 +120,18 @@ fn bench_latency_writes_a_valid_profile() {
         let p90 = e["p90_s"].as_f64().expect("p90");
         assert!(
             lo <= med && med <= p90 && p90 <= hi,
-            "{name}: {lo} {med} {p90} {hi}"
+            "{what}: {lo} {med} {p90} {hi}"
         );
+    };
+    for name in ["a", "b"] {
+        let e = &p["branches"][name];
         assert_eq!(e["mode"], "streaming");
+        for part in ["forward", "support", "postprocess"] {
+            check(&format!("{name}.{part}"), &e[part]);
+        }
     }
-    assert_eq!(p["router"]["rule"], "router");
-    assert!(p["router"]["median_s"].as_f64().expect("router") > 0.0);
-    assert!(
-        p["postprocess"]["samples_s"]
-            .as_array()
-            .expect("post")
-            .len()
-            == 8
-    );
+    check("router", &p["router"]);
+    check("mean_diff", &p["mean_diff"]);
     assert_eq!(p["threads"], 1);
     assert_eq!(p["size"], serde_json::json!([64, 96]));
     // `stream simulate` reads it as a runtime profile.
@@ -153,13 +179,11 @@ fn simulated_run_equals_simulate_on_cached_offline_detections() {
         .output()
         .expect("run dyronet");
     assert!(o.status.success(), "{}", stderr(&o));
-    // An empirical profile (drawn with seeds 0 and 1, as both commands do).
+    // An empirical profile (drawn with seeds 0 and 1, as both commands do) below one frame:
+    // every frame is processed, so the live StreamYOLO buffer always holds frame t−1 and the
+    // streaming output is the offline one (skipped frames: `live_output_after_skips_...`).
     let prof = dir.join("prof.json");
-    std::fs::write(
-        &prof,
-        r#"{"branches": {"a": {"samples_s": [0.05, 0.021, 0.09]}, "b": {"samples_s": [0.5]}}}"#,
-    )
-    .expect("profile");
+    write_profile(&prof, &[("a", &[0.02, 0.021, 0.03]), ("b", &[0.5])]);
     let sim = dir.join("sim.json");
     ok(&[
         "stream",
@@ -233,7 +257,7 @@ fn simulated_run_equals_simulate_on_cached_offline_detections() {
             }
         }
     }
-    assert!(outputs > 4, "the run emitted outputs");
+    assert!(outputs > 20, "the run emitted outputs");
     // Scored the same way.
     let sap = |r: &Path| {
         let j = dir.join("ev.json");
@@ -276,7 +300,70 @@ fn simulated_run_equals_simulate_on_cached_offline_detections() {
     assert!(t["traces"][0]["steps"]
         .as_array()
         .is_some_and(|a| !a.is_empty()));
-    moe_over_identical_branches(&dir, &root, &bank, &prof);
+    let moe_prof = dir.join("moe_prof.json");
+    write_profile(&moe_prof, &[("a", &[0.05, 0.021, 0.09]), ("b", &[0.5])]);
+    moe_over_identical_branches(&dir, &root, &bank, &moe_prof);
+    // --history true-previous must charge the recomputed buffers: a profile, not a constant.
+    let o = dyronet(&[
+        "stream",
+        "run",
+        "--bank",
+        s(&bank),
+        "--root",
+        s(&root),
+        "--strategy",
+        "fixed:0",
+        "--history",
+        "true-previous",
+        "--runtime",
+        "0.05",
+        "--size",
+        "64x96",
+        "--out",
+        s(&dir.join("tp.json")),
+    ]);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--profile"),
+        "{}",
+        stderr(&o)
+    );
+    // With a profile: stale frames pay decode + forward + the 10 ms support pass, in the trace.
+    let tr = dir.join("tp_trace.json");
+    ok(&[
+        "stream",
+        "run",
+        "--bank",
+        s(&bank),
+        "--root",
+        s(&root),
+        "--strategy",
+        "fixed:0",
+        "--history",
+        "true-previous",
+        "--profile",
+        s(&moe_prof),
+        "--size",
+        "64x96",
+        "--out",
+        s(&dir.join("tp.json")),
+        "--trace",
+        s(&tr),
+    ]);
+    let mut charged = 0;
+    for t in read_json(&tr)["traces"].as_array().expect("traces") {
+        let mut prev: Option<i64> = None;
+        for st in t["steps"].as_array().expect("steps") {
+            if st["runtime_s"].is_null() {
+                continue;
+            }
+            let f = st["frame"].as_i64().expect("frame");
+            let stale = f > 0 && prev != Some(f - 1);
+            assert_eq!(st["extra_s"].as_f64(), stale.then_some(0.01), "{st}");
+            charged += usize::from(stale);
+            prev = Some(f);
+        }
+    }
+    assert!(charged > 0, "frames were skipped, so buffers were recomputed");
 }
 
 /// One streaming output (`bboxes_ltrb`, `scores`, `labels`) as detections, each value within
@@ -308,7 +395,8 @@ fn output_detections(v: &Value) -> Vec<Detection> {
 }
 
 /// MoE over two identical branches: the gate-weighted mixture equals the branch up to the float
-/// rounding of Σ w_k = 1; its runtime is the sum of the branches' (first samples 0.05 + 0.5).
+/// rounding of Σ w_k = 1; its runtime is the sum of the branches' (first samples 0.05 + 0.5) plus
+/// one decode (1 ms) and the gate (2 ms).
 fn moe_over_identical_branches(dir: &Path, root: &Path, bank: &Path, prof: &Path) {
     let gate = fixtures::root().join("router/speed_detector_k2.safetensors");
     let run = |strategy: &str, timing: [&str; 2], out: &Path, extra: &[&str]| {
@@ -365,7 +453,7 @@ fn moe_over_identical_branches(dir: &Path, root: &Path, bank: &Path, prof: &Path
     assert!(o.status.success(), "{}", stderr(&o));
     for (seq, y) in read_json(&moe).as_object().expect("obj") {
         for r in y["runtime"].as_array().expect("runtime") {
-            assert!((r.as_f64().expect("f") - 0.55).abs() < 1e-12, "{seq}: {r}");
+            assert!((r.as_f64().expect("f") - 0.553).abs() < 1e-12, "{seq}: {r}");
         }
     }
     // Without a gate: a clear error.

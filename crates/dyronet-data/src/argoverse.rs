@@ -44,6 +44,14 @@ impl Layout {
         }
     }
 
+    /// An annotation file anywhere, with the images under `ROOT/Argoverse-1.1/tracking`.
+    pub fn under_root(annotations: &Path, root: &Path) -> Self {
+        Self {
+            annotations: annotations.to_path_buf(),
+            image_root: root.join("Argoverse-1.1").join("tracking"),
+        }
+    }
+
     /// The file of image `i`: `image_root/seq_dirs[sid]/name` (Argoverse-HD), else
     /// `image_root/file_name` (plain COCO). `None` when the entry names no file.
     pub fn image_path(&self, gt: &CocoGt, i: usize) -> Option<PathBuf> {

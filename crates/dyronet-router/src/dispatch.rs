@@ -22,11 +22,12 @@ use std::collections::{BTreeMap, VecDeque};
 use std::time::Instant;
 
 use dyronet_data::samples::SplitMix64;
-use dyronet_detectors::zoo::{Family, Model};
+use dyronet_detectors::zoo::Model;
+use dyronet_stream::{random_branch, StrategyKind, StrategySpec};
 use tch::{Kind, Tensor};
 
 use crate::bank::Bank;
-use crate::router::{upstream_router_input, FrameFeed, UpstreamInput};
+use crate::router::FrameFeed;
 use crate::stale::StaleBuffer;
 use crate::RouterError;
 
@@ -50,7 +51,8 @@ pub enum Policy {
     Router,
     /// Always branch k.
     Fixed(usize),
-    /// Uniform per sample from a seeded PRNG.
+    /// Uniform per sample, keyed by (seed, stream, frame index): [`random_branch`], the draw of
+    /// every command.
     Random { seed: u64 },
     /// 𝔼\[ΔI_t\] sign: m = mean of ΔI_t over 3·H·W in f64, |m| < 1e-6 → 0; the largest branch
     /// (by parameter count) when m > 0, else the smallest (SPEC §2.3).
@@ -72,24 +74,31 @@ impl std::fmt::Debug for Policy {
 }
 
 impl Policy {
-    /// `router`, `fixed:K`, `random` (seed 0) or `random:SEED`, `mean-diff`.
-    pub fn parse(s: &str) -> Result<Self, RouterError> {
-        let bad = || {
-            RouterError::Config(format!(
-                "policy {s:?}: expected router, fixed:K, random[:SEED] or mean-diff"
-            ))
-        };
-        Ok(match s {
-            "router" => Self::Router,
-            "random" => Self::Random { seed: 0 },
-            "mean-diff" => Self::MeanDiff,
-            _ => match s.split_once(':') {
-                Some(("fixed", k)) => Self::Fixed(k.parse().map_err(|_| bad())?),
-                Some(("random", seed)) => Self::Random {
-                    seed: seed.parse().map_err(|_| bad())?,
-                },
-                _ => return Err(bad()),
-            },
+    /// `router`, `fixed:K` (index or branch name among `names`), `random[:SEED]` or `mean-diff`,
+    /// in the one strategy grammar ([`StrategySpec`]).
+    pub fn parse(s: &str, names: &[String]) -> Result<Self, RouterError> {
+        let cfg = |e: dyronet_stream::StreamError| RouterError::Config(e.to_string());
+        let spec = StrategySpec::parse(s).map_err(cfg)?;
+        spec.check_supported(
+            &[
+                StrategyKind::Router,
+                StrategyKind::Fixed,
+                StrategyKind::Random,
+                StrategyKind::MeanDiff,
+            ],
+            "the dispatcher",
+        )
+        .map_err(cfg)?;
+        Ok(match spec {
+            StrategySpec::Router => Self::Router,
+            StrategySpec::Fixed(b) => Self::Fixed(b.resolve(names).map_err(cfg)?),
+            StrategySpec::Random { seed } => Self::Random { seed },
+            StrategySpec::MeanDiff => Self::MeanDiff,
+            other => {
+                return Err(RouterError::Config(format!(
+                    "internal: strategy {other} passed the dispatcher's check"
+                )))
+            }
         })
     }
 }
@@ -185,9 +194,7 @@ impl<'b> Dispatcher<'b> {
             _ => {}
         }
         let params: Vec<i64> = bank.branches.iter().map(|b| b.num_params()).collect();
-        // Ties keep index order: the first of the smallest, the last of the largest.
-        let smallest = (0..k).min_by_key(|&i| (params[i], i)).unwrap_or(0);
-        let largest = (0..k).max_by_key(|&i| (params[i], i)).unwrap_or(0);
+        let (smallest, largest) = crate::rules::smallest_largest(&params);
         let seed = match &policy {
             Policy::Random { seed } => *seed,
             _ => 0,
@@ -268,23 +275,17 @@ impl<'b> Dispatcher<'b> {
         let mut probs: Vec<Option<Vec<f32>>> = vec![None; batch.len()];
         let choice: Vec<usize> = match &mut self.policy {
             Policy::Fixed(i) => vec![*i; batch.len()],
-            Policy::Random { .. } => (0..batch.len())
-                .map(|_| self.rng.below(k as u64) as usize)
+            Policy::Random { seed } => batch
+                .iter()
+                .zip(&index)
+                .map(|(f, &fi)| random_branch(*seed, f.stream, fi as usize, k))
                 .collect(),
             Policy::MeanDiff => batch
                 .iter()
                 .zip(&cur)
                 .map(|(f, x)| {
                     let prev = past_of(&self.streams[&f.stream], x, 0);
-                    let mut m = (x - prev).mean(Kind::Double).double_value(&[]);
-                    if m.abs() < 1e-6 {
-                        m = 0.0;
-                    }
-                    if m > 0.0 {
-                        self.largest
-                    } else {
-                        self.smallest
-                    }
+                    crate::rules::mean_diff_choice(x, &prev, self.smallest, self.largest)
                 })
                 .collect(),
             Policy::Oracle(f) => {
@@ -334,31 +335,13 @@ impl<'b> Dispatcher<'b> {
                         })
                     }
                     FrameFeed::Upstream => {
-                        let tuple_bank = self.bank.branches.iter().any(|b| {
-                            matches!(
-                                b.detector.spec.family,
-                                Family::LongShortNet | Family::DamoStreamNet
-                            )
-                        });
                         let parts = batch
                             .iter()
                             .zip(&cur)
                             .map(|(f, x)| {
                                 let st = &self.streams[&f.stream];
-                                if tuple_bank {
-                                    // (x0 = I_t, x1 = [I_{t−1}, I_{t−2}, I_{t−3}]) at evaluation.
-                                    let long: Vec<Tensor> =
-                                        (0..3).map(|j| past_of(st, x, j)).collect();
-                                    upstream_router_input(UpstreamInput::Tuple(
-                                        x,
-                                        &Tensor::cat(&long, 1),
-                                    ))
-                                } else {
-                                    upstream_router_input(UpstreamInput::Tensor(&Tensor::cat(
-                                        &[x.shallow_clone(), past_of(st, x, 0)],
-                                        1,
-                                    )))
-                                }
+                                let past: Vec<Tensor> = (0..3).map(|j| past_of(st, x, j)).collect();
+                                self.bank.upstream_input(x, &past)
                             })
                             .collect::<Result<Vec<_>, _>>()?;
                         tch::no_grad(|| r.net.forward(&Tensor::cat(&parts, 0)))

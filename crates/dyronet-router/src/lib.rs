@@ -12,6 +12,9 @@
 //! * [`stale`]: what a StreamYOLO branch does when its feature buffer misses frame t−1 (named by
 //!   the bank file, applied by the dispatcher).
 //! * [`dispatch`]: per-sequence raw-frame history, routing policies, streaming feature buffers.
+//! * [`rules`]: the selection rules that look at frames (mean difference, smallest/largest
+//!   branch, the upstream router feed), shared by the dispatcher, the offline evaluation and the
+//!   live path.
 //! * [`moe`]: the MoE gate and the combination of the branches' decoded outputs by its weights.
 
 pub mod bank;
@@ -19,6 +22,7 @@ pub mod dispatch;
 pub mod e2;
 pub mod moe;
 pub mod router;
+pub mod rules;
 pub mod stale;
 
 pub use bank::{Bank, BankFile, Branch};

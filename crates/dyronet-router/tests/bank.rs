@@ -615,17 +615,20 @@ fn router_policy_routes_on_the_frame_difference_and_mean_diff_on_its_sign() {
         let out = d.step(vec![input(0, &t1 + delta)]).expect("t");
         assert_eq!(out[0].branch, want, "mean diff {delta}");
     }
-    // Policies parse; fixed:K out of range is an error.
-    assert!(Dispatcher::new(
-        &bank,
-        Policy::parse("fixed:2").expect("parse"),
-        Mode::Offline
-    )
-    .is_err());
-    assert!(Policy::parse("fixed:x").is_err());
+    // Policies parse in the one grammar (fixed by index or name); an unknown branch is an error.
+    let names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
+    assert!(Policy::parse("fixed:2", &names).is_err());
+    assert!(Policy::parse("fixed:x", &names).is_err());
+    assert!(matches!(
+        Policy::parse(&format!("fixed:{}", names[1]), &names),
+        Ok(Policy::Fixed(1))
+    ));
+    assert!(Dispatcher::new(&bank, Policy::Fixed(2), Mode::Offline).is_err());
+    let e = Policy::parse("moe", &names).expect_err("moe").to_string();
+    assert!(e.contains("dispatcher") && e.contains("mean-diff"), "{e}");
     let mut d = Dispatcher::new(
         &bank,
-        Policy::parse("random:7").expect("parse"),
+        Policy::parse("random:7", &names).expect("parse"),
         Mode::Offline,
     )
     .expect("dispatcher");
@@ -649,6 +652,11 @@ fn router_policy_routes_on_the_frame_difference_and_mean_diff_on_its_sign() {
         })
         .collect();
     assert_eq!(picks, replay);
+    // ... and they are the draws of every command for (stream, frame 0).
+    let keyed: Vec<usize> = (0..16)
+        .map(|s| dyronet_stream::random_branch(7, s, 0, 2))
+        .collect();
+    assert_eq!(picks, keyed);
 }
 
 #[test]

@@ -94,6 +94,15 @@ pub enum ForwardMode {
     Offline,
 }
 
+impl std::fmt::Display for ForwardMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Self::Streaming => "streaming",
+            Self::Offline => "offline",
+        })
+    }
+}
+
 /// One branch of the profile.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

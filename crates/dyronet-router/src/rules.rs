@@ -1,0 +1,101 @@
+//! The branch-selection rules that look at the frames, in one copy for the dispatcher, the
+//! offline evaluation (`dyronet_runtime::evaluate`) and the live path (`dyronet_runtime::live`).
+//!
+//! * [`smallest_largest`]: the mean-difference rule's two branches, by parameter count (ties keep
+//!   index order: the first of the smallest, the last of the largest).
+//! * [`mean_diff`] / [`mean_diff_choice`]: 𝔼\[ΔI_t\] sign (SPEC §2.3): m = the mean of ΔI_t over
+//!   3·H·W in f64, |m| < 1e-6 → 0; the largest branch when m > 0, else the smallest.
+//! * [`Bank::upstream_input`]: the router input of `feed = "upstream"` (upstream's exact slicing
+//!   of the 6-channel tensor, or of the (x0, x1) tuple for LongShortNet / DAMO-StreamNet banks).
+
+use dyronet_detectors::zoo::Family;
+use tch::{Kind, Tensor};
+
+use crate::bank::Bank;
+use crate::router::{upstream_router_input, UpstreamInput};
+use crate::RouterError;
+
+/// The smallest and the largest branch by parameter count.
+pub fn smallest_largest(params: &[i64]) -> (usize, usize) {
+    let k = params.len();
+    let smallest = (0..k).min_by_key(|&i| (params[i], i)).unwrap_or(0);
+    let largest = (0..k).max_by_key(|&i| (params[i], i)).unwrap_or(0);
+    (smallest, largest)
+}
+
+/// The mean of ΔI_t = `x − prev` in f64, snapped to 0 below 1e-6 in magnitude.
+pub fn mean_diff(x: &Tensor, prev: &Tensor) -> f64 {
+    let m = (x - prev).mean(Kind::Double).double_value(&[]);
+    if m.abs() < 1e-6 {
+        0.0
+    } else {
+        m
+    }
+}
+
+/// The mean-difference rule: `largest` when [`mean_diff`] is > 0, else `smallest`.
+pub fn mean_diff_choice(x: &Tensor, prev: &Tensor, smallest: usize, largest: usize) -> usize {
+    if mean_diff(x, prev) > 0.0 {
+        largest
+    } else {
+        smallest
+    }
+}
+
+impl Bank {
+    /// Whether the upstream router feed takes the (x0, x1) tuple (a LongShortNet or
+    /// DAMO-StreamNet branch in the bank) rather than the 6-channel tensor.
+    pub fn tuple_feed(&self) -> bool {
+        self.branches.iter().any(|b| {
+            matches!(
+                b.detector.spec.family,
+                Family::LongShortNet | Family::DamoStreamNet
+            )
+        })
+    }
+
+    /// The router input of `feed = "upstream"` for frame `x` (`[1, 3, H, W]`) and its past
+    /// frames `past` = [t−1, t−2, …] (at least one; the tuple form takes three, repeating the
+    /// oldest one given).
+    pub fn upstream_input(&self, x: &Tensor, past: &[Tensor]) -> Result<Tensor, RouterError> {
+        let at = |j: usize| -> Tensor {
+            past.get(j)
+                .or_else(|| past.last())
+                .unwrap_or(x)
+                .shallow_clone()
+        };
+        if self.tuple_feed() {
+            // (x0 = I_t, x1 = [I_{t−1}, I_{t−2}, I_{t−3}]) at evaluation.
+            let long: Vec<Tensor> = (0..3).map(at).collect();
+            upstream_router_input(UpstreamInput::Tuple(x, &Tensor::cat(&long, 1)))
+        } else {
+            upstream_router_input(UpstreamInput::Tensor(&Tensor::cat(
+                &[x.shallow_clone(), at(0)],
+                1,
+            )))
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use tch::Device;
+
+    #[test]
+    fn smallest_and_largest_keep_index_order_on_ties() {
+        assert_eq!(smallest_largest(&[5, 3, 9, 3, 9]), (1, 4));
+        assert_eq!(smallest_largest(&[]), (0, 0));
+    }
+
+    #[test]
+    fn mean_diff_snaps_tiny_means_and_picks_by_sign() {
+        let z = Tensor::zeros([1, 3, 4, 4], (Kind::Float, Device::Cpu));
+        let up = &z + 1.0;
+        assert_eq!(mean_diff(&z, &z), 0.0);
+        assert_eq!(mean_diff(&(&z + 1e-7), &z), 0.0);
+        assert_eq!(mean_diff_choice(&up, &z, 0, 1), 1);
+        assert_eq!(mean_diff_choice(&z, &up, 0, 1), 0);
+        assert_eq!(mean_diff_choice(&z, &z, 0, 1), 0);
+    }
+}

@@ -1,0 +1,197 @@
+//! Latency profiling (SPEC §6.6): each branch's forward as the live path runs it, the StreamYOLO
+//! support pass a recomputed buffer costs, decode + NMS, and the decision rules — each timed on
+//! its own work after warm-up, into a [`LatencyProfile`].
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use dyronet_detectors::postprocess::postprocess;
+use dyronet_detectors::zoo::{Detector, Model};
+use dyronet_router::rules::mean_diff;
+use dyronet_router::{Bank, FrameFeed, RouterConfig, SpeedRouter};
+use dyronet_stream::profile::{
+    BranchLatency, ForwardMode, LatencyProfile, Timing, PROFILE_FORMAT, PROFILE_VERSION,
+};
+use tch::{nn, Device, Tensor};
+
+use crate::RuntimeError;
+
+/// How to measure.
+#[derive(Debug, Clone, Copy)]
+pub struct ProfileOptions {
+    /// Timed runs per measurement.
+    pub runs: usize,
+    /// Untimed runs before each measurement.
+    pub warmup: usize,
+    /// libtorch intra-op threads (recorded; the caller sets them).
+    pub threads: i32,
+    /// Score threshold and NMS IoU of the decode + NMS measurement.
+    pub conf: f32,
+    pub nms: f64,
+}
+
+impl Default for ProfileOptions {
+    fn default() -> Self {
+        Self {
+            runs: 50,
+            warmup: 10,
+            threads: 1,
+            conf: 0.01,
+            nms: 0.65,
+        }
+    }
+}
+
+/// One branch to measure.
+#[derive(Debug, Clone, Copy)]
+pub struct ProfiledBranch<'a> {
+    pub name: &'a str,
+    pub det: &'a Detector,
+    pub size: (usize, usize),
+}
+
+/// Calls of `f` the profile of `branches` makes (for a progress bar): forward, decode and, for
+/// StreamYOLO, the support pass per branch, then the router and the mean difference.
+pub fn profile_calls(branches: &[ProfiledBranch<'_>], opts: &ProfileOptions) -> u64 {
+    let per = (opts.runs + opts.warmup) as u64;
+    let streamyolo = branches
+        .iter()
+        .filter(|b| matches!(b.det.model, Model::StreamYolo(_)))
+        .count() as u64;
+    per * (2 * branches.len() as u64 + streamyolo + 2)
+}
+
+fn time_it(runs: usize, warmup: usize, tick: &mut dyn FnMut(), mut f: impl FnMut()) -> Timing {
+    for _ in 0..warmup {
+        f();
+        tick();
+    }
+    let samples = (0..runs)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            let dt = t.elapsed().as_secs_f64();
+            tick();
+            dt
+        })
+        .collect();
+    Timing::of(samples)
+}
+
+/// A fixed pseudo-random frame `[1, 3, h, w]` in 0..255 (a seeded draw that does not touch
+/// libtorch's global generator).
+fn frame(h: usize, w: usize, salt: u64) -> Tensor {
+    let mut rng = dyronet_data::samples::SplitMix64::new(0x5EED ^ salt);
+    let v: Vec<f32> = (0..3 * h * w)
+        .map(|_| (rng.next_f64() * 255.0) as f32)
+        .collect();
+    Tensor::from_slice(&v).reshape([1, 3, h as i64, w as i64])
+}
+
+/// Measure `branches`, the router of `bank` (an untrained router of `router_config` when the
+/// bank has no router weights: its cost does not depend on them) and the mean difference.
+/// `on_progress(message)` is called once per timed or warm-up call (message: what is measured).
+pub fn profile(
+    branches: &[ProfiledBranch<'_>],
+    bank: Option<&Bank>,
+    router_config: RouterConfig,
+    opts: &ProfileOptions,
+    on_progress: &mut dyn FnMut(&str),
+) -> Result<LatencyProfile, RuntimeError> {
+    if opts.runs == 0 {
+        return Err(RuntimeError::Config("runs must be at least 1".into()));
+    }
+    let first = branches
+        .first()
+        .ok_or_else(|| RuntimeError::Config("no branches to measure".into()))?;
+    let (runs, warmup) = (opts.runs, opts.warmup);
+    let mut out = BTreeMap::new();
+    for b in branches {
+        let (h, w) = b.size;
+        let x = frame(h, w, 1);
+        let prev = frame(h, w, 2);
+        let past: Vec<Tensor> = (0..b.det.history()).map(|_| prev.shallow_clone()).collect();
+        let mut tick = || on_progress(b.name);
+        let (forward, support, mode) = match &b.det.model {
+            Model::StreamYolo(m) => {
+                let buf = tch::no_grad(|| m.features(&prev, false).1);
+                let fwd = time_it(runs, warmup, &mut tick, || {
+                    let _ = tch::no_grad(|| m.forward_streaming(&x, Some(&buf), false));
+                });
+                let sup = time_it(runs, warmup, &mut tick, || {
+                    let _ = tch::no_grad(|| m.features(&prev, false));
+                });
+                (fwd, Some(sup), ForwardMode::Streaming)
+            }
+            _ => (
+                time_it(runs, warmup, &mut tick, || {
+                    let _ = b.det.detect(&x, &past);
+                }),
+                None,
+                ForwardMode::Offline,
+            ),
+        };
+        let decoded = b.det.detect(&x, &past).get(0);
+        let nc = b.det.spec.num_classes as usize;
+        // Fail here, not inside the timing, if the output cannot be brought to the host.
+        let _ = Vec::<f32>::try_from(decoded.flatten(0, -1))?;
+        let post = time_it(runs, warmup, &mut tick, || {
+            // Host copy, confidence filter, class-wise NMS: what every output pays.
+            let host: Vec<f32> = Vec::<f32>::try_from(decoded.flatten(0, -1)).unwrap_or_default();
+            let _ = postprocess(&host, nc, opts.conf, opts.nms, false);
+        });
+        out.insert(
+            b.name.to_string(),
+            BranchLatency {
+                mode,
+                size: [h, w],
+                forward,
+                support,
+                postprocess: post,
+            },
+        );
+    }
+    let (h, w) = first.size;
+    let x = frame(h, w, 3);
+    let p = frame(h, w, 4);
+    // The router as the live path runs it: the previous frame's 100×100 resize is kept, so
+    // each frame costs one resize and the forward.
+    let untrained;
+    let (net, feed) = match bank.and_then(|b| b.router.as_ref().map(|r| (b, r))) {
+        Some((b, r)) => (&r.net, b.feed),
+        None => {
+            let vs = nn::VarStore::new(Device::Cpu);
+            untrained = (SpeedRouter::new(&vs.root(), router_config), vs);
+            (&untrained.0, FrameFeed::Paper)
+        }
+    };
+    let rp = tch::no_grad(|| net.resize(&p));
+    let mut tick = || on_progress("router");
+    let router = time_it(runs, warmup, &mut tick, || {
+        let _ = tch::no_grad(|| match feed {
+            FrameFeed::Paper => net.forward_frames(&net.resize(&x), &rp),
+            FrameFeed::Upstream => {
+                let input = bank
+                    .and_then(|b| b.upstream_input(&x, std::slice::from_ref(&p)).ok())
+                    .unwrap_or_else(|| x.shallow_clone());
+                net.forward(&input)
+            }
+        });
+    });
+    let mut tick = || on_progress("mean-diff");
+    let mean_diff = time_it(runs, warmup, &mut tick, || {
+        let _ = mean_diff(&x, &p);
+    });
+    Ok(LatencyProfile {
+        format: PROFILE_FORMAT.into(),
+        version: PROFILE_VERSION,
+        device: "cpu".into(),
+        threads: opts.threads,
+        size: [h, w],
+        runs,
+        warmup,
+        branches: out,
+        router,
+        mean_diff,
+    })
+}
