@@ -428,3 +428,21 @@ impl EvalReport {
         s
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn strategy_names_parse_back() {
+        for s in Strategy::all(3, true, true, 7) {
+            assert_eq!(Strategy::parse(&s.name()).expect("parse"), s);
+        }
+        assert_eq!(
+            Strategy::parse("random").expect("random"),
+            Strategy::Random { seed: 0 }
+        );
+        assert!(Strategy::parse("fixed:x").is_err());
+        assert!(Strategy::parse("largest").is_err());
+    }
+}

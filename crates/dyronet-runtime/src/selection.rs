@@ -45,3 +45,25 @@ impl Selection {
         serde_json::json!({"counts": self.counts, "share": Self::shares(&self.counts), "by_motion_state": by})
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shares_overall_and_per_motion_state() {
+        let mut s = Selection::new(2);
+        s.add(0, Some("stop"));
+        s.add(1, Some("turning"));
+        s.add(1, None);
+        s.add(1, Some("turning"));
+        let j = s.to_json();
+        assert_eq!(j["counts"], serde_json::json!([1, 3]));
+        assert_eq!(j["share"], serde_json::json!([0.25, 0.75]));
+        assert_eq!(j["by_motion_state"]["stop"], serde_json::json!([1.0, 0.0]));
+        assert_eq!(
+            j["by_motion_state"]["turning"],
+            serde_json::json!([0.0, 1.0])
+        );
+    }
+}
