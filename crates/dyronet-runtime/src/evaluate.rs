@@ -128,7 +128,7 @@ pub struct EvalReport {
 /// this crate (`dyronet_train::oracle::SpLosses`).
 pub trait FrameLosses {
     /// `m[i][k]`: the loss of branch `k` on image position `i` of `val`, for the first `n`
-    /// positions; calls `step(units)` per frame done (one unit per frame and branch).
+    /// positions; calls `step(units)` as frames are done (`n` units per branch in all).
     fn frame_losses(
         &self,
         bank: &Bank,
@@ -141,8 +141,8 @@ pub trait FrameLosses {
 /// Evaluate `strategies` on the first `limit` frames of `val` (0 = all), calling
 /// `progress(done, total)` as the work goes: one unit per frame of each network pass (every
 /// branch, the router, the gate, the oracle's losses) and per strategy scored. `loss_source` is
-/// needed by the oracle strategy (and fills the `mean_loss` column); `dyronet_train::oracle::evaluate`
-/// passes the training loss.
+/// needed by the oracle strategy (and fills the `mean_loss` column);
+/// `dyronet_train::oracle::evaluate` passes the training loss.
 pub fn evaluate_with(
     bank: &Bank,
     val: &FrameSet,
