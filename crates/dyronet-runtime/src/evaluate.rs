@@ -128,7 +128,7 @@ pub struct EvalReport {
 /// this crate (`dyronet_train::oracle::SpLosses`).
 pub trait FrameLosses {
     /// `m[i][k]`: the loss of branch `k` on image position `i` of `val`, for the first `n`
-    /// positions; calls `step(units)` per frame done (one unit per frame and branch).
+    /// positions; calls `step(units)` as frames are done (`n` units per branch in all).
     fn frame_losses(
         &self,
         bank: &Bank,
@@ -141,8 +141,8 @@ pub trait FrameLosses {
 /// Evaluate `strategies` on the first `limit` frames of `val` (0 = all), calling
 /// `progress(done, total)` as the work goes: one unit per frame of each network pass (every
 /// branch, the router, the gate, the oracle's losses) and per strategy scored. `loss_source` is
-/// needed by the oracle strategy (and fills the `mean_loss` column); `dyronet_train::oracle::evaluate`
-/// passes the training loss.
+/// needed by the oracle strategy (and fills the `mean_loss` column);
+/// `dyronet_train::oracle::evaluate` passes the training loss.
 pub fn evaluate_with(
     bank: &Bank,
     val: &FrameSet,
@@ -426,5 +426,23 @@ impl EvalReport {
             ));
         }
         s
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn strategy_names_parse_back() {
+        for s in Strategy::all(3, true, true, 7) {
+            assert_eq!(Strategy::parse(&s.name()).expect("parse"), s);
+        }
+        assert_eq!(
+            Strategy::parse("random").expect("random"),
+            Strategy::Random { seed: 0 }
+        );
+        assert!(Strategy::parse("fixed:x").is_err());
+        assert!(Strategy::parse("largest").is_err());
     }
 }
