@@ -234,8 +234,10 @@ impl<'b> LiveSource<'b> {
         }
     }
 
-    fn enter(&mut self, sid: usize) {
-        if self.state.sid != Some(sid) {
+    /// Start the sequence's state at its first processed frame: another sequence, or a frame
+    /// not after the last one processed (a new pass over the split).
+    fn enter(&mut self, sid: usize, k: usize) {
+        if self.state.sid != Some(sid) || self.state.last.is_some_and(|l| k <= l) {
             self.state = SeqState {
                 sid: Some(sid),
                 last: None,
@@ -247,7 +249,7 @@ impl<'b> LiveSource<'b> {
     /// Run branch `b` (or the MoE mixture for [`Self::moe_index`]) on frame `k` of sequence
     /// `sid`, the next processed frame of that sequence: detections in original pixels.
     pub fn detect(&mut self, b: usize, sid: usize, k: usize) -> Result<Vec<Det>, RuntimeError> {
-        self.enter(sid);
+        self.enter(sid, k);
         if b > self.moe_index() || (b == self.moe_index() && self.moe.is_none()) {
             return Err(RuntimeError::Config(if b == self.moe_index() {
                 "the MoE baseline needs a gate (none was given)".into()
