@@ -209,10 +209,11 @@ pub fn run_eval(a: &EvalDyronetArgs) -> anyhow::Result<()> {
         ),
         None => None,
     };
+    let names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
     let mut strategies: Vec<Strategy> = a
         .strategy
         .iter()
-        .map(|s| Strategy::parse(s))
+        .map(|s| Strategy::parse(s, &names))
         .collect::<Result<_, _>>()?;
     if a.all {
         for s in Strategy::all(bank.k(), bank.router.is_some(), gate.is_some(), a.seed) {

@@ -610,3 +610,120 @@ fn quick_demo_writes_every_file() {
     );
     assert!(text.contains("sAP50"), "{text}");
 }
+
+#[test]
+fn random_seed_picks_the_same_branch_per_frame_in_every_command() {
+    let (dir, root, bank) = setup("random", 2, 12);
+    let ann = root.join("Argoverse-HD/annotations/val.json");
+    let gt: Value = read_json(&ann);
+    // (sequence index, frame index) of every image, in image order.
+    let seqs: Vec<String> = gt["sequences"]
+        .as_array()
+        .expect("sequences")
+        .iter()
+        .map(|v| v.as_str().expect("name").to_string())
+        .collect();
+    let keys: Vec<(usize, usize)> = gt["images"]
+        .as_array()
+        .expect("images")
+        .iter()
+        .map(|im| {
+            (
+                im["sid"].as_u64().expect("sid") as usize,
+                im["fid"].as_u64().expect("fid") as usize,
+            )
+        })
+        .collect();
+    // eval dyronet: a choice per frame.
+    let ev = dir.join("ev.json");
+    ok(&[
+        "eval",
+        "dyronet",
+        "--bank",
+        s(&bank),
+        "--root",
+        s(&root),
+        "--strategy",
+        "random:5",
+        "--size",
+        "64x96",
+        "--json",
+        s(&ev),
+    ]);
+    let choices: Vec<u64> = read_json(&ev)["results"][0]["choices"]
+        .as_array()
+        .expect("choices")
+        .iter()
+        .map(|c| c.as_u64().expect("branch"))
+        .collect();
+    assert_eq!(choices.len(), keys.len());
+    assert!(choices.contains(&0) && choices.contains(&1), "{choices:?}");
+    let offline: std::collections::HashMap<(usize, usize), u64> =
+        keys.iter().copied().zip(choices.iter().copied()).collect();
+    // stream simulate and stream run: the trace's choice per candidate frame (50 ms per frame:
+    // some frames are skipped, and the draw of the others must not move).
+    let dets = dir.join("empty.json");
+    std::fs::write(&dets, "[]").expect("dets");
+    let (t_sim, t_run) = (dir.join("t_sim.json"), dir.join("t_run.json"));
+    ok(&[
+        "stream",
+        "simulate",
+        "--annotations",
+        s(&ann),
+        "--dets",
+        &format!("a={}", s(&dets)),
+        "--dets",
+        &format!("b={}", s(&dets)),
+        "--runtime",
+        "a=0.05",
+        "--runtime",
+        "b=0.05",
+        "--strategy",
+        "random:5",
+        "--out",
+        s(&dir.join("sim.json")),
+        "--trace",
+        s(&t_sim),
+    ]);
+    ok(&[
+        "stream",
+        "run",
+        "--bank",
+        s(&bank),
+        "--root",
+        s(&root),
+        "--strategy",
+        "random:5",
+        "--runtime",
+        "0.05",
+        "--size",
+        "64x96",
+        "--out",
+        s(&dir.join("run.json")),
+        "--trace",
+        s(&t_run),
+    ]);
+    for t in [&t_sim, &t_run] {
+        let mut n = 0;
+        for (sid, tr) in read_json(t)["traces"]
+            .as_array()
+            .expect("traces")
+            .iter()
+            .enumerate()
+        {
+            assert_eq!(tr["sequence"], seqs[sid].as_str());
+            for st in tr["steps"].as_array().expect("steps") {
+                let f = st["frame"].as_u64().expect("frame") as usize;
+                let b = st["branch"].as_u64().expect("branch");
+                assert_eq!(
+                    Some(&b),
+                    offline.get(&(sid, f)),
+                    "{}: sequence {sid} frame {f}",
+                    t.display()
+                );
+                n += 1;
+            }
+        }
+        assert!(n > 8, "{}: {n} candidate frames", t.display());
+    }
+}

@@ -13,7 +13,8 @@
 
 use std::time::Instant;
 
-use dyronet_data::samples::SplitMix64;
+use dyronet_router::rules::mean_diff_choice;
+use dyronet_stream::{random_branch, StrategyKind, StrategySpec};
 use dyronet_data::Detection;
 use dyronet_router::bank::Bank;
 use dyronet_router::dispatch::{Dispatcher, FrameIn, Mode, Policy};
@@ -22,7 +23,7 @@ pub use dyronet_router::moe::Gate;
 use dyronet_router::router::SpeedRouter;
 use dyronet_router::RouterError;
 use serde::Serialize;
-use tch::{Kind, Tensor};
+use tch::Tensor;
 
 use crate::frameset::{motion_state, prev_position, FrameSet};
 use crate::offline::{frame_detections, proxy_summary};
@@ -40,29 +41,34 @@ pub enum Strategy {
 }
 
 impl Strategy {
-    /// `router | fixed:K | random[:SEED] | moe | mean-diff | oracle`.
-    pub fn parse(s: &str) -> Result<Self, RouterError> {
-        let bad = || {
-            RouterError::Config(format!(
-                "strategy {s:?}: expected router, fixed:K, random[:SEED], moe, mean-diff or oracle"
-            ))
-        };
-        Ok(match s {
-            "router" => Self::Router,
-            "random" => Self::Random { seed: 0 },
-            "moe" => Self::Moe,
-            "mean-diff" => Self::MeanDiff,
-            "oracle" => Self::Oracle,
-            _ => {
-                if let Some(k) = s.strip_prefix("fixed:") {
-                    Self::Fixed(k.parse().map_err(|_| bad())?)
-                } else if let Some(seed) = s.strip_prefix("random:") {
-                    Self::Random {
-                        seed: seed.parse().map_err(|_| bad())?,
-                    }
-                } else {
-                    return Err(bad());
-                }
+    /// `router | fixed:K | random[:SEED] | moe | mean-diff | oracle` in the one strategy
+    /// grammar ([`StrategySpec`]); `fixed:K` takes an index or a name among `names`.
+    pub fn parse(s: &str, names: &[String]) -> Result<Self, RouterError> {
+        let cfg = |e: dyronet_stream::StreamError| RouterError::Config(e.to_string());
+        let spec = StrategySpec::parse(s).map_err(cfg)?;
+        spec.check_supported(
+            &[
+                StrategyKind::Router,
+                StrategyKind::Fixed,
+                StrategyKind::Random,
+                StrategyKind::MeanDiff,
+                StrategyKind::Moe,
+                StrategyKind::Oracle,
+            ],
+            "the offline evaluation (`eval dyronet`)",
+        )
+        .map_err(cfg)?;
+        Ok(match spec {
+            StrategySpec::Router => Self::Router,
+            StrategySpec::Fixed(b) => Self::Fixed(b.resolve(names).map_err(cfg)?),
+            StrategySpec::Random { seed } => Self::Random { seed },
+            StrategySpec::MeanDiff => Self::MeanDiff,
+            StrategySpec::Moe => Self::Moe,
+            StrategySpec::Oracle => Self::Oracle,
+            StrategySpec::Table(_) => {
+                return Err(RouterError::Config(
+                    "internal: table passed the offline evaluation's check".into(),
+                ))
             }
         })
     }
@@ -108,6 +114,8 @@ pub struct StrategyResult {
     pub selection: serde_json::Value,
     /// Mean per-frame SP loss of what the strategy ran (the oracle's own criterion); with losses.
     pub mean_loss: Option<f64>,
+    /// The branch chosen on each evaluated frame, in image order (MoE: the gate's argmax).
+    pub choices: Vec<usize>,
 }
 
 /// Everything `dyronet eval dyronet` reports.
@@ -177,6 +185,19 @@ pub fn evaluate_with(
     let nc = bank.num_classes() as usize;
     let frame = |i: usize| val.stack(&[(i, false)]);
     let new_seq = |i: usize| i == 0 || prev_position(val, i) == i;
+    // (sequence index, frame index) of each image: the key of the random strategy's draw.
+    let mut seq_frame = vec![(0usize, 0usize); val.gt.images.len()];
+    for (sid, seq) in val
+        .gt
+        .frames_by_sequence("validation annotations")
+        .map_err(|e| RouterError::Config(e.to_string()))?
+        .iter()
+        .enumerate()
+    {
+        for (fi, &img) in seq.iter().enumerate() {
+            seq_frame[img] = (sid, fi);
+        }
+    }
 
     // 1. Every branch on every frame through the dispatcher.
     let mut decoded: Vec<Vec<Tensor>> = Vec::with_capacity(k);
@@ -259,25 +280,11 @@ pub fn evaluate_with(
         let mut decision_ms = 0.0;
         let mut branch_total = 0.0;
         let mut loss_sum = 0.0;
-        let mut rng = SplitMix64::new(match s {
-            Strategy::Random { seed } => seed,
-            _ => 0,
-        });
+        let mut choices = Vec::with_capacity(n);
         let t_md = Instant::now();
         let md: Vec<usize> = if s == Strategy::MeanDiff {
             (0..n)
-                .map(|i| {
-                    let p = prev_position(val, i);
-                    let mut m = (frame(i) - frame(p)).mean(Kind::Double).double_value(&[]);
-                    if m.abs() < 1e-6 {
-                        m = 0.0;
-                    }
-                    if m > 0.0 {
-                        largest
-                    } else {
-                        smallest
-                    }
-                })
+                .map(|i| mean_diff_choice(&frame(i), &frame(prev_position(val, i)), smallest, largest))
                 .collect()
         } else {
             Vec::new()
@@ -309,7 +316,10 @@ pub fn evaluate_with(
                             }
                             b
                         }
-                        Strategy::Random { .. } => rng.below(k as u64) as usize,
+                        Strategy::Random { seed } => {
+                            let (sid, fi) = seq_frame[i];
+                            random_branch(seed, sid, fi, k)
+                        }
                         Strategy::MeanDiff => md[i],
                         Strategy::Router => {
                             let (p, ms) = router.as_ref().ok_or_else(|| {
@@ -326,6 +336,7 @@ pub fn evaluate_with(
                 }
             };
             sel.add(choice, motion.as_deref());
+            choices.push(choice);
             if let Some(l) = &losses {
                 loss_sum += f64::from(l[i][choice]);
             }
@@ -345,6 +356,7 @@ pub fn evaluate_with(
                 .as_ref()
                 .filter(|_| s != Strategy::Moe)
                 .map(|_| loss_sum / n as f64),
+            choices,
         });
         step(1);
     }
@@ -435,14 +447,17 @@ mod tests {
 
     #[test]
     fn strategy_names_parse_back() {
+        let names: Vec<String> = ["a", "b", "c"].iter().map(|s| s.to_string()).collect();
         for s in Strategy::all(3, true, true, 7) {
-            assert_eq!(Strategy::parse(&s.name()).expect("parse"), s);
+            assert_eq!(Strategy::parse(&s.name(), &names).expect("parse"), s);
         }
         assert_eq!(
-            Strategy::parse("random").expect("random"),
+            Strategy::parse("random", &names).expect("random"),
             Strategy::Random { seed: 0 }
         );
-        assert!(Strategy::parse("fixed:x").is_err());
-        assert!(Strategy::parse("largest").is_err());
+        assert_eq!(Strategy::parse("fixed:b", &names).expect("name"), Strategy::Fixed(1));
+        assert!(Strategy::parse("fixed:x", &names).is_err());
+        assert!(Strategy::parse("largest", &names).is_err());
+        assert!(Strategy::parse("table:t.json", &names).is_err());
     }
 }
