@@ -151,15 +151,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     // The SPEC §6.3 (1).5 live history; outputs memoised by what determines them, so the sweep
     // computes each distinct output once.
     let history = History::Processed;
-    let live_branches = bank
-        .branches
-        .iter()
-        .map(|b| LiveBranch {
-            name: b.name.clone(),
-            det: &b.detector,
-            size,
-        })
-        .collect();
+    let live_branches = LiveBranch::of_bank(&bank, size);
     let mut live = LiveSource::new(loader.clone(), live_branches, 0.01, 0.65, history)
         .with_moe(gate.as_ref().map(|g| &g.net))
         .memoize();
@@ -202,13 +194,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             )
         })
         .collect();
-    let seq_ids: Vec<Vec<i64>> = loader
-        .borrow()
-        .frames
-        .seqs
-        .iter()
-        .map(|s| s.iter().map(|f| f.0).collect())
-        .collect();
+    let seq_ids = loader.borrow().frames.image_ids();
     let mut rows = Vec::new();
     let mut sims = BTreeMap::new();
     stages.set_length(2 + strategies.len() as u64 + 2);

@@ -175,12 +175,9 @@ fn build_policy(spec: Option<&str>, names: &[String]) -> anyhow::Result<Box<dyn 
     let Some(spec) = spec else {
         return Ok(Box::new(FixedPolicy(0)));
     };
-    let spec = StrategySpec::parse(spec)?;
-    spec.check_supported(
-        &[StrategyKind::Fixed, StrategyKind::Random, StrategyKind::Table],
-        "`stream simulate` (cached detections: no frames to route on)",
-    )?;
-    Ok(match spec {
+    let kinds = [StrategyKind::Fixed, StrategyKind::Random, StrategyKind::Table];
+    let context = "`stream simulate` (cached detections: no frames to route on)";
+    Ok(match StrategySpec::parse_supported(spec, &kinds, context)? {
         StrategySpec::Fixed(b) => Box::new(FixedPolicy(b.resolve(names)?)),
         StrategySpec::Random { seed } => Box::new(RandomPolicy::new(seed)),
         StrategySpec::Table(f) => Box::new(table_policy(&f, names)?),

@@ -282,15 +282,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
     if is_moe {
         names.push("moe".into());
     }
-    let branches = bank
-        .branches
-        .iter()
-        .map(|b| LiveBranch {
-            name: b.name.clone(),
-            det: &b.detector,
-            size: (h, w),
-        })
-        .collect();
+    let branches = LiveBranch::of_bank(&bank, (h, w));
     let mut source = LiveSource::new(loader.clone(), branches, a.conf, a.nms, history)
         .with_moe(gate.as_ref().map(|g| &g.net));
     let mut policy = build_policy(

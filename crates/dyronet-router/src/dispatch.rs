@@ -78,28 +78,25 @@ impl Policy {
     /// in the one strategy grammar ([`StrategySpec`]).
     pub fn parse(s: &str, names: &[String]) -> Result<Self, RouterError> {
         let cfg = |e: dyronet_stream::StreamError| RouterError::Config(e.to_string());
-        let spec = StrategySpec::parse(s).map_err(cfg)?;
-        spec.check_supported(
-            &[
-                StrategyKind::Router,
-                StrategyKind::Fixed,
-                StrategyKind::Random,
-                StrategyKind::MeanDiff,
-            ],
-            "the dispatcher",
+        let kinds = [
+            StrategyKind::Router,
+            StrategyKind::Fixed,
+            StrategyKind::Random,
+            StrategyKind::MeanDiff,
+        ];
+        Ok(
+            match StrategySpec::parse_supported(s, &kinds, "the dispatcher").map_err(cfg)? {
+                StrategySpec::Router => Self::Router,
+                StrategySpec::Fixed(b) => Self::Fixed(b.resolve(names).map_err(cfg)?),
+                StrategySpec::Random { seed } => Self::Random { seed },
+                StrategySpec::MeanDiff => Self::MeanDiff,
+                other => {
+                    return Err(RouterError::Config(format!(
+                        "internal: strategy {other} passed the dispatcher's check"
+                    )))
+                }
+            },
         )
-        .map_err(cfg)?;
-        Ok(match spec {
-            StrategySpec::Router => Self::Router,
-            StrategySpec::Fixed(b) => Self::Fixed(b.resolve(names).map_err(cfg)?),
-            StrategySpec::Random { seed } => Self::Random { seed },
-            StrategySpec::MeanDiff => Self::MeanDiff,
-            other => {
-                return Err(RouterError::Config(format!(
-                    "internal: strategy {other} passed the dispatcher's check"
-                )))
-            }
-        })
     }
 }
 

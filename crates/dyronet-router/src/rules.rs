@@ -5,6 +5,7 @@
 //!   index order: the first of the smallest, the last of the largest).
 //! * [`mean_diff`] / [`mean_diff_choice`]: 𝔼\[ΔI_t\] sign (SPEC §2.3): m = the mean of ΔI_t over
 //!   3·H·W in f64, |m| < 1e-6 → 0; the largest branch when m > 0, else the smallest.
+//! * [`route_frame`]: the router on one frame (one resize per frame, the reference's kept).
 //! * [`Bank::upstream_input`]: the router input of `feed = "upstream"` (upstream's exact slicing
 //!   of the 6-channel tensor, or of the (x0, x1) tuple for LongShortNet / DAMO-StreamNet banks).
 
@@ -12,8 +13,24 @@ use dyronet_detectors::zoo::Family;
 use tch::{Kind, Tensor};
 
 use crate::bank::Bank;
-use crate::router::{upstream_router_input, UpstreamInput};
+use crate::router::{upstream_router_input, RouterOutput, SpeedRouter, UpstreamInput};
 use crate::RouterError;
+
+/// The router on one frame with the paper feed, as every path runs it: the frame resized to
+/// 100×100 once, ΔI formed at 100×100 against the kept resize of the reference frame
+/// (`reference_resized`; `None` at a sequence start: the frame itself, ΔI = 0). Returns the
+/// output and this frame's resize, to keep as the next frame's reference.
+pub fn route_frame(
+    net: &SpeedRouter,
+    frame: &Tensor,
+    reference_resized: Option<&Tensor>,
+) -> (RouterOutput, Tensor) {
+    tch::no_grad(|| {
+        let now = net.resize(frame);
+        let before = reference_resized.unwrap_or(&now);
+        (net.forward_frames(&now, before), now.shallow_clone())
+    })
+}
 
 /// The smallest and the largest branch by parameter count.
 pub fn smallest_largest(params: &[i64]) -> (usize, usize) {

@@ -13,7 +13,7 @@
 
 use std::time::Instant;
 
-use dyronet_router::rules::mean_diff_choice;
+use dyronet_router::rules::{mean_diff_choice, route_frame, smallest_largest};
 use dyronet_stream::{random_branch, StrategyKind, StrategySpec};
 use dyronet_data::Detection;
 use dyronet_router::bank::Bank;
@@ -45,20 +45,16 @@ impl Strategy {
     /// grammar ([`StrategySpec`]); `fixed:K` takes an index or a name among `names`.
     pub fn parse(s: &str, names: &[String]) -> Result<Self, RouterError> {
         let cfg = |e: dyronet_stream::StreamError| RouterError::Config(e.to_string());
-        let spec = StrategySpec::parse(s).map_err(cfg)?;
-        spec.check_supported(
-            &[
-                StrategyKind::Router,
-                StrategyKind::Fixed,
-                StrategyKind::Random,
-                StrategyKind::MeanDiff,
-                StrategyKind::Moe,
-                StrategyKind::Oracle,
-            ],
-            "the offline evaluation (`eval dyronet`)",
-        )
-        .map_err(cfg)?;
-        Ok(match spec {
+        let kinds = [
+            StrategyKind::Router,
+            StrategyKind::Fixed,
+            StrategyKind::Random,
+            StrategyKind::MeanDiff,
+            StrategyKind::Moe,
+            StrategyKind::Oracle,
+        ];
+        let context = "the offline evaluation (`eval dyronet`)";
+        Ok(match StrategySpec::parse_supported(s, &kinds, context).map_err(cfg)? {
             StrategySpec::Router => Self::Router,
             StrategySpec::Fixed(b) => Self::Fixed(b.resolve(names).map_err(cfg)?),
             StrategySpec::Random { seed } => Self::Random { seed },
@@ -219,22 +215,23 @@ pub fn evaluate_with(
     }
 
     // 2. Decisions that need a network: router probabilities, gate weights, mean differences.
+    // The router's time is its own work (one resize, the forward): the frame's decode and
+    // u8 → f32 copy are the loader's, the probabilities' host copy the report's.
     let run_net = |net: &SpeedRouter| -> Result<(Vec<Vec<f32>>, f64), RouterError> {
-        let t0 = Instant::now();
+        let mut spent = 0.0;
         let mut probs = Vec::with_capacity(n);
         let mut prev_r: Option<Tensor> = None;
         for i in 0..n {
-            let now = tch::no_grad(|| net.resize(&frame(i)));
-            let before = match (&prev_r, new_seq(i)) {
-                (Some(p), false) => p.shallow_clone(),
-                _ => now.shallow_clone(),
-            };
-            let o = tch::no_grad(|| net.forward_frames(&now, &before));
+            let x = frame(i);
+            let reference = if new_seq(i) { None } else { prev_r.as_ref() };
+            let t0 = Instant::now();
+            let (o, now) = route_frame(net, &x, reference);
+            spent += t0.elapsed().as_secs_f64();
             probs.push(Vec::<f32>::try_from(o.probs.view(-1))?);
             prev_r = Some(now);
             step(1);
         }
-        Ok((probs, t0.elapsed().as_secs_f64() / n as f64 * 1e3))
+        Ok((probs, spent / n as f64 * 1e3))
     };
     let router = match &bank.router {
         Some(r) if strategies.contains(&Strategy::Router) => Some(run_net(&r.net)?),
@@ -256,8 +253,7 @@ pub fn evaluate_with(
         ));
     }
     let params: Vec<i64> = bank.branches.iter().map(|b| b.num_params()).collect();
-    let smallest = (0..k).min_by_key(|&i| (params[i], i)).unwrap_or(0);
-    let largest = (0..k).max_by_key(|&i| (params[i], i)).unwrap_or(0);
+    let (smallest, largest) = smallest_largest(&params);
 
     // 3. Per-frame losses of every branch (oracle and the loss column).
     let losses: Option<Vec<Vec<f32>>> = if strategies.contains(&Strategy::Oracle) {

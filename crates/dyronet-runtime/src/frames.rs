@@ -47,6 +47,14 @@ impl SplitFrames {
         Ok(Self { seqs, cat_ids })
     }
 
+    /// The image ids of each sequence, in frame order.
+    pub fn image_ids(&self) -> Vec<Vec<i64>> {
+        self.seqs
+            .iter()
+            .map(|s| s.iter().map(|f| f.0).collect())
+            .collect()
+    }
+
     /// Frames in all sequences.
     pub fn len(&self) -> usize {
         self.seqs.iter().map(Vec::len).sum()

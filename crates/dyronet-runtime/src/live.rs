@@ -31,7 +31,7 @@ use dyronet_data::StreamOutput;
 use dyronet_detectors::postprocess::{postprocess, Det};
 use dyronet_detectors::zoo::{Detector, Model};
 use dyronet_router::moe::moe_combine;
-use dyronet_router::rules::{mean_diff_choice, smallest_largest};
+use dyronet_router::rules::{mean_diff_choice, route_frame, smallest_largest};
 use dyronet_router::{Bank, FrameFeed, SpeedRouter};
 use dyronet_stream::{
     FixedPolicy, FrameContext, OutputSource, Policy, RandomPolicy, RuntimeModel, RuntimeSampler,
@@ -87,6 +87,20 @@ pub struct LiveBranch<'b> {
     pub name: String,
     pub det: &'b Detector,
     pub size: (usize, usize),
+}
+
+impl<'b> LiveBranch<'b> {
+    /// Every branch of `bank` at one input size.
+    pub fn of_bank(bank: &'b Bank, size: (usize, usize)) -> Vec<Self> {
+        bank.branches
+            .iter()
+            .map(|b| LiveBranch {
+                name: b.name.clone(),
+                det: &b.detector,
+                size,
+            })
+            .collect()
+    }
 }
 
 /// One output the live source produced (kept with [`LiveSource::keep_log`]).
@@ -569,11 +583,18 @@ impl FramePolicy<'_> {
             .get(sid, k, h, w)
             .map_err(|e| StreamError::invalid(e.to_string()))?;
         let t = tch::no_grad(|| net.resize(&x));
-        self.resized.push_back(((sid, k), t.shallow_clone()));
+        self.keep_resized(sid, k, t.shallow_clone());
+        Ok(t)
+    }
+
+    fn keep_resized(&mut self, sid: usize, k: usize, t: Tensor) {
+        if self.resized.iter().any(|(key, _)| *key == (sid, k)) {
+            return;
+        }
+        self.resized.push_back(((sid, k), t));
         while self.resized.len() > 4 {
             self.resized.pop_front();
         }
-        Ok(t)
     }
 }
 
@@ -611,9 +632,12 @@ impl Policy for FramePolicy<'_> {
                 })?;
                 let out = match bank.feed {
                     FrameFeed::Paper => {
-                        let now = self.resized(&r.net, sid, k)?;
+                        // R(reference) was kept from when it was the frame (resized once);
+                        // route_frame resizes this frame, kept for the frames after it.
                         let before = self.resized(&r.net, sid, reference)?;
-                        tch::no_grad(|| r.net.forward_frames(&now, &before))
+                        let (out, now) = route_frame(&r.net, &frame(k)?, Some(&before));
+                        self.keep_resized(sid, k, now);
+                        out
                     }
                     FrameFeed::Upstream => {
                         let past = (0..3)

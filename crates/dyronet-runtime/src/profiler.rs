@@ -7,7 +7,7 @@ use std::time::Instant;
 
 use dyronet_detectors::postprocess::postprocess;
 use dyronet_detectors::zoo::{Detector, Model};
-use dyronet_router::rules::mean_diff;
+use dyronet_router::rules::{mean_diff, route_frame};
 use dyronet_router::{Bank, FrameFeed, RouterConfig, SpeedRouter};
 use dyronet_stream::profile::{
     BranchLatency, ForwardMode, LatencyProfile, Timing, PROFILE_FORMAT, PROFILE_VERSION,
@@ -169,7 +169,7 @@ pub fn profile(
     let mut tick = || on_progress("router");
     let router = time_it(runs, warmup, &mut tick, || {
         let _ = tch::no_grad(|| match feed {
-            FrameFeed::Paper => net.forward_frames(&net.resize(&x), &rp),
+            FrameFeed::Paper => route_frame(net, &x, Some(&rp)).0,
             FrameFeed::Upstream => {
                 let input = bank
                     .and_then(|b| b.upstream_input(&x, std::slice::from_ref(&p)).ok())

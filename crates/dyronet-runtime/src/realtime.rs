@@ -32,14 +32,7 @@ pub fn realtime(
     let seqs = gt.sequences.clone().unwrap_or_default();
     let names: Vec<String> = source.branches.iter().map(|b| b.name.clone()).collect();
     let mut results = StreamResults::new();
-    let per_seq: Vec<Vec<i64>> = source
-        .loader
-        .borrow()
-        .frames
-        .seqs
-        .iter()
-        .map(|s| s.iter().map(|f| f.0).collect())
-        .collect();
+    let per_seq = source.loader.borrow().frames.image_ids();
     let mut before = 0usize;
     for (sid, ids) in per_seq.iter().enumerate() {
         let n = ids.len();

@@ -60,6 +60,11 @@ fn world(name: &str) -> World {
 
 const SIZE: (usize, usize) = (64, 96);
 
+fn source(w: &World, history: History) -> LiveSource<'_> {
+    let loader = Rc::new(RefCell::new(Loader::new(w.frames.clone())));
+    LiveSource::new(loader, LiveBranch::of_bank(&w.bank, SIZE), 0.01, 0.65, history)
+}
+
 fn run(
     w: &World,
     history: History,
@@ -67,19 +72,8 @@ fn run(
     runtime_s: f64,
     support_s: Option<f64>,
 ) -> (Simulation, Vec<LiveOutput>, usize) {
-    let loader = Rc::new(RefCell::new(Loader::new(w.frames.clone())));
-    let branches = w
-        .bank
-        .branches
-        .iter()
-        .map(|b| LiveBranch {
-            name: b.name.clone(),
-            det: &b.detector,
-            size: SIZE,
-        })
-        .collect();
-    let mut src = LiveSource::new(loader, branches, 0.01, 0.65, history)
-        .with_support(vec![support_s.map(RuntimeModel::constant); 2]);
+    let mut src =
+        source(w, history).with_support(vec![support_s.map(RuntimeModel::constant); 2]);
     src.keep_log = true;
     let names: Vec<String> = vec!["a".into(), "b".into()];
     let sim = simulate_with(
@@ -256,18 +250,7 @@ fn true_previous_history_is_offline_exact_and_the_clock_pays_each_recompute() {
     assert_eq!(recomputed, emitted_charged);
     assert!(recomputed <= charged && recomputed + sim.traces.len() >= charged);
     // Without support timings the recompute cannot be charged: an error, not a free pass.
-    let loader = Rc::new(RefCell::new(Loader::new(w.frames.clone())));
-    let branches = w
-        .bank
-        .branches
-        .iter()
-        .map(|b| LiveBranch {
-            name: b.name.clone(),
-            det: &b.detector,
-            size: SIZE,
-        })
-        .collect();
-    let mut src = LiveSource::new(loader, branches, 0.01, 0.65, History::TruePrevious);
+    let mut src = source(&w, History::TruePrevious);
     let names: Vec<String> = vec!["a".into(), "b".into()];
     let e = simulate_with(
         &w.gt,
@@ -286,18 +269,7 @@ fn true_previous_history_is_offline_exact_and_the_clock_pays_each_recompute() {
 fn memoised_outputs_equal_computed_ones() {
     tch::set_num_threads(1);
     let w = world("memo");
-    let loader = Rc::new(RefCell::new(Loader::new(w.frames.clone())));
-    let branches = w
-        .bank
-        .branches
-        .iter()
-        .map(|b| LiveBranch {
-            name: b.name.clone(),
-            det: &b.detector,
-            size: SIZE,
-        })
-        .collect();
-    let mut src = LiveSource::new(loader, branches, 0.01, 0.65, History::Processed).memoize();
+    let mut src = source(&w, History::Processed).memoize();
     src.keep_log = true;
     let names: Vec<String> = vec!["a".into(), "b".into()];
     let rt = [RuntimeModel::constant(0.05), RuntimeModel::constant(0.05)];

@@ -138,6 +138,17 @@ impl StrategySpec {
         })
     }
 
+    /// [`Self::parse`], then [`Self::check_supported`].
+    pub fn parse_supported(
+        s: &str,
+        supported: &[StrategyKind],
+        context: &str,
+    ) -> Result<Self, StreamError> {
+        let spec = Self::parse(s)?;
+        spec.check_supported(supported, context)?;
+        Ok(spec)
+    }
+
     pub fn kind(&self) -> StrategyKind {
         match self {
             Self::Router => StrategyKind::Router,
