@@ -119,10 +119,9 @@ pub fn measure(
     bar.finish();
     let ms = |t: &dyronet_stream::Timing| t.median_s * 1e3;
     for (name, b) in &p.branches {
-        let support = b
-            .support
-            .as_ref()
-            .map_or(String::new(), |s| format!("; support pass median {:.2} ms", ms(s)));
+        let support = b.support.as_ref().map_or(String::new(), |s| {
+            format!("; support pass median {:.2} ms", ms(s))
+        });
         eprintln!(
             "{label}: {name:<24} forward ({}, {}x{}) median {:.2} ms, p90 {:.2} ms; decode+NMS median {:.2} ms{support}",
             b.mode,

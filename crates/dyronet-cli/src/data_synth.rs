@@ -23,7 +23,7 @@ pub struct SynthArgs {
     #[arg(long, default_value_t = 300)]
     pub frames: usize,
     /// Image size as HEIGHTxWIDTH, e.g. 600x960 (the models' input size) or 1200x1920.
-    #[arg(long, default_value = "600x960", value_parser = parse_size)]
+    #[arg(long, default_value = "600x960", value_parser = dyronet_data::preprocess::parse_hw)]
     pub size: (usize, usize),
     /// Random seed; the same seed writes identical files.
     #[arg(long, default_value_t = 0)]
@@ -87,21 +87,6 @@ motion state) is printed at the end.
 Example:
   dyronet data synth --out /tmp/synth --sequences 10 --frames 300
   dyronet data preview --root /tmp/synth --sequence 0 --out /tmp/preview.png";
-
-fn parse_size(s: &str) -> Result<(usize, usize), String> {
-    let (h, w) = s
-        .split_once(['x', 'X'])
-        .ok_or_else(|| format!("{s:?} is not HEIGHTxWIDTH, e.g. 600x960"))?;
-    let h: usize = h
-        .trim()
-        .parse()
-        .map_err(|_| format!("height {h:?} in {s:?} is not a whole number"))?;
-    let w: usize = w
-        .trim()
-        .parse()
-        .map_err(|_| format!("width {w:?} in {s:?} is not a whole number"))?;
-    Ok((h, w))
-}
 
 pub fn run_synth(a: &SynthArgs) -> anyhow::Result<()> {
     let cfg = SynthConfig {

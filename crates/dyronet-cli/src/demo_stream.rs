@@ -558,7 +558,10 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             let id = seq_ids[0][s.frame];
             // The output the run scored for this frame.
             let seq0 = seq_names.first().cloned().unwrap_or_default();
-            let out = sim.results.get(&seq0).with_context(|| format!("no results for {seq0}"))?;
+            let out = sim
+                .results
+                .get(&seq0)
+                .with_context(|| format!("no results for {seq0}"))?;
             let pos = out
                 .input_fidx
                 .iter()

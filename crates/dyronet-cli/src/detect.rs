@@ -90,14 +90,9 @@ pub struct DetectArgs {
     pub non_strict: bool,
 }
 
+/// `--size HxW` ([`dyronet_data::preprocess::parse_hw`]).
 pub fn parse_size(s: &str) -> anyhow::Result<(usize, usize)> {
-    let (h, w) = s
-        .split_once('x')
-        .with_context(|| format!("--size {s:?}: expected HxW, e.g. 600x960"))?;
-    Ok((
-        h.trim().parse().context("--size height")?,
-        w.trim().parse().context("--size width")?,
-    ))
+    dyronet_data::preprocess::parse_hw(s).map_err(|e| anyhow::anyhow!("--size {e}"))
 }
 
 /// Load one checkpoint, with the --model and --streaming checks.

@@ -175,16 +175,6 @@ pub struct EvalDyronetArgs {
     pub json: Option<PathBuf>,
 }
 
-fn parse_size(s: &str) -> anyhow::Result<(usize, usize)> {
-    let (h, w) = s
-        .split_once('x')
-        .with_context(|| format!("--size {s:?}: expected HxW, e.g. 320x512"))?;
-    Ok((
-        h.trim().parse().context("--size height")?,
-        w.trim().parse().context("--size width")?,
-    ))
-}
-
 fn default_size(bank: &Path) -> (usize, usize) {
     let cfg = bank.parent().map(|d| d.join("config.toml"));
     cfg.and_then(|p| DyronetConfig::read(&p).ok())
@@ -195,7 +185,7 @@ pub fn run_eval(a: &EvalDyronetArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.threads.max(1));
     let bank = Bank::load(&a.bank, tch::Device::Cpu)?;
     let size = match &a.size {
-        Some(s) => parse_size(s)?,
+        Some(s) => crate::detect::parse_size(s)?,
         None => default_size(&a.bank),
     };
     let gate_path = a.moe_gate.clone().or_else(|| {

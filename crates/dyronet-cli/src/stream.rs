@@ -9,8 +9,8 @@ use dyronet_data::CocoGt;
 use dyronet_eval::stream::StreamOptions;
 use dyronet_stream::runtime::samples_from_file;
 use dyronet_stream::{
-    simulate, Branch, BranchRef, DetectionCache, FixedPolicy, NoFeatures, Policy, RandomPolicy,
-    RuntimeModel, Schedule, SimOptions, StrategyKind, StrategySpec, TablePolicy,
+    simulate, BranchRef, CachedBranch, DetectionCache, FixedPolicy, NoFeatures, Policy,
+    RandomPolicy, RuntimeModel, Schedule, SimOptions, StrategyKind, StrategySpec, TablePolicy,
 };
 use serde_json::{json, Value};
 
@@ -175,14 +175,20 @@ fn build_policy(spec: Option<&str>, names: &[String]) -> anyhow::Result<Box<dyn 
     let Some(spec) = spec else {
         return Ok(Box::new(FixedPolicy(0)));
     };
-    let kinds = [StrategyKind::Fixed, StrategyKind::Random, StrategyKind::Table];
+    let kinds = [
+        StrategyKind::Fixed,
+        StrategyKind::Random,
+        StrategyKind::Table,
+    ];
     let context = "`stream simulate` (cached detections: no frames to route on)";
-    Ok(match StrategySpec::parse_supported(spec, &kinds, context)? {
-        StrategySpec::Fixed(b) => Box::new(FixedPolicy(b.resolve(names)?)),
-        StrategySpec::Random { seed } => Box::new(RandomPolicy::new(seed)),
-        StrategySpec::Table(f) => Box::new(table_policy(&f, names)?),
-        other => bail!("internal: strategy {other} passed the check for `stream simulate`"),
-    })
+    Ok(
+        match StrategySpec::parse_supported(spec, &kinds, context)? {
+            StrategySpec::Fixed(b) => Box::new(FixedPolicy(b.resolve(names)?)),
+            StrategySpec::Random { seed } => Box::new(RandomPolicy::new(seed)),
+            StrategySpec::Table(f) => Box::new(table_policy(&f, names)?),
+            other => bail!("internal: strategy {other} passed the check for `stream simulate`"),
+        },
+    )
 }
 
 /// `table:FILE.json`: `{"<image_id>": "NAME", ..., "default": "NAME"}`.
@@ -287,7 +293,7 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
             model.describe(),
             model.mean_s() * 1e3
         );
-        branches.push(Branch {
+        branches.push(CachedBranch {
             name: name.clone(),
             detections: cache,
             runtime: model,

@@ -145,7 +145,10 @@ pub fn runtimes_from_profile(
         .iter()
         .enumerate()
         .map(|(i, n)| {
-            let has = profile.branch(n).map(|b| b.support.is_some()).unwrap_or(false);
+            let has = profile
+                .branch(n)
+                .map(|b| b.support.is_some())
+                .unwrap_or(false);
             (support && has)
                 .then(|| profile.support_model(n, seed.wrapping_add(k + 1 + i as u32)))
                 .transpose()
@@ -168,8 +171,7 @@ pub fn load_gate(explicit: Option<&Path>, bank_file: &Path, bank: &Bank) -> anyh
         "the MoE baseline needs a gate: {} does not exist (train one with a \"moe\" phase of `dyronet train dyronet`, or give --moe-gate FILE)",
         p.display()
     );
-    Gate::load(&p, bank.router_config)
-        .with_context(|| format!("MoE gate {}", p.display()))
+    Gate::load(&p, bank.router_config).with_context(|| format!("MoE gate {}", p.display()))
 }
 
 /// An output source that moves a progress bar to the frame of the stream it has reached (frames
@@ -362,7 +364,10 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
         let sim = sim?;
         report_sim(&sim, &names);
         if history == History::TruePrevious {
-            println!("  stale StreamYOLO buffers recomputed: {}", source.recomputed);
+            println!(
+                "  stale StreamYOLO buffers recomputed: {}",
+                source.recomputed
+            );
         }
         if let Some(t) = &a.trace {
             write_json(t, &serde_json::to_value(&sim)?)?;

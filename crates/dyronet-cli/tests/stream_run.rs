@@ -363,7 +363,10 @@ fn simulated_run_equals_simulate_on_cached_offline_detections() {
             prev = Some(f);
         }
     }
-    assert!(charged > 0, "frames were skipped, so buffers were recomputed");
+    assert!(
+        charged > 0,
+        "frames were skipped, so buffers were recomputed"
+    );
 }
 
 /// One streaming output (`bboxes_ltrb`, `scores`, `labels`) as detections, each value within

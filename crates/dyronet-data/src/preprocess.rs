@@ -138,6 +138,22 @@ impl JpegBackend {
 /// a JPEG whose entropy-coded data ends without the EOI marker (a truncated file) is rejected,
 /// where libjpeg only warns ("Premature end of JPEG file") and OpenCV returns the image with the
 /// missing part filled in grey.
+/// An image or network size written `HEIGHTxWIDTH` (`600x960`; `X` also separates), both whole
+/// numbers above zero — the one size syntax of every command.
+pub fn parse_hw(s: &str) -> Result<(usize, usize), String> {
+    let (h, w) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("{s:?} is not HEIGHTxWIDTH, e.g. 600x960"))?;
+    let side = |v: &str, what: &str| -> Result<usize, String> {
+        match v.trim().parse::<usize>() {
+            Ok(n) if n > 0 => Ok(n),
+            Ok(_) => Err(format!("{what} in {s:?} must be above zero")),
+            Err(_) => Err(format!("{what} {v:?} in {s:?} is not a whole number")),
+        }
+    };
+    Ok((side(h, "height")?, side(w, "width")?))
+}
+
 pub fn decode_bytes(bytes: &[u8], origin: &str) -> Result<BgrImage, DataError> {
     decode_bytes_with(bytes, origin, JpegBackend::default())
 }
@@ -787,6 +803,21 @@ pub fn multiscale_size(s: u32) -> (u32, u32) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn sizes_parse_with_clear_errors() {
+        assert_eq!(parse_hw("600x960"), Ok((600, 960)));
+        assert_eq!(parse_hw(" 64 X 96 "), Ok((64, 96)));
+        for (bad, says) in [
+            ("600", "HEIGHTxWIDTH"),
+            ("0x96", "above zero"),
+            ("64x", "width"),
+            ("ax96", "height"),
+        ] {
+            let e = parse_hw(bad).expect_err(bad);
+            assert!(e.contains(says), "{bad}: {e}");
+        }
+    }
 
     fn ramp(h: usize, w: usize) -> BgrImage {
         let data = (0..h * w * 3).map(|i| (i * 7 % 256) as u8).collect();

@@ -16,7 +16,7 @@ use dyronet_nn::dcn::{DeformConv2d, DeformGeometry};
 use dyronet_nn::rep::{ConvBnAct, RepConv};
 use tch::{nn, Tensor};
 
-use crate::longshort::{Branch, LongShortConfig, MergeForm};
+use crate::longshort::{FrameBranch, LongShortConfig, MergeForm};
 use crate::yolox::{CspDarknet, Head, LevelRaw};
 use crate::Scale;
 
@@ -267,8 +267,8 @@ impl GiraffeNeckV2 {
 pub struct DamoStreamNet {
     pub darknet: CspDarknet,
     pub neck: GiraffeNeckV2,
-    short: Branch,
-    long: Branch,
+    short: FrameBranch,
+    long: FrameBranch,
     jian: Option<[BaseConv; 3]>,
     pub head: Head,
     pub config: DamoConfig,
@@ -307,8 +307,8 @@ impl DamoStreamNet {
         Self {
             darknet: CspDarknet::new(&(&b / "backbone"), s),
             neck: GiraffeNeckV2::new(&(&b / "neck"), config.neck),
-            short: Branch::new(&(root / "short_backbone"), &ls.short, c),
-            long: Branch::new(&(root / "long_backbone"), &ls.long, c),
+            short: FrameBranch::new(&(root / "short_backbone"), &ls.short, c),
+            long: FrameBranch::new(&(root / "long_backbone"), &ls.long, c),
             jian,
             head: Head::new(&(root / "head"), s, num_classes),
             config,

@@ -78,12 +78,12 @@ impl LongShortConfig {
 
 /// One branch: `group_{j}_jian{2,1,0}` per group (also DAMO-StreamNet's).
 #[derive(Debug)]
-pub(crate) struct Branch {
+pub(crate) struct FrameBranch {
     /// Per group: (jian per level in stride order, number of frames).
     groups: Vec<([BaseConv; 3], usize)>,
 }
 
-impl Branch {
+impl FrameBranch {
     pub(crate) fn new(p: &nn::Path, groups: &Groups, c_in: [i64; 3]) -> Self {
         let groups = groups
             .iter()
@@ -129,8 +129,8 @@ impl Branch {
 pub struct LongShortNet {
     pub darknet: CspDarknet,
     pub pafpn: Pafpn,
-    short: Branch,
-    long: Branch,
+    short: FrameBranch,
+    long: FrameBranch,
     jian: Option<[BaseConv; 3]>,
     pub head: Head,
     pub config: LongShortConfig,
@@ -163,8 +163,8 @@ impl LongShortNet {
         Self {
             darknet: CspDarknet::new(&(&b / "backbone"), s),
             pafpn: Pafpn::new(&b, s),
-            short: Branch::new(&(root / "short_backbone"), &config.short, c),
-            long: Branch::new(&(root / "long_backbone"), &config.long, c),
+            short: FrameBranch::new(&(root / "short_backbone"), &config.short, c),
+            long: FrameBranch::new(&(root / "long_backbone"), &config.long, c),
             jian,
             head: Head::new(&(root / "head"), s, num_classes),
             config,

@@ -24,17 +24,24 @@ fn median(mut v: Vec<f64>) -> f64 {
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let args: Vec<String> = std::env::args().skip(1).collect();
-    let bank_file = PathBuf::from(args.first().map_or("examples/bank/bank.toml", String::as_str));
+    let bank_file = PathBuf::from(
+        args.first()
+            .map_or("examples/bank/bank.toml", String::as_str),
+    );
     let (h, w) = args
         .get(1)
         .and_then(|s| s.split_once('x'))
-        .map_or(Ok((320, 512)), |(a, b)| Ok::<_, std::num::ParseIntError>((a.parse()?, b.parse()?)))?;
+        .map_or(Ok((320, 512)), |(a, b)| {
+            Ok::<_, std::num::ParseIntError>((a.parse()?, b.parse()?))
+        })?;
     let runs: usize = args.get(2).map_or(Ok(200), |s| s.parse())?;
     tch::set_num_threads(1);
     let bank = Bank::load(&bank_file, Device::Cpu)?;
     let r = bank.router.as_ref().ok_or("the bank has no router")?;
     let mut rng = dyronet_data::samples::SplitMix64::new(7);
-    let raw: Vec<u8> = (0..3 * h * w).map(|_| (rng.next_u64() & 0xff) as u8).collect();
+    let raw: Vec<u8> = (0..3 * h * w)
+        .map(|_| (rng.next_u64() & 0xff) as u8)
+        .collect();
     let to_f32 = |v: &[u8]| {
         let f: Vec<f32> = v.iter().map(|&b| f32::from(b)).collect();
         Tensor::from_slice(&f).reshape([1, 3, h as i64, w as i64])
@@ -71,8 +78,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                     let _ = tch::no_grad(|| m.forward_streaming(&x, Some(buf), false));
                 }
                 _ => {
-                    let past: Vec<Tensor> =
-                        (0..br.detector.history()).map(|_| p.shallow_clone()).collect();
+                    let past: Vec<Tensor> = (0..br.detector.history())
+                        .map(|_| p.shallow_clone())
+                        .collect();
                     let _ = br.detector.detect(&x, &past);
                 }
             }
@@ -110,12 +118,19 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         f * 1e3
     );
     for (what, v) in [
-        ("before (eval dyronet: u8->f32 copy + resize + forward)", eval_old),
+        (
+            "before (eval dyronet: u8->f32 copy + resize + forward)",
+            eval_old,
+        ),
         ("before (bench/live: both frames resized + forward)", both),
         ("after (route_frame: one resize + forward)", after),
     ] {
         let m = median(v);
-        println!("  {what:<58} {:.3} ms  {:.2} % of {name}", m * 1e3, 100.0 * m / f);
+        println!(
+            "  {what:<58} {:.3} ms  {:.2} % of {name}",
+            m * 1e3,
+            100.0 * m / f
+        );
     }
     println!(
         "  of which: resize {:.3} ms, network on 100x100 {:.3} ms",

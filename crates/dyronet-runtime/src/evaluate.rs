@@ -13,15 +13,15 @@
 
 use std::time::Instant;
 
-use dyronet_router::rules::{mean_diff_choice, route_frame, smallest_largest};
-use dyronet_stream::{random_branch, StrategyKind, StrategySpec};
 use dyronet_data::Detection;
 use dyronet_router::bank::Bank;
 use dyronet_router::dispatch::{Dispatcher, FrameIn, Mode, Policy};
 use dyronet_router::moe::moe_combine;
 pub use dyronet_router::moe::Gate;
 use dyronet_router::router::SpeedRouter;
+use dyronet_router::rules::{mean_diff_choice, route_frame, smallest_largest};
 use dyronet_router::RouterError;
+use dyronet_stream::{random_branch, StrategyKind, StrategySpec};
 use serde::Serialize;
 use tch::Tensor;
 
@@ -54,19 +54,21 @@ impl Strategy {
             StrategyKind::Oracle,
         ];
         let context = "the offline evaluation (`eval dyronet`)";
-        Ok(match StrategySpec::parse_supported(s, &kinds, context).map_err(cfg)? {
-            StrategySpec::Router => Self::Router,
-            StrategySpec::Fixed(b) => Self::Fixed(b.resolve(names).map_err(cfg)?),
-            StrategySpec::Random { seed } => Self::Random { seed },
-            StrategySpec::MeanDiff => Self::MeanDiff,
-            StrategySpec::Moe => Self::Moe,
-            StrategySpec::Oracle => Self::Oracle,
-            StrategySpec::Table(_) => {
-                return Err(RouterError::Config(
-                    "internal: table passed the offline evaluation's check".into(),
-                ))
-            }
-        })
+        Ok(
+            match StrategySpec::parse_supported(s, &kinds, context).map_err(cfg)? {
+                StrategySpec::Router => Self::Router,
+                StrategySpec::Fixed(b) => Self::Fixed(b.resolve(names).map_err(cfg)?),
+                StrategySpec::Random { seed } => Self::Random { seed },
+                StrategySpec::MeanDiff => Self::MeanDiff,
+                StrategySpec::Moe => Self::Moe,
+                StrategySpec::Oracle => Self::Oracle,
+                StrategySpec::Table(_) => {
+                    return Err(RouterError::Config(
+                        "internal: table passed the offline evaluation's check".into(),
+                    ))
+                }
+            },
+        )
     }
 
     pub fn name(self) -> String {
@@ -280,7 +282,9 @@ pub fn evaluate_with(
         let t_md = Instant::now();
         let md: Vec<usize> = if s == Strategy::MeanDiff {
             (0..n)
-                .map(|i| mean_diff_choice(&frame(i), &frame(prev_position(val, i)), smallest, largest))
+                .map(|i| {
+                    mean_diff_choice(&frame(i), &frame(prev_position(val, i)), smallest, largest)
+                })
                 .collect()
         } else {
             Vec::new()
@@ -451,7 +455,10 @@ mod tests {
             Strategy::parse("random", &names).expect("random"),
             Strategy::Random { seed: 0 }
         );
-        assert_eq!(Strategy::parse("fixed:b", &names).expect("name"), Strategy::Fixed(1));
+        assert_eq!(
+            Strategy::parse("fixed:b", &names).expect("name"),
+            Strategy::Fixed(1)
+        );
         assert!(Strategy::parse("fixed:x", &names).is_err());
         assert!(Strategy::parse("largest", &names).is_err());
         assert!(Strategy::parse("table:t.json", &names).is_err());

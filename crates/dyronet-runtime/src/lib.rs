@@ -21,9 +21,9 @@ pub mod evaluate;
 pub mod frames;
 pub mod frameset;
 pub mod live;
+pub mod offline;
 pub mod profiler;
 pub mod realtime;
-pub mod offline;
 pub mod selection;
 
 pub use evaluate::{EvalReport, FrameLosses, Strategy, StrategyResult};

@@ -221,10 +221,7 @@ impl<'b> LiveSource<'b> {
     /// Per branch, the runtime model of one support pass (a stale buffer recomputed), which the
     /// simulated clock charges under [`History::TruePrevious`].
     pub fn with_support(mut self, models: Vec<Option<RuntimeModel>>) -> Self {
-        self.support = models
-            .into_iter()
-            .map(|m| m.map(|m| m.sampler()))
-            .collect();
+        self.support = models.into_iter().map(|m| m.map(|m| m.sampler())).collect();
         self
     }
 
@@ -690,9 +687,8 @@ pub fn build_policy<'b>(
             FrameRule::MeanDiff { smallest, largest }
         }
         StrategySpec::Router => {
-            let bank = bank.ok_or_else(|| {
-                RuntimeError::Config("strategy router needs a bank".into())
-            })?;
+            let bank =
+                bank.ok_or_else(|| RuntimeError::Config("strategy router needs a bank".into()))?;
             if bank.router.is_none() {
                 return Err(RuntimeError::Config(
                     "strategy router: the bank has no router weights ([router] weights = ...)"

@@ -15,8 +15,14 @@ use crate::RuntimeError;
 /// of each sequence.
 #[derive(Debug, Clone)]
 pub enum RealtimeEvent {
-    Frame { reached: usize },
-    SequenceDone { sequence: String, outputs: usize, frames: usize },
+    Frame {
+        reached: usize,
+    },
+    SequenceDone {
+        sequence: String,
+        outputs: usize,
+        frames: usize,
+    },
 }
 
 /// Play every sequence of `gt` in real time (frames preloaded at each of `sizes` first): the

@@ -62,7 +62,13 @@ const SIZE: (usize, usize) = (64, 96);
 
 fn source(w: &World, history: History) -> LiveSource<'_> {
     let loader = Rc::new(RefCell::new(Loader::new(w.frames.clone())));
-    LiveSource::new(loader, LiveBranch::of_bank(&w.bank, SIZE), 0.01, 0.65, history)
+    LiveSource::new(
+        loader,
+        LiveBranch::of_bank(&w.bank, SIZE),
+        0.01,
+        0.65,
+        history,
+    )
 }
 
 fn run(
@@ -72,14 +78,16 @@ fn run(
     runtime_s: f64,
     support_s: Option<f64>,
 ) -> (Simulation, Vec<LiveOutput>, usize) {
-    let mut src =
-        source(w, history).with_support(vec![support_s.map(RuntimeModel::constant); 2]);
+    let mut src = source(w, history).with_support(vec![support_s.map(RuntimeModel::constant); 2]);
     src.keep_log = true;
     let names: Vec<String> = vec!["a".into(), "b".into()];
     let sim = simulate_with(
         &w.gt,
         &names,
-        &[RuntimeModel::constant(runtime_s), RuntimeModel::constant(runtime_s)],
+        &[
+            RuntimeModel::constant(runtime_s),
+            RuntimeModel::constant(runtime_s),
+        ],
         policy,
         &NoFeatures,
         &mut src,
@@ -295,10 +303,18 @@ fn memoised_outputs_equal_computed_ones() {
         logs.push(std::mem::take(&mut src.log));
     }
     let computed = src.memoized();
-    assert!(computed < logs.iter().map(Vec::len).sum::<usize>(), "outputs were reused");
+    assert!(
+        computed < logs.iter().map(Vec::len).sum::<usize>(),
+        "outputs were reused"
+    );
     for log in &logs {
         for (o, e) in log.iter().zip(expected_processed(&w, log)) {
-            assert!(same(&o.dets, &e), "sequence {} frame {}", o.sequence, o.frame);
+            assert!(
+                same(&o.dets, &e),
+                "sequence {} frame {}",
+                o.sequence,
+                o.frame
+            );
         }
     }
 }

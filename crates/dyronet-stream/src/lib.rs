@@ -36,11 +36,11 @@ pub use policy::{
 pub use profile::{BranchLatency, Decision, ForwardMode, LatencyProfile, Timing};
 pub use runtime::{RuntimeModel, RuntimeSampler, RuntimeSource};
 pub use schedule::Schedule;
-pub use strategy::{random_branch, BranchRef, StrategyKind, StrategySpec, STRATEGY_FORMS};
 pub use sim::{
-    run_realtime, simulate, simulate_with, Branch, Outcome, OutputSource, RealtimeOptions,
+    run_realtime, simulate, simulate_with, CachedBranch, Outcome, OutputSource, RealtimeOptions,
     SequenceTrace, SimOptions, Simulation, Step, Timed,
 };
+pub use strategy::{random_branch, BranchRef, StrategyKind, StrategySpec, STRATEGY_FORMS};
 
 /// Every way building or running a streaming simulation can fail.
 #[derive(Debug, thiserror::Error)]

@@ -206,7 +206,9 @@ mod tests {
             ..ctx(&b, 0)
         };
         let mut p = RandomPolicy::new(7);
-        let every: Vec<usize> = (0..300).map(|f| p.choose(&at(f)).expect("choose")).collect();
+        let every: Vec<usize> = (0..300)
+            .map(|f| p.choose(&at(f)).expect("choose"))
+            .collect();
         // Asking only for every third frame (a schedule that skips) gives the same branches.
         let mut q = RandomPolicy::new(7);
         for f in (0..300).step_by(3) {

@@ -200,7 +200,8 @@ impl LatencyProfile {
             return Err(StreamError::invalid(format!("{origin}: no branches")));
         }
         for (n, b) in &self.branches {
-            b.forward.validate(&format!("{origin}: branches.{n}.forward"))?;
+            b.forward
+                .validate(&format!("{origin}: branches.{n}.forward"))?;
             b.postprocess
                 .validate(&format!("{origin}: branches.{n}.postprocess"))?;
             if let Some(s) = &b.support {
@@ -377,10 +378,7 @@ mod tests {
             .expect_err("zero")
             .to_string()
             .contains("router"));
-        let e = profile()
-            .branch("c")
-            .expect_err("c")
-            .to_string();
+        let e = profile().branch("c").expect_err("c").to_string();
         assert!(e.contains("it has: a, b"), "{e}");
     }
 }

@@ -233,7 +233,9 @@ pub fn samples_from_json(
         Value::Object(m) => {
             if m.contains_key("format") || m.contains_key("branches") {
                 let p = crate::profile::LatencyProfile::from_json(&value.to_string(), origin)?;
-                return p.branch_samples(branch, None).map_err(|e| bad(e.to_string()));
+                return p
+                    .branch_samples(branch, None)
+                    .map_err(|e| bad(e.to_string()));
             }
             for key in ["samples_s", "samples"] {
                 if let Some(v) = m.get(key) {

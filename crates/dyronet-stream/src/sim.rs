@@ -16,9 +16,10 @@ use crate::runtime::{RuntimeModel, RuntimeSampler};
 use crate::schedule::Schedule;
 use crate::StreamError;
 
-/// One branch of the model bank: its cached per-frame detections and its runtime model.
+/// One branch of a cached-detection simulation: its per-frame detections and its runtime model
+/// (a bank branch is `dyronet_router::Branch`; the live path runs `dyronet_runtime::live::LiveBranch`).
 #[derive(Debug, Clone)]
-pub struct Branch {
+pub struct CachedBranch {
     pub name: String,
     pub detections: DetectionCache,
     pub runtime: RuntimeModel,
@@ -174,7 +175,7 @@ pub trait OutputSource {
 }
 
 /// The cached detections of every branch.
-struct CacheSource<'a>(&'a [Branch]);
+struct CacheSource<'a>(&'a [CachedBranch]);
 
 impl OutputSource for CacheSource<'_> {
     fn output(
@@ -374,7 +375,7 @@ impl Run<'_> {
 /// included), as the toolkit's global random state does.
 pub fn simulate(
     gt: &CocoGt,
-    branches: &[Branch],
+    branches: &[CachedBranch],
     policy: &mut dyn Policy,
     features: &dyn FrameFeatures,
     opts: &SimOptions,
@@ -602,8 +603,8 @@ mod tests {
         CocoGt::from_json_str("test", &v.to_string()).expect("gt")
     }
 
-    fn branch(name: &str, rt: RuntimeModel) -> Branch {
-        Branch {
+    fn branch(name: &str, rt: RuntimeModel) -> CachedBranch {
+        CachedBranch {
             name: name.into(),
             detections: DetectionCache::default(),
             runtime: rt,
@@ -711,7 +712,12 @@ mod tests {
         assert_eq!(o.timestamps, vec![0.05, 0.05 + 0.05, 0.1 + (0.05 + 0.05)]);
         assert_eq!(
             src.asked,
-            vec![(0, None), (1, Some((0, 0))), (3, Some((1, 0))), (6, Some((3, 0)))]
+            vec![
+                (0, None),
+                (1, Some((0, 0))),
+                (3, Some((1, 0))),
+                (6, Some((3, 0)))
+            ]
         );
         assert_eq!(src.emitted, vec![0, 1, 3]);
         let st = &s.traces[0].steps;
@@ -785,12 +791,12 @@ mod tests {
             DetectionCache::from_detections(&g, &dets, "dets").expect("cache")
         };
         let branches = [
-            Branch {
+            CachedBranch {
                 name: "a".into(),
                 detections: cache(0),
                 runtime: RuntimeModel::constant(0.02),
             },
-            Branch {
+            CachedBranch {
                 name: "b".into(),
                 detections: cache(1),
                 runtime: RuntimeModel::constant(0.045),

@@ -109,9 +109,7 @@ impl StrategySpec {
     /// Parse one strategy; the error lists every valid form.
     pub fn parse(s: &str) -> Result<Self, StreamError> {
         let bad = |why: &str| {
-            StreamError::invalid(format!(
-                "strategy \"{s}\": {why}expected {STRATEGY_FORMS}"
-            ))
+            StreamError::invalid(format!("strategy \"{s}\": {why}expected {STRATEGY_FORMS}"))
         };
         let s = s.trim();
         Ok(match s {
@@ -292,7 +290,10 @@ mod tests {
         let seq1: Vec<usize> = (0..3000).map(|f| random_branch(3, 1, f, 3)).collect();
         let same = |a: &[usize], b: &[usize]| a.iter().zip(b).filter(|(x, y)| x == y).count();
         assert!(same(&draws, &other) < 1300, "seed 3 vs 4 agree too often");
-        assert!(same(&draws, &seq1) < 1300, "sequence 0 vs 1 agree too often");
+        assert!(
+            same(&draws, &seq1) < 1300,
+            "sequence 0 vs 1 agree too often"
+        );
         assert!((0..50).all(|f| random_branch(9, 2, f, 1) == 0));
     }
 }

@@ -9,7 +9,8 @@ use dyronet_data::{coco::read_detections, fixtures, streaming::read_results, Coc
 use dyronet_eval::stream::{self, StreamOptions};
 use dyronet_eval::CocoIndex;
 use dyronet_stream::{
-    simulate, Branch, DetectionCache, FixedPolicy, NoFeatures, RuntimeModel, Schedule, SimOptions,
+    simulate, CachedBranch, DetectionCache, FixedPolicy, NoFeatures, RuntimeModel, Schedule,
+    SimOptions,
 };
 use serde_json::Value;
 
@@ -151,8 +152,8 @@ fn sim_cases() -> Vec<Case> {
         .collect()
 }
 
-fn one_branch(cache: &DetectionCache, runtime: RuntimeModel) -> Vec<Branch> {
-    vec![Branch {
+fn one_branch(cache: &DetectionCache, runtime: RuntimeModel) -> Vec<CachedBranch> {
+    vec![CachedBranch {
         name: "det".into(),
         detections: cache.clone(),
         runtime,

@@ -7,7 +7,8 @@ use dyronet_data::{CocoGt, Detection};
 use dyronet_eval::stream::{self, StreamOptions};
 use dyronet_eval::{CocoIndex, Summary};
 use dyronet_stream::{
-    simulate, Branch, DetectionCache, FixedPolicy, NoFeatures, RuntimeModel, Schedule, SimOptions,
+    simulate, CachedBranch, DetectionCache, FixedPolicy, NoFeatures, RuntimeModel, Schedule,
+    SimOptions,
 };
 use proptest::prelude::*;
 use serde_json::json;
@@ -113,7 +114,7 @@ proptest! {
         } else {
             RuntimeModel::empirical(samples, seed)
         };
-        let branches = [Branch {
+        let branches = [CachedBranch {
             name: "det".into(),
             detections: DetectionCache::from_detections(&gt, &dets, "dets").expect("cache"),
             runtime,
