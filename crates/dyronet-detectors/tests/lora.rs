@@ -400,7 +400,7 @@ fn end_to_end_lora_checkpoint_reproduces_upstream() {
 #[test]
 fn lora_invariants() {
     // Every random value from a local generator (the global RNG is shared with parallel tests).
-    let mut rng = Seeded(3);
+    let mut rng = Seeded::new(3);
     let x = rng.tensor(&[1, 6, 64, 96], Kind::Float, |r| r.uniform() * 255.0);
     // Realistic weights (a random-init network's deep activations vanish): the base checkpoint of
     // the end-to-end case.

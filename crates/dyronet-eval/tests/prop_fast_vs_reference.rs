@@ -1,31 +1,25 @@
 //! The fast evaluator against the loop-for-loop pycocotools transliteration on random inputs:
 //! precision and recall arrays must be bit-identical.
 
+use dyronet_data::samples::SplitMix64;
 use dyronet_data::{Annotation, Category, CocoGt, Detection, Image};
 use dyronet_eval::params::AreaRange;
 use dyronet_eval::{reference, CocoIndex, Params};
 use proptest::prelude::*;
 
-/// splitmix64: a tiny deterministic generator so one proptest seed describes a whole case.
-struct Rng(u64);
+/// The workspace's SplitMix64, so one proptest seed describes a whole case.
+struct Rng(SplitMix64);
 impl Rng {
-    fn next(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
     fn unit(&mut self) -> f64 {
-        (self.next() >> 11) as f64 / (1u64 << 53) as f64
+        self.0.next_f64()
     }
     fn below(&mut self, n: u64) -> u64 {
-        self.next() % n.max(1)
+        self.0.below(n.max(1))
     }
 }
 
 fn random_case(seed: u64) -> (CocoGt, Vec<Detection>) {
-    let mut r = Rng(seed);
+    let mut r = Rng(SplitMix64::new(seed));
     let n_img = 1 + r.below(6) as i64;
     let n_cat = 1 + r.below(3) as i64;
     let images = (0..n_img)

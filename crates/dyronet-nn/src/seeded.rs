@@ -4,24 +4,25 @@
 //! `manual_seed` + `rand` gives a test whatever another test left behind. [`Seeded`] is a
 //! SplitMix64 stream (Steele, Lea & Flood 2014; Vigna's `splitmix64.c`) owned by its caller.
 
+use dyronet_data::samples::SplitMix64;
 use tch::{Kind, Tensor};
 
-/// A SplitMix64 stream and the tensors drawn from it.
+/// A SplitMix64 stream (the workspace's one copy, [`SplitMix64`]) and the tensors drawn from it.
 #[derive(Debug, Clone)]
-pub struct Seeded(pub u64);
+pub struct Seeded(SplitMix64);
 
 impl Seeded {
+    pub fn new(seed: u64) -> Self {
+        Self(SplitMix64::new(seed))
+    }
+
     pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
+        self.0.next_u64()
     }
 
     /// Uniform in [0, 1) (53 bits).
     pub fn uniform(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+        self.0.next_f64()
     }
 
     /// Uniform in [lo, hi).
@@ -66,7 +67,7 @@ mod tests {
     /// The reference outputs of SplitMix64 from state 0 (Vigna's `splitmix64.c`).
     #[test]
     fn is_the_reference_stream() {
-        let mut r = Seeded(0);
+        let mut r = Seeded::new(0);
         let v: Vec<u64> = (0..3).map(|_| r.next_u64()).collect();
         assert_eq!(
             v,
@@ -80,13 +81,13 @@ mod tests {
 
     #[test]
     fn tensors_have_the_shape_and_range() {
-        let t = Seeded(5).rand(&[2, 3], Kind::Float);
+        let t = Seeded::new(5).rand(&[2, 3], Kind::Float);
         assert_eq!(t.size(), [2, 3]);
         let v = Vec::<f32>::try_from(t.view(-1)).expect("f32");
         assert!(v.iter().all(|x| (0.0..1.0).contains(x)), "{v:?}");
-        let a = Seeded(5).randn(&[4], Kind::Double);
+        let a = Seeded::new(5).randn(&[4], Kind::Double);
         assert!(
-            a.equal(&Seeded(5).randn(&[4], Kind::Double)),
+            a.equal(&Seeded::new(5).randn(&[4], Kind::Double)),
             "same seed, same values"
         );
     }

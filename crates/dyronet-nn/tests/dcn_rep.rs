@@ -134,7 +134,7 @@ fn ref_tensor(x: &Tensor, off: &Tensor, w: &Tensor, g: DeformGeometry) -> Tensor
 
 #[test]
 fn zero_offsets_equal_plain_conv() {
-    let mut rng = Seeded(1);
+    let mut rng = Seeded::new(1);
     let x = rng.randn(&[2, 5, 7, 9], Kind::Float);
     let w = rng.randn(&[4, 5, 3, 3], Kind::Float);
     let off = Tensor::zeros([2, 18, 7, 9], (Kind::Float, CPU));
@@ -146,7 +146,7 @@ fn zero_offsets_equal_plain_conv() {
 
 #[test]
 fn zero_offsets_equal_plain_conv_strided_dilated() {
-    let mut rng = Seeded(2);
+    let mut rng = Seeded::new(2);
     let g = DeformGeometry {
         stride: 2,
         padding: 2,
@@ -162,7 +162,7 @@ fn zero_offsets_equal_plain_conv_strided_dilated() {
 
 #[test]
 fn integer_offsets_equal_shifted_conv() {
-    let mut rng = Seeded(3);
+    let mut rng = Seeded::new(3);
     let (h, w) = (8i64, 10i64);
     let x = rng.randn(&[2, 4, h, w], Kind::Float);
     let wt = rng.randn(&[3, 4, 3, 3], Kind::Float);
@@ -206,7 +206,7 @@ fn random_offsets_match_plain_loop_reference() {
         ),
         (7, [1, 1, 1, 4], 2, 0.7, DeformGeometry::default()),
     ] {
-        let mut rng = Seeded(seed);
+        let mut rng = Seeded::new(seed);
         let x = rng.randn(&xs, Kind::Float);
         let w = rng.randn(&[o, xs[1], 3, 3], Kind::Float);
         let ho = (xs[2] + 2 * g.padding - 2 - 1) / g.stride + 1;
@@ -250,7 +250,7 @@ fn random_offsets_match_plain_loop_reference() {
 
 #[test]
 fn gradients_match_finite_differences() {
-    let mut rng = Seeded(8);
+    let mut rng = Seeded::new(8);
     let x = rng
         .randn(&[1, 2, 4, 5], Kind::Double)
         .set_requires_grad(true);
@@ -335,7 +335,7 @@ fn deform_conv_pack_has_mmcv_keys_and_starts_as_a_plain_conv() {
             ("conv1.weight".to_string(), vec![4, 6, 3, 3]),
         ]
     );
-    let x = Seeded(10).randn(&[1, 6, 5, 6], Kind::Float);
+    let x = Seeded::new(10).randn(&[1, 6, 5, 6], Kind::Float);
     let want = x.conv2d(&dcn.weight, None::<Tensor>, [1], [1], [1], 1);
     let e = max_abs(&tch::no_grad(|| dcn.forward(&x)), &want);
     assert!(e < 1e-5, "{e}");
@@ -343,7 +343,7 @@ fn deform_conv_pack_has_mmcv_keys_and_starts_as_a_plain_conv() {
 
 #[test]
 fn repconv_fused_equals_two_branches() {
-    let mut rng = Seeded(9);
+    let mut rng = Seeded::new(9);
     let vs = nn::VarStore::new(CPU);
     let mut rep = RepConv::new(&(vs.root() / "conv2"), 5, 7, 1);
     // Conv weights as PyTorch's default init draws them (uniform ±1/√fan_in), non-trivial BN

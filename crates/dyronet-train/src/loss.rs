@@ -828,7 +828,7 @@ mod tests {
     fn random_outputs(b: i64, nc: i64) -> HeadOutputs {
         // A fixed stream owned by the test: libtorch's generator is process-global and the
         // tests run in parallel threads.
-        let mut rng = Seeded(7);
+        let mut rng = Seeded::new(7);
         let a = 16 + 4;
         let (grid, strides) = anchors(&[(4, 4), (2, 2)], &[8, 16], Device::Cpu);
         let raw = rng.randn(&[b, a, 4], Kind::Float) * 0.3;

@@ -1863,7 +1863,7 @@ mod tests {
     /// boxes near their anchors, and 3 + 2 GTs.
     fn random_case(seed: u64) -> (HeadOutputs, Targets) {
         // A fixed stream (not libtorch's process-global generator).
-        let mut r = Seeded(seed);
+        let mut r = Seeded::new(seed);
         let (b, nc) = (2i64, 3i64);
         let (grid, strides) = anchors(&[(4, 4), (2, 2)], &[8, 16], Device::Cpu);
         let a = 20;
