@@ -160,6 +160,15 @@ struct StreamState {
     resized: Option<Tensor>,
 }
 
+/// Frame t−1−`j` of a stream (the oldest kept one, or `x` itself, when it has fewer).
+fn past_of(st: &StreamState, x: &Tensor, j: usize) -> Tensor {
+    st.past
+        .get(j)
+        .or_else(|| st.past.back())
+        .unwrap_or(x)
+        .shallow_clone()
+}
+
 /// The dispatcher over a loaded [`Bank`].
 #[derive(Debug)]
 pub struct Dispatcher<'b> {
@@ -217,14 +226,14 @@ impl<'b> Dispatcher<'b> {
     }
 
     /// Route and run one frame per sample. Each sample's stream must appear at most once.
-    pub fn step(&mut self, batch: Vec<FrameIn>) -> Result<Vec<Routed>, RouterError> {
-        let k = self.bank.k();
-        let keep = self.bank.max_history().max(1);
+    /// Check the batch and normalise each frame to `[1, 3, H, W]` f32; a new sequence drops its
+    /// stream's history. Returns the frames and each one's index in its stream.
+    fn admit(&mut self, batch: &[FrameIn]) -> Result<(Vec<Tensor>, Vec<u64>), RouterError> {
         let mut seen = std::collections::BTreeSet::new();
         // Normalise inputs and gather each sample's frames t, t−1, ….
         let mut cur = Vec::with_capacity(batch.len());
         let mut index = Vec::with_capacity(batch.len());
-        for f in &batch {
+        for f in batch {
             if !seen.insert(f.stream) {
                 return Err(RouterError::Shape(format!(
                     "stream {} appears twice in one batch",
@@ -259,27 +268,29 @@ impl<'b> Dispatcher<'b> {
             index.push(st.next);
             cur.push(x);
         }
-        let past_of = |st: &StreamState, x: &Tensor, j: usize| -> Tensor {
-            st.past
-                .get(j)
-                .or_else(|| st.past.back())
-                .unwrap_or(x)
-                .shallow_clone()
-        };
+        Ok((cur, index))
+    }
 
-        // 1. Choose the branches.
-        let t0 = Instant::now();
+    /// Step 1: the branch of every sample by the policy (router probabilities with the router).
+    #[allow(clippy::type_complexity)]
+    fn choose(
+        &mut self,
+        batch: &[FrameIn],
+        cur: &[Tensor],
+        index: &[u64],
+    ) -> Result<(Vec<usize>, Vec<Option<Vec<f32>>>), RouterError> {
+        let k = self.bank.k();
         let mut probs: Vec<Option<Vec<f32>>> = vec![None; batch.len()];
         let choice: Vec<usize> = match &mut self.policy {
             Policy::Fixed(i) => vec![*i; batch.len()],
             Policy::Random { seed } => batch
                 .iter()
-                .zip(&index)
+                .zip(index)
                 .map(|(f, &fi)| random_branch(*seed, f.stream, fi as usize, k))
                 .collect(),
             Policy::MeanDiff => batch
                 .iter()
-                .zip(&cur)
+                .zip(cur)
                 .map(|(f, x)| {
                     let prev = past_of(&self.streams[&f.stream], x, 0);
                     crate::rules::mean_diff_choice(x, &prev, self.smallest, self.largest)
@@ -287,7 +298,7 @@ impl<'b> Dispatcher<'b> {
                 .collect(),
             Policy::Oracle(f) => {
                 let mut out = Vec::with_capacity(batch.len());
-                for ((b, x), &fi) in batch.iter().zip(&cur).zip(&index) {
+                for ((b, x), &fi) in batch.iter().zip(cur).zip(index) {
                     let c = f(&OracleQuery {
                         stream: b.stream,
                         frame_index: fi,
@@ -312,7 +323,7 @@ impl<'b> Dispatcher<'b> {
                         // input at 100×100: no full-size difference image.
                         let mut rc = Vec::with_capacity(batch.len());
                         let mut rp = Vec::with_capacity(batch.len());
-                        for (f, x) in batch.iter().zip(&cur) {
+                        for (f, x) in batch.iter().zip(cur) {
                             let st = self.streams.get_mut(&f.stream).ok_or_else(|| {
                                 RouterError::Config("internal: stream state missing".into())
                             })?;
@@ -334,7 +345,7 @@ impl<'b> Dispatcher<'b> {
                     FrameFeed::Upstream => {
                         let parts = batch
                             .iter()
-                            .zip(&cur)
+                            .zip(cur)
                             .map(|(f, x)| {
                                 let st = &self.streams[&f.stream];
                                 let past: Vec<Tensor> = (0..3).map(|j| past_of(st, x, j)).collect();
@@ -351,10 +362,20 @@ impl<'b> Dispatcher<'b> {
                 self.bank.batch_rule.apply(&out.argmax(), k, &mut self.rng)
             }
         };
-        self.stats.router_s += t0.elapsed().as_secs_f64();
+        Ok((choice, probs))
+    }
 
-        // 2. Run each branch on its samples.
-        let t1 = Instant::now();
+    /// Step 2: run each branch on its samples (StreamYOLO through its buffer in streaming mode).
+    /// Returns each sample's decoded output and whether its support was recomputed.
+    #[allow(clippy::type_complexity)]
+    fn run_branches(
+        &mut self,
+        batch: &[FrameIn],
+        cur: &[Tensor],
+        index: &[u64],
+        choice: &[usize],
+    ) -> Result<(Vec<Option<Tensor>>, Vec<bool>), RouterError> {
+        let k = self.bank.k();
         let mut decoded: Vec<Option<Tensor>> = (0..batch.len()).map(|_| None).collect();
         let mut recomputed = vec![false; batch.len()];
         for br in 0..k {
@@ -410,6 +431,17 @@ impl<'b> Dispatcher<'b> {
                 }
             }
         }
+        Ok((decoded, recomputed))
+    }
+
+    pub fn step(&mut self, batch: Vec<FrameIn>) -> Result<Vec<Routed>, RouterError> {
+        let keep = self.bank.max_history().max(1);
+        let (cur, index) = self.admit(&batch)?;
+        let t0 = Instant::now();
+        let (choice, mut probs) = self.choose(&batch, &cur, &index)?;
+        self.stats.router_s += t0.elapsed().as_secs_f64();
+        let t1 = Instant::now();
+        let (mut decoded, recomputed) = self.run_branches(&batch, &cur, &index, &choice)?;
         self.stats.branch_s += t1.elapsed().as_secs_f64();
 
         // 3. Keep the raw frames as history and advance.

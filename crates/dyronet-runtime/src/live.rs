@@ -371,9 +371,9 @@ impl<'b> LiveSource<'b> {
         self.history == History::TruePrevious
             && k > 0
             && self.is_streamyolo(b)
-            && !self.state.buffers[b]
+            && self.state.buffers[b]
                 .as_ref()
-                .is_some_and(|(f, _)| *f + 1 == k)
+                .is_none_or(|(f, _)| *f + 1 != k)
     }
 
     fn memo_key(&self, b: usize, sid: usize, k: usize) -> MemoKey {
