@@ -144,19 +144,13 @@ fn load_single(a: &DetectArgs, weights: &Path, h: usize, w: usize) -> anyhow::Re
     Ok(det)
 }
 
-/// What runs on the frames: one detector, or a bank through the dispatcher.
-enum Engine<'b> {
-    Single {
-        det: Box<Detector>,
-        streaming: bool,
-        /// t-1, t-2, ... (most recent first)
-        past: Vec<Tensor>,
-        buffer: Option<[Tensor; 3]>,
-    },
-    Bank {
-        disp: Dispatcher<'b>,
-        log: Option<std::io::BufWriter<std::fs::File>>,
-    },
+/// What runs on the frames: a bank (or one detector as a bank of one branch) through the
+/// dispatcher, which keeps the history and the StreamYOLO buffer.
+struct Engine<'b> {
+    disp: Dispatcher<'b>,
+    log: Option<std::io::BufWriter<std::fs::File>>,
+    /// One detector (`--weights`): no per-branch report.
+    single: bool,
 }
 
 impl Engine<'_> {
@@ -168,62 +162,55 @@ impl Engine<'_> {
         first: bool,
         image_id: i64,
     ) -> anyhow::Result<Tensor> {
-        match self {
-            Self::Single {
-                det,
-                streaming,
-                past,
-                buffer,
-            } => {
-                if first {
-                    past.clear();
-                    *buffer = None;
-                }
-                let decoded = match (&det.model, *streaming) {
-                    (Model::StreamYolo(m), true) => {
-                        let o = tch::no_grad(|| m.forward_streaming(&x, buffer.as_ref(), false));
-                        *buffer = Some(o.pan_t);
-                        o.decoded
-                    }
-                    _ => det.detect(&x, past),
-                };
-                past.insert(0, x);
-                past.truncate(det.history().max(1));
-                Ok(decoded.get(0))
-            }
-            Self::Bank { disp, log } => {
-                let mut out = disp.step(vec![FrameIn {
-                    stream: 0,
-                    frame: x,
-                    new_sequence: first,
-                }])?;
-                let r = out.pop().context("dispatcher returned no output")?;
-                if let Some(w) = log {
-                    use std::io::Write;
-                    let line = serde_json::json!({
-                        "image_id": image_id,
-                        "sequence": seq,
-                        "frame": r.frame_index,
-                        "branch": r.branch,
-                        "name": disp.bank.branches[r.branch].name,
-                        "probs": r.probs,
-                    });
-                    writeln!(w, "{line}")?;
-                }
-                Ok(r.decoded)
-            }
+        let mut out = self.disp.step(vec![FrameIn {
+            stream: 0,
+            frame: x,
+            new_sequence: first,
+        }])?;
+        let r = out.pop().context("dispatcher returned no output")?;
+        if let Some(w) = &mut self.log {
+            use std::io::Write;
+            let line = serde_json::json!({
+                "image_id": image_id,
+                "sequence": seq,
+                "frame": r.frame_index,
+                "branch": r.branch,
+                "name": self.disp.bank.branches[r.branch].name,
+                "probs": r.probs,
+            });
+            writeln!(w, "{line}")?;
         }
+        Ok(r.decoded)
     }
 }
 
 pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
     let (h, w) = parse_size(&a.size)?;
-    let bank = match &a.bank {
-        Some(p) => Some(Bank::load(p, Device::Cpu)?),
-        None => None,
+    let bank = match (&a.bank, &a.weights) {
+        (Some(p), _) => Bank::load(p, Device::Cpu)?,
+        (None, Some(weights)) => Bank::single(
+            "model",
+            load_single(a, weights, h, w)?,
+            &weights.display().to_string(),
+        ),
+        (None, None) => anyhow::bail!("give --weights CKPT or --bank BANK.toml"),
     };
-    let mut engine = match (&bank, &a.weights) {
-        (Some(bank), _) => {
+    let single = a.bank.is_none();
+    let mut engine = if single {
+        let mode = if a.streaming {
+            Mode::Streaming {
+                stale: bank.stale_buffer,
+            }
+        } else {
+            Mode::Offline
+        };
+        Engine {
+            disp: Dispatcher::new(&bank, Policy::Fixed(0), mode)?,
+            log: None,
+            single,
+        }
+    } else {
+        {
             let names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
             let policy = Policy::parse(&a.policy, &names)?;
             let mode = if a.streaming {
@@ -257,23 +244,14 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
                 )),
                 None => None,
             };
-            Engine::Bank {
-                disp: Dispatcher::new(bank, policy, mode)?,
+            Engine {
+                disp: Dispatcher::new(&bank, policy, mode)?,
                 log,
+                single,
             }
         }
-        (None, Some(weights)) => Engine::Single {
-            det: Box::new(load_single(a, weights, h, w)?),
-            streaming: a.streaming,
-            past: Vec::new(),
-            buffer: None,
-        },
-        (None, None) => anyhow::bail!("give --weights CKPT or --bank BANK.toml"),
     };
-    let num_classes = match &engine {
-        Engine::Single { det, .. } => det.spec.num_classes,
-        Engine::Bank { disp, .. } => disp.bank.num_classes(),
-    };
+    let num_classes = bank.num_classes();
     // Sequences of (image id, path), and the category id of each class index.
     let mut names_from_gt: Vec<String> = Vec::new();
     let (sequences, cat_ids): (Vec<Vec<(i64, PathBuf)>>, Vec<i64>) =
@@ -354,7 +332,8 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
         }
     }
     bar.finish();
-    if let Engine::Bank { disp, log } = &mut engine {
+    if !engine.single {
+        let Engine { disp, log, .. } = &mut engine;
         if let Some(w) = log {
             use std::io::Write;
             w.flush().context("selection log")?;

@@ -449,6 +449,26 @@ impl Bank {
         self.branches.len()
     }
 
+    /// A bank of one branch without a router: one detector run through the dispatcher (history,
+    /// StreamYOLO buffer) like any bank branch.
+    pub fn single(name: &str, detector: Detector, source: &str) -> Self {
+        Self {
+            branches: vec![Branch {
+                name: name.to_string(),
+                detector,
+                lora: None,
+                report: LoadReport::default(),
+                ignored: Vec::new(),
+                source: source.to_string(),
+            }],
+            router: None,
+            router_config: RouterConfig::new(1),
+            feed: FrameFeed::default(),
+            batch_rule: BatchRule::default(),
+            stale_buffer: StaleBuffer::default(),
+        }
+    }
+
     /// The most past frames any branch needs.
     pub fn max_history(&self) -> usize {
         self.branches.iter().map(Branch::history).max().unwrap_or(0)
