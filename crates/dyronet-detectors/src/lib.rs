@@ -16,3 +16,96 @@ pub mod yolox;
 pub mod zoo;
 
 pub use scale::Scale;
+
+use std::path::PathBuf;
+
+/// Everything that can go wrong in this crate: detecting a spec from a checkpoint, building a model,
+/// loading weights, reading and verifying fixtures. Each variant names the key, field, file or
+/// value concerned.
+#[derive(Debug, thiserror::Error)]
+pub enum DetectorError {
+    /// The state_dict has none of the family-specific modules.
+    #[error("not a YOLOX-family state_dict (no backbone.backbone.stem / head.cls_preds keys)")]
+    NotYoloxFamily,
+    /// A key the spec detection needs is missing (`what` names it when the key itself is not the
+    /// clearest word).
+    #[error("no {}", what.unwrap_or(key))]
+    MissingKey {
+        key: String,
+        what: Option<&'static str>,
+    },
+    /// The dark2 bottleneck count fits no known depth.
+    #[error("{bottlenecks} bottlenecks in dark2: not a known depth")]
+    UnknownDepth { bottlenecks: usize },
+    /// LongShortNet: a long-branch group count with no known frame assignment.
+    #[error("{groups} long groups: frame assignment unknown")]
+    UnknownLongGroups { groups: usize },
+    /// DAMO-StreamNet: the RepConv `(hid, mid)` shapes fit none of the released hidden ratios.
+    #[error("GiraffeNeckV2 hidden ratio: RepConv (hid, mid) shapes {shapes:?} fit none of 0.75, 1.0, 0.5")]
+    NeckRatio { shapes: Vec<(i64, i64)> },
+    /// `ModelSpec::new`: an unknown family name.
+    #[error("unknown family {family:?} (yolox, streamyolo, longshortnet)")]
+    UnknownFamily { family: String },
+    /// `ModelSpec::new`: an unknown scale preset.
+    #[error("unknown scale {scale:?} (nano, tiny, s, m, l, nano-fixture)")]
+    UnknownScale { scale: String },
+    /// `ModelSpec::new`: a scale DAMO-StreamNet has no preset for.
+    #[error("DAMO-StreamNet has presets s, m, l (not {scale:?})")]
+    DamoScale { scale: String },
+    /// A spec without a field its family needs (`branch layout`, `neck layout`).
+    #[error("no {field}")]
+    MissingSpecField { field: &'static str },
+    /// The checkpoint carries no DAMO-StreamNet distillation teacher.
+    #[error("the checkpoint holds no distillation teacher (backbone_t.* / head_t.*): DAMO's trainer drops it when saving, so only the files written during training carry it")]
+    NoTeacher,
+    /// The teacher part of a checkpoint is not a StreamYOLO layout.
+    #[error("teacher: expected a StreamYOLO layout, found {family}")]
+    TeacherFamily { family: &'static str },
+    /// An error in the teacher part of a checkpoint.
+    #[error("teacher: {0}")]
+    Teacher(Box<DetectorError>),
+    /// A file or directory that cannot be read.
+    #[error("{}: {source}", path.display())]
+    Io {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    /// A JSON file that does not parse.
+    #[error("{}: {source}", path.display())]
+    Json {
+        path: PathBuf,
+        source: serde_json::Error,
+    },
+    /// The fixtures root cannot be read.
+    #[error("fixtures root {}: {source}", root.display())]
+    FixturesRoot {
+        root: PathBuf,
+        source: std::io::Error,
+    },
+    /// No fixture of a kind under the fixtures root.
+    #[error("no {kind} fixture (a *.manifest.json with \"fixture\": \"{kind}\") under {}", root.display())]
+    NoFixture { kind: String, root: PathBuf },
+    /// A fixture directory without a manifest.
+    #[error("{}: no *.manifest.json", dir.display())]
+    NoManifest { dir: PathBuf },
+    /// A manifest field that is missing.
+    #[error("manifest has no {field}")]
+    ManifestMissing { field: String },
+    /// A manifest field of the wrong type (`expected`: `a number`, `a string`).
+    #[error("manifest {field} is not {expected}")]
+    ManifestType {
+        field: String,
+        expected: &'static str,
+    },
+    /// A stored tensor a check needs is missing from the fixture's tensors file.
+    #[error("tensors file has no {key}")]
+    MissingTensor { key: String },
+    /// Any other fixture inconsistency (the message names the field or file).
+    #[error("{0}")]
+    Fixture(String),
+    #[error(transparent)]
+    Ckpt(#[from] dyronet_ckpt::CkptError),
+    #[error(transparent)]
+    Nn(#[from] dyronet_nn::NnError),
+}
+

@@ -8,6 +8,7 @@ use tch::{nn, Device};
 use crate::damo::split_teacher;
 use crate::streamyolo::StreamYolo;
 use crate::zoo::{Family, ModelSpec};
+use crate::DetectorError;
 
 /// The distillation teacher of a DAMO-StreamNet training checkpoint, built as the StreamYOLO
 /// "still" model it is (L in every released config; the scale is read from its keys) and loaded
@@ -15,18 +16,18 @@ use crate::zoo::{Family, ModelSpec};
 pub fn load_teacher(
     ck: &Checkpoint,
     device: Device,
-) -> Result<(StreamYolo, ModelSpec, nn::VarStore), String> {
+) -> Result<(StreamYolo, ModelSpec, nn::VarStore), DetectorError> {
     let (_, teacher) = split_teacher(ck);
-    let t = teacher.ok_or("the checkpoint holds no distillation teacher (backbone_t.* / head_t.*): DAMO's trainer drops it when saving, so only the files written during training carry it")?;
-    let spec = ModelSpec::from_checkpoint(&t).map_err(|e| format!("teacher: {e}"))?;
+    let t = teacher.ok_or(DetectorError::NoTeacher)?;
+    let spec = ModelSpec::from_checkpoint(&t).map_err(|e| DetectorError::Teacher(Box::new(e)))?;
     if spec.family != Family::StreamYolo {
-        return Err(format!(
-            "teacher: expected a StreamYOLO layout, found {}",
-            spec.family.name()
-        ));
+        return Err(DetectorError::TeacherFamily {
+            family: spec.family.name(),
+        });
     }
     let mut vs = nn::VarStore::new(device);
     let model = StreamYolo::new(&vs.root(), spec.scale, spec.num_classes);
-    dyronet_nn::load_checkpoint(&mut vs, &t, true).map_err(|e| format!("teacher: {e}"))?;
+    dyronet_nn::load_checkpoint(&mut vs, &t, true)
+        .map_err(|e| DetectorError::Teacher(Box::new(e.into())))?;
     Ok((model, spec, vs))
 }

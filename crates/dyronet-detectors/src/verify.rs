@@ -21,7 +21,7 @@ use crate::longshort::{Groups, LongShortConfig, LongShortNet, MergeForm};
 use crate::postprocess::{postprocess, Det};
 use crate::streamyolo::StreamYolo;
 use crate::yolox::{decoded_tolerance, level_hw, LevelRaw, Yolox};
-use crate::Scale;
+use crate::{DetectorError, Scale};
 
 /// The families this crate can verify.
 pub const FAMILIES: [&str; 4] = ["yolox", "streamyolo", "longshortnet", "damo"];
@@ -80,21 +80,16 @@ impl Report {
     }
 }
 
-/// Verification errors (bad fixture, unreadable files, checkpoint that does not fit).
-#[derive(Debug, thiserror::Error)]
-pub enum VerifyError {
-    #[error("{0}")]
-    Fixture(String),
-    #[error(transparent)]
-    Ckpt(#[from] dyronet_ckpt::CkptError),
-    #[error(transparent)]
-    Nn(#[from] dyronet_nn::NnError),
-}
+/// Verification errors (bad fixture, unreadable files, checkpoint that does not fit): the crate's
+/// [`DetectorError`], under the name the verification code has always used.
+pub type VerifyError = DetectorError;
 
 /// The `*.manifest.json` of a fixture directory (exactly one).
 pub fn manifest_of(dir: &Path) -> Result<(PathBuf, Value), VerifyError> {
-    let rd = std::fs::read_dir(dir)
-        .map_err(|e| VerifyError::Fixture(format!("{}: {e}", dir.display())))?;
+    let rd = std::fs::read_dir(dir).map_err(|source| VerifyError::Io {
+        path: dir.to_path_buf(),
+        source,
+    })?;
     let mut found: Vec<PathBuf> = rd
         .filter_map(Result::ok)
         .map(|e| e.path())
@@ -102,23 +97,31 @@ pub fn manifest_of(dir: &Path) -> Result<(PathBuf, Value), VerifyError> {
         .collect();
     found.sort();
     let Some(p) = found.first() else {
-        return Err(VerifyError::Fixture(format!(
-            "{}: no *.manifest.json",
-            dir.display()
-        )));
+        return Err(VerifyError::NoManifest {
+            dir: dir.to_path_buf(),
+        });
     };
-    let text = std::fs::read_to_string(p)
-        .map_err(|e| VerifyError::Fixture(format!("{}: {e}", p.display())))?;
-    let v: Value = serde_json::from_str(&text)
-        .map_err(|e| VerifyError::Fixture(format!("{}: {e}", p.display())))?;
+    let text = std::fs::read_to_string(p).map_err(|source| VerifyError::Io {
+        path: p.clone(),
+        source,
+    })?;
+    let v: Value = serde_json::from_str(&text).map_err(|source| VerifyError::Json {
+        path: p.clone(),
+        source,
+    })?;
     Ok((p.clone(), v))
 }
 
 /// Every sub-directory of `root` (sorted) whose manifest has `"fixture": fixture`, with its
 /// manifest. Errors when `root` cannot be read or none is found (tests must fail, not skip).
-pub fn fixtures_of_kind(root: &Path, fixture: &str) -> Result<Vec<(PathBuf, Value)>, String> {
-    let rd =
-        std::fs::read_dir(root).map_err(|e| format!("fixtures root {}: {e}", root.display()))?;
+pub fn fixtures_of_kind(
+    root: &Path,
+    fixture: &str,
+) -> Result<Vec<(PathBuf, Value)>, DetectorError> {
+    let rd = std::fs::read_dir(root).map_err(|source| DetectorError::FixturesRoot {
+        root: root.to_path_buf(),
+        source,
+    })?;
     let mut dirs: Vec<PathBuf> = rd
         .filter_map(Result::ok)
         .map(|e| e.path())
@@ -133,10 +136,10 @@ pub fn fixtures_of_kind(root: &Path, fixture: &str) -> Result<Vec<(PathBuf, Valu
         })
         .collect();
     if found.is_empty() {
-        return Err(format!(
-            "no {fixture} fixture (a *.manifest.json with \"fixture\": \"{fixture}\") under {}",
-            root.display()
-        ));
+        return Err(DetectorError::NoFixture {
+            kind: fixture.to_string(),
+            root: root.to_path_buf(),
+        });
     }
     Ok(found)
 }
@@ -147,10 +150,9 @@ fn field<'a>(m: &'a Value, path: &[&str]) -> Result<&'a Value, VerifyError> {
         v = &v[*k];
     }
     if v.is_null() {
-        return Err(VerifyError::Fixture(format!(
-            "manifest has no {}",
-            path.join(".")
-        )));
+        return Err(VerifyError::ManifestMissing {
+            field: path.join("."),
+        });
     }
     Ok(v)
 }
@@ -158,13 +160,19 @@ fn field<'a>(m: &'a Value, path: &[&str]) -> Result<&'a Value, VerifyError> {
 fn f64_of(m: &Value, path: &[&str]) -> Result<f64, VerifyError> {
     field(m, path)?
         .as_f64()
-        .ok_or_else(|| VerifyError::Fixture(format!("manifest {} is not a number", path.join("."))))
+        .ok_or_else(|| VerifyError::ManifestType {
+            field: path.join("."),
+            expected: "a number",
+        })
 }
 
 fn str_of<'a>(m: &'a Value, path: &[&str]) -> Result<&'a str, VerifyError> {
     field(m, path)?
         .as_str()
-        .ok_or_else(|| VerifyError::Fixture(format!("manifest {} is not a string", path.join("."))))
+        .ok_or_else(|| VerifyError::ManifestType {
+            field: path.join("."),
+            expected: "a string",
+        })
 }
 
 /// A stored tensor as float32.
@@ -469,7 +477,7 @@ fn verify_damo(
     let input = |k: &str| {
         tf.get(k)
             .map(tensor)
-            .ok_or_else(|| VerifyError::Fixture(format!("tensors file has no {k}")))
+            .ok_or_else(|| VerifyError::MissingTensor { key: k.to_string() })
     };
     let (short, long) = (input("input.short")?, input("input.long")?);
     let o = tch::no_grad(|| model.forward_traced(&short, &long));
@@ -553,7 +561,7 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
     let input = |k: &str| {
         tf.get(k)
             .map(tensor)
-            .ok_or_else(|| VerifyError::Fixture(format!("tensors file has no {k}")))
+            .ok_or_else(|| VerifyError::MissingTensor { key: k.to_string() })
     };
     let mut vs = nn::VarStore::new(Device::Cpu);
     match family.as_str() {
@@ -662,10 +670,15 @@ pub fn weights_files(dir: &Path, m: &Value) -> Vec<String> {
 /// `postprocess` (threshold + class-aware or class-agnostic NMS) in plain Rust, rows compared
 /// exactly.
 pub fn verify_postprocess(dir: &Path) -> Result<Report, VerifyError> {
-    let text = std::fs::read_to_string(dir.join("expected.json"))
-        .map_err(|e| VerifyError::Fixture(format!("{}: {e}", dir.display())))?;
-    let exp: Value = serde_json::from_str(&text)
-        .map_err(|e| VerifyError::Fixture(format!("{}/expected.json: {e}", dir.display())))?;
+    let text =
+        std::fs::read_to_string(dir.join("expected.json")).map_err(|source| VerifyError::Io {
+            path: dir.to_path_buf(),
+            source,
+        })?;
+    let exp: Value = serde_json::from_str(&text).map_err(|source| VerifyError::Json {
+        path: dir.join("expected.json"),
+        source,
+    })?;
     let cases = exp["cases"].as_object().ok_or_else(|| {
         VerifyError::Fixture(format!("{}/expected.json has no cases", dir.display()))
     })?;

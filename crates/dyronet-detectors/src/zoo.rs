@@ -8,7 +8,7 @@ use crate::damo::{is_teacher_key, split_teacher, DamoConfig, DamoStreamNet, Neck
 use crate::longshort::{LongShortConfig, LongShortNet, MergeForm};
 use crate::streamyolo::StreamYolo;
 use crate::yolox::Yolox;
-use crate::Scale;
+use crate::{DetectorError, Scale};
 
 /// Detector families.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -55,7 +55,7 @@ impl ModelSpec {
     /// depthwise-separable convs from `dconv` keys,
     /// the classes from `cls_preds`, LongShortNet's groups from its `group_j_jian*` shapes (frames per
     /// group as released: one group takes 3 frames, two groups take 2 + 1).
-    pub fn from_checkpoint(ck: &Checkpoint) -> Result<Self, String> {
+    pub fn from_checkpoint(ck: &Checkpoint) -> Result<Self, DetectorError> {
         let has = |p: &str| ck.tensors.iter().any(|(k, _)| k.starts_with(p));
         let family = if has("backbone.neck.merge_3") {
             Family::DamoStreamNet
@@ -66,14 +66,14 @@ impl ModelSpec {
         } else if has("backbone.backbone.stem.") && has("head.cls_preds.") {
             Family::Yolox
         } else {
-            return Err(
-                "not a YOLOX-family state_dict (no backbone.backbone.stem / head.cls_preds keys)"
-                    .into(),
-            );
+            return Err(DetectorError::NotYoloxFamily);
         };
         let stem = ck
             .get("backbone.backbone.stem.conv.conv.weight")
-            .ok_or("no stem conv")?;
+            .ok_or_else(|| DetectorError::MissingKey {
+                key: "backbone.backbone.stem.conv.conv.weight".into(),
+                what: Some("stem conv"),
+            })?;
         let width = stem.shape[0] as f64 / 64.0;
         let n1 = ck
             .tensors
@@ -86,11 +86,14 @@ impl ModelSpec {
             1 => 0.33,
             2 => 0.67,
             3 => 1.0,
-            n => return Err(format!("{n} bottlenecks in dark2: not a known depth")),
+            n => return Err(DetectorError::UnknownDepth { bottlenecks: n }),
         };
         let num_classes = ck
             .get("head.cls_preds.0.weight")
-            .ok_or("no head.cls_preds.0.weight")?
+            .ok_or_else(|| DetectorError::MissingKey {
+                key: "head.cls_preds.0.weight".into(),
+                what: None,
+            })?
             .shape[0] as i64;
         let longshort = if matches!(family, Family::LongShortNet | Family::DamoStreamNet) {
             let groups = |branch: &str| -> Vec<[i64; 3]> {
@@ -109,7 +112,7 @@ impl ModelSpec {
             let frames: Vec<usize> = match long.len() {
                 1 => vec![3],
                 2 => vec![2, 1],
-                n => return Err(format!("{n} long groups: frame assignment unknown")),
+                n => return Err(DetectorError::UnknownLongGroups { groups: n }),
             };
             let mut cfg = LongShortConfig {
                 short: short.into_iter().map(|c| (c, 1)).collect(),
@@ -155,7 +158,7 @@ impl ModelSpec {
 /// GiraffeNeckV2 settings from a DAMO-StreamNet state_dict: channels from the scale, blocks per
 /// stage from `merge_3.convs.*`, the hidden ratio from the RepConv shapes (`hid = int(mid·r)`, the
 /// released 0.75 or 1.0, checked on every stage).
-fn damo_neck(ck: &Checkpoint, s: Scale) -> Result<NeckConfig, String> {
+fn damo_neck(ck: &Checkpoint, s: Scale) -> Result<NeckConfig, DetectorError> {
     let blocks = (0..)
         .take_while(|i| {
             ck.get(&format!("backbone.neck.merge_3.convs.{i}.conv1.weight"))
@@ -168,7 +171,7 @@ fn damo_neck(ck: &Checkpoint, s: Scale) -> Result<NeckConfig, String> {
             let k = format!("backbone.neck.{m}.convs.0.conv2.rbr_dense.conv.weight");
             ck.get(&k)
                 .map(|t| (t.shape[0] as i64, t.shape[1] as i64))
-                .ok_or(format!("no {k}"))
+                .ok_or(DetectorError::MissingKey { key: k, what: None })
         })
         .collect::<Result<_, _>>()?;
     let ratio = [0.75, 1.0, 0.5]
@@ -178,9 +181,7 @@ fn damo_neck(ck: &Checkpoint, s: Scale) -> Result<NeckConfig, String> {
                 .iter()
                 .all(|&(hid, mid)| (mid as f64 * r) as i64 == hid)
         })
-        .ok_or(format!(
-            "GiraffeNeckV2 hidden ratio: RepConv (hid, mid) shapes {shapes:?} fit none of 0.75, 1.0, 0.5"
-        ))?;
+        .ok_or(DetectorError::NeckRatio { shapes })?;
     Ok(NeckConfig {
         blocks,
         ..NeckConfig::for_scale(s, ratio)
@@ -210,28 +211,30 @@ impl ModelSpec {
     /// fixtures' plain-conv nano as `nano-fixture`). LongShortNet uses its released layout at s / m /
     /// l and the S recipe (short C/2, long 3 × ⌊C/6⌋ with `long_fusion`) at other widths, which
     /// reproduces the nano fixture's layout.
-    pub fn new(family: &str, scale: &str, num_classes: i64) -> Result<Self, String> {
+    pub fn new(family: &str, scale: &str, num_classes: i64) -> Result<Self, DetectorError> {
         let family = match family.to_ascii_lowercase().replace('-', "_").as_str() {
             "yolox" => Family::Yolox,
             "streamyolo" => Family::StreamYolo,
             "longshortnet" | "lsn" => Family::LongShortNet,
             "damo_streamnet" | "damo" => Family::DamoStreamNet,
             other => {
-                return Err(format!(
-                    "unknown family {other:?} (yolox, streamyolo, longshortnet)"
-                ))
+                return Err(DetectorError::UnknownFamily {
+                    family: other.to_string(),
+                })
             }
         };
         let s = if scale.eq_ignore_ascii_case("nano-fixture") {
             Scale::NANO_FIXTURE
         } else {
-            Scale::preset(scale).ok_or_else(|| {
-                format!("unknown scale {scale:?} (nano, tiny, s, m, l, nano-fixture)")
+            Scale::preset(scale).ok_or_else(|| DetectorError::UnknownScale {
+                scale: scale.to_string(),
             })?
         };
         if family == Family::DamoStreamNet {
             let (ps, cfg) = DamoConfig::preset(&scale.to_ascii_lowercase())
-                .ok_or_else(|| format!("DAMO-StreamNet has presets s, m, l (not {scale:?})"))?;
+                .ok_or_else(|| DetectorError::DamoScale {
+                    scale: scale.to_string(),
+                })?;
             return Ok(Self {
                 family,
                 scale: ps,
@@ -261,9 +264,13 @@ impl ModelSpec {
     }
 }
 
+const NO_BRANCH_LAYOUT: DetectorError = DetectorError::MissingSpecField {
+    field: "branch layout",
+};
+
 impl Model {
     /// Build the (randomly initialised) model of `spec` under `root`.
-    pub fn build(root: &nn::Path, spec: &ModelSpec) -> Result<Self, String> {
+    pub fn build(root: &nn::Path, spec: &ModelSpec) -> Result<Self, DetectorError> {
         Ok(match spec.family {
             Family::Yolox => Model::Yolox(Yolox::new(root, spec.scale, spec.num_classes)),
             Family::StreamYolo => {
@@ -273,15 +280,17 @@ impl Model {
                 root,
                 spec.scale,
                 spec.num_classes,
-                spec.longshort.clone().ok_or("no branch layout")?,
+                spec.longshort.clone().ok_or(NO_BRANCH_LAYOUT)?,
             )),
             Family::DamoStreamNet => Model::DamoStreamNet(Box::new(DamoStreamNet::new(
                 root,
                 spec.scale,
                 spec.num_classes,
                 DamoConfig {
-                    longshort: spec.longshort.clone().ok_or("no branch layout")?,
-                    neck: spec.neck.ok_or("no neck layout")?,
+                    longshort: spec.longshort.clone().ok_or(NO_BRANCH_LAYOUT)?,
+                    neck: spec.neck.ok_or(DetectorError::MissingSpecField {
+                        field: "neck layout",
+                    })?,
                 },
             ))),
         })
@@ -353,12 +362,11 @@ impl Detector {
         ck: &Checkpoint,
         strict: bool,
         device: Device,
-    ) -> Result<(Self, dyronet_nn::LoadReport), String> {
+    ) -> Result<(Self, dyronet_nn::LoadReport), DetectorError> {
         let spec = ModelSpec::from_checkpoint(ck)?;
         let mut det = Self::build(&spec, device)?;
         let (student, _teacher) = split_teacher(ck);
-        let mut report = dyronet_nn::load_checkpoint(&mut det.vs, &student, strict)
-            .map_err(|e| e.to_string())?;
+        let mut report = dyronet_nn::load_checkpoint(&mut det.vs, &student, strict)?;
         report.ignored = ck
             .tensors
             .iter()
@@ -370,7 +378,7 @@ impl Detector {
 
     /// Build the model `spec` describes with freshly initialised variables (no weights loaded).
     /// Built inside [`dyronet_nn::lora::build_with_lora`], its convs come out LoRA-wrapped.
-    pub fn build(spec: &ModelSpec, device: Device) -> Result<Self, String> {
+    pub fn build(spec: &ModelSpec, device: Device) -> Result<Self, DetectorError> {
         let spec = spec.clone();
         let vs = nn::VarStore::new(device);
         let model = Model::build(&vs.root(), &spec)?;

@@ -13,6 +13,7 @@ use dyronet_detectors::longshort::{Groups, MergeForm};
 use dyronet_detectors::teacher::load_teacher;
 use dyronet_detectors::verify::manifest_of;
 use dyronet_detectors::zoo::{Detector, Family, Model, ModelSpec};
+use dyronet_detectors::DetectorError;
 use serde_json::Value;
 use tch::{Device, Kind};
 
@@ -176,5 +177,6 @@ fn teacher_loads_as_streamyolo_and_reproduces_its_outputs() {
     let ok = bool::try_from(d.le_tensor(&(want.abs() * 1e-4 + 1e-3)).all()).expect("bool");
     assert!(ok, "max abs err {}", d.max().double_value(&[]));
     let e = load_teacher(&damo(), Device::Cpu).expect_err("no teacher in the saved file");
-    assert!(e.contains("no distillation teacher"), "{e}");
+    assert!(matches!(e, DetectorError::NoTeacher), "{e:?}");
+    assert!(e.to_string().contains("no distillation teacher"), "{e}");
 }

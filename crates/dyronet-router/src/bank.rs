@@ -535,8 +535,10 @@ fn load_branch(
             .collect(),
     );
     let (plain, own_adapters) = unwrap_lora_layout(&student);
-    let spec = ModelSpec::from_checkpoint(&plain)
-        .map_err(|m| RouterError::Config(format!("{source}: {m}")))?;
+    let spec = ModelSpec::from_checkpoint(&plain).map_err(|e| RouterError::Spec {
+        path: source.clone(),
+        source: e,
+    })?;
     // Cross-check what the file says with what the bank declares.
     let declared = parse_family(&b.family).map_err(RouterError::Config)?;
     if spec.family != declared {
@@ -574,7 +576,7 @@ fn load_branch(
                 "{source}: LoRA adapters found but the branch declares no `lora = {{ rank = …, alpha = … }}`"
             )));
         }
-        let mut det = Detector::build(&spec, device).map_err(RouterError::Config)?;
+        let mut det = Detector::build(&spec, device)?;
         // Overlay BN statistics / biases an upstream LoRA checkpoint may carry even without LoRA.
         let ck = overlay(&plain, extra_adapters);
         let report = dyronet_nn::load_checkpoint(&mut det.vs, &ck, strict)?;
@@ -593,7 +595,7 @@ fn load_branch(
         ..LoraSpec::default()
     };
     let (det, set) = build_with_lora(&lspec, || Detector::build(&spec, device));
-    let mut det = det.map_err(RouterError::Config)?;
+    let mut det = det?;
     let wrapped = set.wrap_checkpoint_keys(&plain);
     let mut layers = vec![own_adapters];
     layers.extend(extra_adapters.iter().cloned());

@@ -45,4 +45,12 @@ pub enum RouterError {
     Nn(#[from] dyronet_nn::NnError),
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
+    #[error(transparent)]
+    Detector(#[from] dyronet_detectors::DetectorError),
+    /// A bank branch's checkpoint whose model spec cannot be detected.
+    #[error("{path}: {source}")]
+    Spec {
+        path: String,
+        source: dyronet_detectors::DetectorError,
+    },
 }

@@ -1572,7 +1572,7 @@ pub fn verify_loss(dir: &Path, m: &Value, weights: &str) -> Result<LossCheck, Ve
 
     // 2. The model, BN on running statistics, then on batch statistics.
     let ckpt = dyronet_ckpt::read(&dir.join(weights))?;
-    let (det, _) = Detector::from_checkpoint(&ckpt, true, Device::Cpu).map_err(fixture_err)?;
+    let (det, _) = Detector::from_checkpoint(&ckpt, true, Device::Cpu)?;
     if det.spec.family.name() != family {
         return Err(fixture_err(format!(
             "{weights} is a {} checkpoint, the manifest says {family}",

@@ -92,6 +92,8 @@ pub enum TrainError {
     Setup(String),
     #[error("{0}")]
     Io(String),
+    #[error(transparent)]
+    Detector(#[from] dyronet_detectors::DetectorError),
     #[error("the loss became {value} at iteration {iter}: training stopped; the last good snapshot is {snapshot}")]
     NonFinite {
         iter: u64,
@@ -111,11 +113,10 @@ fn build_model(
     vs: &mut nn::VarStore,
     obs: &mut dyn Observer,
 ) -> Result<(ModelSpec, Model, Option<LoraSet>), TrainError> {
-    let spec = ModelSpec::new(&cfg.model.family, &cfg.model.scale, cfg.model.num_classes)
-        .map_err(TrainError::Setup)?;
+    let spec = ModelSpec::new(&cfg.model.family, &cfg.model.scale, cfg.model.num_classes)?;
     let (model, lora) = match &cfg.lora {
         None => (
-            Model::build(&vs.root(), &spec).map_err(TrainError::Setup)?,
+            Model::build(&vs.root(), &spec)?,
             None,
         ),
         Some(l) => {
@@ -126,7 +127,7 @@ fn build_model(
                 exclude: l.exclude.clone(),
             };
             let (m, set) = build_with_lora(&lspec, || Model::build(&vs.root(), &spec));
-            (m.map_err(TrainError::Setup)?, Some(set))
+            (m?, Some(set))
         }
     };
     init_head_prior(vs);
@@ -389,12 +390,12 @@ pub fn train(
     let eval_vs = nn::VarStore::new(Device::Cpu);
     let (eval_model, eval_lora) = match &lora {
         None => (
-            Model::build(&eval_vs.root(), &spec).map_err(TrainError::Setup)?,
+            Model::build(&eval_vs.root(), &spec)?,
             None,
         ),
         Some(set) => {
             let (m, eval_set) = build_with_lora(&set.spec, || Model::build(&eval_vs.root(), &spec));
-            (m.map_err(TrainError::Setup)?, Some(eval_set))
+            (m?, Some(eval_set))
         }
     };
 
