@@ -109,3 +109,83 @@ pub enum DetectorError {
     Nn(#[from] dyronet_nn::NnError),
 }
 
+#[cfg(test)]
+mod tests {
+    use super::DetectorError as E;
+
+    /// The messages are the ones the `String` errors carried (the CLI prints them).
+    #[test]
+    fn messages_name_what_went_wrong() {
+        let cases: [(E, &str); 12] = [
+            (
+                E::MissingKey {
+                    key: "backbone.backbone.stem.conv.conv.weight".into(),
+                    what: Some("stem conv"),
+                },
+                "no stem conv",
+            ),
+            (
+                E::MissingKey {
+                    key: "head.cls_preds.0.weight".into(),
+                    what: None,
+                },
+                "no head.cls_preds.0.weight",
+            ),
+            (
+                E::UnknownDepth { bottlenecks: 4 },
+                "4 bottlenecks in dark2: not a known depth",
+            ),
+            (
+                E::UnknownLongGroups { groups: 3 },
+                "3 long groups: frame assignment unknown",
+            ),
+            (
+                E::UnknownFamily {
+                    family: "rcnn".into(),
+                },
+                "unknown family \"rcnn\" (yolox, streamyolo, longshortnet)",
+            ),
+            (
+                E::UnknownScale { scale: "xl".into() },
+                "unknown scale \"xl\" (nano, tiny, s, m, l, nano-fixture)",
+            ),
+            (
+                E::DamoScale {
+                    scale: "nano".into(),
+                },
+                "DAMO-StreamNet has presets s, m, l (not \"nano\")",
+            ),
+            (
+                E::MissingSpecField {
+                    field: "branch layout",
+                },
+                "no branch layout",
+            ),
+            (
+                E::Teacher(Box::new(E::UnknownDepth { bottlenecks: 5 })),
+                "teacher: 5 bottlenecks in dark2: not a known depth",
+            ),
+            (
+                E::NoFixture {
+                    kind: "lora".into(),
+                    root: "/f".into(),
+                },
+                "no lora fixture (a *.manifest.json with \"fixture\": \"lora\") under /f",
+            ),
+            (
+                E::ManifestType {
+                    field: "model.scale".into(),
+                    expected: "a string",
+                },
+                "manifest model.scale is not a string",
+            ),
+            (
+                E::NoManifest { dir: "/f/x".into() },
+                "/f/x: no *.manifest.json",
+            ),
+        ];
+        for (e, want) in cases {
+            assert_eq!(e.to_string(), want);
+        }
+    }
+}
