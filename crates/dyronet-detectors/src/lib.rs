@@ -97,6 +97,27 @@ pub enum DetectorError {
         field: String,
         expected: &'static str,
     },
+    /// A manifest field of the wrong layout (`expected`: the layout it must have).
+    #[error("manifest {field} must be {expected}")]
+    ManifestLayout {
+        field: &'static str,
+        expected: &'static str,
+    },
+    /// A fixture of a family this crate does not build.
+    #[error("family {family:?} is not built yet (known: {known:?})")]
+    UnbuiltFamily {
+        family: String,
+        known: &'static [&'static str],
+    },
+    /// A post-processing fixture's `expected.json` without cases.
+    #[error("{} has no cases", path.display())]
+    NoCases { path: PathBuf },
+    /// A post-processing fixture's `prediction` whose shape is not `[B, A, 5 + num_classes]`.
+    #[error("prediction shape {shape:?} does not fit {num_classes} classes")]
+    PredictionShape {
+        shape: Vec<usize>,
+        num_classes: usize,
+    },
     /// A stored tensor a check needs is missing from the fixture's tensors file.
     #[error("tensors file has no {key}")]
     MissingTensor { key: String },
@@ -184,7 +205,36 @@ mod tests {
                 "/f/x: no *.manifest.json",
             ),
         ];
-        for (e, want) in cases {
+        let more = [
+            (
+                E::ManifestLayout {
+                    field: "out_channels",
+                    expected: "[[[c0, c1, c2], n], ...]",
+                },
+                "manifest out_channels must be [[[c0, c1, c2], n], ...]",
+            ),
+            (
+                E::UnbuiltFamily {
+                    family: "rcnn".into(),
+                    known: &["yolox", "damo"],
+                },
+                "family \"rcnn\" is not built yet (known: [\"yolox\", \"damo\"])",
+            ),
+            (
+                E::NoCases {
+                    path: std::path::Path::new("/f/pp").join("expected.json"),
+                },
+                "/f/pp/expected.json has no cases",
+            ),
+            (
+                E::PredictionShape {
+                    shape: vec![1, 2, 9],
+                    num_classes: 8,
+                },
+                "prediction shape [1, 2, 9] does not fit 8 classes",
+            ),
+        ];
+        for (e, want) in cases.into_iter().chain(more) {
             assert_eq!(e.to_string(), want);
         }
     }

@@ -379,8 +379,10 @@ pub const RTOL: f64 = 1e-4;
 const STRIDES: [i64; 3] = [8, 16, 32];
 
 fn groups_of(v: &Value) -> Result<Groups, VerifyError> {
-    let bad =
-        || VerifyError::Fixture("manifest out_channels must be [[[c0, c1, c2], n], ...]".into());
+    let bad = || VerifyError::ManifestLayout {
+        field: "out_channels",
+        expected: "[[[c0, c1, c2], n], ...]",
+    };
     v.as_array()
         .ok_or_else(bad)?
         .iter()
@@ -626,9 +628,10 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
         }
         "damo" => verify_damo(&mut run, m, &ck, scale, nc)?,
         other => {
-            return Err(VerifyError::Fixture(format!(
-                "family {other:?} is not built yet (known: {FAMILIES:?})"
-            )))
+            return Err(VerifyError::UnbuiltFamily {
+                family: other.to_string(),
+                known: &FAMILIES,
+            })
         }
     }
     let compared: std::collections::BTreeSet<&str> =
@@ -679,19 +682,21 @@ pub fn verify_postprocess(dir: &Path) -> Result<Report, VerifyError> {
         path: dir.join("expected.json"),
         source,
     })?;
-    let cases = exp["cases"].as_object().ok_or_else(|| {
-        VerifyError::Fixture(format!("{}/expected.json has no cases", dir.display()))
-    })?;
+    let cases = exp["cases"]
+        .as_object()
+        .ok_or_else(|| VerifyError::NoCases {
+            path: dir.join("expected.json"),
+        })?;
     let tf = dyronet_ckpt::read(&dir.join("postprocess.safetensors"))?;
     let pred = tf
         .get("prediction")
         .ok_or_else(|| VerifyError::Fixture("postprocess.safetensors has no prediction".into()))?;
     let nc = f64_of(&exp, &["num_classes"])? as usize;
     if pred.shape.len() != 3 || pred.shape[2] != 5 + nc {
-        return Err(VerifyError::Fixture(format!(
-            "prediction shape {:?} does not fit {nc} classes",
-            pred.shape
-        )));
+        return Err(VerifyError::PredictionShape {
+            shape: pred.shape.clone(),
+            num_classes: nc,
+        });
     }
     let (b, a, ch) = (pred.shape[0], pred.shape[1], pred.shape[2]);
     let p = pred.to_f32();

@@ -231,10 +231,11 @@ impl ModelSpec {
             })?
         };
         if family == Family::DamoStreamNet {
-            let (ps, cfg) = DamoConfig::preset(&scale.to_ascii_lowercase())
-                .ok_or_else(|| DetectorError::DamoScale {
+            let (ps, cfg) = DamoConfig::preset(&scale.to_ascii_lowercase()).ok_or_else(|| {
+                DetectorError::DamoScale {
                     scale: scale.to_string(),
-                })?;
+                }
+            })?;
             return Ok(Self {
                 family,
                 scale: ps,

@@ -115,10 +115,7 @@ fn build_model(
 ) -> Result<(ModelSpec, Model, Option<LoraSet>), TrainError> {
     let spec = ModelSpec::new(&cfg.model.family, &cfg.model.scale, cfg.model.num_classes)?;
     let (model, lora) = match &cfg.lora {
-        None => (
-            Model::build(&vs.root(), &spec)?,
-            None,
-        ),
+        None => (Model::build(&vs.root(), &spec)?, None),
         Some(l) => {
             let lspec = LoraSpec {
                 rank: l.rank,
@@ -389,10 +386,7 @@ pub fn train(
     // The evaluation copy of the model (EMA weights go here).
     let eval_vs = nn::VarStore::new(Device::Cpu);
     let (eval_model, eval_lora) = match &lora {
-        None => (
-            Model::build(&eval_vs.root(), &spec)?,
-            None,
-        ),
+        None => (Model::build(&eval_vs.root(), &spec)?, None),
         Some(set) => {
             let (m, eval_set) = build_with_lora(&set.spec, || Model::build(&eval_vs.root(), &spec));
             (m?, Some(eval_set))
