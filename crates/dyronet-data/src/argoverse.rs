@@ -48,7 +48,7 @@ impl Layout {
     pub fn under_root(annotations: &Path, root: &Path) -> Self {
         Self {
             annotations: annotations.to_path_buf(),
-            image_root: root.join("Argoverse-1.1").join("tracking"),
+            ..Self::argoverse(root, "")
         }
     }
 

@@ -266,14 +266,12 @@ fn frame_name(global_seq: usize, fid: usize) -> String {
 
 /// The annotation file path of a split under `root`.
 pub fn annotation_path(root: &Path, split: &str) -> PathBuf {
-    root.join("Argoverse-HD")
-        .join("annotations")
-        .join(format!("{split}.json"))
+    crate::argoverse::Layout::argoverse(root, split).annotations
 }
 
 /// The image folder that `seq_dirs` entries are relative to.
 pub fn tracking_root(root: &Path) -> PathBuf {
-    root.join("Argoverse-1.1").join("tracking")
+    crate::argoverse::Layout::argoverse(root, "").image_root
 }
 
 /// Prepare `root`: it must be missing or empty unless `force`, which removes the generated
