@@ -287,7 +287,15 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// The resolved recipe: what the run directory's `config.toml` keeps and `--print-config`
+    /// prints ([`resolved_toml`]).
     pub fn to_toml(&self) -> String {
-        toml::to_string(self).unwrap_or_else(|e| format!("# cannot serialise: {e}"))
+        resolved_toml(self)
     }
+}
+
+/// A resolved recipe (every default filled in) as TOML: the one writer of the run directory's
+/// `config.toml` and of `dyronet train … --print-config`, for the detector and the DyRoNet trainer.
+pub fn resolved_toml<T: Serialize>(config: &T) -> String {
+    toml::to_string(config).unwrap_or_else(|e| format!("# cannot serialise: {e}"))
 }

@@ -6,26 +6,37 @@
 //! [data]
 //! root = "../../data/synth"               # Argoverse-HD layout
 //! input = [320, 512]                      # network input [H, W] (every branch)
-//! [train]
-//! phases = ["router", "branch", "router"] # one entry per epoch: router | branch | moe
+//! [train]                                 # every value here is the SPEC §2.3 default
+//! phases = ["router", "branch", "router", "branch", "router"]  # per epoch: router | branch | moe
 //! batch_size = 4
-//! finetune = "lora"                       # lora (adapters only, SPEC F2) | full
+//! schedule = "warm-cos"                   # warm-cos | upstream-constant | constant (router_lr, branch_lr, gate_lr)
+//! lr_per_image = 1.5625e-5                # lr0 = lr_per_image × batch_size = 6.25e-5 (F11)
+//! nesterov = true
+//! ema = true                              # EMA of the branch weights (F10), exported
+//! finetune = "lora"                       # lora (adapters, SPEC F2) | full
+//! lora_bias = "all"                       # all | none | lora-only (F16)
+//! bn = "train"                            # branch epochs: train | frozen
+//! branch_forward = "per-sample"           # per-sample | routed-batch
+//! sp_norm = "per-sample"                  # per-sample | sub-batch
 //! [e2]
 //! time = "table"                          # table | wallclock-unsynced
 //! kl = "paper"                            # paper | upstream-probabilities
 //! target = "paper"                        # paper | streaming-aware
+//! bn = "inference"                        # inference | train (F14)
 //! tau_s = 1.0
 //! [latency_s]                             # optional; measured at start when a branch is missing
 //! streamyolo-nano = 0.012
 //! ```
 //!
-//! * **Router epochs**: every branch frozen (inference mode); per sample each branch's SP loss (the
+//! * **Router epochs**: every branch frozen (inference mode, `e2.bn`); per sample each branch's SP loss (the
 //!   family's detection loss on that sample, [`crate::loss`]) and the latency vector give the
 //!   E² target ([`dyronet_router::e2`]); the router trains by SGD on the KL loss. Samples are not
 //!   flipped.
-//! * **Branch epochs**: the router frozen; each sample goes to its routed branch and trains only that
-//!   branch: its LoRA adapters by default (wrapped before the optimiser is built, so `lora_A/B` are
-//!   in it, SPEC F2), or every weight with `finetune = "full"`.
+//! * **Branch epochs**: the router frozen; each sample goes alone to its routed branch (BatchNorm in
+//!   training mode) and trains only that branch: its LoRA adapters and biases by default (wrapped
+//!   before the optimiser is built, so `lora_A/B` are in it, SPEC F2), or every weight with
+//!   `finetune = "full"`; the loss is the batch mean of the per-sample SP losses, each normalised
+//!   by its own foreground count. The EMA of the branches updates after every branch step.
 //! * **MoE epochs** (`moe.gate_training = "mixture"`, SPEC §2.3): a gate of the router's shape gives
 //!   softmax weights; every (frozen) branch runs; the decoded outputs (boxes, sigmoid scores) are
 //!   mixed by the weights and the gate trains on the detection loss of the mixture.
@@ -33,9 +44,9 @@
 //! Run directory: `config.toml` (resolved, absolute paths), `latency.json` (the latency table and
 //! where it came from), `metrics.jsonl` (`train` lines per iteration, `selection` lines per epoch:
 //! share of samples per branch overall and per `motion_state`), `state.safetensors` (atomic
-//! snapshot after every epoch: router, gate, branches, momentum buffers), and the exports
+//! snapshot after every epoch: router, gate, branches, momentum buffers, EMA), and the exports
 //! `bank.toml` + `router.safetensors` + `moe_gate.safetensors` + `branch<i>.safetensors` (LoRA
-//! merged, plain keys) for `dyronet eval dyronet --bank RUN/bank.toml`. Beside them
+//! merged, plain keys; the EMA weights when `ema = true`) for `dyronet eval dyronet --bank RUN/bank.toml`. Beside them
 //! `tensorboard/events.out.tfevents.*` (step = training iterations done over the run:
 //! `train/loss_<phase>` per iteration, `selection/share_<branch>` and, for router epochs,
 //! `e2_targets/share_<branch>` per epoch) and `results.csv` (one row per epoch, see
@@ -60,9 +71,11 @@ use serde::{Deserialize, Serialize};
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::data::{label_tensor, make_batch, sample_kind, Batch};
+use crate::ema::Ema;
 use crate::loss::{detection_loss, HeadOutputs, LossConfig, TalParams, Targets};
 use crate::optim::{Sgd, SgdConfig};
 use crate::runlog::{self, EventWriter};
+use crate::schedule::{LrSchedule, ScheduleKind};
 
 /// What an epoch trains.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -159,24 +172,119 @@ fn default_flip() -> f64 {
     0.5
 }
 
+/// The learning-rate plan of a run (SPEC F6, F11).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LrPlan {
+    /// One schedule for every optimiser (F11): quadratic warm-up over `warmup_epochs` from 0 to
+    /// lr0 = `lr_per_image` × `batch_size`, then cosine to `min_lr_ratio` · lr0 (F6). SPEC default.
+    #[default]
+    WarmCos,
+    /// Upstream's effective schedule (F6, `lr_schedule = upstream_constant`): the same warm-up,
+    /// then a constant `min_lr_ratio` · lr0.
+    UpstreamConstant,
+    /// The project's earlier trainer: constant, separate `router_lr`, `branch_lr`, `gate_lr`.
+    Constant,
+}
+
+/// Which biases branch epochs train with `finetune = "lora"` (SPEC F16, loralib's `bias=`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LoraBiasMode {
+    /// Only `lora_A`, `lora_B`.
+    None,
+    /// The adapters and every bias (conv and BatchNorm): upstream's 2-branch trainer. SPEC default.
+    #[default]
+    All,
+    /// loralib's `lora_only`: the biases of LoRA layers; loralib's ConvLoRA has none of its own
+    /// (SPEC F2), so this trains what `none` trains.
+    LoraOnly,
+}
+
+impl LoraBiasMode {
+    pub fn lora_bias(self) -> LoraBias {
+        match self {
+            Self::All => LoraBias::All,
+            Self::None | Self::LoraOnly => LoraBias::None,
+        }
+    }
+}
+
+/// How a branch epoch passes the routed samples through their branch.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum BranchForward {
+    /// Each sample alone (BatchNorm statistics of one sample, as upstream). SPEC default.
+    #[default]
+    PerSample,
+    /// The samples routed to a branch as one batch (the project's earlier trainer).
+    RoutedBatch,
+}
+
+/// How a branch epoch normalises the SP loss.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum SpNorm {
+    /// Each sample's loss by its own foreground count (§4.5 on one image), then the mean over the
+    /// batch (SPEC §2.3). Default.
+    #[default]
+    PerSample,
+    /// One loss per branch over the samples routed to it, normalised by their foreground count
+    /// together, each branch stepped on its own loss (the project's earlier trainer).
+    SubBatch,
+}
+
+/// BatchNorm mode of the branches while the E² losses are computed (SPEC F14).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum E2Bn {
+    /// Running statistics, no update: the losses predict the inference behaviour. SPEC default.
+    #[default]
+    Inference,
+    /// Upstream (`e2_bn = train`): each sample alone in training mode, so BN normalises with that
+    /// sample's statistics and the frozen branches' running statistics keep updating.
+    Train,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrainSection {
-    /// One entry per epoch.
+    /// One entry per epoch (SPEC §2.3: 5 epochs alternating by parity, epoch 0 a router epoch).
     pub phases: Vec<Phase>,
     pub batch_size: usize,
     /// Iterations per epoch at most (0 = the whole training split).
     pub max_iters_per_epoch: usize,
+    /// The learning-rate plan: warm-cos (default) | upstream-constant | constant.
+    pub schedule: LrPlan,
+    /// lr0 = lr_per_image × batch_size (upstream 0.001 / 64: 6.25e-5 at batch 4; F11).
+    pub lr_per_image: f64,
+    /// Warm-up length in epochs (of `max_iters_per_epoch`-capped iterations).
+    pub warmup_epochs: f64,
+    pub min_lr_ratio: f64,
+    /// `schedule = "constant"` only: the router's lr.
     pub router_lr: f64,
+    /// `schedule = "constant"` only: the branches' lr.
     pub branch_lr: f64,
+    /// `schedule = "constant"` only: the MoE gate's lr.
     pub gate_lr: f64,
     pub momentum: f64,
+    /// Nesterov momentum (SPEC §2.3).
+    pub nesterov: bool,
     pub weight_decay: f64,
+    /// EMA of the branch weights (SPEC F10: decay 0.9998 with the 2000-update ramp, updated in
+    /// branch epochs, exported in `branch<i>.safetensors`); the router stays live.
+    pub ema: bool,
     pub finetune: Finetune,
     pub lora_rank: i64,
     pub lora_alpha: f64,
-    /// Branch epochs: BatchNorm "frozen" (inference statistics, default) or "train".
+    /// Trainable biases in branch epochs with `finetune = "lora"`: all (default) | none | lora-only.
+    pub lora_bias: LoraBiasMode,
+    /// Branch epochs: BatchNorm "train" (default, SPEC §2.3) or "frozen" (inference statistics).
     pub bn: String,
+    /// Branch epochs: per-sample (default) | routed-batch.
+    pub branch_forward: BranchForward,
+    /// Branch epochs: per-sample (default) | sub-batch.
+    pub sp_norm: SpNorm,
     /// TAL parameters: "original" (the family's released values where known, else upstream
     /// DyRoNet's) or "dyronet-upstream".
     pub tal: String,
@@ -190,19 +298,34 @@ pub struct TrainSection {
 impl Default for TrainSection {
     fn default() -> Self {
         Self {
-            phases: vec![Phase::Router, Phase::Branch, Phase::Router],
+            phases: vec![
+                Phase::Router,
+                Phase::Branch,
+                Phase::Router,
+                Phase::Branch,
+                Phase::Router,
+            ],
             batch_size: 4,
             max_iters_per_epoch: 0,
+            schedule: LrPlan::WarmCos,
+            lr_per_image: 0.001 / 64.0,
+            warmup_epochs: 1.0,
+            min_lr_ratio: 0.05,
             // ΔI is unnormalised (±255): the router's features are large, so its steps must be small.
             router_lr: 1e-5,
             branch_lr: 0.001,
             gate_lr: 1e-5,
             momentum: 0.9,
+            nesterov: true,
             weight_decay: 5e-4,
+            ema: true,
             finetune: Finetune::Lora,
             lora_rank: 32,
             lora_alpha: 2.0,
-            bn: "frozen".into(),
+            lora_bias: LoraBiasMode::All,
+            bn: "train".into(),
+            branch_forward: BranchForward::PerSample,
+            sp_norm: SpNorm::PerSample,
             tal: "original".into(),
             seed: 0,
             threads: 1,
@@ -217,6 +340,8 @@ pub struct E2Section {
     pub time: E2Time,
     pub kl: KlVariant,
     pub target: E2Target,
+    /// BatchNorm of the branches while their losses are computed (F14): inference (default) | train.
+    pub bn: E2Bn,
     /// τ in seconds (the paper: 1 s; see [`dyronet_router::e2`] on why the unit matters).
     pub tau_s: f64,
     /// Frame rate for `target = "streaming-aware"`.
@@ -229,6 +354,7 @@ impl Default for E2Section {
             time: E2Time::Table,
             kl: KlVariant::Paper,
             target: E2Target::Paper,
+            bn: E2Bn::Inference,
             tau_s: 1.0,
             fps: 30.0,
         }
@@ -298,6 +424,15 @@ impl DyronetConfig {
             ));
         }
         let positive = |x: f64| x.is_finite() && x > 0.0;
+        if !positive(t.lr_per_image) {
+            return Err("train.lr_per_image must be a positive number".into());
+        }
+        if !(t.warmup_epochs.is_finite() && t.warmup_epochs >= 0.0) {
+            return Err("train.warmup_epochs must be 0 or more".into());
+        }
+        if !(0.0..=1.0).contains(&t.min_lr_ratio) {
+            return Err("train.min_lr_ratio must lie in [0, 1]".into());
+        }
         if !positive(self.e2.tau_s) || !positive(self.e2.fps) {
             return Err("e2.tau_s and e2.fps must be positive".into());
         }
@@ -313,8 +448,10 @@ impl DyronetConfig {
         Ok(())
     }
 
+    /// The resolved config: what the run directory's `config.toml` keeps and `--print-config`
+    /// prints ([`crate::config::resolved_toml`]).
     pub fn to_toml(&self) -> String {
-        toml::to_string(self).unwrap_or_default()
+        crate::config::resolved_toml(self)
     }
 }
 
@@ -342,10 +479,59 @@ pub fn per_sample_losses(
     batch: &Batch,
     lc: &LossConfig,
 ) -> Result<Vec<f32>, RouterError> {
-    let (raw, _) =
-        tch::no_grad(|| model.forward_frames(&batch.frames[0], &batch.frames[1..], false));
+    per_sample_losses_bn(model, batch, lc, E2Bn::Inference)
+}
+
+/// Per-sample detection losses of `model` on `batch` without gradient, with BatchNorm as `bn`
+/// says (SPEC F14): `Inference` runs the batch in inference mode; `Train` runs each sample alone
+/// in training mode (one sample's statistics; the running statistics update, as upstream).
+pub fn per_sample_losses_bn(
+    model: &Model,
+    batch: &Batch,
+    lc: &LossConfig,
+    bn: E2Bn,
+) -> Result<Vec<f32>, RouterError> {
     let strides = model.head().strides;
-    let out = HeadOutputs::from_raw(&raw, &strides).map_err(cfg_err)?;
+    let out = match bn {
+        E2Bn::Inference => {
+            let (raw, _) =
+                tch::no_grad(|| model.forward_frames(&batch.frames[0], &batch.frames[1..], false));
+            HeadOutputs::from_raw(&raw, &strides).map_err(cfg_err)?
+        }
+        E2Bn::Train => {
+            let b = batch.frames[0].size()[0];
+            let mut outs = Vec::with_capacity(b as usize);
+            for i in 0..b {
+                let f: Vec<Tensor> = batch.frames.iter().map(|x| x.narrow(0, i, 1)).collect();
+                let (raw, _) = tch::no_grad(|| model.forward_frames(&f[0], &f[1..], true));
+                outs.push(HeadOutputs::from_raw(&raw, &strides).map_err(cfg_err)?);
+            }
+            cat_outputs(outs)
+        }
+    };
+    let v = tch::no_grad(|| per_sample_sp_losses(&out, &batch.targets, lc))?;
+    Ok(v.iter().map(|l| l.double_value(&[]) as f32).collect())
+}
+
+/// Head outputs of single samples (or sub-batches) stacked in order along the batch.
+pub fn cat_outputs(outs: Vec<HeadOutputs>) -> HeadOutputs {
+    let preds: Vec<&Tensor> = outs.iter().map(|o| &o.preds).collect();
+    let origin: Vec<&Tensor> = outs.iter().map(|o| &o.origin_preds).collect();
+    HeadOutputs {
+        preds: Tensor::cat(&preds, 0),
+        origin_preds: Tensor::cat(&origin, 0),
+        grid: outs[0].grid.shallow_clone(),
+        strides: outs[0].strides.shallow_clone(),
+    }
+}
+
+/// The SP loss (§4, with gradient) of every sample of `out` alone: each normalised by its own
+/// foreground count (§4.5 on one image; TAL weights over its own foreground).
+pub fn per_sample_sp_losses(
+    out: &HeadOutputs,
+    targets: &Targets,
+    lc: &LossConfig,
+) -> Result<Vec<Tensor>, RouterError> {
     let b = out.preds.size()[0];
     let mut v = Vec::with_capacity(b as usize);
     for i in 0..b {
@@ -356,13 +542,29 @@ pub fn per_sample_losses(
             strides: out.strides.shallow_clone(),
         };
         let t = Targets {
-            future: batch.targets.future.narrow(0, i, 1),
-            current: batch.targets.current.as_ref().map(|c| c.narrow(0, i, 1)),
+            future: targets.future.narrow(0, i, 1),
+            current: targets.current.as_ref().map(|c| c.narrow(0, i, 1)),
         };
-        let l = tch::no_grad(|| detection_loss(&sub, &t, lc)).map_err(cfg_err)?;
-        v.push(l.values().total as f32);
+        v.push(detection_loss(&sub, &t, lc).map_err(cfg_err)?.total);
     }
     Ok(v)
+}
+
+/// The branch-epoch SP loss of a batch under `norm`: the mean of the per-sample losses
+/// ([`SpNorm::PerSample`], SPEC §2.3) or one loss over the whole batch ([`SpNorm::SubBatch`]).
+pub fn sp_loss(
+    out: &HeadOutputs,
+    targets: &Targets,
+    lc: &LossConfig,
+    norm: SpNorm,
+) -> Result<Tensor, RouterError> {
+    match norm {
+        SpNorm::PerSample => {
+            let v = per_sample_sp_losses(out, targets, lc)?;
+            Ok(Tensor::stack(&v, 0).mean(Kind::Float))
+        }
+        SpNorm::SubBatch => Ok(detection_loss(out, targets, lc).map_err(cfg_err)?.total),
+    }
 }
 
 /// The training form of [`moe_combine`](dyronet_router::moe::moe_combine) on head outputs of a
@@ -459,6 +661,12 @@ pub struct Trainee {
     pub gate_sgd: Sgd,
     pub branch_sgd: Vec<Sgd>,
     pub loss_cfg: Vec<LossConfig>,
+    /// The EMA of each branch (`train.ema`; empty when off): what trains and the BatchNorm
+    /// running statistics (F10), updated after every branch step.
+    pub ema: Vec<Ema>,
+    /// The learning rate of the next step under the schedule (set by [`train`] before every
+    /// step; the base lr after [`Trainee::new`]; `schedule = "constant"` uses its own lrs).
+    pub lr: f64,
 }
 
 impl std::fmt::Debug for Trainee {
@@ -468,8 +676,8 @@ impl std::fmt::Debug for Trainee {
 }
 
 impl Trainee {
-    /// Load the bank (branches LoRA-wrapped, unmerged, only the adapters trainable, unless
-    /// `finetune = "full"`), a fresh router when the bank has none, the MoE gate and one optimiser
+    /// Load the bank (branches LoRA-wrapped, unmerged, only the adapters and the biases of
+    /// `lora_bias` trainable, unless `finetune = "full"`), a fresh router when the bank has none, the MoE gate and one optimiser
     /// per trained module, built after the wrapping (SPEC F2).
     pub fn new(cfg: &DyronetConfig) -> Result<Self, RouterError> {
         let mut file = BankFile::read(&cfg.bank)?;
@@ -499,7 +707,7 @@ impl Trainee {
         let gate = SpeedRouter::new(&gate_vs.root(), bank.router_config);
         let sgd_cfg = SgdConfig {
             momentum: cfg.train.momentum,
-            nesterov: false,
+            nesterov: cfg.train.nesterov,
             weight_decay: cfg.train.weight_decay,
         };
         let mut branch_sgd = Vec::new();
@@ -508,7 +716,7 @@ impl Trainee {
             if let Some(set) = &b.lora {
                 set.unmerge();
                 if cfg.train.finetune == Finetune::Lora {
-                    set.mark_only_lora_trainable(&b.detector.vs, LoraBias::None);
+                    set.mark_only_lora_trainable(&b.detector.vs, cfg.train.lora_bias.lora_bias());
                 }
             }
             branch_sgd.push(Sgd::new(&b.detector.vs, sgd_cfg));
@@ -519,6 +727,19 @@ impl Trainee {
                 &cfg.train.tal,
             ));
         }
+        let ema = if cfg.train.ema {
+            bank.branches
+                .iter()
+                .map(|b| {
+                    let vars = b.detector.vs.variables();
+                    Ema::new(&b.detector.vs, |k| {
+                        vars[k].requires_grad() || k.contains("running_")
+                    })
+                })
+                .collect()
+        } else {
+            Vec::new()
+        };
         let router_vs = &bank.router.as_ref().ok_or_else(|| cfg_err("no router"))?.vs;
         let router_sgd = Sgd::new(router_vs, sgd_cfg);
         let gate_sgd = Sgd::new(&gate_vs, sgd_cfg);
@@ -530,6 +751,8 @@ impl Trainee {
             gate_sgd,
             branch_sgd,
             loss_cfg,
+            ema,
+            lr: cfg.train.lr_per_image * cfg.train.batch_size as f64,
         })
     }
 
@@ -579,6 +802,12 @@ impl Trainee {
             }
         }
         let mut meta = BTreeMap::new();
+        for (i, e) in self.ema.iter().enumerate() {
+            for (k, t) in e.state() {
+                tensors.push((format!("ema/branch{i}/{k}"), from_tensor(t)));
+            }
+            meta.insert(format!("ema_updates/branch{i}"), e.updates.to_string());
+        }
         meta.insert("format".into(), "dyronet-dyronet-state/1".into());
         meta.insert("epochs_done".into(), epoch.to_string());
         dyronet_ckpt::write_safetensors(path, &tensors, &meta)?;
@@ -596,6 +825,7 @@ impl Trainee {
         }
         let mut model: BTreeMap<String, BTreeMap<String, Tensor>> = BTreeMap::new();
         let mut optim: BTreeMap<String, Vec<(String, Tensor)>> = BTreeMap::new();
+        let mut ema: BTreeMap<String, Vec<(String, Tensor)>> = BTreeMap::new();
         for (k, t) in &ck.tensors {
             let (kind, rest) = k.split_once('/').unwrap_or(("", k));
             let (p, name) = rest.split_once('/').unwrap_or(("", rest));
@@ -607,6 +837,10 @@ impl Trainee {
                         .insert(name.into(), to_tensor(t));
                 }
                 "optim" => optim
+                    .entry(p.into())
+                    .or_default()
+                    .push((name.into(), to_tensor(t))),
+                "ema" => ema
                     .entry(p.into())
                     .or_default()
                     .push((name.into(), to_tensor(t))),
@@ -638,6 +872,29 @@ impl Trainee {
         for (p, s) in self.optims() {
             s.load_state(optim.remove(&p).unwrap_or_default())
                 .map_err(cfg_err)?;
+        }
+        for (i, e) in self.ema.iter_mut().enumerate() {
+            let p = format!("branch{i}");
+            let updates = ck
+                .meta
+                .get(&format!("ema_updates/{p}"))
+                .and_then(|v| v.parse().ok())
+                .ok_or_else(|| {
+                    cfg_err(format!(
+                        "{}: no EMA of {p} (train.ema = false resumes a run without one)",
+                        path.display()
+                    ))
+                })?;
+            let saved = ema.remove(&p).unwrap_or_default();
+            if saved.len() != e.state().len() {
+                return Err(cfg_err(format!(
+                    "{}: EMA of {p} has {} tensors, the run {}",
+                    path.display(),
+                    saved.len(),
+                    e.state().len()
+                )));
+            }
+            e.load_state(saved, updates).map_err(cfg_err)?;
         }
         ck.meta
             .get("epochs_done")
@@ -752,7 +1009,12 @@ pub fn router_step(
             batch.targets.future = label_tensor(future.into_iter());
         }
         let t0 = Instant::now();
-        let l = per_sample_losses(&t.bank.branches[br].detector.model, &batch, &t.loss_cfg[br])?;
+        let l = per_sample_losses_bn(
+            &t.bank.branches[br].detector.model,
+            &batch,
+            &t.loss_cfg[br],
+            cfg.e2.bn,
+        )?;
         let per = (t0.elapsed().as_secs_f64() / b as f64) as f32;
         for s in 0..b {
             loss[s][br] = l[s];
@@ -773,12 +1035,68 @@ pub fn router_step(
     let l = e2::loss(&out.logits, &targets.index, cfg.e2.kl)?;
     t.router_sgd.zero_grad();
     l.backward();
-    t.router_sgd.step(cfg.train.router_lr);
+    t.router_sgd.step(step_lr(cfg, t.lr, cfg.train.router_lr));
     Ok((l.double_value(&[]), targets.index, choices))
 }
 
-/// One branch step (router frozen): each sample trains its routed branch. Returns the mean loss
-/// over the trained branches and the choices.
+/// The lr of a step: the schedule's `scheduled`, or `constant` with `schedule = "constant"`.
+fn step_lr(cfg: &DyronetConfig, scheduled: f64, constant: f64) -> f64 {
+    match cfg.train.schedule {
+        LrPlan::Constant => constant,
+        LrPlan::WarmCos | LrPlan::UpstreamConstant => scheduled,
+    }
+}
+
+/// The schedule of a run of `per_epoch` iterations per epoch (`None` with `schedule = "constant"`).
+pub fn lr_schedule(cfg: &DyronetConfig, per_epoch: usize) -> Option<LrSchedule> {
+    let kind = match cfg.train.schedule {
+        LrPlan::WarmCos => ScheduleKind::WarmCos,
+        LrPlan::UpstreamConstant => ScheduleKind::UpstreamConstant,
+        LrPlan::Constant => return None,
+    };
+    Some(LrSchedule {
+        kind,
+        lr0: cfg.train.lr_per_image * cfg.train.batch_size as f64,
+        warmup: (cfg.train.warmup_epochs * per_epoch as f64).round() as u64,
+        total: (per_epoch * cfg.train.phases.len()) as u64,
+        min_lr_ratio: cfg.train.min_lr_ratio,
+    })
+}
+
+/// Head outputs of `members` through branch `br` (with gradient), in `members` order: each sample
+/// alone or the members as one batch, by `forward`.
+fn branch_outputs(
+    t: &Trainee,
+    data: &TrainData<'_>,
+    br: usize,
+    members: &[(usize, bool)],
+    forward: BranchForward,
+    train_bn: bool,
+) -> Result<HeadOutputs, RouterError> {
+    let model = &t.bank.branches[br].detector.model;
+    let strides = model.head().strides;
+    let run = |items: &[(usize, bool)]| -> Result<HeadOutputs, RouterError> {
+        let batch = data.batch(br, items);
+        let (raw, _) = model.forward_frames(&batch.frames[0], &batch.frames[1..], train_bn);
+        HeadOutputs::from_raw(&raw, &strides).map_err(cfg_err)
+    };
+    match forward {
+        BranchForward::RoutedBatch => run(members),
+        BranchForward::PerSample => {
+            let outs = members
+                .iter()
+                .map(|m| run(std::slice::from_ref(m)))
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok(cat_outputs(outs))
+        }
+    }
+}
+
+/// One branch step (router frozen): each sample trains its routed branch. With `sp_norm =
+/// "per-sample"` the loss is the batch mean of the per-sample SP losses and every routed branch
+/// steps on it; with `"sub-batch"` each routed branch steps on the loss of its sub-batch and the
+/// mean over those branches is returned. Then the EMA (if on) updates. Returns the loss and the
+/// choices.
 pub fn branch_step(
     t: &mut Trainee,
     data: &TrainData<'_>,
@@ -791,35 +1109,76 @@ pub fn branch_step(
         r.net.route(&cur, &prev).0
     };
     let train_bn = cfg.train.bn == "train";
-    let mut total = 0.0;
-    let mut n = 0;
-    for br in 0..t.bank.k() {
-        let members: Vec<(usize, bool)> = items
-            .iter()
-            .zip(&choices)
-            .filter(|(_, c)| **c == br)
-            .map(|(it, _)| *it)
-            .collect();
-        if members.is_empty() {
-            continue;
+    let lr = step_lr(cfg, t.lr, cfg.train.branch_lr);
+    let groups: Vec<Vec<(usize, bool)>> = (0..t.bank.k())
+        .map(|br| {
+            items
+                .iter()
+                .zip(&choices)
+                .filter(|(_, c)| **c == br)
+                .map(|(it, _)| *it)
+                .collect()
+        })
+        .collect();
+    let check = |br: usize, v: f64| {
+        if v.is_finite() {
+            Ok(())
+        } else {
+            Err(cfg_err(format!("branch {br}: the loss became {v}")))
         }
-        let batch = data.batch(br, &members);
-        let model = &t.bank.branches[br].detector.model;
-        let (raw, _) = model.forward_frames(&batch.frames[0], &batch.frames[1..], train_bn);
-        let strides = model.head().strides;
-        let out = HeadOutputs::from_raw(&raw, &strides).map_err(cfg_err)?;
-        let l = detection_loss(&out, &batch.targets, &t.loss_cfg[br]).map_err(cfg_err)?;
-        let v = l.values().total;
-        if !v.is_finite() {
-            return Err(cfg_err(format!("branch {br}: the loss became {v}")));
+    };
+    let value = match cfg.train.sp_norm {
+        SpNorm::PerSample => {
+            let mut sum: Option<Tensor> = None;
+            for (br, members) in groups.iter().enumerate() {
+                if members.is_empty() {
+                    continue;
+                }
+                let out = branch_outputs(t, data, br, members, cfg.train.branch_forward, train_bn)?;
+                let targets = data.batch(br, members).targets;
+                for l in per_sample_sp_losses(&out, &targets, &t.loss_cfg[br])? {
+                    check(br, l.double_value(&[]))?;
+                    sum = Some(sum.map_or(l.shallow_clone(), |s| s + l));
+                }
+            }
+            let loss = sum.ok_or_else(|| cfg_err("empty batch"))? / items.len() as f64;
+            let routed: Vec<usize> = (0..groups.len())
+                .filter(|&br| !groups[br].is_empty())
+                .collect();
+            for &br in &routed {
+                t.branch_sgd[br].zero_grad();
+            }
+            loss.backward();
+            for &br in &routed {
+                t.branch_sgd[br].step(lr);
+            }
+            loss.double_value(&[])
         }
-        t.branch_sgd[br].zero_grad();
-        l.total.backward();
-        t.branch_sgd[br].step(cfg.train.branch_lr);
-        total += v;
-        n += 1;
+        SpNorm::SubBatch => {
+            let mut total = 0.0;
+            let mut n = 0;
+            for (br, members) in groups.iter().enumerate() {
+                if members.is_empty() {
+                    continue;
+                }
+                let out = branch_outputs(t, data, br, members, cfg.train.branch_forward, train_bn)?;
+                let targets = data.batch(br, members).targets;
+                let l = sp_loss(&out, &targets, &t.loss_cfg[br], SpNorm::SubBatch)?;
+                let v = l.double_value(&[]);
+                check(br, v)?;
+                t.branch_sgd[br].zero_grad();
+                l.backward();
+                t.branch_sgd[br].step(lr);
+                total += v;
+                n += 1;
+            }
+            total / f64::from(n.max(1))
+        }
+    };
+    for (e, b) in t.ema.iter_mut().zip(&t.bank.branches) {
+        e.update(&b.detector.vs);
     }
-    Ok((total / f64::from(n.max(1)), choices))
+    Ok((value, choices))
 }
 
 /// One MoE gate step (branches frozen): the loss of the mixture. Returns the loss and each
@@ -853,7 +1212,7 @@ pub fn moe_step(
     let l = detection_loss(&mixed, &targets, &t.loss_cfg[0]).map_err(cfg_err)?;
     t.gate_sgd.zero_grad();
     l.total.backward();
-    t.gate_sgd.step(cfg.train.gate_lr);
+    t.gate_sgd.step(step_lr(cfg, t.lr, cfg.train.gate_lr));
     Ok((l.values().total, g.argmax()))
 }
 
@@ -947,10 +1306,37 @@ pub fn export(t: &Trainee, run_dir: &Path) -> Result<(), RouterError> {
         t.bank.batch_rule.name()
     );
     for (i, b) in t.bank.branches.iter().enumerate() {
+        // With the EMA on, the export holds the averaged weights (F10): swap them in, read, and
+        // put the live weights back.
+        let live: Option<Vec<(String, Tensor)>> = t.ema.get(i).map(|e| {
+            let vars = b.detector.vs.variables();
+            e.state()
+                .iter()
+                .filter_map(|(n, _)| vars.get(n).map(|v| (n.clone(), v.detach().copy())))
+                .collect()
+        });
+        if let Some(e) = t.ema.get(i) {
+            e.copy_to(&b.detector.vs);
+        }
         let vars = match &b.lora {
             Some(set) => set.merged_state(&b.detector.vs),
-            None => b.detector.vs.variables().into_iter().collect(),
+            None => b
+                .detector
+                .vs
+                .variables()
+                .into_iter()
+                .map(|(k, v)| (k, v.detach().copy()))
+                .collect(),
         };
+        if let Some(live) = live {
+            let cur = b.detector.vs.variables();
+            tch::no_grad(|| {
+                for (n, v) in &live {
+                    let mut w = cur[n].shallow_clone();
+                    w.copy_(v);
+                }
+            });
+        }
         write(&format!("branch{i}.safetensors"), vars)?;
         toml.push_str(&format!(
             "\n[[branch]]\nname = \"{}\"\nfamily = \"{}\"\nscale = \"{}\"\nweights = \"branch{i}.safetensors\"\n",
@@ -1045,6 +1431,7 @@ pub fn train(
             "{n} training frames are fewer than one batch of {bs}"
         )));
     }
+    let schedule = lr_schedule(cfg, per_epoch);
     let mut start = 0;
     if resume {
         if state_path.exists() {
@@ -1080,6 +1467,15 @@ pub fn train(
         let mut target_sel = Selection::new(k);
         for it in 0..per_epoch {
             let items = &plan[it * bs..(it + 1) * bs];
+            if let Some(s) = &schedule {
+                t.lr = s.lr((epoch * per_epoch + it) as u64);
+            }
+            let lr = match (phase, cfg.train.schedule) {
+                (Phase::Router, LrPlan::Constant) => cfg.train.router_lr,
+                (Phase::Branch, LrPlan::Constant) => cfg.train.branch_lr,
+                (Phase::Moe, LrPlan::Constant) => cfg.train.gate_lr,
+                _ => t.lr,
+            };
             let (loss, choices, targets) = match phase {
                 Phase::Router => {
                     let (l, tg, c) = router_step(&mut t, &data, items, cfg, &latency)?;
@@ -1102,7 +1498,7 @@ pub fn train(
                 }
             }
             let line = serde_json::json!({"kind": "train", "epoch": epoch, "phase": phase.name(),
-                "iter": it, "loss": loss, "choices": choices, "targets": targets,
+                "iter": it, "lr": lr, "loss": loss, "choices": choices, "targets": targets,
                 "elapsed_s": t0.elapsed().as_secs_f64()});
             writeln!(metrics, "{line}").map_err(io)?;
             step += 1;

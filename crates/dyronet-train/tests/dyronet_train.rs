@@ -10,8 +10,10 @@ use dyronet_router::Bank;
 use dyronet_runtime::evaluate::Strategy;
 use dyronet_runtime::FrameSet;
 use dyronet_train::dyronet::{
-    branch_step, router_step, train, DyronetConfig, Quiet, TrainData, Trainee,
+    branch_step, export, lr_schedule, router_step, sp_loss, train, BranchForward, DyronetConfig,
+    E2Bn, LoraBiasMode, LrPlan, Phase, Quiet, SpNorm, TrainData, Trainee,
 };
+use dyronet_train::loss::{detection_loss, HeadOutputs};
 use dyronet_train::oracle::evaluate;
 use tch::Tensor;
 
@@ -125,12 +127,10 @@ fn router_step_changes_only_the_router() {
     assert!(changed(&before_gate, &t.gate_vs).is_empty());
 }
 
-#[test]
-fn branch_step_trains_only_the_routed_branch_adapters() {
-    let _serial = SERIAL
-        .lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner);
-    let (_dir, cfg) = setup("branch-step", "");
+/// A branch step on items 4 and 6 (6 flipped) with `extra` in `[train]`; returns, per branch,
+/// whether it was routed and the names of its variables that changed.
+fn branch_step_changes(name: &str, extra: &str) -> Vec<(bool, Vec<String>)> {
+    let (_dir, cfg) = setup(name, extra);
     // As `train` does before building the trainee: the router, gate and LoRA initialisations
     // draw from libtorch's process-global generator, whose state otherwise depends on which
     // test ran before (a saturated router gave an E² loss of -0 in 1 run of 5). Every test of
@@ -150,16 +150,63 @@ fn branch_step_trains_only_the_routed_branch_adapters() {
     let (loss, choices) = branch_step(&mut t, &data, &items, &cfg).expect("branch step");
     assert!(loss.is_finite() && loss > 0.0);
     assert!(changed(&before_router, &t.bank.router.as_ref().expect("router").vs).is_empty());
-    for (k, (b, before)) in t.bank.branches.iter().zip(&before).enumerate() {
-        let c = changed(before, &b.detector.vs);
-        if choices.contains(&k) {
-            assert!(!c.is_empty(), "routed branch {k} did not train");
+    t.bank
+        .branches
+        .iter()
+        .zip(&before)
+        .enumerate()
+        .map(|(k, (b, before))| (choices.contains(&k), changed(before, &b.detector.vs)))
+        .collect()
+}
+
+/// SPEC §2.3 / F16 default `lora_bias = "all"`: the routed branch's adapters and biases move
+/// (and, with BatchNorm in training mode, its running statistics); no frozen weight moves.
+#[test]
+fn branch_step_trains_the_routed_branch_adapters_and_biases() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    for (k, (routed, c)) in branch_step_changes("branch-step", "")
+        .into_iter()
+        .enumerate()
+    {
+        if routed {
+            assert!(c.iter().any(|n| n.ends_with("lora_B")), "{k}: {c:?}");
+            assert!(
+                c.iter().any(|n| n.ends_with(".bias")),
+                "{k}: biases did not train"
+            );
+            let frozen: Vec<&String> = c
+                .iter()
+                .filter(|n| {
+                    !n.contains("lora_") && !n.ends_with(".bias") && !n.contains("running_")
+                })
+                .collect();
+            assert!(
+                frozen.is_empty(),
+                "frozen weights of branch {k} changed: {frozen:?}"
+            );
+        } else {
+            assert!(c.is_empty(), "branch {k} was not routed but changed: {c:?}");
+        }
+    }
+}
+
+/// `lora_bias = "none"` with BatchNorm frozen: only `lora_*` of the routed branch moves.
+#[test]
+fn branch_step_with_lora_bias_none_trains_only_the_adapters() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let changes = branch_step_changes("branch-step-none", "lora_bias = \"none\"\nbn = \"frozen\"");
+    for (k, (routed, c)) in changes.into_iter().enumerate() {
+        if routed {
+            assert!(c.iter().any(|n| n.ends_with("lora_B")), "{k}: {c:?}");
             let base: Vec<&String> = c.iter().filter(|n| !n.contains("lora_")).collect();
             assert!(
                 base.is_empty(),
                 "base weights of branch {k} changed: {base:?}"
             );
-            assert!(c.iter().any(|n| n.ends_with("lora_B")));
         } else {
             assert!(c.is_empty(), "branch {k} was not routed but changed: {c:?}");
         }
@@ -203,10 +250,19 @@ fn resume_reproduces_the_metrics() {
     let full = dir.join("full");
     train(&cfg, &full, false, None, &mut Quiet).expect("full run");
     let cut = dir.join("cut");
-    train(&cfg, &cut, false, Some(1), &mut Quiet).expect("first epoch");
+    // Cut after the branch epoch, so the resumed run must restore the EMA to export the same bank.
+    train(&cfg, &cut, false, Some(2), &mut Quiet).expect("first two epochs");
     // A second start without --resume refuses the directory.
     assert!(train(&cfg, &cut, false, None, &mut Quiet).is_err());
     train(&cfg, &cut, true, None, &mut Quiet).expect("resumed run");
+    for i in 0..2 {
+        let f = format!("branch{i}.safetensors");
+        assert!(
+            std::fs::read(full.join(&f)).expect("full export")
+                == std::fs::read(cut.join(&f)).expect("resumed export"),
+            "{f} differs after the resume"
+        );
+    }
     let a = metrics_without_time(&full);
     let b = metrics_without_time(&cut);
     assert_eq!(a.len(), 3 * 3, "2 iterations + 1 selection line per epoch");
@@ -319,4 +375,246 @@ fn eval_runs_every_strategy_and_the_oracle_bounds_fixed_branches() {
     let moe = r.results.iter().find(|x| x.strategy == "moe").expect("moe");
     assert!(moe.latency_ms >= r.branch_ms.iter().sum::<f64>());
     assert!(r.table().lines().count() == 8);
+}
+
+/// The SPEC §2.3 defaults of a config that states none of the options.
+#[test]
+fn defaults_are_the_spec() {
+    let c: DyronetConfig =
+        toml::from_str("bank = \"b.toml\"\n[data]\nroot = \"r\"\ninput = [64, 96]\n")
+            .expect("parse");
+    let t = &c.train;
+    use Phase::{Branch, Router};
+    assert_eq!(t.phases, [Router, Branch, Router, Branch, Router]);
+    assert_eq!(t.batch_size, 4);
+    assert_eq!(t.schedule, LrPlan::WarmCos);
+    assert_eq!((t.momentum, t.nesterov, t.weight_decay), (0.9, true, 5e-4));
+    assert!(t.ema);
+    assert_eq!(t.lora_bias, LoraBiasMode::All);
+    assert_eq!(t.bn, "train");
+    assert_eq!(t.branch_forward, BranchForward::PerSample);
+    assert_eq!(t.sp_norm, SpNorm::PerSample);
+    assert_eq!(c.e2.bn, E2Bn::Inference);
+    // One schedule: lr0 = 0.001·4/64 = 6.25e-5, quadratic warm-up over 1 epoch, cosine to 5 %.
+    let s = lr_schedule(&c, 10).expect("a schedule");
+    assert!((s.lr0 - 6.25e-5).abs() < 1e-18, "{}", s.lr0);
+    assert_eq!((s.warmup, s.total), (10, 50));
+    assert_eq!(s.lr(0), 0.0);
+    assert!((s.lr(10) - 6.25e-5).abs() < 1e-18);
+    assert!((s.lr(50) - 0.05 * 6.25e-5).abs() < 1e-18);
+    let mut c8 = c.clone();
+    c8.train.batch_size = 8;
+    assert!((lr_schedule(&c8, 10).expect("schedule").lr0 - 1.25e-4).abs() < 1e-18);
+    c8.train.schedule = LrPlan::Constant;
+    assert!(lr_schedule(&c8, 10).is_none());
+}
+
+/// Keys of a JSON value, as dotted paths (nulls, i.e. unset optional fields, left out).
+fn key_paths(v: &serde_json::Value, prefix: &str, out: &mut Vec<String>) {
+    if let Some(m) = v.as_object() {
+        for (k, x) in m {
+            let p = format!("{prefix}{k}");
+            if !x.is_null() {
+                out.push(p.clone());
+            }
+            key_paths(x, &format!("{p}."), out);
+        }
+    }
+}
+
+fn toml_key_paths(v: &toml::Value, prefix: &str, out: &mut Vec<String>) {
+    if let Some(m) = v.as_table() {
+        for (k, x) in m {
+            let p = format!("{prefix}{k}");
+            out.push(p.clone());
+            toml_key_paths(x, &format!("{p}."), out);
+        }
+    }
+}
+
+/// `--print-config` / the run directory's config.toml: parses back to the same config and
+/// names every field, for the DyRoNet and the detector recipes.
+#[test]
+fn resolved_config_round_trips_with_every_field() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+    for name in [
+        "fixtures_nano",
+        "synth_nano_tiny",
+        "synth_nano_tiny_streaming",
+    ] {
+        let c = DyronetConfig::read(&dir.join(format!("dyronet/{name}.toml"))).expect("recipe");
+        let text = c.to_toml();
+        let back: DyronetConfig = toml::from_str(&text).expect("resolved config parses");
+        assert_eq!(back, c, "{name}");
+        let mut want = Vec::new();
+        key_paths(&serde_json::to_value(&c).expect("json"), "", &mut want);
+        let mut got = Vec::new();
+        toml_key_paths(&toml::from_str(&text).expect("toml"), "", &mut got);
+        want.sort();
+        got.sort();
+        assert_eq!(got, want, "{name}: {text}");
+        for f in [
+            "train.nesterov",
+            "train.schedule",
+            "train.ema",
+            "train.lora_bias",
+            "train.sp_norm",
+            "train.branch_forward",
+            "e2.bn",
+        ] {
+            assert!(got.iter().any(|g| g == f), "{name}: no {f}");
+        }
+    }
+    let c = dyronet_train::config::TrainConfig::read(&dir.join("train/streamyolo_nano_synth.toml"))
+        .expect("detector recipe");
+    let text = c.to_toml();
+    let back: dyronet_train::config::TrainConfig = toml::from_str(&text).expect("parses");
+    assert_eq!(back, c);
+    let mut want = Vec::new();
+    key_paths(&serde_json::to_value(&c).expect("json"), "", &mut want);
+    let mut got = Vec::new();
+    toml_key_paths(&toml::from_str(&text).expect("toml"), "", &mut got);
+    want.sort();
+    got.sort();
+    assert_eq!(got, want);
+}
+
+/// SPEC §2.3: the SP loss of a branch epoch is each sample's loss normalised by its own
+/// foreground count, then the batch mean; on two samples with unequal foreground counts this is
+/// not the loss of the pair normalised together (the `sub-batch` option).
+#[test]
+fn per_sample_normalisation_is_the_mean_of_single_sample_losses() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let (_dir, cfg) = setup("sp-norm", "");
+    tch::manual_seed(cfg.train.seed as i64);
+    let t = Trainee::new(&cfg).expect("trainee");
+    let frames = FrameSet::load(&cfg.data.root, "train", (64, 96), |_, _| true).expect("frames");
+    let data = TrainData::new(&frames, &t.bank).expect("data");
+    let model = &t.bank.branches[0].detector.model;
+    let lc = &t.loss_cfg[0];
+    let outputs = |items: &[(usize, bool)]| {
+        let batch = data.batch(0, items);
+        let (raw, _) =
+            tch::no_grad(|| model.forward_frames(&batch.frames[0], &batch.frames[1..], false));
+        (
+            HeadOutputs::from_raw(&raw, &model.head().strides).expect("outputs"),
+            batch.targets,
+        )
+    };
+    // Per sample alone: its loss and its foreground count.
+    let single = |i: usize| {
+        let (o, tg) = outputs(&[(i, false)]);
+        let l = tch::no_grad(|| detection_loss(&o, &tg, lc)).expect("loss");
+        (l.values().total, l.num_fg)
+    };
+    let n = data.labels.len();
+    let mut pair = None;
+    'outer: for i in 0..n {
+        let (li, fi) = single(i);
+        if fi == 0 {
+            continue;
+        }
+        for j in i + 1..n {
+            let (lj, fj) = single(j);
+            if fj > 0 && fj != fi {
+                pair = Some((i, j, li, lj, fi, fj));
+                break 'outer;
+            }
+        }
+    }
+    let (i, j, li, lj, fi, fj) = pair.expect("two samples with unequal foreground counts");
+    assert_ne!(fi, fj);
+    let want = (li + lj) / 2.0;
+    let (o, tg) = outputs(&[(i, false), (j, false)]);
+    let got = tch::no_grad(|| sp_loss(&o, &tg, lc, SpNorm::PerSample))
+        .expect("sp loss")
+        .double_value(&[]);
+    assert!(
+        (got - want).abs() <= 1e-5 * want.abs(),
+        "{got} vs {want} = ({li} + {lj}) / 2"
+    );
+    let joint = tch::no_grad(|| sp_loss(&o, &tg, lc, SpNorm::SubBatch))
+        .expect("sp loss")
+        .double_value(&[]);
+    assert!(
+        (joint - want).abs() > 1e-4 * want.abs(),
+        "sub-batch {joint} = per-sample {want}"
+    );
+}
+
+/// F10: after branch steps the EMA of a LoRA matrix is the hand-computed decayed average
+/// `e_u = d_u·e_{u−1} + (1 − d_u)·w_u`, `d_u = 0.9998·(1 − e^{−u/2000})`, from the initial value;
+/// the export leaves the live weights in place.
+#[test]
+fn ema_of_lora_weights_is_the_decayed_average() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let (dir, cfg) = setup("ema", "");
+    tch::manual_seed(cfg.train.seed as i64);
+    let mut t = Trainee::new(&cfg).expect("trainee");
+    let frames = FrameSet::load(&cfg.data.root, "train", (64, 96), |_, _| true).expect("frames");
+    let data = TrainData::new(&frames, &t.bank).expect("data");
+    assert_eq!(t.ema.len(), 2);
+    let lora_b = |t: &Trainee, k: usize| -> (String, Tensor) {
+        let vars = t.bank.branches[k].detector.vs.variables();
+        let mut names: Vec<&String> = vars.keys().filter(|n| n.ends_with("lora_B")).collect();
+        names.sort();
+        let n = names[names.len() - 1].clone();
+        let v = vars[&n].detach().to_kind(tch::Kind::Double);
+        (n, v)
+    };
+    let mut expected: Vec<Tensor> = (0..2).map(|k| lora_b(&t, k).1).collect();
+    let mut moved = false;
+    for (u, items) in [
+        [(4usize, false), (6, true)],
+        [(2, false), (7, false)],
+        [(3, true), (5, false)],
+    ]
+    .iter()
+    .enumerate()
+    {
+        branch_step(&mut t, &data, items, &cfg).expect("branch step");
+        let d = 0.9998 * (1.0 - (-((u + 1) as f64) / 2000.0).exp());
+        for (k, e) in expected.iter_mut().enumerate() {
+            let w = lora_b(&t, k).1;
+            *e = &*e * d + w * (1.0 - d);
+        }
+    }
+    for (k, e) in expected.iter().enumerate() {
+        let (name, live) = lora_b(&t, k);
+        let ema = &t.ema[k];
+        assert_eq!(ema.updates, 3);
+        let got = ema
+            .state()
+            .iter()
+            .find(|(n, _)| *n == name)
+            .map(|(_, v)| v.to_kind(tch::Kind::Double))
+            .expect("the EMA holds the LoRA matrix");
+        let diff = (&got - e).abs().max().double_value(&[]);
+        let scale = e.abs().max().double_value(&[]).max(1e-12);
+        assert!(
+            diff <= 1e-5 * scale,
+            "branch {k} {name}: |EMA − expected| = {diff}"
+        );
+        moved |= (&live - e).abs().max().double_value(&[]) > 0.0;
+    }
+    assert!(moved, "the live weights trained away from their average");
+    let before: Vec<_> = t
+        .bank
+        .branches
+        .iter()
+        .map(|b| values(&b.detector.vs))
+        .collect();
+    let out = dir.join("export");
+    std::fs::create_dir_all(&out).expect("dir");
+    export(&t, &out).expect("export");
+    for (b, v) in t.bank.branches.iter().zip(&before) {
+        assert!(
+            changed(v, &b.detector.vs).is_empty(),
+            "export moved live weights"
+        );
+    }
 }
