@@ -19,11 +19,16 @@ optional LoRA rank/alpha, router settings), the data, the phases (one per epoch:
 branches it lacks are measured at the start: median of repeated batch-1 forwards at the input
 size, saved in RUN_DIR/latency.json).
 
-Router epochs: every branch frozen; per sample each branch's detection loss and the latency
-vector give the E² target argmin softmax(latency/τ)·loss; the router trains on KL(onehot ‖ p).
-Branch epochs: the router frozen; each sample trains only its routed branch (LoRA adapters by
-default, every weight with train.finetune = \"full\"). MoE epochs: the gate baseline trains on the
-loss of the weighted mixture of every branch's output.
+Defaults are SPEC §2.3's: 5 epochs router, branch, router, branch, router; SGD momentum 0.9
+Nesterov with one warm-up + cosine schedule (lr 0.001/64 per image, 6.25e-5 at batch 4) and the
+EMA of the branch weights (exported). Router epochs: every branch frozen, BatchNorm in inference
+mode (e2.bn); per sample each branch's detection loss and the latency vector give the E² target
+argmin softmax(latency/τ)·loss; the router trains on KL(onehot ‖ p). Branch epochs: the router
+frozen; each sample passes alone through its routed branch (BatchNorm in training mode), its loss
+normalised by its own foreground count, the batch mean trained (LoRA adapters and biases by
+default, train.lora_bias; every weight with train.finetune = \"full\"). MoE epochs: the gate
+baseline trains on the loss of the weighted mixture of every branch's output. --print-config
+shows every option with its value.
 
 RUN_DIR receives config.toml, latency.json, metrics.jsonl (per iteration; per epoch the share of
 samples per branch, overall and per motion_state), tensorboard/ (the same as event files),
@@ -34,6 +39,7 @@ completed epoch with the same numbers.
 
 Examples:
   dyronet train dyronet --config configs/dyronet/fixtures_nano.toml --out runs/dyronet-fix
+  dyronet train dyronet --config configs/dyronet/fixtures_nano.toml --print-config
   dyronet train dyronet --resume runs/dyronet-fix";
 
 #[derive(Debug, Args)]
@@ -45,13 +51,17 @@ pub struct TrainDyronetArgs {
     #[arg(
         long,
         value_name = "RUN_DIR",
-        required_unless_present = "resume",
+        required_unless_present_any = ["resume", "print_config"],
         conflicts_with = "resume"
     )]
     pub out: Option<PathBuf>,
     /// Continue the run in RUN_DIR after its last completed epoch.
     #[arg(long, value_name = "RUN_DIR")]
     pub resume: Option<PathBuf>,
+    /// Print the fully resolved config (every default filled in, the text RUN_DIR/config.toml keeps)
+    /// as TOML to stdout and exit without training.
+    #[arg(long)]
+    pub print_config: bool,
     /// Override the config's data root.
     #[arg(long, value_name = "ROOT")]
     pub root: Option<PathBuf>,
@@ -103,7 +113,11 @@ pub fn run_train(a: &TrainDyronetArgs) -> anyhow::Result<()> {
             dir.clone(),
             true,
         ),
-        (None, Some(c), Some(out)) => (DyronetConfig::read(c)?, out.clone(), false),
+        (None, Some(c), out) if out.is_some() || a.print_config => (
+            DyronetConfig::read(c)?,
+            out.clone().unwrap_or_default(),
+            false,
+        ),
         _ => anyhow::bail!("give --config CONFIG.toml --out RUN_DIR, or --resume RUN_DIR"),
     };
     if let Some(r) = &a.root {
@@ -111,6 +125,10 @@ pub fn run_train(a: &TrainDyronetArgs) -> anyhow::Result<()> {
     }
     if let Some(m) = a.max_iters_per_epoch {
         cfg.train.max_iters_per_epoch = m;
+    }
+    if a.print_config {
+        print!("{}", cfg.to_toml());
+        return Ok(());
     }
     let s = train(&cfg, &dir, resume, None, &mut Cli::default())?;
     crate::results_png::draw(&dir)?;

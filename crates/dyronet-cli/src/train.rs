@@ -37,6 +37,7 @@ run with a message and leaves the last good snapshot in place.
 Examples:
   dyronet data synth --out /tmp/synth --sequences 10 --frames 300 --size 320x512
   dyronet train detector --config configs/train/streamyolo_nano_synth.toml --out runs/nano
+  dyronet train detector --config configs/train/streamyolo_nano_synth.toml --print-config
   dyronet train detector --resume runs/nano";
 
 #[derive(Debug, Args)]
@@ -48,13 +49,17 @@ pub struct DetectorArgs {
     #[arg(
         long,
         value_name = "RUN_DIR",
-        required_unless_present = "resume",
+        required_unless_present_any = ["resume", "print_config"],
         conflicts_with = "resume"
     )]
     pub out: Option<PathBuf>,
     /// Continue the run in RUN_DIR from its last snapshot, bit for bit.
     #[arg(long, value_name = "RUN_DIR")]
     pub resume: Option<PathBuf>,
+    /// Print the fully resolved recipe (every default filled in, the text RUN_DIR/config.toml keeps)
+    /// as TOML to stdout and exit without training.
+    #[arg(long)]
+    pub print_config: bool,
     /// Override the recipe's data root (e.g. to train the same recipe on another copy of the set).
     #[arg(long, value_name = "ROOT")]
     pub root: Option<PathBuf>,
@@ -126,9 +131,9 @@ pub fn run(cmd: &TrainCommand) -> anyhow::Result<()> {
                 .with_context(|| format!("{} is not a run directory", dir.display()))?;
             (cfg, dir.clone(), true)
         }
-        (None, Some(c), Some(out)) => (
+        (None, Some(c), out) if out.is_some() || a.print_config => (
             TrainConfig::read(c).map_err(anyhow::Error::msg)?,
-            out.clone(),
+            out.clone().unwrap_or_default(),
             false,
         ),
         _ => anyhow::bail!("give --config RECIPE.toml --out RUN_DIR, or --resume RUN_DIR"),
@@ -138,6 +143,10 @@ pub fn run(cmd: &TrainCommand) -> anyhow::Result<()> {
     }
     if let Some(m) = a.max_iters {
         cfg.optim.max_iters = m;
+    }
+    if a.print_config {
+        print!("{}", cfg.to_toml());
+        return Ok(());
     }
     let mut obs = Cli {
         tty: std::io::stderr().is_terminal(),

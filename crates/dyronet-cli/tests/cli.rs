@@ -1208,3 +1208,27 @@ fn damo_streamnet_checkpoint_is_inspected_and_runs() {
         stderr(&o)
     );
 }
+
+/// `--print-config` prints the resolved recipe (the text the run directory's config.toml keeps,
+/// one function for both) and exits without a run directory.
+#[test]
+fn train_print_config_prints_the_resolved_recipe() {
+    let configs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs");
+    let dy = configs.join("dyronet/fixtures_nano.toml");
+    let o = ok(&["train", "dyronet", "--config", s(&dy), "--print-config"]);
+    let want = dyronet_train::dyronet::DyronetConfig::read(&dy)
+        .expect("recipe")
+        .to_toml();
+    assert_eq!(stdout(&o), want);
+    assert!(
+        want.contains("nesterov = false") && want.contains("[e2]"),
+        "{want}"
+    );
+    let det = configs.join("train/streamyolo_nano_synth.toml");
+    let o = ok(&["train", "detector", "--config", s(&det), "--print-config"]);
+    let want = dyronet_train::config::TrainConfig::read(&det)
+        .expect("recipe")
+        .to_toml();
+    assert_eq!(stdout(&o), want);
+    assert!(want.contains("[optim]"), "{want}");
+}
