@@ -618,3 +618,43 @@ fn ema_of_lora_weights_is_the_decayed_average() {
         );
     }
 }
+
+/// F14: `e2.bn = "train"` (upstream) computes the E² losses with each sample alone in training
+/// mode, so the frozen branches' BatchNorm running statistics move (and nothing else of them);
+/// the default (`inference`, pinned by `router_step_changes_only_the_router`) leaves them as
+/// they are. The trainee's optimisers are Nesterov by default.
+#[test]
+fn e2_bn_train_updates_only_the_running_statistics() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let (_dir, mut cfg) = setup("e2-bn", "");
+    tch::manual_seed(cfg.train.seed as i64);
+    let t = Trainee::new(&cfg).expect("trainee");
+    assert!(t.router_sgd.config.nesterov && t.branch_sgd.iter().all(|s| s.config.nesterov));
+    cfg.e2.bn = E2Bn::Train;
+    tch::manual_seed(cfg.train.seed as i64);
+    let mut t = Trainee::new(&cfg).expect("trainee");
+    let frames = FrameSet::load(&cfg.data.root, "train", (64, 96), |_, _| true).expect("frames");
+    let data = TrainData::new(&frames, &t.bank).expect("data");
+    let before: Vec<_> = t
+        .bank
+        .branches
+        .iter()
+        .map(|b| values(&b.detector.vs))
+        .collect();
+    let items = [(3usize, false), (5, false)];
+    let (loss, _, _) =
+        router_step(&mut t, &data, &items, &cfg, &[0.01, 0.02]).expect("router step");
+    assert!(loss.is_finite());
+    for (b, before) in t.bank.branches.iter().zip(&before) {
+        let c = changed(before, &b.detector.vs);
+        assert!(
+            c.iter().any(|n| n.ends_with("running_mean")),
+            "{}: {c:?}",
+            b.name
+        );
+        let other: Vec<&String> = c.iter().filter(|n| !n.contains("running_")).collect();
+        assert!(other.is_empty(), "{}: {other:?}", b.name);
+    }
+}
