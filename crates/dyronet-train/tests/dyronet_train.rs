@@ -617,6 +617,22 @@ fn ema_of_lora_weights_is_the_decayed_average() {
             "export moved live weights"
         );
     }
+    // The exported branches hold the EMA: a BatchNorm bias (trained with lora_bias = all, not
+    // renamed by the LoRA merge) equals its average, not its live value.
+    let mut differs = false;
+    for (k, e) in t.ema.iter().enumerate() {
+        let ck = dyronet_ckpt::read(&out.join(format!("branch{k}.safetensors"))).expect("export");
+        let live = t.bank.branches[k].detector.vs.variables();
+        for (n, v) in e.state() {
+            if !(n.ends_with(".bias") && live.contains_key(&n.replace(".bias", ".running_mean"))) {
+                continue;
+            }
+            let got = dyronet_nn::load::to_tensor(ck.get(n).expect("BN bias exported"));
+            assert!(got.equal(v), "branch{k} {n}: the export is not the EMA");
+            differs |= !got.equal(&live[n]);
+        }
+    }
+    assert!(differs, "no exported bias differs from its live value");
 }
 
 /// F14: `e2.bn = "train"` (upstream) computes the E² losses with each sample alone in training
