@@ -24,6 +24,10 @@
 //! target = "paper"                        # paper | streaming-aware
 //! bn = "inference"                        # inference | train (F14)
 //! tau_s = 1.0
+//! latency_repeats = 50                    # SPEC §6.6: ≥ 50 timed runs ...
+//! latency_warmup = 10                     # ... after 10 warm-up runs
+//! latency_forward = "runtime"             # runtime (streaming forward + decode) | offline
+//! # latency_profile = "profile.json"      # or the table of a `bench latency` profile
 //! [latency_s]                             # optional; measured at start when a branch is missing
 //! streamyolo-nano = 0.012
 //! ```
@@ -291,8 +295,27 @@ pub struct TrainSection {
     pub seed: u64,
     /// libtorch threads (0 = libtorch's default).
     pub threads: usize,
-    /// Repeated forwards per branch when the latency is measured (median).
+    /// Timed runs per branch when the latency is measured (SPEC §6.6: ≥ 50; the median).
     pub latency_repeats: usize,
+    /// Untimed runs before them (SPEC §6.6: 10).
+    pub latency_warmup: usize,
+    /// What is timed: "runtime" (default: what the live path runs and the simulated clock
+    /// charges — the StreamYOLO one-pass streaming forward, other families offline — plus the
+    /// median decode + NMS, as `dyronet bench latency` measures it) or "offline" (the earlier
+    /// trainer: the offline forward alone, StreamYOLO with its second backbone pass).
+    pub latency_forward: LatencyForward,
+    /// Take the latency table from this latency profile (`dyronet bench latency`, the file the
+    /// runtime's clock charges) instead of measuring; `[latency_s]` entries still win.
+    pub latency_profile: Option<PathBuf>,
+}
+
+/// What the measured E² latency table times.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LatencyForward {
+    #[default]
+    Runtime,
+    Offline,
 }
 
 impl Default for TrainSection {
@@ -329,7 +352,10 @@ impl Default for TrainSection {
             tal: "original".into(),
             seed: 0,
             threads: 1,
-            latency_repeats: 10,
+            latency_repeats: 50,
+            latency_warmup: 10,
+            latency_forward: LatencyForward::Runtime,
+            latency_profile: None,
         }
     }
 }
@@ -604,23 +630,57 @@ pub fn moe_mix_heads(outs: &[HeadOutputs], w: &Tensor) -> HeadOutputs {
 
 /// Median wall seconds of `repeats` synchronised forwards of one sample at `input` (after two
 /// warm-up runs). On the CPU every op is synchronous; on CUDA the device is synchronised.
-pub fn measure_latency(model: &Model, input: (usize, usize), repeats: usize) -> f64 {
-    let (h, w) = (input.0 as i64, input.1 as i64);
-    let x = Tensor::full([1, 3, h, w], 114.0, (Kind::Float, Device::Cpu));
-    let past: Vec<Tensor> = (0..model.history()).map(|_| x.shallow_clone()).collect();
-    let mut times = Vec::with_capacity(repeats.max(1));
-    for r in 0..repeats.max(1) + 2 {
-        let t0 = Instant::now();
-        let _ = tch::no_grad(|| model.forward_frames(&x, &past, false).1.sum(Kind::Float));
-        if tch::Cuda::is_available() {
-            tch::Cuda::synchronize(0);
+pub fn measure_latency(
+    det: &dyronet_detectors::zoo::Detector,
+    input: (usize, usize),
+    repeats: usize,
+    warmup: usize,
+    what: LatencyForward,
+) -> Result<f64, RouterError> {
+    match what {
+        LatencyForward::Runtime => {
+            let opts = dyronet_runtime::profiler::ProfileOptions {
+                runs: repeats.max(1),
+                warmup,
+                threads: tch::get_num_threads(),
+                ..Default::default()
+            };
+            let b = dyronet_runtime::profiler::ProfiledBranch {
+                name: "branch",
+                det,
+                size: input,
+            };
+            let p = dyronet_runtime::profiler::profile(
+                &[b],
+                None,
+                dyronet_router::RouterConfig::new(2),
+                &opts,
+                &mut |_| {},
+            )
+            .map_err(|e| cfg_err(e.to_string()))?;
+            let e = p.branch("branch").map_err(|e| cfg_err(e.to_string()))?;
+            Ok(e.forward.median_s + e.postprocess.median_s)
         }
-        if r >= 2 {
-            times.push(t0.elapsed().as_secs_f64());
+        LatencyForward::Offline => {
+            let model = &det.model;
+            let (h, w) = (input.0 as i64, input.1 as i64);
+            let x = Tensor::full([1, 3, h, w], 114.0, (Kind::Float, Device::Cpu));
+            let past: Vec<Tensor> = (0..model.history()).map(|_| x.shallow_clone()).collect();
+            let mut times = Vec::with_capacity(repeats.max(1));
+            for r in 0..repeats.max(1) + warmup {
+                let t0 = Instant::now();
+                let _ = tch::no_grad(|| model.forward_frames(&x, &past, false).1.sum(Kind::Float));
+                if tch::Cuda::is_available() {
+                    tch::Cuda::synchronize(0);
+                }
+                if r >= warmup {
+                    times.push(t0.elapsed().as_secs_f64());
+                }
+            }
+            times.sort_by(f64::total_cmp);
+            Ok(times[times.len() / 2])
         }
     }
-    times.sort_by(f64::total_cmp);
-    times[times.len() / 2]
 }
 
 /// What the caller sees while a run goes on.
@@ -1243,17 +1303,47 @@ fn latency_table(
             .collect();
     }
     let input = (cfg.data.input[0], cfg.data.input[1]);
+    let profile = match &cfg.train.latency_profile {
+        Some(p) => Some(
+            dyronet_stream::LatencyProfile::read(p).map_err(|e| cfg_err(e.to_string()))?,
+        ),
+        None => None,
+    };
     let mut table = serde_json::Map::new();
     let mut source = serde_json::Map::new();
     let mut out = Vec::new();
     for b in &bank.branches {
-        let (s, from) = match cfg.latency_s.get(&b.name) {
-            Some(&s) => (s, "config".to_string()),
-            None => (
-                measure_latency(&b.detector.model, input, cfg.train.latency_repeats),
+        let (s, from) = match (cfg.latency_s.get(&b.name), &profile) {
+            (Some(&s), _) => (s, "config".to_string()),
+            (None, Some(p)) => {
+                let e = p.branch(&b.name).map_err(|e| cfg_err(e.to_string()))?;
+                (
+                    e.forward.median_s + e.postprocess.median_s,
+                    format!(
+                        "latency profile {}: median forward ({}) + median decode/NMS at {}x{}",
+                        cfg.train.latency_profile.as_deref().unwrap_or(Path::new("")).display(),
+                        e.mode,
+                        e.size[0],
+                        e.size[1]
+                    ),
+                )
+            }
+            (None, None) => (
+                measure_latency(
+                    &b.detector,
+                    input,
+                    cfg.train.latency_repeats,
+                    cfg.train.latency_warmup,
+                    cfg.train.latency_forward,
+                )?,
                 format!(
-                    "measured: median of {} synchronised forwards at {}x{}, batch 1, {} libtorch thread(s)",
+                    "measured ({}): median of {} runs after {} warm-up at {}x{}, batch 1, {} libtorch thread(s)",
+                    match cfg.train.latency_forward {
+                        LatencyForward::Runtime => "the runtime's forward + decode/NMS",
+                        LatencyForward::Offline => "offline forward",
+                    },
                     cfg.train.latency_repeats.max(1),
+                    cfg.train.latency_warmup,
                     input.0,
                     input.1,
                     tch::get_num_threads()

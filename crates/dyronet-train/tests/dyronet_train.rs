@@ -11,7 +11,7 @@ use dyronet_runtime::evaluate::Strategy;
 use dyronet_runtime::FrameSet;
 use dyronet_train::dyronet::{
     branch_step, export, lr_schedule, router_step, sp_loss, train, BranchForward, DyronetConfig,
-    E2Bn, LoraBiasMode, LrPlan, Phase, Quiet, SpNorm, TrainData, Trainee,
+    E2Bn, LatencyForward, LoraBiasMode, LrPlan, Phase, Quiet, SpNorm, TrainData, Trainee,
 };
 use dyronet_train::loss::{detection_loss, HeadOutputs};
 use dyronet_train::oracle::evaluate;
@@ -392,6 +392,10 @@ fn defaults_are_the_spec() {
     assert!(t.ema);
     assert_eq!(t.lora_bias, LoraBiasMode::All);
     assert_eq!(t.bn, "train");
+    // SPEC §6.6: the E² latency table times the runtime's forward, 50 runs after 10 warm-up.
+    assert_eq!((t.latency_repeats, t.latency_warmup), (50, 10));
+    assert_eq!(t.latency_forward, LatencyForward::Runtime);
+    assert!(t.latency_profile.is_none());
     assert_eq!(t.branch_forward, BranchForward::PerSample);
     assert_eq!(t.sp_norm, SpNorm::PerSample);
     assert_eq!(c.e2.bn, E2Bn::Inference);
@@ -673,4 +677,59 @@ fn e2_bn_train_updates_only_the_running_statistics() {
         let other: Vec<&String> = c.iter().filter(|n| !n.contains("running_")).collect();
         assert!(other.is_empty(), "{}: {other:?}", b.name);
     }
+}
+
+#[test]
+fn the_latency_table_can_come_from_the_runtimes_profile() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let (dir, _) = setup("latency-profile", "phases = [\"router\"]");
+    // A profile as `dyronet bench latency` writes it: the table is median forward + median decode.
+    let t = |v: &[f64]| dyronet_stream::Timing::of(v.to_vec());
+    let entry = |f: &[f64], post: f64| dyronet_stream::BranchLatency {
+        mode: dyronet_stream::ForwardMode::Streaming,
+        size: [64, 96],
+        forward: t(f),
+        support: None,
+        postprocess: t(&[post]),
+    };
+    let profile = dyronet_stream::LatencyProfile {
+        format: dyronet_stream::profile::PROFILE_FORMAT.into(),
+        version: dyronet_stream::profile::PROFILE_VERSION,
+        device: "cpu".into(),
+        threads: 1,
+        size: [64, 96],
+        runs: 3,
+        warmup: 0,
+        branches: [
+            ("sy".to_string(), entry(&[0.03, 0.01, 0.02], 0.001)),
+            ("lsn".to_string(), entry(&[0.05], 0.002)),
+        ]
+        .into(),
+        router: t(&[0.001]),
+        mean_diff: t(&[0.0001]),
+    };
+    let pf = dir.join("profile.json");
+    std::fs::write(&pf, profile.to_json()).expect("profile");
+    let text = std::fs::read_to_string(dir.join("dyronet.toml")).expect("config");
+    let text = text.split("[latency_s]").next().expect("head").replace(
+        "[train]\n",
+        &format!("[train]\nlatency_profile = {:?}\n", pf.display().to_string()),
+    );
+    std::fs::write(dir.join("dyronet.toml"), text).expect("config");
+    let cfg = DyronetConfig::read(&dir.join("dyronet.toml")).expect("config parses");
+    let run = dir.join("run");
+    train(&cfg, &run, false, None, &mut Quiet).expect("run");
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("latency.json")).expect("table"))
+            .expect("json");
+    assert_eq!(v["latency_s"]["sy"].as_f64(), Some(0.02 + 0.001));
+    assert_eq!(v["latency_s"]["lsn"].as_f64(), Some(0.05 + 0.002));
+    assert!(
+        v["source"]["sy"]
+            .as_str()
+            .is_some_and(|s| s.contains("latency profile")),
+        "{v}"
+    );
 }
