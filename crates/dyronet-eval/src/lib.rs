@@ -5,12 +5,16 @@
 //!   `accumulate()`; [`summary::Summary`] = `summarize()`.
 //! * [`stream`]: pairing of timestamped outputs with frames, diagnostics, sAP.
 //! * [`proxy`]: the offline next-frame proxy (upstream-faithful and clean rules).
+//! * [`stats`]: mean/std, ranks with average ties, Pearson and Spearman (scipy's definitions).
+//! * [`factors`]: the appendix's factor analysis (per-clip factors against per-clip sAP).
 //! * [`reference`]: a plain, loop-for-loop transliteration of pycocotools used to test the fast path.
 
 pub mod coco;
+pub mod factors;
 pub mod params;
 pub mod proxy;
 pub mod reference;
+pub mod stats;
 pub mod stream;
 pub mod summary;
 
