@@ -2,7 +2,7 @@
 //! "Appendix A, factor analyses") and its Fig. 3 mean frame-difference curves, on any split in the
 //! Argoverse-HD layout (the real one or the synthetic world).
 
-use std::collections::{BTreeMap, HashMap};
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context};
@@ -11,14 +11,14 @@ use dyronet_data::argoverse::stated_fps;
 use dyronet_data::preprocess::{decode_file, resize_linear, BgrImage};
 use dyronet_data::streaming::read_results;
 use dyronet_data::synth::annotation_path;
-use dyronet_data::synth::raster::Canvas;
 use dyronet_data::{CocoGt, StreamResults};
-use dyronet_eval::stream::{self, StreamOptions};
-use dyronet_eval::CocoIndex;
+use dyronet_eval::factors::{self, FactorTable, Run};
+use dyronet_eval::stats::{mean_std, pearson, spearman};
+use dyronet_eval::stream::StreamOptions;
+use dyronet_plot::{ChartOptions, LinePanel};
 use serde::Serialize;
 use serde_json::{json, Value};
 
-use crate::plot::{self, ChartOptions};
 use crate::report::write_json;
 
 const FACTORS_HELP: &str = "\
@@ -128,75 +128,13 @@ pub struct FrameDiffArgs {
 
 pub fn run(cmd: &AnalyzeCommand) -> anyhow::Result<()> {
     match cmd {
-        AnalyzeCommand::Factors(a) => factors(a),
+        AnalyzeCommand::Factors(a) => run_factors(a),
         AnalyzeCommand::FrameDiff(a) => frame_diff(a),
     }
 }
 
 // ---------------------------------------------------------------------------------------------
-// Statistics
-
-/// Mean and population standard deviation (`None` for no values).
-pub fn mean_std(v: &[f64]) -> Option<(f64, f64)> {
-    if v.is_empty() {
-        return None;
-    }
-    let n = v.len() as f64;
-    let m = v.iter().sum::<f64>() / n;
-    let var = v.iter().map(|x| (x - m) * (x - m)).sum::<f64>() / n;
-    Some((m, var.sqrt()))
-}
-
-/// Pearson's correlation coefficient. `None` when it is undefined: fewer than two pairs, a
-/// non-finite value, lengths that differ, or a constant input (zero variance).
-pub fn pearson(x: &[f64], y: &[f64]) -> Option<f64> {
-    if x.len() != y.len() || x.len() < 2 || x.iter().chain(y).any(|v| !v.is_finite()) {
-        return None;
-    }
-    let n = x.len() as f64;
-    let mx = x.iter().sum::<f64>() / n;
-    let my = y.iter().sum::<f64>() / n;
-    let (mut sxy, mut sxx, mut syy) = (0.0, 0.0, 0.0);
-    for (a, b) in x.iter().zip(y) {
-        sxy += (a - mx) * (b - my);
-        sxx += (a - mx) * (a - mx);
-        syy += (b - my) * (b - my);
-    }
-    if sxx == 0.0 || syy == 0.0 {
-        return None;
-    }
-    Some((sxy / (sxx * syy).sqrt()).clamp(-1.0, 1.0))
-}
-
-/// 1-based ranks; tied values share the average of the ranks they span (scipy's "average").
-pub fn average_ranks(v: &[f64]) -> Vec<f64> {
-    let mut order: Vec<usize> = (0..v.len()).collect();
-    order.sort_by(|&a, &b| v[a].total_cmp(&v[b]));
-    let mut ranks = vec![0.0; v.len()];
-    let mut i = 0;
-    while i < order.len() {
-        let mut j = i;
-        while j + 1 < order.len() && v[order[j + 1]] == v[order[i]] {
-            j += 1;
-        }
-        let r = (i + j) as f64 / 2.0 + 1.0;
-        for &k in &order[i..=j] {
-            ranks[k] = r;
-        }
-        i = j + 1;
-    }
-    ranks
-}
-
-/// Spearman's rank correlation: Pearson's coefficient of the average ranks (ties share the mean
-/// rank), as `scipy.stats.spearmanr`. `None` where scipy gives NaN: a constant input (every value
-/// tied), fewer than two pairs, or a non-finite value; also when the lengths differ.
-pub fn spearman(x: &[f64], y: &[f64]) -> Option<f64> {
-    if x.len() != y.len() || x.iter().chain(y).any(|v| !v.is_finite()) {
-        return None;
-    }
-    pearson(&average_ranks(x), &average_ranks(y))
-}
+// Printing
 
 fn fmt_opt(v: Option<f64>, decimals: usize) -> String {
     v.filter(|x| x.is_finite())
@@ -328,9 +266,10 @@ pub fn frame_diff_curves(
     Ok(curves)
 }
 
-/// The curves of several sequences as one PNG: a panel per resolution (the sizes of the first
-/// sequence's curves, as in the paper's Fig. 3), a line per sequence; x is the frame index t,
-/// y the mean (signed or absolute, per `which`) difference on the 0..255 scale.
+/// The curves of several sequences as one chart (PNG or SVG by `path`'s extension): a panel per
+/// resolution (the sizes of the first sequence's curves, as in the paper's Fig. 3), a line per
+/// sequence; x is the frame index t, y the mean (signed or absolute, per `which`) difference on
+/// the 0..255 scale.
 pub fn frame_diff_plot(
     title: &str,
     sequences: &[(String, Vec<FrameDiffCurve>)],
@@ -341,48 +280,40 @@ pub fn frame_diff_plot(
         .first()
         .map(|s| s.1.iter().map(|c| c.size).collect())
         .unwrap_or_default();
-    let (w, panel_h, head) = (960usize, 300usize, 34usize);
-    let mut cv = Canvas::new(w, head + panel_h * sizes.len().max(1));
-    cv.clear([255, 255, 255]);
-    dyronet_data::synth::font::draw_text(&mut cv, 10, 8, title, 2, [20, 20, 20]);
     let y_label = match which {
-        DiffValue::Signed => "MEAN OF I(T) - I(T-1), 0..255",
-        DiffValue::Abs => "MEAN OF ABS(I(T) - I(T-1)), 0..255",
+        DiffValue::Signed => "mean of I(t) - I(t-1), 0..255",
+        DiffValue::Abs => "mean of |I(t) - I(t-1)|, 0..255",
     };
-    for (k, &size) in sizes.iter().enumerate() {
-        let series: Vec<(String, Vec<(f64, f64)>)> = sequences
-            .iter()
-            .map(|(name, curves)| {
-                let pts = curves
-                    .iter()
-                    .find(|c| c.size == size)
-                    .map(|c| {
-                        c.values(which)
-                            .iter()
-                            .enumerate()
-                            .map(|(i, &v)| ((i + 1) as f64, v))
-                            .collect()
-                    })
-                    .unwrap_or_default();
-                (name.clone(), pts)
-            })
-            .collect();
-        let top = (head + panel_h * k) as f32;
-        let label = match size {
-            None => "FULL SIZE".to_string(),
-            Some(s) => format!("RESIZED TO {s}X{s}"),
-        };
-        plot::draw_line_panel(
-            &mut cv,
-            (0.0, top, w as f32, top + panel_h as f32),
-            &label,
-            "FRAME INDEX T",
-            y_label,
-            &series,
-            &ChartOptions::default(),
-        );
-    }
-    plot::save_png(&cv, path)
+    let panels: Vec<LinePanel> = sizes
+        .iter()
+        .map(|&size| LinePanel {
+            title: match size {
+                None => "full size".to_string(),
+                Some(s) => format!("resized to {s}x{s}"),
+            },
+            x_label: "frame index t".to_string(),
+            y_label: y_label.to_string(),
+            series: sequences
+                .iter()
+                .map(|(name, curves)| {
+                    let pts = curves
+                        .iter()
+                        .find(|c| c.size == size)
+                        .map(|c| {
+                            c.values(which)
+                                .iter()
+                                .enumerate()
+                                .map(|(i, &v)| ((i + 1) as f64, v))
+                                .collect()
+                        })
+                        .unwrap_or_default();
+                    (name.clone(), pts)
+                })
+                .collect(),
+        })
+        .collect();
+    dyronet_plot::line_panels(title, &panels, (960, 300), path)?;
+    Ok(())
 }
 
 /// `all` or comma-separated sids, each checked against `n` sequences.
@@ -627,7 +558,7 @@ fn frame_diff(a: &FrameDiffArgs) -> anyhow::Result<()> {
     write_json(&a.out.join("frame_diff.json"), &doc)?;
     let png = a.out.join("frame_diff.png");
     frame_diff_plot(
-        &format!("MEAN FRAME DIFFERENCE I(T) - I(T-1), {}", a.split),
+        &format!("Mean frame difference I(t) - I(t-1), {}", a.split),
         &all,
         DiffValue::Signed,
         &png,
@@ -635,7 +566,7 @@ fn frame_diff(a: &FrameDiffArgs) -> anyhow::Result<()> {
     eprintln!("wrote {}", png.display());
     let png = a.out.join("frame_diff_abs.png");
     frame_diff_plot(
-        &format!("MEAN ABSOLUTE FRAME DIFFERENCE, {}", a.split),
+        &format!("Mean absolute frame difference, {}", a.split),
         &all,
         DiffValue::Abs,
         &png,
@@ -666,208 +597,69 @@ fn parse_named(spec: &str) -> anyhow::Result<(String, PathBuf)> {
     Ok((name, path))
 }
 
-/// The most frequent value (ties: the smallest), or "n/a" when none is known.
-fn dominant<'a>(values: impl Iterator<Item = Option<&'a str>>) -> String {
-    let mut counts: BTreeMap<&str, usize> = BTreeMap::new();
-    for v in values.flatten() {
-        *counts.entry(v).or_default() += 1;
-    }
-    let best = counts.values().copied().max().unwrap_or(0);
-    counts
-        .into_iter()
-        .find(|&(_, c)| c == best)
-        .map_or("n/a".to_string(), |(v, _)| v.to_string())
-}
-
-/// The ground truth of one sequence as an annotation file of its own (sid 0).
-fn clip_gt(gt: &CocoGt, sid: usize, positions: &[usize]) -> CocoGt {
-    let images: Vec<_> = positions
-        .iter()
-        .map(|&i| {
-            let mut im = gt.images[i].clone();
-            im.sid = Some(0);
-            im
-        })
-        .collect();
-    let ids: std::collections::HashSet<i64> = images.iter().map(|im| im.id).collect();
-    CocoGt {
-        images,
-        annotations: gt
-            .annotations
-            .iter()
-            .filter(|a| ids.contains(&a.image_id))
-            .cloned()
-            .collect(),
-        categories: gt.categories.clone(),
-        sequences: gt.sequences.as_ref().map(|s| vec![s[sid].clone()]),
-        seq_dirs: gt
-            .seq_dirs
-            .as_ref()
-            .and_then(|d| d.get(sid))
-            .map(|d| vec![d.clone()]),
-    }
-}
-
-/// One row of the factor table.
-#[derive(Debug, Clone, Serialize)]
-struct ClipRow {
-    sid: usize,
+/// One `--results` file, read.
+struct NamedResults {
     name: String,
-    frames: usize,
-    weather: String,
-    time_of_day: String,
-    motion_state: String,
-    objects: usize,
-    objects_per_frame_mean: Option<f64>,
-    objects_per_frame_var: Option<f64>,
-    small_share: Option<f64>,
-    /// Results name → sAP of the clip (`None`: no ground truth in the clip).
-    sap: BTreeMap<String, Option<f64>>,
-    /// Results names without outputs for this clip (scored as all-miss).
-    no_outputs: Vec<String>,
+    path: PathBuf,
+    origin: String,
+    results: StreamResults,
 }
 
-fn factors(a: &FactorsArgs) -> anyhow::Result<()> {
-    let (ann, gt, positions) = read_split(&a.root, &a.split)?;
-    let names = gt.sequences.clone().unwrap_or_default();
-    let fps = match a.fps {
-        Some(f) => f,
-        None => stated_fps(&ann)?.unwrap_or(30.0),
-    };
-    let opts = StreamOptions {
-        fps,
-        eta: a.eta,
-        ..StreamOptions::default()
-    };
-    let mut runs: Vec<(String, PathBuf, StreamResults)> = Vec::new();
-    for spec in &a.results {
+/// Read every `--results` file, refusing a name used twice.
+fn read_runs(specs: &[String]) -> anyhow::Result<Vec<NamedResults>> {
+    let mut runs: Vec<NamedResults> = Vec::new();
+    for spec in specs {
         let (name, path) = parse_named(spec)?;
-        if runs.iter().any(|r| r.0 == name) {
+        if runs.iter().any(|r| r.name == name) {
             bail!(
                 "--results: the name \"{name}\" is used twice (write NAME=FILE to tell them apart)"
             );
         }
-        let res = read_results(&path)?;
-        runs.push((name, path, res));
-    }
-    std::fs::create_dir_all(&a.out)
-        .with_context(|| format!("cannot create {}", a.out.display()))?;
-
-    // Whole-split sAP: the number `dyronet eval stream` prints; also checks every results file
-    // against the annotations (unknown sequences, lengths) once, with the toolkit's warnings.
-    let mut overall = BTreeMap::new();
-    for (name, path, res) in &runs {
-        let ev = crate::eval::stream_eval(&gt, res, &opts, &path.display().to_string())
-            .with_context(|| format!("streaming evaluation of {}", path.display()))?;
-        overall.insert(name.clone(), ev.stats[0]);
-    }
-
-    let mut per_image: HashMap<i64, usize> = HashMap::new();
-    for an in &gt.annotations {
-        *per_image.entry(an.image_id).or_default() += 1;
-    }
-    let mut all_counts = Vec::new();
-    let mut rows = Vec::new();
-    let bar = crate::progress::bar(
-        (positions.len() * runs.len()) as u64,
-        "factors",
-        "evaluations",
-    );
-    for (sid, pos) in positions.iter().enumerate() {
-        let counts: Vec<f64> = pos
-            .iter()
-            .map(|&i| per_image.get(&gt.images[i].id).copied().unwrap_or(0) as f64)
-            .collect();
-        all_counts.extend_from_slice(&counts);
-        let sub = clip_gt(&gt, sid, pos);
-        let small = sub
-            .annotations
-            .iter()
-            .filter(|an| an.area.unwrap_or(0.0) < 32.0 * 32.0)
-            .count();
-        let objects = sub.annotations.len();
-        let index = CocoIndex::new(&sub)
-            .with_context(|| format!("sequence {sid} \"{}\" of {}", names[sid], ann.display()))?;
-        let mut sap = BTreeMap::new();
-        let mut no_outputs = Vec::new();
-        for (rname, path, res) in &runs {
-            let mut one = StreamResults::new();
-            match res.get(&names[sid]) {
-                Some(so) => {
-                    one.insert(names[sid].clone(), so.clone());
-                }
-                None => no_outputs.push(rname.clone()),
-            }
-            let origin = path.display().to_string();
-            let ev = stream::evaluate(&sub, &index, &one, &opts, &origin).with_context(|| {
-                format!(
-                    "streaming evaluation of {origin} on sequence \"{}\"",
-                    names[sid]
-                )
-            })?;
-            let v = ev.stats[0];
-            sap.insert(rname.clone(), (v >= 0.0).then_some(v));
-            bar.inc(1);
-        }
-        let ms = mean_std(&counts);
-        rows.push(ClipRow {
-            sid,
-            name: names[sid].clone(),
-            frames: pos.len(),
-            weather: dominant(pos.iter().map(|&i| extra_str(&gt, i, "weather"))),
-            time_of_day: dominant(pos.iter().map(|&i| extra_str(&gt, i, "time_of_day"))),
-            motion_state: dominant(pos.iter().map(|&i| extra_str(&gt, i, "motion_state"))),
-            objects,
-            objects_per_frame_mean: ms.map(|v| v.0),
-            objects_per_frame_var: ms.map(|v| v.1 * v.1),
-            small_share: (objects > 0).then(|| small as f64 / objects as f64),
-            sap,
-            no_outputs,
+        let results = read_results(&path)?;
+        let origin = path.display().to_string();
+        runs.push(NamedResults {
+            name,
+            path,
+            origin,
+            results,
         });
     }
-    bar.finish();
+    Ok(runs)
+}
 
-    // Correlation of object count and sAP, per results file.
-    let mut corr = BTreeMap::new();
-    for (rname, _, _) in &runs {
-        let (x, y): (Vec<f64>, Vec<f64>) = rows
-            .iter()
-            .filter_map(|r| Some((r.objects_per_frame_mean?, r.sap[rname]?)))
-            .unzip();
-        corr.insert(
-            rname.clone(),
-            json!({"clips": x.len(), "spearman": spearman(&x, &y), "pearson": pearson(&x, &y)}),
-        );
+/// Whole-split sAP per run: the number `dyronet eval stream` prints; also checks every results
+/// file against the annotations (unknown sequences, lengths) once, with the toolkit's warnings.
+fn split_saps(
+    gt: &CocoGt,
+    runs: &[NamedResults],
+    opts: &StreamOptions,
+) -> anyhow::Result<BTreeMap<String, f64>> {
+    let mut overall = BTreeMap::new();
+    for r in runs {
+        let ev = crate::eval::stream_eval(gt, &r.results, opts, &r.origin)
+            .with_context(|| format!("streaming evaluation of {}", r.path.display()))?;
+        overall.insert(r.name.clone(), ev.stats[0]);
     }
+    Ok(overall)
+}
 
-    // Groups by weather + time of day.
-    let mut groups: BTreeMap<String, Vec<&ClipRow>> = BTreeMap::new();
-    for r in &rows {
-        groups
-            .entry(format!("{}+{}", r.weather, r.time_of_day))
-            .or_default()
-            .push(r);
-    }
-    let group_sap = |members: &[&ClipRow], rname: &str| -> Option<f64> {
-        let v: Vec<f64> = members.iter().filter_map(|r| r.sap[rname]).collect();
-        mean_std(&v).map(|x| x.0)
-    };
-
-    // Tables.
-    println!(
-        "== per-clip factors and sAP ({} split, fps {fps}, eta {}) ==",
-        a.split, a.eta
-    );
-    let nw = rows.iter().map(|r| r.name.len()).max().unwrap_or(0).max(4);
+fn print_clip_table(t: &FactorTable, names: &[&str]) {
+    let nw = t
+        .clips
+        .iter()
+        .map(|r| r.name.len())
+        .max()
+        .unwrap_or(0)
+        .max(4);
     let mut head = format!(
         "{:<4} {:<nw$} {:>6} {:<8} {:<6} {:<9} {:>8} {:>8} {:>7}",
         "sid", "clip", "frames", "weather", "time", "motion", "obj/frm", "var", "small"
     );
-    for (rname, _, _) in &runs {
+    for rname in names {
         head += &format!(" {rname:>10}");
     }
     println!("{head}");
-    for r in &rows {
+    for r in &t.clips {
         let mut line = format!(
             "{:<4} {:<nw$} {:>6} {:<8} {:<6} {:<9} {:>8} {:>8} {:>7}",
             r.sid,
@@ -880,117 +672,102 @@ fn factors(a: &FactorsArgs) -> anyhow::Result<()> {
             fmt_opt(r.objects_per_frame_var, 2),
             fmt_opt(r.small_share, 3),
         );
-        for (rname, _, _) in &runs {
-            let mark = if r.no_outputs.contains(rname) {
+        for &rname in names {
+            let mark = if r.no_outputs.iter().any(|n| n == rname) {
                 "*"
             } else {
                 ""
             };
-            line += &format!(" {:>10}", format!("{}{mark}", fmt_opt(r.sap[rname], 4)));
+            let v = r.sap.get(rname).copied().flatten();
+            line += &format!(" {:>10}", format!("{}{mark}", fmt_opt(v, 4)));
         }
         println!("{line}");
     }
-    if rows.iter().any(|r| !r.no_outputs.is_empty()) {
+    if t.clips.iter().any(|r| !r.no_outputs.is_empty()) {
         println!("* no outputs for this clip in that results file: all frames miss");
     }
-    let split_var = mean_std(&all_counts).map(|v| v.1 * v.1);
     println!(
         "\nobjects per frame over the split: variance {} (population), {} frames",
-        fmt_opt(split_var, 2),
-        all_counts.len()
+        fmt_opt(t.objects_per_frame_var_split, 2),
+        t.frames
     );
+}
+
+fn print_correlations(t: &FactorTable, names: &[&str], overall: &BTreeMap<String, f64>) {
     println!("\n== objects per frame vs per-clip sAP ==");
     println!(
         "{:<16} {:>5} {:>9} {:>9} {:>10} {:>10}",
         "results", "clips", "spearman", "pearson", "split sAP", "clip mean"
     );
-    for (rname, _, _) in &runs {
-        let c = &corr[rname];
-        let clip_vals: Vec<f64> = rows.iter().filter_map(|r| r.sap[rname]).collect();
+    for &rname in names {
+        let c = &t.correlation[rname];
+        let clip_vals: Vec<f64> = t
+            .clips
+            .iter()
+            .filter_map(|r| r.sap.get(rname).copied().flatten())
+            .collect();
         println!(
             "{:<16} {:>5} {:>9} {:>9} {:>10} {:>10}",
             rname,
-            c["clips"],
-            fmt_opt(c["spearman"].as_f64(), 3),
-            fmt_opt(c["pearson"].as_f64(), 3),
+            c.clips,
+            fmt_opt(c.spearman, 3),
+            fmt_opt(c.pearson, 3),
             fmt_opt(Some(overall[rname]).filter(|v| *v >= 0.0), 4),
             fmt_opt(mean_std(&clip_vals).map(|v| v.0), 4),
         );
     }
+}
+
+fn print_groups(t: &FactorTable, names: &[&str]) {
     println!("\n== mean per-clip sAP by weather + time of day ==");
     let mut head = format!("{:<20} {:>5} {:>8}", "group", "clips", "obj/frm");
-    for (rname, _, _) in &runs {
+    for rname in names {
         head += &format!(" {rname:>10}");
     }
     println!("{head}");
-    let mut groups_json = Vec::new();
-    for (g, members) in &groups {
-        let objs: Vec<f64> = members
-            .iter()
-            .filter_map(|r| r.objects_per_frame_mean)
-            .collect();
-        let om = mean_std(&objs).map(|v| v.0);
-        let mut line = format!("{g:<20} {:>5} {:>8}", members.len(), fmt_opt(om, 2));
-        let mut saps = BTreeMap::new();
-        for (rname, _, _) in &runs {
-            let v = group_sap(members, rname);
-            line += &format!(" {:>10}", fmt_opt(v, 4));
-            saps.insert(rname.clone(), v);
+    for g in &t.groups {
+        let mut line = format!(
+            "{:<20} {:>5} {:>8}",
+            g.group,
+            g.clips.len(),
+            fmt_opt(g.objects_per_frame_mean, 2)
+        );
+        for &rname in names {
+            line += &format!(" {:>10}", fmt_opt(g.sap_mean[rname], 4));
         }
         println!("{line}");
-        groups_json.push(json!({
-            "group": g,
-            "clips": members.iter().map(|r| r.name.clone()).collect::<Vec<_>>(),
-            "objects_per_frame_mean": om,
-            "sap_mean": saps,
-        }));
     }
+}
 
-    let doc = json!({
-        "annotations": ann.display().to_string(),
-        "split": a.split,
-        "fps": fps,
-        "eta": a.eta,
-        "results": runs.iter().map(|(n, p, _)| json!({"name": n, "file": p.display().to_string(), "split_sap": (overall[n] >= 0.0).then_some(overall[n])})).collect::<Vec<_>>(),
-        "definitions": {
-            "sap": "stats[0] of the streaming evaluation (fraction 0..1) on the clip's images only; null when the clip has no ground truth",
-            "no_outputs": "results files without outputs for the clip: every frame is a miss (the sAP toolkit's rule)",
-            "small_share": "share of the clip's ground-truth boxes with COCO area < 32^2",
-            "objects_per_frame_var": "population variance (ddof 0) over the clip's frames",
-            "motion_state": "most frequent per-frame motion_state (ties: alphabetical); n/a when not recorded",
-        },
-        "clips": rows,
-        "objects_per_frame_var_split": split_var,
-        "correlation": corr,
-        "groups": groups_json,
-    });
-    write_json(&a.out.join("factors.json"), &doc)?;
-
+/// Objects per frame against sAP, a point per clip and results file, a colour per results file.
+fn factors_scatter(
+    t: &FactorTable,
+    names: &[&str],
+    split: &str,
+    path: &Path,
+) -> anyhow::Result<()> {
     let mut points = Vec::new();
     let mut groups_of = Vec::new();
-    for (k, (rname, _, _)) in runs.iter().enumerate() {
-        for r in &rows {
-            if let (Some(x), Some(y)) = (r.objects_per_frame_mean, r.sap[rname]) {
+    for (k, &rname) in names.iter().enumerate() {
+        for r in &t.clips {
+            if let (Some(x), Some(y)) = (
+                r.objects_per_frame_mean,
+                r.sap.get(rname).copied().flatten(),
+            ) {
                 // Argoverse clip names are UUIDs: their first 8 characters tell them apart.
                 points.push((r.name.chars().take(8).collect(), x, y));
                 groups_of.push(k);
             }
         }
     }
-    let legend = runs
+    let legend = names
         .iter()
-        .map(|(n, _, _)| {
-            format!(
-                "{n} (SPEARMAN {})",
-                fmt_opt(corr[n]["spearman"].as_f64(), 3)
-            )
-        })
+        .map(|&n| format!("{n} (Spearman {})", fmt_opt(t.correlation[n].spearman, 3)))
         .collect();
-    let png = a.out.join("factors_scatter.png");
-    plot::scatter_with(
-        &format!("OBJECTS PER FRAME VS SAP PER CLIP, {}", a.split),
-        "MEAN OBJECTS PER FRAME",
-        "SAP (0..1)",
+    dyronet_plot::scatter_with(
+        &format!("Objects per frame vs sAP per clip, {split}"),
+        "mean objects per frame",
+        "sAP (0..1)",
         &points,
         &ChartOptions {
             groups: Some(groups_of),
@@ -998,8 +775,74 @@ fn factors(a: &FactorsArgs) -> anyhow::Result<()> {
             no_point_labels: points.len() > 60,
             ..ChartOptions::default()
         },
-        &png,
+        path,
     )?;
+    Ok(())
+}
+
+fn run_factors(a: &FactorsArgs) -> anyhow::Result<()> {
+    let (ann, gt, positions) = read_split(&a.root, &a.split)?;
+    let fps = match a.fps {
+        Some(f) => f,
+        None => stated_fps(&ann)?.unwrap_or(30.0),
+    };
+    let opts = StreamOptions {
+        fps,
+        eta: a.eta,
+        ..StreamOptions::default()
+    };
+    let runs = read_runs(&a.results)?;
+    std::fs::create_dir_all(&a.out)
+        .with_context(|| format!("cannot create {}", a.out.display()))?;
+    let overall = split_saps(&gt, &runs, &opts)?;
+
+    let bar = crate::progress::bar(
+        (positions.len() * runs.len()) as u64,
+        "factors",
+        "evaluations",
+    );
+    let eval_runs: Vec<Run<'_>> = runs
+        .iter()
+        .map(|r| Run {
+            name: &r.name,
+            origin: &r.origin,
+            results: &r.results,
+        })
+        .collect();
+    let table = factors::factor_table(&gt, &positions, &eval_runs, &opts, &mut || bar.inc(1))
+        .with_context(|| format!("factor analysis of {}", ann.display()))?;
+    bar.finish();
+    let names: Vec<&str> = runs.iter().map(|r| r.name.as_str()).collect();
+
+    println!(
+        "== per-clip factors and sAP ({} split, fps {fps}, eta {}) ==",
+        a.split, a.eta
+    );
+    print_clip_table(&table, &names);
+    print_correlations(&table, &names, &overall);
+    print_groups(&table, &names);
+
+    let doc = json!({
+        "annotations": ann.display().to_string(),
+        "split": a.split,
+        "fps": fps,
+        "eta": a.eta,
+        "results": runs.iter().map(|r| json!({"name": r.name, "file": r.origin, "split_sap": (overall[&r.name] >= 0.0).then_some(overall[&r.name])})).collect::<Vec<_>>(),
+        "definitions": {
+            "sap": "stats[0] of the streaming evaluation (fraction 0..1) on the clip's images only; null when the clip has no ground truth",
+            "no_outputs": "results files without outputs for the clip: every frame is a miss (the sAP toolkit's rule)",
+            "small_share": "share of the clip's ground-truth boxes with COCO area < 32^2",
+            "objects_per_frame_var": "population variance (ddof 0) over the clip's frames",
+            "motion_state": "most frequent per-frame motion_state (ties: alphabetical); n/a when not recorded",
+        },
+        "clips": table.clips,
+        "objects_per_frame_var_split": table.objects_per_frame_var_split,
+        "correlation": table.correlation,
+        "groups": table.groups,
+    });
+    write_json(&a.out.join("factors.json"), &doc)?;
+    let png = a.out.join("factors_scatter.png");
+    factors_scatter(&table, &names, &a.split, &png)?;
     eprintln!("wrote {}", png.display());
     Ok(())
 }
@@ -1007,61 +850,6 @@ fn factors(a: &FactorsArgs) -> anyhow::Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn spearman_of_a_hand_computed_case_with_ties() {
-        // y ranks: [1, 2, 3.5, 5, 3.5]; deviations from 3: x [-2,-1,0,1,2], y [-2,-1,.5,2,.5];
-        // sum of products 8, sums of squares 10 and 9.5: rho = 8 / sqrt(95).
-        let x = [1.0, 2.0, 3.0, 4.0, 5.0];
-        let y = [5.0, 6.0, 7.0, 8.0, 7.0];
-        assert_eq!(average_ranks(&y), vec![1.0, 2.0, 3.5, 5.0, 3.5]);
-        let r = spearman(&x, &y).expect("test step");
-        assert!((r - 8.0 / 95f64.sqrt()).abs() < 1e-12, "{r}");
-        // Without ties: 1 - 6 sum(d^2) / (n (n^2 - 1)) = 1 - 12 / 60.
-        let r = spearman(&[1.0, 2.0, 3.0, 4.0], &[1.0, 3.0, 2.0, 4.0]).expect("test step");
-        assert!((r - 0.8).abs() < 1e-12, "{r}");
-        // Monotone but non-linear: exactly 1 (Pearson is not).
-        let x = [1.0, 2.0, 3.0, 10.0];
-        let y = [1.0, 4.0, 9.0, 1000.0];
-        assert!((spearman(&x, &y).expect("test step") - 1.0).abs() < 1e-12);
-        assert!(pearson(&x, &y).expect("test step") < 0.99);
-        let neg: Vec<f64> = y.iter().map(|v| -v).collect();
-        assert!((spearman(&x, &neg).expect("test step") + 1.0).abs() < 1e-12);
-    }
-
-    #[test]
-    fn spearman_is_undefined_for_constant_or_short_input() {
-        assert_eq!(spearman(&[1.0, 2.0, 3.0], &[4.0, 4.0, 4.0]), None);
-        assert_eq!(spearman(&[2.0, 2.0], &[1.0, 3.0]), None);
-        assert_eq!(spearman(&[1.0], &[1.0]), None);
-        assert_eq!(spearman(&[], &[]), None);
-        assert_eq!(spearman(&[1.0, 2.0], &[1.0, 2.0, 3.0]), None);
-        assert_eq!(spearman(&[1.0, f64::NAN, 3.0], &[1.0, 2.0, 3.0]), None);
-    }
-
-    #[test]
-    fn spearman_of_the_papers_object_quantity_table() {
-        // SPEC appendix A "Object quantity": mean objects per frame and StreamYOLO / LSN sAP of 22
-        // val clips. Recomputed from the printed table (average ranks; LSN has a tie at 25.2) the
-        // coefficients are -0.0559 and -0.0774; the paper prints 0.052 and 0.035. Either way there
-        // is no correlation, but the printed values do not follow from the printed table.
-        let obj = [
-            35.30, 30.89, 25.16, 23.75, 23.37, 23.31, 23.08, 21.58, 21.38, 19.33, 18.19, 17.46,
-            16.82, 16.30, 14.18, 14.08, 12.06, 11.89, 10.06, 10.04, 10.00, 8.95,
-        ];
-        let syolo = [
-            20.9, 32.5, 30.2, 40.0, 25.6, 36.4, 38.6, 45.6, 26.3, 50.8, 24.8, 35.7, 39.6, 24.1,
-            27.1, 60.0, 56.2, 18.0, 16.2, 48.3, 49.3, 23.3,
-        ];
-        let lsn = [
-            20.9, 33.6, 29.2, 36.6, 25.2, 36.9, 40.0, 44.0, 25.2, 48.5, 27.2, 33.2, 39.2, 23.3,
-            26.5, 61.7, 55.3, 18.5, 17.6, 46.0, 51.7, 23.4,
-        ];
-        let r = spearman(&obj, &syolo).expect("test step");
-        assert!((r - (-0.055_900_621_118_012_42)).abs() < 1e-12, "{r}");
-        let r = spearman(&obj, &lsn).expect("test step");
-        assert!((r - (-0.077_379_274_477_884_72)).abs() < 1e-12, "{r}");
-    }
 
     #[test]
     fn sizes_and_sequences_parse_with_clear_errors() {
@@ -1091,7 +879,7 @@ mod tests {
     }
 
     #[test]
-    fn named_results_and_dominant_values() {
+    fn named_results() {
         assert_eq!(
             parse_named("lsn=runs/a.json").expect("test step"),
             ("lsn".to_string(), PathBuf::from("runs/a.json"))
@@ -1101,15 +889,6 @@ mod tests {
             ("b".to_string(), PathBuf::from("runs/x=1/b.json"))
         );
         assert!(parse_named("a=").is_err());
-        let v = [
-            Some("turning"),
-            Some("stop"),
-            None,
-            Some("turning"),
-            Some("stop"),
-        ];
-        assert_eq!(dominant(v.into_iter()), "stop");
-        assert_eq!(dominant([None, None].into_iter()), "n/a");
     }
 
     #[test]

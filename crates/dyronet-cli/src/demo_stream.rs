@@ -13,6 +13,7 @@ use anyhow::Context;
 use dyronet_data::synth::{self, SynthConfig};
 use dyronet_data::{CocoGt, StreamOutput};
 use dyronet_eval::stream::StreamOptions;
+use dyronet_plot as plot;
 use dyronet_router::rules::smallest_largest;
 use dyronet_router::Bank;
 use dyronet_runtime::evaluate::Strategy;
@@ -25,7 +26,6 @@ use serde_json::{json, Value};
 use tch::Device;
 
 use crate::eval::stream_eval;
-use crate::plot;
 use crate::report::write_json;
 use crate::stream_run::{load_gate, runtimes_from_profile, WithProgress};
 
@@ -399,7 +399,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         .map(|r| r["sap"].as_f64().unwrap_or(0.0))
         .collect();
     plot::bar_chart(
-        "SAP PER STRATEGY (SIMULATED STREAMING)",
+        "sAP per strategy (simulated streaming)",
         &labels,
         &saps,
         &d.out.join("sap.png"),
@@ -416,7 +416,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         })
         .collect();
     plot::histograms(
-        "FORWARD LATENCY PER BRANCH",
+        "Forward latency per branch",
         &series,
         &d.out.join("latency.png"),
     )?;
@@ -431,9 +431,9 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         })
         .collect();
     plot::scatter(
-        "SAP VS MEAN LATENCY PER STRATEGY (SIMULATED STREAMING)",
-        "MEAN LATENCY MS",
-        "SAP",
+        "sAP vs mean latency per strategy (simulated streaming)",
+        "mean latency (ms)",
+        "sAP",
         &points,
         &d.out.join("sap_vs_latency.png"),
     )?;
@@ -471,11 +471,11 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         }
         plot::line_chart(
             &format!(
-                "ROUTER P({}) PER FRAME, EGO SPEED / {vmax:.1} M/S",
-                names[largest].to_uppercase()
+                "Router P({}) per frame, ego speed / {vmax:.1} m/s",
+                names[largest]
             ),
-            "FRAME",
-            "P / SPEED",
+            "frame",
+            "P / speed",
             &series,
             &d.out.join("router_probability.png"),
         )?;
@@ -497,13 +497,13 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
     crate::analyze::frame_diff_plot(
-        "MEAN FRAME DIFFERENCE (SIGNED) PER FRAME",
+        "Mean frame difference (signed) per frame",
         &curves,
         crate::analyze::DiffValue::Signed,
         &d.out.join("frame_diff.png"),
     )?;
     crate::analyze::frame_diff_plot(
-        "MEAN ABSOLUTE FRAME DIFFERENCE PER FRAME",
+        "Mean absolute frame difference per frame",
         &curves,
         crate::analyze::DiffValue::Abs,
         &d.out.join("frame_diff_abs.png"),
@@ -536,7 +536,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             .collect();
         let up: Vec<String> = names.iter().map(|n| n.to_uppercase()).collect();
         plot::timeline(
-            &format!("BRANCH CHOICE OVER TIME: {}", st.to_uppercase()),
+            &format!("Branch choice over time: {st}"),
             &up,
             &tl,
             &d.out.join(format!("choice_{st}.png")),
@@ -635,5 +635,5 @@ fn annotate(path: &Path, o: &StreamOutput, text: &str, out: &Path) -> anyhow::Re
     }
     cv.fill_rect(0.0, 0.0, img.width as f32, 12.0, [0, 0, 0], 0);
     font::draw_text(&mut cv, 2, 3, text, 1, [255, 255, 255]);
-    plot::save_png(&cv, out)
+    Ok(plot::save_rgb_png(cv.w as u32, cv.h as u32, cv.rgb, out)?)
 }

@@ -11,7 +11,6 @@ mod detect;
 mod dyronet_cmd;
 mod eval;
 mod models;
-mod plot;
 mod progress;
 mod report;
 mod results_png;

@@ -5,10 +5,8 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use dyronet_data::synth::raster::Canvas;
+use dyronet_plot::LinePanel;
 use dyronet_train::trainer::{EvalPoint, Observer, Progress};
-
-use crate::plot::{draw_line_panel, save_png, ChartOptions};
 
 /// The columns of a results.csv and its rows (missing fields are NaN).
 fn read_csv(path: &Path) -> anyhow::Result<(Vec<String>, Vec<Vec<f64>>)> {
@@ -79,23 +77,17 @@ pub fn draw(run_dir: &Path) -> anyhow::Result<PathBuf> {
     ];
     let panels: Vec<_> = panels.into_iter().filter(|p| !p.2.is_empty()).collect();
     anyhow::ensure!(!panels.is_empty(), "results.csv has no column to draw");
-    let (w, ph) = (1000usize, 360usize);
-    let mut cv = Canvas::new(w, ph * panels.len());
-    cv.clear([255, 255, 255]);
-    for (k, (title, y_label, s)) in panels.iter().enumerate() {
-        let top = (k * ph) as f32;
-        draw_line_panel(
-            &mut cv,
-            (0.0, top, w as f32, top + ph as f32),
-            title,
-            "iteration",
-            y_label,
-            s,
-            &ChartOptions::default(),
-        );
-    }
+    let panels: Vec<LinePanel> = panels
+        .into_iter()
+        .map(|(title, y_label, series)| LinePanel {
+            title: title.to_string(),
+            x_label: "iteration".to_string(),
+            y_label: y_label.to_string(),
+            series,
+        })
+        .collect();
     let out = run_dir.join("results.png");
-    save_png(&cv, &out)?;
+    dyronet_plot::line_panels("", &panels, (1000, 360), &out)?;
     Ok(out)
 }
 
