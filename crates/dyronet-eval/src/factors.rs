@@ -153,6 +153,9 @@ pub fn clip_gt(gt: &CocoGt, sid: usize, positions: &[usize]) -> CocoGt {
     }
 }
 
+/// Results name → per-clip sAP (`None`: no ground truth), and the names without outputs.
+type ClipSaps = (BTreeMap<String, Option<f64>>, Vec<String>);
+
 /// The sAP (stats[0], a fraction) of every run on one clip's ground truth `sub`; a run without
 /// outputs for the clip is scored as the toolkit scores it (every frame a miss) and listed in
 /// the second value. `on_eval` is called after each evaluation (progress).
@@ -163,7 +166,7 @@ fn clip_saps(
     runs: &[Run<'_>],
     opts: &StreamOptions,
     on_eval: &mut dyn FnMut(),
-) -> Result<(BTreeMap<String, Option<f64>>, Vec<String>), FactorError> {
+) -> Result<ClipSaps, FactorError> {
     let index = CocoIndex::new(sub).map_err(|source| FactorError::Index {
         sid,
         name: name.to_string(),

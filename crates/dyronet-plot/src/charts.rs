@@ -14,7 +14,7 @@ use crate::{
 /// Series in a legend at most (the rest are drawn but not named).
 const LEGEND_MAX: usize = 16;
 
-fn legend_swatch<DB: DrawingBackend>(c: RGBColor) -> impl Fn((i32, i32)) -> Rectangle<(i32, i32)> {
+fn legend_swatch(c: RGBColor) -> impl Fn((i32, i32)) -> Rectangle<(i32, i32)> {
     move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], c.filled())
 }
 
@@ -172,7 +172,7 @@ impl Figure for Hists<'_> {
             let ann = chart.draw_series(rects).map_err(de)?;
             if si < LEGEND_MAX {
                 ann.label(format!("{name} (median {med:.1} ms)"))
-                    .legend(legend_swatch::<DB>(col));
+                    .legend(legend_swatch(col));
             }
         }
         if !self.series.is_empty() {
@@ -198,7 +198,7 @@ fn series_labels<'a, DB: DrawingBackend + 'a, X: Ranged, Y: Ranged>(
     chart
         .configure_series_labels()
         .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.85))
+        .background_style(WHITE.mix(0.7))
         .border_style(RGBColor(170, 170, 170))
         .label_font(font(13))
         .draw()
@@ -262,7 +262,7 @@ fn draw_line_panel<DB: DrawingBackend>(
                     .map_err(de)?
             };
             if k == 0 && si < LEGEND_MAX {
-                ann.label(name.as_str()).legend(legend_swatch::<DB>(c));
+                ann.label(name.as_str()).legend(legend_swatch(c));
                 named = true;
             }
         }
@@ -449,8 +449,7 @@ impl Figure for Scatter<'_> {
                 .draw_series(members.map(|(i, q)| dot(i, q)))
                 .map_err(de)?;
             if g < LEGEND_MAX {
-                ann.label(name.as_str())
-                    .legend(legend_swatch::<DB>(colour(g)));
+                ann.label(name.as_str()).legend(legend_swatch(colour(g)));
                 named = true;
             }
         }

@@ -240,7 +240,9 @@ fn finite_runs(pts: &[(f64, f64)]) -> Vec<Vec<(f64, f64)>> {
     let mut runs = vec![Vec::new()];
     for &p in pts {
         if p.0.is_finite() && p.1.is_finite() {
-            runs.last_mut().map(|r| r.push(p));
+            if let Some(r) = runs.last_mut() {
+                r.push(p);
+            }
         } else if runs.last().is_some_and(|r| !r.is_empty()) {
             runs.push(Vec::new());
         }
