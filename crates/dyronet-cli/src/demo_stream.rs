@@ -14,7 +14,7 @@ use dyronet_data::synth::{self, SynthConfig};
 use dyronet_data::{CocoGt, StreamOutput};
 use dyronet_eval::stream::StreamOptions;
 use dyronet_plot as plot;
-use dyronet_router::rules::smallest_largest;
+use dyronet_router::rules::{route_frame, smallest_largest};
 use dyronet_router::Bank;
 use dyronet_runtime::evaluate::Strategy;
 use dyronet_runtime::frames::{Loader, SplitFrames};
@@ -272,83 +272,15 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         sims.insert(label, sim);
     }
     // 5. Table, JSON, plots, frames.
-    let mut txt = String::new();
-    txt += &format!(
-        "Streaming comparison on a synthetic world ({} val sequences x {frames} frames at {h}x{w}, 30 fps),\n",
-        cfg.sequences - cfg.train_count()
-    );
-    txt += &format!(
-        "simulated clock with latencies measured here (1 libtorch thread), scheduler latest, eta 0.\nBank {}: branches {} at {}x{}; moe runs every branch (share column \"moe\").\n\n",
+    let header = format!(
+        "Streaming comparison on a synthetic world ({} val sequences x {frames} frames at {h}x{w}, 30 fps),\nsimulated clock with latencies measured here (1 libtorch thread), scheduler latest, eta 0, history processed (SPEC §6.3 (1).5).\nBank {}: branches {} at {}x{}; moe runs every branch (share column \"moe\").\n\n",
+        cfg.sequences - cfg.train_count(),
         bp.display(),
         names.join(", "),
         size.0,
         size.1
     );
-    txt += &format!(
-        "{:<22} {:>8} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}  {}\n",
-        "strategy", "lat ms", "sAP", "sAP50", "sAP75", "sAPs", "sAPm", "sAPl", "share per branch"
-    );
-    for r in &rows {
-        let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
-        let shares: Vec<String> = r["shares"]
-            .as_array()
-            .map(|a| {
-                a.iter()
-                    .map(|x| format!("{:.0}%", x.as_f64().unwrap_or(0.0) * 100.0))
-                    .collect()
-            })
-            .unwrap_or_default();
-        txt += &format!(
-            "{:<22} {:>8.1} {:>7.4} {:>7.4} {:>7.4} {:>7.4} {:>7.4} {:>7.4}  {}\n",
-            r["strategy"].as_str().unwrap_or(""),
-            f("mean_latency_ms"),
-            f("sap"),
-            f("sap50"),
-            f("sap75"),
-            f("saps"),
-            f("sapm"),
-            f("sapl"),
-            shares.join(" / ")
-        );
-    }
-    if let Some(router) = rows.iter().find(|r| r["strategy"] == "router") {
-        let mine = router["sap"].as_f64().unwrap_or(f64::NAN);
-        let vs: Vec<String> = rows
-            .iter()
-            .filter(|r| r["strategy"] != "router")
-            .map(|r| {
-                let other = r["sap"].as_f64().unwrap_or(f64::NAN);
-                format!(
-                    "{} {:+.4}",
-                    r["strategy"].as_str().unwrap_or(""),
-                    mine - other
-                )
-            })
-            .collect();
-        txt += &format!(
-            "\nsAP of the router minus each other strategy (> 0: the router is better): {}.\n",
-            vs.join(", ")
-        );
-    }
-    txt += &format!(
-        "\nShare of the largest branch ({}) per motion state:\n",
-        names[largest]
-    );
-    for r in &rows {
-        let by: Vec<String> = r["shares_by_motion_state"]
-            .as_object()
-            .map(|m| {
-                m.iter()
-                    .map(|(k, v)| format!("{k} {:.0}%", v[largest].as_f64().unwrap_or(0.0) * 100.0))
-                    .collect()
-            })
-            .unwrap_or_default();
-        txt += &format!(
-            "  {:<22} {}\n",
-            r["strategy"].as_str().unwrap_or(""),
-            by.join(", ")
-        );
-    }
+    let mut txt = header + &streaming_table(&rows, &names, largest);
     // 6. The paper's metric for the same bank: the offline next-frame proxy of every strategy
     // (every frame processed, no latency), through `eval dyronet`'s evaluation.
     let val = dyronet_train::data::FrameSet::load(&root, "val", size, |_, _| true)
@@ -390,158 +322,21 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     stages.set_message("plots and frames");
     std::fs::write(d.out.join("summary.txt"), &txt)
         .with_context(|| format!("cannot write {}", d.out.join("summary.txt").display()))?;
-    let labels: Vec<String> = rows
-        .iter()
-        .map(|r| r["strategy"].as_str().unwrap_or("").to_uppercase())
-        .collect();
-    let saps: Vec<f64> = rows
-        .iter()
-        .map(|r| r["sap"].as_f64().unwrap_or(0.0))
-        .collect();
-    plot::bar_chart(
-        "sAP per strategy (simulated streaming)",
-        &labels,
-        &saps,
-        &d.out.join("sap.png"),
-    )?;
-    let series: Vec<(String, Vec<f64>)> = names
-        .iter()
-        .map(|n| {
-            let v: Vec<f64> = prof
-                .branches
-                .get(n)
-                .map(|b| b.forward.samples_s.iter().map(|x| x * 1e3).collect())
-                .unwrap_or_default();
-            (n.to_uppercase(), v)
-        })
-        .collect();
-    plot::histograms(
-        "Forward latency per branch",
-        &series,
-        &d.out.join("latency.png"),
-    )?;
-    let points: Vec<(String, f64, f64)> = rows
-        .iter()
-        .map(|r| {
-            (
-                r["strategy"].as_str().unwrap_or("").to_uppercase(),
-                r["mean_latency_ms"].as_f64().unwrap_or(0.0),
-                r["sap"].as_f64().unwrap_or(0.0),
-            )
-        })
-        .collect();
-    plot::scatter(
-        "sAP vs mean latency per strategy (simulated streaming)",
-        "mean latency (ms)",
-        "sAP",
-        &points,
-        &d.out.join("sap_vs_latency.png"),
-    )?;
-    // What the router answers to: its probability of the largest branch on every frame (ΔI_t
-    // against the true previous frame), beside the ego speed scaled to [0, 1].
+    let charts = Charts {
+        out: &d.out,
+        names: &names,
+        largest,
+        seq_ids: &seq_ids,
+        motion: &motion,
+        speed: &speed,
+    };
+    charts.strategies(&rows, &prof)?;
     if let Some(r) = &bank.router {
-        let vmax = speed
-            .values()
-            .copied()
-            .filter(|v| v.is_finite())
-            .fold(0.0f64, f64::max)
-            .max(1e-9);
-        let mut series = Vec::new();
-        for (i, ids) in seq_ids.iter().enumerate() {
-            let mut p = Vec::with_capacity(ids.len());
-            for f in 0..ids.len() {
-                let mut ld = loader.borrow_mut();
-                let (x, _) = ld.get(i, f, size.0, size.1)?;
-                let (q, _) = ld.get(i, f.saturating_sub(1), size.0, size.1)?;
-                drop(ld);
-                let o = tch::no_grad(|| r.net.forward_frames(&r.net.resize(&x), &r.net.resize(&q)));
-                let probs = Vec::<f32>::try_from(o.probs.view(-1))?;
-                p.push((f as f64, f64::from(probs[largest])));
-            }
-            series.push((format!("P {} SEQ {i}", names[largest].to_uppercase()), p));
-            let v: Vec<(f64, f64)> = ids
-                .iter()
-                .enumerate()
-                .filter_map(|(f, id)| {
-                    let x = speed.get(id).copied()?;
-                    x.is_finite().then_some((f as f64, x / vmax))
-                })
-                .collect();
-            series.push((format!("SPEED SEQ {i}"), v));
-        }
-        plot::line_chart(
-            &format!(
-                "Router P({}) per frame, ego speed / {vmax:.1} m/s",
-                names[largest]
-            ),
-            "frame",
-            "P / speed",
-            &series,
-            &d.out.join("router_probability.png"),
-        )?;
+        charts.router_probability(&r.net, &loader, size)?;
     }
-    // The paper's Fig. 3: mean frame-difference curves at full size, 200², 100² and 50².
-    let fd_sizes = [None, Some(200), Some(100), Some(50)];
-    let curves = loader
-        .borrow()
-        .frames
-        .seqs
-        .iter()
-        .enumerate()
-        .map(|(i, sq)| {
-            let paths: Vec<PathBuf> = sq.iter().map(|f| f.1.clone()).collect();
-            Ok((
-                format!("SEQ {i}"),
-                crate::analyze::frame_diff_curves(&paths, &fd_sizes)?,
-            ))
-        })
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    crate::analyze::frame_diff_plot(
-        "Mean frame difference (signed) per frame",
-        &curves,
-        crate::analyze::DiffValue::Signed,
-        &d.out.join("frame_diff.png"),
-    )?;
-    crate::analyze::frame_diff_plot(
-        "Mean absolute frame difference per frame",
-        &curves,
-        crate::analyze::DiffValue::Abs,
-        &d.out.join("frame_diff_abs.png"),
-    )?;
+    charts.frame_differences(&loader)?;
+    charts.timelines(&sims)?;
     let seq_names = gt.sequences.clone().unwrap_or_default();
-    for st in ["router", "mean-diff", "random"] {
-        let Some(sim) = sims.get(st) else { continue };
-        let tl: Vec<plot::TimelineRow> = sim
-            .traces
-            .iter()
-            .zip(&seq_ids)
-            .enumerate()
-            .map(|(i, (tr, ids))| plot::TimelineRow {
-                label: format!("SEQ {i}"),
-                motion: ids
-                    .iter()
-                    .map(|id| motion.get(id).cloned().unwrap_or_default())
-                    .collect(),
-                speed: ids
-                    .iter()
-                    .map(|id| speed.get(id).copied().unwrap_or(f64::NAN))
-                    .collect(),
-                chosen: tr
-                    .steps
-                    .iter()
-                    .filter(|s| s.outcome == Outcome::Emitted)
-                    .map(|s| (s.frame, s.branch))
-                    .collect(),
-            })
-            .collect();
-        let up: Vec<String> = names.iter().map(|n| n.to_uppercase()).collect();
-        plot::timeline(
-            &format!("Branch choice over time: {st}"),
-            &up,
-            &tl,
-            &d.out.join(format!("choice_{st}.png")),
-        )?;
-    }
     // Annotated frames: a few outputs of the router run (mean-diff without a router).
     let fdir = d.out.join("frames");
     std::fs::create_dir_all(&fdir).with_context(|| format!("cannot create {}", fdir.display()))?;
@@ -611,6 +406,266 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         t0.elapsed().as_secs_f64()
     );
     Ok(summary)
+}
+
+/// The streaming table, the router's differences and the largest branch's share per motion state.
+fn streaming_table(rows: &[Value], names: &[String], largest: usize) -> String {
+    let mut txt = String::new();
+    txt += &format!(
+        "{:<22} {:>8} {:>7} {:>7} {:>7} {:>7} {:>7} {:>7}  {}\n",
+        "strategy", "lat ms", "sAP", "sAP50", "sAP75", "sAPs", "sAPm", "sAPl", "share per branch"
+    );
+    for r in rows {
+        let f = |k: &str| r[k].as_f64().unwrap_or(f64::NAN);
+        let shares: Vec<String> = r["shares"]
+            .as_array()
+            .map(|a| {
+                a.iter()
+                    .map(|x| format!("{:.0}%", x.as_f64().unwrap_or(0.0) * 100.0))
+                    .collect()
+            })
+            .unwrap_or_default();
+        txt += &format!(
+            "{:<22} {:>8.1} {:>7.4} {:>7.4} {:>7.4} {:>7.4} {:>7.4} {:>7.4}  {}\n",
+            r["strategy"].as_str().unwrap_or(""),
+            f("mean_latency_ms"),
+            f("sap"),
+            f("sap50"),
+            f("sap75"),
+            f("saps"),
+            f("sapm"),
+            f("sapl"),
+            shares.join(" / ")
+        );
+    }
+    if let Some(router) = rows.iter().find(|r| r["strategy"] == "router") {
+        let mine = router["sap"].as_f64().unwrap_or(f64::NAN);
+        let vs: Vec<String> = rows
+            .iter()
+            .filter(|r| r["strategy"] != "router")
+            .map(|r| {
+                let other = r["sap"].as_f64().unwrap_or(f64::NAN);
+                format!(
+                    "{} {:+.4}",
+                    r["strategy"].as_str().unwrap_or(""),
+                    mine - other
+                )
+            })
+            .collect();
+        txt += &format!(
+            "\nsAP of the router minus each other strategy (> 0: the router is better): {}.\n",
+            vs.join(", ")
+        );
+    }
+    txt += &format!(
+        "\nShare of the largest branch ({}) per motion state:\n",
+        names[largest]
+    );
+    for r in rows {
+        let by: Vec<String> = r["shares_by_motion_state"]
+            .as_object()
+            .map(|m| {
+                m.iter()
+                    .map(|(k, v)| format!("{k} {:.0}%", v[largest].as_f64().unwrap_or(0.0) * 100.0))
+                    .collect()
+            })
+            .unwrap_or_default();
+        txt += &format!(
+            "  {:<22} {}\n",
+            r["strategy"].as_str().unwrap_or(""),
+            by.join(", ")
+        );
+    }
+    txt
+}
+
+/// What the demo's charts are drawn from.
+struct Charts<'a> {
+    out: &'a Path,
+    names: &'a [String],
+    largest: usize,
+    seq_ids: &'a [Vec<i64>],
+    motion: &'a HashMap<i64, String>,
+    speed: &'a HashMap<i64, f64>,
+}
+
+impl Charts<'_> {
+    /// sap.png, latency.png (the profile's forward samples) and sap_vs_latency.png.
+    fn strategies(
+        &self,
+        rows: &[Value],
+        prof: &dyronet_stream::LatencyProfile,
+    ) -> anyhow::Result<()> {
+        let labels: Vec<String> = rows
+            .iter()
+            .map(|r| r["strategy"].as_str().unwrap_or("").to_string())
+            .collect();
+        let saps: Vec<f64> = rows
+            .iter()
+            .map(|r| r["sap"].as_f64().unwrap_or(0.0))
+            .collect();
+        plot::bar_chart(
+            "sAP per strategy (simulated streaming)",
+            &labels,
+            &saps,
+            &self.out.join("sap.png"),
+        )?;
+        let series: Vec<(String, Vec<f64>)> = self
+            .names
+            .iter()
+            .map(|n| {
+                let v: Vec<f64> = prof
+                    .branches
+                    .get(n)
+                    .map(|b| b.forward.samples_s.iter().map(|x| x * 1e3).collect())
+                    .unwrap_or_default();
+                (n.clone(), v)
+            })
+            .collect();
+        plot::histograms(
+            "Forward latency per branch",
+            &series,
+            &self.out.join("latency.png"),
+        )?;
+        let points: Vec<(String, f64, f64)> = rows
+            .iter()
+            .map(|r| {
+                (
+                    r["strategy"].as_str().unwrap_or("").to_string(),
+                    r["mean_latency_ms"].as_f64().unwrap_or(0.0),
+                    r["sap"].as_f64().unwrap_or(0.0),
+                )
+            })
+            .collect();
+        plot::scatter(
+            "sAP vs mean latency per strategy (simulated streaming)",
+            "mean latency (ms)",
+            "sAP",
+            &points,
+            &self.out.join("sap_vs_latency.png"),
+        )?;
+        Ok(())
+    }
+
+    /// router_probability.png: the router's probability of the largest branch on every frame
+    /// (ΔI_t against the true previous frame, one resize per frame), beside the ego speed.
+    fn router_probability(
+        &self,
+        net: &dyronet_router::SpeedRouter,
+        loader: &Rc<RefCell<Loader>>,
+        size: (usize, usize),
+    ) -> anyhow::Result<()> {
+        let vmax = self
+            .speed
+            .values()
+            .copied()
+            .filter(|v| v.is_finite())
+            .fold(0.0f64, f64::max)
+            .max(1e-9);
+        let mut series = Vec::new();
+        for (i, ids) in self.seq_ids.iter().enumerate() {
+            let mut p = Vec::with_capacity(ids.len());
+            let mut reference: Option<tch::Tensor> = None;
+            for f in 0..ids.len() {
+                let (x, _) = loader.borrow_mut().get(i, f, size.0, size.1)?;
+                let (o, now) = route_frame(net, &x, reference.as_ref());
+                reference = Some(now);
+                let probs = Vec::<f32>::try_from(o.probs.view(-1))?;
+                p.push((f as f64, f64::from(probs[self.largest])));
+            }
+            series.push((format!("P({}) seq {i}", self.names[self.largest]), p));
+            let v: Vec<(f64, f64)> = ids
+                .iter()
+                .enumerate()
+                .filter_map(|(f, id)| {
+                    let x = self.speed.get(id).copied()?;
+                    x.is_finite().then_some((f as f64, x / vmax))
+                })
+                .collect();
+            series.push((format!("speed seq {i}"), v));
+        }
+        plot::line_chart(
+            &format!(
+                "Router P({}) per frame, ego speed / {vmax:.1} m/s",
+                self.names[self.largest]
+            ),
+            "frame",
+            "P / speed",
+            &series,
+            &self.out.join("router_probability.png"),
+        )?;
+        Ok(())
+    }
+
+    /// frame_diff.png and frame_diff_abs.png: the paper's Fig. 3 curves.
+    fn frame_differences(&self, loader: &Rc<RefCell<Loader>>) -> anyhow::Result<()> {
+        // The paper's Fig. 3: mean frame-difference curves at full size, 200², 100² and 50².
+        let fd_sizes = [None, Some(200), Some(100), Some(50)];
+        let curves = loader
+            .borrow()
+            .frames
+            .seqs
+            .iter()
+            .enumerate()
+            .map(|(i, sq)| {
+                let paths: Vec<PathBuf> = sq.iter().map(|f| f.1.clone()).collect();
+                Ok((
+                    format!("seq {i}"),
+                    crate::analyze::frame_diff_curves(&paths, &fd_sizes)?,
+                ))
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        crate::analyze::frame_diff_plot(
+            "Mean frame difference (signed) per frame",
+            &curves,
+            crate::analyze::DiffValue::Signed,
+            &self.out.join("frame_diff.png"),
+        )?;
+        crate::analyze::frame_diff_plot(
+            "Mean absolute frame difference per frame",
+            &curves,
+            crate::analyze::DiffValue::Abs,
+            &self.out.join("frame_diff_abs.png"),
+        )?;
+        Ok(())
+    }
+
+    /// choice_<strategy>.png: the branch over time against the motion state and ego speed.
+    fn timelines(&self, sims: &BTreeMap<String, dyronet_stream::Simulation>) -> anyhow::Result<()> {
+        for st in ["router", "mean-diff", "random"] {
+            let Some(sim) = sims.get(st) else { continue };
+            let tl: Vec<plot::TimelineRow> = sim
+                .traces
+                .iter()
+                .zip(self.seq_ids)
+                .enumerate()
+                .map(|(i, (tr, ids))| plot::TimelineRow {
+                    label: format!("seq {i}"),
+                    motion: ids
+                        .iter()
+                        .map(|id| self.motion.get(id).cloned().unwrap_or_default())
+                        .collect(),
+                    speed: ids
+                        .iter()
+                        .map(|id| self.speed.get(id).copied().unwrap_or(f64::NAN))
+                        .collect(),
+                    chosen: tr
+                        .steps
+                        .iter()
+                        .filter(|s| s.outcome == Outcome::Emitted)
+                        .map(|s| (s.frame, s.branch))
+                        .collect(),
+                })
+                .collect();
+            plot::timeline(
+                &format!("Branch choice over time: {st}"),
+                self.names,
+                &tl,
+                &self.out.join(format!("choice_{st}.png")),
+            )?;
+        }
+        Ok(())
+    }
 }
 
 fn annotate(path: &Path, o: &StreamOutput, text: &str, out: &Path) -> anyhow::Result<()> {
