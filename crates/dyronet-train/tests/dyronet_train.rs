@@ -65,6 +65,31 @@ fn setup(name: &str, extra: &str) -> (PathBuf, DyronetConfig) {
     (dir, c)
 }
 
+/// What most tests start from: SERIAL held, the world and config of [`setup`], libtorch's
+/// generator seeded from the config as `train` does before building the trainee (the router, gate
+/// and LoRA initialisations draw from the process-global generator, whose state otherwise depends
+/// on which test ran before: a saturated router gave an E² loss of -0 in 1 run of 5; every test of
+/// this binary that draws from it holds SERIAL), the trainee and the train frames.
+fn prepared(
+    name: &str,
+    extra: &str,
+) -> (
+    std::sync::MutexGuard<'static, ()>,
+    PathBuf,
+    DyronetConfig,
+    Trainee,
+    FrameSet,
+) {
+    let serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let (dir, cfg) = setup(name, extra);
+    tch::manual_seed(cfg.train.seed as i64);
+    let t = Trainee::new(&cfg).expect("trainee");
+    let frames = FrameSet::load(&cfg.data.root, "train", (64, 96), |_, _| true).expect("frames");
+    (serial, dir, cfg, t, frames)
+}
+
 fn values(vs: &tch::nn::VarStore) -> BTreeMap<String, Tensor> {
     vs.variables()
         .into_iter()
@@ -85,17 +110,7 @@ fn changed(a: &BTreeMap<String, Tensor>, vs: &tch::nn::VarStore) -> Vec<String> 
 
 #[test]
 fn router_step_changes_only_the_router() {
-    let _serial = SERIAL
-        .lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner);
-    let (_dir, cfg) = setup("router-step", "");
-    // As `train` does before building the trainee: the router, gate and LoRA initialisations
-    // draw from libtorch's process-global generator, whose state otherwise depends on which
-    // test ran before (a saturated router gave an E² loss of -0 in 1 run of 5). Every test of
-    // this binary that draws from it holds SERIAL, so the seed is this test's own.
-    tch::manual_seed(cfg.train.seed as i64);
-    let mut t = Trainee::new(&cfg).expect("trainee");
-    let frames = FrameSet::load(&cfg.data.root, "train", (64, 96), |_, _| true).expect("frames");
+    let (_serial, _dir, cfg, mut t, frames) = prepared("router-step", "");
     let data = TrainData::new(&frames, &t.bank).expect("data");
     let before_router = values(&t.bank.router.as_ref().expect("router").vs);
     let before_branches: Vec<_> = t
@@ -553,13 +568,7 @@ fn per_sample_normalisation_is_the_mean_of_single_sample_losses() {
 /// the export leaves the live weights in place.
 #[test]
 fn ema_of_lora_weights_is_the_decayed_average() {
-    let _serial = SERIAL
-        .lock()
-        .unwrap_or_else(std::sync::PoisonError::into_inner);
-    let (dir, cfg) = setup("ema", "");
-    tch::manual_seed(cfg.train.seed as i64);
-    let mut t = Trainee::new(&cfg).expect("trainee");
-    let frames = FrameSet::load(&cfg.data.root, "train", (64, 96), |_, _| true).expect("frames");
+    let (_serial, dir, cfg, mut t, frames) = prepared("ema", "");
     let data = TrainData::new(&frames, &t.bank).expect("data");
     assert_eq!(t.ema.len(), 2);
     let lora_b = |t: &Trainee, k: usize| -> (String, Tensor) {
