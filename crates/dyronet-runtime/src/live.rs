@@ -302,6 +302,15 @@ impl<'b> LiveSource<'b> {
             }
         };
         let recomputed = self.recomputed - before;
+        // What the clock was charged for this frame (simulated runs plan every processed frame):
+        // entries of earlier frames were charged but never output (the over-running last one).
+        while self
+            .planned
+            .front()
+            .is_some_and(|&(ps, pk, _)| ps == sid && pk < k)
+        {
+            self.planned.pop_front();
+        }
         if let Some(&(ps, pk, n)) = self.planned.front() {
             if (ps, pk) == (sid, k) {
                 self.planned.pop_front();
@@ -493,13 +502,22 @@ impl OutputSource for LiveSource<'_> {
         frame: usize,
         previous: Option<(usize, usize)>,
     ) -> Result<Option<f64>, StreamError> {
-        if self.history != History::TruePrevious || frame == 0 {
+        if self.history != History::TruePrevious {
             return Ok(None);
+        }
+        // A new sequence or a new pass: what is still planned was never output.
+        if self
+            .planned
+            .back()
+            .is_some_and(|&(ps, pk, _)| ps != sequence_index || pk >= frame)
+        {
+            self.planned.clear();
         }
         let moe = self.moe_index();
         let mut total = None;
         let mut n = 0;
-        for b in self.members(branch) {
+        // Frame 0 has no frame t−1: nothing to recompute.
+        for b in self.members(branch).into_iter().filter(|_| frame > 0) {
             if !self.is_streamyolo(b) || holds_previous_frame(frame, previous, b, moe) {
                 continue;
             }
@@ -519,9 +537,7 @@ impl OutputSource for LiveSource<'_> {
             total = Some(total.unwrap_or(0.0) + r);
             n += 1;
         }
-        if n > 0 {
-            self.planned.push_back((sequence_index, frame, n));
-        }
+        self.planned.push_back((sequence_index, frame, n));
         Ok(total)
     }
 }

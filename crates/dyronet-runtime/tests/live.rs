@@ -318,3 +318,21 @@ fn memoised_outputs_equal_computed_ones() {
         }
     }
 }
+
+#[test]
+fn an_output_that_disagrees_with_what_the_clock_was_charged_is_an_error() {
+    tch::set_num_threads(1);
+    let w = world("disagree");
+    let mut src =
+        source(&w, History::TruePrevious).with_support(vec![Some(RuntimeModel::constant(0.01)); 2]);
+    // The clock is told frame 2 was processed by branch 0 before frame 3 (buffer fresh: no
+    // charge), but the source then computes frame 3 right after frame 0: a stale buffer.
+    use dyronet_stream::OutputSource;
+    assert_eq!(
+        src.extra_runtime_s(0, 0, 3, Some((2, 0))).expect("plan"),
+        None
+    );
+    src.output(0, 0, 0, 0).expect("frame 0");
+    let e = src.output(0, 0, 3, 3).expect_err("disagreement");
+    assert!(e.to_string().contains("charged 0 support"), "{e}");
+}
