@@ -16,6 +16,7 @@
 //! * [`evaluate`]: every routing strategy on a bank, COCO stats, selection, latency, the table
 //!   (`dyronet eval dyronet`); the oracle's per-frame losses come from the caller
 //!   ([`evaluate::FrameLosses`]; `dyronet_train::oracle` supplies the training loss).
+//! * [`video`]: video files as a frame source and sink through the system's `ffmpeg` program.
 
 pub mod evaluate;
 pub mod frames;
@@ -25,6 +26,7 @@ pub mod offline;
 pub mod profiler;
 pub mod realtime;
 pub mod selection;
+pub mod video;
 
 pub use evaluate::{EvalReport, FrameLosses, Strategy, StrategyResult};
 pub use frameset::FrameSet;
