@@ -11,10 +11,14 @@
 # through sudo, when one is missing), which the cargo feature `dyronet-data/turbojpeg` needs to
 # compile the libjpeg-turbo bundled in the turbojpeg-sys crate (the decoder bit-exact with
 # cv2.imread; bench/results/jpeg_decode.md). Without the flag nothing beyond libtorch is touched.
+# Optional: --ffmpeg makes sure the ffmpeg and ffprobe programs are installed (apt-get package
+# ffmpeg, when missing): the video frame source and --save-video (dyronet_runtime::video) run them.
 set -euo pipefail
 TURBOJPEG=0
+FFMPEG=0
 for arg in "$@"; do
   [ "$arg" = --turbojpeg ] && TURBOJPEG=1
+  [ "$arg" = --ffmpeg ] && FFMPEG=1
 done
 ROOT="$(cd "$(dirname "$0")/.." && pwd)"
 VENV="${DYRONET_TORCH_VENV:-$ROOT/.venv-torch}"
@@ -63,5 +67,22 @@ if [ "$TURBOJPEG" = 1 ]; then
     done
   fi
   echo "setup-libtorch: cmake, nasm and make present; build with --features dyronet-data/turbojpeg" >&2
+fi
+if [ "$FFMPEG" = 1 ]; then
+  if ! command -v ffmpeg >/dev/null || ! command -v ffprobe >/dev/null; then
+    SUDO=""
+    [ "$(id -u)" = 0 ] || SUDO=sudo
+    if ! command -v apt-get >/dev/null; then
+      echo "setup-libtorch: --ffmpeg needs ffmpeg and ffprobe: install ffmpeg with your package manager" >&2
+      exit 1
+    fi
+    echo "setup-libtorch: installing ffmpeg (apt-get) for video input and --save-video" >&2
+    $SUDO apt-get install -y -q ffmpeg >/dev/null \
+      || { $SUDO apt-get update -q >/dev/null && $SUDO apt-get install -y -q ffmpeg >/dev/null; }
+    for tool in ffmpeg ffprobe; do
+      command -v "$tool" >/dev/null || { echo "setup-libtorch: $tool still missing after apt-get" >&2; exit 1; }
+    done
+  fi
+  echo "setup-libtorch: ffmpeg present ($(command -v ffmpeg))" >&2
 fi
 echo "setup-libtorch: ready; . $VENV/env.sh" >&2
