@@ -31,6 +31,11 @@ pub enum DataCommand {
     #[command(after_long_help = "Example:
   dyronet data preview --root data/synth --split val --sequence 0 --out preview.png --frames 6")]
     Preview(data_synth::PreviewArgs),
+    /// Write one sequence of an Argoverse-HD-layout split (the synthetic world, say) as a video
+    /// (H.264 through the system's ffmpeg), frames in fid order.
+    #[command(after_long_help = "Example:
+  dyronet data to-video --root data/synth --split val --sequence 0 --out seq0.mp4")]
+    ToVideo(ToVideoArgs),
     /// Convert nuScenes / nuScenes-H 3D boxes of one camera to 2D (the devkit's export rule) in the
     /// Argoverse-HD layout.
     ConvertNuscenes(data_nuscenes::ConvertNuscenesArgs),
@@ -70,11 +75,75 @@ pub struct CheckArgs {
     pub json: Option<PathBuf>,
 }
 
+#[derive(Debug, Args)]
+pub struct ToVideoArgs {
+    /// Dataset root holding Argoverse-HD/annotations/ and Argoverse-1.1/tracking/.
+    #[arg(long)]
+    pub root: PathBuf,
+    /// Split (the annotation file's stem: train, val, test-meta).
+    #[arg(long, default_value = "val")]
+    pub split: String,
+    /// Sequence index (the `sid`) to write.
+    #[arg(long, default_value_t = 0)]
+    pub sequence: usize,
+    /// Output video (.mp4, .mkv, .avi).
+    #[arg(long, value_name = "OUT.mp4")]
+    pub out: PathBuf,
+    /// Frame rate of the video (Argoverse-HD: 30).
+    #[arg(long, default_value_t = 30.0)]
+    pub fps: f64,
+    /// x264 constant rate factor (0 best, 51 worst; 18 is visually lossless).
+    #[arg(long, default_value_t = 18, conflicts_with = "lossless")]
+    pub crf: u32,
+    /// Lossless H.264 (crf 0, yuv444p: no chroma subsampling; players may not show it).
+    #[arg(long)]
+    pub lossless: bool,
+}
+
+fn to_video(a: &ToVideoArgs) -> anyhow::Result<()> {
+    use anyhow::Context;
+    let layout = Layout::argoverse(&a.root, &a.split);
+    let gt = dyronet_data::CocoGt::read(&layout.annotations)?;
+    let f = dyronet_runtime::frames::SplitFrames::of(&gt, &layout.annotations, &a.root)?;
+    let seq = f.seqs.get(a.sequence).with_context(|| {
+        format!(
+            "--sequence {}: {} has {} sequences",
+            a.sequence,
+            layout.annotations.display(),
+            f.seqs.len()
+        )
+    })?;
+    let enc = if a.lossless {
+        dyronet_runtime::video::Encoding {
+            crf: 0,
+            pix_fmt: "yuv444p".into(),
+        }
+    } else {
+        dyronet_runtime::video::Encoding {
+            crf: a.crf,
+            ..Default::default()
+        }
+    };
+    let mut frames = Vec::with_capacity(seq.len());
+    for (_, p) in seq {
+        frames.push(dyronet_data::preprocess::decode_file(p)?);
+    }
+    let n = dyronet_runtime::video::write_video(frames, a.fps, &a.out, &enc)?;
+    eprintln!(
+        "wrote {n} frames of sequence {} at {} fps to {}",
+        a.sequence,
+        a.fps,
+        a.out.display()
+    );
+    Ok(())
+}
+
 pub fn run(cmd: DataCommand) -> anyhow::Result<()> {
     match cmd {
         DataCommand::Check(a) => check(&a),
         DataCommand::Synth(a) => data_synth::run_synth(&a),
         DataCommand::Preview(a) => data_synth::run_preview(&a),
+        DataCommand::ToVideo(a) => to_video(&a),
         DataCommand::ConvertNuscenes(a) => data_nuscenes::run(&a),
     }
 }

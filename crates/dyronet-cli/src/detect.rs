@@ -53,9 +53,13 @@ pub struct DetectArgs {
         long,
         value_name = "DIR",
         conflicts_with = "annotations",
-        required_unless_present = "annotations"
+        required_unless_present_any = ["annotations", "video"]
     )]
     pub frames: Option<PathBuf>,
+    /// A video file (mp4/avi/mkv, decoded by the system's ffmpeg): one sequence, image ids
+    /// 0..n-1 in frame order.
+    #[arg(long, value_name = "VIDEO", conflicts_with_all = ["frames", "annotations"])]
+    pub video: Option<PathBuf>,
     /// Annotations (Argoverse-HD layout): frames are its images, sequences by `sid`.
     #[arg(long, value_name = "ANN.json", requires = "root")]
     pub annotations: Option<PathBuf>,
@@ -81,7 +85,11 @@ pub struct DetectArgs {
     /// Also write every frame with its boxes (class colours, scores) as JPEG into this directory.
     #[arg(long, value_name = "OUTDIR")]
     pub draw: Option<PathBuf>,
-    /// Boxes drawn with --draw need at least this score.
+    /// Also write the frames with their boxes drawn (as --draw) into this video (mp4, H.264
+    /// through ffmpeg) at the input video's frame rate (30 fps for image frames).
+    #[arg(long, value_name = "OUT.mp4")]
+    pub save_video: Option<PathBuf>,
+    /// Boxes drawn with --draw or --save-video need at least this score.
     #[arg(long, default_value_t = 0.3)]
     pub draw_conf: f32,
     /// Load what fits and report the rest (e.g. COCO-pretrained YOLOX weights with 80 classes).
@@ -254,8 +262,24 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
     let num_classes = bank.num_classes();
     // Sequences of (image id, path), and the category id of each class index.
     let mut names_from_gt: Vec<String> = Vec::new();
+    let mut video = match &a.video {
+        Some(p) => {
+            let r = dyronet_runtime::video::VideoReader::open(p)?;
+            eprintln!(
+                "{}: {}x{}, {:.3} fps, {} frames",
+                p.display(),
+                r.info.width,
+                r.info.height,
+                r.info.fps,
+                r.info.frames
+            );
+            Some(r)
+        }
+        None => None,
+    };
     let (sequences, cat_ids): (Vec<Vec<(i64, PathBuf)>>, Vec<i64>) =
         match (&a.frames, &a.annotations, &a.root) {
+            _ if video.is_some() => (Vec::new(), (0..num_classes).collect()),
             (Some(dir), _, _) => {
                 let mut files: Vec<PathBuf> = std::fs::read_dir(dir)
                     .with_context(|| format!("cannot read {}", dir.display()))?
@@ -291,7 +315,9 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
                 }
                 (f.seqs, f.cat_ids)
             }
-            _ => anyhow::bail!("give --frames DIR, or --annotations ANN.json with --root ROOT"),
+            _ => anyhow::bail!(
+                "give --frames DIR, --video VIDEO, or --annotations ANN.json with --root ROOT"
+            ),
         };
     // Class names on the drawn frames: the annotation file's categories, else Argoverse-HD's
     // eight classes for an 8-class model, else the class index.
@@ -305,19 +331,46 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
     } else {
         (0..num_classes).map(|c| c.to_string()).collect()
     };
-    let total: usize = sequences.iter().map(Vec::len).sum();
+    let mut total: usize = sequences.iter().map(Vec::len).sum();
+    if let Some(v) = &video {
+        total = v.info.frames;
+    }
+    let fps = video.as_ref().map_or(30.0, |v| v.info.fps);
     let mut out: Vec<Detection> = Vec::new();
+    let mut saver: Option<dyronet_runtime::video::VideoWriter> = None;
     let bar = crate::progress::bar(total as u64, "detect", "frames");
-    for (si, seq) in sequences.iter().enumerate() {
-        for (fi, (image_id, path)) in seq.iter().enumerate() {
-            let img = decode_file(path)?;
-            let (chw, r) = letterbox(&img, h, w);
+    let mut frame = |si: usize,
+                     fi: usize,
+                     image_id: i64,
+                     img: &dyronet_data::preprocess::BgrImage|
+     -> anyhow::Result<()> {
+        {
+            let image_id = &image_id;
+            let (chw, r) = letterbox(img, h, w);
             let x = Tensor::from_slice(&chw).reshape([1, 3, h as i64, w as i64]);
             let decoded = engine.frame(x, si, fi == 0, *image_id)?;
             let pred: Vec<f32> = Vec::<f32>::try_from(decoded.flatten(0, -1))?;
             let dets = postprocess(&pred, num_classes as usize, a.conf, a.nms, false);
-            if let Some(dir) = &a.draw {
-                draw(dir, *image_id, &img, &dets, r, a.draw_conf, &class_names)?;
+            if a.draw.is_some() || a.save_video.is_some() {
+                let cv = annotate(img, &dets, r, a.draw_conf, &class_names);
+                if let Some(dir) = &a.draw {
+                    write_jpeg(dir, *image_id, &cv)?;
+                }
+                if let Some(p) = &a.save_video {
+                    if saver.is_none() {
+                        saver = Some(dyronet_runtime::video::VideoWriter::create(
+                            p,
+                            cv.w,
+                            cv.h,
+                            fps,
+                            dyronet_runtime::video::PixelOrder::Rgb,
+                            &dyronet_runtime::video::Encoding::default(),
+                        )?);
+                    }
+                    if let Some(sv) = &mut saver {
+                        sv.write_frame(&cv.rgb)?;
+                    }
+                }
             }
             for d in dets {
                 let (x1, y1) = (d.bbox.x1 / r, d.bbox.y1 / r);
@@ -330,8 +383,32 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
             }
             bar.inc(1);
         }
+        Ok(())
+    };
+    if let Some(v) = &mut video {
+        let mut fi = 0;
+        while let Some(img) = v.next_frame()? {
+            frame(0, fi, fi as i64, &img)?;
+            fi += 1;
+        }
+        total = fi;
+    }
+    for (si, seq) in sequences.iter().enumerate() {
+        for (fi, (image_id, path)) in seq.iter().enumerate() {
+            let img = decode_file(path)?;
+            frame(si, fi, *image_id, &img)?;
+        }
     }
     bar.finish();
+    if let Some(sv) = saver {
+        let n = sv.finish()?;
+        if let Some(p) = &a.save_video {
+            eprintln!(
+                "wrote {n} annotated frames at {fps:.3} fps to {}",
+                p.display()
+            );
+        }
+    }
     if !engine.single {
         let Engine { disp, log, .. } = &mut engine;
         if let Some(w) = log {
@@ -367,19 +444,16 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Write `img` with the boxes of `dets` (input pixels, divided by `r`) as `<dir>/<image_id>.jpg`,
-/// each labelled with its class name and score.
-fn draw(
-    dir: &Path,
-    image_id: i64,
+/// `img` with the boxes of `dets` (input pixels, divided by `r`) drawn, each labelled with its
+/// class name and score.
+fn annotate(
     img: &dyronet_data::preprocess::BgrImage,
     dets: &[dyronet_detectors::postprocess::Det],
     r: f64,
     min_score: f32,
     class_names: &[String],
-) -> anyhow::Result<()> {
-    use dyronet_data::synth::{font, jpeg, preview::CLASS_COLOURS, raster::Canvas};
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+) -> dyronet_data::synth::raster::Canvas {
+    use dyronet_data::synth::{font, preview::CLASS_COLOURS, raster::Canvas};
     let mut cv = Canvas::new(img.width, img.height);
     for (px, bgr) in cv.rgb.chunks_exact_mut(3).zip(img.data.chunks_exact(3)) {
         px.copy_from_slice(&[bgr[2], bgr[1], bgr[0]]);
@@ -409,8 +483,18 @@ fn draw(
             c,
         );
     }
+    cv
+}
+
+/// Write a drawn frame as `<dir>/<image_id>.jpg`.
+fn write_jpeg(
+    dir: &Path,
+    image_id: i64,
+    cv: &dyronet_data::synth::raster::Canvas,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut bytes = Vec::new();
-    jpeg::encode_rgb(&cv.rgb, cv.w, cv.h, 90, &mut bytes);
+    dyronet_data::synth::jpeg::encode_rgb(&cv.rgb, cv.w, cv.h, 90, &mut bytes);
     let p = dir.join(format!("{image_id}.jpg"));
     std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))
 }

@@ -103,7 +103,9 @@ pub fn probe(path: &Path) -> Result<VideoInfo, RuntimeError> {
         .arg(path)
         .stdin(Stdio::null())
         .output()
-        .map_err(|e| RuntimeError::Frames(format!("{}: cannot run ffprobe: {e}", path.display())))?;
+        .map_err(|e| {
+            RuntimeError::Frames(format!("{}: cannot run ffprobe: {e}", path.display()))
+        })?;
     let bad = |why: &str| {
         RuntimeError::Frames(format!(
             "{}: ffprobe: {why}{}",
@@ -372,9 +374,11 @@ impl VideoWriter {
                 .map_err(|e| fail(format!("cannot create {}: {e}", dir.display())))?;
         }
         let mut cmd = Command::new(ffmpeg()?);
-        cmd.args(["-nostdin", "-y", "-v", "error", "-f", "rawvideo", "-pix_fmt", "bgr24"])
-            .args(["-s", &format!("{width}x{height}"), "-r", &format!("{fps}")])
-            .args(["-i", "-"]);
+        cmd.args([
+            "-nostdin", "-y", "-v", "error", "-f", "rawvideo", "-pix_fmt", "bgr24",
+        ])
+        .args(["-s", &format!("{width}x{height}"), "-r", &format!("{fps}")])
+        .args(["-i", "-"]);
         if enc.pix_fmt == "yuv420p" && (width % 2 == 1 || height % 2 == 1) {
             // yuv420p needs even sizes: pad by one pixel (bottom/right).
             cmd.args(["-vf", "pad=ceil(iw/2)*2:ceil(ih/2)*2"]);
@@ -428,10 +432,8 @@ impl VideoWriter {
             PixelOrder::Bgr => data,
             PixelOrder::Rgb => {
                 self.scratch.clear();
-                self.scratch.extend(
-                    data.chunks_exact(3)
-                        .flat_map(|p| [p[2], p[1], p[0]]),
-                );
+                self.scratch
+                    .extend(data.chunks_exact(3).flat_map(|p| [p[2], p[1], p[0]]));
                 &self.scratch
             }
         };
@@ -611,7 +613,9 @@ mod tests {
 
     #[test]
     fn missing_file_is_named() {
-        let e = probe(Path::new("/nonexistent/x.mp4")).unwrap_err().to_string();
+        let e = probe(Path::new("/nonexistent/x.mp4"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("/nonexistent/x.mp4"), "{e}");
     }
 }

@@ -1,0 +1,202 @@
+//! Video in and out: the synthetic world written to a video by `dyronet data to-video`, read
+//! back by `dyronet detect --video`: the same frame count, and the detections of
+//! `detect --frames` on the same frames within the codec's loss; `--save-video` probes to the
+//! same frame count and size. Needs the system's ffmpeg (fails saying so when missing).
+
+mod common;
+use common::*;
+use std::path::{Path, PathBuf};
+
+use dyronet_data::fixtures;
+use dyronet_geom::matching::{compare, Detection, Rules};
+use dyronet_runtime::video;
+
+fn tmpdir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("dyronet-video-test-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&d).expect("tmp");
+    d
+}
+
+fn need_ffmpeg() {
+    if let Err(e) = video::ffmpeg().and_then(|_| video::ffprobe()) {
+        panic!("this test needs the ffmpeg program: {e}");
+    }
+}
+
+/// Detections of a `detect --out` file per image id, as matching sets (xyxy), at least `min`.
+fn by_image(p: &Path, min: f64, atol: f64) -> std::collections::BTreeMap<i64, Vec<Detection>> {
+    let mut m: std::collections::BTreeMap<i64, Vec<Detection>> = Default::default();
+    for d in read_json(p).as_array().expect("array") {
+        let score = d["score"].as_f64().expect("score");
+        if score < min {
+            continue;
+        }
+        let b: Vec<f64> = d["bbox"]
+            .as_array()
+            .expect("bbox")
+            .iter()
+            .map(|v| v.as_f64().expect("f"))
+            .collect();
+        m.entry(d["image_id"].as_i64().expect("id"))
+            .or_default()
+            .push(Detection::new(
+                d["category_id"].as_i64().expect("cat"),
+                [b[0], b[1], b[0] + b[2], b[1] + b[3]],
+                score,
+                atol,
+                0.0,
+            ));
+    }
+    m
+}
+
+#[test]
+fn synthetic_world_through_a_video() {
+    need_ffmpeg();
+    let dir = tmpdir("world");
+    let root = dir.join("world");
+    ok(&[
+        "data",
+        "synth",
+        "--out",
+        s(&root),
+        "--sequences",
+        "2",
+        "--frames",
+        "12",
+        "--size",
+        "64x96",
+        "--split-ratio",
+        "0",
+        "--force",
+    ]);
+    // The val sequence's frames as images (the --frames source) and as a lossless video.
+    let ann = root.join("Argoverse-HD/annotations/val.json");
+    let gt = dyronet_data::CocoGt::read(&ann).expect("gt");
+    let f = dyronet_runtime::frames::SplitFrames::of(&gt, &ann, &root).expect("frames");
+    let frames_dir = dir.join("frames");
+    std::fs::create_dir_all(&frames_dir).expect("dir");
+    for (i, (_, p)) in f.seqs[0].iter().enumerate() {
+        let ext = p.extension().expect("ext").to_string_lossy().into_owned();
+        std::fs::copy(p, frames_dir.join(format!("{i:06}.{ext}"))).expect("copy");
+    }
+    let n = f.seqs[0].len();
+    assert_eq!(n, 12);
+    let vid = dir.join("seq0.mkv");
+    ok(&[
+        "data",
+        "to-video",
+        "--root",
+        s(&root),
+        "--split",
+        "val",
+        "--sequence",
+        "0",
+        "--out",
+        s(&vid),
+        "--fps",
+        "30",
+        "--lossless",
+    ]);
+    let info = video::probe(&vid).expect("probe");
+    assert_eq!(
+        (info.frames, info.width, info.height),
+        (n, 96, 64),
+        "{info:?}"
+    );
+    assert!((info.fps - 30.0).abs() < 1e-9, "{info:?}");
+    let back: Vec<_> = video::VideoReader::open(&vid)
+        .expect("open")
+        .collect::<Result<Vec<_>, _>>()
+        .expect("read");
+    assert_eq!(back.len(), n);
+    // Pixels: the decoded images against the video's frames.
+    let mut max_px = 0u8;
+    for ((_, p), v) in f.seqs[0].iter().zip(&back) {
+        let img = dyronet_data::preprocess::decode_file(p).expect("decode");
+        assert_eq!((img.width, img.height), (v.width, v.height));
+        for (x, y) in img.data.iter().zip(&v.data) {
+            max_px = max_px.max(x.abs_diff(*y));
+        }
+    }
+    eprintln!("lossless video: max pixel difference {max_px}");
+    assert!(max_px <= 4, "max pixel difference {max_px}");
+
+    let w = fixtures::root().join("streamyolo_nano/streamyolo_nano.safetensors");
+    assert!(w.is_file(), "fixture {} is missing", w.display());
+    let common = ["--weights", s(&w), "--size", "64x96", "--conf", "0.05"];
+    let dets_img = dir.join("dets_frames.json");
+    let dets_vid = dir.join("dets_video.json");
+    let saved = dir.join("annotated.mp4");
+    let mut a: Vec<&str> = vec!["detect", "--frames", s(&frames_dir), "--out", s(&dets_img)];
+    a.extend(common);
+    ok(&a);
+    let mut b: Vec<&str> = vec![
+        "detect",
+        "--video",
+        s(&vid),
+        "--out",
+        s(&dets_vid),
+        "--save-video",
+        s(&saved),
+        "--draw-conf",
+        "0.05",
+    ];
+    b.extend(common);
+    ok(&b);
+    // Within the codec's loss: boxes within 2 px, scores within 0.05 (atol on every value), and
+    // the detections near the score threshold or NMS-tied may differ (the Rules' ties).
+    let (want, ours) = (by_image(&dets_img, 0.0, 2.0), by_image(&dets_vid, 0.0, 2.0));
+    let rules = Rules {
+        score_threshold: Some(0.05),
+        ordered: false,
+        iou_tol: 0.05,
+        ..Rules::default()
+    };
+    let mut boxes = 0;
+    for id in 0..n as i64 {
+        let (w, o) = (
+            want.get(&id).cloned().unwrap_or_default(),
+            ours.get(&id).cloned().unwrap_or_default(),
+        );
+        boxes += w.len();
+        let r = compare(&o, &w, &rules);
+        r.assert_ok(&format!("frame {id}: detect --video vs --frames"));
+    }
+    eprintln!("compared {boxes} detections over {n} frames");
+    assert!(boxes > 0, "the model detected something to compare");
+    let si = video::probe(&saved).expect("probe saved");
+    assert_eq!((si.frames, si.width, si.height), (n, 96, 64), "{si:?}");
+    assert!((si.fps - 30.0).abs() < 1e-9, "{si:?}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn missing_ffmpeg_is_a_clear_error() {
+    let dir = tmpdir("missing");
+    let vid = dir.join("in.mp4");
+    std::fs::write(&vid, b"not a video").expect("write");
+    let w = fixtures::root().join("streamyolo_nano/streamyolo_nano.safetensors");
+    let out = dir.join("o.json");
+    let o = command()
+        .env("DYRONET_FFMPEG", "/nonexistent/ffmpeg")
+        .args([
+            "detect",
+            "--weights",
+            s(&w),
+            "--size",
+            "64x96",
+            "--video",
+            s(&vid),
+        ])
+        .args(["--out", s(&out)])
+        .output()
+        .expect("run");
+    let e = stderr(&o);
+    assert!(!o.status.success(), "{e}");
+    assert!(
+        e.contains("ffmpeg not found") && e.contains("apt-get install ffmpeg"),
+        "{e}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
