@@ -26,14 +26,16 @@ mode (e2.bn); per sample each branch's detection loss and the latency vector giv
 argmin softmax(latency/τ)·loss; the router trains on KL(onehot ‖ p). Branch epochs: the router
 frozen; each sample passes alone through its routed branch (BatchNorm in training mode), its loss
 normalised by its own foreground count, the batch mean trained (LoRA adapters and biases by
-default, train.lora_bias; every weight with train.finetune = \"full\"). MoE epochs: the gate
-baseline trains on the loss of the weighted mixture of every branch's output. --print-config
+default, train.lora_bias; every weight with train.finetune = \"full\"). The MoE baseline's gate
+is the trained router (moe.gate = \"router\"); with moe.gate = \"separate\", MoE epochs train an
+independent gate on the loss of the weighted mixture of every branch's output. --print-config
 shows every option with its value.
 
 RUN_DIR receives config.toml, latency.json, metrics.jsonl (per iteration; per epoch the share of
 samples per branch, overall and per motion_state), tensorboard/ (the same as event files),
 results.csv (one row per epoch) and results.png, state.safetensors (after every epoch, atomic)
-and bank.toml + router.safetensors + moe_gate.safetensors + branch<i>.safetensors for
+and bank.toml + router.safetensors + branch<i>.safetensors (+ moe_gate.safetensors with
+moe.gate = \"separate\") for
 `dyronet eval dyronet --bank RUN_DIR/bank.toml`. --resume RUN_DIR continues after the last
 completed epoch with the same numbers.
 
@@ -176,7 +178,8 @@ pub struct EvalDyronetArgs {
     /// directory, else 320x512).
     #[arg(long, value_name = "HxW")]
     pub size: Option<String>,
-    /// The MoE gate weights (default: moe_gate.safetensors next to the bank file, if present).
+    /// The MoE gate weights (default: moe_gate.safetensors next to the bank file, if present,
+    /// else the bank's router, SPEC §2.3).
     #[arg(long, value_name = "FILE")]
     pub moe_gate: Option<PathBuf>,
     /// Evaluate the first N validation frames (0 = all).
@@ -206,16 +209,15 @@ pub fn run_eval(a: &EvalDyronetArgs) -> anyhow::Result<()> {
         Some(s) => crate::detect::parse_size(s)?,
         None => default_size(&a.bank),
     };
-    let gate_path = a.moe_gate.clone().or_else(|| {
-        let p = a.bank.parent()?.join("moe_gate.safetensors");
-        p.exists().then_some(p)
-    });
-    let gate = match &gate_path {
-        Some(p) => Some(
-            Gate::load(p, bank.router_config)
-                .with_context(|| format!("MoE gate {}", p.display()))?,
-        ),
-        None => None,
+    // The MoE gate: --moe-gate, else moe_gate.safetensors beside the bank, else the router.
+    let beside = a
+        .bank
+        .parent()
+        .is_some_and(|d| d.join("moe_gate.safetensors").is_file());
+    let gate: Option<Gate> = if a.moe_gate.is_some() || beside || bank.router.is_some() {
+        Some(crate::stream_run::load_gate(a.moe_gate.as_deref(), &a.bank, &bank)?)
+    } else {
+        None
     };
     let names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
     let mut strategies: Vec<Strategy> = a

@@ -106,7 +106,7 @@ pub struct RunArgs {
     #[arg(long, value_name = "DIR")]
     pub out_sap: Option<PathBuf>,
     /// The MoE gate of `--strategy moe` (default: moe_gate.safetensors next to the bank file, as
-    /// `dyronet train dyronet` writes it).
+    /// `dyronet train dyronet` writes it with `[moe] gate = "separate"`, else the bank's router).
     #[arg(long, value_name = "GATE.safetensors")]
     pub moe_gate: Option<PathBuf>,
     /// Simulated clock: also write the per-frame trace.
@@ -157,18 +157,31 @@ pub fn runtimes_from_profile(
     Ok((models, supports))
 }
 
-/// The MoE gate of a bank: `explicit`, else moe_gate.safetensors next to the bank file.
+/// The MoE gate of a bank (SPEC §2.3): `explicit`; else an independently trained gate,
+/// moe_gate.safetensors next to the bank file (`[moe] gate = "separate"` of `dyronet train
+/// dyronet`); else the bank's trained router (the default gate).
 pub fn load_gate(explicit: Option<&Path>, bank_file: &Path, bank: &Bank) -> anyhow::Result<Gate> {
+    let beside = bank_file
+        .parent()
+        .unwrap_or(Path::new("."))
+        .join("moe_gate.safetensors");
     let p = match explicit {
         Some(p) => p.to_path_buf(),
-        None => bank_file
-            .parent()
-            .unwrap_or(Path::new("."))
-            .join("moe_gate.safetensors"),
+        None if beside.is_file() => beside,
+        None => {
+            let Some(r) = &bank.router else {
+                anyhow::bail!(
+                    "the MoE baseline needs a gate: the bank has no router and {} does not exist (train a bank with `dyronet train dyronet`, or give --moe-gate FILE)",
+                    beside.display()
+                );
+            };
+            return Gate::from_router(r, bank.router_config)
+                .context("MoE gate from the bank's router");
+        }
     };
     anyhow::ensure!(
         p.is_file(),
-        "the MoE baseline needs a gate: {} does not exist (train one with a \"moe\" phase of `dyronet train dyronet`, or give --moe-gate FILE)",
+        "the MoE baseline needs a gate: {} does not exist (give --moe-gate FILE, or leave it out to use the bank's router)",
         p.display()
     );
     Gate::load(&p, bank.router_config).with_context(|| format!("MoE gate {}", p.display()))

@@ -459,8 +459,15 @@ fn moe_over_identical_branches(dir: &Path, root: &Path, bank: &Path, prof: &Path
             assert!((r.as_f64().expect("f") - 0.553).abs() < 1e-12, "{seq}: {r}");
         }
     }
-    // Without a gate: a clear error.
-    let o = run("moe", ["--runtime", "0.04"], &moe, &[]);
+    // Without --moe-gate (and no moe_gate.safetensors beside the bank) the bank's router is the
+    // gate (SPEC §2.3); the gate file above holds the same weights as this bank's router.
+    let with_gate = read_json(&moe);
+    let o = run("moe", ["--profile", s(prof)], &moe, &[]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(read_json(&moe), with_gate, "the router as the gate");
+    // A named gate file that does not exist: a clear error.
+    let missing = dir.join("no_gate.safetensors");
+    let o = run("moe", ["--runtime", "0.04"], &moe, &["--moe-gate", s(&missing)]);
     assert!(
         !o.status.success() && stderr(&o).contains("needs a gate"),
         "{}",

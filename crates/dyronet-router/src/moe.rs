@@ -1,5 +1,6 @@
 //! The MoE baseline at inference (SPEC §2.3): the gate (a network of the router's shape whose
-//! softmax gives one weight per branch) and the combination of the branches' decoded outputs by
+//! softmax gives one weight per branch: the bank's trained router by default, or an independently
+//! trained gate) and the combination of the branches' decoded outputs by
 //! those weights. The gate's training form lives with the trainer (`dyronet_train::dyronet`).
 
 use std::path::Path;
@@ -22,6 +23,15 @@ impl Gate {
         let net = SpeedRouter::new(&vs.root(), config);
         let ck = dyronet_ckpt::read(path)?;
         dyronet_nn::load_checkpoint(&mut vs, &ck, true)?;
+        Ok(Self { net, vs })
+    }
+
+    /// The trained router as the gate (SPEC §2.3: the MoE baseline's default gate is the
+    /// DyRoNet router's weights): a copy of its weights.
+    pub fn from_router(router: &crate::bank::LoadedRouter, config: RouterConfig) -> Result<Self, RouterError> {
+        let mut vs = nn::VarStore::new(Device::Cpu);
+        let net = SpeedRouter::new(&vs.root(), config);
+        vs.copy(&router.vs)?;
         Ok(Self { net, vs })
     }
 }

@@ -6,6 +6,7 @@
 //! [data]
 //! root = "../../data/synth"               # Argoverse-HD layout
 //! input = [320, 512]                      # network input [H, W] (every branch)
+//! router_prev = "sample-history"          # I_{t−1} of ΔI: sample-history (ΔI = 0 at edges) | previous-frame
 //! [train]                                 # every value here is the SPEC §2.3 default
 //! phases = ["router", "branch", "router", "branch", "router"]  # per epoch: router | branch | moe
 //! batch_size = 4
@@ -21,7 +22,8 @@
 //! [e2]
 //! time = "table"                          # table | wallclock-unsynced
 //! kl = "paper"                            # paper | upstream-probabilities
-//! target = "paper"                        # paper | streaming-aware
+//! target = "paper"                        # paper | streaming-aware | streaming-offset
+//! # fps = 30.0                            # streaming targets; unset: the annotation file's "fps" (else 30)
 //! bn = "inference"                        # inference | train (F14)
 //! tau_s = 1.0
 //! latency_repeats = 50                    # SPEC §6.6: ≥ 50 timed runs ...
@@ -30,6 +32,10 @@
 //! # latency_profile = "profile.json"      # or the table of a `bench latency` profile
 //! [latency_s]                             # optional; measured at start when a branch is missing
 //! streamyolo-nano = 0.012
+//! [moe]
+//! gate = "router"                         # router (the trained router is the gate) | separate
+//! mixture = "inverse"                     # inverse (mixture back to raw, p ∈ [1e-7, 1-1e-7]) | linear-raw
+//! gate_training = "mixture"
 //! ```
 //!
 //! * **Router epochs**: every branch frozen (inference mode, `e2.bn`); per sample each branch's SP loss (the
@@ -41,16 +47,19 @@
 //!   before the optimiser is built, so `lora_A/B` are in it, SPEC F2), or every weight with
 //!   `finetune = "full"`; the loss is the batch mean of the per-sample SP losses, each normalised
 //!   by its own foreground count. The EMA of the branches updates after every branch step.
-//! * **MoE epochs** (`moe.gate_training = "mixture"`, SPEC §2.3): a gate of the router's shape gives
-//!   softmax weights; every (frozen) branch runs; the decoded outputs (boxes, sigmoid scores) are
-//!   mixed by the weights and the gate trains on the detection loss of the mixture.
+//! * **MoE gate** (SPEC §2.3): by default (`moe.gate = "router"`) the trained router is the MoE
+//!   baseline's gate and nothing more trains. With `moe.gate = "separate"`, **MoE epochs**
+//!   (`moe.gate_training = "mixture"`) train an independent gate of the router's shape: its
+//!   softmax weights mix the decoded outputs (boxes, sigmoid scores) of every (frozen) branch,
+//!   the mixture is converted back to raw quantities (`moe.mixture`, [`moe_mix_heads`]) and the
+//!   gate trains on the detection loss of the mixture.
 //!
 //! Run directory: `config.toml` (resolved, absolute paths), `latency.json` (the latency table and
 //! where it came from), `metrics.jsonl` (`train` lines per iteration, `selection` lines per epoch:
 //! share of samples per branch overall and per `motion_state`), `state.safetensors` (atomic
 //! snapshot after every epoch: router, gate, branches, momentum buffers, EMA), and the exports
-//! `bank.toml` + `router.safetensors` + `moe_gate.safetensors` + `branch<i>.safetensors` (LoRA
-//! merged, plain keys; the EMA weights when `ema = true`) for `dyronet eval dyronet --bank RUN/bank.toml`. Beside them
+//! `bank.toml` + `router.safetensors` + `branch<i>.safetensors` (LoRA merged, plain keys; the EMA
+//! weights when `ema = true`) + `moe_gate.safetensors` (with `moe.gate = "separate"` only) for `dyronet eval dyronet --bank RUN/bank.toml`. Beside them
 //! `tensorboard/events.out.tfevents.*` (step = training iterations done over the run:
 //! `train/loss_<phase>` per iteration, `selection/share_<branch>` and, for router epochs,
 //! `e2_targets/share_<branch>` per epoch) and `results.csv` (one row per epoch, see
@@ -128,11 +137,20 @@ pub enum E2Time {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum E2Target {
-    /// Frame t+1's labels (the streaming training target), weighted by softmax(latency/τ).
+    /// The sample's future labels (the streaming training target), weighted by
+    /// softmax(latency/τ). SPEC §2.3.
     #[default]
     Paper,
-    /// Frame t + max(1, ⌈latency·fps⌉): the frame the branch's output is matched to in streaming.
+    /// A project extension defined from the streaming protocol (SPEC §6.2–6.3): branch k's loss
+    /// on sample t is the mean of its SP loss over the labels of every frame its output of frame
+    /// t is paired with under the latest-frame scheduler at branch k's latency
+    /// ([`streaming_paired_frames`], [`streaming_aware_losses`]); no latency weight (the latency
+    /// enters through the pairing), fps from the annotation file (`e2.fps` overrides).
     StreamingAware,
+    /// The project's earlier streaming-aware target: the labels of frame
+    /// t + max(1, ⌈latency·fps⌉) alone (clamped to the sequence's last frame, unfiltered), and
+    /// still weighted by softmax(latency/τ).
+    StreamingOffset,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -164,6 +182,25 @@ pub struct DataSection {
     /// Horizontal flip probability in branch epochs (router and MoE epochs never flip).
     #[serde(default = "default_flip")]
     pub flip_p: f64,
+    /// The frame I_{t−1} of the router input ΔI_t = I_t − I_{t−1} (router, branch and MoE
+    /// epochs): `sample-history` (default, SPEC §2.3) | `previous-frame`.
+    #[serde(default)]
+    pub router_prev: RouterPrev,
+}
+
+/// Which frame is I_{t−1} of the router input ΔI_t in training (SPEC §2.3, §5.5).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RouterPrev {
+    /// The frame the sample's history uses as t−1 (its support / first long frame): t itself
+    /// at a sequence start, at a sequence's last frame and at the split's last frame (the sample
+    /// builder repeats the current frame there), so ΔI_t = 0 there. SPEC default.
+    #[default]
+    SampleHistory,
+    /// Frame t−1 of the sequence wherever there is one (t itself only at fid 0): what the
+    /// runtime feeds the router at inference, where a sequence's last frame is not known to be
+    /// the last (the project's earlier trainer).
+    PreviousFrame,
 }
 
 fn default_train() -> String {
@@ -370,8 +407,9 @@ pub struct E2Section {
     pub bn: E2Bn,
     /// τ in seconds (the paper: 1 s; see [`dyronet_router::e2`] on why the unit matters).
     pub tau_s: f64,
-    /// Frame rate for `target = "streaming-aware"`.
-    pub fps: f64,
+    /// Frame rate of the streaming targets (`streaming-aware`, `streaming-offset`); unset = the
+    /// training annotation file's `"fps"` (30 when it states none, as Argoverse-HD).
+    pub fps: Option<f64>,
 }
 
 impl Default for E2Section {
@@ -382,7 +420,7 @@ impl Default for E2Section {
             target: E2Target::Paper,
             bn: E2Bn::Inference,
             tau_s: 1.0,
-            fps: 30.0,
+            fps: None,
         }
     }
 }
@@ -390,17 +428,58 @@ impl Default for E2Section {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct MoeSection {
-    /// "mixture": the gate trains on the loss of the weighted mixture (the baseline of the tables).
+    /// "mixture": a `moe` phase trains the gate on the loss of the weighted mixture (SPEC §2.3).
     pub gate_training: String,
+    /// The gate of the MoE baseline: router (default) | separate.
+    pub gate: MoeGate,
+    /// How a `moe` phase turns the mixture into the loss's inputs: inverse (default) | linear-raw.
+    pub mixture: MoeMixture,
 }
 
 impl Default for MoeSection {
     fn default() -> Self {
         Self {
             gate_training: "mixture".into(),
+            gate: MoeGate::Router,
+            mixture: MoeMixture::Inverse,
         }
     }
 }
+
+/// The gate of the MoE baseline (SPEC §2.3, F7).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MoeGate {
+    /// The trained DyRoNet router is the gate: the export writes no `moe_gate.safetensors`, and
+    /// the runtime and the CLI take the bank's router weights as the gate. A `moe` phase is
+    /// refused (it would retrain the router). SPEC default.
+    #[default]
+    Router,
+    /// An independent gate of the router's shape, trained by `moe` phases and exported as
+    /// `moe_gate.safetensors` beside `bank.toml` (which the runtime then prefers to the router).
+    Separate,
+}
+
+/// How gate training forms the loss's inputs from the branches' mixed outputs (SPEC §2.3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum MoeMixture {
+    /// The decoded boxes and sigmoid scores are mixed, as the inference mixture is, and the
+    /// mixture converted back to raw quantities: raw xy = c_xy/s − grid, raw wh = log(wh/s),
+    /// logits = log p − log(1 − p) with p clamped to [1e−7, 1 − 1e−7] ([`MOE_P_CLAMP`]). SPEC
+    /// default.
+    #[default]
+    Inverse,
+    /// The earlier trainer: the raw regression (the L1 input) mixed linearly, so the L1 target
+    /// differs from the inference mixture; p clamped to [1e−6, 1 − 1e−6]
+    /// ([`MOE_P_CLAMP_LINEAR_RAW`]).
+    LinearRaw,
+}
+
+/// The clamp of the mixed probabilities before the logit ([`MoeMixture::Inverse`], SPEC §2.3).
+pub const MOE_P_CLAMP: f64 = 1e-7;
+/// The clamp of [`MoeMixture::LinearRaw`] (the earlier trainer).
+pub const MOE_P_CLAMP_LINEAR_RAW: f64 = 1e-6;
 
 fn cfg_err(m: impl std::fmt::Display) -> RouterError {
     RouterError::Config(m.to_string())
@@ -459,7 +538,7 @@ impl DyronetConfig {
         if !(0.0..=1.0).contains(&t.min_lr_ratio) {
             return Err("train.min_lr_ratio must lie in [0, 1]".into());
         }
-        if !positive(self.e2.tau_s) || !positive(self.e2.fps) {
+        if !positive(self.e2.tau_s) || !self.e2.fps.map_or(true, positive) {
             return Err("e2.tau_s and e2.fps must be positive".into());
         }
         if self.moe.gate_training != "mixture" {
@@ -467,6 +546,14 @@ impl DyronetConfig {
                 "moe.gate_training = {:?}: only \"mixture\" (SPEC §2.3) is implemented",
                 self.moe.gate_training
             ));
+        }
+        if self.moe.gate == MoeGate::Router && t.phases.contains(&Phase::Moe) {
+            return Err(
+                "train.phases has a \"moe\" phase but moe.gate = \"router\" (the default: the trained \
+                 router is the MoE gate, SPEC §2.3): set moe.gate = \"separate\" to train an \
+                 independent gate, or drop the phase"
+                    .into(),
+            );
         }
         if let Some((k, v)) = self.latency_s.iter().find(|(_, v)| !positive(**v)) {
             return Err(format!("latency_s.{k} = {v}: must be positive seconds"));
@@ -517,8 +604,15 @@ pub fn per_sample_losses_bn(
     lc: &LossConfig,
     bn: E2Bn,
 ) -> Result<Vec<f32>, RouterError> {
+    let out = e2_outputs(model, batch, bn)?;
+    let v = tch::no_grad(|| per_sample_sp_losses(&out, &batch.targets, lc))?;
+    Ok(v.iter().map(|l| l.double_value(&[]) as f32).collect())
+}
+
+/// The head outputs of `model` on `batch` without gradient, BatchNorm as `bn` says (F14).
+pub fn e2_outputs(model: &Model, batch: &Batch, bn: E2Bn) -> Result<HeadOutputs, RouterError> {
     let strides = model.head().strides;
-    let out = match bn {
+    Ok(match bn {
         E2Bn::Inference => {
             let (raw, _) =
                 tch::no_grad(|| model.forward_frames(&batch.frames[0], &batch.frames[1..], false));
@@ -534,9 +628,83 @@ pub fn per_sample_losses_bn(
             }
             cat_outputs(outs)
         }
-    };
-    let v = tch::no_grad(|| per_sample_sp_losses(&out, &batch.targets, lc))?;
-    Ok(v.iter().map(|l| l.double_value(&[]) as f32).collect())
+    })
+}
+
+/// The frames (indices within a sequence of `n` frames) that a branch's output of frame `t` is
+/// paired with in streaming evaluation (SPEC §6.2: each frame takes the latest output finished by
+/// its time ii/fps) under the latest-frame scheduler of the simulated regime (§6.3 (2), constant
+/// runtime `latency_s`, no skipping), in f64 seconds in the simulator's order.
+///
+/// Convention: the branch starts frame t as it arrives (at t/fps, idle before) and **keeps
+/// running after t**: its output of t finishes at s₀ = t/fps + ℓ; it then takes the latest
+/// frame k = ⌊s₀·fps⌋ (frame t + 1 at (t + 1)/fps when that is still t) and finishes it ℓ after
+/// starting it, at s₁. The output of t serves the frames with s₀ ≤ ii/fps < s₁. Truncated at the
+/// sequence end: frames ii ≥ n do not exist, and with s₁ past the end the output of t serves
+/// up to the last frame; an output finishing after the last frame's time serves none (empty).
+pub fn streaming_paired_frames(
+    t: usize,
+    n: usize,
+    latency_s: f64,
+    fps: f64,
+) -> std::ops::Range<usize> {
+    let s0 = t as f64 / fps + latency_s;
+    let k = (s0 * fps).floor();
+    let start = if k <= t as f64 { (t + 1) as f64 / fps } else { s0 };
+    let s1 = start + latency_s;
+    let first = (t + 1..n).find(|&ii| s0 <= ii as f64 / fps).unwrap_or(n);
+    let end = (first..n).find(|&ii| s1 <= ii as f64 / fps).unwrap_or(n);
+    first..end
+}
+
+/// The mean of `loss_on(j)` over `frames` (the label frames an output is paired with;
+/// [`streaming_paired_frames`]), or +∞ when it serves none: that output is never scored in
+/// streaming, so it never wins the E² target (all +∞: the lowest index, as every tie).
+pub fn mean_over_paired<E>(
+    frames: impl IntoIterator<Item = usize>,
+    mut loss_on: impl FnMut(usize) -> Result<f32, E>,
+) -> Result<f32, E> {
+    let (mut sum, mut n) = (0f64, 0usize);
+    for j in frames {
+        sum += f64::from(loss_on(j)?);
+        n += 1;
+    }
+    Ok(if n == 0 {
+        f32::INFINITY
+    } else {
+        (sum / n as f64) as f32
+    })
+}
+
+/// The streaming-aware E² losses of one branch ([`E2Target::StreamingAware`]): per sample b the
+/// mean of its SP loss (normalised on the sample alone, with its own current labels for the TAL
+/// weights) over the label sets `paired[b]`; +∞ for a sample whose output serves no frame.
+pub fn streaming_aware_losses(
+    out: &HeadOutputs,
+    targets: &Targets,
+    paired: &[Vec<Vec<LabelBox>>],
+    lc: &LossConfig,
+) -> Result<Vec<f32>, RouterError> {
+    let mut v = Vec::with_capacity(paired.len());
+    for (i, sets) in paired.iter().enumerate() {
+        let i = i as i64;
+        let sub = HeadOutputs {
+            preds: out.preds.narrow(0, i, 1),
+            origin_preds: out.origin_preds.narrow(0, i, 1),
+            grid: out.grid.shallow_clone(),
+            strides: out.strides.shallow_clone(),
+        };
+        let current = targets.current.as_ref().map(|c| c.narrow(0, i, 1));
+        v.push(mean_over_paired(0..sets.len(), |j| {
+            let t = Targets {
+                future: label_tensor(std::iter::once(sets[j].as_slice())),
+                current: current.as_ref().map(Tensor::shallow_clone),
+            };
+            let l = tch::no_grad(|| detection_loss(&sub, &t, lc)).map_err(cfg_err)?;
+            Ok::<f32, RouterError>(l.values().total as f32)
+        })?);
+    }
+    Ok(v)
 }
 
 /// Head outputs of single samples (or sub-batches) stacked in order along the batch.
@@ -594,10 +762,12 @@ pub fn sp_loss(
 }
 
 /// The training form of [`moe_combine`](dyronet_router::moe::moe_combine) on head outputs of a
-/// batch: boxes and the L1 regression mixed linearly, objectness and class scores mixed as
-/// probabilities and turned back into logits (so the loss sees exactly the mixture the inference
-/// decodes). `w` is `[B, K]` (with grad).
-pub fn moe_mix_heads(outs: &[HeadOutputs], w: &Tensor) -> HeadOutputs {
+/// batch (SPEC §2.3): the decoded boxes and the sigmoid objectness and class scores mixed by the
+/// weights, as the inference mixes them; then, by `mixture`, the raw regression (the L1 input)
+/// recovered from the mixed boxes ([`MoeMixture::Inverse`]) or mixed linearly
+/// ([`MoeMixture::LinearRaw`]), and the mixed scores turned back into logits after the clamp of
+/// the variant. `w` is `[B, K]` (with grad).
+pub fn moe_mix_heads(outs: &[HeadOutputs], w: &Tensor, mixture: MoeMixture) -> HeadOutputs {
     let mut boxes: Option<Tensor> = None;
     let mut probs: Option<Tensor> = None;
     let mut origin: Option<Tensor> = None;
@@ -610,21 +780,28 @@ pub fn moe_mix_heads(outs: &[HeadOutputs], w: &Tensor) -> HeadOutputs {
         probs = Some(probs.map_or(p.shallow_clone(), |a| a + &p));
         origin = Some(origin.map_or(r.shallow_clone(), |a| a + &r));
     }
-    let eps = 1e-6;
-    let p = probs.unwrap_or_else(|| Tensor::zeros([0], (Kind::Float, Device::Cpu)));
+    let empty = || Tensor::zeros([0], (Kind::Float, Device::Cpu));
+    let boxes = boxes.unwrap_or_else(empty);
+    let (grid, strides) = (outs[0].grid.shallow_clone(), outs[0].strides.shallow_clone());
+    let (eps, origin) = match mixture {
+        MoeMixture::Inverse => {
+            // The inverse of the decode of `HeadOutputs::from_raw`: xy = (raw + grid)·s,
+            // wh = exp(raw)·s.
+            let s = strides.view([1, -1, 1]);
+            let xy = boxes.narrow(2, 0, 2) / &s - grid.unsqueeze(0);
+            let wh = (boxes.narrow(2, 2, 2) / &s).log();
+            (MOE_P_CLAMP, Tensor::cat(&[xy, wh], 2))
+        }
+        MoeMixture::LinearRaw => (MOE_P_CLAMP_LINEAR_RAW, origin.unwrap_or_else(empty)),
+    };
+    let p = probs.unwrap_or_else(empty);
     let p = p.clamp(eps, 1.0 - eps);
-    let logits = (&p / (p.ones_like() - &p)).log();
+    let logits = p.log() - (p.ones_like() - &p).log();
     HeadOutputs {
-        preds: Tensor::cat(
-            &[
-                boxes.unwrap_or_else(|| Tensor::zeros([0], (Kind::Float, Device::Cpu))),
-                logits,
-            ],
-            2,
-        ),
-        origin_preds: origin.unwrap_or_else(|| Tensor::zeros([0], (Kind::Float, Device::Cpu))),
-        grid: outs[0].grid.shallow_clone(),
-        strides: outs[0].strides.shallow_clone(),
+        preds: Tensor::cat(&[boxes, logits], 2),
+        origin_preds: origin,
+        grid,
+        strides,
     }
 }
 
@@ -970,6 +1147,10 @@ pub struct TrainData<'f> {
     pub samples: Vec<Vec<[Sample; 2]>>,
     pub labels: Vec<Vec<LabelBox>>,
     pub slots: Vec<usize>,
+    /// Which frame is I_{t−1} of the router input (set from `data.router_prev` by [`train`]).
+    pub router_prev: RouterPrev,
+    /// The frame rate of the annotations (set by [`train`]; 30 by default); `e2.fps` overrides.
+    pub fps: f64,
 }
 
 impl std::fmt::Debug for TrainData<'_> {
@@ -1010,7 +1191,64 @@ impl<'f> TrainData<'f> {
             samples,
             labels,
             slots,
+            router_prev: RouterPrev::default(),
+            fps: 30.0,
         })
+    }
+
+    /// The same data with the annotations' frame rate `fps`.
+    pub fn with_fps(mut self, fps: f64) -> Self {
+        self.fps = fps;
+        self
+    }
+
+    /// The sequence of position `i` as (its first position, its number of frames): the run of
+    /// consecutive positions with the same `sid` and consecutive `fid`s.
+    pub fn sequence_of(&self, i: usize) -> (usize, usize) {
+        let im = &self.frames.gt.images;
+        let next = |j: usize| im[j + 1].sid == im[j].sid && im[j + 1].fid == im[j].fid.map(|f| f + 1);
+        let mut a = i;
+        while a > 0 && next(a - 1) {
+            a -= 1;
+        }
+        let mut b = i;
+        while b + 1 < im.len() && next(b) {
+            b += 1;
+        }
+        (a, b - a + 1)
+    }
+
+    /// Labels of position `j` as a sample's label set: mirrored at the width of position `i`'s
+    /// resized frame when `flip`, then the sample builder's filter `min(w, h) > 1` (SPEC §5.5).
+    pub fn label_set(&self, i: usize, j: usize, flip: bool) -> Vec<LabelBox> {
+        let width = self.frames.resized_w[i] as f64;
+        self.labels[j]
+            .iter()
+            .map(|b| {
+                let mut b = *b;
+                if flip {
+                    (b.x1, b.x2) = (width - b.x2, width - b.x1);
+                }
+                b
+            })
+            .filter(|b| (b.x2 - b.x1).min(b.y2 - b.y1) > 1.0)
+            .collect()
+    }
+
+    /// The same data with I_{t−1} of the router input chosen by `rule`.
+    pub fn with_router_prev(mut self, rule: RouterPrev) -> Self {
+        self.router_prev = rule;
+        self
+    }
+
+    /// The position of I_{t−1} of the router input of position `i` (see [`RouterPrev`]).
+    pub fn router_prev_position(&self, i: usize) -> usize {
+        match self.router_prev {
+            // Every branch's builder applies the same edge rule (SPEC §5.5) with stride 1, so the
+            // first history slot of branch 0's sample is the frame every branch's history uses.
+            RouterPrev::SampleHistory => self.samples[0][i][0].frames.get(1).copied().unwrap_or(i),
+            RouterPrev::PreviousFrame => prev_position(self.frames, i),
+        }
     }
 
     pub fn batch(&self, k: usize, items: &[(usize, bool)]) -> Batch {
@@ -1035,12 +1273,13 @@ impl<'f> TrainData<'f> {
         j
     }
 
-    /// Router inputs of the items: frames t and t−1 `[B, 3, H, W]` each.
+    /// Router inputs of the items: frames t and t−1 `[B, 3, H, W]` each (t−1 by
+    /// [`TrainData::router_prev_position`]).
     pub fn router_frames(&self, items: &[(usize, bool)]) -> (Tensor, Tensor) {
         let cur: Vec<(usize, bool)> = items.to_vec();
         let prev: Vec<(usize, bool)> = items
             .iter()
-            .map(|&(i, f)| (prev_position(self.frames, i), f))
+            .map(|&(i, f)| (self.router_prev_position(i), f))
             .collect();
         (self.frames.stack(&cur), self.frames.stack(&prev))
     }
@@ -1058,10 +1297,32 @@ pub fn router_step(
     let b = items.len();
     let mut loss = vec![vec![0f32; k]; b];
     let mut wall = vec![vec![0f32; k]; b];
+    let fps = cfg.e2.fps.unwrap_or(data.fps);
     for br in 0..k {
         let mut batch = data.batch(br, items);
         if cfg.e2.target == E2Target::StreamingAware {
-            let off = e2::streaming_offset(latency[br], cfg.e2.fps).max(1);
+            let t0 = Instant::now();
+            let model = &t.bank.branches[br].detector.model;
+            let out = e2_outputs(model, &batch, cfg.e2.bn)?;
+            let paired: Vec<Vec<Vec<LabelBox>>> = items
+                .iter()
+                .map(|&(i, f)| {
+                    let (first, n) = data.sequence_of(i);
+                    streaming_paired_frames(i - first, n, latency[br], fps)
+                        .map(|j| data.label_set(i, first + j, f))
+                        .collect()
+                })
+                .collect();
+            let l = streaming_aware_losses(&out, &batch.targets, &paired, &t.loss_cfg[br])?;
+            let per = (t0.elapsed().as_secs_f64() / b as f64) as f32;
+            for s in 0..b {
+                loss[s][br] = l[s];
+                wall[s][br] = per;
+            }
+            continue;
+        }
+        if cfg.e2.target == E2Target::StreamingOffset {
+            let off = e2::streaming_offset(latency[br], fps).max(1);
             let future: Vec<&[LabelBox]> = items
                 .iter()
                 .map(|&(i, _)| data.labels[data.ahead(i, off)].as_slice())
@@ -1085,7 +1346,11 @@ pub fn router_step(
         E2Time::Table => e2::time_matrix_from_table(latency, b),
         E2Time::WallclockUnsynced => wall,
     };
-    let targets = e2::targets(&loss, &time, cfg.e2.tau_s)?;
+    let targets = match cfg.e2.target {
+        // No second latency weight: the latency enters through the pairing.
+        E2Target::StreamingAware => e2::streaming_aware_targets(&loss, latency, None)?,
+        E2Target::Paper | E2Target::StreamingOffset => e2::targets(&loss, &time, cfg.e2.tau_s)?,
+    };
     let (cur, prev) = data.router_frames(items);
     let r = t.router()?;
     let out = r
@@ -1268,7 +1533,7 @@ pub fn moe_step(
         .gate
         .forward_frames(&t.gate.resize(&cur), &t.gate.resize(&prev));
     let w = g.logits.softmax(1, Kind::Float);
-    let mixed = moe_mix_heads(&outs, &w);
+    let mixed = moe_mix_heads(&outs, &w, cfg.moe.mixture);
     let l = detection_loss(&mixed, &targets, &t.loss_cfg[0]).map_err(cfg_err)?;
     t.gate_sgd.zero_grad();
     l.total.backward();
@@ -1362,9 +1627,9 @@ fn latency_table(
     Ok(out)
 }
 
-/// Write `bank.toml`, `router.safetensors`, `moe_gate.safetensors` and `branch<i>.safetensors`
-/// (LoRA merged, plain keys).
-pub fn export(t: &Trainee, run_dir: &Path) -> Result<(), RouterError> {
+/// Write `bank.toml`, `router.safetensors`, `branch<i>.safetensors` (LoRA merged, plain keys) and,
+/// with `gate = MoeGate::Separate`, `moe_gate.safetensors`.
+pub fn export(t: &Trainee, run_dir: &Path, gate: MoeGate) -> Result<(), RouterError> {
     let meta = BTreeMap::new();
     let write = |name: &str, vars: Vec<(String, Tensor)>| -> Result<(), RouterError> {
         let mut vars = vars;
@@ -1380,10 +1645,22 @@ pub fn export(t: &Trainee, run_dir: &Path) -> Result<(), RouterError> {
         "router.safetensors",
         t.router()?.vs.variables().into_iter().collect(),
     )?;
-    write(
-        "moe_gate.safetensors",
-        t.gate_vs.variables().into_iter().collect(),
-    )?;
+    let gate_file = run_dir.join("moe_gate.safetensors");
+    match gate {
+        // An independent gate beside the bank: what the runtime loads for the MoE baseline.
+        MoeGate::Separate => write(
+            "moe_gate.safetensors",
+            t.gate_vs.variables().into_iter().collect(),
+        )?,
+        // The router is the gate: no file, and none left from an earlier export of this run
+        // directory (the runtime would prefer it to the router).
+        MoeGate::Router => {
+            if gate_file.is_file() {
+                std::fs::remove_file(&gate_file)
+                    .map_err(|e| cfg_err(format!("{}: {e}", gate_file.display())))?;
+            }
+        }
+    }
     let rc = t.bank.router_config;
     let mut toml = format!(
         "# Written by `dyronet train dyronet`: the trained bank (LoRA merged into the weights).\n\
@@ -1509,7 +1786,24 @@ pub fn train(
     let input = (cfg.data.input[0], cfg.data.input[1]);
     let frames =
         FrameSet::load(&cfg.data.root, &cfg.data.train, input, |_, _| true).map_err(cfg_err)?;
-    let data = TrainData::new(&frames, &t.bank)?;
+    let fps = match cfg.e2.fps {
+        Some(f) => f,
+        None => {
+            let ann = dyronet_data::synth::annotation_path(&cfg.data.root, &cfg.data.train);
+            dyronet_data::argoverse::stated_fps(&ann)
+                .map_err(|e| cfg_err(e.to_string()))?
+                .unwrap_or(30.0)
+        }
+    };
+    if matches!(cfg.e2.target, E2Target::StreamingAware | E2Target::StreamingOffset) {
+        obs.message(&format!(
+            "streaming E² target at {fps} fps ({})",
+            if cfg.e2.fps.is_some() { "e2.fps" } else { "the annotation file" }
+        ));
+    }
+    let data = TrainData::new(&frames, &t.bank)?
+        .with_router_prev(cfg.data.router_prev)
+        .with_fps(fps);
     let n = data.frames.len();
     let bs = cfg.train.batch_size;
     let mut per_epoch = n / bs;
@@ -1621,7 +1915,7 @@ pub fn train(
         .map_err(io)?;
         obs.epoch(epoch, phase, &summary);
         selection.push(summary);
-        export(&t, run_dir)?;
+        export(&t, run_dir, cfg.moe.gate)?;
         t.save(&state_path, epoch + 1)?;
     }
     Ok(DyronetSummary {

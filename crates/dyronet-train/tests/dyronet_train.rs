@@ -11,7 +11,7 @@ use dyronet_runtime::evaluate::Strategy;
 use dyronet_runtime::FrameSet;
 use dyronet_train::dyronet::{
     branch_step, export, lr_schedule, router_step, sp_loss, train, BranchForward, DyronetConfig,
-    E2Bn, LatencyForward, LoraBiasMode, LrPlan, Phase, Quiet, SpNorm, TrainData, Trainee,
+    E2Bn, LatencyForward, LoraBiasMode, LrPlan, MoeGate, MoeMixture, Phase, Quiet, RouterPrev, SpNorm, TrainData, Trainee,
 };
 use dyronet_train::loss::{detection_loss, HeadOutputs};
 use dyronet_train::oracle::evaluate;
@@ -349,11 +349,34 @@ fn eval_runs_every_strategy_and_the_oracle_bounds_fixed_branches() {
     let _serial = SERIAL
         .lock()
         .unwrap_or_else(std::sync::PoisonError::into_inner);
-    let (dir, cfg) = setup("eval", "phases = [\"router\", \"moe\"]");
+    let (dir, cfg) = setup(
+        "eval",
+        "phases = [\"router\", \"moe\"]\n[moe]\ngate = \"separate\"",
+    );
     let run = dir.join("run");
     train(&cfg, &run, false, None, &mut Quiet).expect("run");
     let bank = Bank::load(&run.join("bank.toml"), tch::Device::Cpu).expect("exported bank");
     let gate = Gate::load(&run.join("moe_gate.safetensors"), bank.router_config).expect("gate");
+    // The same run with the default gate (the router): no moe_gate.safetensors is exported, and
+    // an earlier export's is removed.
+    let mut by_router = cfg.clone();
+    by_router.moe.gate = MoeGate::Router;
+    by_router.train.phases = vec![Phase::Router];
+    assert!(by_router.validate().is_ok());
+    let run2 = dir.join("run-router-gate");
+    std::fs::create_dir_all(&run2).expect("dir");
+    std::fs::copy(run.join("moe_gate.safetensors"), run2.join("moe_gate.safetensors")).expect("cp");
+    train(&by_router, &run2, false, None, &mut Quiet).expect("router-gate run");
+    assert!(!run2.join("moe_gate.safetensors").exists());
+    let bank2 = Bank::load(&run2.join("bank.toml"), tch::Device::Cpu).expect("exported bank");
+    let router = bank2.router.as_ref().expect("router");
+    let g2 = Gate::from_router(router, bank2.router_config).expect("gate from the router");
+    let x = Tensor::ones([1, 3, 64, 96], tch::kind::FLOAT_CPU);
+    let (a, b) = (
+        router.net.forward_frames(&router.net.resize(&x), &router.net.resize(&(&x * 0.5))),
+        g2.net.forward_frames(&g2.net.resize(&x), &g2.net.resize(&(&x * 0.5))),
+    );
+    assert!(a.logits.equal(&b.logits), "the gate is the router");
     let val = FrameSet::load(&cfg.data.root, "val", (64, 96), |_, _| true).expect("val");
     let strategies = Strategy::all(2, true, true, 7);
     assert_eq!(strategies.len(), 7);
@@ -414,6 +437,17 @@ fn defaults_are_the_spec() {
     assert_eq!(t.branch_forward, BranchForward::PerSample);
     assert_eq!(t.sp_norm, SpNorm::PerSample);
     assert_eq!(c.e2.bn, E2Bn::Inference);
+    assert_eq!(c.data.router_prev, RouterPrev::SampleHistory);
+    assert_eq!(c.e2.target, dyronet_train::dyronet::E2Target::Paper);
+    assert_eq!(c.e2.fps, None, "the streaming targets take the annotations' fps");
+    // The MoE gate is the trained router, and a "moe" phase (which would retrain it) is refused.
+    assert_eq!((c.moe.gate, c.moe.mixture), (MoeGate::Router, MoeMixture::Inverse));
+    assert_eq!(dyronet_train::dyronet::MOE_P_CLAMP, 1e-7);
+    let mut m = c.clone();
+    m.train.phases.push(Phase::Moe);
+    assert!(m.validate().expect_err("moe phase").contains("moe.gate"));
+    m.moe.gate = MoeGate::Separate;
+    assert!(m.validate().is_ok());
     // One schedule: lr0 = 0.001·4/64 = 6.25e-5, quadratic warm-up over 1 epoch, cosine to 5 %.
     let s = lr_schedule(&c, 10).expect("a schedule");
     assert!((s.lr0 - 6.25e-5).abs() < 1e-18, "{}", s.lr0);
@@ -480,6 +514,9 @@ fn resolved_config_round_trips_with_every_field() {
             "train.sp_norm",
             "train.branch_forward",
             "e2.bn",
+            "data.router_prev",
+            "moe.gate",
+            "moe.mixture",
         ] {
             assert!(got.iter().any(|g| g == f), "{name}: no {f}");
         }
@@ -623,7 +660,7 @@ fn ema_of_lora_weights_is_the_decayed_average() {
         .collect();
     let out = dir.join("export");
     std::fs::create_dir_all(&out).expect("dir");
-    export(&t, &out).expect("export");
+    export(&t, &out, MoeGate::Router).expect("export");
     for (b, v) in t.bank.branches.iter().zip(&before) {
         assert!(
             changed(v, &b.detector.vs).is_empty(),
@@ -741,4 +778,160 @@ fn the_latency_table_can_come_from_the_runtimes_profile() {
             .is_some_and(|s| s.contains("latency profile")),
         "{v}"
     );
+}
+
+/// SPEC §2.3: I_{t−1} of the router input is the frame the sample's history uses, so ΔI_t = 0
+/// wherever the history rule repeats frame t (§5.5: a sequence's first and last frame, the
+/// split's last frame); `router_prev = "previous-frame"` takes frame t−1 at a sequence's end.
+#[test]
+fn router_input_is_zero_where_the_history_repeats_the_frame() {
+    let (_serial, _dir, _cfg, t, frames) = prepared("router-prev", "");
+    let n = frames.len();
+    let fid = |i: usize| frames.gt.images[i].fid.unwrap_or(0);
+    // Hand-picked positions: the first sequence's last frame, the next sequence's first frame,
+    // a frame inside the first sequence, and the split's last frame.
+    let start = (1..n).find(|&i| fid(i) == 0).expect("two train sequences");
+    let last = start - 1;
+    let mid = last - 1;
+    assert!(fid(mid) > 0 && fid(last) > fid(mid));
+    let delta = |d: &TrainData<'_>, i: usize| {
+        let (c, p) = d.router_frames(&[(i, false), (i, true)]);
+        (c - p).abs().max().double_value(&[])
+    };
+    let data = TrainData::new(&frames, &t.bank).expect("data");
+    for i in [last, start, n - 1] {
+        assert_eq!(data.router_prev_position(i), i, "position {i}");
+        assert_eq!(delta(&data, i), 0.0, "ΔI at position {i}");
+    }
+    assert_eq!(data.router_prev_position(mid), mid - 1);
+    assert!(delta(&data, mid) > 0.0, "the world moves between frames");
+    let old = TrainData::new(&frames, &t.bank)
+        .expect("data")
+        .with_router_prev(RouterPrev::PreviousFrame);
+    assert_eq!(old.router_prev_position(last), last - 1);
+    assert_eq!(old.router_prev_position(start), start);
+    assert_eq!(old.router_prev_position(mid), mid - 1);
+    assert!(delta(&old, last) > 0.0);
+}
+
+/// Gate training (SPEC §2.3) on one anchor of stride 8 at grid cell (1, 2), two branches, weights
+/// (0.25, 0.75). By hand:
+/// * branch a decodes to (cx, cy, w, h) = (16, 24, 8, 16), raw (1, 1, ln 1, ln 2); objectness
+///   p = 0.5 (logit 0); class logit −100 (p ≈ 0);
+/// * branch b decodes to (24, 32, 32, 16), raw (2, 2, ln 4, ln 2); p = 0.9 (logit ln 9); class −100;
+/// * the mixture decodes to (22, 30, 26, 16), whose raw quantities are (22/8 − 1, 30/8 − 2,
+///   ln(26/8), ln(16/8)) = (1.75, 1.75, ln 3.25, ln 2); objectness p = 0.125 + 0.675 = 0.8, logit
+///   ln 4; class p ≈ 0 clamped to 1e−7, logit ln(1e−7 / (1 − 1e−7)) = −16.11809...
+/// The earlier `linear-raw` mixes the raw regression: w is 0.75·ln 4 = ln 2.828..., not ln 3.25,
+/// and the class clamp is 1e−6 (logit −13.81551...).
+#[test]
+fn moe_mixture_is_converted_back_to_raw_quantities() {
+    use dyronet_train::dyronet::moe_mix_heads;
+    let head = |boxes: [f32; 4], raw: [f32; 4], obj: f32| HeadOutputs {
+        preds: Tensor::from_slice(&[boxes[0], boxes[1], boxes[2], boxes[3], obj, -100.0])
+            .view([1, 1, 6]),
+        origin_preds: Tensor::from_slice(&raw).view([1, 1, 4]),
+        grid: Tensor::from_slice(&[1.0f32, 2.0]).view([1, 2]),
+        strides: Tensor::from_slice(&[8.0f32]),
+    };
+    let outs = [
+        head([16.0, 24.0, 8.0, 16.0], [1.0, 1.0, 0.0, 2f32.ln()], 0.0),
+        head([24.0, 32.0, 32.0, 16.0], [2.0, 2.0, 4f32.ln(), 2f32.ln()], 9f32.ln()),
+    ];
+    let w = Tensor::from_slice(&[0.25f32, 0.75]).view([1, 2]);
+    let close = |got: &Tensor, want: &[f64], tol: f64| {
+        let g: Vec<f64> = Vec::<f64>::try_from(got.to_kind(tch::Kind::Double).view(-1)).expect("f64");
+        assert_eq!(g.len(), want.len());
+        for (a, b) in g.iter().zip(want) {
+            assert!((a - b).abs() < tol, "{g:?} vs {want:?}");
+        }
+    };
+    let m = moe_mix_heads(&outs, &w, MoeMixture::Inverse);
+    close(&m.origin_preds, &[1.75, 1.75, 3.25f64.ln(), 2f64.ln()], 1e-5);
+    let logit_clamped = (1e-7f64 / (1.0 - 1e-7)).ln();
+    assert!((logit_clamped + 16.118_095).abs() < 1e-5);
+    close(&m.preds, &[22.0, 30.0, 26.0, 16.0, 4f64.ln(), logit_clamped], 1e-3);
+    // The raw quantities decode back to the mixed boxes.
+    let decoded = Tensor::cat(
+        &[
+            (m.origin_preds.narrow(2, 0, 2) + m.grid.unsqueeze(0)) * 8.0,
+            m.origin_preds.narrow(2, 2, 2).exp() * 8.0,
+        ],
+        2,
+    );
+    close(&decoded, &[22.0, 30.0, 26.0, 16.0], 1e-4);
+    let old = moe_mix_heads(&outs, &w, MoeMixture::LinearRaw);
+    close(&old.origin_preds, &[1.75, 1.75, 0.75 * 4f64.ln(), 2f64.ln()], 1e-5);
+    let logit_old = (1e-6f64 / (1.0 - 1e-6)).ln();
+    close(&old.preds, &[22.0, 30.0, 26.0, 16.0, 4f64.ln(), logit_old], 1e-3);
+}
+
+/// The streaming-aware E² target on a hand-made sequence of n = 5 frames at 10 fps (frame ii at
+/// ii/10 s), branch 0 at ℓ₀ = 0.04 s, branch 1 at ℓ₁ = 0.23 s, the branch kept running after t:
+/// * branch 0, frame t: done at t/10 + 0.04; the next frame is still t, so it idles to t + 1 and
+///   finishes that at (t + 1)/10 + 0.04: the output of t serves frame t + 1 alone; at t = 4 that
+///   frame does not exist (truncated: none).
+/// * branch 1, t = 0: done at 0.23, then takes frame ⌊2.3⌋ = 2, done at 0.46: serves frames 3, 4
+///   (0.3 and 0.4 lie in [0.23, 0.46)). t = 1: done at 0.33, next done at 0.56: frame 4 (frame 5
+///   would be next; truncated, not clamped). t = 2: done at 0.43, no frame after: none. t = 3:
+///   done at 0.53, after the sequence: none.
+/// Losses of the output on the labels of frame j (by hand, the same for every t): branch 0
+/// L₀ = 1.0 everywhere; branch 1 L₁ = (0.5, 0.5, 0.5, 1.4, 0.4). Targets:
+/// * t = 0: branch 0 L₀(1) = 1.0, branch 1 (L₁(3) + L₁(4))/2 = 0.9 → 1 (scored on frame 3 alone,
+///   as the earlier `streaming-offset` target does with ⌈0.23·10⌉ = 3, branch 1 would lose: 1.4);
+/// * t = 1: 1.0 vs L₁(4) = 0.4 → 1;
+/// * t = 2, 3: 1.0 vs none (+∞) → 0;
+/// * t = 4: none vs none → the tie's lowest index, 0.
+/// No latency weight multiplies these (softmax(ℓ) would be ≈ 0.453 / 0.547 here).
+#[test]
+fn streaming_aware_target_by_hand() {
+    use dyronet_train::dyronet::{mean_over_paired, streaming_paired_frames};
+    let (n, fps, lat) = (5, 10.0, [0.04, 0.23]);
+    let pairs = |k: usize| -> Vec<Vec<usize>> {
+        (0..n)
+            .map(|t| streaming_paired_frames(t, n, lat[k], fps).collect())
+            .collect()
+    };
+    assert_eq!(pairs(0), vec![vec![1], vec![2], vec![3], vec![4], vec![]]);
+    assert_eq!(pairs(1), vec![vec![3, 4], vec![4], vec![], vec![], vec![]]);
+    let table = [[1.0f32; 5], [0.5, 0.5, 0.5, 1.4, 0.4]];
+    let rows: Vec<Vec<f32>> = (0..n)
+        .map(|t| {
+            (0..2)
+                .map(|k| {
+                    mean_over_paired(streaming_paired_frames(t, n, lat[k], fps), |j| {
+                        Ok::<f32, ()>(table[k][j])
+                    })
+                    .expect("loss")
+                })
+                .collect()
+        })
+        .collect();
+    assert!((rows[0][1] - 0.9).abs() < 1e-6 && rows[1][1] == 0.4 && rows[0][0] == 1.0);
+    assert!(rows[2][1].is_infinite() && rows[4][0].is_infinite());
+    let tg = dyronet_router::e2::streaming_aware_targets(&rows, &lat, None).expect("targets");
+    assert_eq!(tg.index, vec![1, 1, 0, 0, 0]);
+    // A one-frame sequence: nothing to pair with.
+    assert!(streaming_paired_frames(0, 1, 0.01, 30.0).is_empty());
+    // At 30 fps a fast branch (10 ms) serves t + 1; 45 ms (1.35 frames) serves t + 2 alone (done
+    // at t + 1.35, next done at t + 2.7 frames).
+    assert_eq!(streaming_paired_frames(3, 12, 0.01, 30.0), 4..5);
+    assert_eq!(streaming_paired_frames(3, 12, 0.045, 30.0), 5..6);
+}
+
+/// A router step with the streaming-aware target runs on the world (every loss finite or +∞,
+/// the targets in range).
+#[test]
+fn router_step_with_the_streaming_aware_target() {
+    let (_serial, _dir, mut cfg, mut t, frames) = prepared("e2-streaming", "");
+    cfg.e2.target = dyronet_train::dyronet::E2Target::StreamingAware;
+    let data = TrainData::new(&frames, &t.bank).expect("data").with_fps(30.0);
+    let n = frames.len();
+    let items = [(0, false), (5, false), (n - 1, false)];
+    let (loss, targets, choices) =
+        router_step(&mut t, &data, &items, &cfg, &[0.010, 0.020]).expect("router step");
+    assert!(loss.is_finite());
+    assert!(targets.iter().chain(&choices).all(|&c| c < 2));
+    // The split's last frame serves no frame: both branches +∞, the tie's lowest index.
+    assert_eq!(targets[2], 0);
 }
