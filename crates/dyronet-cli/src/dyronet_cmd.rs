@@ -215,7 +215,11 @@ pub fn run_eval(a: &EvalDyronetArgs) -> anyhow::Result<()> {
         .parent()
         .is_some_and(|d| d.join("moe_gate.safetensors").is_file());
     let gate: Option<Gate> = if a.moe_gate.is_some() || beside || bank.router.is_some() {
-        Some(crate::stream_run::load_gate(a.moe_gate.as_deref(), &a.bank, &bank)?)
+        Some(crate::stream_run::load_gate(
+            a.moe_gate.as_deref(),
+            &a.bank,
+            &bank,
+        )?)
     } else {
         None
     };

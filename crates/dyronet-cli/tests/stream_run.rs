@@ -467,7 +467,12 @@ fn moe_over_identical_branches(dir: &Path, root: &Path, bank: &Path, prof: &Path
     assert_eq!(read_json(&moe), with_gate, "the router as the gate");
     // A named gate file that does not exist: a clear error.
     let missing = dir.join("no_gate.safetensors");
-    let o = run("moe", ["--runtime", "0.04"], &moe, &["--moe-gate", s(&missing)]);
+    let o = run(
+        "moe",
+        ["--runtime", "0.04"],
+        &moe,
+        &["--moe-gate", s(&missing)],
+    );
     assert!(
         !o.status.success() && stderr(&o).contains("needs a gate"),
         "{}",

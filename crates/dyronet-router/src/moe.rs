@@ -28,7 +28,10 @@ impl Gate {
 
     /// The trained router as the gate (SPEC §2.3: the MoE baseline's default gate is the
     /// DyRoNet router's weights): a copy of its weights.
-    pub fn from_router(router: &crate::bank::LoadedRouter, config: RouterConfig) -> Result<Self, RouterError> {
+    pub fn from_router(
+        router: &crate::bank::LoadedRouter,
+        config: RouterConfig,
+    ) -> Result<Self, RouterError> {
         let mut vs = nn::VarStore::new(Device::Cpu);
         let net = SpeedRouter::new(&vs.root(), config);
         vs.copy(&router.vs)?;

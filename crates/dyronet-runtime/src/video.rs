@@ -555,7 +555,7 @@ mod tests {
     #[test]
     fn rates() {
         assert_eq!(parse_rate("30/1"), Some(30.0));
-        assert!((parse_rate("30000/1001").unwrap() - 29.97).abs() < 1e-2);
+        assert!((parse_rate("30000/1001").expect("test step") - 29.97).abs() < 1e-2);
         assert_eq!(parse_rate("25"), Some(25.0));
         assert_eq!(parse_rate("0/0"), None);
         assert_eq!(parse_rate("x"), None);
@@ -572,7 +572,7 @@ mod tests {
     #[test]
     fn round_trip_lossless() {
         let dir = std::env::temp_dir().join(format!("dyronet-video-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
+        std::fs::create_dir_all(&dir).expect("test step");
         let path = dir.join("rt.mkv");
         let (w, h) = (34, 20);
         let frames: Vec<BgrImage> = (0..5u8)
@@ -580,7 +580,7 @@ mod tests {
                 let data = (0..w * h * 3)
                     .map(|i| ((i as u32 * 7 + t as u32 * 31) % 251) as u8)
                     .collect();
-                BgrImage::new(h, w, data).unwrap()
+                BgrImage::new(h, w, data).expect("test step")
             })
             .collect();
         let enc = Encoding {
@@ -589,13 +589,13 @@ mod tests {
         };
         let n = write_video(frames.clone(), 10.0, &path, &enc).expect("ffmpeg needed");
         assert_eq!(n, 5);
-        let info = probe(&path).unwrap();
+        let info = probe(&path).expect("test step");
         assert_eq!((info.width, info.height, info.frames), (w, h, 5));
         assert!((info.fps - 10.0).abs() < 1e-9, "{info:?}");
         let back: Vec<BgrImage> = VideoReader::open(&path)
-            .unwrap()
+            .expect("test step")
             .collect::<Result<_, _>>()
-            .unwrap();
+            .expect("test step");
         assert_eq!(back.len(), 5);
         // Lossless x264 in yuv444p still rounds through the BGR→YUV conversion.
         for (a, b) in frames.iter().zip(&back) {
@@ -605,7 +605,7 @@ mod tests {
                 .zip(&b.data)
                 .map(|(x, y)| x.abs_diff(*y))
                 .max()
-                .unwrap();
+                .expect("test step");
             assert!(max <= 8, "max pixel difference {max}");
         }
         let _ = std::fs::remove_dir_all(&dir);
@@ -614,7 +614,7 @@ mod tests {
     #[test]
     fn missing_file_is_named() {
         let e = probe(Path::new("/nonexistent/x.mp4"))
-            .unwrap_err()
+            .expect_err("no such file")
             .to_string();
         assert!(e.contains("/nonexistent/x.mp4"), "{e}");
     }

@@ -538,7 +538,7 @@ impl DyronetConfig {
         if !(0.0..=1.0).contains(&t.min_lr_ratio) {
             return Err("train.min_lr_ratio must lie in [0, 1]".into());
         }
-        if !positive(self.e2.tau_s) || !self.e2.fps.map_or(true, positive) {
+        if !positive(self.e2.tau_s) || !self.e2.fps.is_none_or(positive) {
             return Err("e2.tau_s and e2.fps must be positive".into());
         }
         if self.moe.gate_training != "mixture" {
@@ -650,7 +650,11 @@ pub fn streaming_paired_frames(
 ) -> std::ops::Range<usize> {
     let s0 = t as f64 / fps + latency_s;
     let k = (s0 * fps).floor();
-    let start = if k <= t as f64 { (t + 1) as f64 / fps } else { s0 };
+    let start = if k <= t as f64 {
+        (t + 1) as f64 / fps
+    } else {
+        s0
+    };
     let s1 = start + latency_s;
     let first = (t + 1..n).find(|&ii| s0 <= ii as f64 / fps).unwrap_or(n);
     let end = (first..n).find(|&ii| s1 <= ii as f64 / fps).unwrap_or(n);
@@ -782,7 +786,10 @@ pub fn moe_mix_heads(outs: &[HeadOutputs], w: &Tensor, mixture: MoeMixture) -> H
     }
     let empty = || Tensor::zeros([0], (Kind::Float, Device::Cpu));
     let boxes = boxes.unwrap_or_else(empty);
-    let (grid, strides) = (outs[0].grid.shallow_clone(), outs[0].strides.shallow_clone());
+    let (grid, strides) = (
+        outs[0].grid.shallow_clone(),
+        outs[0].strides.shallow_clone(),
+    );
     let (eps, origin) = match mixture {
         MoeMixture::Inverse => {
             // The inverse of the decode of `HeadOutputs::from_raw`: xy = (raw + grid)·s,
@@ -1206,7 +1213,8 @@ impl<'f> TrainData<'f> {
     /// consecutive positions with the same `sid` and consecutive `fid`s.
     pub fn sequence_of(&self, i: usize) -> (usize, usize) {
         let im = &self.frames.gt.images;
-        let next = |j: usize| im[j + 1].sid == im[j].sid && im[j + 1].fid == im[j].fid.map(|f| f + 1);
+        let next =
+            |j: usize| im[j + 1].sid == im[j].sid && im[j + 1].fid == im[j].fid.map(|f| f + 1);
         let mut a = i;
         while a > 0 && next(a - 1) {
             a -= 1;
@@ -1569,9 +1577,9 @@ fn latency_table(
     }
     let input = (cfg.data.input[0], cfg.data.input[1]);
     let profile = match &cfg.train.latency_profile {
-        Some(p) => Some(
-            dyronet_stream::LatencyProfile::read(p).map_err(|e| cfg_err(e.to_string()))?,
-        ),
+        Some(p) => {
+            Some(dyronet_stream::LatencyProfile::read(p).map_err(|e| cfg_err(e.to_string()))?)
+        }
         None => None,
     };
     let mut table = serde_json::Map::new();
@@ -1795,10 +1803,17 @@ pub fn train(
                 .unwrap_or(30.0)
         }
     };
-    if matches!(cfg.e2.target, E2Target::StreamingAware | E2Target::StreamingOffset) {
+    if matches!(
+        cfg.e2.target,
+        E2Target::StreamingAware | E2Target::StreamingOffset
+    ) {
         obs.message(&format!(
             "streaming E² target at {fps} fps ({})",
-            if cfg.e2.fps.is_some() { "e2.fps" } else { "the annotation file" }
+            if cfg.e2.fps.is_some() {
+                "e2.fps"
+            } else {
+                "the annotation file"
+            }
         ));
     }
     let data = TrainData::new(&frames, &t.bank)?

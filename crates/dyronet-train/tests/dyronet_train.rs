@@ -11,7 +11,8 @@ use dyronet_runtime::evaluate::Strategy;
 use dyronet_runtime::FrameSet;
 use dyronet_train::dyronet::{
     branch_step, export, lr_schedule, router_step, sp_loss, train, BranchForward, DyronetConfig,
-    E2Bn, LatencyForward, LoraBiasMode, LrPlan, MoeGate, MoeMixture, Phase, Quiet, RouterPrev, SpNorm, TrainData, Trainee,
+    E2Bn, LatencyForward, LoraBiasMode, LrPlan, MoeGate, MoeMixture, Phase, Quiet, RouterPrev,
+    SpNorm, TrainData, Trainee,
 };
 use dyronet_train::loss::{detection_loss, HeadOutputs};
 use dyronet_train::oracle::evaluate;
@@ -365,7 +366,11 @@ fn eval_runs_every_strategy_and_the_oracle_bounds_fixed_branches() {
     assert!(by_router.validate().is_ok());
     let run2 = dir.join("run-router-gate");
     std::fs::create_dir_all(&run2).expect("dir");
-    std::fs::copy(run.join("moe_gate.safetensors"), run2.join("moe_gate.safetensors")).expect("cp");
+    std::fs::copy(
+        run.join("moe_gate.safetensors"),
+        run2.join("moe_gate.safetensors"),
+    )
+    .expect("cp");
     train(&by_router, &run2, false, None, &mut Quiet).expect("router-gate run");
     assert!(!run2.join("moe_gate.safetensors").exists());
     let bank2 = Bank::load(&run2.join("bank.toml"), tch::Device::Cpu).expect("exported bank");
@@ -373,8 +378,11 @@ fn eval_runs_every_strategy_and_the_oracle_bounds_fixed_branches() {
     let g2 = Gate::from_router(router, bank2.router_config).expect("gate from the router");
     let x = Tensor::ones([1, 3, 64, 96], tch::kind::FLOAT_CPU);
     let (a, b) = (
-        router.net.forward_frames(&router.net.resize(&x), &router.net.resize(&(&x * 0.5))),
-        g2.net.forward_frames(&g2.net.resize(&x), &g2.net.resize(&(&x * 0.5))),
+        router
+            .net
+            .forward_frames(&router.net.resize(&x), &router.net.resize(&(&x * 0.5))),
+        g2.net
+            .forward_frames(&g2.net.resize(&x), &g2.net.resize(&(&x * 0.5))),
     );
     assert!(a.logits.equal(&b.logits), "the gate is the router");
     let val = FrameSet::load(&cfg.data.root, "val", (64, 96), |_, _| true).expect("val");
@@ -439,9 +447,15 @@ fn defaults_are_the_spec() {
     assert_eq!(c.e2.bn, E2Bn::Inference);
     assert_eq!(c.data.router_prev, RouterPrev::SampleHistory);
     assert_eq!(c.e2.target, dyronet_train::dyronet::E2Target::Paper);
-    assert_eq!(c.e2.fps, None, "the streaming targets take the annotations' fps");
+    assert_eq!(
+        c.e2.fps, None,
+        "the streaming targets take the annotations' fps"
+    );
     // The MoE gate is the trained router, and a "moe" phase (which would retrain it) is refused.
-    assert_eq!((c.moe.gate, c.moe.mixture), (MoeGate::Router, MoeMixture::Inverse));
+    assert_eq!(
+        (c.moe.gate, c.moe.mixture),
+        (MoeGate::Router, MoeMixture::Inverse)
+    );
     assert_eq!(dyronet_train::dyronet::MOE_P_CLAMP, 1e-7);
     let mut m = c.clone();
     m.train.phases.push(Phase::Moe);
@@ -761,7 +775,10 @@ fn the_latency_table_can_come_from_the_runtimes_profile() {
     let text = std::fs::read_to_string(dir.join("dyronet.toml")).expect("config");
     let text = text.split("[latency_s]").next().expect("head").replace(
         "[train]\n",
-        &format!("[train]\nlatency_profile = {:?}\n", pf.display().to_string()),
+        &format!(
+            "[train]\nlatency_profile = {:?}\n",
+            pf.display().to_string()
+        ),
     );
     std::fs::write(dir.join("dyronet.toml"), text).expect("config");
     let cfg = DyronetConfig::read(&dir.join("dyronet.toml")).expect("config parses");
@@ -822,6 +839,7 @@ fn router_input_is_zero_where_the_history_repeats_the_frame() {
 /// * the mixture decodes to (22, 30, 26, 16), whose raw quantities are (22/8 − 1, 30/8 − 2,
 ///   ln(26/8), ln(16/8)) = (1.75, 1.75, ln 3.25, ln 2); objectness p = 0.125 + 0.675 = 0.8, logit
 ///   ln 4; class p ≈ 0 clamped to 1e−7, logit ln(1e−7 / (1 − 1e−7)) = −16.11809...
+///
 /// The earlier `linear-raw` mixes the raw regression: w is 0.75·ln 4 = ln 2.828..., not ln 3.25,
 /// and the class clamp is 1e−6 (logit −13.81551...).
 #[test]
@@ -836,21 +854,34 @@ fn moe_mixture_is_converted_back_to_raw_quantities() {
     };
     let outs = [
         head([16.0, 24.0, 8.0, 16.0], [1.0, 1.0, 0.0, 2f32.ln()], 0.0),
-        head([24.0, 32.0, 32.0, 16.0], [2.0, 2.0, 4f32.ln(), 2f32.ln()], 9f32.ln()),
+        head(
+            [24.0, 32.0, 32.0, 16.0],
+            [2.0, 2.0, 4f32.ln(), 2f32.ln()],
+            9f32.ln(),
+        ),
     ];
     let w = Tensor::from_slice(&[0.25f32, 0.75]).view([1, 2]);
     let close = |got: &Tensor, want: &[f64], tol: f64| {
-        let g: Vec<f64> = Vec::<f64>::try_from(got.to_kind(tch::Kind::Double).view(-1)).expect("f64");
+        let g: Vec<f64> =
+            Vec::<f64>::try_from(got.to_kind(tch::Kind::Double).view(-1)).expect("f64");
         assert_eq!(g.len(), want.len());
         for (a, b) in g.iter().zip(want) {
             assert!((a - b).abs() < tol, "{g:?} vs {want:?}");
         }
     };
     let m = moe_mix_heads(&outs, &w, MoeMixture::Inverse);
-    close(&m.origin_preds, &[1.75, 1.75, 3.25f64.ln(), 2f64.ln()], 1e-5);
+    close(
+        &m.origin_preds,
+        &[1.75, 1.75, 3.25f64.ln(), 2f64.ln()],
+        1e-5,
+    );
     let logit_clamped = (1e-7f64 / (1.0 - 1e-7)).ln();
     assert!((logit_clamped + 16.118_095).abs() < 1e-5);
-    close(&m.preds, &[22.0, 30.0, 26.0, 16.0, 4f64.ln(), logit_clamped], 1e-3);
+    close(
+        &m.preds,
+        &[22.0, 30.0, 26.0, 16.0, 4f64.ln(), logit_clamped],
+        1e-3,
+    );
     // The raw quantities decode back to the mixed boxes.
     let decoded = Tensor::cat(
         &[
@@ -861,9 +892,17 @@ fn moe_mixture_is_converted_back_to_raw_quantities() {
     );
     close(&decoded, &[22.0, 30.0, 26.0, 16.0], 1e-4);
     let old = moe_mix_heads(&outs, &w, MoeMixture::LinearRaw);
-    close(&old.origin_preds, &[1.75, 1.75, 0.75 * 4f64.ln(), 2f64.ln()], 1e-5);
+    close(
+        &old.origin_preds,
+        &[1.75, 1.75, 0.75 * 4f64.ln(), 2f64.ln()],
+        1e-5,
+    );
     let logit_old = (1e-6f64 / (1.0 - 1e-6)).ln();
-    close(&old.preds, &[22.0, 30.0, 26.0, 16.0, 4f64.ln(), logit_old], 1e-3);
+    close(
+        &old.preds,
+        &[22.0, 30.0, 26.0, 16.0, 4f64.ln(), logit_old],
+        1e-3,
+    );
 }
 
 /// The streaming-aware E² target on a hand-made sequence of n = 5 frames at 10 fps (frame ii at
@@ -875,6 +914,7 @@ fn moe_mixture_is_converted_back_to_raw_quantities() {
 ///   (0.3 and 0.4 lie in [0.23, 0.46)). t = 1: done at 0.33, next done at 0.56: frame 4 (frame 5
 ///   would be next; truncated, not clamped). t = 2: done at 0.43, no frame after: none. t = 3:
 ///   done at 0.53, after the sequence: none.
+///
 /// Losses of the output on the labels of frame j (by hand, the same for every t): branch 0
 /// L₀ = 1.0 everywhere; branch 1 L₁ = (0.5, 0.5, 0.5, 1.4, 0.4). Targets:
 /// * t = 0: branch 0 L₀(1) = 1.0, branch 1 (L₁(3) + L₁(4))/2 = 0.9 → 1 (scored on frame 3 alone,
@@ -882,6 +922,7 @@ fn moe_mixture_is_converted_back_to_raw_quantities() {
 /// * t = 1: 1.0 vs L₁(4) = 0.4 → 1;
 /// * t = 2, 3: 1.0 vs none (+∞) → 0;
 /// * t = 4: none vs none → the tie's lowest index, 0.
+///
 /// No latency weight multiplies these (softmax(ℓ) would be ≈ 0.453 / 0.547 here).
 #[test]
 fn streaming_aware_target_by_hand() {
@@ -925,7 +966,9 @@ fn streaming_aware_target_by_hand() {
 fn router_step_with_the_streaming_aware_target() {
     let (_serial, _dir, mut cfg, mut t, frames) = prepared("e2-streaming", "");
     cfg.e2.target = dyronet_train::dyronet::E2Target::StreamingAware;
-    let data = TrainData::new(&frames, &t.bank).expect("data").with_fps(30.0);
+    let data = TrainData::new(&frames, &t.bank)
+        .expect("data")
+        .with_fps(30.0);
     let n = frames.len();
     let items = [(0, false), (5, false), (n - 1, false)];
     let (loss, targets, choices) =
