@@ -446,7 +446,7 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
 
 /// `img` with the boxes of `dets` (input pixels, divided by `r`) drawn, each labelled with its
 /// class name and score.
-fn annotate(
+pub(crate) fn annotate(
     img: &dyronet_data::preprocess::BgrImage,
     dets: &[dyronet_detectors::postprocess::Det],
     r: f64,

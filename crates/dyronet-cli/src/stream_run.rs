@@ -109,6 +109,12 @@ pub struct RunArgs {
     /// `dyronet train dyronet` writes it with `[moe] gate = "separate"`, else the bank's router).
     #[arg(long, value_name = "GATE.safetensors")]
     pub moe_gate: Option<PathBuf>,
+    /// Also write the stream as the streaming evaluation sees it, one video of every sequence at
+    /// --fps: on each frame the latest output finished by then (boxes, class names, scores) and a
+    /// caption with the frame it was computed on, its age in frames, the branch and the runtime
+    /// (needs the `ffmpeg` program).
+    #[arg(long, value_name = "OUT.mp4")]
+    pub save_video: Option<PathBuf>,
     /// Simulated clock: also write the per-frame trace.
     #[arg(long, value_name = "TRACE.json")]
     pub trace: Option<PathBuf>,
@@ -317,6 +323,8 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
         names.join(", "),
         a.clock
     );
+    // The simulated run's per-frame trace (which branch computed each output), for --save-video.
+    let mut traces: Vec<dyronet_stream::SequenceTrace> = Vec::new();
     let results = if a.clock == "realtime" {
         let opts = match a.scheduler {
             Schedule::SingleGpu {
@@ -385,8 +393,21 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
         if let Some(t) = &a.trace {
             write_json(t, &serde_json::to_value(&sim)?)?;
         }
+        traces = sim.traces.clone();
         sim.results
     };
+    if let Some(v) = &a.save_video {
+        let n = save_stream_video(
+            v,
+            &gt,
+            &loader.borrow().frames,
+            &results,
+            &traces,
+            &names,
+            fps,
+        )?;
+        eprintln!("wrote {} ({n} frames)", v.display());
+    }
     write_json(&a.out, &serde_json::to_value(&results)?)?;
     if let Some(dir) = &a.out_sap {
         write_sap_dir(dir, &results, &gt)?;
@@ -410,6 +431,111 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
         print_assoc(&ev);
     }
     Ok(())
+}
+
+/// `--save-video`: every frame of every sequence with the output the streaming evaluation pairs it
+/// with (the latest one finished by the frame's time; none before the first), drawn. Returns the
+/// frames written.
+fn save_stream_video(
+    path: &Path,
+    gt: &CocoGt,
+    frames: &SplitFrames,
+    results: &StreamResults,
+    traces: &[dyronet_stream::SequenceTrace],
+    names: &[String],
+    fps: f64,
+) -> anyhow::Result<usize> {
+    use dyronet_detectors::postprocess::Det;
+    use dyronet_runtime::video::{Encoding, PixelOrder, VideoWriter};
+    let seqs = gt.sequences.clone().unwrap_or_default();
+    let mut cat_ids: Vec<i64> = gt.categories.iter().map(|c| c.id).collect();
+    cat_ids.sort_unstable();
+    let class_names: Vec<String> = cat_ids
+        .iter()
+        .map(|id| {
+            gt.categories
+                .iter()
+                .find(|c| c.id == *id)
+                .map_or_else(|| id.to_string(), |c| c.name.clone())
+        })
+        .collect();
+    let mut writer: Option<VideoWriter> = None;
+    for (sid, seq) in seqs.iter().enumerate() {
+        let out = results.get(seq);
+        let branch_of = |k: usize| -> Option<&str> {
+            let st = traces
+                .get(sid)?
+                .steps
+                .iter()
+                .find(|s| s.frame == k && s.outcome == dyronet_stream::Outcome::Emitted)?;
+            names.get(st.branch).map(String::as_str)
+        };
+        for (ii, (_, file)) in frames.seqs.get(sid).into_iter().flatten().enumerate() {
+            let img = dyronet_data::preprocess::decode_file(file)?;
+            let t = ii as f64 / fps;
+            // The streaming pairing (SPEC §6.2): the latest output with timestamp <= t.
+            let shown =
+                out.and_then(|o| o.timestamps.iter().rposition(|&ts| ts <= t).map(|j| (o, j)));
+            let (dets, caption) = match shown {
+                Some((o, j)) => {
+                    let r = &o.results[j];
+                    let dets: Vec<Det> = r
+                        .bboxes_ltrb
+                        .iter()
+                        .zip(&r.scores)
+                        .zip(&r.labels)
+                        .map(|((b, &score), label)| Det {
+                            bbox: dyronet_geom::Xyxy {
+                                x1: b[0],
+                                y1: b[1],
+                                x2: b[2],
+                                y2: b[3],
+                            },
+                            obj: score as f32,
+                            class_conf: 1.0,
+                            class: cat_ids.iter().position(|c| c == label).unwrap_or(0),
+                        })
+                        .collect();
+                    let k = o.input_fidx[j] as usize;
+                    let runtime = o
+                        .runtime
+                        .as_ref()
+                        .and_then(|rt| rt.get(j))
+                        .map_or(String::new(), |r| format!(" {:.0} MS", r * 1e3));
+                    let branch = branch_of(k).map_or(String::new(), |b| format!(" {b}"));
+                    (
+                        dets,
+                        format!("F{ii} SHOWS F{k} (-{}){branch}{runtime}", ii - k.min(ii)),
+                    )
+                }
+                None => (Vec::new(), format!("F{ii} NO OUTPUT YET")),
+            };
+            let mut cv = crate::detect::annotate(&img, &dets, 1.0, 0.3, &class_names);
+            dyronet_data::synth::font::draw_text(
+                &mut cv,
+                2,
+                img.height.saturating_sub(10),
+                &format!("{seq} {caption}"),
+                1,
+                [255, 255, 0],
+            );
+            if writer.is_none() {
+                writer = Some(VideoWriter::create(
+                    path,
+                    cv.w,
+                    cv.h,
+                    fps,
+                    PixelOrder::Rgb,
+                    &Encoding::default(),
+                )?);
+            }
+            if let Some(w) = &mut writer {
+                w.write_frame(&cv.rgb)?;
+            }
+        }
+    }
+    let w = writer.context("--save-video: the split has no frames")?;
+    Ok(w.finish()?)
 }
 
 fn report_sim(sim: &Simulation, names: &[String]) {

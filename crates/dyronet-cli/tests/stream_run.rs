@@ -742,3 +742,37 @@ fn random_seed_picks_the_same_branch_per_frame_in_every_command() {
         assert!(n > 8, "{}: {n} candidate frames", t.display());
     }
 }
+
+/// `stream run --save-video`: every frame of every sequence, with the output the streaming
+/// evaluation pairs it with, in one video at the stream's rate.
+#[test]
+fn save_video_writes_every_frame_of_the_stream() {
+    use dyronet_runtime::video;
+    if let Err(e) = video::ffmpeg().and_then(|_| video::ffprobe()) {
+        panic!("this test needs ffmpeg (bash scripts/setup-libtorch.sh --ffmpeg): {e}");
+    }
+    let (dir, root, bank) = setup("save-video", 2, 10);
+    let v = dir.join("stream.mp4");
+    ok(&[
+        "stream",
+        "run",
+        "--bank",
+        s(&bank),
+        "--root",
+        s(&root),
+        "--strategy",
+        "fixed:0",
+        "--runtime",
+        "0.05",
+        "--size",
+        "64x96",
+        "--out",
+        s(&dir.join("r.json")),
+        "--save-video",
+        s(&v),
+    ]);
+    let info = video::probe(&v).expect("probe");
+    assert_eq!(info.frames, 20, "{info:?}");
+    assert_eq!((info.width, info.height), (96, 64), "{info:?}");
+    assert!((info.fps - 30.0).abs() < 1e-6, "{info:?}");
+}
