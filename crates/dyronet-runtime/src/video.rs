@@ -161,6 +161,22 @@ fn stderr_suffix(err: &[u8]) -> String {
     }
 }
 
+/// Wait for ffmpeg to exit and take what it wrote to stderr (collected by [`drain`]).
+fn reap(
+    child: &mut Child,
+    stderr: &mut Option<std::thread::JoinHandle<Vec<u8>>>,
+    path: &Path,
+) -> Result<(std::process::ExitStatus, Vec<u8>), RuntimeError> {
+    let status = child.wait().map_err(|e| {
+        RuntimeError::Frames(format!("{}: waiting for ffmpeg: {e}", path.display()))
+    })?;
+    let err = stderr
+        .take()
+        .and_then(|t| t.join().ok())
+        .unwrap_or_default();
+    Ok((status, err))
+}
+
 /// Collect a child's stderr on a thread (so a full pipe never blocks it).
 fn drain(child: &mut Child) -> std::thread::JoinHandle<Vec<u8>> {
     let mut err = child.stderr.take();
@@ -248,14 +264,7 @@ impl VideoReader {
                 .map_err(|e| RuntimeError::Frames(format!("{}: {e}", self.path.display())));
         }
         self.done = true;
-        let status = self.child.wait().map_err(|e| {
-            RuntimeError::Frames(format!("{}: waiting for ffmpeg: {e}", self.path.display()))
-        })?;
-        let err = self
-            .stderr
-            .take()
-            .and_then(|t| t.join().ok())
-            .unwrap_or_default();
+        let (status, err) = reap(&mut self.child, &mut self.stderr, &self.path)?;
         if !status.success() || got != 0 {
             return Err(RuntimeError::Frames(format!(
                 "{}: ffmpeg stopped after {} frames ({}{}){}",
@@ -444,11 +453,8 @@ impl VideoWriter {
         if let Err(e) = res {
             // ffmpeg exited: its stderr says why.
             self.stdin = None;
-            let _ = self.child.wait();
-            let err = self
-                .stderr
-                .take()
-                .and_then(|t| t.join().ok())
+            let err = reap(&mut self.child, &mut self.stderr, &self.path)
+                .map(|r| r.1)
                 .unwrap_or_default();
             return Err(RuntimeError::Frames(format!(
                 "{}: writing frame {}: {e}{}",
@@ -489,14 +495,7 @@ impl VideoWriter {
     /// Close the pipe and wait for ffmpeg; returns the number of frames written.
     pub fn finish(mut self) -> Result<usize, RuntimeError> {
         self.stdin = None;
-        let status = self.child.wait().map_err(|e| {
-            RuntimeError::Frames(format!("{}: waiting for ffmpeg: {e}", self.path.display()))
-        })?;
-        let err = self
-            .stderr
-            .take()
-            .and_then(|t| t.join().ok())
-            .unwrap_or_default();
+        let (status, err) = reap(&mut self.child, &mut self.stderr, &self.path)?;
         if !status.success() {
             return Err(RuntimeError::Frames(format!(
                 "{}: ffmpeg exited with {status} after {} frames{}",
