@@ -17,9 +17,8 @@ use dyronet_router::rules::route_frame;
 use dyronet_router::Bank;
 use tch::{Device, Tensor};
 
-fn median(mut v: Vec<f64>) -> f64 {
-    v.sort_by(f64::total_cmp);
-    v[v.len() / 2]
+fn median(v: Vec<f64>) -> f64 {
+    dyronet_stream::Timing::of(v).median_s
 }
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
