@@ -1,11 +1,12 @@
-//! `dyronet bench latency`: per-branch latency profiles of a bank on this machine.
+//! `dyronet bench latency`: per-branch latency profiles of a bank on this machine;
+//! `dyronet bench derive`: the simulated clock's named profiles derived from one.
 
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
 use dyronet_router::Bank;
 use dyronet_runtime::profiler::{profile_calls, ProfileOptions, ProfiledBranch};
-use dyronet_stream::LatencyProfile;
+use dyronet_stream::{LatencyProfile, Preset};
 use tch::Device;
 
 const EXAMPLES: &str = "Examples:
@@ -31,6 +32,56 @@ pub enum BenchCommand {
     /// NAME=PROFILE.json` read it; unknown or missing fields are errors.
     #[command(after_long_help = EXAMPLES)]
     Latency(LatencyArgs),
+    /// Derive a profile of the simulated clock from a measured one: the branches' per-frame costs
+    /// (forward median + decode median) moved to a named range, every sample of a branch
+    /// multiplied by one factor (the measured spread kept), the router and the mean-difference
+    /// rule by the fastest branch's factor. The result names itself ("derived": preset, source,
+    /// factors) and every report that uses it says so.
+    ///
+    /// Presets: paper-gpu = 21.3 .. 29.3 ms (the paper's RTX 3090 range: every branch inside one
+    /// 33.3 ms frame); edge = 25 .. 50 ms (the fastest branch fits one frame, the slowest does
+    /// not). --fastest-ms / --slowest-ms give any other range (named "custom").
+    #[command(after_long_help = DERIVE_EXAMPLES)]
+    Derive(DeriveArgs),
+}
+
+const DERIVE_EXAMPLES: &str = "Examples:
+  dyronet bench latency --bank bank.toml --size 320x512 --out measured.json
+  dyronet bench derive --profile measured.json --preset edge --out edge.json
+  dyronet bench derive --profile measured.json --fastest-ms 15 --slowest-ms 40 --out custom.json
+  dyronet stream run --bank bank.toml --root ROOT --profile edge.json --strategy router --out r.json";
+
+#[derive(Debug, Args)]
+pub struct DeriveArgs {
+    /// The measured profile (`dyronet bench latency`).
+    #[arg(long, value_name = "PROFILE.json")]
+    pub profile: PathBuf,
+    /// paper-gpu or edge (or measured: a copy).
+    #[arg(long, value_name = "NAME", required_unless_present_all = ["fastest_ms", "slowest_ms"])]
+    pub preset: Option<String>,
+    /// The fastest branch's per-frame cost, ms (with --slowest-ms, instead of --preset).
+    #[arg(long, value_name = "MS", requires = "slowest_ms", conflicts_with = "preset")]
+    pub fastest_ms: Option<f64>,
+    /// The slowest branch's per-frame cost, ms.
+    #[arg(long, value_name = "MS", requires = "fastest_ms")]
+    pub slowest_ms: Option<f64>,
+    /// The profile to write.
+    #[arg(long, value_name = "OUT.json")]
+    pub out: PathBuf,
+}
+
+/// A `--latency-profile`-style argument: a preset name applied to `measured`, or a profile file.
+pub fn preset_or_file(arg: &str, measured: &LatencyProfile) -> anyhow::Result<LatencyProfile> {
+    if let Some(p) = Preset::parse(arg) {
+        return Ok(measured.preset(p)?);
+    }
+    let path = std::path::Path::new(arg);
+    anyhow::ensure!(
+        path.is_file(),
+        "latency profile \"{arg}\": neither a preset ({}) nor a file",
+        Preset::ALL.map(Preset::name).join(", ")
+    );
+    Ok(LatencyProfile::read(path)?)
 }
 
 #[derive(Debug, Args)]
@@ -89,6 +140,35 @@ pub fn run(c: &BenchCommand) -> anyhow::Result<()> {
                 names.join(", "),
                 a.out.display()
             );
+            Ok(())
+        }
+        BenchCommand::Derive(a) => {
+            let m = LatencyProfile::read(&a.profile)?;
+            let p = match (&a.preset, a.fastest_ms, a.slowest_ms) {
+                (Some(name), _, _) => {
+                    let pr = Preset::parse(name).ok_or_else(|| {
+                        anyhow::anyhow!(
+                            "--preset {name}: expected one of {}",
+                            Preset::ALL.map(Preset::name).join(", ")
+                        )
+                    })?;
+                    m.preset(pr)?
+                }
+                (None, Some(f), Some(s)) => m.derive("custom", f / 1e3, s / 1e3)?,
+                _ => anyhow::bail!("give --preset NAME, or --fastest-ms and --slowest-ms"),
+            };
+            std::fs::write(&a.out, p.to_json())
+                .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))?;
+            for (n, b) in &p.branches {
+                eprintln!(
+                    "{}: {n:<24} per frame {:.1} ms (forward {:.1} + decode {:.1})",
+                    p.label(),
+                    (b.forward.median_s + b.postprocess.median_s) * 1e3,
+                    b.forward.median_s * 1e3,
+                    b.postprocess.median_s * 1e3
+                );
+            }
+            eprintln!("wrote {}", a.out.display());
             Ok(())
         }
     }

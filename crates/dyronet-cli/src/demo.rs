@@ -39,6 +39,25 @@ pub struct DemoArgs {
     /// Only the embedded-example evaluation (no world, no networks).
     #[arg(long)]
     pub no_stream: bool,
+    /// Seed of the generated world (a world the bank never saw: the bundled bank was trained
+    /// and tuned on other seeds, see examples/bank/README.md).
+    #[arg(long, value_name = "N", default_value_t = 2026)]
+    pub world_seed: u64,
+    /// Sequences of the generated world (default 6, 2 with --quick).
+    #[arg(long, value_name = "N")]
+    pub sequences: Option<usize>,
+    /// Frames per sequence at 30 fps (default 120, 24 with --quick).
+    #[arg(long, value_name = "N")]
+    pub frames: Option<usize>,
+    /// The simulated clock's latency profile: measured (the profile measured here), paper-gpu
+    /// (branches at 21.3 .. 29.3 ms, inside one frame), edge (25 .. 50 ms: the fastest fits a
+    /// frame, the slowest does not) — both derived from the measurement, see `dyronet bench
+    /// derive` — or a PROFILE.json. Default: the profile the bank's router was trained for
+    /// ([router] latency_profile in the bank file), else measured. A router is only meaningful
+    /// for the latency table it was trained with: another profile is reported as a
+    /// cross-profile evaluation.
+    #[arg(long, value_name = "NAME|PROFILE.json")]
+    pub latency_profile: Option<String>,
 }
 
 pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
@@ -110,6 +129,10 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
             bank: a.bank.clone(),
             quick: a.quick,
             runs: a.runs.unwrap_or(if a.quick { 3 } else { 20 }),
+            world_seed: a.world_seed,
+            sequences: a.sequences.unwrap_or(if a.quick { 2 } else { 6 }),
+            frames: a.frames.unwrap_or(if a.quick { 24 } else { 120 }),
+            latency_profile: a.latency_profile.clone(),
         })?;
     }
     Ok(())

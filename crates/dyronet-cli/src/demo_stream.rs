@@ -39,6 +39,11 @@ pub struct StreamDemo {
     pub bank: Option<PathBuf>,
     pub quick: bool,
     pub runs: usize,
+    pub world_seed: u64,
+    pub sequences: usize,
+    pub frames: usize,
+    /// A preset name or a profile file; `None`: the bank router's, else measured.
+    pub latency_profile: Option<String>,
 }
 
 fn bank_path(b: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
@@ -66,17 +71,18 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     std::fs::create_dir_all(&d.out)
         .with_context(|| format!("cannot create {}", d.out.display()))?;
     // 1. The world.
-    let (seqs, frames, h, w) = if d.quick {
-        (2, 24, 160, 256)
-    } else {
-        (4, 120, 320, 512)
-    };
+    let (seqs, frames) = (d.sequences, d.frames);
+    anyhow::ensure!(
+        seqs >= 1 && frames >= 2,
+        "the demo world needs at least 1 sequence of 2 frames (got --sequences {seqs} --frames {frames})"
+    );
+    let (h, w) = if d.quick { (160, 256) } else { (320, 512) };
     let cfg = SynthConfig {
         sequences: seqs,
         frames,
         width: w,
         height: h,
-        seed: 2026,
+        seed: d.world_seed,
         split_ratio: 0.0,
         jpeg_quality: 88,
     };
@@ -141,9 +147,34 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         warmup: 2,
         ..ProfileOptions::default()
     };
-    let prof = crate::bench::measure(&bl, &bank, &popts, "bench")?;
-    std::fs::write(d.out.join("profile.json"), prof.to_json())
-        .with_context(|| format!("cannot write {}", d.out.join("profile.json").display()))?;
+    let measured = crate::bench::measure(&bl, &bank, &popts, "bench")?;
+    // The simulated clock's profile: asked for, else the one the router was trained for.
+    let chosen = d
+        .latency_profile
+        .clone()
+        .or_else(|| bank.router_profile.clone())
+        .unwrap_or_else(|| "measured".to_string());
+    let prof = crate::bench::preset_or_file(&chosen, &measured)
+        .with_context(|| format!("--latency-profile {chosen}"))?;
+    let prof_name = prof
+        .derived
+        .as_ref()
+        .map_or("measured".to_string(), |x| x.name.clone());
+    let cross = match &bank.router_profile {
+        Some(r) if bank.router.is_some() && *r != prof_name => Some(format!(
+            "cross-profile evaluation: the router was trained for the {r} profile, the clock runs {prof_name}"
+        )),
+        _ => None,
+    };
+    for (f, p) in [("profile.json", &prof), ("measured_profile.json", &measured)] {
+        std::fs::write(d.out.join(f), p.to_json())
+            .with_context(|| format!("cannot write {}", d.out.join(f).display()))?;
+    }
+    stages.println(format!(
+        "demo: latency profile {}{}",
+        prof.label(),
+        cross.as_deref().map(|c| format!(" ({c})")).unwrap_or_default()
+    ));
     stages.inc(1);
     // 4. Every strategy under simulated streaming.
     let frames_t = SplitFrames::of(&gt, &ann, &root)?;
@@ -273,8 +304,11 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     }
     // 5. Table, JSON, plots, frames.
     let header = format!(
-        "Streaming comparison on a synthetic world ({} val sequences x {frames} frames at {h}x{w}, 30 fps),\nsimulated clock with latencies measured here (1 libtorch thread), scheduler latest, eta 0, history processed (SPEC §6.3 (1).5).\nBank {}: branches {} at {}x{}; moe runs every branch (share column \"moe\").\n\n",
+        "Streaming comparison on a synthetic world ({} val sequences x {frames} frames at {h}x{w}, 30 fps, world seed {}),\nsimulated clock, latency profile {}{}, scheduler latest, eta 0, history processed (SPEC §6.3 (1).5).\nBank {}: branches {} at {}x{}; moe runs every branch (share column \"moe\").\n\n",
         cfg.sequences - cfg.train_count(),
+        cfg.seed,
+        prof.label(),
+        cross.as_deref().map(|c| format!("; {c}")).unwrap_or_default(),
         bp.display(),
         names.join(", "),
         size.0,
@@ -390,6 +424,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         "branches": names,
         "scheduler": "latest",
         "clock": "simulated",
+        "latency_profile": {"name": prof_name, "label": prof.label(), "router_trained_for": bank.router_profile, "cross_profile": cross.is_some()},
         "strategies": rows,
         "offline_proxy": serde_json::to_value(&offline)?,
         "profile": "profile.json",

@@ -91,6 +91,10 @@ pub struct RouterSection {
     pub feed: FrameFeed,
     #[serde(default)]
     pub batch_rule: BatchRule,
+    /// The latency table the router was trained with (E²'s softmax(latency)), by name: a
+    /// profile preset (`measured`, `paper-gpu`, `edge`) or `custom`. A router is only meaningful
+    /// for that table; reports name a run under another profile a cross-profile evaluation.
+    pub latency_profile: Option<String>,
 }
 
 /// One `[[branch]]`.
@@ -279,6 +283,8 @@ pub struct Bank {
     pub feed: FrameFeed,
     pub batch_rule: BatchRule,
     pub stale_buffer: StaleBuffer,
+    /// `[router] latency_profile`: the latency table the router was trained for.
+    pub router_profile: Option<String>,
 }
 
 impl Bank {
@@ -435,6 +441,7 @@ impl Bank {
             feed: cfg.router.feed,
             batch_rule: cfg.router.batch_rule,
             stale_buffer: cfg.stale_buffer,
+            router_profile: cfg.router.latency_profile.clone(),
         })
     }
 
@@ -466,6 +473,7 @@ impl Bank {
             feed: FrameFeed::default(),
             batch_rule: BatchRule::default(),
             stale_buffer: StaleBuffer::default(),
+            router_profile: None,
         }
     }
 

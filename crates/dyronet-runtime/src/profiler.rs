@@ -193,5 +193,6 @@ pub fn profile(
         branches: out,
         router,
         mean_diff,
+        derived: None,
     })
 }

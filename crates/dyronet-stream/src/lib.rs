@@ -33,7 +33,9 @@ pub use policy::{
     FixedPolicy, FnPolicy, FrameContext, FrameFeatures, NoFeatures, Policy, RandomPolicy,
     TablePolicy,
 };
-pub use profile::{BranchLatency, Decision, ForwardMode, LatencyProfile, Timing};
+pub use profile::{
+    BranchLatency, Decision, Derivation, ForwardMode, LatencyProfile, Preset, Timing,
+};
 pub use runtime::{RuntimeModel, RuntimeSampler, RuntimeSource};
 pub use schedule::Schedule;
 pub use sim::{

@@ -141,6 +141,68 @@ pub struct LatencyProfile {
     pub router: Timing,
     /// The mean-difference rule (mean of ΔI_t over the frame).
     pub mean_diff: Timing,
+    /// Set when the profile is not a measurement but derived from one ([`Self::derive`]): a
+    /// profile of the simulated clock within the simulated regime, named in every report.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub derived: Option<Derivation>,
+}
+
+/// How a derived profile was made from a measured one.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Derivation {
+    /// The preset's name (`paper-gpu`, `edge`) or `custom`.
+    pub name: String,
+    /// The measured profile's device and threads (`cpu, 1 thread`).
+    pub from: String,
+    /// The per-frame cost (forward median + decode median) of the fastest and the slowest branch
+    /// after the rescaling, seconds.
+    pub fastest_s: f64,
+    pub slowest_s: f64,
+    /// Each branch's factor on its measured samples (forward, support, decode).
+    pub factors: BTreeMap<String, f64>,
+}
+
+/// The named latency profiles of the simulated clock besides the one measured on this machine
+/// (issue 17): where the branches stand relative to the 33.3 ms frame interval of a 30 fps
+/// camera decides whether speed routing can pay at all.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Preset {
+    /// The measurement as it is.
+    Measured,
+    /// The paper's RTX 3090 range (WACV 2025 Table 2: 21.3 ms to 29.3 ms per frame): every
+    /// branch inside one frame, so every branch's output of frame t is paired with frame t+1.
+    PaperGpu,
+    /// An embedded accelerator: the fastest branch fits one frame (25 ms, 0.75 frame), the
+    /// slowest does not (50 ms, 1.5 frames), so the accurate branch's outputs are a frame
+    /// staler: the trade-off a speed router exists for.
+    Edge,
+}
+
+impl Preset {
+    pub const ALL: [Preset; 3] = [Self::Measured, Self::PaperGpu, Self::Edge];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Measured => "measured",
+            Self::PaperGpu => "paper-gpu",
+            Self::Edge => "edge",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|p| p.name() == s)
+    }
+
+    /// Per-frame cost (forward + decode) of the fastest and the slowest branch, seconds; `None`
+    /// for the measurement.
+    pub fn range_s(self) -> Option<(f64, f64)> {
+        match self {
+            Self::Measured => None,
+            Self::PaperGpu => Some((0.0213, 0.0293)),
+            Self::Edge => Some((0.025, 0.050)),
+        }
+    }
 }
 
 /// Which decision rule runs before the branch.
@@ -187,6 +249,103 @@ impl LatencyProfile {
         let text = std::fs::read_to_string(path)
             .map_err(|e| StreamError::invalid(format!("{}: {e}", path.display())))?;
         Self::from_json(&text, &path.display().to_string())
+    }
+
+    /// The profile's name in reports: the derivation's, else `measured (DEVICE)`.
+    pub fn label(&self) -> String {
+        match &self.derived {
+            Some(d) => format!("{} (derived from {})", d.name, d.from),
+            None => format!(
+                "measured ({}, {} thread{})",
+                self.device,
+                self.threads,
+                if self.threads == 1 { "" } else { "s" }
+            ),
+        }
+    }
+
+    /// The per-frame cost of branch `name` the rescaling works on: forward median + decode median.
+    fn frame_cost_s(b: &BranchLatency) -> f64 {
+        b.forward.median_s + b.postprocess.median_s
+    }
+
+    /// A profile of the simulated clock derived from this measurement: branch k's per-frame cost
+    /// c_k (forward median + decode median) is mapped to `fastest_s` for the cheapest branch,
+    /// `slowest_s` for the dearest and linearly in c between them for the others; every sample of
+    /// the branch (forward, support pass, decode) is multiplied by the one factor target_k / c_k,
+    /// so the spread of the measurement is kept. The decision rules (router, mean-difference) run
+    /// on the same device as the branches: they are scaled by the fastest branch's factor. A
+    /// single-branch profile goes to `fastest_s`.
+    pub fn derive(&self, name: &str, fastest_s: f64, slowest_s: f64) -> Result<Self, StreamError> {
+        if !(fastest_s.is_finite()
+            && fastest_s > 0.0
+            && slowest_s.is_finite()
+            && slowest_s >= fastest_s)
+        {
+            return Err(StreamError::invalid(format!(
+                "derived profile \"{name}\": need 0 < fastest ({fastest_s} s) <= slowest ({slowest_s} s)"
+            )));
+        }
+        if self.derived.is_some() {
+            return Err(StreamError::invalid(format!(
+                "derived profile \"{name}\": the source is itself derived ({}); derive from a measurement",
+                self.label()
+            )));
+        }
+        self.validate("the measured profile")?;
+        let costs: Vec<(String, f64)> = self
+            .branches
+            .iter()
+            .map(|(n, b)| (n.clone(), Self::frame_cost_s(b)))
+            .collect();
+        let lo = costs.iter().map(|c| c.1).fold(f64::INFINITY, f64::min);
+        let hi = costs.iter().map(|c| c.1).fold(0.0, f64::max);
+        let target = |c: f64| {
+            if hi > lo {
+                fastest_s + (slowest_s - fastest_s) * (c - lo) / (hi - lo)
+            } else {
+                fastest_s
+            }
+        };
+        let scale = |t: &Timing, f: f64| Timing::of(t.samples_s.iter().map(|v| v * f).collect());
+        let mut out = self.clone();
+        let mut factors = BTreeMap::new();
+        let mut fastest_factor = 1.0;
+        for (n, c) in &costs {
+            let f = target(*c) / c;
+            if *c == lo {
+                fastest_factor = f;
+            }
+            let b = out.branches.get_mut(n).expect("the branch exists");
+            b.forward = scale(&b.forward, f);
+            b.postprocess = scale(&b.postprocess, f);
+            b.support = b.support.as_ref().map(|s| scale(s, f));
+            factors.insert(n.clone(), f);
+        }
+        out.router = scale(&self.router, fastest_factor);
+        out.mean_diff = scale(&self.mean_diff, fastest_factor);
+        out.derived = Some(Derivation {
+            name: name.to_string(),
+            from: format!(
+                "{}, {} thread{}",
+                self.device,
+                self.threads,
+                if self.threads == 1 { "" } else { "s" }
+            ),
+            fastest_s,
+            slowest_s,
+            factors,
+        });
+        out.validate(name)?;
+        Ok(out)
+    }
+
+    /// [`Self::derive`] for a preset (`Measured`: the profile unchanged).
+    pub fn preset(&self, p: Preset) -> Result<Self, StreamError> {
+        match p.range_s() {
+            None => Ok(self.clone()),
+            Some((a, b)) => self.derive(p.name(), a, b),
+        }
     }
 
     /// Write the profile as pretty JSON.
@@ -325,7 +484,59 @@ mod tests {
             branches: BTreeMap::from([("a".into(), b(&[0.02, 0.04])), ("b".into(), b(&[0.1]))]),
             router: timing(&[0.001]),
             mean_diff: timing(&[0.0005]),
+            derived: None,
         }
+    }
+
+    #[test]
+    fn derived_profiles_put_the_branches_where_the_preset_says() {
+        // Per-frame costs: a = 0.03 + 0.002 = 0.032, b = 0.1 + 0.002 = 0.102 (medians).
+        let p = profile();
+        let e = p.preset(Preset::Edge).expect("edge");
+        let cost = |q: &LatencyProfile, n: &str| {
+            let b = &q.branches[n];
+            b.forward.median_s + b.postprocess.median_s
+        };
+        assert!((cost(&e, "a") - 0.025).abs() < 1e-12, "{}", cost(&e, "a"));
+        assert!((cost(&e, "b") - 0.050).abs() < 1e-12, "{}", cost(&e, "b"));
+        // One factor per branch: a's two forward samples keep their ratio (1:2), its support
+        // pass is scaled too; the router by the fastest branch's factor 0.025 / 0.032.
+        let fa = 0.025 / 0.032;
+        assert!((e.branches["a"].forward.samples_s[0] - 0.02 * fa).abs() < 1e-15);
+        assert!((e.branches["a"].forward.samples_s[1] - 0.04 * fa).abs() < 1e-15);
+        assert!(
+            (e.branches["b"].support.as_ref().expect("s").samples_s[0] - 0.01 * 0.05 / 0.102).abs()
+                < 1e-15
+        );
+        assert!((e.router.median_s - 0.001 * fa).abs() < 1e-15);
+        let d = e.derived.as_ref().expect("derived");
+        assert_eq!(
+            (d.name.as_str(), d.fastest_s, d.slowest_s),
+            ("edge", 0.025, 0.05)
+        );
+        assert!(
+            e.label().starts_with("edge (derived from cpu, 1 thread)"),
+            "{}",
+            e.label()
+        );
+        // Round trip with the new field; a measured profile has none and keeps its label.
+        assert_eq!(
+            LatencyProfile::from_json(&e.to_json(), "e").expect("parse"),
+            e
+        );
+        assert!(!p.to_json().contains("derived"));
+        assert_eq!(p.preset(Preset::Measured).expect("m"), p);
+        let g = p.preset(Preset::PaperGpu).expect("gpu");
+        assert!((cost(&g, "a") - 0.0213).abs() < 1e-12 && (cost(&g, "b") - 0.0293).abs() < 1e-12);
+        // Deriving from a derived profile or with an empty range is refused.
+        assert!(e
+            .derive("x", 0.01, 0.02)
+            .expect_err("twice")
+            .to_string()
+            .contains("derive from a measurement"));
+        assert!(p.derive("x", 0.02, 0.01).is_err());
+        assert_eq!(Preset::parse("paper-gpu"), Some(Preset::PaperGpu));
+        assert_eq!(Preset::parse("gpu"), None);
     }
 
     #[test]

@@ -346,6 +346,7 @@ mod tests {
             .into(),
             router: t(&[0.001]),
             mean_diff: t(&[0.001]),
+            derived: None,
         };
         let pj = j(&p.to_json());
         assert_eq!(

@@ -1637,7 +1637,31 @@ fn latency_table(
 
 /// Write `bank.toml`, `router.safetensors`, `branch<i>.safetensors` (LoRA merged, plain keys) and,
 /// with `gate = MoeGate::Separate`, `moe_gate.safetensors`.
-pub fn export(t: &Trainee, run_dir: &Path, gate: MoeGate) -> Result<(), RouterError> {
+/// The name of the E² latency table a recipe trains with, written into the exported bank as
+/// `[router] latency_profile`: `custom` when `[latency_s]` gives any branch, the preset of a
+/// derived `latency_profile` file (or `measured` for a measured one), `measured` when the
+/// trainer times the branches itself.
+pub fn latency_table_name(cfg: &DyronetConfig) -> String {
+    if !cfg.latency_s.is_empty() {
+        return "custom".to_string();
+    }
+    if let Some(p) = &cfg.train.latency_profile {
+        return match dyronet_stream::LatencyProfile::read(p) {
+            Ok(pr) => pr.derived.map_or("measured".to_string(), |d| d.name),
+            Err(_) => "custom".to_string(),
+        };
+    }
+    "measured".to_string()
+}
+
+/// Write the bank of the run directory: branches (LoRA merged), router, gate and bank.toml;
+/// `profile` names the router's latency table.
+pub fn export(
+    t: &Trainee,
+    run_dir: &Path,
+    gate: MoeGate,
+    profile: &str,
+) -> Result<(), RouterError> {
     let meta = BTreeMap::new();
     let write = |name: &str, vars: Vec<(String, Tensor)>| -> Result<(), RouterError> {
         let mut vars = vars;
@@ -1673,12 +1697,14 @@ pub fn export(t: &Trainee, run_dir: &Path, gate: MoeGate) -> Result<(), RouterEr
     let mut toml = format!(
         "# Written by `dyronet train dyronet`: the trained bank (LoRA merged into the weights).\n\
          # dyronet eval dyronet --bank {}/bank.toml --root ROOT --all\n\n[router]\n\
-         weights = \"router.safetensors\"\ninput = \"{}\"\nantialias = {}\nfeed = \"{}\"\nbatch_rule = \"{}\"\n",
+         weights = \"router.safetensors\"\ninput = \"{}\"\nantialias = {}\nfeed = \"{}\"\nbatch_rule = \"{}\"\n\
+         latency_profile = \"{}\"  # the E² latency table the router was trained with\n",
         run_dir.display(),
         rc.input.name(),
         rc.antialias,
         t.bank.feed.name(),
-        t.bank.batch_rule.name()
+        t.bank.batch_rule.name(),
+        profile
     );
     for (i, b) in t.bank.branches.iter().enumerate() {
         // With the EMA on, the export holds the averaged weights (F10): swap them in, read, and
@@ -1930,7 +1956,7 @@ pub fn train(
         .map_err(io)?;
         obs.epoch(epoch, phase, &summary);
         selection.push(summary);
-        export(&t, run_dir, cfg.moe.gate)?;
+        export(&t, run_dir, cfg.moe.gate, &latency_table_name(cfg))?;
         t.save(&state_path, epoch + 1)?;
     }
     Ok(DyronetSummary {

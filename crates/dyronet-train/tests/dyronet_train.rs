@@ -769,6 +769,7 @@ fn the_latency_table_can_come_from_the_runtimes_profile() {
         .into(),
         router: t(&[0.001]),
         mean_diff: t(&[0.0001]),
+        derived: None,
     };
     let pf = dir.join("profile.json");
     std::fs::write(&pf, profile.to_json()).expect("profile");
