@@ -60,7 +60,12 @@ pub struct DeriveArgs {
     #[arg(long, value_name = "NAME", required_unless_present_all = ["fastest_ms", "slowest_ms"])]
     pub preset: Option<String>,
     /// The fastest branch's per-frame cost, ms (with --slowest-ms, instead of --preset).
-    #[arg(long, value_name = "MS", requires = "slowest_ms", conflicts_with = "preset")]
+    #[arg(
+        long,
+        value_name = "MS",
+        requires = "slowest_ms",
+        conflicts_with = "preset"
+    )]
     pub fastest_ms: Option<f64>,
     /// The slowest branch's per-frame cost, ms.
     #[arg(long, value_name = "MS", requires = "fastest_ms")]

@@ -58,6 +58,10 @@ pub struct DemoArgs {
     /// cross-profile evaluation.
     #[arg(long, value_name = "NAME|PROFILE.json")]
     pub latency_profile: Option<String>,
+    /// Another router over the same branches, evaluated as strategy router[LABEL] (only that
+    /// bank's router is used; e.g. one trained with another E² target). Repeatable.
+    #[arg(long, value_name = "LABEL=BANK.toml")]
+    pub extra_router: Vec<String>,
 }
 
 pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
@@ -133,6 +137,7 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
             sequences: a.sequences.unwrap_or(if a.quick { 2 } else { 6 }),
             frames: a.frames.unwrap_or(if a.quick { 24 } else { 120 }),
             latency_profile: a.latency_profile.clone(),
+            extra_routers: a.extra_router.clone(),
         })?;
     }
     Ok(())

@@ -44,6 +44,9 @@ pub struct StreamDemo {
     pub frames: usize,
     /// A preset name or a profile file; `None`: the bank router's, else measured.
     pub latency_profile: Option<String>,
+    /// More routers over the same branches, `LABEL=BANK.toml`: each runs as strategy
+    /// `router[LABEL]` (only the router of that bank is used).
+    pub extra_routers: Vec<String>,
 }
 
 fn bank_path(b: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
@@ -121,6 +124,26 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     };
     let size = if d.quick { (160, 256) } else { (h, w) };
     let names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
+    let mut extra: Vec<(String, Bank)> = Vec::new();
+    for e in &d.extra_routers {
+        let (label, file) = e
+            .split_once('=')
+            .with_context(|| format!("--extra-router {e}: expected LABEL=BANK.toml"))?;
+        let b = Bank::load(Path::new(file), Device::Cpu)
+            .with_context(|| format!("--extra-router {e}"))?;
+        let theirs: Vec<&str> = b.branches.iter().map(|x| x.name.as_str()).collect();
+        anyhow::ensure!(
+            theirs == names.iter().map(String::as_str).collect::<Vec<_>>(),
+            "--extra-router {e}: its branches ({}) are not the bank's ({})",
+            theirs.join(", "),
+            names.join(", ")
+        );
+        anyhow::ensure!(
+            b.router.is_some(),
+            "--extra-router {e}: the bank has no router weights"
+        );
+        extra.push((label.to_string(), b));
+    }
     let k = names.len();
     stages.println(format!(
         "demo: bank {}: branches {} at {}x{}, router {}, MoE gate {}",
@@ -166,14 +189,20 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         )),
         _ => None,
     };
-    for (f, p) in [("profile.json", &prof), ("measured_profile.json", &measured)] {
+    for (f, p) in [
+        ("profile.json", &prof),
+        ("measured_profile.json", &measured),
+    ] {
         std::fs::write(d.out.join(f), p.to_json())
             .with_context(|| format!("cannot write {}", d.out.join(f).display()))?;
     }
     stages.println(format!(
         "demo: latency profile {}{}",
         prof.label(),
-        cross.as_deref().map(|c| format!(" ({c})")).unwrap_or_default()
+        cross
+            .as_deref()
+            .map(|c| format!(" ({c})"))
+            .unwrap_or_default()
     ));
     stages.inc(1);
     // 4. Every strategy under simulated streaming.
@@ -188,13 +217,21 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         .memoize();
     let params: Vec<i64> = bank.branches.iter().map(|b| b.num_params()).collect();
     let (_, largest) = smallest_largest(&params);
-    let mut strategies: Vec<String> = (0..k).map(|i| format!("fixed:{i}")).collect();
-    strategies.extend(["random".to_string(), "mean-diff".to_string()]);
+    // (label, strategy, the bank whose router a router strategy uses)
+    let mut strategies: Vec<(String, String, &Bank)> = (0..k)
+        .map(|i| (format!("fixed:{}", names[i]), format!("fixed:{i}"), &bank))
+        .collect();
+    for st in ["random", "mean-diff"] {
+        strategies.push((st.to_string(), st.to_string(), &bank));
+    }
     if bank.router.is_some() {
-        strategies.push("router".into());
+        strategies.push(("router".into(), "router".into(), &bank));
+    }
+    for (label, b) in &extra {
+        strategies.push((format!("router[{label}]"), "router".into(), b));
     }
     if gate.is_some() {
-        strategies.push("moe".into());
+        strategies.push(("moe".into(), "moe".into(), &bank));
     }
     // The simulator's branch list for moe: the bank's, plus the mixture as one more "branch"
     // (only there: random draws from the list it is given).
@@ -229,17 +266,11 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let mut rows = Vec::new();
     let mut sims = BTreeMap::new();
     stages.set_length(2 + strategies.len() as u64 + 2);
-    for st in &strategies {
-        let label = match st
-            .strip_prefix("fixed:")
-            .and_then(|k| k.parse::<usize>().ok())
-        {
-            Some(i) => format!("fixed:{}", names[i]),
-            None => st.clone(),
-        };
+    for (label, st, rbank) in &strategies {
+        let label = label.clone();
         stages.set_message(format!("strategy {label}"));
         let spec = StrategySpec::parse(st)?;
-        let mut pol = build_policy(&spec, &names, &params, Some(&bank), &loader, size, history)?;
+        let mut pol = build_policy(&spec, &names, &params, Some(*rbank), &loader, size, history)?;
         let (runtimes, _) = runtimes_from_profile(&prof, &names, &spec, false, 0)?;
         let sim_names = if spec == StrategySpec::Moe {
             &moe_names

@@ -67,8 +67,9 @@ pub struct DataConfig {
     /// "consistent" (default) or "compat" (upstream's per-frame un-flip quirk).
     #[serde(default = "default_flip_mode")]
     pub flip_mode: String,
-    /// Only images whose per-image field `key` equals one of `values` (e.g. weather = ["rainy"])
-    /// train; for LoRA fine-tuning to a subset.
+    /// Only images whose per-image field `key` equals one of `values` (e.g. weather = ["rainy"]),
+    /// or whose numeric field lies in `[min, max)` (e.g. ego_speed_mps from 10: a speed
+    /// specialist), train; for LoRA fine-tuning to a subset.
     #[serde(default)]
     pub subset: Option<Subset>,
     /// Validation frames to evaluate (0 = all).
@@ -80,7 +81,58 @@ pub struct DataConfig {
 #[serde(deny_unknown_fields)]
 pub struct Subset {
     pub key: String,
+    /// The accepted values (strings compared as written; numbers by their JSON text).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub values: Vec<String>,
+    /// Numeric range, lower bound included.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min: Option<f64>,
+    /// Numeric range, upper bound excluded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max: Option<f64>,
+}
+
+impl Subset {
+    /// Whether an image's `extra` fields put it in the subset (a missing field never does).
+    pub fn accepts(&self, extra: &serde_json::Map<String, serde_json::Value>) -> bool {
+        let Some(v) = extra.get(&self.key) else {
+            return false;
+        };
+        if !self.values.is_empty() {
+            let text = v.as_str().map_or_else(|| v.to_string(), str::to_string);
+            if !self.values.contains(&text) {
+                return false;
+            }
+        }
+        if self.min.is_some() || self.max.is_some() {
+            let Some(x) = v.as_f64() else {
+                return false;
+            };
+            if self.min.is_some_and(|m| x < m) || self.max.is_some_and(|m| x >= m) {
+                return false;
+            }
+        }
+        true
+    }
+
+    /// Either values or a range, and a range that is not empty.
+    pub fn validate(&self) -> Result<(), String> {
+        if self.values.is_empty() && self.min.is_none() && self.max.is_none() {
+            return Err(format!(
+                "data.subset on \"{}\": give values = [...] or a range (min and/or max)",
+                self.key
+            ));
+        }
+        if let (Some(a), Some(b)) = (self.min, self.max) {
+            if !(a < b) {
+                return Err(format!(
+                    "data.subset on \"{}\": min {a} must be below max {b}",
+                    self.key
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 fn default_train() -> String {
@@ -298,4 +350,34 @@ impl TrainConfig {
 /// `config.toml` and of `dyronet train … --print-config`, for the detector and the DyRoNet trainer.
 pub fn resolved_toml<T: Serialize>(config: &T) -> String {
     toml::to_string(config).unwrap_or_else(|e| format!("# cannot serialise: {e}"))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Subset;
+
+    fn extra(v: serde_json::Value) -> serde_json::Map<String, serde_json::Value> {
+        v.as_object().expect("object").clone()
+    }
+
+    #[test]
+    fn subsets_by_value_and_by_range() {
+        let rainy: Subset =
+            toml::from_str("key = \"weather\"\nvalues = [\"rainy\"]").expect("toml");
+        assert!(rainy.accepts(&extra(serde_json::json!({"weather": "rainy"}))));
+        assert!(!rainy.accepts(&extra(serde_json::json!({"weather": "clear"}))));
+        assert!(!rainy.accepts(&extra(serde_json::json!({}))));
+        let fast: Subset = toml::from_str("key = \"ego_speed_mps\"\nmin = 10.0").expect("toml");
+        assert!(fast.validate().is_ok());
+        assert!(fast.accepts(&extra(serde_json::json!({"ego_speed_mps": 10.0}))));
+        assert!(!fast.accepts(&extra(serde_json::json!({"ego_speed_mps": 9.99}))));
+        assert!(!fast.accepts(&extra(serde_json::json!({"ego_speed_mps": "fast"}))));
+        let band: Subset = toml::from_str("key = \"s\"\nmin = 1.0\nmax = 5.0").expect("toml");
+        assert!(band.accepts(&extra(serde_json::json!({"s": 1.0}))));
+        assert!(!band.accepts(&extra(serde_json::json!({"s": 5.0}))));
+        let none: Subset = toml::from_str("key = \"s\"").expect("toml");
+        assert!(none.validate().expect_err("empty").contains("values"));
+        let bad: Subset = toml::from_str("key = \"s\"\nmin = 5.0\nmax = 1.0").expect("toml");
+        assert!(bad.validate().expect_err("empty range").contains("below"));
+    }
 }

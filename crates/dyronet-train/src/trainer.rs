@@ -255,13 +255,12 @@ pub fn train(
     let train_frames = FrameSet::load(&cfg.data.root, &cfg.data.train, (h, w), |_, _| true)
         .map_err(TrainError::Setup)?;
     let subset = cfg.data.subset.clone();
+    if let Some(s) = &subset {
+        s.validate().map_err(TrainError::Setup)?;
+    }
     let candidate = move |gt: &dyronet_data::CocoGt, i: usize| match &subset {
         None => true,
-        Some(s) => gt.images[i]
-            .extra
-            .get(&s.key)
-            .map(|v| v.as_str().map_or_else(|| v.to_string(), str::to_string))
-            .is_some_and(|v| s.values.contains(&v)),
+        Some(s) => s.accepts(&gt.images[i].extra),
     };
     let flip_mode = if cfg.data.flip_mode == "compat" {
         FlipMode::Compat
