@@ -167,18 +167,26 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         .collect();
     let popts = ProfileOptions {
         runs: d.runs,
-        warmup: 2,
+        warmup: if d.quick { 1 } else { 10 },
         ..ProfileOptions::default()
     };
-    let measured = crate::bench::measure(&bl, &bank, &popts, "bench")?;
-    // The simulated clock's profile: asked for, else the one the router was trained for.
+    // The simulated clock's profile: asked for, else the one the router was trained for; a
+    // preset is derived from the profile measured here, a file is taken as it is.
     let chosen = d
         .latency_profile
         .clone()
         .or_else(|| bank.router_profile.clone())
         .unwrap_or_else(|| "measured".to_string());
-    let prof = crate::bench::preset_or_file(&chosen, &measured)
-        .with_context(|| format!("--latency-profile {chosen}"))?;
+    let measured = if dyronet_stream::Preset::parse(&chosen).is_some() {
+        Some(crate::bench::measure(&bl, &bank, &popts, "bench")?)
+    } else {
+        None
+    };
+    let prof = match &measured {
+        Some(m) => crate::bench::preset_or_file(&chosen, m),
+        None => dyronet_stream::LatencyProfile::read(Path::new(&chosen)).map_err(anyhow::Error::from),
+    }
+    .with_context(|| format!("--latency-profile {chosen}: neither a preset (measured, paper-gpu, edge) nor a readable profile"))?;
     let prof_name = prof
         .derived
         .as_ref()
@@ -189,10 +197,11 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         )),
         _ => None,
     };
-    for (f, p) in [
-        ("profile.json", &prof),
-        ("measured_profile.json", &measured),
-    ] {
+    let mut files = vec![("profile.json", &prof)];
+    if let Some(m) = &measured {
+        files.push(("measured_profile.json", m));
+    }
+    for (f, p) in files {
         std::fs::write(d.out.join(f), p.to_json())
             .with_context(|| format!("cannot write {}", d.out.join(f).display()))?;
     }
