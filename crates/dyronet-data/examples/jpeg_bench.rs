@@ -12,7 +12,7 @@
 //! gives the file, the size and median / minimum decode ms over N runs (single thread).
 
 use dyronet_data::preprocess::{decode_bytes_with, JpegBackend};
-use dyronet_data::synth::{generate, SynthConfig};
+use dyronet_data::synth::{generate, ScheduleMode, SynthConfig};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::time::Instant;
@@ -48,6 +48,8 @@ fn run() -> Result<(), String> {
                 let cfg = SynthConfig {
                     sequences: 2,
                     frames: 6,
+                    // The world of the recorded measurements (bench/results/jpeg_decode.md).
+                    schedule: ScheduleMode::Classic,
                     ..SynthConfig::default()
                 };
                 generate(&cfg, &root, true, &|_| {}).map_err(|e| e.to_string())?;

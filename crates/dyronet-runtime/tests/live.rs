@@ -7,7 +7,7 @@
 use std::cell::RefCell;
 use std::rc::Rc;
 
-use dyronet_data::synth::{self, SynthConfig};
+use dyronet_data::synth::{self, ScheduleMode, SynthConfig};
 use dyronet_data::{fixtures, CocoGt};
 use dyronet_detectors::postprocess::{postprocess, Det};
 use dyronet_detectors::zoo::Model;
@@ -39,6 +39,8 @@ fn world(name: &str) -> World {
         seed: 11,
         split_ratio: 0.0,
         jpeg_quality: 90,
+        // The world these tests were written on.
+        schedule: ScheduleMode::Classic,
     };
     synth::generate(&cfg, &root, true, &|_| {}).expect("synthetic world");
     let ann = synth::annotation_path(&root, "val");

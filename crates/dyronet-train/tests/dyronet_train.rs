@@ -4,7 +4,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use dyronet_data::synth::{self, SynthConfig};
+use dyronet_data::synth::{self, ScheduleMode, SynthConfig};
 use dyronet_router::moe::{moe_combine, Gate};
 use dyronet_router::Bank;
 use dyronet_runtime::evaluate::Strategy;
@@ -47,6 +47,8 @@ fn setup(name: &str, extra: &str) -> (PathBuf, DyronetConfig) {
         seed: 3,
         split_ratio: 0.7,
         jpeg_quality: 90,
+        // The world these tests were written on.
+        schedule: ScheduleMode::Classic,
     };
     synth::generate(&cfg, &world, true, &|_p: synth::Progress| {}).expect("synth world");
     let bank = format!(

@@ -21,6 +21,20 @@
 //! Every frame is a pure function of (seed, sequence, frame index), so the output is identical for
 //! a seed whatever the thread count, and frames are rendered in parallel.
 //!
+//! The ego schedule has two modes ([`ScheduleMode`], `SynthConfig::schedule`,
+//! `data synth --schedule`):
+//!
+//! - `varying` (the default): short segments (1 to 4 s, median 2.5 s), each a real transition
+//!   under acceleration limits (2 to 3 m/s² up, 3.5 to 5 m/s² down) and a short hold: pulling
+//!   away, braking to a stop, changing speed, turning in and out, so a 4 s clip shows two or more
+//!   motion states or a speed range of 8 m/s or more; while the ego stands, a moving vehicle is
+//!   kept in view.
+//! - `classic`: segments of 2 to 7 s, each state held at one speed (the first worlds, on which the
+//!   bundled bank was trained); unchanged, a seed gives the same bytes as before the modes existed.
+//!
+//! Besides the annotation files, `ROOT/Argoverse-HD/synth.json` records how the world was made
+//! (generator, schedule mode, seed, sequences, frames, size, split ratio, JPEG quality).
+//!
 //! Modules: [`rng`] (SplitMix64), [`world`] (road, ego schedule, objects), [`render`] (camera and
 //! painter), [`raster`] (polygon fill + id buffer), [`jpeg`] (encoder), [`preview`] and [`font`].
 
@@ -42,6 +56,7 @@ use serde_json::{json, Value};
 
 use crate::coco::{Annotation, Category, CocoGt, Image};
 use rng::Rng;
+pub use world::ScheduleMode;
 use world::{MotionState, Sequence, TimeOfDay, Weather};
 
 /// The Argoverse-HD classes, ids 0..7 (SPEC §5.2).
@@ -67,6 +82,8 @@ pub struct SynthConfig {
     pub split_ratio: f64,
     /// JPEG quality, 1..=100.
     pub jpeg_quality: u8,
+    /// How the ego schedule is built (module docs).
+    pub schedule: ScheduleMode,
 }
 
 impl Default for SynthConfig {
@@ -79,6 +96,7 @@ impl Default for SynthConfig {
             seed: 0,
             split_ratio: 0.7,
             jpeg_quality: 88,
+            schedule: ScheduleMode::Varying,
         }
     }
 }
@@ -221,6 +239,8 @@ pub struct Progress {
 /// Statistics of a generated world.
 #[derive(Debug, Clone, Default, serde::Serialize)]
 pub struct SynthSummary {
+    /// The ego schedule mode (`classic` or `varying`).
+    pub schedule: String,
     pub frames: usize,
     pub boxes: usize,
     /// Boxes per category name.
@@ -315,7 +335,7 @@ pub fn generate(
     let plan = plan(cfg);
     let seqs: Vec<Sequence> = plan
         .par_iter()
-        .map(|p| Sequence::generate(p.seed, cfg.frames, p.weather, p.time))
+        .map(|p| Sequence::generate(p.seed, cfg.frames, p.weather, p.time, cfg.schedule))
         .collect();
     let seq_dir = |i: usize| format!("{}/{}/ring_front_center", plan[i].split, seqs[i].name);
     for i in 0..seqs.len() {
@@ -365,7 +385,10 @@ pub fn generate(
     for ((i, _, _), c) in jobs.iter().zip(chunks) {
         frames[*i].extend(c);
     }
-    let mut summary = SynthSummary::default();
+    let mut summary = SynthSummary {
+        schedule: cfg.schedule.name().into(),
+        ..SynthSummary::default()
+    };
     let mut diff_sum: BTreeMap<String, (f64, usize)> = BTreeMap::new();
     for split in ["train", "val"] {
         let members: Vec<usize> = (0..seqs.len())
@@ -462,7 +485,35 @@ pub fn generate(
         .into_iter()
         .map(|(k, (s, n))| (k, s / n.max(1) as f64))
         .collect();
+    let path = info_path(root);
+    let text =
+        serde_json::to_string_pretty(&world_info(cfg)).map_err(|source| SynthError::Json {
+            path: path.clone(),
+            source,
+        })?;
+    std::fs::write(&path, text + "\n").map_err(io_err(&path))?;
     Ok(summary)
+}
+
+/// Where [`generate`] records how the world was made: `ROOT/Argoverse-HD/synth.json`.
+pub fn info_path(root: &Path) -> PathBuf {
+    root.join("Argoverse-HD").join("synth.json")
+}
+
+/// What `synth.json` holds: the generator and every setting of `cfg`.
+pub fn world_info(cfg: &SynthConfig) -> Value {
+    json!({
+        "generator": "dyronet data synth",
+        "schedule": cfg.schedule.name(),
+        "seed": cfg.seed,
+        "sequences": cfg.sequences,
+        "frames": cfg.frames,
+        "fps": world::FPS,
+        "width": cfg.width,
+        "height": cfg.height,
+        "split_ratio": cfg.split_ratio,
+        "jpeg_quality": cfg.jpeg_quality,
+    })
 }
 
 fn round3(v: f32) -> Value {
@@ -477,7 +528,7 @@ pub fn render_planned(
     fid: usize,
 ) -> Option<(Vec<u8>, MotionState, Vec<render::FrameLabel>)> {
     let p = plan(cfg).get(seq_index).copied()?;
-    let seq = Sequence::generate(p.seed, cfg.frames, p.weather, p.time);
+    let seq = Sequence::generate(p.seed, cfg.frames, p.weather, p.time, cfg.schedule);
     let e = *seq.ego.get(fid)?;
     let (cv, labels) = render::render_frame(&seq, fid, cfg.width, cfg.height);
     Some((cv.rgb, e.state, labels))

@@ -1,6 +1,14 @@
 //! The simulated world of one sequence: a road built from the ego's own path, the ego's motion
 //! schedule (stop / straight / turning), and every object with its own trajectory.
 //!
+//! The schedule comes in two modes ([`ScheduleMode`]). `classic` (the first worlds, and the one
+//! the bundled bank was trained on) holds each state for 2 to 7 s, so a 4 s clip often shows one
+//! state at one constant speed. `varying` (the default) changes state every 1 to 4 s (median
+//! 2.5 s) with real transitions under acceleration limits ([`VARYING_ACCEL`], [`VARYING_BRAKE`]):
+//! pulling away, braking to a stop, changing speed, turning in and out; and while the ego stands, a
+//! moving vehicle is kept in view so that the frame difference of a stop is other traffic, not only
+//! sensor noise.
+//!
 //! Coordinates: the ground plane is (x, z) in metres, y is up. A point on the road is addressed by
 //! arc length `s` along the road centreline and lateral offset `d` (positive to the right of the
 //! direction of travel). Right-hand traffic: the ego drives at `d = EGO_D`.
@@ -26,6 +34,54 @@ pub const MIN_RADIUS: f32 = 24.0;
 pub const VIEW_AHEAD: f32 = 230.0;
 /// Length of the cross street at an intersection (along s).
 pub const CROSS_LEN: f32 = 14.0;
+
+/// Acceleration range of the `varying` schedule's speed-ups (drawn per segment), m/s².
+pub const VARYING_ACCEL: (f32, f32) = (2.0, 3.0);
+/// Deceleration range of the `varying` schedule's slow-downs and stops (drawn per segment; a stop
+/// from high speed brakes harder, up to the top of the range, so it takes at most 4.4 s), m/s².
+pub const VARYING_BRAKE: (f32, f32) = (3.5, 5.0);
+/// Acceleration limits of the `classic` schedule (speeding up, braking), m/s².
+pub const CLASSIC_LIMITS: (f32, f32) = (2.5, 4.0);
+
+/// How the ego's motion schedule is built.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ScheduleMode {
+    /// Segments of 2 to 7 s cycling stop / straight (slow, medium, fast) / turning, the first at
+    /// its target speed; accelerating at up to 2.5 m/s², braking at up to 4 m/s², the yaw ramping
+    /// over 0.7 s. Exactly the generator of the first synthetic worlds (same seed, same bytes).
+    Classic,
+    /// Segments of about 1 to 4 s (median 2.5 s; a stop from 22 m/s up to 5.4 s), each a
+    /// transition through the acceleration limits [`VARYING_ACCEL`] / [`VARYING_BRAKE`] followed
+    /// by a hold of 0.3 to 1 s: pulling away from a stop, braking to one, speeding up by 2.4 to
+    /// 7.2 m/s or slowing down by 2.1 to 6 m/s (2.5 to 22 m/s), or turning at 6 to 10 m/s and 12
+    /// to 22 deg/s with the yaw ramping over 0.5 s. The first segment, at any speed, holds 0.8 to
+    /// 1.6 s, and the first change is always one of motion state, so a 4 s clip holds two or more
+    /// motion states or a speed range of 8 m/s or more. While the ego stands, a moving vehicle is
+    /// kept in view.
+    #[default]
+    Varying,
+}
+
+impl ScheduleMode {
+    pub const ALL: [ScheduleMode; 2] = [Self::Classic, Self::Varying];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Classic => "classic",
+            Self::Varying => "varying",
+        }
+    }
+
+    pub fn parse(s: &str) -> Option<Self> {
+        Self::ALL.into_iter().find(|m| m.name() == s)
+    }
+}
+
+impl std::fmt::Display for ScheduleMode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
 
 /// Weather of a sequence.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -165,12 +221,18 @@ impl Road {
     }
 }
 
-/// A controllable part of a sequence's motion schedule.
+/// A controllable part of a sequence's motion schedule: the speed follows `speed` within the
+/// acceleration limits, the yaw rate ramps to `yaw` and back over `yaw_ramp` seconds at the ends.
 #[derive(Debug, Clone, Copy)]
 struct Segment {
     frames: usize,
     speed: f32,
     yaw: f32,
+    /// Largest speed-up and slow-down, m/s².
+    accel: f32,
+    brake: f32,
+    /// Seconds of the yaw ramp at each end.
+    yaw_ramp: f32,
 }
 
 /// How an object moves.
@@ -337,6 +399,8 @@ pub struct Sequence {
     pub seed: u64,
     /// Azimuth phase of the distant skyline and clouds.
     pub sky_seed: u64,
+    /// How the ego schedule was built.
+    pub schedule: ScheduleMode,
 }
 
 const CAR_COLOURS: [Rgb; 10] = [
@@ -417,15 +481,143 @@ fn schedule(r: &mut Rng, frames: usize) -> Vec<Segment> {
             frames: n,
             speed,
             yaw,
+            accel: CLASSIC_LIMITS.0,
+            brake: CLASSIC_LIMITS.1,
+            yaw_ramp: 0.7,
         });
         total += n;
     }
     segs
 }
 
+/// What a `varying` segment does (its motion state once the target is reached).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Target {
+    Stop,
+    Straight,
+    Turn,
+}
+
+/// Build the `varying` ego schedule: short segments, each a transition to a new target through
+/// the acceleration limits followed by a short hold, so a few seconds see several states.
+///
+/// Each segment lasts at least the time its transition needs at the drawn rate plus its hold, so
+/// every target is reached (the speed at a segment's start is the previous target).
+fn schedule_varying(r: &mut Rng, frames: usize) -> Vec<Segment> {
+    const YAW_RAMP: f32 = 0.5;
+    /// A turn lasts long enough for the yaw to ramp fully in and out.
+    const MIN_TURN: f32 = 1.3;
+    let turn_yaw = |r: &mut Rng| r.sign() * r.range(12.0, 22.0).to_radians();
+    let to_frames = |secs: f32| (secs * FPS).ceil() as usize;
+    let mut segs = Vec::new();
+    // The first segment starts at its target speed: any state, any speed.
+    let (mut kind, mut v, yaw) = match r.weighted(&[0.25, 0.55, 0.2]) {
+        0 => (Target::Stop, 0.0, 0.0),
+        1 => {
+            let band = r.weighted(&[0.2, 0.3, 0.5]);
+            let (lo, hi) = [(2.5, 7.0), (7.0, 13.0), (13.0, 22.0)][band];
+            (Target::Straight, r.range(lo, hi), 0.0)
+        }
+        _ => (Target::Turn, r.range(6.0, 10.0), turn_yaw(r)),
+    };
+    let mut secs = r.range(0.8, 1.6);
+    if kind == Target::Turn {
+        secs = secs.max(MIN_TURN);
+    }
+    let mut total = to_frames(secs);
+    segs.push(Segment {
+        frames: total,
+        speed: v,
+        yaw,
+        accel: VARYING_ACCEL.1,
+        brake: VARYING_BRAKE.1,
+        yaw_ramp: YAW_RAMP,
+    });
+    let mut first_change = true;
+    while total < frames {
+        let accel = r.range(VARYING_ACCEL.0, VARYING_ACCEL.1);
+        let mut brake = r.range(VARYING_BRAKE.0, VARYING_BRAKE.1);
+        // The next state differs from this one; a change of speed band alone is not the first
+        // change (so that a short clip always shows two motion states or a large speed range).
+        let next = match kind {
+            Target::Stop => {
+                if r.chance(0.8) {
+                    Target::Straight
+                } else {
+                    Target::Turn
+                }
+            }
+            // Fast: mostly brake to a stop; slow: mostly speed up.
+            Target::Straight => match r.weighted(if v >= 10.0 {
+                &[0.45, 0.3, 0.25]
+            } else {
+                &[0.2, 0.55, 0.25]
+            }) {
+                0 => Target::Stop,
+                1 if !first_change => Target::Straight,
+                _ => Target::Turn,
+            },
+            Target::Turn => {
+                if r.chance(0.7) {
+                    Target::Straight
+                } else {
+                    Target::Stop
+                }
+            }
+        };
+        let (target, yaw) = match next {
+            Target::Stop => {
+                // From high speed brake harder, so that a stop takes at most 4.4 s.
+                brake = brake.max(v / 4.0).min(VARYING_BRAKE.1);
+                (0.0, 0.0)
+            }
+            Target::Turn => (r.range(6.0, 10.0), turn_yaw(r)),
+            Target::Straight => {
+                // Pull away / speed up at low speed, slow down at high speed, either between.
+                let up = if v < 10.0 {
+                    true
+                } else if v > 16.0 {
+                    false
+                } else {
+                    r.chance(0.5)
+                };
+                let t = if up {
+                    v + accel * r.range(1.2, 2.4)
+                } else {
+                    v - brake * r.range(0.6, 1.2)
+                };
+                (t.clamp(2.5, 22.0), 0.0)
+            }
+        };
+        let rate = if target > v { accel } else { brake };
+        let transition = (target - v).abs() / rate;
+        let mut secs = transition + r.range(0.3, 1.0);
+        if next == Target::Turn {
+            secs = secs.max(MIN_TURN);
+        }
+        let n = to_frames(secs);
+        segs.push(Segment {
+            frames: n,
+            speed: target,
+            yaw,
+            accel,
+            brake,
+            yaw_ramp: YAW_RAMP,
+        });
+        total += n;
+        kind = next;
+        v = target;
+        first_change = false;
+    }
+    segs
+}
+
 /// Simulate the ego and build the road from its path.
-fn simulate_ego(r: &mut Rng, frames: usize) -> (Vec<EgoFrame>, Road) {
-    let segs = schedule(r, frames);
+fn simulate_ego(r: &mut Rng, frames: usize, mode: ScheduleMode) -> (Vec<EgoFrame>, Road) {
+    let segs = match mode {
+        ScheduleMode::Classic => schedule(r, frames),
+        ScheduleMode::Varying => schedule_varying(r, frames),
+    };
     let dt = 1.0 / FPS;
     let bob_phase = r.range(0.0, std::f32::consts::TAU);
     let mut v = segs[0].speed;
@@ -434,11 +626,12 @@ fn simulate_ego(r: &mut Rng, frames: usize) -> (Vec<EgoFrame>, Road) {
     let mut ego = Vec::with_capacity(frames);
     let mut path: Vec<(f32, f32)> = Vec::with_capacity(frames + 1);
     let (mut seg_i, mut in_seg) = (0usize, 0usize);
-    let ramp = 0.7 * FPS;
     for f in 0..frames {
         let seg = segs[seg_i.min(segs.len() - 1)];
+        let ramp = seg.yaw_ramp * FPS;
         let t = f as f32 * dt;
-        // Yaw ramps in and out over 0.7 s at the segment's ends; capped by the minimum radius.
+        // Yaw ramps in and out over `yaw_ramp` s at the segment's ends; capped by the minimum
+        // radius.
         let edge = (in_seg as f32).min((seg.frames - in_seg) as f32);
         let k = (edge / ramp).min(1.0);
         let mut w = seg.yaw * k * (v / 4.0).min(1.0);
@@ -460,7 +653,7 @@ fn simulate_ego(r: &mut Rng, frames: usize) -> (Vec<EgoFrame>, Road) {
         s += v * dt;
         heading += w * dt;
         // Speed follows the target with comfortable limits.
-        let dv = (seg.speed - v).clamp(-4.0 * dt, 2.5 * dt);
+        let dv = (seg.speed - v).clamp(-seg.brake * dt, seg.accel * dt);
         v = (v + dv).max(0.0);
         in_seg += 1;
         if in_seg >= seg.frames {
@@ -544,14 +737,20 @@ fn log_name(r: &mut Rng) -> String {
 }
 
 impl Sequence {
-    /// Generate one sequence of `frames` frames.
-    pub fn generate(seed: u64, frames: usize, weather: Weather, time: TimeOfDay) -> Self {
+    /// Generate one sequence of `frames` frames with the ego schedule of `schedule`.
+    pub fn generate(
+        seed: u64,
+        frames: usize,
+        weather: Weather,
+        time: TimeOfDay,
+        schedule: ScheduleMode,
+    ) -> Self {
         let root = Rng::new(seed);
         let mut r_name = root.fork(1);
         let mut r_ego = root.fork(2);
         let mut r = root.fork(3);
         let name = log_name(&mut r_name);
-        let (ego, road) = simulate_ego(&mut r_ego, frames.max(1));
+        let (ego, road) = simulate_ego(&mut r_ego, frames.max(1), schedule);
         let duration = frames as f32 / FPS;
         let s_last = ego.last().map_or(0.0, |e| e.s);
         let (s_lo, s_hi) = (-40.0f32, s_last + VIEW_AHEAD + 20.0);
@@ -906,6 +1105,59 @@ impl Sequence {
             }
         }
 
+        // Varying schedule: while the ego stands, keep a moving vehicle in view (one more car in
+        // the adjacent lane where none is), so a stop's frame difference is traffic, not noise.
+        // Its own random stream, so nothing above moves.
+        if schedule == ScheduleMode::Varying {
+            let mut rs = root.fork(5);
+            let (lane_d, lane_v, _) = lanes[0];
+            for (f, e) in ego.iter().enumerate() {
+                if e.state != MotionState::Stop {
+                    continue;
+                }
+                let t = f as f32 / FPS;
+                let covered = objects.iter().any(|o| {
+                    let p = o.pose(t, e.s);
+                    moving_vehicle(o) && ahead_in_view(&road, e.s, p.s, p.d, 6.0, 60.0)
+                });
+                if covered {
+                    continue;
+                }
+                for ahead in [20.0f32, 26.0, 14.0, 32.0, 40.0] {
+                    let s_at = e.s + ahead;
+                    let free = objects.iter().all(|o| match o.motion {
+                        Motion::Along { d, .. } if d == lane_d => {
+                            (o.pose(t, e.s).s - s_at).abs() > 14.0
+                        }
+                        _ => true,
+                    });
+                    if free && ahead_in_view(&road, e.s, s_at, lane_d, 6.0, 60.0) {
+                        add(
+                            &mut objects,
+                            Object {
+                                kind: Kind::Car,
+                                track: 0,
+                                motion: Motion::Along {
+                                    s0: s_at - lane_v * t,
+                                    v: lane_v,
+                                    d: lane_d,
+                                },
+                                facing: 0.0,
+                                size: [
+                                    rs.range(4.0, 4.9),
+                                    rs.range(1.75, 1.95),
+                                    rs.range(1.4, 1.75),
+                                ],
+                                colours: [pick(&mut rs, &CAR_COLOURS), [40, 50, 60], [200, 30, 30]],
+                                seed: rs.next_u64(),
+                            },
+                        );
+                        break;
+                    }
+                }
+            }
+        }
+
         // Buildings along both sides, with gaps at cross streets and tight bends.
         let mut buildings = Vec::new();
         for side in [1.0f32, -1.0] {
@@ -957,8 +1209,28 @@ impl Sequence {
             intersections,
             seed,
             sky_seed: root.fork(4).next_u64(),
+            schedule,
         }
     }
+}
+
+/// A vehicle (bicycles included) that drives along the road.
+fn moving_vehicle(o: &Object) -> bool {
+    matches!(
+        o.kind,
+        Kind::Car | Kind::Truck | Kind::Bus | Kind::Motorcycle | Kind::Bicycle
+    ) && matches!(o.motion, Motion::Along { v, .. } if v != 0.0)
+}
+
+/// Whether the road point `(s, d)` is in the camera's view from the ego at `ego_s`: `near` to
+/// `far` metres ahead and within about 29 degrees of the heading (the image spans about 34).
+fn ahead_in_view(road: &Road, ego_s: f32, s: f32, d: f32, near: f32, far: f32) -> bool {
+    let (ex, ez, h) = road.point(ego_s, EGO_D);
+    let (x, z, _) = road.point(s, d);
+    let (dx, dz) = (x - ex, z - ez);
+    let ahead = dx * h.sin() + dz * h.cos();
+    let right = dx * h.cos() - dz * h.sin();
+    (near..=far).contains(&ahead) && right.abs() <= 0.55 * ahead
 }
 
 /// A person with random clothing; `riding` ones sit on a bicycle or motorcycle.
@@ -976,5 +1248,56 @@ fn person(r: &mut Rng, riding: bool) -> Object {
         size: [0.3, r.range(0.42, 0.55), h],
         colours: [pick(r, &SHIRTS), pick(r, &PANTS), pick(r, &SKIN)],
         seed: r.next_u64(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// At the demo's clip length (120 frames), every `varying` clip shows two motion states or a
+    /// speed range of 8 m/s or more.
+    #[test]
+    fn varying_clips_of_4_s_change() {
+        for seed in 0..2000u64 {
+            let (ego, _) = simulate_ego(&mut Rng::new(seed), 120, ScheduleMode::Varying);
+            let states: std::collections::BTreeSet<MotionState> =
+                ego.iter().map(|e| e.state).collect();
+            let lo = ego.iter().map(|e| e.speed).fold(f32::MAX, f32::min);
+            let hi = ego.iter().map(|e| e.speed).fold(0.0, f32::max);
+            assert!(
+                states.len() >= 2 || hi - lo >= 8.0,
+                "seed {seed}: {states:?}, {lo}..{hi} m/s"
+            );
+        }
+    }
+
+    /// Every `varying` segment is long enough for its transition: the simulated speed is at the
+    /// segment's target on its last frame, and the first segment holds 0.8 to 1.6 s (1.3 s or
+    /// more for a turn).
+    #[test]
+    fn varying_segments_reach_their_targets() {
+        for seed in 0..300u64 {
+            let r = Rng::new(seed);
+            let segs = schedule_varying(&mut r.clone(), 300);
+            let (ego, _) = simulate_ego(&mut r.clone(), 300, ScheduleMode::Varying);
+            let first = segs[0].frames as f32 / FPS;
+            assert!((0.8..=1.64).contains(&first), "seed {seed}: first {first}");
+            let mut end = 0;
+            for (i, seg) in segs.iter().enumerate() {
+                end += seg.frames;
+                if end > ego.len() {
+                    break;
+                }
+                let v = ego[end - 1].speed;
+                assert!(
+                    (v - seg.speed).abs() < 1e-3,
+                    "seed {seed} segment {i}: speed {v} at its end, target {}",
+                    seg.speed
+                );
+                assert!(seg.accel <= VARYING_ACCEL.1 && seg.brake <= VARYING_BRAKE.1);
+                assert!(seg.frames as f32 / FPS >= 0.8, "seed {seed} segment {i}");
+            }
+        }
     }
 }
