@@ -5,7 +5,7 @@ use std::time::Instant;
 
 use anyhow::Context;
 use clap::Args;
-use dyronet_data::synth::{self, preview, Progress, SynthConfig};
+use dyronet_data::synth::{self, preview, Progress, ScheduleMode, SynthConfig};
 
 /// Generate the synthetic driving world in the Argoverse-HD layout.
 #[derive(Debug, Args)]
@@ -35,6 +35,10 @@ pub struct SynthArgs {
     /// JPEG quality, 1..100.
     #[arg(long, default_value_t = 88)]
     pub quality: u8,
+    /// The ego's motion schedule: varying (a new motion state every 1 to 4 s) or classic (each
+    /// held 2 to 7 s; the bundled bank's world); see "Ego schedules" below.
+    #[arg(long, default_value = "varying", value_parser = parse_schedule)]
+    pub schedule: ScheduleMode,
     /// Replace the Argoverse-HD/ and Argoverse-1.1/ folders of a non-empty output root (nothing
     /// else in it is touched).
     #[arg(long)]
@@ -68,15 +72,27 @@ pub struct PreviewArgs {
     pub tile_width: usize,
 }
 
+fn parse_schedule(s: &str) -> Result<ScheduleMode, String> {
+    ScheduleMode::parse(s).ok_or_else(|| format!("{s:?}: expected classic or varying"))
+}
+
 const SYNTH_HELP: &str = "\
 What it writes (exactly the Argoverse-HD layout, so every other command reads it as the real set):
   ROOT/Argoverse-HD/annotations/train.json, val.json   COCO + sequences, seq_dirs, sid, fid, name
   ROOT/Argoverse-1.1/tracking/<split>/<log id>/ring_front_center/ring_front_center_<ns>.jpg
+  ROOT/Argoverse-HD/synth.json                          how it was made (schedule, seed, settings)
 
 The world: a forward-facing pinhole camera (about 69 degrees wide) over an urban road with lanes,
 kerbs, sidewalks, buildings, trees and sky, at 30 FPS. All 8 classes (person, bicycle, car,
 motorcycle, bus, truck, traffic_light, stop_sign) move on their own. The ego stops, drives straight
 (2 to 22 m/s) and turns (up to about 20 deg/s); weather is sunny, cloudy or rainy, by day or night.
+
+Ego schedules (--schedule):
+  varying  (default) a new motion state every 1 to 4 s through real transitions: pulling away,
+           braking to a stop, changing speed, turning in and out (at most 3 m/s² up, 5 m/s² down),
+           so even a 4 s clip changes; a moving vehicle stays in view while the ego stands.
+  classic  each state held 2 to 7 s at one speed: the world the bundled bank was trained on (a
+           seed writes the same frames and annotations as before this option existed).
 
 Per image: ego_speed_mps, yaw_rate_dps, motion_state (stop | straight | turning), weather,
 time_of_day. Boxes are the visible extent after occlusion, clipped to the frame; hidden objects and
@@ -86,6 +102,7 @@ motion state) is printed at the end.
 
 Example:
   dyronet data synth --out /tmp/synth --sequences 10 --frames 300
+  dyronet data synth --out /tmp/classic --sequences 10 --frames 300 --schedule classic
   dyronet data preview --root /tmp/synth --sequence 0 --out /tmp/preview.png";
 
 pub fn run_synth(a: &SynthArgs) -> anyhow::Result<()> {
@@ -97,6 +114,7 @@ pub fn run_synth(a: &SynthArgs) -> anyhow::Result<()> {
         seed: a.seed,
         split_ratio: a.split_ratio,
         jpeg_quality: a.quality,
+        schedule: a.schedule,
     };
     let t0 = Instant::now();
     let bar = crate::progress::bar((cfg.sequences * cfg.frames) as u64, "synth", "frames");
@@ -128,6 +146,7 @@ pub fn run_synth(a: &SynthArgs) -> anyhow::Result<()> {
         s.frames as f64 / secs.max(1e-9),
         synth::threads()
     );
+    println!("ego schedule: {}", cfg.schedule);
     println!(
         "boxes: {} ({:.1} % small, {:.1} % medium, {:.1} % large by COCO area)",
         s.boxes,

@@ -10,7 +10,7 @@ use std::rc::Rc;
 use std::time::Instant;
 
 use anyhow::Context;
-use dyronet_data::synth::{self, SynthConfig};
+use dyronet_data::synth::{self, ScheduleMode, SynthConfig};
 use dyronet_data::{CocoGt, StreamOutput};
 use dyronet_eval::stream::StreamOptions;
 use dyronet_plot as plot;
@@ -79,6 +79,9 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         seed: 2026,
         split_ratio: 0.0,
         jpeg_quality: 88,
+        // Time-varying driving: a 4 s clip sees several motion states, for the router to follow
+        // (the classic schedule held one state per clip at this length).
+        schedule: ScheduleMode::Varying,
     };
     let root = d.out.join("world");
     // The overall progress: one unit per stage (world, latency profile, each strategy, offline
@@ -93,9 +96,10 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let s = s.with_context(|| format!("generating the synthetic world in {}", root.display()))?;
     stages.inc(1);
     stages.println(format!(
-        "demo: synthetic world: {} frames at {h}x{w} (seed {}), {} val sequences, in {:.1} s",
+        "demo: synthetic world: {} frames at {h}x{w} (seed {}, {} schedule), {} val sequences, in {:.1} s",
         s.frames,
         cfg.seed,
+        cfg.schedule,
         cfg.sequences - cfg.train_count(),
         t0.elapsed().as_secs_f64()
     ));
