@@ -547,7 +547,7 @@ fn schedule_varying(r: &mut Rng, frames: usize) -> Vec<Segment> {
                     Target::Turn
                 }
             }
-            // Fast: mostly brake to a stop; slow: mostly speed up.
+            // Weights of stop, straight, turn. Fast: mostly brake to a stop; slow: speed up.
             Target::Straight => match r.weighted(if v >= 10.0 {
                 &[0.45, 0.3, 0.25]
             } else {
@@ -1223,7 +1223,8 @@ fn moving_vehicle(o: &Object) -> bool {
 }
 
 /// Whether the road point `(s, d)` is in the camera's view from the ego at `ego_s`: `near` to
-/// `far` metres ahead and within about 29 degrees of the heading (the image spans about 34).
+/// `far` metres ahead and within about 29 degrees of the heading (the image edges are at about
+/// ±34 degrees).
 fn ahead_in_view(road: &Road, ego_s: f32, s: f32, d: f32, near: f32, far: f32) -> bool {
     let (ex, ez, h) = road.point(ego_s, EGO_D);
     let (x, z, _) = road.point(s, d);
