@@ -21,10 +21,13 @@
 # proxy); bench/claim_study_table.py gathers the summaries into one table per profile.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+# libtorch from the one setup script (scripts/setup-libtorch.sh)
+[ -f .venv-torch/env.sh ] && . .venv-torch/env.sh
 OUT=${1:-runs/study}
 BIN=${BIN:-target/release/dyronet}
 TEST_SEEDS=${STUDY_TEST_SEEDS:-"101 102"}
 JOBS=${STUDY_JOBS:-2}
+PHASE=${STUDY_PHASE:-all}   # train | test | all
 [ -x "$BIN" ] || { echo "claim_study: $BIN is missing: cargo build --release -p dyronet-cli" >&2; exit 1; }
 mkdir -p "$OUT"
 OUT=$(cd "$OUT" && pwd)
@@ -116,13 +119,15 @@ EOF
 fi
 train_router B_measured_sa "$(router_recipe measured streaming-aware _b "$OUT/bank_b.toml")"
 
+[ "$PHASE" = train ] && { log "training done"; exit 0; }
+
 # 4. The test worlds: every strategy per bank and profile.
 demo() { # name bank profile seed [extra args]
     local d="$OUT/demo_$1_s$4"
     if [ ! -f "$d/summary.json" ]; then
         log "demo $1 seed $4"
         "$BIN" demo --out "$d" --bank "$2" --latency-profile "$3" --world-seed "$4" \
-            --sequences 8 --frames 120 --runs 50 --quiet "${@:5}" >"$d.log" 2>&1 || { log "FAILED demo $1 seed $4 (see $d.log)"; return 1; }
+            --sequences 8 --frames 120 --no-offline --quiet "${@:5}" >"$d.log" 2>&1 || { log "FAILED demo $1 seed $4 (see $d.log)"; return 1; }
         log "done demo $1 seed $4"
     fi
 }

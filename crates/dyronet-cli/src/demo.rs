@@ -62,6 +62,10 @@ pub struct DemoArgs {
     /// bank's router is used; e.g. one trained with another E² target). Repeatable.
     #[arg(long, value_name = "LABEL=BANK.toml")]
     pub extra_router: Vec<String>,
+    /// Leave out the offline next-frame proxy (a second pass of every branch over every frame;
+    /// the streaming comparison is unchanged).
+    #[arg(long)]
+    pub no_offline: bool,
 }
 
 pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
@@ -138,6 +142,7 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
             frames: a.frames.unwrap_or(if a.quick { 24 } else { 120 }),
             latency_profile: a.latency_profile.clone(),
             extra_routers: a.extra_router.clone(),
+            no_offline: a.no_offline,
         })?;
     }
     Ok(())

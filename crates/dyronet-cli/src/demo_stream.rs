@@ -47,6 +47,9 @@ pub struct StreamDemo {
     /// More routers over the same branches, `LABEL=BANK.toml`: each runs as strategy
     /// `router[LABEL]` (only the router of that bank is used).
     pub extra_routers: Vec<String>,
+    /// Leave out the offline next-frame proxy (the paper's offline metric, a second pass over
+    /// every frame with every branch).
+    pub no_offline: bool,
 }
 
 fn bank_path(b: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
@@ -361,42 +364,48 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let mut txt = header + &streaming_table(&rows, &names, largest);
     // 6. The paper's metric for the same bank: the offline next-frame proxy of every strategy
     // (every frame processed, no latency), through `eval dyronet`'s evaluation.
-    let val = dyronet_train::data::FrameSet::load(&root, "val", size, |_, _| true)
-        .map_err(anyhow::Error::msg)
-        .with_context(|| format!("{} split val", root.display()))?;
-    let offline_strategies: Vec<Strategy> =
-        Strategy::all(k, bank.router.is_some(), gate.is_some(), 0);
-    stages.set_message("offline proxy");
-    let eval_bar = crate::progress::bar(0, "offline proxy", "frames");
-    let offline = evaluate_with_progress(
-        &bank,
-        &val,
-        0,
-        &offline_strategies,
-        gate.as_ref(),
-        &|d, t| {
-            eval_bar.set_length(t as u64);
-            eval_bar.set_position(d as u64);
-        },
-    );
-    eval_bar.finish();
-    let offline = offline?;
-    stages.inc(1);
-    txt += &format!(
-        "\nOffline next-frame proxy (the paper's metric: frame t's output scored on frame t+1, every frame processed; AP in %):\n{}",
-        offline.table()
-    );
-    if let (Some(r), Some(f)) = (offline.router_ms, offline.router_overhead) {
-        txt += &format!(
-            "router {r:.3} ms/frame = {:.2} % of the fastest branch's forward\n",
-            100.0 * f
+    let offline = if d.no_offline {
+        stages.inc(1);
+        None
+    } else {
+        let val = dyronet_train::data::FrameSet::load(&root, "val", size, |_, _| true)
+            .map_err(anyhow::Error::msg)
+            .with_context(|| format!("{} split val", root.display()))?;
+        let offline_strategies: Vec<Strategy> =
+            Strategy::all(k, bank.router.is_some(), gate.is_some(), 0);
+        stages.set_message("offline proxy");
+        let eval_bar = crate::progress::bar(0, "offline proxy", "frames");
+        let offline = evaluate_with_progress(
+            &bank,
+            &val,
+            0,
+            &offline_strategies,
+            gate.as_ref(),
+            &|d, t| {
+                eval_bar.set_length(t as u64);
+                eval_bar.set_position(d as u64);
+            },
         );
-    }
-    stages.println(format!(
-        "demo: offline proxy of {} strategies ({:.0} s so far)",
-        offline_strategies.len(),
-        t0.elapsed().as_secs_f64()
-    ));
+        eval_bar.finish();
+        let offline = offline?;
+        stages.inc(1);
+        txt += &format!(
+            "\nOffline next-frame proxy (the paper's metric: frame t's output scored on frame t+1, every frame processed; AP in %):\n{}",
+            offline.table()
+        );
+        if let (Some(r), Some(f)) = (offline.router_ms, offline.router_overhead) {
+            txt += &format!(
+                "router {r:.3} ms/frame = {:.2} % of the fastest branch's forward\n",
+                100.0 * f
+            );
+        }
+        stages.println(format!(
+            "demo: offline proxy of {} strategies ({:.0} s so far)",
+            offline_strategies.len(),
+            t0.elapsed().as_secs_f64()
+        ));
+        Some(offline)
+    };
     stages.set_message("plots and frames");
     std::fs::write(d.out.join("summary.txt"), &txt)
         .with_context(|| format!("cannot write {}", d.out.join("summary.txt").display()))?;
@@ -470,7 +479,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         "clock": "simulated",
         "latency_profile": {"name": prof_name, "label": prof.label(), "router_trained_for": bank.router_profile, "cross_profile": cross.is_some()},
         "strategies": rows,
-        "offline_proxy": serde_json::to_value(&offline)?,
+        "offline_proxy": offline.as_ref().map(serde_json::to_value).transpose()?,
         "profile": "profile.json",
         "frames": written,
         "seconds": t0.elapsed().as_secs_f64(),
