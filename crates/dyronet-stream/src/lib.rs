@@ -14,11 +14,15 @@
 //! * [`sim`]: simulation from cached per-frame detections of every branch ([`simulate`]),
 //!   producing the streaming results file (`dyronet_data::StreamResults`) that the sAP evaluator
 //!   reads, plus a per-frame trace; and [`sim::run_realtime`], the real-time loop over any clock.
+//! * [`oracle`]: the streaming oracle ([`streaming_oracle`]): with hindsight, a branch per
+//!   window of frames, searched through the same simulator and scored by a per-window stand-in
+//!   of sAP (an estimate of a router's headroom, not a bound).
 //! * [`rng`]: numpy-compatible MT19937 `RandomState` (legacy seeding, `randint`) and numpy's
 //!   pairwise `mean`, so that empirical draws and the dynamic rule's mean match upstream bit for bit.
 
 pub mod cache;
 pub mod clock;
+pub mod oracle;
 pub mod policy;
 pub mod profile;
 pub mod rng;
@@ -29,6 +33,10 @@ pub mod strategy;
 
 pub use cache::DetectionCache;
 pub use clock::{Clock, SimClock, WallClock};
+pub use oracle::{
+    streaming_oracle, streaming_oracle_cached, streaming_oracle_with, Continuation, OracleOptions,
+    OracleProgress, OracleStats, StreamingOracle,
+};
 pub use policy::{
     FixedPolicy, FnPolicy, FrameContext, FrameFeatures, NoFeatures, Policy, RandomPolicy,
     TablePolicy,
@@ -37,8 +45,8 @@ pub use profile::{BranchLatency, Decision, ForwardMode, LatencyProfile, Timing};
 pub use runtime::{RuntimeModel, RuntimeSampler, RuntimeSource};
 pub use schedule::Schedule;
 pub use sim::{
-    run_realtime, simulate, simulate_with, CachedBranch, Outcome, OutputSource, RealtimeOptions,
-    SequenceTrace, SimOptions, Simulation, Step, Timed,
+    run_realtime, simulate, simulate_with, CacheSource, CachedBranch, DrawState, Outcome,
+    OutputSource, RealtimeOptions, SequenceTrace, SimOptions, Simulation, Step, Timed,
 };
 pub use strategy::{random_branch, BranchRef, StrategyKind, StrategySpec, STRATEGY_FORMS};
 

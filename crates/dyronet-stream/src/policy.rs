@@ -142,6 +142,74 @@ impl Policy for TablePolicy {
     }
 }
 
+impl TablePolicy {
+    /// From the `table:FILE.json` format, `{"<image_id>": "NAME", ..., "default": "NAME"}`:
+    /// branch names among `names`, an optional fallback under `"default"`. `origin` names the
+    /// table in messages and in the policy's name (`table:ORIGIN`).
+    pub fn from_json(
+        v: &serde_json::Value,
+        names: &[String],
+        origin: &str,
+    ) -> Result<Self, StreamError> {
+        let bad = |m: String| StreamError::invalid(format!("{origin}: {m}"));
+        let m = v
+            .as_object()
+            .ok_or_else(|| bad("expected an object {\"<image_id>\": \"NAME\"}".into()))?;
+        let mut table = HashMap::with_capacity(m.len());
+        let mut fallback = None;
+        for (k, b) in m {
+            let b = b
+                .as_str()
+                .ok_or_else(|| bad(format!("\"{k}\": the value must be a branch name")))?;
+            let bi = crate::strategy::BranchRef::Name(b.to_string())
+                .resolve(names)
+                .map_err(|e| bad(format!("\"{k}\": {e}")))?;
+            if k == "default" {
+                fallback = Some(bi);
+            } else {
+                let id = k
+                    .parse::<i64>()
+                    .map_err(|_| bad(format!("key \"{k}\" is not an image id")))?;
+                table.insert(id, bi);
+            }
+        }
+        Ok(Self {
+            name: format!("table:{origin}"),
+            table,
+            fallback,
+        })
+    }
+
+    /// [`Self::from_json`] on a file.
+    pub fn read(path: &std::path::Path, names: &[String]) -> Result<Self, StreamError> {
+        let v: serde_json::Value = dyronet_data::json::read(path)?;
+        Self::from_json(&v, names, &path.display().to_string())
+    }
+
+    /// The `table:FILE.json` format ([`Self::from_json`]) with the branch `names`.
+    pub fn to_json(&self, names: &[String]) -> Result<serde_json::Value, StreamError> {
+        let name = |b: usize| {
+            names.get(b).cloned().ok_or_else(|| {
+                StreamError::invalid(format!(
+                    "{}: branch {b}, but there are {} branches",
+                    self.name,
+                    names.len()
+                ))
+            })
+        };
+        let mut ids: Vec<(&i64, &usize)> = self.table.iter().collect();
+        ids.sort_unstable();
+        let mut m = serde_json::Map::new();
+        for (id, &b) in ids {
+            m.insert(id.to_string(), serde_json::Value::String(name(b)?));
+        }
+        if let Some(b) = self.fallback {
+            m.insert("default".into(), serde_json::Value::String(name(b)?));
+        }
+        Ok(serde_json::Value::Object(m))
+    }
+}
+
 /// A policy from a closure (tests, oracles that look at the ground truth, experiments).
 pub struct FnPolicy<F> {
     pub name: String,
@@ -232,5 +300,35 @@ mod tests {
         assert!(p.choose(&ctx(&b, 6)).is_err());
         p.fallback = Some(0);
         assert_eq!(p.choose(&ctx(&b, 6)).expect("fallback"), 0);
+    }
+
+    #[test]
+    fn table_json_round_trips_and_names_its_errors() {
+        let names = vec!["fast".to_string(), "slow".to_string()];
+        let v = serde_json::json!({"3": "slow", "12": "fast", "default": "fast"});
+        let p = TablePolicy::from_json(&v, &names, "t.json").expect("table");
+        assert_eq!(p.table, HashMap::from([(3, 1), (12, 0)]));
+        assert_eq!(p.fallback, Some(0));
+        assert_eq!(p.name, "table:t.json");
+        assert_eq!(p.to_json(&names).expect("json"), v);
+        for (bad, want) in [
+            (serde_json::json!([1]), "expected an object"),
+            (
+                serde_json::json!({"x": "fast"}),
+                "key \"x\" is not an image id",
+            ),
+            (serde_json::json!({"1": 0}), "must be a branch name"),
+            (serde_json::json!({"1": "medium"}), "no branch \"medium\""),
+        ] {
+            let e = TablePolicy::from_json(&bad, &names, "t.json")
+                .expect_err(want)
+                .to_string();
+            assert!(e.contains("t.json") && e.contains(want), "{e}");
+        }
+        let three = TablePolicy {
+            table: HashMap::from([(1, 2)]),
+            ..TablePolicy::default()
+        };
+        assert!(three.to_json(&names).is_err());
     }
 }

@@ -172,10 +172,27 @@ pub trait OutputSource {
     ) -> Result<Option<f64>, StreamError> {
         Ok(None)
     }
+
+    /// A copy of the state behind the draws of [`Self::extra_runtime_s`] (the generators of the
+    /// extra passes' runtimes), for a search that simulates one stretch of stream several times
+    /// ([`crate::oracle`]): after [`Self::restore_draw_state`] the next simulation draws what
+    /// the first one drew. Default: `None`, for a source whose extra runtimes draw nothing.
+    fn draw_state(&self) -> Option<DrawState> {
+        None
+    }
+
+    /// Put back a state [`Self::draw_state`] returned. Default: nothing to restore.
+    fn restore_draw_state(&mut self, _state: &DrawState) {}
 }
 
-/// The cached detections of every branch.
-struct CacheSource<'a>(&'a [CachedBranch]);
+/// The state of an output source's own runtime draws ([`OutputSource::draw_state`]): one
+/// sampler per branch that has extra work to charge.
+#[derive(Debug, Clone, Default)]
+pub struct DrawState(pub Vec<Option<RuntimeSampler>>);
+
+/// The cached detections of every branch as an [`OutputSource`] (what [`simulate`] runs on).
+#[derive(Debug, Clone, Copy)]
+pub struct CacheSource<'a>(pub &'a [CachedBranch]);
 
 impl OutputSource for CacheSource<'_> {
     fn output(
@@ -190,25 +207,132 @@ impl OutputSource for CacheSource<'_> {
 }
 
 /// Mutable state shared by the sequences of one simulation.
-struct Run<'a> {
-    n_branches: usize,
-    names: Vec<String>,
-    means: Vec<f64>,
-    samplers: Vec<RuntimeSampler>,
-    policy: &'a mut dyn Policy,
-    features: &'a dyn FrameFeatures,
-    fps: f64,
+pub(crate) struct Run<'a> {
+    pub(crate) names: &'a [String],
+    pub(crate) means: Vec<f64>,
+    pub(crate) samplers: Vec<RuntimeSampler>,
+    pub(crate) policy: &'a mut dyn Policy,
+    pub(crate) features: &'a dyn FrameFeatures,
+    pub(crate) fps: f64,
 }
 
-/// The frame being considered, for the policy and the trace.
-struct Candidate<'s> {
-    sid: usize,
-    seq: &'s str,
-    n: usize,
-    image_ids: &'s [i64],
+/// The sequence being simulated, for the policy and the trace.
+pub(crate) struct Candidate<'s> {
+    pub(crate) sid: usize,
+    pub(crate) seq: &'s str,
+    pub(crate) n: usize,
+    pub(crate) image_ids: &'s [i64],
 }
 
-impl Run<'_> {
+/// Which outputs of a sequence [`Run::sequence`] asks the source for.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub(crate) enum Collect {
+    /// Every emitted output (a simulation).
+    All,
+    /// The stream only up to this clock reading: candidates considered after it are not
+    /// simulated, and the outputs asked for are those in frame order up to the last one that
+    /// finishes by then (a search that scores the frames queried by then, [`crate::oracle`]).
+    Until(f64),
+    /// No outputs: the schedule and the runtime draws only.
+    Nothing,
+}
+
+/// Check the inputs of a simulation.
+pub(crate) fn check_inputs(
+    names: &[String],
+    runtimes: &[RuntimeModel],
+    opts: &SimOptions,
+) -> Result<(), StreamError> {
+    check_options(opts)?;
+    if names.is_empty() {
+        return Err(StreamError::invalid("no branches to simulate"));
+    }
+    if names.len() != runtimes.len() {
+        return Err(StreamError::invalid(format!(
+            "{} branch names but {} runtime models",
+            names.len(),
+            runtimes.len()
+        )));
+    }
+    for (n, r) in names.iter().zip(runtimes) {
+        r.validate(n)?;
+    }
+    Ok(())
+}
+
+impl<'a> Run<'a> {
+    pub(crate) fn new(
+        names: &'a [String],
+        runtimes: &[RuntimeModel],
+        policy: &'a mut dyn Policy,
+        features: &'a dyn FrameFeatures,
+        fps: f64,
+    ) -> Self {
+        Self {
+            names,
+            means: runtimes.iter().map(RuntimeModel::mean_s).collect(),
+            samplers: runtimes.iter().map(RuntimeModel::sampler).collect(),
+            policy,
+            features,
+            fps,
+        }
+    }
+
+    /// One sequence: the schedule's steps, then the source's outputs (as `collect` says) in
+    /// frame order, returned in completion order (stable: equal finishing times keep frame
+    /// order; upstream's argsort is unstable).
+    pub(crate) fn sequence(
+        &mut self,
+        c: &Candidate<'_>,
+        source: &mut dyn OutputSource,
+        schedule: Schedule,
+        collect: Collect,
+    ) -> Result<(Vec<Step>, SequenceOutputs), StreamError> {
+        let until = match collect {
+            Collect::Until(t) => Some(t),
+            Collect::All | Collect::Nothing => None,
+        };
+        self.policy.start_sequence(c.sid, c.seq, c.n);
+        let steps = match schedule {
+            Schedule::SingleGpu {
+                det_stride,
+                dynamic,
+            } => self.single_gpu(c, source, det_stride, dynamic, until)?,
+            Schedule::InfiniteGpu => self.infinite_gpu(c, source, until)?,
+        };
+        let wanted = match collect {
+            Collect::All => steps.len(),
+            Collect::Nothing => 0,
+            // Up to the last output that finishes by `t`, so that the source sees every
+            // processed frame before it (its history) in order.
+            Collect::Until(t) => steps
+                .iter()
+                .rposition(|s| s.outcome == Outcome::Emitted && s.finish_s.is_some_and(|f| f <= t))
+                .map_or(0, |i| i + 1),
+        };
+        // Outputs in frame order (the order a live detector computes them).
+        let mut emitted: Vec<(&Step, StreamOutput)> = Vec::new();
+        for s in steps[..wanted]
+            .iter()
+            .filter(|s| s.outcome == Outcome::Emitted)
+        {
+            let o = source.output(s.branch, c.sid, s.frame, c.image_ids[s.frame])?;
+            emitted.push((s, o));
+        }
+        emitted.sort_by(|a, b| {
+            a.0.finish_s
+                .partial_cmp(&b.0.finish_s)
+                .expect("finite times")
+        });
+        let out = SequenceOutputs {
+            timestamps: emitted.iter().filter_map(|s| s.0.finish_s).collect(),
+            input_fidx: emitted.iter().map(|s| s.0.frame as i64).collect(),
+            runtime: Some(emitted.iter().filter_map(|s| s.0.runtime_s).collect()),
+            results: emitted.into_iter().map(|s| s.1).collect(),
+        };
+        Ok((steps, out))
+    }
+
     fn choose(
         &mut self,
         c: &Candidate<'_>,
@@ -226,15 +350,16 @@ impl Run<'_> {
             time_s,
             previous,
             features: self.features.features(image_id),
-            branches: &self.names,
+            branches: self.names,
         };
         let b = self.policy.choose(&ctx)?;
-        if b >= self.n_branches {
+        if b >= self.names.len() {
             return Err(StreamError::Policy {
                 policy: self.policy.name(),
                 message: format!(
                     "chose branch {b} for sequence \"{}\" frame {k}, but there are only {} branches",
-                    c.seq, self.n_branches
+                    c.seq,
+                    self.names.len()
                 ),
             });
         }
@@ -256,6 +381,7 @@ impl Run<'_> {
         source: &mut dyn OutputSource,
         det_stride: usize,
         dynamic: bool,
+        until: Option<f64>,
     ) -> Result<Vec<Step>, StreamError> {
         let fps = self.fps;
         let t_total = c.n as f64 / fps;
@@ -284,8 +410,12 @@ impl Run<'_> {
                 // past the sequence here).
                 break;
             }
-            last = Some(k);
             let start_s = clock.now();
+            if until.is_some_and(|u| start_s > u) {
+                // What starts after the horizon finishes after it.
+                break;
+            }
+            last = Some(k);
             let b = self.choose(c, k, start_s, previous)?;
             let skip = |outcome| Step {
                 frame: k,
@@ -344,11 +474,15 @@ impl Run<'_> {
         &mut self,
         c: &Candidate<'_>,
         source: &mut dyn OutputSource,
+        until: Option<f64>,
     ) -> Result<Vec<Step>, StreamError> {
         let mut steps = Vec::with_capacity(c.n);
         let mut previous = None;
         for ii in 0..c.n {
             let start = ii as f64 / self.fps;
+            if until.is_some_and(|u| start > u) {
+                break;
+            }
             let b = self.choose(c, ii, start, previous)?;
             let r = self.draw(b)?;
             let extra = source.extra_runtime_s(b, c.sid, ii, previous)?;
@@ -405,31 +539,10 @@ pub fn simulate_with(
     source: &mut dyn OutputSource,
     opts: &SimOptions,
 ) -> Result<Simulation, StreamError> {
-    check_options(opts)?;
-    if names.is_empty() {
-        return Err(StreamError::invalid("no branches to simulate"));
-    }
-    if names.len() != runtimes.len() {
-        return Err(StreamError::invalid(format!(
-            "{} branch names but {} runtime models",
-            names.len(),
-            runtimes.len()
-        )));
-    }
-    for (n, r) in names.iter().zip(runtimes) {
-        r.validate(n)?;
-    }
+    check_inputs(names, runtimes, opts)?;
     let frames = gt.frames_by_sequence("annotations")?;
     let seqs = gt.sequences.clone().unwrap_or_default();
-    let mut run = Run {
-        n_branches: names.len(),
-        names: names.to_vec(),
-        means: runtimes.iter().map(RuntimeModel::mean_s).collect(),
-        samplers: runtimes.iter().map(RuntimeModel::sampler).collect(),
-        policy,
-        features,
-        fps: opts.fps,
-    };
+    let mut run = Run::new(names, runtimes, policy, features, opts.fps);
     let mut results = StreamResults::new();
     let mut traces = Vec::with_capacity(seqs.len());
     for (sid, seq) in seqs.iter().enumerate() {
@@ -440,32 +553,7 @@ pub fn simulate_with(
             n: image_ids.len(),
             image_ids: &image_ids,
         };
-        run.policy.start_sequence(sid, seq, c.n);
-        let steps = match opts.schedule {
-            Schedule::SingleGpu {
-                det_stride,
-                dynamic,
-            } => run.single_gpu(&c, source, det_stride, dynamic)?,
-            Schedule::InfiniteGpu => run.infinite_gpu(&c, source)?,
-        };
-        // Outputs in frame order (the order a live detector computes them).
-        let mut emitted: Vec<(&Step, StreamOutput)> = Vec::new();
-        for s in steps.iter().filter(|s| s.outcome == Outcome::Emitted) {
-            let o = source.output(s.branch, sid, s.frame, image_ids[s.frame])?;
-            emitted.push((s, o));
-        }
-        // Stable: equal finishing times keep frame order (upstream's argsort is unstable).
-        emitted.sort_by(|a, b| {
-            a.0.finish_s
-                .partial_cmp(&b.0.finish_s)
-                .expect("finite times")
-        });
-        let out = SequenceOutputs {
-            timestamps: emitted.iter().filter_map(|s| s.0.finish_s).collect(),
-            input_fidx: emitted.iter().map(|s| s.0.frame as i64).collect(),
-            runtime: Some(emitted.iter().filter_map(|s| s.0.runtime_s).collect()),
-            results: emitted.into_iter().map(|s| s.1).collect(),
-        };
+        let (steps, out) = run.sequence(&c, source, opts.schedule, Collect::All)?;
         results.insert(seq.clone(), out);
         traces.push(SequenceTrace {
             sequence: seq.clone(),
@@ -474,7 +562,7 @@ pub fn simulate_with(
         });
     }
     Ok(Simulation {
-        branches: run.names,
+        branches: names.to_vec(),
         policy: run.policy.name(),
         options: *opts,
         results,

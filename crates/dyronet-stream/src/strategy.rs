@@ -8,6 +8,9 @@
 //! mean-diff       E[ΔI_t] sign: the largest branch when the mean frame difference is > 0, else the smallest
 //! moe             every branch runs; outputs mixed by the gate's softmax before NMS
 //! oracle          the branch with the lowest loss against the ground truth (offline evaluation)
+//! streaming-oracle[:W]
+//!                 with hindsight, a branch per window of W frames (default 4) searched through the
+//!                 streaming simulator (crate::oracle; simulated streaming runs)
 //! table:FILE      a branch per image id from a JSON file (cached-detection simulation)
 //! ```
 //!
@@ -72,6 +75,7 @@ pub enum StrategyKind {
     MeanDiff,
     Moe,
     Oracle,
+    StreamingOracle,
     Table,
 }
 
@@ -85,6 +89,7 @@ impl StrategyKind {
             Self::MeanDiff => "mean-diff",
             Self::Moe => "moe",
             Self::Oracle => "oracle",
+            Self::StreamingOracle => "streaming-oracle[:W]",
             Self::Table => "table:FILE.json",
         }
     }
@@ -95,15 +100,21 @@ impl StrategyKind {
 pub enum StrategySpec {
     Router,
     Fixed(BranchRef),
-    Random { seed: u64 },
+    Random {
+        seed: u64,
+    },
     MeanDiff,
     Moe,
     Oracle,
+    /// The streaming oracle with windows of `window` frames ([`crate::oracle`]).
+    StreamingOracle {
+        window: usize,
+    },
     Table(PathBuf),
 }
 
 /// Every form of the grammar, for messages.
-pub const STRATEGY_FORMS: &str = "router, fixed:K (a branch index or name), random, random:SEED, mean-diff, moe, oracle or table:FILE.json";
+pub const STRATEGY_FORMS: &str = "router, fixed:K (a branch index or name), random, random:SEED, mean-diff, moe, oracle, streaming-oracle, streaming-oracle:W (frames per decision, >= 1) or table:FILE.json";
 
 impl StrategySpec {
     /// Parse one strategy; the error lists every valid form.
@@ -118,6 +129,9 @@ impl StrategySpec {
             "mean-diff" => Self::MeanDiff,
             "moe" => Self::Moe,
             "oracle" => Self::Oracle,
+            "streaming-oracle" => Self::StreamingOracle {
+                window: crate::oracle::DEFAULT_WINDOW,
+            },
             _ => match s.split_once(':') {
                 Some(("fixed", "")) => return Err(bad("no branch after \"fixed:\"; ")),
                 Some(("fixed", k)) => Self::Fixed(match k.parse::<usize>() {
@@ -128,6 +142,14 @@ impl StrategySpec {
                     seed: seed
                         .parse()
                         .map_err(|_| bad("the seed must be an integer in 0..2^64; "))?,
+                },
+                Some(("streaming-oracle", w)) => match w.parse::<usize>() {
+                    Ok(window) if window >= 1 => Self::StreamingOracle { window },
+                    _ => {
+                        return Err(bad(
+                            "the window of streaming-oracle:W must be an integer >= 1 (frames per decision); ",
+                        ))
+                    }
                 },
                 Some(("table", "")) => return Err(bad("no file after \"table:\"; ")),
                 Some(("table", f)) => Self::Table(PathBuf::from(f)),
@@ -155,6 +177,7 @@ impl StrategySpec {
             Self::MeanDiff => StrategyKind::MeanDiff,
             Self::Moe => StrategyKind::Moe,
             Self::Oracle => StrategyKind::Oracle,
+            Self::StreamingOracle { .. } => StrategyKind::StreamingOracle,
             Self::Table(_) => StrategyKind::Table,
         }
     }
@@ -170,8 +193,14 @@ impl StrategySpec {
             return Ok(());
         }
         let forms: Vec<&str> = supported.iter().map(|k| k.form()).collect();
+        // The two oracles are different things; say which one this is.
+        let which = match self.kind() {
+            StrategyKind::Oracle => "; oracle is the offline evaluation's per-frame oracle (the branch with the lowest loss on each frame, `eval dyronet`); the oracle of simulated streaming runs is streaming-oracle[:W] (`stream run`, `stream simulate`)",
+            StrategyKind::StreamingOracle => "; streaming-oracle is the hindsight search of simulated streaming runs (`stream run`, `stream simulate`); the offline evaluation's per-frame oracle (`eval dyronet`) is oracle",
+            _ => "",
+        };
         Err(StreamError::invalid(format!(
-            "strategy \"{self}\" is not available in {context}: it takes {}",
+            "strategy \"{self}\" is not available in {context}: it takes {}{which}",
             forms.join(", ")
         )))
     }
@@ -191,6 +220,7 @@ impl fmt::Display for StrategySpec {
             Self::MeanDiff => write!(f, "mean-diff"),
             Self::Moe => write!(f, "moe"),
             Self::Oracle => write!(f, "oracle"),
+            Self::StreamingOracle { window } => write!(f, "streaming-oracle:{window}"),
             Self::Table(p) => write!(f, "table:{}", p.display()),
         }
     }
@@ -231,10 +261,37 @@ mod tests {
             "mean-diff",
             "moe",
             "oracle",
+            "streaming-oracle:4",
+            "streaming-oracle:1",
+            "streaming-oracle:30",
             "table:t.json",
         ] {
             let p = StrategySpec::parse(s).expect(s);
             assert_eq!(p.to_string(), s);
+            assert_eq!(StrategySpec::parse(&p.to_string()).expect(s), p);
+        }
+        assert_eq!(
+            StrategySpec::parse("streaming-oracle").expect("default window"),
+            StrategySpec::StreamingOracle { window: 4 }
+        );
+        assert_eq!(
+            StrategySpec::parse("streaming-oracle:7").expect("7"),
+            StrategySpec::StreamingOracle { window: 7 }
+        );
+        for bad in [
+            "streaming-oracle:0",
+            "streaming-oracle:",
+            "streaming-oracle:-2",
+            "streaming-oracle:x",
+            "streaming-oracle:2.5",
+            "streaming_oracle",
+            "stream-oracle",
+        ] {
+            let e = StrategySpec::parse(bad).expect_err(bad).to_string();
+            assert!(e.contains(STRATEGY_FORMS), "{bad}: {e}");
+            if bad.starts_with("streaming-oracle:") {
+                assert!(e.contains("integer >= 1"), "{bad}: {e}");
+            }
         }
         assert_eq!(
             StrategySpec::parse("random").expect("random"),
@@ -274,6 +331,37 @@ mod tests {
             e.contains("stream simulate") && e.contains("fixed:K, random[:SEED]"),
             "{e}"
         );
+    }
+
+    #[test]
+    fn the_two_oracles_are_told_apart() {
+        let offline = [StrategyKind::Fixed, StrategyKind::Oracle];
+        let e = StrategySpec::StreamingOracle { window: 4 }
+            .check_supported(&offline, "the offline evaluation (`eval dyronet`)")
+            .expect_err("streaming in offline")
+            .to_string();
+        assert!(
+            e.contains("streaming-oracle:4")
+                && e.contains("fixed:K, oracle")
+                && e.contains("hindsight search of simulated streaming runs")
+                && e.contains("`eval dyronet`) is oracle"),
+            "{e}"
+        );
+        let streaming = [StrategyKind::Fixed, StrategyKind::StreamingOracle];
+        let e = StrategySpec::Oracle
+            .check_supported(&streaming, "`stream run`")
+            .expect_err("offline in streaming")
+            .to_string();
+        assert!(
+            e.contains("fixed:K, streaming-oracle[:W]")
+                && e.contains("lowest loss on each frame")
+                && e.contains("is streaming-oracle[:W]"),
+            "{e}"
+        );
+        assert!(StrategySpec::StreamingOracle { window: 2 }
+            .check_supported(&streaming, "`stream run`")
+            .is_ok());
+        assert!(!StrategySpec::StreamingOracle { window: 2 }.looks_at_frames());
     }
 
     #[test]
