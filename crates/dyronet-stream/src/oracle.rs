@@ -11,24 +11,33 @@
 //! the draw state the decided sequences before it leave), window by window j = 0, 1, … of frames
 //! `[jW, (j+1)W)`: for each candidate branch k, the sequence is simulated from its start with the
 //! decisions fixed so far on windows `< j`, k on window j and a **continuation** on the next
-//! `lookahead` windows (default 1), up to the query time of the last frame they cover, and the
-//! **stand-in** is computed over the frames of windows j … j + lookahead. The candidate with the
-//! best stand-in is fixed for window j.
+//! windows, up to the query time of the last scored frame, and the **stand-in** is computed over
+//! the scored frames. The candidate with the best stand-in is fixed for window j.
 //!
-//! * Continuation [`Continuation::Keep`] (default): k is kept on the lookahead windows (one
-//!   simulation per candidate). [`Continuation::EachBranch`]: every branch is tried on the
-//!   lookahead windows and k is scored by its best continuation (K simulations per candidate).
+//! * Scored frames: windows j … j + `lookahead` (default 1), and at least ⌈ρ⌉ + 1 frames past
+//!   window j, ρ the slowest branch's mean runtime in frames, so that what a candidate starts
+//!   late in the window is paired within them (a window's first frames are mostly paired with
+//!   outputs started before it).
+//! * Continuation [`Continuation::EachBranch`] (default): every branch is tried on the windows
+//!   after j that the scored frames reach, held over all of them, and k is scored by its best
+//!   continuation (K² simulations per window): k is judged by what it leads to at best, not by
+//!   what it does when kept past a change of motion. [`Continuation::Keep`]: k is kept there (K
+//!   simulations per window). On the demo's world (3 × 120 frames, StreamYOLO-nano 69 ms / -tiny
+//!   181 ms, their cached offline detections) `EachBranch` found the higher sAP at every window
+//!   tried (W = 1, 2, 4, 8; at W = 4: 0.0289 against 0.0277, fixed nano 0.0267) for a quarter
+//!   more distinct network outputs (355 against 282; the two fixed runs take 237 together).
 //! * Stand-in: the COCO AP@[.5:.95] (pycocotools' stat 0, through `dyronet_eval`, area "all",
-//!   100 detections per image) of the outputs the streaming pairing gives the frames of those
-//!   windows (the latest output finished by each frame's query time `(ii − η)/fps`, as sAP pairs
-//!   them), against those frames' ground truth only. It is sAP's own formula on the frames the
-//!   decision affects, so it weighs what sAP weighs: a stale box on a moving object loses IoU and
-//!   fails the high thresholds before it fails 0.5 (AP50 would not see moderate staleness, which
-//!   is what a faster branch buys), detections are ranked by score, so low-score clutter costs
-//!   little, and frames before the first output count as misses. A window's own frames are mostly
-//!   paired with outputs started before it, which is why the lookahead window is scored too: with
-//!   W = 4 and one lookahead window the scored frames reach W + 4 frames past the decided
-//!   window's start, past where a branch of ≤ 3 frames' latency started in it delivers.
+//!   100 detections per image) of the outputs the streaming pairing gives the scored frames (the
+//!   latest output finished by each frame's query time `(ii − η)/fps`, as sAP pairs them),
+//!   against those frames' ground truth only. It is sAP's own formula on the frames the decision
+//!   affects, so it weighs what sAP weighs: a stale box on a moving object loses IoU and fails the
+//!   high thresholds before it fails 0.5 (AP50 would not see the moderate staleness a faster
+//!   branch saves), detections are ranked by score, so low-score clutter costs little (a
+//!   score-weighted TP − FP count would punish the hundred low-score boxes per frame that a
+//!   0.01 threshold keeps), and frames before the first output count as misses. It is cheap
+//!   (one small evaluation per simulation). Scoring the whole sequence up to the scored frames
+//!   instead (the decided frames as the ranking context the window's boxes meet in sAP) was no
+//!   better on the world above (sAP within ±0.002 of it) and 2.5–7.5 times slower.
 //! * Ties (equal stand-ins; every candidate when the frames have no ground truth, where the AP is
 //!   undefined and no simulation runs) go to the faster branch (lower mean runtime), then the
 //!   lower index.
@@ -36,10 +45,11 @@
 //! # Cost
 //! Each simulation replays the sequence from its start (correct by construction: the source sees
 //! every processed frame in order, with the history it really has), so a sequence of n frames
-//! costs ⌈n/W⌉ × K simulations (× K with [`Continuation::EachBranch`]) of at most n frames each.
-//! The network outputs come from the source: a memoised live source (`LiveSource::memoize`)
-//! computes each distinct (branch, frame, support) output once, and the replayed prefix costs
-//! look-ups only.
+//! costs ⌈n/W⌉ × K² simulations (K with [`Continuation::Keep`]) of at most n frames each: about
+//! 0.1 s in all for 3 sequences × 120 frames and 2 branches (release build, cached detections of
+//! ~110 boxes per frame). The network outputs come from the source: a memoised live source
+//! (`LiveSource::memoize`) computes each distinct (branch, frame, support) output once, and the
+//! replayed prefix costs look-ups only.
 //!
 //! # Result
 //! The decisions as a [`TablePolicy`] (every image id of every sequence → its window's branch;
@@ -64,11 +74,11 @@ use crate::sim::{
 };
 use crate::StreamError;
 
-/// The default window, frames per decision: long enough that the outputs a choice starts are
-/// paired with frames the search scores (the decided window plus one lookahead window, 8 frames,
-/// cover a branch of up to ~3 frames' latency started anywhere in it), short enough to follow a
-/// change of motion within a few tenths of a second at 30 fps, and it divides the search's cost
-/// by 4 against a decision per frame.
+/// The default window, frames per decision (0.13 s at 30 fps): short enough to follow a change of
+/// motion, a quarter of the simulations of a decision per frame (a branch slower than a frame
+/// gets a candidate frame every 2–5 frames anyway, so most one-frame windows decide nothing),
+/// and on the demo's world the best sAP of W = 1, 2, 4 and 8 with the default continuation
+/// (0.0285, 0.0275, 0.0289, 0.0271; see the module docs).
 pub const DEFAULT_WINDOW: usize = 4;
 
 /// What the search assumes after the decided window (see the [module docs](self)).
@@ -76,9 +86,10 @@ pub const DEFAULT_WINDOW: usize = 4;
 #[serde(rename_all = "snake_case")]
 pub enum Continuation {
     /// The candidate branch is kept on the lookahead windows.
-    #[default]
     Keep,
-    /// Every branch is tried on the lookahead windows; a candidate scores its best continuation.
+    /// Every branch is tried on the lookahead windows (held over all of them); a candidate
+    /// scores its best continuation.
+    #[default]
     EachBranch,
 }
 
@@ -100,7 +111,7 @@ impl Default for OracleOptions {
         Self {
             window: DEFAULT_WINDOW,
             lookahead: 1,
-            continuation: Continuation::Keep,
+            continuation: Continuation::EachBranch,
             eta: 0.0,
         }
     }
@@ -361,6 +372,15 @@ pub fn streaming_oracle_with(
         },
     };
     let w = oracle.window;
+    // Frames past a window that its outputs may reach: the slowest mean runtime in frames,
+    // rounded up, plus the frame after it finishes (at most the longest sequence).
+    let longest = frames.iter().map(Vec::len).max().unwrap_or(0);
+    let slowest = means.iter().copied().fold(0.0, f64::max) * opts.fps;
+    let reach = if slowest.is_finite() {
+        (slowest.ceil() as usize).saturating_add(1).min(longest)
+    } else {
+        longest
+    };
     let initial_draw = source.draw_state();
     let mut samplers: Vec<RuntimeSampler> = runtimes.iter().map(RuntimeModel::sampler).collect();
     let mut stats = OracleStats {
@@ -381,8 +401,11 @@ pub fn streaming_oracle_with(
         let n_windows = c.n.div_ceil(w);
         let mut d: Vec<usize> = Vec::with_capacity(n_windows);
         for j in 0..n_windows {
-            let last_window = (j + oracle.lookahead).min(n_windows - 1);
-            let span = j * w..((last_window + 1) * w).min(c.n);
+            // The decided window, the lookahead windows, and at least the slowest branch's
+            // latency past the window (so that what a candidate starts in it is paired there).
+            let end = ((j + 1 + oracle.lookahead) * w).max((j + 1) * w + reach);
+            let span = j * w..end.min(c.n);
+            let last_window = (span.end - 1) / w;
             let chosen = match frames_gt(gt, &frames[sid][span.clone()], &by_image) {
                 None => {
                     stats.windows_without_gt += 1;

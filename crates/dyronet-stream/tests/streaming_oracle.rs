@@ -103,6 +103,11 @@ fn sap(gt: &CocoGt, results: &StreamResults) -> f64 {
 ///   of where the object was, i.e. exactly where it is one frame later (IoU 1): AP = 0.777. → fast.
 /// * Windows 4–7 (moving): fast keeps every paired box exact (AP 1); a slow output is 3–5 frames
 ///   old when paired, 60–100 px behind (missed). → fast.
+///
+/// That is the rule that keeps the candidate on the lookahead window. The default tries each
+/// branch there and scores a candidate by its best continuation; here the kept one is always that
+/// best (e.g. window 3: slow then fast scores 0.588, fast then slow less than fast kept, as
+/// 16–19 lose fast's exact boxes), so the decisions are the same.
 #[test]
 fn picks_slow_on_the_still_stretch_and_fast_on_the_moving_one() {
     let gt = world(&[track(16, 16)]);
@@ -119,8 +124,8 @@ fn picks_slow_on_the_still_stretch_and_fast_on_the_moving_one() {
     assert_eq!(o.stats.windows, 8);
     assert_eq!(o.stats.windows_per_branch, vec![5, 3]);
     assert_eq!(o.stats.windows_without_gt, 0);
-    // Two candidates per window.
-    assert_eq!(o.stats.simulations, 16);
+    // Two candidates × two continuations per window, but the last window scores itself only.
+    assert_eq!(o.stats.simulations, 7 * 4 + 2);
     // Scored by true sAP, above both fixed branches.
     let fixed = |k: usize| {
         let s = simulate(&gt, &b, &mut FixedPolicy(k), &NoFeatures, &opts).expect("fixed");
@@ -132,15 +137,15 @@ fn picks_slow_on_the_still_stretch_and_fast_on_the_moving_one() {
         oracle > fast.max(slow) + 0.05,
         "oracle {oracle} fast {fast} slow {slow}"
     );
-    // The other continuation finds the same here.
-    let each = OracleOptions {
-        continuation: Continuation::EachBranch,
+    // Keeping the candidate on the lookahead window finds the same here (the derivation above
+    // is for this rule; the best continuation of each candidate is the kept one).
+    let keep = OracleOptions {
+        continuation: Continuation::Keep,
         ..OracleOptions::default()
     };
-    let e = streaming_oracle_cached(&gt, &b, &opts, &each).expect("each branch");
-    assert_eq!(e.decisions, o.decisions);
-    // Two candidates × two continuations, but the last window has no lookahead window.
-    assert_eq!(e.stats.simulations, 7 * 4 + 2);
+    let k = streaming_oracle_cached(&gt, &b, &opts, &keep).expect("keep");
+    assert_eq!(k.decisions, o.decisions);
+    assert_eq!(k.stats.simulations, 16);
 }
 
 /// The oracle's simulation is the table's simulation: replaying the table (also through its
