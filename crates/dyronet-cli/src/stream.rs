@@ -9,8 +9,9 @@ use dyronet_data::CocoGt;
 use dyronet_eval::stream::StreamOptions;
 use dyronet_stream::runtime::samples_from_file;
 use dyronet_stream::{
-    simulate, BranchRef, CachedBranch, DetectionCache, FixedPolicy, NoFeatures, Policy,
-    RandomPolicy, RuntimeModel, Schedule, SimOptions, StrategyKind, StrategySpec, TablePolicy,
+    simulate, streaming_oracle_cached, CachedBranch, DetectionCache, FixedPolicy, NoFeatures,
+    OracleOptions, Policy, RandomPolicy, RuntimeModel, Schedule, SimOptions, StrategyKind,
+    StrategySpec, StreamingOracle, TablePolicy,
 };
 use serde_json::{json, Value};
 
@@ -26,6 +27,12 @@ const EXAMPLES: &str = "Examples:
       --runtime s=0.021 --runtime l=profile.json --strategy random:1 --scheduler dynamic \\
       --out results.json
   dyronet eval stream --annotations val.json --results results.json
+  # the streaming oracle (hindsight, a branch per 4 frames), its decisions kept and replayed
+  dyronet stream simulate --annotations val.json --dets s=s.json --dets l=l.json \\
+      --runtime s=0.021 --runtime l=0.045 --strategy streaming-oracle --save-table oracle.json \\
+      --out oracle_results.json --evaluate
+  dyronet stream simulate --annotations val.json --dets s=s.json --dets l=l.json \\
+      --runtime s=0.021 --runtime l=0.045 --strategy table:oracle.json --out replay.json
   # also in the sAP toolkit's layout (DIR/<seq>.pkl), for mtli/sAP det/streaming_eval.py
   dyronet stream simulate --annotations val.json --dets yolox=dets.json --runtime 0.05 \\
       --out results.json --out-sap DIR
@@ -89,12 +96,21 @@ pub struct SimulateArgs {
     #[arg(long)]
     pub replay_runtimes: bool,
     /// Branch selection per candidate frame: fixed:K (index or name), random[:SEED] (uniform per
-    /// frame, keyed by sequence, frame and seed as in every command; default seed 0) or
+    /// frame, keyed by sequence, frame and seed as in every command; default seed 0),
     /// table:FILE.json (a per-frame oracle or cached router
-    /// decisions: {"<image_id>": "NAME", ..., "default": "NAME"}). Default: fixed on the first
-    /// branch.
+    /// decisions: {"<image_id>": "NAME", ..., "default": "NAME"}) or streaming-oracle[:W] (with
+    /// hindsight, a branch per window of W frames, default 4, searched through this simulator:
+    /// per window, each branch is simulated with the decisions so far and each branch after it,
+    /// and the one whose outputs, paired as sAP pairs them, give the best COCO AP on the frames
+    /// of the window and the next (at least the slowest branch's latency) wins; ties to the
+    /// faster branch; scored, like every strategy, by the true sAP: an estimate of a router's
+    /// headroom, not a bound). Default: fixed on the first branch.
     #[arg(long, value_name = "STRATEGY")]
     pub strategy: Option<String>,
+    /// With --strategy streaming-oracle: write its decisions (every image id → branch name) as
+    /// a table that --strategy table:FILE (here or in `stream run`) replays exactly.
+    #[arg(long, value_name = "TABLE.json")]
+    pub save_table: Option<PathBuf>,
     /// latest (always the latest available frame; busy -> skipped), stride:N (every N-th
     /// candidate), dynamic (the shrinking-tail rule, with the chosen branch's mean runtime),
     /// dynamic+stride:N, or infinite (every frame on its own GPU).
@@ -120,7 +136,8 @@ pub struct SimulateArgs {
     /// Also score the run (streaming AP against --annotations) and print it.
     #[arg(long)]
     pub evaluate: bool,
-    /// Query offset of --evaluate in frames (-1 removes the one-frame lag).
+    /// Query offset of --evaluate in frames (-1 removes the one-frame lag); the streaming
+    /// oracle's search pairs frames with outputs by it too.
     #[arg(
         long,
         default_value_t = 0.0,
@@ -171,56 +188,58 @@ fn runtime_model(
     Ok(model)
 }
 
-fn build_policy(spec: Option<&str>, names: &[String]) -> anyhow::Result<Box<dyn Policy>> {
-    let Some(spec) = spec else {
-        return Ok(Box::new(FixedPolicy(0)));
-    };
-    let kinds = [
-        StrategyKind::Fixed,
-        StrategyKind::Random,
-        StrategyKind::Table,
-    ];
-    let context = "`stream simulate` (cached detections: no frames to route on)";
-    Ok(
-        match StrategySpec::parse_supported(spec, &kinds, context)? {
-            StrategySpec::Fixed(b) => Box::new(FixedPolicy(b.resolve(names)?)),
-            StrategySpec::Random { seed } => Box::new(RandomPolicy::new(seed)),
-            StrategySpec::Table(f) => Box::new(table_policy(&f, names)?),
-            other => bail!("internal: strategy {other} passed the check for `stream simulate`"),
-        },
-    )
+/// The strategies of `stream simulate` and the context its messages name.
+const SIMULATE_KINDS: [StrategyKind; 4] = [
+    StrategyKind::Fixed,
+    StrategyKind::Random,
+    StrategyKind::Table,
+    StrategyKind::StreamingOracle,
+];
+const SIMULATE_CONTEXT: &str = "`stream simulate` (cached detections: no frames to route on)";
+
+fn build_policy(spec: &StrategySpec, names: &[String]) -> anyhow::Result<Box<dyn Policy>> {
+    Ok(match spec {
+        StrategySpec::Fixed(b) => Box::new(FixedPolicy(b.resolve(names)?)),
+        StrategySpec::Random { seed } => Box::new(RandomPolicy::new(*seed)),
+        StrategySpec::Table(f) => Box::new(TablePolicy::read(f, names)?),
+        other => bail!("internal: strategy {other} passed the check for `stream simulate`"),
+    })
 }
 
-/// `table:FILE.json`: `{"<image_id>": "NAME", ..., "default": "NAME"}`.
-fn table_policy(f: &Path, names: &[String]) -> anyhow::Result<TablePolicy> {
-    let fd = f.display();
-    let v: Value = dyronet_data::json::read(f)?;
-    let m = v
-        .as_object()
-        .with_context(|| format!("{fd}: expected an object {{\"<image_id>\": \"NAME\"}}"))?;
-    let mut table = HashMap::new();
-    let mut fallback = None;
-    for (k, b) in m {
-        let b = b
-            .as_str()
-            .with_context(|| format!("{fd}: \"{k}\": the value must be a branch name"))?;
-        let bi = BranchRef::Name(b.to_string())
-            .resolve(names)
-            .with_context(|| format!("{fd}: \"{k}\""))?;
-        if k == "default" {
-            fallback = Some(bi);
-        } else {
-            let id = k
-                .parse::<i64>()
-                .with_context(|| format!("{fd}: key \"{k}\" is not an image id"))?;
-            table.insert(id, bi);
-        }
-    }
-    Ok(TablePolicy {
-        name: format!("table:{fd}"),
-        table,
-        fallback,
-    })
+/// Print what the streaming oracle's search did.
+pub fn print_oracle(o: &StreamingOracle, names: &[String]) {
+    let s = &o.stats;
+    let per: Vec<String> = names
+        .iter()
+        .zip(&s.windows_per_branch)
+        .map(|(n, w)| format!("{n} {w}"))
+        .collect();
+    println!(
+        "streaming oracle: {} windows of {} frames ({}), {} simulations; {} windows decided by the tie rule (faster branch), {} of them without ground truth",
+        s.windows,
+        o.options.window,
+        per.join(", "),
+        s.simulations,
+        s.ties + s.windows_without_gt,
+        s.windows_without_gt
+    );
+}
+
+/// The streaming oracle's options, counts and decisions (per sequence, per window), for traces.
+pub fn oracle_json(o: &StreamingOracle) -> Value {
+    json!({"options": o.options, "stats": o.stats, "decisions": o.decisions})
+}
+
+/// `--save-table`: the oracle's decisions in the `table:FILE.json` format.
+pub fn save_table(path: &Path, o: &StreamingOracle, names: &[String]) -> anyhow::Result<()> {
+    write_json(path, &o.table.to_json(names)?)?;
+    eprintln!(
+        "wrote {} ({} image ids; replay with --strategy table:{})",
+        path.display(),
+        o.table.table.len(),
+        path.display()
+    );
+    Ok(())
 }
 
 fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
@@ -299,7 +318,10 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
             runtime: model,
         });
     }
-    let mut policy = build_policy(a.strategy.as_deref(), &names)?;
+    let spec = match a.strategy.as_deref() {
+        Some(st) => StrategySpec::parse_supported(st, &SIMULATE_KINDS, SIMULATE_CONTEXT)?,
+        None => StrategySpec::Fixed(dyronet_stream::BranchRef::Index(0)),
+    };
     let strategy = a
         .strategy
         .clone()
@@ -308,7 +330,36 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
         fps,
         schedule: a.scheduler,
     };
-    let sim = simulate(&gt, &branches, policy.as_mut(), &NoFeatures, &opts)?;
+    let mut oracle = None;
+    let sim = match spec {
+        StrategySpec::StreamingOracle { window } => {
+            let o = streaming_oracle_cached(
+                &gt,
+                &branches,
+                &opts,
+                &OracleOptions {
+                    window,
+                    eta: a.eta,
+                    ..OracleOptions::default()
+                },
+            )?;
+            print_oracle(&o, &names);
+            if let Some(t) = &a.save_table {
+                save_table(t, &o, &names)?;
+            }
+            let sim = o.simulation.clone();
+            oracle = Some(o);
+            sim
+        }
+        _ => {
+            anyhow::ensure!(
+                a.save_table.is_none(),
+                "--save-table writes the decisions of --strategy streaming-oracle[:W]"
+            );
+            let mut policy = build_policy(&spec, &names)?;
+            simulate(&gt, &branches, policy.as_mut(), &NoFeatures, &opts)?
+        }
+    };
     let frames: usize = sim.traces.iter().map(|t| t.n_frames).sum();
     let per_branch = sim.outputs_per_branch();
     println!(
@@ -339,6 +390,9 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
     if let Some(t) = &a.trace {
         let mut v = serde_json::to_value(&sim)?;
         if let Some(m) = v.as_object_mut() {
+            if let Some(o) = &oracle {
+                m.insert("oracle".into(), oracle_json(o));
+            }
             m.insert("outputs_per_branch".into(), json!(per_branch));
             m.insert(
                 "runtimes".into(),

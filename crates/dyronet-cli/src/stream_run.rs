@@ -13,11 +13,12 @@ use dyronet_eval::stream::StreamOptions;
 use dyronet_router::moe::Gate;
 use dyronet_router::Bank;
 use dyronet_runtime::frames::{Loader, SplitFrames};
-use dyronet_runtime::live::{build_policy, History, LiveBranch, LiveSource};
+use dyronet_runtime::live::{build_policy, History, LiveBranch, LiveSource, LIVE_STRATEGIES};
 use dyronet_runtime::realtime::{realtime, RealtimeEvent};
 use dyronet_stream::{
-    simulate_with, Decision, LatencyProfile, NoFeatures, OutputSource, RealtimeOptions,
-    RuntimeModel, Schedule, SimOptions, Simulation, StrategySpec, StreamError,
+    simulate_with, streaming_oracle_with, Decision, DrawState, LatencyProfile, NoFeatures,
+    OracleOptions, OutputSource, RealtimeOptions, RuntimeModel, Schedule, SimOptions, Simulation,
+    StrategyKind, StrategySpec, StreamError,
 };
 use tch::Device;
 
@@ -29,6 +30,11 @@ pub const RUN_EXAMPLES: &str = "Examples:
   dyronet stream run --bank bank.toml --root ROOT --split val --strategy router \\
       --profile profile.json --scheduler dynamic --out results.json --evaluate
   dyronet stream run --bank bank.toml --root ROOT --strategy fixed:0 --clock realtime --out rt.json
+  # the streaming oracle's decisions, kept and replayed
+  dyronet stream run --bank bank.toml --root ROOT --strategy streaming-oracle --profile profile.json \\
+      --save-table oracle.json --out oracle_results.json --evaluate
+  dyronet stream run --bank bank.toml --root ROOT --strategy table:oracle.json --profile profile.json \\
+      --out replay.json
   dyronet eval stream --annotations ROOT/Argoverse-HD/annotations/val.json --results results.json
   # also in the sAP toolkit's layout (DIR/<seq>.pkl), for mtli/sAP det/streaming_eval.py
   dyronet stream run --bank bank.toml --root ROOT --strategy router --runtime 0.03 \\
@@ -48,11 +54,23 @@ pub struct RunArgs {
     /// router, fixed:K (index or branch name), random[:SEED] (a uniform branch per frame, keyed
     /// by sequence, frame and seed: the same draws as `stream simulate` and `eval dyronet`),
     /// mean-diff (the largest branch when the mean frame difference is positive, else the
-    /// smallest) or moe (every branch runs; decoded outputs mixed by the gate's softmax before
-    /// NMS; its runtime is the sum of the branches'). The router, mean-diff and the gate look at
-    /// ΔI_t against the frame --history names.
+    /// smallest), moe (every branch runs; decoded outputs mixed by the gate's softmax before
+    /// NMS; its runtime is the sum of the branches'), table:FILE.json ({"<image_id>": "NAME",
+    /// ..., "default": "NAME"}, as --save-table writes it) or streaming-oracle[:W] (simulated
+    /// clock: with hindsight, a branch per window of W frames, default 4, searched through this
+    /// very simulation — the schedule, the runtimes and the buffers a switch leaves stale: per
+    /// window, each branch is simulated with the decisions so far and each branch after it, and
+    /// the one whose outputs, paired as sAP pairs them, give the best COCO AP on the frames of
+    /// the window and the next (at least the slowest branch's latency) wins, ties to the faster
+    /// branch; scored like every strategy by the true sAP, an estimate of a router's headroom,
+    /// not a bound). The router, mean-diff and the gate look at ΔI_t against the frame
+    /// --history names; table and streaming-oracle are charged no decision.
     #[arg(long, default_value = "router")]
     pub strategy: String,
+    /// With --strategy streaming-oracle: write its decisions (every image id → branch name) as
+    /// a table that --strategy table:FILE (here or in `stream simulate`) replays exactly.
+    #[arg(long, value_name = "TABLE.json")]
+    pub save_table: Option<PathBuf>,
     /// processed (SPEC §6.3 (1).5, the live design): ΔI_t against the previous processed frame;
     /// each StreamYOLO branch reuses the features of the last frame it processed when that is
     /// the previous processed frame, else the current frame is its own support — the one-pass
@@ -242,6 +260,12 @@ impl OutputSource for WithProgress<'_> {
         self.inner
             .extra_runtime_s(branch, sequence_index, frame, previous)
     }
+    fn draw_state(&self) -> Option<DrawState> {
+        self.inner.draw_state()
+    }
+    fn restore_draw_state(&mut self, state: &DrawState) {
+        self.inner.restore_draw_state(state);
+    }
 }
 
 /// Realtime: every sequence preloaded, played at `opts.fps` on the wall clock, with a bar.
@@ -274,7 +298,25 @@ fn realtime_with_bar(
 
 pub fn run(a: &RunArgs) -> anyhow::Result<()> {
     let (h, w) = crate::detect::parse_size(&a.size)?;
-    let spec = StrategySpec::parse(&a.strategy)?;
+    let mut kinds = LIVE_STRATEGIES.to_vec();
+    kinds.push(StrategyKind::StreamingOracle);
+    let spec = StrategySpec::parse_supported(&a.strategy, &kinds, "`stream run`")?;
+    let oracle_window = match spec {
+        StrategySpec::StreamingOracle { window } => {
+            anyhow::ensure!(
+                a.clock == "simulated",
+                "--strategy {spec} searches through the simulated clock: it needs --clock simulated"
+            );
+            Some(window)
+        }
+        _ => {
+            anyhow::ensure!(
+                a.save_table.is_none(),
+                "--save-table writes the decisions of --strategy streaming-oracle[:W]"
+            );
+            None
+        }
+    };
     let history = History::parse(&a.history)?;
     tch::set_num_threads(a.threads);
     let ann = dyronet_data::synth::annotation_path(&a.root, &a.split);
@@ -306,15 +348,22 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
     let branches = LiveBranch::of_bank(&bank, (h, w));
     let mut source = LiveSource::new(loader.clone(), branches, a.conf, a.nms, history)
         .with_moe(gate.as_ref().map(|g| &g.net));
-    let mut policy = build_policy(
-        &spec,
-        &branch_names,
-        &params,
-        Some(&bank),
-        &loader,
-        (h, w),
-        history,
-    )?;
+    if oracle_window.is_some() {
+        // The search simulates each sequence many times: each distinct output is computed once.
+        source = source.memoize();
+    }
+    let mut policy = match oracle_window {
+        Some(_) => None,
+        None => Some(build_policy(
+            &spec,
+            &branch_names,
+            &params,
+            Some(&bank),
+            &loader,
+            (h, w),
+            history,
+        )?),
+    };
     eprintln!(
         "stream run: {} ({} sequences, {} frames), branches {}, strategy {spec}, history {history}, clock {}",
         ann.display(),
@@ -339,6 +388,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
                 anyhow::bail!("--scheduler infinite needs --clock simulated (one wall clock)")
             }
         };
+        let policy = policy
+            .as_mut()
+            .context("internal: no policy for the real-time clock")?;
         realtime_with_bar(&gt, &mut source, policy.as_mut(), &opts, &[(h, w)])?
     } else {
         let recomputes = history == History::TruePrevious
@@ -371,27 +423,56 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
             schedule: a.scheduler,
         };
         let seqs = loader.borrow().frames.seqs.clone();
-        let mut tracked = WithProgress::new(&mut source, &seqs, "stream run");
-        let sim = simulate_with(
-            &gt,
-            &names,
-            &runtimes,
-            policy.as_mut(),
-            &NoFeatures,
-            &mut tracked,
-            &opts,
-        );
-        tracked.bar.finish();
-        let sim = sim?;
+        let mut oracle = None;
+        let sim = match (oracle_window, policy.as_mut()) {
+            (Some(window), _) => {
+                let o = run_oracle(&gt, &names, &runtimes, &mut source, &opts, window, &seqs)?;
+                crate::stream::print_oracle(&o, &names);
+                println!(
+                    "  network outputs computed: {} (each distinct output once)",
+                    source.memoized()
+                );
+                if let Some(t) = &a.save_table {
+                    crate::stream::save_table(t, &o, &names)?;
+                }
+                let sim = o.simulation.clone();
+                oracle = Some(o);
+                sim
+            }
+            (None, Some(policy)) => {
+                let mut tracked = WithProgress::new(&mut source, &seqs, "stream run");
+                let sim = simulate_with(
+                    &gt,
+                    &names,
+                    &runtimes,
+                    policy.as_mut(),
+                    &NoFeatures,
+                    &mut tracked,
+                    &opts,
+                );
+                tracked.bar.finish();
+                sim?
+            }
+            (None, None) => anyhow::bail!("internal: no policy for strategy {spec}"),
+        };
         report_sim(&sim, &names);
         if history == History::TruePrevious {
             println!(
-                "  stale StreamYOLO buffers recomputed: {}",
-                source.recomputed
+                "  stale StreamYOLO buffers recomputed: {}{}",
+                source.recomputed,
+                if oracle.is_some() {
+                    " (over every simulation of the search)"
+                } else {
+                    ""
+                }
             );
         }
         if let Some(t) = &a.trace {
-            write_json(t, &serde_json::to_value(&sim)?)?;
+            let mut v = serde_json::to_value(&sim)?;
+            if let (Some(o), Some(m)) = (&oracle, v.as_object_mut()) {
+                m.insert("oracle".into(), crate::stream::oracle_json(o));
+            }
+            write_json(t, &v)?;
         }
         traces = sim.traces.clone();
         sim.results
@@ -536,6 +617,41 @@ fn save_stream_video(
     }
     let w = writer.context("--save-video: the split has no frames")?;
     Ok(w.finish()?)
+}
+
+/// The streaming oracle on the live source, with a bar over the frames whose window is decided.
+fn run_oracle(
+    gt: &CocoGt,
+    names: &[String],
+    runtimes: &[RuntimeModel],
+    source: &mut LiveSource<'_>,
+    opts: &SimOptions,
+    window: usize,
+    seqs: &[Vec<(i64, PathBuf)>],
+) -> anyhow::Result<dyronet_stream::StreamingOracle> {
+    let mut before = Vec::with_capacity(seqs.len());
+    let mut total = 0;
+    for s in seqs {
+        before.push(total);
+        total += s.len();
+    }
+    let bar = crate::progress::bar(total as u64, "streaming oracle", "frames");
+    let o = streaming_oracle_with(
+        gt,
+        names,
+        runtimes,
+        source,
+        opts,
+        &OracleOptions::with_window(window),
+        &mut |p| {
+            let n = seqs.get(p.sequence_index).map_or(0, Vec::len);
+            let at =
+                before.get(p.sequence_index).copied().unwrap_or(0) + (p.window * window).min(n);
+            bar.set_position(at as u64);
+        },
+    );
+    bar.finish();
+    Ok(o?)
 }
 
 fn report_sim(sim: &Simulation, names: &[String]) {

@@ -776,3 +776,226 @@ fn save_video_writes_every_frame_of_the_stream() {
     assert_eq!((info.width, info.height), (96, 64), "{info:?}");
     assert!((info.fps - 30.0).abs() < 1e-6, "{info:?}");
 }
+
+/// `stream run --strategy streaming-oracle:W`: the search runs on the live source (both
+/// histories: under true-previous the support passes' draws must be restored for every
+/// simulation), `--save-table` writes its decisions, and `stream run --strategy table:FILE`
+/// replays them to the identical results file.
+#[test]
+fn streaming_oracle_in_stream_run_replays_exactly_from_its_table() {
+    let (dir, root, bank) = setup("soracle", 2, 12);
+    let prof = dir.join("prof.json");
+    write_profile(&prof, &[("a", &[0.02, 0.025]), ("b", &[0.06, 0.075])]);
+    let run = |strategy: &str, history: &str, out: &Path, extra: &[&str]| {
+        let mut args = vec![
+            "stream",
+            "run",
+            "--bank",
+            s(&bank),
+            "--root",
+            s(&root),
+            "--strategy",
+            strategy,
+            "--history",
+            history,
+            "--profile",
+            s(&prof),
+            "--size",
+            "64x96",
+            "--out",
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        ok(&args)
+    };
+    for history in ["processed", "true-previous"] {
+        let (res, table, trace) = (
+            dir.join(format!("oracle_{history}.json")),
+            dir.join(format!("table_{history}.json")),
+            dir.join(format!("trace_{history}.json")),
+        );
+        let o = run(
+            "streaming-oracle:3",
+            history,
+            &res,
+            &[
+                "--save-table",
+                s(&table),
+                "--trace",
+                s(&trace),
+                "--evaluate",
+            ],
+        );
+        let text = stdout(&o);
+        assert!(
+            text.contains("streaming oracle: 8 windows of 3 frames") && text.contains("sAP"),
+            "{text}"
+        );
+        let t = read_json(&trace);
+        assert_eq!(t["policy"], "streaming-oracle:3");
+        assert_eq!(t["oracle"]["options"]["window"], 3);
+        assert_eq!(t["oracle"]["decisions"].as_array().map(Vec::len), Some(2));
+        // Every image of the split, by name.
+        let tab = read_json(&table);
+        let m = tab.as_object().expect("table");
+        assert_eq!(m.len(), 24);
+        assert!(m.values().all(|v| v == "a" || v == "b"), "{tab}");
+        let replay = dir.join(format!("replay_{history}.json"));
+        run(&format!("table:{}", s(&table)), history, &replay, &[]);
+        assert_eq!(read_json(&replay), read_json(&res), "history {history}");
+    }
+    // The oracle needs the simulated clock; --save-table needs the oracle.
+    let e = dyronet(&[
+        "stream",
+        "run",
+        "--bank",
+        s(&bank),
+        "--root",
+        s(&root),
+        "--strategy",
+        "streaming-oracle",
+        "--clock",
+        "realtime",
+        "--out",
+        s(&dir.join("x.json")),
+    ]);
+    assert!(!e.status.success());
+    assert!(
+        stderr(&e).contains("needs --clock simulated"),
+        "{}",
+        stderr(&e)
+    );
+    let e = dyronet(&[
+        "stream",
+        "run",
+        "--bank",
+        s(&bank),
+        "--root",
+        s(&root),
+        "--strategy",
+        "oracle",
+        "--runtime",
+        "0.02",
+        "--out",
+        s(&dir.join("x.json")),
+    ]);
+    assert!(!e.status.success());
+    let msg = stderr(&e);
+    assert!(
+        msg.contains("not available in `stream run`")
+            && msg.contains("streaming-oracle[:W]")
+            && msg.contains("lowest loss on each frame"),
+        "{msg}"
+    );
+}
+
+/// `stream simulate --strategy streaming-oracle` on cached detections made from the ground truth:
+/// an exact branch that is slow and a fast one whose boxes are off; the oracle's table replays to
+/// the identical results, and its sAP is at least the better fixed branch's.
+#[test]
+fn streaming_oracle_in_stream_simulate_replays_and_beats_the_fixed_branches() {
+    let (dir, root, _bank) = setup("soracle_sim", 2, 30);
+    let ann = root.join("Argoverse-HD/annotations/val.json");
+    let gt = read_json(&ann);
+    let dets = |dx: f64, score: f64| -> Value {
+        Value::Array(
+            gt["annotations"]
+                .as_array()
+                .expect("annotations")
+                .iter()
+                .map(|a| {
+                    let b = &a["bbox"];
+                    let f = |i: usize| b[i].as_f64().expect("bbox");
+                    serde_json::json!({"image_id": a["image_id"], "category_id": a["category_id"],
+                        "bbox": [f(0) + dx * f(2), f(1), f(2), f(3)], "score": score})
+                })
+                .collect(),
+        )
+    };
+    let (exact, off) = (dir.join("exact.json"), dir.join("off.json"));
+    std::fs::write(&exact, dets(0.0, 0.9).to_string()).expect("dets");
+    std::fs::write(&off, dets(0.25, 0.8).to_string()).expect("dets");
+    let sim = |strategy: &str, out: &Path, extra: &[&str]| {
+        let (fast, slow) = (format!("fast={}", s(&off)), format!("slow={}", s(&exact)));
+        let mut args = vec![
+            "stream",
+            "simulate",
+            "--annotations",
+            s(&ann),
+            "--dets",
+            &fast,
+            "--dets",
+            &slow,
+            "--runtime",
+            "fast=0.02",
+            "--runtime",
+            "slow=0.085",
+            "--strategy",
+            strategy,
+            "--out",
+            s(out),
+        ];
+        args.extend_from_slice(extra);
+        stdout(&ok(&args))
+    };
+    let sap = |text: &str| -> f64 {
+        let line = text
+            .lines()
+            .find(|l| {
+                l.contains("Average Precision")
+                    && l.contains("0.50:0.95")
+                    && l.contains("all")
+                    && l.contains("100")
+            })
+            .unwrap_or_else(|| panic!("no sAP line in\n{text}"));
+        line.rsplit('=')
+            .next()
+            .expect("value")
+            .trim()
+            .parse()
+            .expect("number")
+    };
+    let (res, table) = (dir.join("oracle.json"), dir.join("table.json"));
+    let text = sim(
+        "streaming-oracle",
+        &res,
+        &["--save-table", s(&table), "--evaluate"],
+    );
+    assert!(
+        text.contains("streaming oracle: 16 windows of 4 frames"),
+        "{text}"
+    );
+    let oracle = sap(&text);
+    let replay = dir.join("replay.json");
+    sim(&format!("table:{}", s(&table)), &replay, &[]);
+    assert_eq!(read_json(&replay), read_json(&res));
+    let fast = sap(&sim("fixed:fast", &dir.join("f.json"), &["--evaluate"]));
+    let slow = sap(&sim("fixed:slow", &dir.join("s.json"), &["--evaluate"]));
+    assert!(
+        oracle >= fast.max(slow),
+        "oracle {oracle} fast {fast} slow {slow}"
+    );
+    // The offline evaluation's oracle is another thing, and says so; a window of 0 frames is no
+    // window.
+    for (bad, want) in [
+        ("oracle", "lowest loss on each frame"),
+        ("streaming-oracle:0", "integer >= 1"),
+    ] {
+        let e = dyronet(&[
+            "stream",
+            "simulate",
+            "--annotations",
+            s(&ann),
+            "--dets",
+            &format!("fast={}", s(&off)),
+            "--runtime",
+            "0.02",
+            "--strategy",
+            bad,
+            "--out",
+            s(&dir.join("x.json")),
+        ]);
+        assert!(!e.status.success(), "{bad}");
+        assert!(stderr(&e).contains(want), "{bad}: {}", stderr(&e));
+    }
+}

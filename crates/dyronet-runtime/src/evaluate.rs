@@ -62,10 +62,10 @@ impl Strategy {
                 StrategySpec::MeanDiff => Self::MeanDiff,
                 StrategySpec::Moe => Self::Moe,
                 StrategySpec::Oracle => Self::Oracle,
-                StrategySpec::Table(_) => {
-                    return Err(RouterError::Config(
-                        "internal: table passed the offline evaluation's check".into(),
-                    ))
+                StrategySpec::Table(_) | StrategySpec::StreamingOracle { .. } => {
+                    return Err(RouterError::Config(format!(
+                        "internal: {s} passed the offline evaluation's check"
+                    )))
                 }
             },
         )

@@ -34,8 +34,8 @@ use dyronet_router::moe::moe_combine;
 use dyronet_router::rules::{mean_diff_choice, route_frame, smallest_largest};
 use dyronet_router::{Bank, FrameFeed, SpeedRouter};
 use dyronet_stream::{
-    FixedPolicy, FrameContext, OutputSource, Policy, RandomPolicy, RuntimeModel, RuntimeSampler,
-    StrategyKind, StrategySpec, StreamError,
+    DrawState, FixedPolicy, FrameContext, OutputSource, Policy, RandomPolicy, RuntimeModel,
+    RuntimeSampler, StrategyKind, StrategySpec, StreamError, TablePolicy,
 };
 use tch::Tensor;
 
@@ -540,6 +540,15 @@ impl OutputSource for LiveSource<'_> {
         self.planned.push_back((sequence_index, frame, n));
         Ok(total)
     }
+
+    /// The support passes' generators (the streaming oracle simulates a sequence many times).
+    fn draw_state(&self) -> Option<DrawState> {
+        Some(DrawState(self.support.clone()))
+    }
+
+    fn restore_draw_state(&mut self, state: &DrawState) {
+        self.support.clone_from(&state.0);
+    }
 }
 
 /// Detections (original pixels) as a streaming output.
@@ -671,17 +680,21 @@ impl Policy for FramePolicy<'_> {
     }
 }
 
-/// The strategies the live path runs.
-pub const LIVE_STRATEGIES: [StrategyKind; 5] = [
+/// The strategies the live path runs as a policy ([`build_policy`]); `streaming-oracle` is a
+/// search rather than a policy: `dyronet_stream::streaming_oracle` on a (memoised)
+/// [`LiveSource`] decides, and its table is then a policy like any other.
+pub const LIVE_STRATEGIES: [StrategyKind; 6] = [
     StrategyKind::Router,
     StrategyKind::Fixed,
     StrategyKind::Random,
     StrategyKind::MeanDiff,
     StrategyKind::Moe,
+    StrategyKind::Table,
 ];
 
 /// The policy of `spec` over the branches `names` (parameter counts `params`) of `bank`:
-/// `moe` is [`FixedPolicy`] on the MoE index `names.len()` (the [`LiveSource`] needs a gate).
+/// `moe` is [`FixedPolicy`] on the MoE index `names.len()` (the [`LiveSource`] needs a gate);
+/// `table:FILE` reads the file ([`TablePolicy::read`], branch names among `names`).
 pub fn build_policy<'b>(
     spec: &StrategySpec,
     names: &[String],
@@ -692,9 +705,15 @@ pub fn build_policy<'b>(
     history: History,
 ) -> Result<Box<dyn Policy + 'b>, RuntimeError> {
     let cfg = |e: StreamError| RuntimeError::Config(e.to_string());
+    if let StrategySpec::StreamingOracle { .. } = spec {
+        return Err(RuntimeError::Config(format!(
+            "strategy {spec} is a search, not a per-frame policy: run it with dyronet_stream::streaming_oracle on the live source (`stream run --strategy {spec}` does)"
+        )));
+    }
     spec.check_supported(&LIVE_STRATEGIES, "the live path (`stream run`, the demo)")
         .map_err(cfg)?;
     let rule = match spec {
+        StrategySpec::Table(f) => return Ok(Box::new(TablePolicy::read(f, names).map_err(cfg)?)),
         StrategySpec::Fixed(b) => return Ok(Box::new(FixedPolicy(b.resolve(names).map_err(cfg)?))),
         StrategySpec::Random { seed } => return Ok(Box::new(RandomPolicy::new(*seed))),
         StrategySpec::Moe => return Ok(Box::new(FixedPolicy(names.len()))),
