@@ -31,10 +31,10 @@ pub const RUN_EXAMPLES: &str = "Examples:
       --profile profile.json --scheduler dynamic --out results.json --evaluate
   dyronet stream run --bank bank.toml --root ROOT --strategy fixed:0 --clock realtime --out rt.json
   # the streaming oracle's decisions, kept and replayed
-  dyronet stream run --bank bank.toml --root ROOT --strategy streaming-oracle --profile profile.json \\
-      --save-table oracle.json --out oracle_results.json --evaluate
-  dyronet stream run --bank bank.toml --root ROOT --strategy table:oracle.json --profile profile.json \\
-      --out replay.json
+  dyronet stream run --bank bank.toml --root ROOT --strategy streaming-oracle \\
+      --profile profile.json --save-table oracle.json --out oracle_results.json --evaluate
+  dyronet stream run --bank bank.toml --root ROOT --strategy table:oracle.json \\
+      --profile profile.json --out replay.json
   dyronet eval stream --annotations ROOT/Argoverse-HD/annotations/val.json --results results.json
   # also in the sAP toolkit's layout (DIR/<seq>.pkl), for mtli/sAP det/streaming_eval.py
   dyronet stream run --bank bank.toml --root ROOT --strategy router --runtime 0.03 \\
