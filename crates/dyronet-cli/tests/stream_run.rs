@@ -785,7 +785,15 @@ fn save_video_writes_every_frame_of_the_stream() {
 fn streaming_oracle_in_stream_run_replays_exactly_from_its_table() {
     let (dir, root, bank) = setup("soracle", 2, 12);
     let prof = dir.join("prof.json");
-    write_profile(&prof, &[("a", &[0.02, 0.025]), ("b", &[0.06, 0.075])]);
+    // Both branches slower than a frame: frames are skipped, so under true-previous every
+    // output recomputes a stale buffer, with support passes of several durations.
+    write_profile(&prof, &[("a", &[0.045, 0.05]), ("b", &[0.07, 0.09])]);
+    let mut p = read_json(&prof);
+    for b in ["a", "b"] {
+        p["branches"][b]["support"] = serde_json::json!({"samples_s": [0.004, 0.012, 0.03],
+            "median_s": 0.012, "p90_s": 0.03, "mean_s": 0.046 / 3.0});
+    }
+    std::fs::write(&prof, p.to_string()).expect("profile");
     let run = |strategy: &str, history: &str, out: &Path, extra: &[&str]| {
         let mut args = vec![
             "stream",
@@ -840,9 +848,26 @@ fn streaming_oracle_in_stream_run_replays_exactly_from_its_table() {
         let m = tab.as_object().expect("table");
         assert_eq!(m.len(), 24);
         assert!(m.values().all(|v| v == "a" || v == "b"), "{tab}");
+        if history == "true-previous" {
+            let charged: Vec<f64> = t["traces"]
+                .as_array()
+                .expect("traces")
+                .iter()
+                .flat_map(|tr| tr["steps"].as_array().expect("steps"))
+                .filter_map(|st| st["extra_s"].as_f64())
+                .collect();
+            assert!(
+                charged.len() > 4 && charged.iter().any(|&x| x != charged[0]),
+                "support passes charged: {charged:?}"
+            );
+        }
         let replay = dir.join(format!("replay_{history}.json"));
         run(&format!("table:{}", s(&table)), history, &replay, &[]);
-        assert_eq!(read_json(&replay), read_json(&res), "history {history}");
+        // (Not assert_eq: the files are long.)
+        assert!(
+            read_json(&replay) == read_json(&res),
+            "history {history}: the replay of the table differs from the oracle's run"
+        );
     }
     // The oracle needs the simulated clock; --save-table needs the oracle.
     let e = dyronet(&[

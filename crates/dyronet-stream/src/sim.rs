@@ -148,7 +148,11 @@ fn check_options(opts: &SimOptions) -> Result<(), StreamError> {
 /// ([`simulate`]) or a detector run on demand ([`simulate_with`]: `dyronet stream run`).
 pub trait OutputSource {
     /// The output of `branch` on frame `frame` (image `image_id`) of sequence `sequence_index`.
-    /// Called once per emitted output, in frame order within a sequence, sequences in order.
+    /// Called once per emitted output, in frame order within a sequence, sequences in order. A
+    /// search ([`crate::oracle`]) replays a sequence from its start many times, each replay
+    /// asking for the outputs of one simulation in frame order, up to some frame: a source that
+    /// keeps history must take a frame that is not after the last one it output as the start of
+    /// a new pass over the sequence (the live source does).
     fn output(
         &mut self,
         branch: usize,
