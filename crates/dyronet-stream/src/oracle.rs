@@ -98,7 +98,8 @@ pub enum Continuation {
 pub struct OracleOptions {
     /// Frames per decision (≥ 1; 1 = a decision per frame).
     pub window: usize,
-    /// Windows after the decided one whose frames are scored too (0 = the window alone).
+    /// Windows after the decided one whose frames are scored too (the scored frames reach at
+    /// least the slowest branch's latency past the window whatever this is).
     pub lookahead: usize,
     pub continuation: Continuation,
     /// The query offset of the pairing, in frames, as the sAP evaluation that will score the run
@@ -403,7 +404,10 @@ pub fn streaming_oracle_with(
         for j in 0..n_windows {
             // The decided window, the lookahead windows, and at least the slowest branch's
             // latency past the window (so that what a candidate starts in it is paired there).
-            let end = ((j + 1 + oracle.lookahead) * w).max((j + 1) * w + reach);
+            let end = (j + 1)
+                .saturating_add(oracle.lookahead)
+                .saturating_mul(w)
+                .max(((j + 1) * w).saturating_add(reach));
             let span = j * w..end.min(c.n);
             let last_window = (span.end - 1) / w;
             let chosen = match frames_gt(gt, &frames[sid][span.clone()], &by_image) {
