@@ -198,6 +198,25 @@ impl CocoIndex {
 
     /// [`Self::evaluate`] with a choice of how a detection's area (for the area ranges) is formed.
     pub fn evaluate_with(&self, dets: &[Detection], det_area: DetArea) -> CocoEvaluation {
+        self.evaluate_images(dets, det_area).accumulate()
+    }
+
+    /// The position of `image_id` in the index's image order (ids sorted, as `COCOeval` sorts
+    /// `imgIds`): where [`ImageEvaluation::accumulate_multiset`] reads its count.
+    pub fn image_position(&self, image_id: i64) -> Option<usize> {
+        self.img_pos.get(&image_id).copied()
+    }
+
+    /// The image ids in the index's image order (sorted).
+    pub fn image_ids(&self) -> &[i64] {
+        &self.img_ids
+    }
+
+    /// pycocotools' `evaluate()` alone: every (image, category, area range) matched at every IoU
+    /// threshold. Nothing in it depends on other images, so the result can be accumulated over any
+    /// multiset of the images ([`ImageEvaluation::accumulate_multiset`]) without matching again.
+    /// Detections are filtered as [`Self::evaluate`] filters them.
+    pub fn evaluate_images(&self, dets: &[Detection], det_area: DetArea) -> ImageEvaluation {
         let n_img = self.img_ids.len();
         let n_cat = self.cat_ids.len();
 
@@ -233,7 +252,7 @@ impl CocoIndex {
         }
         drop(det_key);
 
-        let per_cat: Vec<CategoryAccum> = (0..n_cat)
+        let cats: Vec<CategoryImages> = (0..n_cat)
             .into_par_iter()
             .map(|k| {
                 let lo = det_start[k * n_img] as usize;
@@ -247,43 +266,17 @@ impl CocoIndex {
                 )
             })
             .collect();
-
-        let (nt, nr, na, nm) = (
-            self.params.iou_thrs.len(),
-            self.params.rec_thrs.len(),
-            self.params.area_rngs.len(),
-            self.params.max_dets.len(),
-        );
-        let mut precision = vec![-1.0; nt * nr * n_cat * na * nm];
-        let mut recall = vec![-1.0; nt * n_cat * na * nm];
-        for (k, acc) in per_cat.iter().enumerate() {
-            for a in 0..na {
-                for m in 0..nm {
-                    let Some(cell) = &acc.cells[a * nm + m] else {
-                        continue;
-                    };
-                    for t in 0..nt {
-                        recall[((t * n_cat + k) * na + a) * nm + m] = cell.recall[t];
-                        for r in 0..nr {
-                            precision[(((t * nr + r) * n_cat + k) * na + a) * nm + m] =
-                                cell.precision[t * nr + r];
-                        }
-                    }
-                }
-            }
-        }
-        CocoEvaluation {
+        ImageEvaluation {
             params: self.params.clone(),
             cat_ids: self.cat_ids.clone(),
             num_images: n_img,
             num_detections,
-            precision,
-            recall,
+            cats,
         }
     }
 
-    /// Matching and accumulation for category `k`. `order` lists the category's detections grouped
-    /// by image (file order within an image); `starts` are the category's per-image offsets into the
+    /// Matching for category `k`, every image. `order` lists the category's detections grouped by
+    /// image (file order within an image); `starts` are the category's per-image offsets into the
     /// global grouping (`starts[0]` is where `order` begins).
     fn evaluate_category(
         &self,
@@ -292,18 +285,22 @@ impl CocoIndex {
         order: &[u32],
         starts: &[u32],
         det_area: DetArea,
-    ) -> CategoryAccum {
+    ) -> CategoryImages {
         let n_img = self.img_ids.len();
         let base = starts[0] as usize;
         let max_det = self.params.max_det();
         let p = &self.params;
-        let (nt, na, nm) = (p.iou_thrs.len(), p.area_rngs.len(), p.max_dets.len());
+        let (nt, na) = (p.iou_thrs.len(), p.area_rngs.len());
+        let full = all_thresholds(nt);
 
         // Per kept detection slot (image order, then score order within the image).
         let mut slot_score: Vec<f64> = Vec::with_capacity(order.len());
         let mut slot_rank: Vec<u32> = Vec::with_capacity(order.len());
+        let mut slot_img: Vec<u32> = Vec::with_capacity(order.len());
         // Per area range, per slot: (true-positive bits, ignored bits), one bit per IoU threshold.
         let mut masks: Vec<Vec<(u16, u16)>> = vec![Vec::with_capacity(order.len()); na];
+        // Per area range: (image position, non-ignored GT count) of the images with any.
+        let mut npig_img: Vec<Vec<(u32, u32)>> = vec![Vec::new(); na];
 
         let mut sorted: Vec<u32> = Vec::new();
         let mut ious: Vec<f64> = Vec::new();
@@ -322,6 +319,12 @@ impl CocoIndex {
             let d_hi = starts[i + 1] as usize - base;
             if g.is_empty() && d_lo == d_hi {
                 continue;
+            }
+            for (a, rng) in p.area_rngs.iter().enumerate() {
+                let n = g.iter().filter(|gb| !gb.crowd && !rng.excludes(gb.area)).count();
+                if n > 0 {
+                    npig_img[a].push((i as u32, n as u32));
+                }
             }
             // computeIoU: stable sort by descending score, keep the first maxDets[-1].
             sorted.clear();
@@ -348,6 +351,7 @@ impl CocoIndex {
             for (rank, &di) in sorted.iter().enumerate() {
                 slot_score.push(dets[di as usize].score);
                 slot_rank.push(rank as u32);
+                slot_img.push(i as u32);
             }
             for (a, rng) in p.area_rngs.iter().enumerate() {
                 // evaluateImg: `_ignore` = ignore (= iscrowd) or area outside the range; GTs
@@ -406,7 +410,7 @@ impl CocoIndex {
                     let mut ig = ig_bits[d];
                     if det_out {
                         // dtIg |= (dtm == 0) & outside-range
-                        ig |= !tp_bits[d] & ((1u32 << nt) - 1) as u16;
+                        ig |= !tp_bits[d] & full;
                     }
                     let tp = tp_bits[d] & !ig;
                     out.push((tp, ig));
@@ -414,7 +418,8 @@ impl CocoIndex {
             }
         }
 
-        // accumulate: one stable order per category (score descending, then concatenation order).
+        // accumulate's order: one stable order per category (score descending, then concatenation
+        // order, i.e. image order, then rank within the image).
         let mut by_score: Vec<(f64, u32)> = slot_score
             .iter()
             .enumerate()
@@ -422,103 +427,368 @@ impl CocoIndex {
             .collect();
         by_score.sort_unstable_by(|a, b| desc(a.0, b.0).then(a.1.cmp(&b.1)));
 
-        // Gather once into accumulation order (sequential access from here on).
-        let rank_sorted: Vec<u32> = by_score
+        // Gather once into accumulation order, per area range. A detection ignored at every
+        // threshold changes no count (it is neither a TP nor an FP anywhere) and is left out.
+        let entries: Vec<Vec<Entry>> = masks
             .iter()
-            .map(|&(_, s)| slot_rank[s as usize])
-            .collect();
-        let masks_sorted: Vec<Vec<(u16, u16)>> = masks
-            .iter()
-            .map(|ma| by_score.iter().map(|&(_, s)| ma[s as usize]).collect())
-            .collect();
-        drop(masks);
-
-        let nr = p.rec_thrs.len();
-        let cells: Vec<Option<Cell>> = (0..na * nm)
-            .into_par_iter()
-            .map(|am| {
-                let (a, m) = (am / nm, am % nm);
-                let npig = self.npig[k * na + a];
-                if npig == 0 {
-                    return None;
+            .map(|ma| {
+                let mut out: Vec<Entry> = Vec::with_capacity(by_score.len());
+                let mut prev: Option<(f64, u32)> = None;
+                for &(sc, s) in &by_score {
+                    let (tp, ig) = ma[s as usize];
+                    if tp == 0 && ig == full {
+                        continue;
+                    }
+                    let img = slot_img[s as usize];
+                    if let (Some((ps, pi)), Some(last)) = (prev, out.last_mut()) {
+                        if pi == img && desc(ps, sc) == std::cmp::Ordering::Equal {
+                            last.rank_tie |= TIE_NEXT;
+                        }
+                    }
+                    debug_assert!(slot_rank[s as usize] < TIE_NEXT);
+                    out.push(Entry {
+                        img,
+                        rank_tie: slot_rank[s as usize],
+                        tp,
+                        ig,
+                    });
+                    prev = Some((sc, img));
                 }
-                let md = p.max_dets[m];
-                let filtered: Vec<(u16, u16)>;
-                let entries: &[(u16, u16)] = if rank_sorted.iter().all(|&r| (r as usize) < md) {
-                    &masks_sorted[a]
-                } else {
-                    filtered = masks_sorted[a]
-                        .iter()
-                        .zip(&rank_sorted)
-                        .filter(|&(_, &r)| (r as usize) < md)
-                        .map(|(&e, _)| e)
-                        .collect();
-                    &filtered
-                };
-                let mut cell = Cell {
-                    precision: vec![0.0; nt * nr],
-                    recall: vec![0.0; nt],
-                };
-                accumulate_cell(
-                    entries,
-                    npig,
-                    &p.rec_thrs,
-                    &mut cell.recall,
-                    &mut cell.precision,
-                );
-                Some(cell)
+                out.shrink_to_fit();
+                out
             })
             .collect();
-        CategoryAccum { cells }
+        let npig = (0..na).map(|a| self.npig[k * na + a] as u64).collect();
+        CategoryImages {
+            entries,
+            npig_img,
+            npig,
+        }
+    }
+}
+
+/// The bits of the first `nt` IoU thresholds.
+#[inline]
+fn all_thresholds(nt: usize) -> u16 {
+    ((1u32 << nt) - 1) as u16
+}
+
+/// Marks an [`Entry`] whose successor in the same list is a detection of the same image with the
+/// same score (a tie within one image, which a duplicated image interleaves: see
+/// [`ImageEvaluation::accumulate_multiset`]).
+const TIE_NEXT: u32 = 1 << 31;
+
+/// One detection slot of one (category, area range), in accumulation order.
+#[derive(Debug, Clone, Copy)]
+struct Entry {
+    /// Image position (index order).
+    img: u32,
+    /// Rank within its (image, category) in score order (for the maxDets cut), | [`TIE_NEXT`].
+    rank_tie: u32,
+    /// True-positive and ignored bits, one per IoU threshold.
+    tp: u16,
+    ig: u16,
+}
+
+impl Entry {
+    #[inline]
+    fn rank(self) -> usize {
+        (self.rank_tie & !TIE_NEXT) as usize
+    }
+
+    #[inline]
+    fn tie_next(self) -> bool {
+        self.rank_tie & TIE_NEXT != 0
+    }
+}
+
+/// The per-image evaluation of one category.
+#[derive(Debug, Clone)]
+struct CategoryImages {
+    /// Per area range: the detections in full-data accumulation order (score descending, then
+    /// image order, then rank), those ignored at every threshold left out.
+    entries: Vec<Vec<Entry>>,
+    /// Per area range: (image position, non-ignored GT count) of the images with any.
+    npig_img: Vec<Vec<(u32, u32)>>,
+    /// Per area range: the non-ignored GT count of all images.
+    npig: Vec<u64>,
+}
+
+/// pycocotools' `evaluate()` of one result set against a [`CocoIndex`]: per image, category and
+/// area range the true-positive / ignored flags of every kept detection at every IoU threshold
+/// (`evalImgs`), held in accumulation order. [`Self::accumulate`] is `accumulate()` over all
+/// images; [`Self::accumulate_multiset`] accumulates over any multiset of them (bootstrap
+/// replicates, subsets) without matching again.
+#[derive(Debug, Clone)]
+pub struct ImageEvaluation {
+    params: Params,
+    cat_ids: Vec<i64>,
+    num_images: usize,
+    num_detections: usize,
+    cats: Vec<CategoryImages>,
+}
+
+/// Reused buffers of the accumulation.
+#[derive(Debug, Default)]
+pub(crate) struct Scratch {
+    /// Per IoU threshold: the false-positive count at each true positive, in order.
+    events: Vec<Vec<u64>>,
+    group: Vec<(u16, u16)>,
+    precision: Vec<f64>,
+    recall: Vec<f64>,
+}
+
+impl ImageEvaluation {
+    pub fn params(&self) -> &Params {
+        &self.params
+    }
+
+    pub fn cat_ids(&self) -> &[i64] {
+        &self.cat_ids
+    }
+
+    /// The images of the index, in its order (sorted ids): the length of a multiset's counts.
+    pub fn num_images(&self) -> usize {
+        self.num_images
+    }
+
+    /// Detections that took part (see [`CocoEvaluation::num_detections`]).
+    pub fn num_detections(&self) -> usize {
+        self.num_detections
+    }
+
+    /// pycocotools' `accumulate()` over every image once: exactly [`CocoIndex::evaluate_with`].
+    pub fn accumulate(&self) -> CocoEvaluation {
+        self.accumulate_impl(None, true)
+    }
+
+    /// `accumulate()` over the multiset of images in which image position `i` (the index's order,
+    /// [`CocoIndex::image_position`]) appears `counts[i]` times: what pycocotools gives on an
+    /// annotation file (and results) where every image is copied `counts[i]` times under new ids
+    /// that sort as (position, copy), i.e. the copies of an image follow it. An image counted 0
+    /// times takes no part (pycocotools with `params.imgIds` set to the others); all counts 1 is
+    /// [`Self::accumulate`], bit for bit.
+    ///
+    /// The order rule matters only for detections with equal scores: accumulation sorts by score
+    /// (stable) over the concatenation of the images, so equal scores are taken image by image in
+    /// position order, copy by copy, and in rank order within a copy (a tie inside one image is
+    /// interleaved across its copies: `a b a b`, not `a a b b`). A GT whose annotation id is 0
+    /// never counts as matched (pycocotools' quirk), in every copy.
+    ///
+    /// `num_detections` of the result is that of the whole result set (not weighted).
+    pub fn accumulate_multiset(&self, counts: &[u32]) -> Result<CocoEvaluation, EvalError> {
+        self.check_counts(counts)?;
+        Ok(self.accumulate_impl(Some(counts), true))
+    }
+
+    pub(crate) fn check_counts(&self, counts: &[u32]) -> Result<(), EvalError> {
+        if counts.len() != self.num_images {
+            return Err(EvalError::Invalid(format!(
+                "a multiset of images needs one count per image of the index ({}), got {}",
+                self.num_images,
+                counts.len()
+            )));
+        }
+        Ok(())
+    }
+
+    /// The accumulation; `counts` already checked. `parallel`: categories and cells on rayon.
+    pub(crate) fn accumulate_impl(&self, counts: Option<&[u32]>, parallel: bool) -> CocoEvaluation {
+        let p = &self.params;
+        let n_cat = self.cat_ids.len();
+        let (nt, nr, na, nm) = (
+            p.iou_thrs.len(),
+            p.rec_thrs.len(),
+            p.area_rngs.len(),
+            p.max_dets.len(),
+        );
+        let mut precision = vec![-1.0; nt * nr * n_cat * na * nm];
+        let mut recall = vec![-1.0; nt * n_cat * na * nm];
+        let mut put = |k: usize, a: usize, m: usize, prec: &[f64], rec: &[f64]| {
+            for t in 0..nt {
+                recall[((t * n_cat + k) * na + a) * nm + m] = rec[t];
+                for r in 0..nr {
+                    precision[(((t * nr + r) * n_cat + k) * na + a) * nm + m] = prec[t * nr + r];
+                }
+            }
+        };
+        let n_cells = n_cat * na * nm;
+        if parallel {
+            let cells: Vec<Option<Cell>> = (0..n_cells)
+                .into_par_iter()
+                .map_init(Scratch::default, |s, c| {
+                    let (k, a, m) = (c / (na * nm), (c / nm) % na, c % nm);
+                    self.cell(k, a, m, counts, s).then(|| Cell {
+                        precision: s.precision.clone(),
+                        recall: s.recall.clone(),
+                    })
+                })
+                .collect();
+            for (c, cell) in cells.iter().enumerate() {
+                if let Some(cell) = cell {
+                    put(
+                        c / (na * nm),
+                        (c / nm) % na,
+                        c % nm,
+                        &cell.precision,
+                        &cell.recall,
+                    );
+                }
+            }
+        } else {
+            let mut s = Scratch::default();
+            for c in 0..n_cells {
+                let (k, a, m) = (c / (na * nm), (c / nm) % na, c % nm);
+                if self.cell(k, a, m, counts, &mut s) {
+                    put(k, a, m, &s.precision, &s.recall);
+                }
+            }
+        }
+        CocoEvaluation {
+            params: self.params.clone(),
+            cat_ids: self.cat_ids.clone(),
+            num_images: self.num_images,
+            num_detections: self.num_detections,
+            precision,
+            recall,
+        }
+    }
+
+    /// One (category, area, maxDet) cell into `s.precision` / `s.recall`; false where it is
+    /// undefined (no non-ignored GT in the multiset: the cell stays −1).
+    fn cell(
+        &self,
+        k: usize,
+        a: usize,
+        m: usize,
+        counts: Option<&[u32]>,
+        s: &mut Scratch,
+    ) -> bool {
+        let cat = &self.cats[k];
+        let npig = match counts {
+            None => cat.npig[a],
+            Some(c) => cat.npig_img[a]
+                .iter()
+                .map(|&(i, n)| u64::from(c[i as usize]) * u64::from(n))
+                .sum(),
+        };
+        if npig == 0 {
+            return false;
+        }
+        let p = &self.params;
+        let (nt, nr) = (p.iou_thrs.len(), p.rec_thrs.len());
+        s.precision.clear();
+        s.precision.resize(nt * nr, 0.0);
+        s.recall.clear();
+        s.recall.resize(nt, 0.0);
+        accumulate_cell(
+            &cat.entries[a],
+            counts,
+            p.max_dets[m],
+            npig,
+            &p.rec_thrs,
+            nt,
+            s,
+        );
+        true
     }
 }
 
 /// One (category, area, maxDet) cell of `accumulate`, for every IoU threshold at once: fills
-/// `recall` (T) and `precision` (T×R, pre-zeroed).
+/// `s.recall` (T) and `s.precision` (T×R, pre-zeroed).
 ///
-/// `entries` are the detections in accumulation order as (TP bits, ignored bits). pycocotools builds
-/// `rc = cumTP / npig` and `pr = cumTP / (cumFP + cumTP + eps)`, makes `pr` non-increasing from the
-/// right and reads it at the first index whose `rc` reaches each recall threshold. Equivalently, and
-/// in one pass: `rc` only rises at true positives and `pr` only falls after a false positive, so the
-/// envelope at a true positive is the maximum `pr` over the true positives from there on, and each
-/// recall threshold in `(rc_prev, rc]` of a true positive reads that envelope. Ignored detections
-/// repeat the previous `(rc, pr)` and change nothing. Every `rc` and `pr` comes from the same integer
-/// counts through the same float operations, so the values are pycocotools' bit for bit (the
-/// property tests compare against [`crate::reference`]).
+/// `entries` are the detections in full-data accumulation order; those of rank `>= max_det`
+/// within their image are skipped, and an entry of image `i` stands for `counts[i]` copies (all
+/// 1 without `counts`), taken in the order [`ImageEvaluation::accumulate_multiset`] states.
+/// pycocotools builds `rc = cumTP / npig` and `pr = cumTP / (cumFP + cumTP + eps)`, makes `pr`
+/// non-increasing from the right and reads it at the first index whose `rc` reaches each recall
+/// threshold. Equivalently, and in one pass: `rc` only rises at true positives and `pr` only falls
+/// after a false positive, so the envelope at a true positive is the maximum `pr` over the true
+/// positives from there on, and each recall threshold in `(rc_prev, rc]` of a true positive reads
+/// that envelope. Ignored detections repeat the previous `(rc, pr)` and change nothing. Every `rc`
+/// and `pr` comes from the same integer counts through the same float operations, so the values
+/// are pycocotools' bit for bit (the property tests compare against [`crate::reference`]).
 fn accumulate_cell(
-    entries: &[(u16, u16)],
-    npig: usize,
+    entries: &[Entry],
+    counts: Option<&[u32]>,
+    max_det: usize,
+    npig: u64,
     rec_thrs: &[f64],
-    recall: &mut [f64],
-    precision: &mut [f64],
+    nt: usize,
+    s: &mut Scratch,
 ) {
-    let nt = recall.len();
     let nr = rec_thrs.len();
-    let mut fp = [0u32; 16];
-    // Per threshold: the false-positive count at each true positive, in order.
-    let mut events: Vec<Vec<u32>> = vec![Vec::new(); nt];
-    for &(tpm, igm) in entries {
-        let fpm = !tpm & !igm;
-        for (t, c) in fp.iter_mut().enumerate() {
-            *c += u32::from((fpm >> t) & 1);
+    let full = all_thresholds(nt);
+    s.events.resize_with(nt, Vec::new);
+    for ev in &mut s.events {
+        ev.clear();
+    }
+    let events = &mut s.events;
+    // False positives at every threshold so far (the common low-score case), and per threshold
+    // those of the detections that are false positives at some thresholds only.
+    let mut fp_all = 0u64;
+    let mut fp = [0u64; 16];
+    let mut take = |tpm: u16, igm: u16, w: u64, events: &mut Vec<Vec<u64>>| {
+        let fpm = !tpm & !igm & full;
+        if fpm == full {
+            fp_all += w;
+            return;
         }
-        let mut b = tpm;
+        let mut b = fpm;
         while b != 0 {
             let t = b.trailing_zeros() as usize;
             b &= b - 1;
-            events[t].push(fp[t]);
+            fp[t] += w;
         }
+        let mut b = tpm & full;
+        while b != 0 {
+            let t = b.trailing_zeros() as usize;
+            b &= b - 1;
+            let c = fp_all + fp[t];
+            events[t].extend(std::iter::repeat_n(c, w as usize));
+        }
+    };
+    let mut j = 0;
+    while j < entries.len() {
+        let e = entries[j];
+        let w = counts.map_or(1, |c| c[e.img as usize]);
+        if w > 1 && e.tie_next() {
+            // A tie group of one image with copies: copy by copy, rank order within a copy.
+            let start = j;
+            while entries[j].tie_next() {
+                j += 1;
+            }
+            j += 1;
+            s.group.clear();
+            s.group.extend(
+                entries[start..j]
+                    .iter()
+                    .filter(|x| x.rank() < max_det)
+                    .map(|x| (x.tp, x.ig)),
+            );
+            for _ in 0..w {
+                for &(tpm, igm) in &s.group {
+                    take(tpm, igm, 1, events);
+                }
+            }
+            continue;
+        }
+        j += 1;
+        if w == 0 || e.rank() >= max_det {
+            continue;
+        }
+        take(e.tp, e.ig, u64::from(w), events);
     }
     let npig_f = npig as f64;
     for t in 0..nt {
         let ev = &events[t];
-        let prec = &mut precision[t * nr..(t + 1) * nr];
-        if ev.is_empty() && fp[t] == 0 {
-            recall[t] = 0.0;
+        let prec = &mut s.precision[t * nr..(t + 1) * nr];
+        if ev.is_empty() && fp_all + fp[t] == 0 {
+            s.recall[t] = 0.0;
             continue;
         }
         let rc_last = ev.len() as f64 / npig_f;
-        recall[t] = rc_last;
+        s.recall[t] = rc_last;
         let mut j = rec_thrs.partition_point(|&r| r <= rc_last);
         let mut env = 0.0f64;
         for e in (1..=ev.len()).rev() {
@@ -526,7 +796,7 @@ fn accumulate_cell(
                 break;
             }
             let tpf = e as f64;
-            let pr = tpf / ((f64::from(ev[e - 1]) + tpf) + EPS);
+            let pr = tpf / ((ev[e - 1] as f64 + tpf) + EPS);
             if pr > env {
                 env = pr;
             }
@@ -579,10 +849,4 @@ struct Cell {
     precision: Vec<f64>,
     /// T
     recall: Vec<f64>,
-}
-
-#[derive(Debug)]
-struct CategoryAccum {
-    /// A×M; `None` where `npig == 0` (the cell stays −1).
-    cells: Vec<Option<Cell>>,
 }

@@ -18,7 +18,7 @@ pub mod stats;
 pub mod stream;
 pub mod summary;
 
-pub use coco::{CocoEvaluation, CocoIndex, DetArea};
+pub use coco::{CocoEvaluation, CocoIndex, DetArea, ImageEvaluation};
 pub use params::Params;
 pub use summary::Summary;
 
