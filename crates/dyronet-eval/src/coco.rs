@@ -559,7 +559,7 @@ impl ImageEvaluation {
 
     /// pycocotools' `accumulate()` over every image once: exactly [`CocoIndex::evaluate_with`].
     pub fn accumulate(&self) -> CocoEvaluation {
-        self.accumulate_impl(None, true)
+        self.accumulate_impl(None, None)
     }
 
     /// `accumulate()` over the multiset of images in which image position `i` (the index's order,
@@ -578,7 +578,7 @@ impl ImageEvaluation {
     /// `num_detections` of the result is that of the whole result set (not weighted).
     pub fn accumulate_multiset(&self, counts: &[u32]) -> Result<CocoEvaluation, EvalError> {
         self.check_counts(counts)?;
-        Ok(self.accumulate_impl(Some(counts), true))
+        Ok(self.accumulate_impl(Some(counts), None))
     }
 
     pub(crate) fn check_counts(&self, counts: &[u32]) -> Result<(), EvalError> {
@@ -592,8 +592,13 @@ impl ImageEvaluation {
         Ok(())
     }
 
-    /// The accumulation; `counts` already checked. `parallel`: categories and cells on rayon.
-    pub(crate) fn accumulate_impl(&self, counts: Option<&[u32]>, parallel: bool) -> CocoEvaluation {
+    /// The accumulation; `counts` already checked. Without `scratch` the cells run on rayon; with
+    /// it, one after the other in this thread (callers that parallelise over replicates).
+    pub(crate) fn accumulate_impl(
+        &self,
+        counts: Option<&[u32]>,
+        scratch: Option<&mut Scratch>,
+    ) -> CocoEvaluation {
         let p = &self.params;
         let n_cat = self.cat_ids.len();
         let (nt, nr, na, nm) = (
@@ -613,7 +618,14 @@ impl ImageEvaluation {
             }
         };
         let n_cells = n_cat * na * nm;
-        if parallel {
+        if let Some(s) = scratch {
+            for c in 0..n_cells {
+                let (k, a, m) = (c / (na * nm), (c / nm) % na, c % nm);
+                if self.cell(k, a, m, counts, s) {
+                    put(k, a, m, &s.precision, &s.recall);
+                }
+            }
+        } else {
             let cells: Vec<Option<Cell>> = (0..n_cells)
                 .into_par_iter()
                 .map_init(Scratch::default, |s, c| {
@@ -633,14 +645,6 @@ impl ImageEvaluation {
                         &cell.precision,
                         &cell.recall,
                     );
-                }
-            }
-        } else {
-            let mut s = Scratch::default();
-            for c in 0..n_cells {
-                let (k, a, m) = (c / (na * nm), (c / nm) % na, c % nm);
-                if self.cell(k, a, m, counts, &mut s) {
-                    put(k, a, m, &s.precision, &s.recall);
                 }
             }
         }

@@ -2,13 +2,17 @@
 //! with the streaming toolkit's pairing rule, and the offline next-frame proxy. Framework-free.
 //!
 //! * [`coco`]: [`CocoIndex`] prepares ground truth once; [`CocoIndex::evaluate`] = `evaluate()` +
-//!   `accumulate()`; [`summary::Summary`] = `summarize()`.
+//!   `accumulate()` ([`CocoIndex::evaluate_images`] and [`ImageEvaluation::accumulate`] apart);
+//!   [`summary::Summary`] = `summarize()`.
 //! * [`stream`]: pairing of timestamped outputs with frames, diagnostics, sAP.
 //! * [`proxy`]: the offline next-frame proxy (upstream-faithful and clean rules).
+//! * [`bootstrap`]: paired bootstrap intervals over clips of stat differences between strategies,
+//!   and the stats of a subset of frames ([`ImageEvaluation`] accumulated over multisets of images).
 //! * [`stats`]: mean/std, ranks with average ties, Pearson and Spearman (scipy's definitions).
 //! * [`factors`]: the appendix's factor analysis (per-clip factors against per-clip sAP).
 //! * [`reference`]: a plain, loop-for-loop transliteration of pycocotools used to test the fast path.
 
+pub mod bootstrap;
 pub mod coco;
 pub mod factors;
 pub mod params;

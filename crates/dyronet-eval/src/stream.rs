@@ -10,7 +10,7 @@ use dyronet_data::{CocoGt, DataError, Detection, StreamResults};
 use dyronet_geom::Xyxy;
 use serde::Serialize;
 
-use crate::coco::{CocoEvaluation, CocoIndex, DetArea};
+use crate::coco::{CocoEvaluation, CocoIndex, DetArea, ImageEvaluation};
 use crate::summary::Summary;
 use crate::EvalError;
 
@@ -259,15 +259,38 @@ pub fn evaluate(
     opts: &StreamOptions,
     origin: &str,
 ) -> Result<StreamEvaluation, EvalError> {
-    let paired = pair(gt, results, opts, origin)?;
-    let area = match paired.box_precision {
+    evaluate_with_images(gt, index, results, opts, origin).map(|(ev, _)| ev)
+}
+
+/// How the detection areas of a pairing are formed (the box arithmetic it used).
+pub fn det_area(precision: BoxPrecision) -> DetArea {
+    match precision {
         BoxPrecision::F32 => DetArea::F32,
         BoxPrecision::Auto | BoxPrecision::F64 => DetArea::F64,
-    };
-    let evaluation = index.evaluate_with(&paired.detections, area);
+    }
+}
+
+/// The per-image evaluation of a pairing: what sAP accumulates (every frame's paired detections
+/// matched against its GT), for bootstrap replicates and subsets
+/// ([`crate::bootstrap`]). Its [`ImageEvaluation::accumulate`] is the sAP of [`evaluate`].
+pub fn image_evaluation(index: &CocoIndex, paired: &Paired) -> ImageEvaluation {
+    index.evaluate_images(&paired.detections, det_area(paired.box_precision))
+}
+
+/// [`evaluate`], also returning the per-image evaluation it accumulated.
+pub fn evaluate_with_images(
+    gt: &CocoGt,
+    index: &CocoIndex,
+    results: &StreamResults,
+    opts: &StreamOptions,
+    origin: &str,
+) -> Result<(StreamEvaluation, ImageEvaluation), EvalError> {
+    let paired = pair(gt, results, opts, origin)?;
+    let images = image_evaluation(index, &paired);
+    let evaluation = images.accumulate();
     let summary = Summary::from_eval(&evaluation);
     let paired_frames = paired.frames - paired.assoc.miss;
-    Ok(StreamEvaluation {
+    let ev = StreamEvaluation {
         stats: summary.stats,
         per_category: summary.per_category.clone(),
         assoc: paired.assoc,
@@ -283,7 +306,8 @@ pub fn evaluate(
         dropped: paired.dropped,
         evaluation,
         summary,
-    })
+    };
+    Ok((ev, images))
 }
 
 #[cfg(test)]

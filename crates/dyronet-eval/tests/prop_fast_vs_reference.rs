@@ -7,6 +7,8 @@ use dyronet_eval::params::AreaRange;
 use dyronet_eval::{reference, CocoIndex, Params};
 use proptest::prelude::*;
 
+mod common;
+
 /// The workspace's SplitMix64, so one proptest seed describes a whole case.
 struct Rng(SplitMix64);
 impl Rng {
@@ -169,5 +171,32 @@ proptest! {
     fn fast_equals_reference_small_maxdets(seed in any::<u64>()) {
         let (gt, dets) = random_case(seed);
         assert_same(&gt, &dets, small_params())?;
+    }
+
+    /// An accumulation over a random multiset of the images (counts 0..=3) against the reference
+    /// on the annotation file with every image literally copied (annotation ids from 1: the id-0
+    /// quirk does not survive renumbering).
+    #[test]
+    fn multiset_equals_reference_on_duplicated_images(seed in any::<u64>(), cseed in any::<u64>()) {
+        let (mut gt, dets) = random_case(seed);
+        for a in &mut gt.annotations {
+            a.id += 1;
+        }
+        let mut r = SplitMix64::new(cseed);
+        let counts: Vec<u32> = (0..gt.images.len()).map(|_| r.below(4) as u32).collect();
+        let params = small_params();
+        let index = CocoIndex::with_params(&gt, params.clone()).expect("index");
+        let fast = index
+            .evaluate_images(&dets, dyronet_eval::DetArea::F64)
+            .accumulate_multiset(&counts)
+            .expect("counts");
+        let (g, dd) = common::duplicated(&gt, &dets, &counts);
+        let slow = reference::evaluate(&g, &dd, &params);
+        for (i, (a, b)) in fast.precision.iter().zip(&slow.precision).enumerate() {
+            prop_assert!(a.to_bits() == b.to_bits(), "precision[{}]: fast {} vs reference {} (counts {:?})", i, a, b, counts);
+        }
+        for (i, (a, b)) in fast.recall.iter().zip(&slow.recall).enumerate() {
+            prop_assert!(a.to_bits() == b.to_bits(), "recall[{}]: fast {} vs reference {}", i, a, b);
+        }
     }
 }

@@ -3,6 +3,7 @@
 
 use std::path::Path;
 
+use dyronet_data::{CocoGt, Detection};
 use serde_json::Value;
 
 /// The parity tolerance on COCO / sAP stats (SPEC §7.4).
@@ -67,4 +68,45 @@ pub fn compare_per_category(
             )),
         }
     }
+}
+
+/// The annotation file and results with image position `i` (index order) copied `counts[i]`
+/// times; copies get new image ids in (position, copy) order and new annotation ids.
+pub fn duplicated(gt: &CocoGt, dets: &[Detection], counts: &[u32]) -> (CocoGt, Vec<Detection>) {
+    let mut ids: Vec<i64> = gt.images.iter().map(|im| im.id).collect();
+    ids.sort_unstable();
+    assert_eq!(ids.len(), counts.len());
+    let mut images = Vec::new();
+    let mut annotations = Vec::new();
+    let mut out_dets = Vec::new();
+    for (pos, &id) in ids.iter().enumerate() {
+        let im = gt.images.iter().find(|im| im.id == id).expect("image");
+        for _ in 0..counts[pos] {
+            let new_id = images.len() as i64 + 1;
+            let mut c = im.clone();
+            c.id = new_id;
+            c.sid = None;
+            images.push(c);
+            for a in gt.annotations.iter().filter(|a| a.image_id == id) {
+                let mut a = a.clone();
+                a.id = annotations.len() as i64 + 1;
+                a.image_id = new_id;
+                annotations.push(a);
+            }
+            for d in dets.iter().filter(|d| d.image_id == id) {
+                out_dets.push(Detection {
+                    image_id: new_id,
+                    ..d.clone()
+                });
+            }
+        }
+    }
+    let g = CocoGt {
+        images,
+        annotations,
+        categories: gt.categories.clone(),
+        sequences: None,
+        seq_dirs: None,
+    };
+    (g, out_dets)
 }
