@@ -39,6 +39,9 @@ use crate::{CocoIndex, EvalError};
 /// The stats the intervals are given for: the first six of pycocotools' summary, in its order.
 pub const HEADLINE: [&str; 6] = ["AP", "AP50", "AP75", "APs", "APm", "APl"];
 
+/// The maxDets value of the headline stats (pycocotools' `summarize`).
+const HEADLINE_MAX_DETS: usize = 100;
+
 /// The default clip length in seconds.
 pub const DEFAULT_CLIP_S: f64 = 2.0;
 
@@ -135,7 +138,9 @@ impl Clips {
             )));
         }
         if out.is_empty() {
-            return Err(EvalError::Invalid("no clips: the annotations have no image".into()));
+            return Err(EvalError::Invalid(
+                "no clips: the annotations have no image".into(),
+            ));
         }
         Ok(Self {
             clips: out,
@@ -264,8 +269,7 @@ pub struct Replicates {
 
 /// The headline stats of an accumulation.
 fn headline(e: &crate::CocoEvaluation) -> [f64; 6] {
-    let s = Summary::from_eval(e).stats;
-    [s[0], s[1], s[2], s[3], s[4], s[5]]
+    crate::summary::ap_stats(e)
 }
 
 impl Replicates {
@@ -308,7 +312,13 @@ impl Replicates {
                     clips.add_counts(d, counts);
                     evals
                         .iter()
-                        .map(|e| headline(&e.accumulate_impl(Some(counts), Some(scratch))))
+                        .map(|e| {
+                            headline(&e.accumulate_impl(
+                                Some(counts),
+                                Some(scratch),
+                                Some(HEADLINE_MAX_DETS),
+                            ))
+                        })
                         .collect()
                 },
             )
@@ -367,7 +377,7 @@ impl Replicates {
                 .filter(|(a, b)| defined(a[s]) && defined(b[s]))
                 .map(|(a, b)| a[s] - b[s])
                 .collect();
-            ((defined(fa) && defined(fb)).then(|| fa - fb), v)
+            ((defined(fa) && defined(fb)).then_some(fa - fb), v)
         })
     }
 
@@ -421,7 +431,11 @@ pub fn percentile_sorted(sorted: &[f64], q: f64) -> Option<f64> {
     let t = h - i as f64;
     let (a, b) = (sorted[i], sorted[i + 1]);
     let d = b - a;
-    Some(if t >= 0.5 { b - d * (1.0 - t) } else { a + d * t })
+    Some(if t >= 0.5 {
+        b - d * (1.0 - t)
+    } else {
+        a + d * t
+    })
 }
 
 /// The intervals of one evaluation's stats.
@@ -523,7 +537,10 @@ mod tests {
         assert_eq!(percentile_sorted(&v, 2.5), Some(2.5));
         assert_eq!(percentile_sorted(&v, 97.5), Some(97.5));
         // Index 0.2 * 3 = 0.6 between 10 and 20: 20 - 10 * 0.4 = 16 (numpy 16.0).
-        assert_eq!(percentile_sorted(&[10.0, 20.0, 30.0, 40.0], 20.0), Some(16.0));
+        assert_eq!(
+            percentile_sorted(&[10.0, 20.0, 30.0, 40.0], 20.0),
+            Some(16.0)
+        );
         assert_eq!(percentile_sorted(&[5.0], 2.5), Some(5.0));
         assert_eq!(percentile_sorted(&[], 50.0), None);
         assert_eq!(percentile_sorted(&[1.0, 2.0], 100.0), Some(2.0));

@@ -321,7 +321,10 @@ impl CocoIndex {
                 continue;
             }
             for (a, rng) in p.area_rngs.iter().enumerate() {
-                let n = g.iter().filter(|gb| !gb.crowd && !rng.excludes(gb.area)).count();
+                let n = g
+                    .iter()
+                    .filter(|gb| !gb.crowd && !rng.excludes(gb.area))
+                    .count();
                 if n > 0 {
                     npig_img[a].push((i as u32, n as u32));
                 }
@@ -429,6 +432,9 @@ impl CocoIndex {
 
         // Gather once into accumulation order, per area range. A detection ignored at every
         // threshold changes no count (it is neither a TP nor an FP anywhere) and is left out.
+        // So are the detections after the last true positive (and its tie group): no multiset
+        // of the images has a true positive there, and false positives after the last true
+        // positive change neither the recall nor the precision envelope at any true positive.
         let entries: Vec<Vec<Entry>> = masks
             .iter()
             .map(|ma| {
@@ -454,6 +460,11 @@ impl CocoIndex {
                     });
                     prev = Some((sc, img));
                 }
+                let mut end = out.iter().rposition(|e| e.tp != 0).map_or(0, |j| j + 1);
+                while end > 0 && end < out.len() && out[end - 1].tie_next() {
+                    end += 1;
+                }
+                out.truncate(end);
                 out.shrink_to_fit();
                 out
             })
@@ -559,7 +570,7 @@ impl ImageEvaluation {
 
     /// pycocotools' `accumulate()` over every image once: exactly [`CocoIndex::evaluate_with`].
     pub fn accumulate(&self) -> CocoEvaluation {
-        self.accumulate_impl(None, None)
+        self.accumulate_impl(None, None, None)
     }
 
     /// `accumulate()` over the multiset of images in which image position `i` (the index's order,
@@ -578,7 +589,7 @@ impl ImageEvaluation {
     /// `num_detections` of the result is that of the whole result set (not weighted).
     pub fn accumulate_multiset(&self, counts: &[u32]) -> Result<CocoEvaluation, EvalError> {
         self.check_counts(counts)?;
-        Ok(self.accumulate_impl(Some(counts), None))
+        Ok(self.accumulate_impl(Some(counts), None, None))
     }
 
     pub(crate) fn check_counts(&self, counts: &[u32]) -> Result<(), EvalError> {
@@ -593,11 +604,14 @@ impl ImageEvaluation {
     }
 
     /// The accumulation; `counts` already checked. Without `scratch` the cells run on rayon; with
-    /// it, one after the other in this thread (callers that parallelise over replicates).
+    /// it, one after the other in this thread (callers that parallelise over replicates). With
+    /// `only_max_det`, only the cells of that maxDets value are computed (the others stay −1:
+    /// the AP stats at maxDets 100 need no other).
     pub(crate) fn accumulate_impl(
         &self,
         counts: Option<&[u32]>,
         scratch: Option<&mut Scratch>,
+        only_max_det: Option<usize>,
     ) -> CocoEvaluation {
         let p = &self.params;
         let n_cat = self.cat_ids.len();
@@ -618,10 +632,11 @@ impl ImageEvaluation {
             }
         };
         let n_cells = n_cat * na * nm;
+        let wanted = |m: usize| only_max_det.is_none_or(|md| p.max_dets[m] == md);
         if let Some(s) = scratch {
             for c in 0..n_cells {
                 let (k, a, m) = (c / (na * nm), (c / nm) % na, c % nm);
-                if self.cell(k, a, m, counts, s) {
+                if wanted(m) && self.cell(k, a, m, counts, s) {
                     put(k, a, m, &s.precision, &s.recall);
                 }
             }
@@ -630,7 +645,7 @@ impl ImageEvaluation {
                 .into_par_iter()
                 .map_init(Scratch::default, |s, c| {
                     let (k, a, m) = (c / (na * nm), (c / nm) % na, c % nm);
-                    self.cell(k, a, m, counts, s).then(|| Cell {
+                    (wanted(m) && self.cell(k, a, m, counts, s)).then(|| Cell {
                         precision: s.precision.clone(),
                         recall: s.recall.clone(),
                     })
@@ -660,14 +675,7 @@ impl ImageEvaluation {
 
     /// One (category, area, maxDet) cell into `s.precision` / `s.recall`; false where it is
     /// undefined (no non-ignored GT in the multiset: the cell stays −1).
-    fn cell(
-        &self,
-        k: usize,
-        a: usize,
-        m: usize,
-        counts: Option<&[u32]>,
-        s: &mut Scratch,
-    ) -> bool {
+    fn cell(&self, k: usize, a: usize, m: usize, counts: Option<&[u32]>, s: &mut Scratch) -> bool {
         let cat = &self.cats[k];
         let npig = match counts {
             None => cat.npig[a],
@@ -685,15 +693,11 @@ impl ImageEvaluation {
         s.precision.resize(nt * nr, 0.0);
         s.recall.clear();
         s.recall.resize(nt, 0.0);
-        accumulate_cell(
-            &cat.entries[a],
-            counts,
-            p.max_dets[m],
-            npig,
-            &p.rec_thrs,
-            nt,
-            s,
-        );
+        let (entries, md) = (&cat.entries[a], p.max_dets[m]);
+        match counts {
+            None => accumulate_cell(entries, |_| 1, md, npig, &p.rec_thrs, nt, s),
+            Some(c) => accumulate_cell(entries, |i| c[i], md, npig, &p.rec_thrs, nt, s),
+        }
         true
     }
 }
@@ -702,8 +706,8 @@ impl ImageEvaluation {
 /// `s.recall` (T) and `s.precision` (T×R, pre-zeroed).
 ///
 /// `entries` are the detections in full-data accumulation order; those of rank `>= max_det`
-/// within their image are skipped, and an entry of image `i` stands for `counts[i]` copies (all
-/// 1 without `counts`), taken in the order [`ImageEvaluation::accumulate_multiset`] states.
+/// within their image are skipped, and an entry of image `i` stands for `weight(i)` copies,
+/// taken in the order [`ImageEvaluation::accumulate_multiset`] states.
 /// pycocotools builds `rc = cumTP / npig` and `pr = cumTP / (cumFP + cumTP + eps)`, makes `pr`
 /// non-increasing from the right and reads it at the first index whose `rc` reaches each recall
 /// threshold. Equivalently, and in one pass: `rc` only rises at true positives and `pr` only falls
@@ -714,7 +718,7 @@ impl ImageEvaluation {
 /// are pycocotools' bit for bit (the property tests compare against [`crate::reference`]).
 fn accumulate_cell(
     entries: &[Entry],
-    counts: Option<&[u32]>,
+    weight: impl Fn(usize) -> u32,
     max_det: usize,
     npig: u64,
     rec_thrs: &[f64],
@@ -728,35 +732,14 @@ fn accumulate_cell(
         ev.clear();
     }
     let events = &mut s.events;
-    // False positives at every threshold so far (the common low-score case), and per threshold
-    // those of the detections that are false positives at some thresholds only.
+    let mut fp = FpCounts::default();
+    // `fp.all` of the loop, in a register.
     let mut fp_all = 0u64;
-    let mut fp = [0u64; 16];
-    let mut take = |tpm: u16, igm: u16, w: u64, events: &mut Vec<Vec<u64>>| {
-        let fpm = !tpm & !igm & full;
-        if fpm == full {
-            fp_all += w;
-            return;
-        }
-        let mut b = fpm;
-        while b != 0 {
-            let t = b.trailing_zeros() as usize;
-            b &= b - 1;
-            fp[t] += w;
-        }
-        let mut b = tpm & full;
-        while b != 0 {
-            let t = b.trailing_zeros() as usize;
-            b &= b - 1;
-            let c = fp_all + fp[t];
-            events[t].extend(std::iter::repeat_n(c, w as usize));
-        }
-    };
     let mut j = 0;
     while j < entries.len() {
         let e = entries[j];
-        let w = counts.map_or(1, |c| c[e.img as usize]);
-        if w > 1 && e.tie_next() {
+        let w = weight(e.img as usize);
+        if e.tie_next() && w > 1 {
             // A tie group of one image with copies: copy by copy, rank order within a copy.
             let start = j;
             while entries[j].tie_next() {
@@ -770,24 +753,31 @@ fn accumulate_cell(
                     .filter(|x| x.rank() < max_det)
                     .map(|x| (x.tp, x.ig)),
             );
+            fp.all = fp_all;
             for _ in 0..w {
                 for &(tpm, igm) in &s.group {
-                    take(tpm, igm, 1, events);
+                    fp.take(tpm, igm, 1, full, events);
                 }
             }
+            fp_all = fp.all;
             continue;
         }
         j += 1;
-        if w == 0 || e.rank() >= max_det {
-            continue;
+        // Branch-free for the common entries: a false positive at every threshold (weight 0
+        // for an image not drawn or a rank past the cut).
+        let w = if e.rank() < max_det { u64::from(w) } else { 0 };
+        if e.tp | e.ig == 0 {
+            fp_all += w;
+        } else if w != 0 {
+            fp.all = fp_all;
+            fp.take(e.tp, e.ig, w, full, events);
+            fp_all = fp.all;
         }
-        take(e.tp, e.ig, u64::from(w), events);
     }
     let npig_f = npig as f64;
-    for t in 0..nt {
-        let ev = &events[t];
+    for (t, ev) in events.iter().enumerate().take(nt) {
         let prec = &mut s.precision[t * nr..(t + 1) * nr];
-        if ev.is_empty() && fp_all + fp[t] == 0 {
+        if ev.is_empty() && fp_all + fp.part[t] == 0 {
             s.recall[t] = 0.0;
             continue;
         }
@@ -815,6 +805,42 @@ fn accumulate_cell(
         while j > 0 {
             prec[j - 1] = env;
             j -= 1;
+        }
+    }
+}
+
+/// The false-positive counts of an accumulation: at every threshold so far (the common
+/// low-score case), and per threshold those of the detections that are false positives at some
+/// thresholds only.
+#[derive(Debug, Default)]
+struct FpCounts {
+    all: u64,
+    part: [u64; 16],
+}
+
+impl FpCounts {
+    /// Take `w` consecutive copies of a detection with TP bits `tpm` and ignored bits `igm`: count
+    /// its false positives, and at each threshold where it is a true positive record the
+    /// false-positive count once per copy.
+    #[inline]
+    fn take(&mut self, tpm: u16, igm: u16, w: u64, full: u16, events: &mut [Vec<u64>]) {
+        let fpm = !tpm & !igm & full;
+        if fpm == full {
+            self.all += w;
+            return;
+        }
+        let mut b = fpm;
+        while b != 0 {
+            let t = b.trailing_zeros() as usize;
+            b &= b - 1;
+            self.part[t] += w;
+        }
+        let mut b = tpm & full;
+        while b != 0 {
+            let t = b.trailing_zeros() as usize;
+            b &= b - 1;
+            let c = self.all + self.part[t];
+            events[t].extend(std::iter::repeat_n(c, w as usize));
         }
     }
 }

@@ -113,70 +113,84 @@ fn mean_defined(v: &[f64]) -> f64 {
     }
 }
 
-impl Summary {
-    /// `COCOeval.summarize()` for bbox with the default parameters' layout (areas all / small /
-    /// medium / large and maxDets 1 / 10 / 100 are looked up by label and value, as pycocotools does;
-    /// a stat whose area or maxDet is absent is −1).
-    pub fn from_eval(e: &CocoEvaluation) -> Self {
-        let (nt, nr, nk, _, nm) = e.dims();
-        let p = &e.params;
-        let mut stats = [-1.0; 12];
-        let mut buf = Vec::new();
-        for (s, sp) in SPECS.iter().enumerate() {
-            let aind: Vec<usize> = p
-                .area_rngs
-                .iter()
-                .enumerate()
-                .filter(|(_, r)| r.label == sp.area)
-                .map(|(i, _)| i)
-                .collect();
-            let mind: Vec<usize> = p
-                .max_dets
-                .iter()
-                .enumerate()
-                .filter(|(_, &m)| m == sp.max_dets)
-                .map(|(i, _)| i)
-                .collect();
-            let tind: Vec<usize> = match sp.iou {
-                Some(v) => p
-                    .iou_thrs
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, &t)| t == v)
-                    .map(|(i, _)| i)
-                    .collect(),
-                None => (0..nt).collect(),
-            };
-            buf.clear();
-            // s[s > -1] in C order of the sliced array: t, r, k, a, m (AP) or t, k, a, m (AR).
-            for &t in &tind {
-                if sp.ap {
-                    for r in 0..nr {
-                        for k in 0..nk {
-                            for &a in &aind {
-                                for &m in &mind {
-                                    let v = e.precision_at(t, r, k, a, m);
-                                    if v > -1.0 {
-                                        buf.push(v);
-                                    }
-                                }
-                            }
-                        }
-                    }
-                } else {
-                    for k in 0..nk {
-                        for &a in &aind {
-                            for &m in &mind {
-                                let v = e.recall_at(t, k, a, m);
-                                if v > -1.0 {
-                                    buf.push(v);
-                                }
+/// One summary line's value: the mean of the defined cells of its slice (pycocotools `_summarize`).
+fn stat(e: &CocoEvaluation, sp: &StatSpec, buf: &mut Vec<f64>) -> f64 {
+    let (nt, nr, nk, _, _) = e.dims();
+    let p = &e.params;
+    let aind: Vec<usize> = p
+        .area_rngs
+        .iter()
+        .enumerate()
+        .filter(|(_, r)| r.label == sp.area)
+        .map(|(i, _)| i)
+        .collect();
+    let mind: Vec<usize> = p
+        .max_dets
+        .iter()
+        .enumerate()
+        .filter(|(_, &m)| m == sp.max_dets)
+        .map(|(i, _)| i)
+        .collect();
+    let tind: Vec<usize> = match sp.iou {
+        Some(v) => p
+            .iou_thrs
+            .iter()
+            .enumerate()
+            .filter(|(_, &t)| t == v)
+            .map(|(i, _)| i)
+            .collect(),
+        None => (0..nt).collect(),
+    };
+    buf.clear();
+    // s[s > -1] in C order of the sliced array: t, r, k, a, m (AP) or t, k, a, m (AR).
+    for &t in &tind {
+        if sp.ap {
+            for r in 0..nr {
+                for k in 0..nk {
+                    for &a in &aind {
+                        for &m in &mind {
+                            let v = e.precision_at(t, r, k, a, m);
+                            if v > -1.0 {
+                                buf.push(v);
                             }
                         }
                     }
                 }
             }
-            stats[s] = mean_defined(&buf);
+        } else {
+            for k in 0..nk {
+                for &a in &aind {
+                    for &m in &mind {
+                        let v = e.recall_at(t, k, a, m);
+                        if v > -1.0 {
+                            buf.push(v);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    mean_defined(buf)
+}
+
+/// The first six summary stats (AP, AP50, AP75, APs, APm, APl): all that the bootstrap reads,
+/// without the AR stats and the per-category table. Identical to `Summary::from_eval(e).stats[..6]`.
+pub(crate) fn ap_stats(e: &CocoEvaluation) -> [f64; 6] {
+    let mut buf = Vec::new();
+    std::array::from_fn(|s| stat(e, &SPECS[s], &mut buf))
+}
+
+impl Summary {
+    /// `COCOeval.summarize()` for bbox with the default parameters' layout (areas all / small /
+    /// medium / large and maxDets 1 / 10 / 100 are looked up by label and value, as pycocotools does;
+    /// a stat whose area or maxDet is absent is −1).
+    pub fn from_eval(e: &CocoEvaluation) -> Self {
+        let p = &e.params;
+        let (nt, nr, _, _, nm) = e.dims();
+        let mut stats = [-1.0; 12];
+        let mut buf = Vec::new();
+        for (s, sp) in SPECS.iter().enumerate() {
+            stats[s] = stat(e, sp, &mut buf);
         }
         let mut per_category = BTreeMap::new();
         let all = p

@@ -149,7 +149,12 @@ fn identity_clips_equal_full_sap_on_streaming_fixtures() {
             );
         }
         let want = f64s(&expected["stats"]);
-        if ev.stats.iter().zip(&want).any(|(g, w)| (g - w).abs() > common::TOL) {
+        if ev
+            .stats
+            .iter()
+            .zip(&want)
+            .any(|(g, w)| (g - w).abs() > common::TOL)
+        {
             fails.push(format!("{name}: sAP {:?} != upstream {want:?}", ev.stats));
         }
     }
@@ -492,16 +497,8 @@ fn seeds_make_the_bootstrap_deterministic() {
     let p2 = pool.install(|| paired_bootstrap(&a, &b, &clips, &opts).expect("bootstrap"));
     assert_eq!(p1, p2);
     assert_eq!(p1.difference.seed, 77);
-    let p3 = paired_bootstrap(
-        &a,
-        &b,
-        &clips,
-        &BootstrapOptions {
-            seed: 78,
-            ..opts
-        },
-    )
-    .expect("bootstrap");
+    let p3 = paired_bootstrap(&a, &b, &clips, &BootstrapOptions { seed: 78, ..opts })
+        .expect("bootstrap");
     assert_ne!(p1.difference.stats, p3.difference.stats);
     // The draws themselves: the workspace's SplitMix64, below(K) per draw.
     let mut rng = SplitMix64::new(77);
@@ -523,9 +520,8 @@ fn undefined_replicates_are_skipped_and_counted() {
         .filter(|im| im.sid == Some(0) && im.fid.is_some_and(|f| f < 4))
         .map(|im| im.id)
         .collect();
-    gt.annotations.retain(|a| {
-        a.area.is_some_and(|ar| ar >= 1024.0) || first_frames.contains(&a.image_id)
-    });
+    gt.annotations
+        .retain(|a| a.area.is_some_and(|ar| ar >= 1024.0) || first_frames.contains(&a.image_id));
     assert!(gt
         .annotations
         .iter()
@@ -581,7 +577,10 @@ fn subset_stats_equal_the_cut_down_annotations() {
     }
     assert!(subset_summary(&e, &index, &[123_456]).is_err());
     // The empty subset: nothing defined.
-    assert_eq!(subset_summary(&e, &index, &[]).expect("subset").stats, [-1.0; 12]);
+    assert_eq!(
+        subset_summary(&e, &index, &[]).expect("subset").stats,
+        [-1.0; 12]
+    );
 }
 
 #[test]
@@ -592,8 +591,8 @@ fn clips_must_partition_the_images() {
     assert!(Clips::from_image_ids(&index, 5, &[ids[..9].to_vec()]).is_err());
     assert!(Clips::from_image_ids(&index, 5, &[ids.clone(), vec![ids[0]]]).is_err());
     assert!(Clips::from_image_ids(&index, 5, &[ids.clone(), vec![-4]]).is_err());
-    let c = Clips::from_image_ids(&index, 5, &[ids[..4].to_vec(), ids[4..].to_vec()])
-        .expect("clips");
+    let c =
+        Clips::from_image_ids(&index, 5, &[ids[..4].to_vec(), ids[4..].to_vec()]).expect("clips");
     assert_eq!(c.sizes(), vec![4, 6]);
     assert_eq!(c.counts(&[1, 1]).iter().sum::<u32>(), 12);
     let _ = HEADLINE;

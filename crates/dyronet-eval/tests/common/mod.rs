@@ -96,7 +96,7 @@ pub fn duplicated(gt: &CocoGt, dets: &[Detection], counts: &[u32]) -> (CocoGt, V
             for d in dets.iter().filter(|d| d.image_id == id) {
                 out_dets.push(Detection {
                     image_id: new_id,
-                    ..d.clone()
+                    ..*d
                 });
             }
         }
