@@ -8,6 +8,7 @@ use clap::{Args, Subcommand, ValueEnum};
 use dyronet_data::coco::{check_detections, read_detections, DropReport};
 use dyronet_data::streaming::read_results;
 use dyronet_data::{CocoGt, Detection};
+use dyronet_eval::bootstrap::{self, BootstrapOptions, Clips, Intervals, Replicates};
 use dyronet_eval::proxy::{rekey, ProxyReport, ProxyRule};
 use dyronet_eval::stream::{self, BoxPrecision, StreamEvaluation, StreamOptions};
 use dyronet_eval::{CocoIndex, Summary};
@@ -56,7 +57,12 @@ pub enum EvalCommand {
 const STREAM_EXAMPLES: &str = "Examples:
   dyronet eval stream --annotations val.json --results results.json --json sap.json
   # an sAP-toolkit output directory (mtli/sAP det/rt_det.py --out-dir DIR, or --out-sap DIR)
-  dyronet eval stream --annotations val.json --results DIR";
+  dyronet eval stream --annotations val.json --results DIR
+  # sAP(this) - sAP(other) with 95 % paired bootstrap intervals over 2 s clips (runnable from the
+  # repository root; a run compared with itself gives exactly 0 [0, 0])
+  dyronet eval stream --annotations examples/stream_3seq/annotations.json \\
+      --results examples/stream_3seq/results.json \\
+      --compare examples/stream_3seq/results.json --bootstrap 500 --seed 1";
 
 #[derive(Debug, Args)]
 pub struct Common {
@@ -115,6 +121,23 @@ pub struct StreamArgs {
     /// Box arithmetic of the ltrb -> ltwh conversion.
     #[arg(long, value_enum, default_value_t = Precision::Auto)]
     pub box_precision: Precision,
+    /// Another run on the same annotations (repeatable): prints sAP(this) - sAP(other) for AP,
+    /// AP50, AP75, APs, APm and APl with a paired bootstrap interval (both runs on the same
+    /// resampled clips), also with --quiet, and adds them to --json.
+    #[arg(long, value_name = "OTHER_RESULTS.json|DIR")]
+    pub compare: Vec<PathBuf>,
+    /// Bootstrap replicates [default: 2000 with --compare]. Without --compare: the intervals of
+    /// this run's own stats.
+    #[arg(long, value_name = "N")]
+    pub bootstrap: Option<usize>,
+    /// Bootstrap clip length in seconds: each sequence is cut into consecutive clips of
+    /// round(SECONDS * fps) frames (a last clip shorter than half a clip joins the previous one),
+    /// and whole clips are resampled.
+    #[arg(long, value_name = "SECONDS", default_value_t = bootstrap::DEFAULT_CLIP_S)]
+    pub clip_s: f64,
+    /// Seed of the bootstrap draws (the same seed gives the same intervals).
+    #[arg(long, value_name = "S", default_value_t = 0)]
+    pub seed: u64,
     #[command(flatten)]
     pub common: Common,
 }
@@ -339,7 +362,13 @@ fn stream_cmd(a: &StreamArgs) -> anyhow::Result<()> {
         },
         lenient: a.common.lenient,
     };
-    let ev = stream_eval(&gt, &results, &opts, &a.results.display().to_string())?;
+    let index = CocoIndex::new(&gt)?;
+    let origin = a.results.display().to_string();
+    let (ev, images) = stream::evaluate_with_images(&gt, &index, &results, &opts, &origin)?;
+    for w in &ev.warnings {
+        warn(w);
+    }
+    report_drops(&ev.dropped);
     print_or_quiet(
         "streaming AP (sAP)",
         &ev.summary,
@@ -349,6 +378,11 @@ fn stream_cmd(a: &StreamArgs) -> anyhow::Result<()> {
     if !crate::progress::quiet() {
         print_assoc(&ev);
     }
+    let boot = if a.compare.is_empty() && a.bootstrap.is_none() {
+        None
+    } else {
+        Some(stream_bootstrap(a, &gt, &index, &images, &opts)?)
+    };
     if let Some(out) = &a.common.json {
         let mut m = summary_json(&ev.summary, &gt.category_names());
         m.insert("assoc".into(), serde_json::to_value(ev.assoc)?);
@@ -369,9 +403,126 @@ fn stream_cmd(a: &StreamArgs) -> anyhow::Result<()> {
         );
         m.insert("warnings".into(), json!(ev.warnings));
         m.insert("dropped".into(), drops_json(&ev.dropped));
+        if let Some(b) = boot {
+            m.insert("bootstrap".into(), b);
+        }
         write_json(out, &Value::Object(m))?;
     }
     Ok(())
+}
+
+/// `--compare` / `--bootstrap`: the paired intervals of every compared run (or this run's own),
+/// printed, and as the `"bootstrap"` JSON object.
+/// `opts` are the options as given (each run resolves an `auto` box precision on its own).
+fn stream_bootstrap(
+    a: &StreamArgs,
+    gt: &CocoGt,
+    index: &CocoIndex,
+    this: &dyronet_eval::ImageEvaluation,
+    opts: &StreamOptions,
+) -> anyhow::Result<Value> {
+    let bopts = BootstrapOptions {
+        replicates: a
+            .bootstrap
+            .unwrap_or(BootstrapOptions::default().replicates),
+        seed: a.seed,
+        ..BootstrapOptions::default()
+    };
+    let clip_frames = bootstrap::clip_frames(a.clip_s, opts.fps).context("--clip-s")?;
+    let clips = Clips::from_sequences(gt, index, clip_frames)?;
+    let mut evals = vec![this.clone()];
+    for other in &a.compare {
+        let results = read_stream_results(other, gt)?;
+        let origin = other.display().to_string();
+        let paired = stream::pair(gt, &results, opts, &origin)
+            .with_context(|| format!("--compare {origin}"))?;
+        for w in &paired.warnings {
+            warn(w);
+        }
+        report_drops(&paired.dropped);
+        evals.push(stream::image_evaluation(index, &paired));
+    }
+    let t0 = Instant::now();
+    let refs: Vec<&dyronet_eval::ImageEvaluation> = evals.iter().collect();
+    let reps = Replicates::compute(&refs, &clips, &bopts)?;
+    eprintln!(
+        "bootstrap: {} replicates over {} clips, {} run(s), {:.2}s",
+        bopts.replicates,
+        clips.len(),
+        evals.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    let own = reps.single(0);
+    println!();
+    if a.compare.is_empty() {
+        println!(
+            "== bootstrap intervals of this run ({}) ==",
+            a.results.display()
+        );
+        for i in &own.stats {
+            println!(
+                "{:<5} sAP = {}  ({})",
+                i.stat,
+                interval_text(i, false),
+                about(&own, i)
+            );
+        }
+    }
+    let mut compared = Vec::new();
+    for (j, other) in a.compare.iter().enumerate() {
+        let d = reps.difference(0, j + 1);
+        println!("== sAP(this) - sAP(other), other = {} ==", other.display());
+        for i in &d.stats {
+            println!(
+                "{:<5} sAP(this) - sAP(other) = {}  ({})",
+                i.stat,
+                interval_text(i, true),
+                about(&d, i)
+            );
+        }
+        compared.push(json!({
+            "other": other.display().to_string(),
+            "difference": d,
+            "other_intervals": reps.single(j + 1),
+        }));
+    }
+    Ok(json!({
+        "clip_s": a.clip_s,
+        "this": own,
+        "compare": compared,
+    }))
+}
+
+/// `d [lo, hi]` of one interval (`+` signs for differences), or why it is missing.
+fn interval_text(i: &bootstrap::Interval, signed: bool) -> String {
+    let f = |v: f64| {
+        if signed {
+            format!("{v:+.4}")
+        } else {
+            format!("{v:.4}")
+        }
+    };
+    match (i.estimate, i.lo, i.hi) {
+        (Some(e), Some(lo), Some(hi)) => format!("{} [{}, {}]", f(e), f(lo), f(hi)),
+        (Some(e), _, _) => format!("{} [n/a]", f(e)),
+        _ => "n/a (no ground truth in this area range)".to_string(),
+    }
+}
+
+/// "95 % bootstrap over K clips of F frames, B replicates", and how many replicates were left
+/// out of this stat (none of its area range's ground truth drawn).
+fn about(iv: &Intervals, i: &bootstrap::Interval) -> String {
+    let mut s = format!(
+        "{} % bootstrap over {} clips of {} frames, {} replicates",
+        iv.level_percent, iv.clips, iv.clip_frames, iv.replicates
+    );
+    if i.estimate.is_some() && i.replicates_used < iv.replicates {
+        s.push_str(&format!(
+            "; {} without ground truth of this range left out",
+            iv.replicates - i.replicates_used
+        ));
+    }
+    s
 }
 
 /// Proxy evaluation of already-loaded data (shared with the demo).

@@ -187,6 +187,116 @@ fn eval_stream_and_proxy_json_match_fixtures() {
     );
 }
 
+/// `eval stream --compare` of the fixture run with itself (results.json) and with the same run as
+/// an sAP-toolkit pickle directory: every difference is exactly 0 [0, 0]; the clip layout is the
+/// one the fixture's frame counts give (0.5 s at 30 FPS = 15 frames; a rest of at least 7.5
+/// frames is a clip of its own).
+#[test]
+fn eval_stream_compare_with_itself_is_exactly_zero() {
+    let dir = tmpdir("compare");
+    let out = dir.join("c.json");
+    let case = fixtures::root().join("streaming_sap/case_3seq_30fps");
+    let want = read_json(&case.join("expected.json"));
+    let ann = case.join("annotations.json");
+    let res = case.join("results.json").display().to_string();
+    let o = dyronet(&[
+        "eval",
+        "stream",
+        "--annotations",
+        s(&ann),
+        "--results",
+        &res,
+        "--compare",
+        &res,
+        "--compare",
+        &case.join("results").display().to_string(),
+        "--bootstrap",
+        "300",
+        "--clip-s",
+        "0.5",
+        "--seed",
+        "4",
+        "--json",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    // Frames per sequence from the annotation file; clips of 15 by the half-clip rule.
+    let gt = read_json(&ann);
+    let mut per_seq = std::collections::BTreeMap::new();
+    for im in gt["images"].as_array().expect("images") {
+        *per_seq
+            .entry(im["sid"].as_i64().expect("sid"))
+            .or_insert(0usize) += 1;
+    }
+    let clips: usize = per_seq
+        .values()
+        .map(|&n| (n / 15 + usize::from(2 * (n % 15) >= 15)).max(1))
+        .sum();
+    for stat in ["AP", "AP50", "AP75", "APs", "APm", "APl"] {
+        let line = format!(
+            "{stat:<5} sAP(this) - sAP(other) = +0.0000 [+0.0000, +0.0000]  (95 % bootstrap over {clips} clips of 15 frames, 300 replicates)"
+        );
+        assert_eq!(text.matches(&line).count(), 2, "{line:?} twice in:\n{text}");
+    }
+    let got = read_json(&out);
+    let b = &got["bootstrap"];
+    assert_eq!(b["compare"].as_array().expect("compare").len(), 2);
+    for c in b["compare"].as_array().expect("compare") {
+        let d = &c["difference"];
+        assert_eq!(d["clips"].as_u64(), Some(clips as u64));
+        assert_eq!(d["replicates"].as_u64(), Some(300));
+        for i in d["stats"].as_array().expect("stats") {
+            for k in ["estimate", "lo", "hi"] {
+                assert_eq!(i[k].as_f64(), Some(0.0), "{k} of {i}");
+            }
+        }
+    }
+    // This run's full-data estimate is the upstream sAP.
+    let ap = b["this"]["stats"][0]["estimate"].as_f64().expect("AP");
+    assert!((ap - want["stats"][0].as_f64().expect("f")).abs() <= 1e-12);
+}
+
+/// Two runs of the same annotations (constant runtimes 0.02 s and 0.2 s): the difference on the
+/// full data is the difference of the upstream sAP values of the two fixtures.
+#[test]
+fn eval_stream_compare_estimates_the_upstream_difference() {
+    let dir = tmpdir("compare2");
+    let out = dir.join("c.json");
+    let root = fixtures::root().join("streaming_sap");
+    let (fast, slow) = (root.join("stream1_rt0.02"), root.join("stream1_rt0.2"));
+    let o = dyronet(&[
+        "eval",
+        "stream",
+        "--annotations",
+        s(&fast.join("annotations.json")),
+        "--results",
+        s(&fast.join("results.json")),
+        "--compare",
+        s(&slow.join("results.json")),
+        "--bootstrap",
+        "200",
+        "--json",
+        s(&out),
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    let (wf, ws) = (
+        read_json(&fast.join("expected.json")),
+        read_json(&slow.join("expected.json")),
+    );
+    let d = &read_json(&out)["bootstrap"]["compare"][0]["difference"];
+    for (k, i) in d["stats"].as_array().expect("stats").iter().enumerate() {
+        let want = wf["stats"][k].as_f64().expect("f") - ws["stats"][k].as_f64().expect("f");
+        let got = i["estimate"].as_f64().expect("estimate");
+        assert!((got - want).abs() <= 1e-12, "stat {k}: {got} vs {want}");
+        let (lo, hi) = (i["lo"].as_f64().expect("lo"), i["hi"].as_f64().expect("hi"));
+        assert!(lo <= hi, "{i}");
+    }
+    // 3 sequences x 150 frames in 2 s clips of 60: 60, 60, 30 (a rest of half a clip is kept).
+    assert_eq!(d["clips"].as_u64(), Some(9));
+    assert_eq!(d["clip_frames"].as_u64(), Some(60));
+}
+
 #[test]
 fn malformed_json_names_file_line_and_column() {
     let dir = tmpdir("malformed");

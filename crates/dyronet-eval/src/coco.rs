@@ -517,7 +517,8 @@ impl Entry {
 #[derive(Debug, Clone)]
 struct CategoryImages {
     /// Per area range: the detections in full-data accumulation order (score descending, then
-    /// image order, then rank), those ignored at every threshold left out.
+    /// image order, then rank), those ignored at every threshold and those after the last true
+    /// positive (and its tie group) left out.
     entries: Vec<Vec<Entry>>,
     /// Per area range: (image position, non-ignored GT count) of the images with any.
     npig_img: Vec<Vec<(u32, u32)>>,
