@@ -1,14 +1,16 @@
 //! Speed of the paired bootstrap on a realistic size: a generated stream of `--frames` frames
-//! (sequences of 120), ~10 GT boxes and 100 detections per frame over 8 classes, two strategies,
-//! 2 s clips at 30 FPS, `--replicates` replicates (default 2000).
+//! (sequences of 120), ~10 GT boxes and 100 detections per frame over 8 classes, `--strategies`
+//! strategies (default 2) accumulated on the same replicates, 2 s clips at 30 FPS,
+//! `--replicates` replicates (default 2000).
 //!
 //! ```text
 //! RAYON_NUM_THREADS=2 cargo run --release -p dyronet-eval --example bootstrap_speed -- \
-//!     [--frames 480] [--replicates 2000] [--repeat 3]
+//!     [--frames 480] [--replicates 2000] [--repeat 3] [--strategies 2]
 //! ```
 //!
-//! Prints one JSON line: the sizes, the per-image evaluation time of both strategies, and the
-//! median and minimum wall time of the bootstrap over `--repeat` runs.
+//! Prints one JSON line: the sizes, the per-image evaluation time of all strategies, the median
+//! and minimum wall time of the bootstrap over `--repeat` runs, and the first two strategies' AP
+//! difference with its interval.
 
 use std::time::Instant;
 
@@ -19,13 +21,15 @@ use dyronet_eval::{CocoIndex, DetArea};
 
 const CLASSES: u64 = 8;
 
-fn generate(frames: usize, seed: u64) -> (CocoGt, Vec<Detection>, Vec<Detection>) {
+fn generate(frames: usize, strategies: usize, seed: u64) -> (CocoGt, Vec<Vec<Detection>>) {
+    // The GT from one stream, the detections from another: the same GT for any strategy count.
     let mut r = SplitMix64::new(seed);
+    let mut rd = SplitMix64::new(seed ^ 0x00DE_7EC7);
     let per_seq = 120;
     let n_seq = frames.div_ceil(per_seq);
     let mut images = Vec::new();
     let mut anns = Vec::new();
-    let (mut a, mut b) = (Vec::new(), Vec::new());
+    let mut runs: Vec<Vec<Detection>> = vec![Vec::new(); strategies];
     for i in 0..frames {
         let id = i as i64;
         images.push(Image {
@@ -55,12 +59,14 @@ fn generate(frames: usize, seed: u64) -> (CocoGt, Vec<Detection>, Vec<Detection>
             });
             boxes.push((c, [x, y, w, h]));
         }
-        // 100 detections per frame and strategy: a jittered copy of most GT boxes (B misses more
-        // and jitters more), the rest random boxes with lower scores.
-        for (out, miss, jit) in [(&mut a, 5, 0.08), (&mut b, 3, 0.15)] {
+        // 100 detections per frame and strategy: a jittered copy of most GT boxes (each strategy
+        // misses more and jitters more than the one before), the rest random boxes with lower
+        // scores.
+        for (s, out) in runs.iter_mut().enumerate() {
+            let (miss, jit) = (5u64.saturating_sub(s as u64).max(2), 0.08 + 0.02 * s as f64);
             let mut n = 0;
             for &(c, g) in &boxes {
-                if r.below(miss) == 0 {
+                if rd.below(miss) == 0 {
                     continue;
                 }
                 let j = |r: &mut SplitMix64, s: f64| (r.next_f64() - 0.5) * 2.0 * jit * s;
@@ -68,27 +74,27 @@ fn generate(frames: usize, seed: u64) -> (CocoGt, Vec<Detection>, Vec<Detection>
                     image_id: id,
                     category_id: c,
                     bbox: [
-                        g[0] + j(&mut r, g[2]),
-                        g[1] + j(&mut r, g[3]),
-                        g[2] * (1.0 + j(&mut r, 1.0)),
-                        g[3] * (1.0 + j(&mut r, 1.0)),
+                        g[0] + j(&mut rd, g[2]),
+                        g[1] + j(&mut rd, g[3]),
+                        g[2] * (1.0 + j(&mut rd, 1.0)),
+                        g[3] * (1.0 + j(&mut rd, 1.0)),
                     ],
-                    score: 0.3 + 0.7 * r.next_f64(),
+                    score: 0.3 + 0.7 * rd.next_f64(),
                 });
                 n += 1;
             }
             for _ in n..100 {
-                let (w, h) = (8.0 + r.next_f64() * 250.0, 8.0 + r.next_f64() * 200.0);
+                let (w, h) = (8.0 + rd.next_f64() * 250.0, 8.0 + rd.next_f64() * 200.0);
                 out.push(Detection {
                     image_id: id,
-                    category_id: 1 + r.below(CLASSES) as i64,
+                    category_id: 1 + rd.below(CLASSES) as i64,
                     bbox: [
-                        r.next_f64() * (1920.0 - w),
-                        r.next_f64() * (1200.0 - h),
+                        rd.next_f64() * (1920.0 - w),
+                        rd.next_f64() * (1200.0 - h),
                         w,
                         h,
                     ],
-                    score: 0.6 * r.next_f64(),
+                    score: 0.6 * rd.next_f64(),
                 });
             }
         }
@@ -105,13 +111,14 @@ fn generate(frames: usize, seed: u64) -> (CocoGt, Vec<Detection>, Vec<Detection>
         sequences: Some((0..n_seq).map(|s| format!("seq{s}")).collect()),
         seq_dirs: None,
     };
-    (gt, a, b)
+    (gt, runs)
 }
 
 fn main() {
     let mut frames = 480usize;
     let mut replicates = 2000usize;
     let mut repeat = 3usize;
+    let mut strategies = 2usize;
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut it = args.iter();
     while let Some(a) = it.next() {
@@ -120,18 +127,24 @@ fn main() {
             ("--frames", Some(v)) => frames = v,
             ("--replicates", Some(v)) => replicates = v,
             ("--repeat", Some(v)) => repeat = v.max(1),
+            ("--strategies", Some(v)) => strategies = v.max(2),
             _ => {
-                eprintln!("usage: bootstrap_speed [--frames N] [--replicates N] [--repeat N]");
+                eprintln!(
+                    "usage: bootstrap_speed [--frames N] [--replicates N] [--repeat N] [--strategies K]"
+                );
                 std::process::exit(2);
             }
         }
     }
-    let (gt, a, b) = generate(frames, 1);
+    let (gt, runs) = generate(frames, strategies, 1);
     let index = CocoIndex::new(&gt).expect("index");
     let t0 = Instant::now();
-    let ea = index.evaluate_images(&a, DetArea::F64);
-    let eb = index.evaluate_images(&b, DetArea::F64);
+    let evals: Vec<_> = runs
+        .iter()
+        .map(|d| index.evaluate_images(d, DetArea::F64))
+        .collect();
     let per_image_s = t0.elapsed().as_secs_f64();
+    let refs: Vec<_> = evals.iter().collect();
     let clips =
         Clips::from_sequences(&gt, &index, clip_frames(2.0, 30.0).expect("clip")).expect("clips");
     let opts = BootstrapOptions {
@@ -143,7 +156,7 @@ fn main() {
     let mut diff = None;
     for _ in 0..repeat {
         let t = Instant::now();
-        let r = Replicates::compute(&[&ea, &eb], &clips, &opts).expect("bootstrap");
+        let r = Replicates::compute(&refs, &clips, &opts).expect("bootstrap");
         times.push(t.elapsed().as_secs_f64());
         diff = Some(r.difference(0, 1));
     }
@@ -151,9 +164,9 @@ fn main() {
     let d = diff.expect("one run");
     let ap = d.get("AP").expect("AP");
     println!(
-        "{{\"frames\": {frames}, \"gt\": {}, \"dets_per_strategy\": {}, \"classes\": {CLASSES}, \"clips\": {}, \"replicates\": {replicates}, \"threads\": {}, \"per_image_eval_s\": {per_image_s:.3}, \"bootstrap_s_median\": {:.3}, \"bootstrap_s_min\": {:.3}, \"ap_diff\": [{:.4}, {:.4}, {:.4}]}}",
+        "{{\"frames\": {frames}, \"gt\": {}, \"dets_per_strategy\": {}, \"strategies\": {strategies}, \"classes\": {CLASSES}, \"clips\": {}, \"replicates\": {replicates}, \"threads\": {}, \"per_image_eval_s\": {per_image_s:.3}, \"bootstrap_s_median\": {:.3}, \"bootstrap_s_min\": {:.3}, \"ap_diff\": [{:.4}, {:.4}, {:.4}]}}",
         gt.annotations.len(),
-        a.len(),
+        runs[0].len(),
         clips.len(),
         rayon::current_num_threads(),
         times[times.len() / 2],
