@@ -66,6 +66,10 @@ pub struct DemoArgs {
     /// the streaming comparison is unchanged).
     #[arg(long)]
     pub no_offline: bool,
+    /// Clip length (seconds) of the 95 % paired bootstrap intervals: clips, not frames, are
+    /// resampled, since frames a few seconds apart are dependent.
+    #[arg(long, value_name = "SECONDS", default_value_t = 2.0)]
+    pub clip_s: f64,
 }
 
 pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
@@ -143,6 +147,7 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
             latency_profile: a.latency_profile.clone(),
             extra_routers: a.extra_router.clone(),
             no_offline: a.no_offline,
+            clip_s: a.clip_s,
         })?;
     }
     Ok(())

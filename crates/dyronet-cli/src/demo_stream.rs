@@ -20,7 +20,10 @@ use dyronet_runtime::evaluate::Strategy;
 use dyronet_runtime::frames::{Loader, SplitFrames};
 use dyronet_runtime::live::{build_policy, History, LiveBranch, LiveSource};
 use dyronet_runtime::profiler::{ProfileOptions, ProfiledBranch};
-use dyronet_stream::{simulate_with, NoFeatures, Outcome, Schedule, SimOptions, StrategySpec};
+use dyronet_stream::{
+    simulate_with, streaming_oracle, NoFeatures, OracleOptions, Outcome, Schedule, SimOptions,
+    StrategySpec,
+};
 use dyronet_train::oracle::evaluate_with_progress;
 use serde_json::{json, Value};
 use tch::Device;
@@ -50,6 +53,8 @@ pub struct StreamDemo {
     /// Leave out the offline next-frame proxy (the paper's offline metric, a second pass over
     /// every frame with every branch).
     pub no_offline: bool,
+    /// Clip length of the bootstrap intervals, seconds.
+    pub clip_s: f64,
 }
 
 fn bank_path(b: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
@@ -281,7 +286,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let seq_ids = loader.borrow().frames.image_ids();
     let mut rows = Vec::new();
     let mut sims = BTreeMap::new();
-    stages.set_length(2 + strategies.len() as u64 + 2);
+    stages.set_length(2 + strategies.len() as u64 + 3);
     for (label, st, rbank) in &strategies {
         let label = label.clone();
         stages.set_message(format!("strategy {label}"));
@@ -310,35 +315,15 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         tracked.bar.finish();
         let sim = sim?;
         let ev = stream_eval(&gt, &sim.results, &StreamOptions::default(), &label)?;
-        let per = sim.outputs_per_branch();
-        let n = sim.outputs().max(1) as f64;
-        // Shares per motion state.
-        let mut by_state: BTreeMap<String, Vec<usize>> = BTreeMap::new();
-        for (tr, ids) in sim.traces.iter().zip(&seq_ids) {
-            for s in tr.steps.iter().filter(|s| s.outcome == Outcome::Emitted) {
-                let m = motion.get(&ids[s.frame]).cloned().unwrap_or_default();
-                by_state.entry(m).or_insert_with(|| vec![0; k + 1])[s.branch] += 1;
-            }
-        }
-        let st_json: serde_json::Map<String, Value> = by_state
-            .iter()
-            .map(|(m, c)| {
-                let t = c.iter().sum::<usize>().max(1) as f64;
-                (
-                    m.clone(),
-                    json!(c.iter().map(|&x| x as f64 / t).collect::<Vec<_>>()),
-                )
-            })
-            .collect();
+        rows.push(strategy_row(
+            &label,
+            &sim,
+            &ev.summary.stats,
+            k,
+            &seq_ids,
+            &motion,
+        ));
         let s = &ev.summary.stats;
-        rows.push(json!({
-            "strategy": label.clone(),
-            "sap": s[0], "sap50": s[1], "sap75": s[2], "saps": s[3], "sapm": s[4], "sapl": s[5],
-            "mean_latency_ms": sim.mean_runtime_s().map(|r| r * 1e3),
-            "outputs": sim.outputs(),
-            "shares": per.iter().map(|&x| x as f64 / n).collect::<Vec<_>>(),
-            "shares_by_motion_state": st_json,
-        }));
         stages.inc(1);
         stages.println(format!(
             "demo: {label:<22} sAP {:.4}  mean latency {:.1} ms  ({:.0} s so far, {} network runs)",
@@ -348,6 +333,63 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             live.memoized()
         ));
         sims.insert(label, sim);
+    }
+    // The streaming oracle: with hindsight, a branch per window of 4 frames through the same
+    // simulator and clock (an estimate of the headroom, not a bound).
+    stages.set_message("streaming oracle");
+    let ospec = StrategySpec::StreamingOracle { window: 4 };
+    let (oruntimes, _) = runtimes_from_profile(&prof, &names, &ospec, false, 0)?;
+    let seqs_now = loader.borrow().frames.seqs.clone();
+    let mut tracked = WithProgress::new(&mut live, &seqs_now, "streaming-oracle");
+    let o = streaming_oracle(
+        &gt,
+        &names,
+        &oruntimes,
+        &mut tracked,
+        &SimOptions {
+            fps: 30.0,
+            schedule: Schedule::latest(),
+        },
+        &OracleOptions::with_window(4),
+    );
+    tracked.bar.finish();
+    let o = o?;
+    write_json(
+        &d.out.join("streaming_oracle_table.json"),
+        &o.table.to_json(&names)?,
+    )?;
+    let ev = stream_eval(
+        &gt,
+        &o.simulation.results,
+        &StreamOptions::default(),
+        "streaming-oracle",
+    )?;
+    rows.push(strategy_row(
+        "streaming-oracle",
+        &o.simulation,
+        &ev.summary.stats,
+        k,
+        &seq_ids,
+        &motion,
+    ));
+    stages.inc(1);
+    stages.println(format!(
+        "demo: {:<22} sAP {:.4}  ({:.0} s so far, {} network runs)",
+        "streaming-oracle",
+        ev.summary.stats[0],
+        t0.elapsed().as_secs_f64(),
+        live.memoized()
+    ));
+    sims.insert("streaming-oracle".to_string(), o.simulation);
+    // Statistics: 95 % paired bootstrap intervals over clips, sAP per motion state.
+    stages.set_message("bootstrap intervals");
+    let stats = statistics(&gt, &rows, &sims, d.clip_s)?;
+    for (r, st) in rows.iter_mut().zip(&stats.per_row) {
+        if let Some(o) = r.as_object_mut() {
+            for (k, v) in st {
+                o.insert(k.clone(), v.clone());
+            }
+        }
     }
     // 5. Table, JSON, plots, frames.
     let header = format!(
@@ -361,7 +403,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         size.0,
         size.1
     );
-    let mut txt = header + &streaming_table(&rows, &names, largest);
+    let mut txt = header + &streaming_table(&rows, &names, largest) + &stats.text;
     // 6. The paper's metric for the same bank: the offline next-frame proxy of every strategy
     // (every frame processed, no latency), through `eval dyronet`'s evaluation.
     let offline = if d.no_offline {
@@ -480,6 +522,8 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         "latency_profile": {"name": prof_name, "label": prof.label(), "router_trained_for": bank.router_profile, "cross_profile": cross.is_some()},
         "strategies": rows,
         "offline_proxy": offline.as_ref().map(serde_json::to_value).transpose()?,
+        "bootstrap": stats.settings,
+        "streaming_oracle": stats.oracle,
         "profile": "profile.json",
         "frames": written,
         "seconds": t0.elapsed().as_secs_f64(),
@@ -494,6 +538,223 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         t0.elapsed().as_secs_f64()
     );
     Ok(summary)
+}
+
+/// One strategy's row of the summary: the six sAP stats, latency, outputs and branch shares
+/// (overall and per motion state).
+fn strategy_row(
+    label: &str,
+    sim: &dyronet_stream::Simulation,
+    s: &[f64],
+    k: usize,
+    seq_ids: &[Vec<i64>],
+    motion: &HashMap<i64, String>,
+) -> Value {
+    let per = sim.outputs_per_branch();
+    let n = sim.outputs().max(1) as f64;
+    let mut by_state: BTreeMap<String, Vec<usize>> = BTreeMap::new();
+    for (tr, ids) in sim.traces.iter().zip(seq_ids) {
+        for st in tr.steps.iter().filter(|s| s.outcome == Outcome::Emitted) {
+            let m = motion.get(&ids[st.frame]).cloned().unwrap_or_default();
+            let c = by_state.entry(m).or_insert_with(|| vec![0; k + 1]);
+            if st.branch < c.len() {
+                c[st.branch] += 1;
+            }
+        }
+    }
+    let st_json: serde_json::Map<String, Value> = by_state
+        .iter()
+        .map(|(m, c)| {
+            let t = c.iter().sum::<usize>().max(1) as f64;
+            (
+                m.clone(),
+                json!(c.iter().map(|&x| x as f64 / t).collect::<Vec<_>>()),
+            )
+        })
+        .collect();
+    json!({
+        "strategy": label,
+        "sap": s[0], "sap50": s[1], "sap75": s[2], "saps": s[3], "sapm": s[4], "sapl": s[5],
+        "mean_latency_ms": sim.mean_runtime_s().map(|r| r * 1e3),
+        "outputs": sim.outputs(),
+        "shares": per.iter().map(|&x| x as f64 / n).collect::<Vec<_>>(),
+        "shares_by_motion_state": st_json,
+    })
+}
+
+/// The demo's statistics.
+struct Statistics {
+    /// Per row: fields to add (`sap_interval`, `router_minus`, `sap_by_motion_state`).
+    per_row: Vec<serde_json::Map<String, Value>>,
+    /// The streaming oracle against the best fixed branch, overall and per motion state.
+    oracle: Value,
+    settings: Value,
+    text: String,
+}
+
+/// 95 % paired bootstrap intervals over clips of `clip_s` seconds (2000 replicates, seed 0): each
+/// strategy's sAP, and the router minus each other strategy (every `router*` row against every
+/// non-router row); sAP per motion state; the streaming oracle minus the best fixed branch.
+fn statistics(
+    gt: &CocoGt,
+    rows: &[Value],
+    sims: &BTreeMap<String, dyronet_stream::Simulation>,
+    clip_s: f64,
+) -> anyhow::Result<Statistics> {
+    use dyronet_eval::bootstrap::{
+        clip_frames, image_ids_where, subset_summary, BootstrapOptions, Clips, Replicates,
+    };
+    let index = dyronet_eval::CocoIndex::new(gt)?;
+    let labels: Vec<String> = rows
+        .iter()
+        .map(|r| r["strategy"].as_str().unwrap_or("").to_string())
+        .collect();
+    let mut evals = Vec::with_capacity(labels.len());
+    for l in &labels {
+        let sim = sims
+            .get(l)
+            .with_context(|| format!("internal: no simulation of {l}"))?;
+        let paired = dyronet_eval::stream::pair(gt, &sim.results, &StreamOptions::default(), l)?;
+        evals.push(dyronet_eval::stream::image_evaluation(&index, &paired));
+    }
+    let fps = 30.0; // the demo world and its simulated clock run at 30 FPS
+    let clips = Clips::from_sequences(gt, &index, clip_frames(clip_s, fps)?)?;
+    let bopts = BootstrapOptions::default();
+    let reps = Replicates::compute(&evals.iter().collect::<Vec<_>>(), &clips, &bopts)?;
+    let ap = |iv: &dyronet_eval::bootstrap::Intervals| {
+        let a = iv.get("AP");
+        json!({
+            "estimate": a.and_then(|x| x.estimate),
+            "lo": a.and_then(|x| x.lo),
+            "hi": a.and_then(|x| x.hi),
+            "replicates_used": a.map(|x| x.replicates_used),
+        })
+    };
+    let states = ["stop", "straight", "turning"];
+    let state_ids: Vec<(&str, Vec<i64>)> = states
+        .iter()
+        .map(|s| (*s, image_ids_where(gt, "motion_state", s)))
+        .filter(|(_, v)| !v.is_empty())
+        .collect();
+    let routers: Vec<usize> = (0..labels.len())
+        .filter(|&i| labels[i].starts_with("router"))
+        .collect();
+    let mut per_row = Vec::with_capacity(labels.len());
+    let mut by_state_sap: Vec<BTreeMap<String, f64>> = Vec::new();
+    let mut text = format!(
+        "\n95 % paired bootstrap intervals over {} clips of {} frames ({} replicates):\n",
+        clips.len(),
+        clips.clip_frames(),
+        bopts.replicates
+    );
+    for (i, l) in labels.iter().enumerate() {
+        let mut m = serde_json::Map::new();
+        m.insert("sap_interval".into(), ap(&reps.single(i)));
+        let mut minus = serde_json::Map::new();
+        for &r in routers.iter().filter(|&&r| r != i) {
+            let d = reps.difference(r, i);
+            minus.insert(labels[r].clone(), ap(&d));
+            if !labels[i].starts_with("router") || routers.len() > 1 {
+                let a = d.get("AP");
+                if let (Some(e), Some(lo), Some(hi)) = (
+                    a.and_then(|x| x.estimate),
+                    a.and_then(|x| x.lo),
+                    a.and_then(|x| x.hi),
+                ) {
+                    text += &format!(
+                        "  {} − {l}: {e:+.4} [{lo:+.4}, {hi:+.4}]{}\n",
+                        labels[r],
+                        if lo > 0.0 {
+                            "  (above zero)"
+                        } else if hi < 0.0 {
+                            "  (below zero)"
+                        } else {
+                            ""
+                        }
+                    );
+                }
+            }
+        }
+        if !minus.is_empty() {
+            m.insert("router_minus".into(), Value::Object(minus));
+        }
+        let mut bs = BTreeMap::new();
+        for (st, ids) in &state_ids {
+            let sm = subset_summary(&evals[i], &index, ids)?;
+            bs.insert(st.to_string(), sm.stats[0]);
+        }
+        m.insert("sap_by_motion_state".into(), json!(bs));
+        by_state_sap.push(bs);
+        per_row.push(m);
+    }
+    // The oracle against the best fixed branch (overall by sAP; per state, the best fixed there).
+    let fixed: Vec<usize> = (0..labels.len())
+        .filter(|&i| labels[i].starts_with("fixed:"))
+        .collect();
+    let oracle_i = labels.iter().position(|l| l == "streaming-oracle");
+    let mut oracle = Value::Null;
+    if let (Some(oi), false) = (oracle_i, fixed.is_empty()) {
+        let sap = |i: usize| rows[i]["sap"].as_f64().unwrap_or(f64::NAN);
+        let best = fixed
+            .iter()
+            .copied()
+            .max_by(|&a, &b| sap(a).total_cmp(&sap(b)))
+            .expect("a fixed branch");
+        let d = reps.difference(oi, best);
+        let mut st = serde_json::Map::new();
+        text += &format!(
+            "\nStreaming oracle (window 4) − best fixed ({}): {:+.4} {}\n",
+            labels[best],
+            sap(oi) - sap(best),
+            d.get("AP")
+                .and_then(|a| a.lo.zip(a.hi))
+                .map(|(lo, hi)| format!("[{lo:+.4}, {hi:+.4}]"))
+                .unwrap_or_default()
+        );
+        for (s, _) in &state_ids {
+            let best_here = fixed
+                .iter()
+                .copied()
+                .max_by(|&a, &b| by_state_sap[a][*s].total_cmp(&by_state_sap[b][*s]))
+                .expect("a fixed branch");
+            let g = by_state_sap[oi][*s] - by_state_sap[best_here][*s];
+            let router_share = routers.first().map(|&r| {
+                let rg = by_state_sap[r][*s] - by_state_sap[best_here][*s];
+                (rg, if g > 0.0 { Some(rg / g) } else { None })
+            });
+            text += &format!(
+                "  {s:<9} oracle {:.4}, best fixed {} {:.4}: headroom {g:+.4}{}\n",
+                by_state_sap[oi][*s],
+                labels[best_here],
+                by_state_sap[best_here][*s],
+                router_share
+                    .map(|(rg, sh)| format!(
+                        "; router {rg:+.4}{}",
+                        sh.map(|x| format!(" ({:.0} % of the headroom)", 100.0 * x))
+                            .unwrap_or_default()
+                    ))
+                    .unwrap_or_default()
+            );
+            st.insert(
+                s.to_string(),
+                json!({"oracle": by_state_sap[oi][*s], "best_fixed": labels[best_here], "best_fixed_sap": by_state_sap[best_here][*s], "headroom": g,
+                       "router_gain": router_share.map(|x| x.0)}),
+            );
+        }
+        oracle = json!({
+            "window": 4,
+            "best_fixed": labels[best],
+            "minus_best_fixed": ap(&d),
+            "by_motion_state": st,
+            "note": "an estimate of the headroom (a greedy hindsight search on a per-window AP stand-in, scored by true sAP), not a bound",
+        });
+    }
+    Ok(Statistics {
+        per_row,
+        oracle,
+        settings: json!({"clips": clips.len(), "clip_frames": clips.clip_frames(), "replicates": bopts.replicates, "seed": bopts.seed, "level_percent": bopts.level_percent, "interval": "percentile, paired (the same replicates for every strategy)"}),
+        text,
+    })
 }
 
 /// The streaming table, the router's differences and the largest branch's share per motion state.

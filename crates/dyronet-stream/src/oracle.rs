@@ -105,6 +105,10 @@ pub struct OracleOptions {
     /// The query offset of the pairing, in frames, as the sAP evaluation that will score the run
     /// uses it (frame ii is queried at (ii − eta)/fps; default 0).
     pub eta: f64,
+    /// After a sequence's windows are decided, compare the decisions with every branch held
+    /// over the whole sequence on the stand-in of all its frames and keep the best (default
+    /// on: the greedy search looks a window ahead only).
+    pub sequence_check: bool,
 }
 
 impl Default for OracleOptions {
@@ -114,6 +118,7 @@ impl Default for OracleOptions {
             lookahead: 1,
             continuation: Continuation::EachBranch,
             eta: 0.0,
+            sequence_check: true,
         }
     }
 }
@@ -156,6 +161,9 @@ pub struct OracleStats {
     pub simulations: usize,
     /// Windows per branch.
     pub windows_per_branch: Vec<usize>,
+    /// Sequences where a branch held throughout beat the greedy decisions on the stand-in
+    /// (the sequence check).
+    pub sequences_replaced: usize,
 }
 
 /// Where the search is, for progress reports.
@@ -465,6 +473,52 @@ pub fn streaming_oracle_with(
                 window: j + 1,
                 windows: n_windows,
             });
+        }
+        // The sequence check: the greedy decisions against every branch held over the whole
+        // sequence, by the stand-in over all of the sequence's frames; the best is kept, so on
+        // the stand-in the oracle never does worse than a fixed branch on a sequence.
+        if oracle.sequence_check {
+            if let Some(sub) = frames_gt(gt, &frames[sid], &by_image) {
+                let index = CocoIndex::with_params(&sub, search.params.clone())
+                    .map_err(|e| StreamError::invalid(format!("streaming oracle: {e}")))?;
+                let until = ((c.n - 1) as f64 - oracle.eta) / opts.fps;
+                let score = |dec: &[usize],
+                             source: &mut dyn OutputSource,
+                             stats: &mut OracleStats|
+                 -> Result<f64, StreamError> {
+                    let (out, _) = search.simulate(
+                        &c,
+                        dec,
+                        &samplers,
+                        source,
+                        draw.as_ref(),
+                        Collect::Until(until),
+                    )?;
+                    stats.simulations += 1;
+                    Ok(search.stand_in(&out, &c, 0..c.n, &index))
+                };
+                let mut best = score(&d, source, &mut stats)?;
+                let mut replaced: Option<Vec<usize>> = None;
+                for &k in &search.order {
+                    let u = vec![k; n_windows];
+                    if u == d {
+                        continue;
+                    }
+                    let sc = score(&u, source, &mut stats)?;
+                    if sc > best {
+                        best = sc;
+                        replaced = Some(u);
+                    }
+                }
+                if let Some(u) = replaced {
+                    for (&old, &new) in d.iter().zip(&u) {
+                        stats.windows_per_branch[old] -= 1;
+                        stats.windows_per_branch[new] += 1;
+                    }
+                    stats.sequences_replaced += 1;
+                    d = u;
+                }
+            }
         }
         // The decided sequence, for the draw state it leaves to the next one.
         let (_, after) =

@@ -124,8 +124,11 @@ fn picks_slow_on_the_still_stretch_and_fast_on_the_moving_one() {
     assert_eq!(o.stats.windows, 8);
     assert_eq!(o.stats.windows_per_branch, vec![5, 3]);
     assert_eq!(o.stats.windows_without_gt, 0);
-    // Two candidates × two continuations per window, but the last window scores itself only.
-    assert_eq!(o.stats.simulations, 7 * 4 + 2);
+    // Two candidates × two continuations per window, but the last window scores itself only;
+    // then the sequence check: the decisions and each branch held throughout (3), which do not
+    // beat them here.
+    assert_eq!(o.stats.simulations, 7 * 4 + 2 + 3);
+    assert_eq!(o.stats.sequences_replaced, 0);
     // Scored by true sAP, above both fixed branches.
     let fixed = |k: usize| {
         let s = simulate(&gt, &b, &mut FixedPolicy(k), &NoFeatures, &opts).expect("fixed");
@@ -145,7 +148,7 @@ fn picks_slow_on_the_still_stretch_and_fast_on_the_moving_one() {
     };
     let k = streaming_oracle_cached(&gt, &b, &opts, &keep).expect("keep");
     assert_eq!(k.decisions, o.decisions);
-    assert_eq!(k.stats.simulations, 16);
+    assert_eq!(k.stats.simulations, 16 + 3);
 }
 
 /// The oracle's simulation is the table's simulation: replaying the table (also through its
