@@ -293,7 +293,13 @@ impl Replicates {
             )));
         }
         for e in evals {
-            e.check_counts(&vec![0; clips.num_images])?;
+            if e.num_images() != clips.num_images {
+                return Err(EvalError::Invalid(format!(
+                    "the clips cover {} images, an evaluation has {}: not the same annotations",
+                    clips.num_images,
+                    e.num_images()
+                )));
+            }
             if e.cat_ids() != evals[0].cat_ids() || e.params() != evals[0].params() {
                 return Err(EvalError::Invalid(
                     "evaluations to compare must come from the same annotations and parameters"
