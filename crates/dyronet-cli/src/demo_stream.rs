@@ -125,14 +125,23 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     // 2. The bank: branches, router and (when present) the MoE gate, every branch at one size.
     let bp = bank_path(&d.bank)?;
     let bank = Bank::load(&bp, Device::Cpu).with_context(|| format!("bank {}", bp.display()))?;
+    // The MoE gate (SPEC §2.3): moe_gate.safetensors beside the bank when there is one (an
+    // independently trained gate), else the trained router; none without either.
     let gate_file = bp
         .parent()
         .unwrap_or(Path::new("."))
         .join("moe_gate.safetensors");
-    let gate = if gate_file.is_file() {
-        Some(load_gate(Some(&gate_file), &bp, &bank)?)
+    let gate = if gate_file.is_file() || bank.router.is_some() {
+        Some(load_gate(None, &bp, &bank)?)
     } else {
         None
+    };
+    let gate_kind = if gate_file.is_file() {
+        "moe_gate.safetensors"
+    } else if gate.is_some() {
+        "the router"
+    } else {
+        "no"
     };
     let size = if d.quick { (160, 256) } else { (h, w) };
     let names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
@@ -164,7 +173,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         size.0,
         size.1,
         if bank.router.is_some() { "yes" } else { "no" },
-        if gate.is_some() { "yes" } else { "no" }
+        gate_kind
     ));
     // 3. Latency profile on this machine.
     stages.set_message("latency profile");
