@@ -124,11 +124,13 @@ train_router B_measured_sa "$(router_recipe measured streaming-aware _b "$OUT/ba
 # 4. The test worlds: every strategy per bank and profile.
 demo() { # name bank profile seed [extra args]
     local d="$OUT/demo_$1_s$4"
-    if [ ! -f "$d/summary.json" ]; then
+    # mkdir as a lock: a run another invocation has started is left to it
+    if [ ! -f "$d/summary.json" ] && mkdir "$d.lock" 2>/dev/null; then
         log "demo $1 seed $4"
         "$BIN" demo --out "$d" --bank "$2" --latency-profile "$3" --world-seed "$4" \
             --sequences 8 --frames 120 --no-offline --quiet "${@:5}" >"$d.log" 2>&1 || { log "FAILED demo $1 seed $4 (see $d.log)"; return 1; }
         log "done demo $1 seed $4"
+        rmdir "$d.lock"
     fi
 }
 for s in $TEST_SEEDS; do
