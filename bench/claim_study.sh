@@ -117,7 +117,12 @@ scale = "nano"
 weights = "nano_fast/model.safetensors"
 EOF
 fi
-train_router B_measured_sa "$(router_recipe measured streaming-aware _b "$OUT/bank_b.toml")"
+# Bank B's own measured profile (its branches have other names; both cost a nano's forward).
+if [ ! -f "$OUT/measured_b.json" ]; then
+    log "latency profile of bank B"
+    "$BIN" bench latency --bank "$OUT/bank_b.toml" --size 320x512 --out "$OUT/measured_b.json" --quiet
+fi
+train_router B_measured_sa "$(router_recipe measured_b streaming-aware _b "$OUT/bank_b.toml")"
 
 [ "$PHASE" = train ] && { log "training done"; exit 0; }
 
@@ -137,7 +142,7 @@ for s in $TEST_SEEDS; do
     run_bg demo A_edge "$OUT/A_edge_sa/bank.toml" "$OUT/edge.json" "$s" --extra-router "paper-E2=$OUT/A_edge_paper/bank.toml"
     run_bg demo A_paper-gpu "$OUT/A_paper-gpu_sa/bank.toml" "$OUT/paper-gpu.json" "$s"
     run_bg demo A_measured "$OUT/A_measured_sa/bank.toml" "$OUT/measured.json" "$s"
-    run_bg demo B_measured "$OUT/B_measured_sa/bank.toml" "$OUT/measured.json" "$s"
+    run_bg demo B_measured "$OUT/B_measured_sa/bank.toml" "$OUT/measured_b.json" "$s"
 done
 wait_all
 log "all runs done; tables: python3 bench/claim_study_table.py $OUT"
