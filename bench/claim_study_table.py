@@ -80,7 +80,7 @@ def table(path):
         out.append("|---|---|---|---|---|---|---|")
         for st, v in o["by_motion_state"].items():
             g, rg = v["headroom"], v.get("router_gain")
-            share = f"{100 * rg / g:.0f} %" if (rg is not None and g > 0) else "—"
+            share = f"{100 * rg / g:.0f} %" if (rg is not None and g > 0 and rg >= 0) else "—"
             out.append(
                 f"| {st} | {f4(v['oracle'])} | {v['best_fixed']} | {f4(v['best_fixed_sap'])} | "
                 f"{g:+.4f} | {'—' if rg is None else f'{rg:+.4f}'} | {share} |"
@@ -100,12 +100,34 @@ def table(path):
     return "\n".join(out)
 
 
+def overview(paths):
+    """One line per run: the best fixed branch, and router − X / oracle − best fixed with intervals."""
+    out = ["| run | seed | profile | best fixed (sAP) | router sAP | router − best fixed | router − random | router − mean-diff | router − MoE | oracle − best fixed |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
+    for p in paths:
+        s = json.loads(p.read_text())
+        rows = {r["strategy"]: r for r in s["strategies"]}
+        fixed = [r for k, r in rows.items() if k.startswith("fixed:")]
+        best = max(fixed, key=lambda r: r["sap"])
+        for ro in [k for k in rows if k.startswith("router")]:
+            rm = lambda k: iv(rows[k].get("router_minus", {}).get(ro), signed=True) if k in rows else "—"
+            o = s.get("streaming_oracle") or {}
+            out.append(
+                f"| {p.parent.name.replace('demo_', '')} {ro} | {s['world']['seed']} | "
+                f"{s.get('latency_profile', {}).get('name', '?')} | {best['strategy']} ({best['sap']:.4f}) | "
+                f"{rows[ro]['sap']:.4f} | {rm(best['strategy'])} | {rm('random')} | {rm('mean-diff')} | {rm('moe')} | "
+                f"{iv(o.get('minus_best_fixed'), signed=True)} |"
+            )
+    return "\n".join(out) + "\n"
+
+
 def main():
     root = pathlib.Path(sys.argv[1] if len(sys.argv) > 1 else "runs/study")
     found = sorted(root.glob("demo_*/summary.json"))
     if not found:
         sys.exit(f"claim_study_table: no demo_*/summary.json under {root}")
     print(f"# Claim study tables ({root})\n")
+    print(overview(found))
     for p in found:
         print(table(p))
 

@@ -21,7 +21,7 @@ use dyronet_runtime::frames::{Loader, SplitFrames};
 use dyronet_runtime::live::{build_policy, History, LiveBranch, LiveSource};
 use dyronet_runtime::profiler::{ProfileOptions, ProfiledBranch};
 use dyronet_stream::{
-    simulate_with, streaming_oracle, NoFeatures, OracleOptions, Outcome, Schedule, SimOptions,
+    simulate_with, streaming_oracle_with, NoFeatures, OracleOptions, Outcome, Schedule, SimOptions,
     StrategySpec,
 };
 use dyronet_train::oracle::evaluate_with_progress;
@@ -348,20 +348,39 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     stages.set_message("streaming oracle");
     let ospec = StrategySpec::StreamingOracle { window: 4 };
     let (oruntimes, _) = runtimes_from_profile(&prof, &names, &ospec, false, 0)?;
-    let seqs_now = loader.borrow().frames.seqs.clone();
-    let mut tracked = WithProgress::new(&mut live, &seqs_now, "streaming-oracle");
-    let o = streaming_oracle(
+    // Progress in decided windows (the search replays each sequence many times, so a bar over
+    // frames would run back and forth).
+    let windows: Vec<u64> = loader
+        .borrow()
+        .frames
+        .seqs
+        .iter()
+        .map(|s| s.len().div_ceil(4) as u64)
+        .collect();
+    let before: Vec<u64> = windows
+        .iter()
+        .scan(0, |acc, &w| {
+            let b = *acc;
+            *acc += w;
+            Some(b)
+        })
+        .collect();
+    let obar = crate::progress::bar(windows.iter().sum(), "streaming-oracle", "windows");
+    let o = streaming_oracle_with(
         &gt,
         &names,
         &oruntimes,
-        &mut tracked,
+        &mut live,
         &SimOptions {
             fps: 30.0,
             schedule: Schedule::latest(),
         },
         &OracleOptions::with_window(4),
+        &mut |p: &dyronet_stream::OracleProgress| {
+            obar.set_position(before.get(p.sequence_index).copied().unwrap_or(0) + p.window as u64)
+        },
     );
-    tracked.bar.finish();
+    obar.finish();
     let o = o?;
     write_json(
         &d.out.join("streaming_oracle_table.json"),
@@ -729,7 +748,14 @@ fn statistics(
             let g = by_state_sap[oi][*s] - by_state_sap[best_here][*s];
             let router_share = routers.first().map(|&r| {
                 let rg = by_state_sap[r][*s] - by_state_sap[best_here][*s];
-                (rg, if g > 0.0 { Some(rg / g) } else { None })
+                (
+                    rg,
+                    if g > 0.0 && rg >= 0.0 {
+                        Some(rg / g)
+                    } else {
+                        None
+                    },
+                )
             });
             text += &format!(
                 "  {s:<9} oracle {:.4}, best fixed {} {:.4}: headroom {g:+.4}{}\n",
