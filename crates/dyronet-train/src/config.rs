@@ -124,7 +124,7 @@ impl Subset {
             ));
         }
         if let (Some(a), Some(b)) = (self.min, self.max) {
-            if !(a < b) {
+            if a >= b || a.is_nan() || b.is_nan() {
                 return Err(format!(
                     "data.subset on \"{}\": min {a} must be below max {b}",
                     self.key

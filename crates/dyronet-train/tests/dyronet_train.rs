@@ -676,7 +676,12 @@ fn ema_of_lora_weights_is_the_decayed_average() {
         .collect();
     let out = dir.join("export");
     std::fs::create_dir_all(&out).expect("dir");
-    export(&t, &out, MoeGate::Router).expect("export");
+    export(&t, &out, MoeGate::Router, "edge").expect("export");
+    // The bank records the latency table its router was trained for, and a loaded bank says so.
+    let text = std::fs::read_to_string(out.join("bank.toml")).expect("bank.toml");
+    assert!(text.contains("latency_profile = \"edge\""), "{text}");
+    let cfg = dyronet_router::bank::BankFile::read(&out.join("bank.toml")).expect("parse");
+    assert_eq!(cfg.router.latency_profile.as_deref(), Some("edge"));
     for (b, v) in t.bank.branches.iter().zip(&before) {
         assert!(
             changed(v, &b.detector.vs).is_empty(),
