@@ -360,3 +360,59 @@ fn bad_options_are_errors() {
     };
     assert!(streaming_oracle_cached(&gt, &b, &bad, &OracleOptions::default()).is_err());
 }
+
+/// The sequence check makes the oracle at least as good as every fixed branch on a one-sequence
+/// world with constant runtimes: there the stand-in over the whole sequence is the sAP itself
+/// (the same pairing, the same ground truth), so keeping the best of the greedy decisions and
+/// each branch held throughout cannot score below a fixed branch. Random worlds: the object stands
+/// and moves in random stretches at random speeds, the fast branch's boxes are off by a random
+/// shift, windows of 1 to 8 frames. (The greedy search alone also met the bound on these 96 cases
+/// when this test was written; it did not on the demo's quick world, which is what the check is
+/// for. Without the check nothing guarantees the bound, so a regression in the check or in the
+/// stand-in's pairing fails here.)
+#[test]
+fn with_the_sequence_check_the_oracle_is_never_below_a_fixed_branch_on_one_sequence() {
+    let mut r = dyronet_data::samples::SplitMix64::new(17);
+    for case in 0..96 {
+        let n = 24 + r.below(40) as usize;
+        let mut x = Vec::with_capacity(n);
+        let (mut pos, mut v) = (100.0, 0.0);
+        for _ in 0..n {
+            if r.below(8) == 0 {
+                v = [0.0, 0.0, 8.0, 20.0, 35.0][r.below(5) as usize];
+            }
+            pos += v;
+            x.push(pos);
+        }
+        let gt = world(&[x]);
+        let dx = 10.0 + r.below(25) as f64;
+        let slow_s = [0.045, 0.06, 0.085, 0.12, 0.2][r.below(5) as usize];
+        let b = vec![
+            CachedBranch {
+                name: "fast".into(),
+                detections: cache(&gt, dx, 0.8),
+                runtime: RuntimeModel::constant(FAST_S),
+            },
+            CachedBranch {
+                name: "slow".into(),
+                detections: cache(&gt, 0.0, 0.9),
+                runtime: RuntimeModel::constant(slow_s),
+            },
+        ];
+        let opts = SimOptions::default();
+        let best_fixed = (0..2)
+            .map(|k| {
+                let s = simulate(&gt, &b, &mut FixedPolicy(k), &NoFeatures, &opts).expect("fixed");
+                sap(&gt, &s.results)
+            })
+            .fold(f64::NEG_INFINITY, f64::max);
+        let w = [1, 2, 4, 8][r.below(4) as usize];
+        let with = streaming_oracle_cached(&gt, &b, &opts, &OracleOptions::with_window(w))
+            .expect("oracle");
+        let got = sap(&gt, &with.simulation.results);
+        assert!(
+            got >= best_fixed - 1e-12,
+            "case {case} (n {n}, dx {dx}, slow {slow_s} s, W {w}): oracle {got} < best fixed {best_fixed}"
+        );
+    }
+}
