@@ -600,9 +600,44 @@ fn quick_demo_writes_every_file() {
             "random",
             "mean-diff",
             "router",
-            "moe"
+            "moe",
+            "streaming-oracle"
         ]
     );
+    // The bundled router was trained for the edge profile: the demo runs it by default, derived
+    // from the profile measured here (which it keeps beside it).
+    assert_eq!(
+        sm["latency_profile"]["name"], "edge",
+        "{}",
+        sm["latency_profile"]
+    );
+    assert_eq!(sm["latency_profile"]["cross_profile"], false);
+    for f in ["measured_profile.json", "streaming_oracle_table.json"] {
+        assert!(out.join(f).is_file(), "{f} missing");
+    }
+    let prof = read_json(&out.join("profile.json"));
+    assert_eq!(prof["derived"]["name"], "edge", "{prof}");
+    // Intervals: every row has its own; every non-router row the router minus it, with lo <= hi.
+    assert!(
+        sm["bootstrap"]["replicates"].as_u64() == Some(2000),
+        "{}",
+        sm["bootstrap"]
+    );
+    for r in rows {
+        assert!(r["sap_interval"]["estimate"].is_number(), "{r}");
+        assert!(r["sap_by_motion_state"].is_object(), "{r}");
+        if r["strategy"] != "router" {
+            let d = &r["router_minus"]["router"];
+            let (lo, hi) = (d["lo"].as_f64().expect("lo"), d["hi"].as_f64().expect("hi"));
+            assert!(lo <= hi, "{r}");
+        }
+    }
+    assert!(
+        sm["streaming_oracle"]["minus_best_fixed"].is_object(),
+        "{}",
+        sm["streaming_oracle"]
+    );
+    assert!(text.contains("95 % paired bootstrap intervals"), "{text}");
     for r in rows {
         let sh: f64 = r["shares"]
             .as_array()
