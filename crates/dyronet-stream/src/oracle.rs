@@ -335,8 +335,7 @@ pub fn streaming_oracle_cached(
     opts: &SimOptions,
     oracle: &OracleOptions,
 ) -> Result<StreamingOracle, StreamError> {
-    let names: Vec<String> = branches.iter().map(|b| b.name.clone()).collect();
-    let runtimes: Vec<RuntimeModel> = branches.iter().map(|b| b.runtime.clone()).collect();
+    let (names, runtimes) = crate::sim::names_and_runtimes(branches);
     streaming_oracle(
         gt,
         &names,

@@ -194,6 +194,15 @@ pub trait OutputSource {
 #[derive(Debug, Clone, Default)]
 pub struct DrawState(pub Vec<Option<RuntimeSampler>>);
 
+/// The branch names and runtime models of cached branches, in order (what [`simulate_with`] and
+/// the streaming oracle take beside the [`CacheSource`]).
+pub(crate) fn names_and_runtimes(branches: &[CachedBranch]) -> (Vec<String>, Vec<RuntimeModel>) {
+    (
+        branches.iter().map(|b| b.name.clone()).collect(),
+        branches.iter().map(|b| b.runtime.clone()).collect(),
+    )
+}
+
 /// The cached detections of every branch as an [`OutputSource`] (what [`simulate`] runs on).
 #[derive(Debug, Clone, Copy)]
 pub struct CacheSource<'a>(pub &'a [CachedBranch]);
@@ -518,8 +527,7 @@ pub fn simulate(
     features: &dyn FrameFeatures,
     opts: &SimOptions,
 ) -> Result<Simulation, StreamError> {
-    let names: Vec<String> = branches.iter().map(|b| b.name.clone()).collect();
-    let runtimes: Vec<RuntimeModel> = branches.iter().map(|b| b.runtime.clone()).collect();
+    let (names, runtimes) = names_and_runtimes(branches);
     simulate_with(
         gt,
         &names,
