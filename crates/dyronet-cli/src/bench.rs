@@ -25,11 +25,16 @@ pub enum BenchCommand {
     /// no router weights) and the mean-difference rule — each timed on its own work after
     /// warm-up, on fixed pseudo-random frames.
     ///
-    /// The profile (format "dyronet-latency-profile", version 1) holds every sample with its
+    /// On a GPU every timed call sits between two device synchronisations (CUDA kernels run
+    /// asynchronously: without them the clock would time the launch); CPU work is synchronous.
+    ///
+    /// The profile (format "dyronet-latency-profile", version 2) holds every sample with its
     /// median, 90th percentile and mean: per branch under "branches" (mode, size, forward,
-    /// support, postprocess), then "router", "mean_diff", "device", "threads", "size", "runs"
+    /// support, postprocess), then "router", "mean_diff", "device", "device_name" (the CPU's
+    /// model or the GPU's name), "dtype", "batch", "synchronized", "threads", "size", "runs"
     /// and "warmup". `dyronet stream run --profile` and `dyronet stream simulate --runtime
-    /// NAME=PROFILE.json` read it; unknown or missing fields are errors.
+    /// NAME=PROFILE.json` read it (version 1 files too, as CPU f32 batch-1 profiles); unknown
+    /// or missing fields are errors.
     #[command(after_long_help = EXAMPLES)]
     Latency(LatencyArgs),
     /// Derive a profile of the simulated clock from a measured one: the branches' per-frame costs

@@ -61,15 +61,33 @@ pub fn profile_calls(branches: &[ProfiledBranch<'_>], opts: &ProfileOptions) -> 
     per * (2 * branches.len() as u64 + streamyolo + 2)
 }
 
-fn time_it(runs: usize, warmup: usize, tick: &mut dyn FnMut(), mut f: impl FnMut()) -> Timing {
+/// Waits for the device's queued work: CUDA kernels run asynchronously, so a clock read without
+/// it measures the launch; CPU work is synchronous.
+fn sync(device: Device) {
+    if let Device::Cuda(i) = device {
+        tch::Cuda::synchronize(i as i64);
+    }
+}
+
+/// `runs` timed calls of `f` after `warmup` untimed ones, each between two synchronisations of
+/// `device`.
+fn time_it(
+    device: Device,
+    runs: usize,
+    warmup: usize,
+    tick: &mut dyn FnMut(),
+    mut f: impl FnMut(),
+) -> Timing {
     for _ in 0..warmup {
         f();
         tick();
     }
     let samples = (0..runs)
         .map(|_| {
+            sync(device);
             let t = Instant::now();
             f();
+            sync(device);
             let dt = t.elapsed().as_secs_f64();
             tick();
             dt
@@ -78,14 +96,56 @@ fn time_it(runs: usize, warmup: usize, tick: &mut dyn FnMut(), mut f: impl FnMut
     Timing::of(samples)
 }
 
-/// A fixed pseudo-random frame `[1, 3, h, w]` in 0..255 (a seeded draw that does not touch
-/// libtorch's global generator).
-fn frame(h: usize, w: usize, salt: u64) -> Tensor {
+/// A fixed pseudo-random frame `[1, 3, h, w]` in 0..255 on `device` (a seeded draw that does not
+/// touch libtorch's global generator).
+fn frame(h: usize, w: usize, salt: u64, device: Device) -> Tensor {
     let mut rng = dyronet_data::samples::SplitMix64::new(0x5EED ^ salt);
     let v: Vec<f32> = (0..3 * h * w)
         .map(|_| (rng.next_f64() * 255.0) as f32)
         .collect();
-    Tensor::from_slice(&v).reshape([1, 3, h as i64, w as i64])
+    Tensor::from_slice(&v)
+        .reshape([1, 3, h as i64, w as i64])
+        .to_device(device)
+}
+
+/// `cpu`, `cuda:0`, ...
+pub fn device_label(device: Device) -> String {
+    match device {
+        Device::Cuda(i) => format!("cuda:{i}"),
+        Device::Mps => "mps".into(),
+        Device::Vulkan => "vulkan".into(),
+        _ => "cpu".into(),
+    }
+}
+
+/// The processor's name as a profile records it: the CPU's model name from /proc/cpuinfo (a GPU's
+/// name comes from the caller, which knows how CUDA was loaded).
+pub fn cpu_model_name() -> String {
+    std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|t| {
+            t.lines()
+                .find(|l| l.starts_with("model name"))
+                .and_then(|l| l.split_once(':'))
+                .map(|(_, v)| v.trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown CPU".into())
+}
+
+/// `f32`, `bf16`, `f16`: the kind of a detector's weights.
+pub fn weights_dtype(det: &Detector) -> String {
+    let kind = det
+        .vs
+        .trainable_variables()
+        .first()
+        .or(det.vs.variables().values().next())
+        .map(Tensor::kind);
+    match kind {
+        Some(tch::Kind::BFloat16) => "bf16".into(),
+        Some(tch::Kind::Half) => "f16".into(),
+        Some(tch::Kind::Double) => "f64".into(),
+        _ => "f32".into(),
+    }
 }
 
 /// Measure `branches`, the router of `bank` (an untrained router of `router_config` when the
@@ -108,23 +168,24 @@ pub fn profile(
     let mut out = BTreeMap::new();
     for b in branches {
         let (h, w) = b.size;
-        let x = frame(h, w, 1);
-        let prev = frame(h, w, 2);
+        let dev = b.det.vs.device();
+        let x = frame(h, w, 1, dev);
+        let prev = frame(h, w, 2, dev);
         let past: Vec<Tensor> = (0..b.det.history()).map(|_| prev.shallow_clone()).collect();
         let mut tick = || on_progress(b.name);
         let (forward, support, mode) = match &b.det.model {
             Model::StreamYolo(m) => {
                 let buf = tch::no_grad(|| m.features(&prev, false).1);
-                let fwd = time_it(runs, warmup, &mut tick, || {
+                let fwd = time_it(dev, runs, warmup, &mut tick, || {
                     let _ = tch::no_grad(|| m.forward_streaming(&x, Some(&buf), false));
                 });
-                let sup = time_it(runs, warmup, &mut tick, || {
+                let sup = time_it(dev, runs, warmup, &mut tick, || {
                     let _ = tch::no_grad(|| m.features(&prev, false));
                 });
                 (fwd, Some(sup), ForwardMode::Streaming)
             }
             _ => (
-                time_it(runs, warmup, &mut tick, || {
+                time_it(dev, runs, warmup, &mut tick, || {
                     let _ = b.det.detect(&x, &past);
                 }),
                 None,
@@ -135,7 +196,7 @@ pub fn profile(
         let nc = b.det.spec.num_classes as usize;
         // Fail here, not inside the timing, if the output cannot be brought to the host.
         let _ = Vec::<f32>::try_from(decoded.flatten(0, -1))?;
-        let post = time_it(runs, warmup, &mut tick, || {
+        let post = time_it(dev, runs, warmup, &mut tick, || {
             // Host copy, confidence filter, class-wise NMS: what every output pays.
             let host: Vec<f32> = Vec::<f32>::try_from(decoded.flatten(0, -1)).unwrap_or_default();
             let _ = postprocess(&host, nc, opts.conf, opts.nms, false);
@@ -152,22 +213,23 @@ pub fn profile(
         );
     }
     let (h, w) = first.size;
-    let x = frame(h, w, 3);
-    let p = frame(h, w, 4);
+    let device = first.det.vs.device();
+    let x = frame(h, w, 3, device);
+    let p = frame(h, w, 4, device);
     // The router as the live path runs it: the previous frame's 100×100 resize is kept, so
     // each frame costs one resize and the forward.
     let untrained;
     let (net, feed) = match bank.and_then(|b| b.router.as_ref().map(|r| (b, r))) {
         Some((b, r)) => (&r.net, b.feed),
         None => {
-            let vs = nn::VarStore::new(Device::Cpu);
+            let vs = nn::VarStore::new(device);
             untrained = (SpeedRouter::new(&vs.root(), router_config), vs);
             (&untrained.0, FrameFeed::Paper)
         }
     };
     let rp = tch::no_grad(|| net.resize(&p));
     let mut tick = || on_progress("router");
-    let router = time_it(runs, warmup, &mut tick, || {
+    let router = time_it(device, runs, warmup, &mut tick, || {
         let _ = tch::no_grad(|| match feed {
             FrameFeed::Paper => route_frame(net, &x, Some(&rp)).0,
             FrameFeed::Upstream => {
@@ -179,13 +241,20 @@ pub fn profile(
         });
     });
     let mut tick = || on_progress("mean-diff");
-    let mean_diff = time_it(runs, warmup, &mut tick, || {
+    let mean_diff = time_it(device, runs, warmup, &mut tick, || {
         let _ = mean_diff(&x, &p);
     });
     Ok(LatencyProfile {
         format: PROFILE_FORMAT.into(),
         version: PROFILE_VERSION,
-        device: "cpu".into(),
+        device: device_label(device),
+        device_name: match device {
+            Device::Cpu => cpu_model_name(),
+            d => device_label(d),
+        },
+        dtype: weights_dtype(first.det),
+        batch: 1,
+        synchronized: device.is_cuda(),
         threads: opts.threads,
         size: [h, w],
         runs,

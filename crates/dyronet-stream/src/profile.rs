@@ -10,8 +10,9 @@
 //! charging it nothing.
 //!
 //! ```json
-//! {"format": "dyronet-latency-profile", "version": 1, "device": "cpu", "threads": 1,
-//!  "size": [600, 960], "runs": 50, "warmup": 10,
+//! {"format": "dyronet-latency-profile", "version": 2, "device": "cpu",
+//!  "device_name": "Intel(R) Xeon(R) ...", "dtype": "f32", "batch": 1, "synchronized": false,
+//!  "threads": 1, "size": [600, 960], "runs": 50, "warmup": 10,
 //!  "branches": {"nano": {"mode": "streaming", "size": [600, 960],
 //!                        "forward": {"samples_s": [...], "median_s": ..., "p90_s": ..., "mean_s": ...},
 //!                        "support": {...}, "postprocess": {...}}},
@@ -28,8 +29,12 @@ use crate::StreamError;
 
 /// The `format` value of a profile file.
 pub const PROFILE_FORMAT: &str = "dyronet-latency-profile";
-/// The profile layout this build reads and writes.
-pub const PROFILE_VERSION: u32 = 1;
+/// The profile layout this build writes. Version 1 (no `device_name`, `dtype`, `batch`,
+/// `synchronized`) is still read: a CPU measurement in f32 at batch 1, which is all version 1
+/// could be.
+pub const PROFILE_VERSION: u32 = 2;
+/// The fields version 2 added; required in a version-2 file.
+const V2_FIELDS: [&str; 4] = ["device_name", "dtype", "batch", "synchronized"];
 
 /// Timed samples of one measurement and their statistics.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -127,8 +132,22 @@ pub struct LatencyProfile {
     pub format: String,
     /// [`PROFILE_VERSION`].
     pub version: u32,
-    /// `cpu`, `cuda:0`, ...
+    /// `cpu`, `cuda:0`, ... (the first branch's; each branch records its own).
     pub device: String,
+    /// The processor: the CPU's model name or the GPU's name.
+    #[serde(default = "unknown")]
+    pub device_name: String,
+    /// The weights' dtype of the first branch (`f32`, `bf16`, `f16`).
+    #[serde(default = "f32_name")]
+    pub dtype: String,
+    /// Frames per forward (the streaming protocol runs one).
+    #[serde(default = "one")]
+    pub batch: usize,
+    /// Whether every timed call ended with a device synchronisation (CUDA: kernels run
+    /// asynchronously, so without it the clock measures the launch, not the work). CPU work is
+    /// synchronous: false there.
+    #[serde(default)]
+    pub synchronized: bool,
     /// libtorch intra-op threads.
     pub threads: i32,
     /// Input `[H, W]` of the first branch (every branch lists its own).
@@ -145,6 +164,16 @@ pub struct LatencyProfile {
     /// profile of the simulated clock within the simulated regime, named in every report.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub derived: Option<Derivation>,
+}
+
+fn unknown() -> String {
+    "unknown".into()
+}
+fn f32_name() -> String {
+    "f32".into()
+}
+fn one() -> usize {
+    1
 }
 
 /// How a derived profile was made from a measured one.
@@ -231,16 +260,25 @@ impl LatencyProfile {
                 }
             }
             if let Some(ver) = v.get("version").and_then(serde_json::Value::as_u64) {
-                if ver != u64::from(PROFILE_VERSION) {
+                if ver != 1 && ver != u64::from(PROFILE_VERSION) {
                     return Err(StreamError::invalid(format!(
-                        "{origin}: profile version {ver}; this build reads version {PROFILE_VERSION} (measure it again with `dyronet bench latency`)"
+                        "{origin}: profile version {ver}; this build reads versions 1 and {PROFILE_VERSION} (measure it again with `dyronet bench latency`)"
                     )));
+                }
+                if ver == u64::from(PROFILE_VERSION) {
+                    if let Some(missing) = V2_FIELDS.iter().find(|f| v.get(**f).is_none()) {
+                        return Err(StreamError::invalid(format!(
+                            "{origin}: missing field `{missing}` (required in version {PROFILE_VERSION})"
+                        )));
+                    }
                 }
             }
         }
-        let p: Self = serde_json::from_str(text)
+        let mut p: Self = serde_json::from_str(text)
             .map_err(|e| StreamError::invalid(format!("{origin}: {e}")))?;
         p.validate(origin)?;
+        // A version-1 file is read as the version-2 profile it stands for (defaults above).
+        p.version = PROFILE_VERSION;
         Ok(p)
     }
 
@@ -256,8 +294,13 @@ impl LatencyProfile {
         match &self.derived {
             Some(d) => format!("{} (derived from {})", d.name, d.from),
             None => format!(
-                "measured ({}, {} thread{})",
+                "measured ({}{}, {} thread{})",
                 self.device,
+                if self.dtype == "f32" {
+                    String::new()
+                } else {
+                    format!(" {}", self.dtype)
+                },
                 self.threads,
                 if self.threads == 1 { "" } else { "s" }
             ),
@@ -477,6 +520,10 @@ mod tests {
             format: PROFILE_FORMAT.into(),
             version: PROFILE_VERSION,
             device: "cpu".into(),
+            device_name: "test".into(),
+            dtype: "f32".into(),
+            batch: 1,
+            synchronized: false,
             threads: 1,
             size: [64, 96],
             runs: 2,
@@ -591,5 +638,34 @@ mod tests {
             .contains("router"));
         let e = profile().branch("c").expect_err("c").to_string();
         assert!(e.contains("it has: a, b"), "{e}");
+    }
+
+    #[test]
+    fn version_one_reads_as_a_cpu_f32_batch_one_profile_and_version_two_needs_its_fields() {
+        let mut v: serde_json::Value = serde_json::from_str(&profile().to_json()).expect("json");
+        for f in V2_FIELDS {
+            v.as_object_mut().expect("obj").remove(f);
+        }
+        let e = LatencyProfile::from_json(&v.to_string(), "v2.json")
+            .expect_err("v2 without device_name")
+            .to_string();
+        assert!(e.contains("v2.json") && e.contains("device_name"), "{e}");
+        v["version"] = serde_json::json!(1);
+        let p = LatencyProfile::from_json(&v.to_string(), "v1.json").expect("v1");
+        assert_eq!(p.version, PROFILE_VERSION);
+        assert_eq!(
+            (
+                p.device_name.as_str(),
+                p.dtype.as_str(),
+                p.batch,
+                p.synchronized
+            ),
+            ("unknown", "f32", 1, false)
+        );
+        assert_eq!(p.branches, profile().branches);
+        let mut q = profile();
+        q.dtype = "bf16".into();
+        assert_eq!(q.label(), "measured (cpu bf16, 1 thread)");
+        assert_eq!(profile().label(), "measured (cpu, 1 thread)");
     }
 }
