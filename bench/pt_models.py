@@ -7,6 +7,12 @@ and reproduce the fixture's `decoded` tensors. The DAMO deformable convolution i
 
 Usage: python pt_models.py check FIXTURES_ROOT
        python pt_models.py latency H W RUNS THREADS
+       python pt_models.py streamyolo H W RUNS WARMUP DEVICE DTYPE   (DEVICE cpu|cuda|cuda:N, DTYPE f32|f16|bf16)
+
+`streamyolo` times StreamYOLO S/M/L offline (two backbone passes) and streaming (one pass, the
+previous frame's features reused) on random weights in eval mode on DEVICE in DTYPE, each call
+between two `torch.cuda.synchronize()` on a GPU (the same protocol as `dyronet bench forward`),
+and prints one JSON object {"streamyolo-s streaming": {"median_ms", "min_ms", "runs"}, ...}.
 """
 import json
 import sys
@@ -148,9 +154,10 @@ class Head(nn.Module):
             o = torch.cat([self.reg_preds[k](r), self.obj_preds[k](r).sigmoid(), self.cls_preds[k](c).sigmoid()], 1)
             b, ch, h, w = o.shape
             outs.append(o.flatten(2).permute(0, 2, 1))
-            gy, gx = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
-            grids.append(torch.stack([gx, gy], 2).reshape(-1, 2).float())
-            strides.append(torch.full((h * w, 1), float(s)))
+            # The grid on the output's device and dtype (as upstream's decode: type_as the output).
+            gy, gx = torch.meshgrid(torch.arange(h, device=o.device), torch.arange(w, device=o.device), indexing="ij")
+            grids.append(torch.stack([gx, gy], 2).reshape(-1, 2).to(o.dtype))
+            strides.append(torch.full((h * w, 1), float(s), device=o.device, dtype=o.dtype))
         o, g, s = torch.cat(outs, 1), torch.cat(grids)[None], torch.cat(strides)[None]
         return torch.cat([(o[..., :2] + g) * s, o[..., 2:4].exp() * s, o[..., 4:]], -1)
 
@@ -455,8 +462,44 @@ def latency(h, w, runs, threads):
     print(json.dumps(res))
 
 
+def streamyolo_latency(h, w, runs, warmup, device, dtype):
+    dev = torch.device(device)
+    dt = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}[dtype]
+    sync = (lambda: torch.cuda.synchronize(dev)) if dev.type == "cuda" else (lambda: None)
+    gen = torch.Generator().manual_seed(7)
+    x3 = (torch.rand(1, 3, h, w, generator=gen) * 255).to(dev, dt)
+    x6 = torch.cat([x3, x3], 1)
+
+    def t(f):
+        with torch.no_grad():
+            for _ in range(warmup):
+                f()
+            v = []
+            for _ in range(runs):
+                sync()
+                s = time.perf_counter()
+                f()
+                sync()
+                v.append((time.perf_counter() - s) * 1e3)
+        v.sort()
+        return {"median_ms": v[len(v) // 2], "min_ms": v[0], "runs": runs}
+
+    res = {}
+    for name, d, wd in (("s", 0.33, 0.5), ("m", 0.67, 0.75), ("l", 1.0, 1.0)):
+        sy = StreamYOLO(d, wd, 8).eval().to(dev, dt)
+        with torch.no_grad():
+            buf = sy.streaming(x3, None)[1]
+        res[f"streamyolo-{name} offline"] = t(lambda: sy(x6))
+        res[f"streamyolo-{name} streaming"] = t(lambda: sy.streaming(x3, buf))
+        del sy, buf
+    print(json.dumps(res))
+
+
 if __name__ == "__main__":
     if sys.argv[1] == "check":
         check(sys.argv[2])
+    elif sys.argv[1] == "streamyolo":
+        h, w, runs, warmup = (int(a) for a in sys.argv[2:6])
+        streamyolo_latency(h, w, runs, warmup, sys.argv[6], sys.argv[7])
     else:
         latency(int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]))
