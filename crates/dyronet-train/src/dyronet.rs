@@ -86,6 +86,7 @@ use tch::{nn, Device, Kind, Tensor};
 use crate::data::{label_tensor, make_batch, sample_kind, Batch};
 use crate::ema::Ema;
 use crate::loss::{detection_loss, HeadOutputs, LossConfig, TalParams, Targets};
+use crate::multiscale::{self, Multiscale};
 use crate::optim::{Sgd, SgdConfig};
 use crate::runlog::{self, EventWriter};
 use crate::schedule::{LrSchedule, ScheduleKind};
@@ -128,8 +129,8 @@ pub enum E2Time {
     /// The per-branch latency table (`[latency_s]`, or measured at the start of the run).
     #[default]
     Table,
-    /// Upstream: the wall-clock seconds of each branch's forward in this very batch (per sample,
-    /// unsynchronised on accelerators), noisy.
+    /// Upstream's T[b, N]: each sample alone through each branch, its own unsynchronised
+    /// wall-clock seconds of forward + loss (SimOTA included); noisy.
     WallclockUnsynced,
 }
 
@@ -344,6 +345,10 @@ pub struct TrainSection {
     /// Take the latency table from this latency profile (`dyronet bench latency`, the file the
     /// runtime's clock charges) instead of measuring; `[latency_s]` entries still win.
     pub latency_profile: Option<PathBuf>,
+    /// Multi-scale training (SPEC §5.7, §2.3 item 4): "spec" (default: a new size every 10
+    /// iterations around the input size, the last epoch at the input size; ΔI at the current
+    /// size) or "off" (every iteration at the input size).
+    pub multiscale: Multiscale,
 }
 
 /// What the measured E² latency table times.
@@ -393,6 +398,7 @@ impl Default for TrainSection {
             latency_warmup: 10,
             latency_forward: LatencyForward::Runtime,
             latency_profile: None,
+            multiscale: Multiscale::Spec,
         }
     }
 }
@@ -1158,6 +1164,10 @@ pub struct TrainData<'f> {
     pub router_prev: RouterPrev,
     /// The frame rate of the annotations (set by [`train`]; 30 by default); `e2.fps` overrides.
     pub fps: f64,
+    /// Multi-scale training (SPEC §5.7): the size this iteration trains at, when it is not the
+    /// frames' input size. Frames (branch inputs and the router's ΔI) are resized to it, labels
+    /// scaled with them.
+    pub size: Option<(usize, usize)>,
 }
 
 impl std::fmt::Debug for TrainData<'_> {
@@ -1200,6 +1210,7 @@ impl<'f> TrainData<'f> {
             slots,
             router_prev: RouterPrev::default(),
             fps: 30.0,
+            size: None,
         })
     }
 
@@ -1228,8 +1239,17 @@ impl<'f> TrainData<'f> {
 
     /// Labels of position `j` as a sample's label set: mirrored at the width of position `i`'s
     /// resized frame when `flip`, then the sample builder's filter `min(w, h) > 1` (SPEC §5.5).
+    /// At a multi-scale size the boxes are scaled with the frame after the filter (the filter
+    /// is the sample builder's, at the input size).
     pub fn label_set(&self, i: usize, j: usize, flip: bool) -> Vec<LabelBox> {
         let width = self.frames.resized_w[i] as f64;
+        let (sy, sx) = match self.size {
+            Some((h, w)) => (
+                h as f64 / self.frames.input.0 as f64,
+                w as f64 / self.frames.input.1 as f64,
+            ),
+            None => (1.0, 1.0),
+        };
         self.labels[j]
             .iter()
             .map(|b| {
@@ -1240,7 +1260,27 @@ impl<'f> TrainData<'f> {
                 b
             })
             .filter(|b| (b.x2 - b.x1).min(b.y2 - b.y1) > 1.0)
+            .map(|mut b| {
+                (b.x1, b.x2, b.y1, b.y2) = (b.x1 * sx, b.x2 * sx, b.y1 * sy, b.y2 * sy);
+                b
+            })
             .collect()
+    }
+
+    /// Label rows `[B, M, 5]` at the input size, scaled to this iteration's size.
+    pub fn fit_labels(&self, labels: Tensor) -> Tensor {
+        match self.size {
+            Some(to) => multiscale::scale_labels(&labels, self.frames.input, to),
+            None => labels,
+        }
+    }
+
+    /// Frames `[B, 3, H, W]` at the input size, resized to this iteration's size.
+    pub fn fit_frames(&self, x: Tensor) -> Tensor {
+        match self.size {
+            Some(to) => multiscale::resize(&x, to),
+            None => x,
+        }
     }
 
     /// The same data with I_{t−1} of the router input chosen by `rule`.
@@ -1264,7 +1304,17 @@ impl<'f> TrainData<'f> {
             .iter()
             .map(|&(i, f)| &self.samples[k][i][usize::from(f)])
             .collect();
-        make_batch(self.frames, &chosen, self.slots[k])
+        let b = make_batch(self.frames, &chosen, self.slots[k]);
+        if self.size.is_none() {
+            return b;
+        }
+        Batch {
+            frames: b.frames.into_iter().map(|x| self.fit_frames(x)).collect(),
+            targets: Targets {
+                future: self.fit_labels(b.targets.future),
+                current: b.targets.current.map(|c| self.fit_labels(c)),
+            },
+        }
     }
 
     /// The position `offset` frames after `i` within its sequence (clamped to its last frame).
@@ -1289,8 +1339,86 @@ impl<'f> TrainData<'f> {
             .iter()
             .map(|&(i, f)| (self.router_prev_position(i), f))
             .collect();
-        (self.frames.stack(&cur), self.frames.stack(&prev))
+        (
+            self.fit_frames(self.frames.stack(&cur)),
+            self.fit_frames(self.frames.stack(&prev)),
+        )
     }
+}
+
+/// The E² losses of branch `br` on `items` (the target `cfg.e2.target` defines) and the seconds
+/// the forward and the losses took (the batch's construction not included).
+fn e2_branch_losses(
+    t: &Trainee,
+    data: &TrainData<'_>,
+    items: &[(usize, bool)],
+    br: usize,
+    cfg: &DyronetConfig,
+    latency: &[f64],
+    fps: f64,
+) -> Result<(Vec<f32>, f64), RouterError> {
+    let mut batch = data.batch(br, items);
+    let model = &t.bank.branches[br].detector.model;
+    if cfg.e2.target == E2Target::StreamingAware {
+        let paired: Vec<Vec<Vec<LabelBox>>> = items
+            .iter()
+            .map(|&(i, f)| {
+                let (first, n) = data.sequence_of(i);
+                streaming_paired_frames(i - first, n, latency[br], fps)
+                    .map(|j| data.label_set(i, first + j, f))
+                    .collect()
+            })
+            .collect();
+        let t0 = Instant::now();
+        let out = e2_outputs(model, &batch, cfg.e2.bn)?;
+        let l = streaming_aware_losses(&out, &batch.targets, &paired, &t.loss_cfg[br])?;
+        return Ok((l, t0.elapsed().as_secs_f64()));
+    }
+    if cfg.e2.target == E2Target::StreamingOffset {
+        let off = e2::streaming_offset(latency[br], fps).max(1);
+        let future: Vec<&[LabelBox]> = items
+            .iter()
+            .map(|&(i, _)| data.labels[data.ahead(i, off)].as_slice())
+            .collect();
+        batch.targets.future = data.fit_labels(label_tensor(future.into_iter()));
+    }
+    let t0 = Instant::now();
+    let l = per_sample_losses_bn(model, &batch, &t.loss_cfg[br], cfg.e2.bn)?;
+    Ok((l, t0.elapsed().as_secs_f64()))
+}
+
+/// The E² loss matrix `[B][K]` of `items` (the target `cfg.e2.target` defines) and, with
+/// `e2.time = "wallclock-unsynced"`, upstream's time matrix T[b, N]: each sample alone through
+/// each branch, its own unsynchronised wall-clock seconds of forward + loss (zeros otherwise).
+pub fn e2_losses(
+    t: &Trainee,
+    data: &TrainData<'_>,
+    items: &[(usize, bool)],
+    cfg: &DyronetConfig,
+    latency: &[f64],
+) -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>), RouterError> {
+    let k = t.bank.k();
+    let b = items.len();
+    let mut loss = vec![vec![0f32; k]; b];
+    let mut wall = vec![vec![0f32; k]; b];
+    let fps = cfg.e2.fps.unwrap_or(data.fps);
+    for br in 0..k {
+        if cfg.e2.time == E2Time::WallclockUnsynced {
+            // Upstream's T[b, N]: each sample alone, its own unsynchronised wall-clock time of
+            // forward + loss (SimOTA included).
+            for s in 0..b {
+                let (l, secs) = e2_branch_losses(t, data, &items[s..=s], br, cfg, latency, fps)?;
+                loss[s][br] = l[0];
+                wall[s][br] = secs as f32;
+            }
+        } else {
+            let (l, _) = e2_branch_losses(t, data, items, br, cfg, latency, fps)?;
+            for s in 0..b {
+                loss[s][br] = l[s];
+            }
+        }
+    }
+    Ok((loss, wall))
 }
 
 /// One router step (branches frozen): returns (E² loss, the targets, the router's choices).
@@ -1301,55 +1429,8 @@ pub fn router_step(
     cfg: &DyronetConfig,
     latency: &[f64],
 ) -> Result<(f64, Vec<usize>, Vec<usize>), RouterError> {
-    let k = t.bank.k();
     let b = items.len();
-    let mut loss = vec![vec![0f32; k]; b];
-    let mut wall = vec![vec![0f32; k]; b];
-    let fps = cfg.e2.fps.unwrap_or(data.fps);
-    for br in 0..k {
-        let mut batch = data.batch(br, items);
-        if cfg.e2.target == E2Target::StreamingAware {
-            let t0 = Instant::now();
-            let model = &t.bank.branches[br].detector.model;
-            let out = e2_outputs(model, &batch, cfg.e2.bn)?;
-            let paired: Vec<Vec<Vec<LabelBox>>> = items
-                .iter()
-                .map(|&(i, f)| {
-                    let (first, n) = data.sequence_of(i);
-                    streaming_paired_frames(i - first, n, latency[br], fps)
-                        .map(|j| data.label_set(i, first + j, f))
-                        .collect()
-                })
-                .collect();
-            let l = streaming_aware_losses(&out, &batch.targets, &paired, &t.loss_cfg[br])?;
-            let per = (t0.elapsed().as_secs_f64() / b as f64) as f32;
-            for s in 0..b {
-                loss[s][br] = l[s];
-                wall[s][br] = per;
-            }
-            continue;
-        }
-        if cfg.e2.target == E2Target::StreamingOffset {
-            let off = e2::streaming_offset(latency[br], fps).max(1);
-            let future: Vec<&[LabelBox]> = items
-                .iter()
-                .map(|&(i, _)| data.labels[data.ahead(i, off)].as_slice())
-                .collect();
-            batch.targets.future = label_tensor(future.into_iter());
-        }
-        let t0 = Instant::now();
-        let l = per_sample_losses_bn(
-            &t.bank.branches[br].detector.model,
-            &batch,
-            &t.loss_cfg[br],
-            cfg.e2.bn,
-        )?;
-        let per = (t0.elapsed().as_secs_f64() / b as f64) as f32;
-        for s in 0..b {
-            loss[s][br] = l[s];
-            wall[s][br] = per;
-        }
-    }
+    let (loss, wall) = e2_losses(t, data, items, cfg, latency)?;
     let time = match cfg.e2.time {
         E2Time::Table => e2::time_matrix_from_table(latency, b),
         E2Time::WallclockUnsynced => wall,
@@ -1842,7 +1923,7 @@ pub fn train(
             }
         ));
     }
-    let data = TrainData::new(&frames, &t.bank)?
+    let mut data = TrainData::new(&frames, &t.bank)?
         .with_router_prev(cfg.data.router_prev)
         .with_fps(fps);
     let n = data.frames.len();
@@ -1892,6 +1973,14 @@ pub fn train(
         let mut target_sel = Selection::new(k);
         for it in 0..per_epoch {
             let items = &plan[it * bs..(it + 1) * bs];
+            data.size = multiscale::size_at(
+                cfg.train.multiscale,
+                cfg.train.seed,
+                epoch,
+                cfg.train.phases.len(),
+                it,
+                data.frames.input,
+            );
             if let Some(s) = &schedule {
                 t.lr = s.lr((epoch * per_epoch + it) as u64);
             }
@@ -1924,6 +2013,7 @@ pub fn train(
             }
             let line = serde_json::json!({"kind": "train", "epoch": epoch, "phase": phase.name(),
                 "iter": it, "lr": lr, "loss": loss, "choices": choices, "targets": targets,
+                "size": data.size.map_or([data.frames.input.0, data.frames.input.1], |(h, w)| [h, w]),
                 "elapsed_s": t0.elapsed().as_secs_f64()});
             writeln!(metrics, "{line}").map_err(io)?;
             step += 1;

@@ -14,6 +14,7 @@
 //!   epochs over a `dyronet_router` bank with E² targets, the MoE gate baseline, the export.
 //! * [`oracle`]: the per-frame SP losses of every branch that the oracle strategy of
 //!   `dyronet_runtime::evaluate` needs, and `dyronet eval dyronet`'s evaluation with them.
+//! * [`multiscale`]: SPEC §5.7's multi-scale draw, the batch resize and the label scaling.
 //! * [`runlog`]: TensorBoard event files and `results.csv` in a run directory.
 //!
 //! This crate sits above `dyronet-router` and `dyronet-runtime` (neither depends on it).
@@ -25,6 +26,7 @@ pub mod ema;
 pub mod evaluate;
 pub mod loss;
 pub mod loss_verify;
+pub mod multiscale;
 pub mod optim;
 pub mod oracle;
 pub mod runlog;

@@ -10,11 +10,12 @@ use dyronet_router::Bank;
 use dyronet_runtime::evaluate::Strategy;
 use dyronet_runtime::FrameSet;
 use dyronet_train::dyronet::{
-    branch_step, export, lr_schedule, router_step, sp_loss, train, BranchForward, DyronetConfig,
-    E2Bn, LatencyForward, LoraBiasMode, LrPlan, MoeGate, MoeMixture, Phase, Quiet, RouterPrev,
-    SpNorm, TrainData, Trainee,
+    branch_step, e2_losses, export, lr_schedule, router_step, sp_loss, train, BranchForward,
+    DyronetConfig, E2Bn, E2Time, LatencyForward, LoraBiasMode, LrPlan, MoeGate, MoeMixture, Phase,
+    Quiet, RouterPrev, SpNorm, TrainData, Trainee,
 };
 use dyronet_train::loss::{detection_loss, HeadOutputs};
+use dyronet_train::multiscale::Multiscale;
 use dyronet_train::oracle::evaluate;
 use tch::Tensor;
 
@@ -446,6 +447,7 @@ fn defaults_are_the_spec() {
     assert!(t.latency_profile.is_none());
     assert_eq!(t.branch_forward, BranchForward::PerSample);
     assert_eq!(t.sp_norm, SpNorm::PerSample);
+    assert_eq!(t.multiscale, Multiscale::Spec);
     assert_eq!(c.e2.bn, E2Bn::Inference);
     assert_eq!(c.data.router_prev, RouterPrev::SampleHistory);
     assert_eq!(c.e2.target, dyronet_train::dyronet::E2Target::Paper);
@@ -989,4 +991,131 @@ fn router_step_with_the_streaming_aware_target() {
     assert!(targets.iter().chain(&choices).all(|&c| c < 2));
     // The split's last frame serves no frame: both branches +∞, the tie's lowest index.
     assert_eq!(targets[2], 0);
+}
+
+#[test]
+fn multiscale_resizes_the_batch_the_labels_and_the_router_frames() {
+    let (_serial, _dir, cfg, mut t, frames) = prepared("multiscale", "");
+    assert_eq!(cfg.train.multiscale, Multiscale::Spec, "SPEC §2.3 item 4");
+    let mut data = TrainData::new(&frames, &t.bank).expect("data");
+    let items = [(3usize, false), (5, true)];
+    let base = data.batch(0, &items);
+    let base_sets = data.label_set(5, 5, true);
+    data.size = Some((48, 80));
+    let b = data.batch(0, &items);
+    for x in &b.frames {
+        assert_eq!(x.size(), [2, 3, 48, 80]);
+    }
+    let host = |x: &Tensor| Vec::<f32>::try_from(x.flatten(0, -1)).expect("host");
+    let (sx, sy) = (80.0f32 / 96.0, 48.0f32 / 64.0);
+    for (a, b) in [
+        (&base.targets.future, &b.targets.future),
+        (
+            base.targets.current.as_ref().expect("current"),
+            b.targets.current.as_ref().expect("current"),
+        ),
+    ] {
+        let (a, b) = (host(a), host(b));
+        assert_eq!(a.len(), b.len());
+        assert!(a.iter().any(|&v| v != 0.0), "the items have labels");
+        for (r, (ra, rb)) in a.chunks(5).zip(b.chunks(5)).enumerate() {
+            let want = [ra[0], ra[1] * sx, ra[2] * sy, ra[3] * sx, ra[4] * sy];
+            for (u, v) in want.iter().zip(rb) {
+                assert!((u - v).abs() < 1e-4, "row {r}: {ra:?} -> {rb:?}");
+            }
+        }
+    }
+    let scaled = data.label_set(5, 5, true);
+    assert_eq!(scaled.len(), base_sets.len());
+    for (a, b) in base_sets.iter().zip(&scaled) {
+        assert!((a.x1 * 80.0 / 96.0 - b.x1).abs() < 1e-9 && (a.y2 * 0.75 - b.y2).abs() < 1e-9);
+    }
+    let (cur, prev) = data.router_frames(&items);
+    assert_eq!(
+        (cur.size(), prev.size()),
+        (vec![2, 3, 48, 80], vec![2, 3, 48, 80])
+    );
+    // The router step runs at that size (ΔI at the current training size).
+    let (loss, _, _) =
+        router_step(&mut t, &data, &items, &cfg, &[0.01, 0.02]).expect("router step");
+    assert!(loss.is_finite());
+}
+
+#[test]
+fn training_logs_the_multiscale_size_of_each_iteration_and_ends_at_the_input_size() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let (dir, mut cfg) = setup(
+        "multiscale-run",
+        "phases = [\"router\", \"branch\", \"router\"]\nseed = 5",
+    );
+    // 11 iterations per epoch: a size change inside each epoch (at iteration 10).
+    cfg.train.max_iters_per_epoch = 11;
+    let run = dir.join("run");
+    train(&cfg, &run, false, None, &mut Quiet).expect("run");
+    let lines = metrics_without_time(&run);
+    let sizes: Vec<(u64, u64, [u64; 2])> = lines
+        .iter()
+        .filter(|v| v["kind"] == "train")
+        .map(|v| {
+            let s = &v["size"];
+            (
+                v["epoch"].as_u64().expect("epoch"),
+                v["iter"].as_u64().expect("iter"),
+                [s[0].as_u64().expect("h"), s[1].as_u64().expect("w")],
+            )
+        })
+        .collect();
+    assert_eq!(sizes.len(), 3 * 11);
+    for &(e, it, s) in &sizes {
+        let want = dyronet_train::multiscale::size_at(
+            Multiscale::Spec,
+            5,
+            e as usize,
+            3,
+            it as usize,
+            (64, 96),
+        )
+        .map_or([64, 96], |(h, w)| [h as u64, w as u64]);
+        assert_eq!(s, want, "epoch {e} iteration {it}");
+        if e == 2 {
+            assert_eq!(s, [64, 96], "the last epoch trains at the input size");
+        }
+        // Within SPEC's proportional range at 96 wide: s in 5..=7.
+        assert!([[48, 80], [64, 96], [64, 112]].contains(&s), "{s:?}");
+    }
+    assert!(
+        sizes.iter().any(|&(_, _, s)| s != [64, 96]),
+        "multi-scale never left the input size: {sizes:?}"
+    );
+    // Sizes change only at multiples of 10 iterations.
+    for w in sizes.windows(2) {
+        if w[0].0 == w[1].0 && w[1].1 % 10 != 0 {
+            assert_eq!(w[0].2, w[1].2);
+        }
+    }
+}
+
+#[test]
+fn wallclock_unsynced_times_each_sample_alone_with_the_same_losses() {
+    let (_serial, _dir, mut cfg, t, frames) = prepared("wallclock", "");
+    let data = TrainData::new(&frames, &t.bank).expect("data");
+    let items = [(2usize, false), (5, false), (7, true)];
+    let (table_loss, table_wall) =
+        e2_losses(&t, &data, &items, &cfg, &[0.01, 0.02]).expect("table");
+    assert!(table_wall.iter().flatten().all(|&w| w == 0.0));
+    cfg.e2.time = E2Time::WallclockUnsynced;
+    let (loss, wall) = e2_losses(&t, &data, &items, &cfg, &[0.01, 0.02]).expect("wallclock");
+    // Each sample alone (BN in inference mode): the batched losses, within float tolerance.
+    for (a, b) in table_loss.iter().flatten().zip(loss.iter().flatten()) {
+        assert!((a - b).abs() <= 1e-4 * a.abs().max(1.0), "{a} vs {b}");
+    }
+    // Per sample, per branch: its own measurement (the earlier per-batch / B gave one value for
+    // every sample of a branch).
+    assert!(wall.iter().flatten().all(|&w| w > 0.0), "{wall:?}");
+    for br in 0..2 {
+        let col: Vec<f32> = wall.iter().map(|r| r[br]).collect();
+        assert!(col.windows(2).any(|w| w[0] != w[1]), "branch {br}: {col:?}");
+    }
 }
