@@ -1387,6 +1387,9 @@ fn e2_branch_losses(
     Ok((l, t0.elapsed().as_secs_f64()))
 }
 
+/// A `[B][K]` matrix of per-sample, per-branch values.
+pub type E2Matrix = Vec<Vec<f32>>;
+
 /// The E² loss matrix `[B][K]` of `items` (the target `cfg.e2.target` defines) and, with
 /// `e2.time = "wallclock-unsynced"`, upstream's time matrix T[b, N]: each sample alone through
 /// each branch, its own unsynchronised wall-clock seconds of forward + loss (zeros otherwise).
@@ -1396,7 +1399,7 @@ pub fn e2_losses(
     items: &[(usize, bool)],
     cfg: &DyronetConfig,
     latency: &[f64],
-) -> Result<(Vec<Vec<f32>>, Vec<Vec<f32>>), RouterError> {
+) -> Result<(E2Matrix, E2Matrix), RouterError> {
     let k = t.bank.k();
     let b = items.len();
     let mut loss = vec![vec![0f32; k]; b];
