@@ -95,12 +95,22 @@ pub fn make_batch(frames: &FrameSet, chosen: &[&Sample], slots: usize) -> Batch 
         .collect();
     let future = label_tensor(chosen.iter().map(|s| s.future.as_slice()));
     let current = label_tensor(chosen.iter().map(|s| s.current.as_slice()));
+    // DAMO-StreamNet samples carry one frame beyond the model's slots: the teacher's I_{t+1}.
+    let teacher_frame = (!chosen.is_empty() && chosen.iter().all(|s| s.frames.len() == slots + 1))
+        .then(|| {
+            let sel: Vec<(usize, bool)> = chosen
+                .iter()
+                .map(|s| (s.frames[slots], s.flipped[slots]))
+                .collect();
+            frames.stack(&sel)
+        });
     Batch {
         frames: inputs,
         targets: Targets {
             future,
             current: Some(current),
         },
+        teacher_frame,
     }
 }
 
@@ -110,6 +120,9 @@ pub struct Batch {
     /// Input frames in slot order: t, then the history (t−1, …).
     pub frames: Vec<Tensor>,
     pub targets: Targets,
+    /// DAMO-StreamNet: each sample's future frame I_{t+1} (t at the sequence edges, SPEC §5.5),
+    /// the distillation teacher's input (§4.6); `None` for the other families.
+    pub teacher_frame: Option<Tensor>,
 }
 
 /// `[B, M, 5]` rows (class, cx, cy, w, h), zero-padded to the largest label count (at least 1).

@@ -169,6 +169,38 @@ pub struct DyronetConfig {
     pub latency_s: BTreeMap<String, f64>,
     #[serde(default)]
     pub moe: MoeSection,
+    #[serde(default)]
+    pub distill: DistillSection,
+}
+
+/// Whether DAMO-StreamNet branches distil from the StreamYOLO-L teacher (SPEC §4.6).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DistillMode {
+    /// With a teacher (`teacher`, else the `backbone_t.*` / `head_t.*` keys of a DAMO branch's
+    /// checkpoint) the DAMO branches' SP loss adds the §4.6 terms; without one the run says so
+    /// and trains without them (the released DAMO checkpoints carry no teacher).
+    #[default]
+    Auto,
+    /// As auto, but a DAMO bank without a teacher is an error.
+    Require,
+    /// Never (the project's earlier trainer).
+    Off,
+}
+
+/// `[distill]`: DAMO-StreamNet's distillation (SPEC §4.6).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DistillSection {
+    pub mode: DistillMode,
+    /// The teacher's checkpoint (relative to the config file): a DAMO-StreamNet training
+    /// checkpoint with `backbone_t.*` / `head_t.*`, or a plain StreamYOLO checkpoint (the
+    /// StreamYOLO-L "still" model).
+    pub teacher: Option<PathBuf>,
+    /// The hint factor f of every DAMO branch; by default each branch's released value (0.2 at
+    /// S, 0.4 at M, 0.1 at L; SPEC keeps each branch's original f, F12) and 0.2 (S's) at a scale
+    /// without a released config.
+    pub factor: Option<f64>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -512,6 +544,9 @@ impl DyronetConfig {
         if c.data.root.is_relative() {
             c.data.root = dir.join(&c.data.root);
         }
+        if let Some(t) = c.distill.teacher.as_mut().filter(|t| t.is_relative()) {
+            *t = dir.join(&*t);
+        }
         c.validate()
             .map_err(|m| cfg_err(format!("{}: {m}", path.display())))?;
         Ok(c)
@@ -729,27 +764,71 @@ pub fn cat_outputs(outs: Vec<HeadOutputs>) -> HeadOutputs {
     }
 }
 
-/// The SP loss (§4, with gradient) of every sample of `out` alone: each normalised by its own
-/// foreground count (§4.5 on one image; TAL weights over its own foreground).
+/// Per-sample SP losses (each sample's own foreground normalisation, SPEC §4.5 on one image),
+/// differentiable.
 pub fn per_sample_sp_losses(
     out: &HeadOutputs,
     targets: &Targets,
     lc: &LossConfig,
 ) -> Result<Vec<Tensor>, RouterError> {
+    per_sample_sp_losses_distill(out, targets, lc, None)
+}
+
+/// The teacher's outputs on a batch and the branch's hint factor (SPEC §4.6).
+#[derive(Debug, Clone, Copy)]
+pub struct DistillInputs<'a> {
+    pub teacher: &'a HeadOutputs,
+    pub factor: f64,
+}
+
+fn sample_of(out: &HeadOutputs, i: i64) -> HeadOutputs {
+    HeadOutputs {
+        preds: out.preds.narrow(0, i, 1),
+        origin_preds: out.origin_preds.narrow(0, i, 1),
+        grid: out.grid.shallow_clone(),
+        strides: out.strides.shallow_clone(),
+    }
+}
+
+/// The SP loss of `out` on `targets`: the detection loss (§4.5), plus for a distilling DAMO
+/// branch the §4.6 terms on the detection loss's foreground and TAL weights.
+fn sp_total(
+    out: &HeadOutputs,
+    targets: &Targets,
+    lc: &LossConfig,
+    distill: Option<(&HeadOutputs, f64)>,
+) -> Result<Tensor, RouterError> {
+    let det = detection_loss(out, targets, lc).map_err(cfg_err)?;
+    Ok(match distill {
+        Some((teacher, f)) => {
+            let d = crate::distill::distillation_loss(out, teacher, &det, f).map_err(cfg_err)?;
+            &det.total + d.total
+        }
+        None => det.total,
+    })
+}
+
+/// [`per_sample_sp_losses`] with DAMO-StreamNet's distillation terms when `distill` is given.
+pub fn per_sample_sp_losses_distill(
+    out: &HeadOutputs,
+    targets: &Targets,
+    lc: &LossConfig,
+    distill: Option<DistillInputs<'_>>,
+) -> Result<Vec<Tensor>, RouterError> {
     let b = out.preds.size()[0];
     let mut v = Vec::with_capacity(b as usize);
     for i in 0..b {
-        let sub = HeadOutputs {
-            preds: out.preds.narrow(0, i, 1),
-            origin_preds: out.origin_preds.narrow(0, i, 1),
-            grid: out.grid.shallow_clone(),
-            strides: out.strides.shallow_clone(),
-        };
         let t = Targets {
             future: targets.future.narrow(0, i, 1),
             current: targets.current.as_ref().map(|c| c.narrow(0, i, 1)),
         };
-        v.push(detection_loss(&sub, &t, lc).map_err(cfg_err)?.total);
+        let teacher = distill.map(|d| (sample_of(d.teacher, i), d.factor));
+        v.push(sp_total(
+            &sample_of(out, i),
+            &t,
+            lc,
+            teacher.as_ref().map(|(h, f)| (h, *f)),
+        )?);
     }
     Ok(v)
 }
@@ -762,12 +841,23 @@ pub fn sp_loss(
     lc: &LossConfig,
     norm: SpNorm,
 ) -> Result<Tensor, RouterError> {
+    sp_loss_distill(out, targets, lc, norm, None)
+}
+
+/// [`sp_loss`] with DAMO-StreamNet's distillation terms when `distill` is given.
+pub fn sp_loss_distill(
+    out: &HeadOutputs,
+    targets: &Targets,
+    lc: &LossConfig,
+    norm: SpNorm,
+    distill: Option<DistillInputs<'_>>,
+) -> Result<Tensor, RouterError> {
     match norm {
         SpNorm::PerSample => {
-            let v = per_sample_sp_losses(out, targets, lc)?;
+            let v = per_sample_sp_losses_distill(out, targets, lc, distill)?;
             Ok(Tensor::stack(&v, 0).mean(Kind::Float))
         }
-        SpNorm::SubBatch => Ok(detection_loss(out, targets, lc).map_err(cfg_err)?.total),
+        SpNorm::SubBatch => sp_total(out, targets, lc, distill.map(|d| (d.teacher, d.factor))),
     }
 }
 
@@ -917,6 +1007,131 @@ pub struct Trainee {
     /// The learning rate of the next step under the schedule (set by [`train`] before every
     /// step; the base lr after [`Trainee::new`]; `schedule = "constant"` uses its own lrs).
     pub lr: f64,
+    /// DAMO-StreamNet's distillation teacher (SPEC §4.6), when `[distill]` found one.
+    pub teacher: Option<Teacher>,
+    /// Per branch: the hint factor of its distillation, `None` where it does not distil.
+    pub distill_factor: Vec<Option<f64>>,
+}
+
+/// The frozen StreamYOLO-L "still" teacher of DAMO-StreamNet branches.
+pub struct Teacher {
+    pub model: dyronet_detectors::streamyolo::StreamYolo,
+    pub vs: nn::VarStore,
+    /// Where it came from (a file, or a branch's checkpoint).
+    pub source: String,
+}
+
+impl std::fmt::Debug for Teacher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Teacher({})", self.source)
+    }
+}
+
+/// The teacher in checkpoint `ck` (`origin` names it): its `backbone_t.*` / `head_t.*` keys, or
+/// the whole checkpoint when it is a plain StreamYOLO one.
+pub fn teacher_from_checkpoint(
+    ck: &dyronet_ckpt::Checkpoint,
+    origin: &str,
+    device: Device,
+) -> Result<Option<Teacher>, RouterError> {
+    use dyronet_detectors::zoo::ModelSpec;
+    let err = |e: &dyronet_detectors::DetectorError| cfg_err(format!("teacher {origin}: {e}"));
+    let (_, embedded) = dyronet_detectors::damo::split_teacher(ck);
+    let (model, mut vs) = if embedded.is_some() {
+        let (m, _, vs) =
+            dyronet_detectors::teacher::load_teacher(ck, device).map_err(|e| err(&e))?;
+        (m, vs)
+    } else {
+        let spec = ModelSpec::from_checkpoint(ck).map_err(|e| err(&e))?;
+        if spec.family != Family::StreamYolo {
+            return Ok(None);
+        }
+        let mut vs = nn::VarStore::new(device);
+        let m = dyronet_detectors::streamyolo::StreamYolo::new(
+            &vs.root(),
+            spec.scale,
+            spec.num_classes,
+        );
+        dyronet_nn::load_checkpoint(&mut vs, ck, true)
+            .map_err(|e| cfg_err(format!("teacher {origin}: {e}")))?;
+        (m, vs)
+    };
+    vs.freeze();
+    Ok(Some(Teacher {
+        model,
+        vs,
+        source: origin.to_string(),
+    }))
+}
+
+/// The teacher and per-branch factors `[distill]` asks for: from `teacher`, else from the first
+/// DAMO branch checkpoint that embeds one.
+fn distillation_setup(
+    cfg: &DyronetConfig,
+    file: &BankFile,
+    dir: &Path,
+    bank: &Bank,
+) -> Result<(Option<Teacher>, Vec<Option<f64>>), RouterError> {
+    let damo: Vec<bool> = bank
+        .branches
+        .iter()
+        .map(|b| b.detector.spec.family == Family::DamoStreamNet)
+        .collect();
+    let none = vec![None; damo.len()];
+    if cfg.distill.mode == DistillMode::Off || !damo.contains(&true) {
+        return Ok((None, none));
+    }
+    let device = Device::Cpu;
+    let read = |p: &Path| {
+        dyronet_ckpt::read(p).map_err(|e| cfg_err(format!("teacher {}: {e}", p.display())))
+    };
+    let mut teacher = None;
+    if let Some(p) = &cfg.distill.teacher {
+        teacher = teacher_from_checkpoint(&read(p)?, &p.display().to_string(), device)?;
+        if teacher.is_none() {
+            return Err(cfg_err(format!(
+                "[distill] teacher {}: not a StreamYOLO checkpoint and no backbone_t.* / head_t.* keys",
+                p.display()
+            )));
+        }
+    } else {
+        for (entry, _) in file.branch.iter().zip(&damo).filter(|(_, d)| **d) {
+            let Some(w) = entry.weights.as_ref().or(file.checkpoint.as_ref()) else {
+                continue;
+            };
+            let p = if w.is_relative() {
+                dir.join(w)
+            } else {
+                w.clone()
+            };
+            let ck = read(&p)?;
+            if dyronet_detectors::damo::split_teacher(&ck).1.is_some() {
+                teacher = teacher_from_checkpoint(&ck, &p.display().to_string(), device)?;
+                break;
+            }
+        }
+    }
+    if teacher.is_none() {
+        if cfg.distill.mode == DistillMode::Require {
+            return Err(cfg_err(
+                "[distill] mode = \"require\": no teacher (give [distill] teacher = \"streamyolo_l_still.pth\", or DAMO checkpoints with backbone_t.* / head_t.*)",
+            ));
+        }
+        return Ok((None, none));
+    }
+    let factors = bank
+        .branches
+        .iter()
+        .zip(&damo)
+        .map(|(b, &d)| {
+            d.then(|| {
+                cfg.distill.factor.unwrap_or_else(|| {
+                    crate::distill::hint_factor(b.detector.spec.scale).unwrap_or(0.2)
+                })
+            })
+        })
+        .collect();
+    Ok((teacher, factors))
 }
 
 impl std::fmt::Debug for Trainee {
@@ -993,6 +1208,7 @@ impl Trainee {
         let router_vs = &bank.router.as_ref().ok_or_else(|| cfg_err("no router"))?.vs;
         let router_sgd = Sgd::new(router_vs, sgd_cfg);
         let gate_sgd = Sgd::new(&gate_vs, sgd_cfg);
+        let (teacher, distill_factor) = distillation_setup(cfg, &file, dir, &bank)?;
         Ok(Self {
             bank,
             gate_vs,
@@ -1003,7 +1219,30 @@ impl Trainee {
             loss_cfg,
             ema,
             lr: cfg.train.lr_per_image * cfg.train.batch_size as f64,
+            teacher,
+            distill_factor,
         })
+    }
+
+    /// The teacher's outputs on `batch` when branch `br` distils (SPEC §4.6), with its factor.
+    pub fn teacher_outputs(
+        &self,
+        br: usize,
+        batch: &Batch,
+    ) -> Result<Option<(HeadOutputs, f64)>, RouterError> {
+        let (Some(f), Some(t)) = (
+            self.distill_factor.get(br).copied().flatten(),
+            &self.teacher,
+        ) else {
+            return Ok(None);
+        };
+        let frame = batch.teacher_frame.as_ref().ok_or_else(|| {
+            cfg_err(format!(
+                "branch {br} distils but its batch has no teacher frame"
+            ))
+        })?;
+        let out = crate::distill::teacher_outputs(&t.model, frame).map_err(cfg_err)?;
+        Ok(Some((out, f)))
     }
 
     fn router(&self) -> Result<&LoadedRouter, RouterError> {
@@ -1310,6 +1549,7 @@ impl<'f> TrainData<'f> {
         }
         Batch {
             frames: b.frames.into_iter().map(|x| self.fit_frames(x)).collect(),
+            teacher_frame: b.teacher_frame.map(|x| self.fit_frames(x)),
             targets: Targets {
                 future: self.fit_labels(b.targets.future),
                 current: b.targets.current.map(|c| self.fit_labels(c)),
@@ -1383,7 +1623,23 @@ fn e2_branch_losses(
         batch.targets.future = data.fit_labels(label_tensor(future.into_iter()));
     }
     let t0 = Instant::now();
-    let l = per_sample_losses_bn(model, &batch, &t.loss_cfg[br], cfg.e2.bn)?;
+    let teacher = t.teacher_outputs(br, &batch)?;
+    let l = match &teacher {
+        // DAMO with its teacher: the SP loss includes the §4.6 terms (upstream's T[b, N] also
+        // includes the teacher's forward).
+        Some((h, f)) => {
+            let out = e2_outputs(model, &batch, cfg.e2.bn)?;
+            let d = DistillInputs {
+                teacher: h,
+                factor: *f,
+            };
+            let v = tch::no_grad(|| {
+                per_sample_sp_losses_distill(&out, &batch.targets, &t.loss_cfg[br], Some(d))
+            })?;
+            v.iter().map(|l| l.double_value(&[]) as f32).collect()
+        }
+        None => per_sample_losses_bn(model, &batch, &t.loss_cfg[br], cfg.e2.bn)?,
+    };
     Ok((l, t0.elapsed().as_secs_f64()))
 }
 
@@ -1552,8 +1808,13 @@ pub fn branch_step(
                     continue;
                 }
                 let out = branch_outputs(t, data, br, members, cfg.train.branch_forward, train_bn)?;
-                let targets = data.batch(br, members).targets;
-                for l in per_sample_sp_losses(&out, &targets, &t.loss_cfg[br])? {
+                let batch = data.batch(br, members);
+                let teacher = t.teacher_outputs(br, &batch)?;
+                let d = teacher.as_ref().map(|(h, f)| DistillInputs {
+                    teacher: h,
+                    factor: *f,
+                });
+                for l in per_sample_sp_losses_distill(&out, &batch.targets, &t.loss_cfg[br], d)? {
                     check(br, l.double_value(&[]))?;
                     sum = Some(sum.map_or(l.shallow_clone(), |s| s + l));
                 }
@@ -1579,8 +1840,14 @@ pub fn branch_step(
                     continue;
                 }
                 let out = branch_outputs(t, data, br, members, cfg.train.branch_forward, train_bn)?;
-                let targets = data.batch(br, members).targets;
-                let l = sp_loss(&out, &targets, &t.loss_cfg[br], SpNorm::SubBatch)?;
+                let batch = data.batch(br, members);
+                let teacher = t.teacher_outputs(br, &batch)?;
+                let d = teacher.as_ref().map(|(h, f)| DistillInputs {
+                    teacher: h,
+                    factor: *f,
+                });
+                let l =
+                    sp_loss_distill(&out, &batch.targets, &t.loss_cfg[br], SpNorm::SubBatch, d)?;
                 let v = l.double_value(&[]);
                 check(br, v)?;
                 t.branch_sgd[br].zero_grad();
@@ -1882,6 +2149,21 @@ pub fn train(
     }
     tch::manual_seed(cfg.train.seed as i64);
     let mut t = Trainee::new(cfg)?;
+    let damo = t
+        .bank
+        .branches
+        .iter()
+        .any(|b| b.detector.spec.family == Family::DamoStreamNet);
+    if damo {
+        obs.message(&match (&t.teacher, cfg.distill.mode) {
+            (Some(te), _) => format!(
+                "distillation (SPEC §4.6): teacher {}; factors {:?}",
+                te.source, t.distill_factor
+            ),
+            (None, DistillMode::Off) => "distillation off ([distill] mode = \"off\")".into(),
+            (None, _) => "distillation off: no teacher (give [distill] teacher = \"PATH\")".into(),
+        });
+    }
     let k = t.bank.k();
     obs.message(&format!(
         "bank {}: {} branches ({}), router {}",

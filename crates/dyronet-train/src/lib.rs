@@ -14,6 +14,7 @@
 //!   epochs over a `dyronet_router` bank with E² targets, the MoE gate baseline, the export.
 //! * [`oracle`]: the per-frame SP losses of every branch that the oracle strategy of
 //!   `dyronet_runtime::evaluate` needs, and `dyronet eval dyronet`'s evaluation with them.
+//! * [`distill`]: DAMO-StreamNet's distillation terms against the StreamYOLO-L teacher (§4.6).
 //! * [`multiscale`]: SPEC §5.7's multi-scale draw, the batch resize and the label scaling.
 //! * [`runlog`]: TensorBoard event files and `results.csv` in a run directory.
 //!
@@ -21,6 +22,7 @@
 
 pub mod config;
 pub mod data;
+pub mod distill;
 pub mod dyronet;
 pub mod ema;
 pub mod evaluate;

@@ -264,6 +264,12 @@ pub struct LossOutput {
     pub num_gt: i64,
     /// SimOTA per image with GT, in batch order (upstream's "calls").
     pub images: Vec<ImageAssignment>,
+    /// `[F]` int64: the foreground anchors' indices into the flattened `[B·A]` anchors, in the
+    /// order of the loss terms.
+    pub fg_index: Tensor,
+    /// `[F]`: the IoU term's per-anchor weight ŵ_f (SPEC §4.4 step 3, detached); ones without
+    /// TAL. The distillation's box term (§4.6) reuses it.
+    pub iou_weight: Tensor,
 }
 
 /// The scalar values of a [`LossOutput`].
@@ -682,21 +688,22 @@ pub fn detection_loss(
             .index_select(0, &fg_idx)
             .l1_loss(&Tensor::cat(&l1_t, 0), Reduction::None)
     });
-    let (loss_iou, loss_l1) = match &cfg.tal {
+    let (loss_iou, loss_l1, iou_weight) = match &cfg.tal {
         Some(p) => {
             // tal_head.py: ω = 1/(iou^γ + 1e−8) per fg anchor, normalised separately for IoU and L1.
             let w = (Tensor::cat(&tal_t, 0).pow_tensor_scalar(p.gamma) + 1e-8).reciprocal();
             let iou_w = tal_normalise(&w, &iou_l);
-            let loss_iou = (iou_w * &iou_l).sum(Kind::Float) / norm;
+            let loss_iou = (&iou_w * &iou_l).sum(Kind::Float) / norm;
             let loss_l1 = l1_l.map(|l| {
                 let w4 = w.unsqueeze(1).repeat([1, 4]);
                 (tal_normalise(&w4, &l) * &l).sum(Kind::Float) / norm
             });
-            (loss_iou, loss_l1)
+            (loss_iou, loss_l1, iou_w)
         }
         None => (
             iou_l.sum(Kind::Float) / norm,
             l1_l.map(|l| l.sum(Kind::Float) / norm),
+            iou_l.ones_like().detach(),
         ),
     };
     let loss_obj = obj
@@ -722,6 +729,8 @@ pub fn detection_loss(
         num_fg,
         num_gt,
         images,
+        fg_index: fg_idx,
+        iou_weight,
     })
 }
 

@@ -1119,3 +1119,128 @@ fn wallclock_unsynced_times_each_sample_alone_with_the_same_losses() {
         assert!(col.windows(2).any(|w| w[0] != w[1]), "branch {br}: {col:?}");
     }
 }
+
+/// A bank of StreamYOLO-nano and DAMO-StreamNet-nano (the fixture checkpoints) and a random
+/// StreamYOLO-L-shaped teacher (SPEC §4.6: the weights do not matter for the wiring).
+fn damo_prepared(
+    name: &str,
+    distill: &str,
+) -> (
+    std::sync::MutexGuard<'static, ()>,
+    DyronetConfig,
+    Trainee,
+    FrameSet,
+) {
+    let serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let (dir, _) = setup(name, "");
+    let bank = format!(
+        "[[branch]]\nname = \"sy\"\nfamily = \"streamyolo\"\nscale = \"0.33x0.25\"\nweights = {:?}\n\n\
+         [[branch]]\nname = \"damo\"\nfamily = \"damo\"\nscale = \"0.33x0.125\"\nweights = {:?}\n",
+        fixture("streamyolo_nano/streamyolo_nano.pth"),
+        fixture("damo_streamnet_nano/damo_streamnet_nano.pth"),
+    );
+    std::fs::write(dir.join("bank.toml"), bank).expect("bank");
+    let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+    tch::manual_seed(11);
+    let _l =
+        dyronet_detectors::streamyolo::StreamYolo::new(&vs.root(), dyronet_detectors::Scale::L, 8);
+    vs.save(dir.join("teacher.safetensors")).expect("teacher");
+    let text = format!(
+        "bank = \"bank.toml\"\n[data]\nroot = \"world\"\ninput = [64, 96]\n\
+         [train]\nbatch_size = 2\nmax_iters_per_epoch = 2\nlora_rank = 2\n\
+         [latency_s]\nsy = 0.010\ndamo = 0.020\n[distill]\n{distill}\n"
+    );
+    std::fs::write(dir.join("dyronet.toml"), text).expect("config");
+    let cfg = DyronetConfig::read(&dir.join("dyronet.toml")).expect("config parses");
+    tch::manual_seed(cfg.train.seed as i64);
+    let t = Trainee::new(&cfg).expect("trainee");
+    let frames = FrameSet::load(&cfg.data.root, "train", (64, 96), |_, _| true).expect("frames");
+    (serial, cfg, t, frames)
+}
+
+#[test]
+fn damo_branches_distil_from_the_teacher_on_the_future_frame() {
+    let (_serial, cfg, mut t, frames) =
+        damo_prepared("distill", "teacher = \"teacher.safetensors\"");
+    assert_eq!(cfg.distill.mode, dyronet_train::dyronet::DistillMode::Auto);
+    assert!(t.teacher.is_some());
+    // The nano scale has no released factor: S's 0.2; the StreamYOLO branch does not distil.
+    assert_eq!(t.distill_factor, vec![None, Some(0.2)]);
+    let data = TrainData::new(&frames, &t.bank).expect("data");
+    // Frames 3 and 4 of the first sequence: mid-sequence, so I_{t+1} is frame t + 1.
+    let items = [(3usize, false), (4, false)];
+    let (with, _) = e2_losses(&t, &data, &items, &cfg, &[0.01, 0.02]).expect("with");
+    let lc = t.loss_cfg[1].clone();
+    let factor = t.distill_factor[1].expect("factor");
+    t.distill_factor = vec![None, None];
+    let (without, _) = e2_losses(&t, &data, &items, &cfg, &[0.01, 0.02]).expect("without");
+    // StreamYOLO's losses do not change.
+    for s in 0..2 {
+        assert_eq!(with[s][0], without[s][0]);
+    }
+    // DAMO's: + the §4.6 terms of the teacher on frame t + 1 (fetched here by index).
+    let batch = data.batch(1, &items);
+    let model = &t.bank.branches[1].detector.model;
+    let out = dyronet_train::dyronet::e2_outputs(model, &batch, E2Bn::Inference).expect("out");
+    let teacher = &t.teacher.as_ref().expect("teacher").model;
+    for (s, &(i, _)) in items.iter().enumerate() {
+        let future = frames.stack(&[(i + 1, false)]);
+        let th = dyronet_train::distill::teacher_outputs(teacher, &future).expect("teacher");
+        let sub = |h: &HeadOutputs| HeadOutputs {
+            preds: h.preds.narrow(0, s as i64, 1),
+            origin_preds: h.origin_preds.narrow(0, s as i64, 1),
+            grid: h.grid.shallow_clone(),
+            strides: h.strides.shallow_clone(),
+        };
+        let targets = dyronet_train::loss::Targets {
+            future: batch.targets.future.narrow(0, s as i64, 1),
+            current: batch
+                .targets
+                .current
+                .as_ref()
+                .map(|c| c.narrow(0, s as i64, 1)),
+        };
+        let so = sub(&out);
+        let det = detection_loss(&so, &targets, &lc).expect("det");
+        let d = dyronet_train::distill::distillation_loss(&so, &th, &det, factor).expect("d");
+        let want = d.total.double_value(&[]);
+        assert!(want > 0.0, "a random teacher disagrees with the student");
+        let got = f64::from(with[s][1] - without[s][1]);
+        assert!(
+            (got - want).abs() <= 1e-4 * want.max(1.0),
+            "sample {s}: {got} vs {want}"
+        );
+    }
+    // A branch step trains with the teacher (finite loss; the teacher does not move).
+    let before = values(&t.teacher.as_ref().expect("teacher").vs);
+    t.distill_factor = vec![None, Some(factor)];
+    let (loss, _) = branch_step(&mut t, &data, &items, &cfg).expect("branch step");
+    assert!(loss.is_finite());
+    assert!(changed(&before, &t.teacher.as_ref().expect("teacher").vs).is_empty());
+}
+
+#[test]
+fn a_damo_bank_without_a_teacher_trains_without_distillation_or_refuses_under_require() {
+    // SERIAL stays held to the end: Trainee::new draws LoRA initialisations from the generator.
+    let (_serial, _cfg, t, _frames) = damo_prepared("no-teacher", "");
+    assert!(
+        t.teacher.is_none(),
+        "the fixture checkpoint has no backbone_t.* keys"
+    );
+    assert_eq!(t.distill_factor, vec![None, None]);
+    let dir = _cfg.bank.parent().expect("dir").to_path_buf();
+    let text = std::fs::read_to_string(dir.join("dyronet.toml"))
+        .expect("config")
+        .replace("[distill]\n", "[distill]\nmode = \"require\"\n");
+    std::fs::write(dir.join("require.toml"), text).expect("write");
+    let cfg = DyronetConfig::read(&dir.join("require.toml")).expect("parses");
+    let e = Trainee::new(&cfg)
+        .expect_err("require without a teacher")
+        .to_string();
+    assert!(
+        e.contains("no teacher") && e.contains("[distill] teacher"),
+        "{e}"
+    );
+}
