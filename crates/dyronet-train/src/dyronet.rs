@@ -152,6 +152,11 @@ pub enum E2Target {
     /// t + max(1, ⌈latency·fps⌉) alone (clamped to the sequence's last frame, unfiltered), and
     /// still weighted by softmax(latency/τ).
     StreamingOffset,
+    /// A project extension: the router imitates given decisions — a `table:FILE.json` of image id
+    /// → branch name (`[e2] table`), e.g. the streaming oracle's decisions on the training split
+    /// (`dyronet stream run --strategy streaming-oracle --save-table`). Router epochs train only on
+    /// the frames the table lists, with no branch forward (the targets are given).
+    Table,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -448,6 +453,8 @@ pub struct E2Section {
     /// Frame rate of the streaming targets (`streaming-aware`, `streaming-offset`); unset = the
     /// training annotation file's `"fps"` (30 when it states none, as Argoverse-HD).
     pub fps: Option<f64>,
+    /// `target = "table"`: the decisions to imitate (relative to the config file).
+    pub table: Option<PathBuf>,
 }
 
 impl Default for E2Section {
@@ -459,6 +466,7 @@ impl Default for E2Section {
             bn: E2Bn::Inference,
             tau_s: 1.0,
             fps: None,
+            table: None,
         }
     }
 }
@@ -547,6 +555,9 @@ impl DyronetConfig {
         if let Some(t) = c.distill.teacher.as_mut().filter(|t| t.is_relative()) {
             *t = dir.join(&*t);
         }
+        if let Some(t) = c.e2.table.as_mut().filter(|t| t.is_relative()) {
+            *t = dir.join(&*t);
+        }
         c.validate()
             .map_err(|m| cfg_err(format!("{}: {m}", path.display())))?;
         Ok(c)
@@ -562,6 +573,11 @@ impl DyronetConfig {
         }
         if t.bn != "frozen" && t.bn != "train" {
             return Err(format!("train.bn = {:?}: expected frozen or train", t.bn));
+        }
+        if (self.e2.target == E2Target::Table) != self.e2.table.is_some() {
+            return Err(
+                "[e2] target = \"table\" and [e2] table = \"DECISIONS.json\" go together".into(),
+            );
         }
         if t.tal != "original" && t.tal != "dyronet-upstream" {
             return Err(format!(
@@ -1407,6 +1423,8 @@ pub struct TrainData<'f> {
     /// frames' input size. Frames (branch inputs and the router's ΔI) are resized to it, labels
     /// scaled with them.
     pub size: Option<(usize, usize)>,
+    /// `[e2] target = "table"`: the branch to imitate per position (positions the table lists).
+    pub decisions: Option<BTreeMap<usize, usize>>,
 }
 
 impl std::fmt::Debug for TrainData<'_> {
@@ -1450,6 +1468,7 @@ impl<'f> TrainData<'f> {
             router_prev: RouterPrev::default(),
             fps: 30.0,
             size: None,
+            decisions: None,
         })
     }
 
@@ -1689,15 +1708,32 @@ pub fn router_step(
     latency: &[f64],
 ) -> Result<(f64, Vec<usize>, Vec<usize>), RouterError> {
     let b = items.len();
-    let (loss, wall) = e2_losses(t, data, items, cfg, latency)?;
-    let time = match cfg.e2.time {
-        E2Time::Table => e2::time_matrix_from_table(latency, b),
-        E2Time::WallclockUnsynced => wall,
-    };
-    let targets = match cfg.e2.target {
-        // No second latency weight: the latency enters through the pairing.
-        E2Target::StreamingAware => e2::streaming_aware_targets(&loss, latency, None)?,
-        E2Target::Paper | E2Target::StreamingOffset => e2::targets(&loss, &time, cfg.e2.tau_s)?,
+    let index: Vec<usize> = if cfg.e2.target == E2Target::Table {
+        let d = data
+            .decisions
+            .as_ref()
+            .ok_or_else(|| cfg_err("[e2] target = \"table\" without decisions"))?;
+        items
+            .iter()
+            .map(|&(i, _)| {
+                d.get(&i).copied().ok_or_else(|| {
+                    cfg_err(format!(
+                        "the decision table lists no branch for position {i}"
+                    ))
+                })
+            })
+            .collect::<Result<_, _>>()?
+    } else {
+        let (loss, wall) = e2_losses(t, data, items, cfg, latency)?;
+        let time = match cfg.e2.time {
+            E2Time::Table => e2::time_matrix_from_table(latency, b),
+            E2Time::WallclockUnsynced => wall,
+        };
+        match cfg.e2.target {
+            // No second latency weight: the latency enters through the pairing.
+            E2Target::StreamingAware => e2::streaming_aware_targets(&loss, latency, None)?.index,
+            _ => e2::targets(&loss, &time, cfg.e2.tau_s)?.index,
+        }
     };
     let (cur, prev) = data.router_frames(items);
     let r = t.router()?;
@@ -1705,11 +1741,11 @@ pub fn router_step(
         .net
         .forward_frames(&r.net.resize(&cur), &r.net.resize(&prev));
     let choices = out.argmax();
-    let l = e2::loss(&out.logits, &targets.index, cfg.e2.kl)?;
+    let l = e2::loss(&out.logits, &index, cfg.e2.kl)?;
     t.router_sgd.zero_grad();
     l.backward();
     t.router_sgd.step(step_lr(cfg, t.lr, cfg.train.router_lr));
-    Ok((l.double_value(&[]), targets.index, choices))
+    Ok((l.double_value(&[]), index, choices))
 }
 
 /// The lr of a step: the schedule's `scheduled`, or `constant` with `schedule = "constant"`.
@@ -2211,6 +2247,33 @@ pub fn train(
     let mut data = TrainData::new(&frames, &t.bank)?
         .with_router_prev(cfg.data.router_prev)
         .with_fps(fps);
+    if let Some(path) = &cfg.e2.table {
+        let names: Vec<String> = t.bank.branches.iter().map(|b| b.name.clone()).collect();
+        let table = dyronet_stream::policy::TablePolicy::read(path, &names)
+            .map_err(|e| cfg_err(e.to_string()))?;
+        let d: BTreeMap<usize, usize> = frames
+            .gt
+            .images
+            .iter()
+            .enumerate()
+            .filter_map(|(i, im)| table.table.get(&im.id).map(|&b| (i, b)))
+            .collect();
+        if d.len() < cfg.train.batch_size {
+            return Err(cfg_err(format!(
+                "{}: lists {} of the {} training frames, fewer than one batch",
+                path.display(),
+                d.len(),
+                frames.len()
+            )));
+        }
+        obs.message(&format!(
+            "E² target: the decisions of {} on {} of {} training frames",
+            path.display(),
+            d.len(),
+            frames.len()
+        ));
+        data.decisions = Some(d);
+    }
     let n = data.frames.len();
     let bs = cfg.train.batch_size;
     let mut per_epoch = n / bs;
@@ -2253,10 +2316,16 @@ pub fn train(
         } else {
             0.0
         };
-        let plan = epoch_plan(n, cfg.train.seed, epoch as u64, true, flip);
+        let mut plan = epoch_plan(n, cfg.train.seed, epoch as u64, true, flip);
+        let mut iters = per_epoch;
+        if let (Phase::Router, Some(d)) = (phase, &data.decisions) {
+            // Imitation: only the frames the decision table lists.
+            plan.retain(|(i, _)| d.contains_key(i));
+            iters = per_epoch.min(plan.len() / bs);
+        }
         let mut sel = Selection::new(k);
         let mut target_sel = Selection::new(k);
-        for it in 0..per_epoch {
+        for it in 0..iters {
             let items = &plan[it * bs..(it + 1) * bs];
             data.size = multiscale::size_at(
                 cfg.train.multiscale,

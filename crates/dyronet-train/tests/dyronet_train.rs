@@ -1244,3 +1244,55 @@ fn a_damo_bank_without_a_teacher_trains_without_distillation_or_refuses_under_re
         "{e}"
     );
 }
+
+#[test]
+fn the_router_can_imitate_a_decision_table() {
+    let _serial = SERIAL
+        .lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner);
+    let (dir, _) = setup("table-target", "phases = [\"router\"]");
+    let frames =
+        FrameSet::load(&dir.join("world"), "train", (64, 96), |_, _| true).expect("frames");
+    // Branch "lsn" on even image ids, "sy" on odd ones; 6 frames left out.
+    let listed: Vec<i64> = frames.gt.images.iter().skip(6).map(|im| im.id).collect();
+    let mut table = serde_json::Map::new();
+    for id in &listed {
+        let b = if id % 2 == 0 { "lsn" } else { "sy" };
+        table.insert(id.to_string(), serde_json::json!(b));
+    }
+    std::fs::write(
+        dir.join("decisions.json"),
+        serde_json::Value::Object(table).to_string(),
+    )
+    .expect("table");
+    let text = std::fs::read_to_string(dir.join("dyronet.toml"))
+        .expect("config")
+        .replace("max_iters_per_epoch = 2\n", "max_iters_per_epoch = 50\n");
+    let cfg_path = dir.join("table.toml");
+    std::fs::write(
+        &cfg_path,
+        format!("{text}\n[e2]\ntarget = \"table\"\ntable = \"decisions.json\"\n"),
+    )
+    .expect("write");
+    let cfg = DyronetConfig::read(&cfg_path).expect("parses");
+    let run = dir.join("run");
+    train(&cfg, &run, false, None, &mut Quiet).expect("run");
+    let lines = metrics_without_time(&run);
+    let train_lines: Vec<&serde_json::Value> =
+        lines.iter().filter(|v| v["kind"] == "train").collect();
+    // Only the listed frames: ⌊listed / 2⌋ iterations of batch 2.
+    assert_eq!(train_lines.len(), listed.len() / 2);
+    let plan = dyronet_data::samples::epoch_plan(frames.len(), 0, 0, true, 0.0);
+    let mut listed_plan = plan.iter().filter(|(i, _)| *i >= 6);
+    for v in &train_lines {
+        for tg in v["targets"].as_array().expect("targets") {
+            let (i, _) = listed_plan.next().expect("a listed frame");
+            let id = frames.gt.images[*i].id;
+            assert_eq!(tg.as_u64(), Some(u64::from(id % 2 == 0)), "image {id}");
+        }
+    }
+    // The table and the target go together.
+    let mut bad = cfg.clone();
+    bad.e2.table = None;
+    assert!(bad.validate().expect_err("no table").contains("table"));
+}
