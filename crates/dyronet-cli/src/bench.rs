@@ -7,7 +7,6 @@ use clap::{Args, Subcommand};
 use dyronet_router::Bank;
 use dyronet_runtime::profiler::{profile_calls, ProfileOptions, ProfiledBranch};
 use dyronet_stream::{LatencyProfile, Preset};
-use tch::Device;
 
 const EXAMPLES: &str = "Examples:
   dyronet bench latency --bank bank.toml --size 600x960 --runs 50 --out profile.json
@@ -112,6 +111,8 @@ pub struct LatencyArgs {
     /// The profile to write.
     #[arg(long, value_name = "PROFILE.json")]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub device: crate::device::DeviceArg,
 }
 
 pub fn run(c: &BenchCommand) -> anyhow::Result<()> {
@@ -119,7 +120,7 @@ pub fn run(c: &BenchCommand) -> anyhow::Result<()> {
         BenchCommand::Latency(a) => {
             let (h, w) = crate::detect::parse_size(&a.size)?;
             tch::set_num_threads(a.threads);
-            let bank = Bank::load(&a.bank, Device::Cpu)?;
+            let bank = a.device.load_bank(&a.bank)?;
             let branches: Vec<ProfiledBranch<'_>> = bank
                 .branches
                 .iter()

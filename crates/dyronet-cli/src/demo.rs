@@ -70,9 +70,17 @@ pub struct DemoArgs {
     /// resampled, since frames a few seconds apart are dependent.
     #[arg(long, value_name = "SECONDS", default_value_t = 2.0)]
     pub clip_s: f64,
+    #[command(flatten)]
+    pub device: crate::device::DeviceArg,
 }
 
 pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
+    // The streaming comparison's device, resolved before any work (a device error comes first).
+    let device = if a.no_stream {
+        tch::Device::Cpu
+    } else {
+        a.device.resolve()?
+    };
     let gt = CocoGt::from_json_str("examples/stream_3seq/annotations.json", ANNOTATIONS)?;
     let results: StreamResults = json::from_str(
         std::path::Path::new("examples/stream_3seq/results.json"),
@@ -148,6 +156,8 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
             extra_routers: a.extra_router.clone(),
             no_offline: a.no_offline,
             clip_s: a.clip_s,
+            device: a.device.clone(),
+            resolved: device,
         })?;
     }
     Ok(())

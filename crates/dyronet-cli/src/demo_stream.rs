@@ -26,7 +26,6 @@ use dyronet_stream::{
 };
 use dyronet_train::oracle::evaluate_with_progress;
 use serde_json::{json, Value};
-use tch::Device;
 
 use crate::eval::stream_eval;
 use crate::report::write_json;
@@ -55,6 +54,10 @@ pub struct StreamDemo {
     pub no_offline: bool,
     /// Clip length of the bootstrap intervals, seconds.
     pub clip_s: f64,
+    /// Where the networks run (the flag, for a bank's per-branch devices) and the command's
+    /// resolved device.
+    pub device: crate::device::DeviceArg,
+    pub resolved: tch::Device,
 }
 
 fn bank_path(b: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
@@ -124,7 +127,10 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let gt = CocoGt::read(&ann)?;
     // 2. The bank: branches, router and (when present) the MoE gate, every branch at one size.
     let bp = bank_path(&d.bank)?;
-    let bank = Bank::load(&bp, Device::Cpu).with_context(|| format!("bank {}", bp.display()))?;
+    let bank = d
+        .device
+        .load_bank_on(&bp, d.resolved)
+        .with_context(|| format!("bank {}", bp.display()))?;
     // The MoE gate (SPEC §2.3): moe_gate.safetensors beside the bank when there is one (an
     // independently trained gate), else the trained router; none without either.
     let gate_file = bp
@@ -150,7 +156,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         let (label, file) = e
             .split_once('=')
             .with_context(|| format!("--extra-router {e}: expected LABEL=BANK.toml"))?;
-        let b = Bank::load(Path::new(file), Device::Cpu)
+        let b = Bank::load(Path::new(file), bank.home_device())
             .with_context(|| format!("--extra-router {e}"))?;
         let theirs: Vec<&str> = b.branches.iter().map(|x| x.name.as_str()).collect();
         anyhow::ensure!(
@@ -237,7 +243,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     stages.inc(1);
     // 4. Every strategy under simulated streaming.
     let frames_t = SplitFrames::of(&gt, &ann, &root)?;
-    let loader = Rc::new(RefCell::new(Loader::new(frames_t)));
+    let loader = Rc::new(RefCell::new(Loader::new(frames_t).on(bank.home_device())));
     // The SPEC §6.3 (1).5 live history; outputs memoised by what determines them, so the sweep
     // computes each distinct output once.
     let history = History::Processed;

@@ -96,6 +96,8 @@ pub struct DetectArgs {
     /// A bank sets this with `strict = false` in its file.
     #[arg(long, conflicts_with = "bank")]
     pub non_strict: bool,
+    #[command(flatten)]
+    pub device: crate::device::DeviceArg,
 }
 
 /// `--size HxW` ([`dyronet_data::preprocess::parse_hw`]).
@@ -104,9 +106,15 @@ pub fn parse_size(s: &str) -> anyhow::Result<(usize, usize)> {
 }
 
 /// Load one checkpoint, with the --model and --streaming checks.
-fn load_single(a: &DetectArgs, weights: &Path, h: usize, w: usize) -> anyhow::Result<Detector> {
+fn load_single(
+    a: &DetectArgs,
+    weights: &Path,
+    h: usize,
+    w: usize,
+    device: Device,
+) -> anyhow::Result<Detector> {
     let ck = dyronet_ckpt::read(weights)?;
-    let (det, report) = Detector::from_checkpoint(&ck, !a.non_strict, Device::Cpu)
+    let (det, report) = Detector::from_checkpoint(&ck, !a.non_strict, device)
         .map_err(|e| anyhow::anyhow!("{}: {e}", weights.display()))?;
     if !report.is_exact() {
         warn(&format!(
@@ -195,10 +203,10 @@ impl Engine<'_> {
 pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
     let (h, w) = parse_size(&a.size)?;
     let bank = match (&a.bank, &a.weights) {
-        (Some(p), _) => Bank::load(p, Device::Cpu)?,
+        (Some(p), _) => a.device.load_bank(p)?,
         (None, Some(weights)) => Bank::single(
             "model",
-            load_single(a, weights, h, w)?,
+            load_single(a, weights, h, w, a.device.resolve()?)?,
             &weights.display().to_string(),
         ),
         (None, None) => anyhow::bail!("give --weights CKPT or --bank BANK.toml"),

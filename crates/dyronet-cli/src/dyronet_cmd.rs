@@ -4,10 +4,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Args;
-use dyronet_router::Bank;
 use dyronet_runtime::evaluate::{Gate, Strategy};
 use dyronet_runtime::FrameSet;
-use dyronet_train::dyronet::{train, DyronetConfig, DyronetObserver, Phase};
+use dyronet_train::dyronet::{train_on, DyronetConfig, DyronetObserver, Phase};
 use dyronet_train::oracle::evaluate_with_progress;
 
 use crate::report::write_json;
@@ -70,6 +69,10 @@ pub struct TrainDyronetArgs {
     /// Override train.max_iters_per_epoch (0 = the whole split).
     #[arg(long, value_name = "N")]
     pub max_iters_per_epoch: Option<usize>,
+    /// (Training puts every network of the bank on this one device; the bank's per-branch
+    /// `device` fields are for inference.)
+    #[command(flatten)]
+    pub device: crate::device::DeviceArg,
 }
 
 /// Progress: one bar per epoch, over its iterations.
@@ -132,7 +135,8 @@ pub fn run_train(a: &TrainDyronetArgs) -> anyhow::Result<()> {
         print!("{}", cfg.to_toml());
         return Ok(());
     }
-    let s = train(&cfg, &dir, resume, None, &mut Cli::default())?;
+    let device = a.device.resolve()?;
+    let s = train_on(&cfg, &dir, resume, None, device, &mut Cli::default())?;
     crate::results_png::draw(&dir)?;
     eprintln!(
         "done: {} epochs; latency table {:?} s; run directory {} (evaluate with --bank {}/bank.toml)",
@@ -194,6 +198,8 @@ pub struct EvalDyronetArgs {
     /// Write the report (table rows, selection, latencies) as JSON.
     #[arg(long, value_name = "OUT.json")]
     pub json: Option<PathBuf>,
+    #[command(flatten)]
+    pub device: crate::device::DeviceArg,
 }
 
 fn default_size(bank: &Path) -> (usize, usize) {
@@ -204,7 +210,7 @@ fn default_size(bank: &Path) -> (usize, usize) {
 
 pub fn run_eval(a: &EvalDyronetArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.threads.max(1));
-    let bank = Bank::load(&a.bank, tch::Device::Cpu)?;
+    let bank = a.device.load_bank(&a.bank)?;
     let size = match &a.size {
         Some(s) => crate::detect::parse_size(s)?,
         None => default_size(&a.bank),

@@ -8,7 +8,9 @@ mod data_synth;
 mod demo;
 mod demo_stream;
 mod detect;
+mod device;
 mod dyronet_cmd;
+mod env_cmd;
 mod eval;
 mod models;
 mod progress;
@@ -19,7 +21,7 @@ mod stream;
 mod stream_run;
 mod train;
 
-use clap::{Parser, Subcommand};
+use clap::{CommandFactory, FromArgMatches, Parser, Subcommand};
 
 /// DyRoNet streaming perception in one binary: streaming detectors that load the official
 /// checkpoints, the speed router and LoRA branches, training, simulated and real-time streaming, and
@@ -143,6 +145,14 @@ enum Command {
   dyronet analyze factors --root data/synth --split val --results router=r.json --out runs/factors"
     )]
     Analyze(analyze::AnalyzeCommand),
+    /// The environment for a bug report: libtorch version and location, whether CUDA is compiled
+    /// in, loads and is available (or why not), the GPUs (name, memory, compute capability), CUDA
+    /// runtime and driver, cuDNN, libtorch's thread count, ATEN_CPU_CAPABILITY and
+    /// ONEDNN_MAX_CPU_ISA, and what `--device auto` picks.
+    #[command(after_long_help = "Examples:
+  dyronet env
+  dyronet env --json > env.json")]
+    Env(env_cmd::EnvArgs),
 }
 
 fn main() -> std::process::ExitCode {
@@ -159,7 +169,13 @@ fn main() -> std::process::ExitCode {
         }
         default_hook(info);
     }));
-    let cli = Cli::parse();
+    // `--version` also names the libtorch in use (read from its installation; no CUDA loading).
+    let long_version: &'static str = Box::leak(env_cmd::long_version().into_boxed_str());
+    let matches = Cli::command().long_version(long_version).get_matches();
+    let cli = match Cli::from_arg_matches(&matches) {
+        Ok(c) => c,
+        Err(e) => e.exit(),
+    };
     progress::set_quiet(cli.quiet);
     let res = match cli.command {
         Command::Data(cmd) => data::run(cmd),
@@ -173,6 +189,7 @@ fn main() -> std::process::ExitCode {
         Command::Router(c) => router::run(&c),
         Command::Bench(c) => bench::run(&c),
         Command::Analyze(c) => analyze::run(&c),
+        Command::Env(a) => env_cmd::run(&a),
     };
     match res {
         Ok(()) => std::process::ExitCode::SUCCESS,

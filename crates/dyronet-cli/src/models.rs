@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use dyronet_ckpt::Format;
-use dyronet_detectors::verify::{manifest_of, verify, verify_postprocess, weights_files};
+use dyronet_detectors::verify::{manifest_of, verify_on, verify_postprocess, weights_files};
 use dyronet_detectors::zoo::ModelSpec;
 use dyronet_train::loss_verify::{verify_loss, LossCheck};
 
@@ -23,6 +23,8 @@ pub struct VerifyArgs {
     /// Write every check as JSON.
     #[arg(long, value_name = "OUT.json")]
     pub json: Option<PathBuf>,
+    #[command(flatten)]
+    pub device: crate::device::DeviceArg,
 }
 
 #[derive(Debug, Subcommand)]
@@ -69,6 +71,8 @@ pub fn run_verify(a: &VerifyArgs) -> anyhow::Result<()> {
         return finish(a, &[r]);
     }
     let (manifest, m) = manifest_of(&a.fixture_dir)?;
+    // The model checks run on the device; the loss checks stay on the CPU.
+    let device = a.device.resolve()?;
     let files = match &a.weights {
         Some(w) => vec![w.clone()],
         None => weights_files(&a.fixture_dir, &m),
@@ -81,7 +85,7 @@ pub fn run_verify(a: &VerifyArgs) -> anyhow::Result<()> {
     let mut reports = Vec::new();
     for w in &files {
         reports.push(
-            verify(&a.fixture_dir, &m, w)
+            verify_on(&a.fixture_dir, &m, w, device)
                 .with_context(|| format!("verifying {} with {w}", a.fixture_dir.display()))?,
         );
         // The manifest's loss data: SimOTA assignments and every loss component (SPEC §4).

@@ -5,8 +5,7 @@ use std::path::PathBuf;
 use clap::{Args, Subcommand};
 use dyronet_router::bank::scale_label;
 use dyronet_router::router::ROUTER_SIZE;
-use dyronet_router::Bank;
-use tch::Device;
+use dyronet_device::device_name;
 
 #[derive(Debug, Subcommand)]
 pub enum RouterCommand {
@@ -25,11 +24,13 @@ pub struct InspectArgs {
     /// bank-level upstream DyRoNet `checkpoint` / `lora_checkpoint`. Paths are relative to the file.
     #[arg(value_name = "BANK.toml")]
     pub bank: PathBuf,
+    #[command(flatten)]
+    pub device: crate::device::DeviceArg,
 }
 
 pub fn run(cmd: &RouterCommand) -> anyhow::Result<()> {
     let RouterCommand::Inspect(a) = cmd;
-    let bank = Bank::load(&a.bank, Device::Cpu)?;
+    let bank = a.device.load_bank(&a.bank)?;
     println!(
         "{}: {} branches, {} classes",
         a.bank.display(),
@@ -88,6 +89,16 @@ pub fn run(cmd: &RouterCommand) -> anyhow::Result<()> {
         "  feed {}, batch rule {}",
         bank.feed.name(),
         bank.batch_rule.name()
+    );
+    let devices: Vec<String> = bank
+        .branches
+        .iter()
+        .map(|b| device_name(b.detector.vs.device()))
+        .collect();
+    println!(
+        "devices: router {}, branches {}",
+        device_name(bank.home_device()),
+        devices.join(", ")
     );
     match &bank.router {
         Some(r) => println!(

@@ -20,7 +20,6 @@ use dyronet_stream::{
     OracleOptions, OutputSource, RealtimeOptions, RuntimeModel, Schedule, SimOptions, Simulation,
     StrategyKind, StrategySpec, StreamError,
 };
-use tch::Device;
 
 use crate::eval::{print_assoc, stream_eval, write_sap_dir};
 use crate::report::{print_summary, write_json};
@@ -139,6 +138,8 @@ pub struct RunArgs {
     /// Also score the run and print the sAP.
     #[arg(long)]
     pub evaluate: bool,
+    #[command(flatten)]
+    pub device: crate::device::DeviceArg,
 }
 
 /// The runtime models of a run from a latency profile: per branch (forward + decode + the
@@ -208,7 +209,8 @@ pub fn load_gate(explicit: Option<&Path>, bank_file: &Path, bank: &Bank) -> anyh
         "the MoE baseline needs a gate: {} does not exist (give --moe-gate FILE, or leave it out to use the bank's router)",
         p.display()
     );
-    Gate::load(&p, bank.router_config).with_context(|| format!("MoE gate {}", p.display()))
+    Gate::load(&p, bank.router_config, bank.home_device())
+        .with_context(|| format!("MoE gate {}", p.display()))
 }
 
 /// An output source that moves a progress bar to the frame of the stream it has reached (frames
@@ -318,6 +320,9 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
         }
     };
     let history = History::parse(&a.history)?;
+    // The device first: a CUDA device must be loaded before anything else touches libtorch, and
+    // a device error should not wait for the data.
+    let device = a.device.resolve()?;
     tch::set_num_threads(a.threads);
     let ann = dyronet_data::synth::annotation_path(&a.root, &a.split);
     let gt = CocoGt::read(&ann)?;
@@ -330,10 +335,11 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
         "--fps must be positive, got {fps}"
     );
     let frames = SplitFrames::of(&gt, &ann, &a.root)?;
-    let bank = Bank::load(&a.bank, Device::Cpu)?;
+    let bank = a.device.load_bank_on(&a.bank, device)?;
     let branch_names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
     let params: Vec<i64> = bank.branches.iter().map(|b| b.num_params()).collect();
-    let loader = Rc::new(RefCell::new(Loader::new(frames)));
+    // Frames are uploaded once, when decoded, to where the router runs.
+    let loader = Rc::new(RefCell::new(Loader::new(frames).on(bank.home_device())));
     let is_moe = spec == StrategySpec::Moe;
     let gate = if is_moe {
         Some(load_gate(a.moe_gate.as_deref(), &a.bank, &bank)?)

@@ -6,7 +6,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use dyronet_train::config::TrainConfig;
-use dyronet_train::trainer::{train, EvalPoint, Observer, Progress};
+use dyronet_train::trainer::{train_on, EvalPoint, Observer, Progress};
 
 #[derive(Debug, Subcommand)]
 pub enum TrainCommand {
@@ -69,6 +69,8 @@ pub struct DetectorArgs {
     /// Print one line per N iterations when stderr is not a terminal.
     #[arg(long, default_value_t = 10, value_name = "N")]
     pub log_every: u64,
+    #[command(flatten)]
+    pub device: crate::device::DeviceArg,
 }
 
 struct Cli {
@@ -148,15 +150,18 @@ pub fn run(cmd: &TrainCommand) -> anyhow::Result<()> {
         print!("{}", cfg.to_toml());
         return Ok(());
     }
+    // Before anything else asks libtorch about CUDA (the trainer seeds every generator).
+    let device = a.device.resolve()?;
     let mut obs = Cli {
         tty: std::io::stderr().is_terminal(),
         log_every: a.log_every,
         bar: None,
     };
-    let s = train(
+    let s = train_on(
         &cfg,
         &dir,
         resume,
+        device,
         &mut crate::results_png::Redraw {
             inner: &mut obs,
             run_dir: dir.clone(),

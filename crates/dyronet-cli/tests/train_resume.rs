@@ -109,7 +109,11 @@ threads = 1
     let _ = child.wait();
     let partial = metrics(&b).len();
     assert!(partial < want.len(), "the run finished before the kill");
-    ok(dyronet().args(["train", "detector", "--resume"]).arg(&b));
+    // Resumed with an explicit --device cpu (run A and B's first part ran under the default
+    // auto): the snapshot's CPU tensors load into the chosen device and the run is the same.
+    ok(dyronet()
+        .args(["train", "detector", "--device", "cpu", "--resume"])
+        .arg(&b));
     let got = metrics(&b);
     assert_eq!(got.len(), want.len(), "metrics lines");
     for (i, (g, w)) in got.iter().zip(&want).enumerate() {

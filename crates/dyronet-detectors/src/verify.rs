@@ -193,6 +193,8 @@ struct Run<'a> {
     suffix: &'static str,
     /// Stored tensors consumed as inputs of a check (not outputs to compare).
     used: Vec<String>,
+    /// Where the model and its inputs are; outputs are compared on the CPU.
+    device: Device,
 }
 
 impl Run<'_> {
@@ -227,7 +229,7 @@ impl Run<'_> {
             });
             return;
         }
-        let d = (ours - want).abs();
+        let d = (ours.to_device(Device::Cpu) - want).abs();
         let over = d.gt_tensor(tol);
         let bad = over.sum(Kind::Int64).int64_value(&[]);
         let nan = d.isnan().any().int64_value(&[]) != 0;
@@ -471,14 +473,15 @@ fn verify_damo(
             hidden_ratio: f64_of(m, &["neck_cfg", "hidden_ratio"])?,
         },
     };
-    let mut vs = nn::VarStore::new(Device::Cpu);
+    let device = run.device;
+    let mut vs = nn::VarStore::new(device);
     let mut model = DamoStreamNet::new(&vs.root(), scale, nc, cfg);
     let (student, _teacher) = split_teacher(ck);
     dyronet_nn::load_checkpoint(&mut vs, &student, true)?;
     let tf = run.tf;
     let input = |k: &str| {
         tf.get(k)
-            .map(tensor)
+            .map(|t| tensor(t).to_device(device))
             .ok_or_else(|| VerifyError::MissingTensor { key: k.to_string() })
     };
     let (short, long) = (input("input.short")?, input("input.long")?);
@@ -542,6 +545,17 @@ fn verify_damo(
 
 /// Verify the fixture in `dir` (manifest `m`) with its weights file `weights` (a file name in `dir`).
 pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyError> {
+    verify_on(dir, m, weights, Device::Cpu)
+}
+
+/// [`verify`] with the model and the stored inputs on `device` (outputs are compared with the
+/// stored tensors on the CPU, at the same tolerances).
+pub fn verify_on(
+    dir: &Path,
+    m: &Value,
+    weights: &str,
+    device: Device,
+) -> Result<Report, VerifyError> {
     let family = str_of(m, &["family"])?.to_string();
     let scale = Scale {
         depth: f64_of(m, &["depth"])?,
@@ -559,13 +573,14 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
         checks: Vec::new(),
         suffix: "",
         used: Vec::new(),
+        device,
     };
     let input = |k: &str| {
         tf.get(k)
-            .map(tensor)
+            .map(|t| tensor(t).to_device(device))
             .ok_or_else(|| VerifyError::MissingTensor { key: k.to_string() })
     };
-    let mut vs = nn::VarStore::new(Device::Cpu);
+    let mut vs = nn::VarStore::new(device);
     match family.as_str() {
         "yolox" => {
             let model = Yolox::new(&vs.root(), scale, nc);
@@ -597,7 +612,7 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
                     break;
                 };
                 let o =
-                    tch::no_grad(|| model.forward_streaming(&tensor(x), buffer.as_ref(), false));
+                    tch::no_grad(|| model.forward_streaming(&tensor(x).to_device(device), buffer.as_ref(), false));
                 let tol =
                     run.compare_decoded(&format!("stream.step{step}.decoded"), &o.decoded, &o.raw);
                 run.compare3(&format!("stream.step{step}.buffer_"), OUT, &o.pan_t);

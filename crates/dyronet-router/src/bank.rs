@@ -20,6 +20,8 @@
 //! scale = "s"                         # nano | tiny | s | m | l, or <depth>x<width>[-dw]
 //! weights = "streamyolo_s.pth"
 //! lora = { rank = 32, alpha = 2 }     # optional; `weights = "..."` inside for the adapters
+//! # device = "cuda:1"                 # optional: auto | cpu | cuda | cuda:N, used under
+//! #                                   # `--device auto`; an explicit --device overrides it
 //!
 //! [[branch]]
 //! family = "longshortnet"
@@ -40,6 +42,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use dyronet_ckpt::{Checkpoint, Format, RawTensor};
+use dyronet_device::DeviceSpec;
 use dyronet_detectors::zoo::{Detector, Family, ModelSpec};
 use dyronet_detectors::Scale;
 use dyronet_nn::lora::{build_with_lora, LoraSet, LoraSpec};
@@ -107,6 +110,34 @@ pub struct BranchSection {
     pub scale: String,
     pub weights: Option<PathBuf>,
     pub lora: Option<LoraSection>,
+    /// Where this branch runs (`auto | cpu | cuda | cuda:N`) when the command's device is auto.
+    /// Checked by [`BankFile::parse`]; read it with [`BranchSection::device_spec`].
+    pub device: Option<String>,
+}
+
+impl BranchSection {
+    /// The branch's own device, when it names one (valid after [`BankFile::parse`]).
+    pub fn device_spec(&self) -> Option<DeviceSpec> {
+        self.device.as_deref().and_then(|d| d.parse().ok())
+    }
+}
+
+/// Where a bank's networks live: the router (and the frames it routes, so ΔI and its resize run
+/// there) and each branch.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Placement {
+    pub router: Device,
+    pub branches: Vec<Device>,
+}
+
+impl Placement {
+    /// Everything on one device.
+    pub fn uniform(device: Device, k: usize) -> Self {
+        Self {
+            router: device,
+            branches: vec![device; k],
+        }
+    }
 }
 
 /// `lora = { rank = 32, alpha = 2, weights = "..." }`.
@@ -158,6 +189,12 @@ impl BankFile {
                 path: origin.to_string(),
                 message: format!("branch {i}: {m}"),
             })?;
+            if let Some(d) = &b.device {
+                d.parse::<DeviceSpec>().map_err(|e| RouterError::Bank {
+                    path: origin.to_string(),
+                    message: format!("branch {i}: field `device`: {}", e.reason),
+                })?;
+            }
             if let Some(l) = &b.lora {
                 if l.rank <= 0 || l.alpha.is_nan() || l.alpha <= 0.0 {
                     return Err(RouterError::Bank {
@@ -289,10 +326,24 @@ pub struct Bank {
 
 impl Bank {
     /// Load the bank file at `path` (relative paths resolve against its directory).
+    /// Everything (router and branches) on `device`, whatever the branches' `device` fields say.
     pub fn load(path: &Path, device: Device) -> Result<Self, RouterError> {
+        Self::load_with(path, |f| Ok(Placement::uniform(device, f.branch.len())))
+    }
+
+    /// Load with a placement chosen from the parsed file (e.g. from its branches' `device`
+    /// fields); an error of `place` is reported against the file.
+    pub fn load_with(
+        path: &Path,
+        place: impl FnOnce(&BankFile) -> Result<Placement, String>,
+    ) -> Result<Self, RouterError> {
         let cfg = BankFile::read(path)?;
         let dir = path.parent().unwrap_or(Path::new("."));
-        Self::from_config(&cfg, dir, device).map_err(|e| match e {
+        let placement = place(&cfg).map_err(|message| RouterError::Bank {
+            path: path.display().to_string(),
+            message,
+        })?;
+        Self::from_config_placed(&cfg, dir, &placement).map_err(|e| match e {
             RouterError::Bank { .. } => e,
             other => RouterError::Bank {
                 path: path.display().to_string(),
@@ -303,6 +354,15 @@ impl Bank {
 
     /// Load from a parsed bank file; `dir` is what relative paths resolve against.
     pub fn from_config(cfg: &BankFile, dir: &Path, device: Device) -> Result<Self, RouterError> {
+        Self::from_config_placed(cfg, dir, &Placement::uniform(device, cfg.branch.len()))
+    }
+
+    /// [`Bank::from_config`] with each network on its own device.
+    pub fn from_config_placed(
+        cfg: &BankFile,
+        dir: &Path,
+        placement: &Placement,
+    ) -> Result<Self, RouterError> {
         let resolve = |p: &Path| {
             if p.is_absolute() {
                 p.to_path_buf()
@@ -313,6 +373,12 @@ impl Bank {
         let read =
             |p: &Path| -> Result<Checkpoint, RouterError> { Ok(dyronet_ckpt::read(&resolve(p))?) };
         let k = cfg.branch.len();
+        if placement.branches.len() != k {
+            return Err(RouterError::Config(format!(
+                "placement names {} branch devices, the bank has {k} branches",
+                placement.branches.len()
+            )));
+        }
         let split_of =
             |p: &Option<PathBuf>, what: &str| -> Result<Option<UpstreamSplit>, RouterError> {
                 let Some(p) = p else { return Ok(None) };
@@ -380,6 +446,7 @@ impl Bank {
                 }
                 adapters.push(without_router(&ck));
             }
+            let device = placement.branches[i];
             let branch = load_branch(i, b, &base, &adapters, cfg.strict, device, source).map_err(
                 |e| match e {
                     RouterError::Config(m) => ctx(m),
@@ -423,7 +490,7 @@ impl Bank {
             None => None,
             Some((ck, source)) => {
                 let ck = only_router(&ck);
-                let mut vs = nn::VarStore::new(device);
+                let mut vs = nn::VarStore::new(placement.router);
                 let net = SpeedRouter::new(&vs.root(), router_config);
                 dyronet_nn::load_checkpoint(&mut vs, &ck, true).map_err(|e| {
                     RouterError::Config(format!(
@@ -475,6 +542,16 @@ impl Bank {
             stale_buffer: StaleBuffer::default(),
             router_profile: None,
         }
+    }
+
+    /// Where routed frames live: the router's device (so ΔI and its resize run there), else the
+    /// first branch's.
+    pub fn home_device(&self) -> Device {
+        self.router
+            .as_ref()
+            .map(|r| r.vs.device())
+            .or_else(|| self.branches.first().map(|b| b.detector.vs.device()))
+            .unwrap_or(Device::Cpu)
     }
 
     /// The most past frames any branch needs.
@@ -783,6 +860,61 @@ mod tests {
 
     fn t(v: f32) -> RawTensor {
         RawTensor::from_f32(vec![v], vec![1])
+    }
+
+    const TWO: &str = r#"
+[[branch]]
+family = "streamyolo"
+scale = "nano"
+weights = "a.safetensors"
+device = "cuda:1"
+
+[[branch]]
+family = "streamyolo"
+scale = "tiny"
+weights = "b.safetensors"
+"#;
+
+    #[test]
+    fn branch_devices_parse() {
+        let f = BankFile::parse(TWO, "bank.toml").expect("valid");
+        assert_eq!(f.branch[0].device_spec(), Some(DeviceSpec::Cuda(Some(1))));
+        assert_eq!(f.branch[1].device_spec(), None);
+        for d in ["auto", "cpu", "cuda", "cuda:0"] {
+            let text = TWO.replace("cuda:1", d);
+            let f = BankFile::parse(&text, "bank.toml").expect(d);
+            assert_eq!(f.branch[0].device_spec().map(|s| s.to_string()).as_deref(), Some(d));
+        }
+    }
+
+    #[test]
+    fn a_bad_branch_device_names_the_branch_and_the_field() {
+        let text = TWO.replace("scale = \"tiny\"", "scale = \"tiny\"\ndevice = \"gpu1\"");
+        let e = BankFile::parse(&text, "bank.toml").expect_err("gpu1").to_string();
+        assert!(e.contains("bank.toml"), "{e}");
+        assert!(e.contains("branch 1: field `device`"), "{e}");
+        assert!(e.contains("expected auto, cpu, cuda or cuda:N"), "{e}");
+        let e = BankFile::parse(&TWO.replace("cuda:1", "cuda:one"), "b.toml")
+            .expect_err("cuda:one")
+            .to_string();
+        assert!(e.contains("branch 0: field `device`") && e.contains("not a GPU index"), "{e}");
+        // Not a string: the TOML error names the key.
+        let e = BankFile::parse(&TWO.replace("\"cuda:1\"", "1"), "b.toml")
+            .expect_err("integer")
+            .to_string();
+        assert!(e.contains("device"), "{e}");
+    }
+
+    #[test]
+    fn a_placement_must_cover_every_branch() {
+        let f = BankFile::parse(TWO, "bank.toml").expect("valid");
+        let p = Placement {
+            router: Device::Cpu,
+            branches: vec![Device::Cpu],
+        };
+        let e = Bank::from_config_placed(&f, Path::new("."), &p).expect_err("one device for two");
+        assert!(e.to_string().contains("placement names 1 branch devices, the bank has 2"), "{e}");
+        assert_eq!(Placement::uniform(Device::Cpu, 2).branches, vec![Device::Cpu; 2]);
     }
 
     #[test]

@@ -230,6 +230,7 @@ impl<'b> Dispatcher<'b> {
     /// stream's history. Returns the frames and each one's index in its stream.
     fn admit(&mut self, batch: &[FrameIn]) -> Result<(Vec<Tensor>, Vec<u64>), RouterError> {
         let mut seen = std::collections::BTreeSet::new();
+        let home = self.bank.home_device();
         // Normalise inputs and gather each sample's frames t, t−1, ….
         let mut cur = Vec::with_capacity(batch.len());
         let mut index = Vec::with_capacity(batch.len());
@@ -250,7 +251,9 @@ impl<'b> Dispatcher<'b> {
                     )))
                 }
             }
-            .to_kind(Kind::Float);
+            // Moved once to where the router runs (a no-op when the frame is already there).
+            .to_kind(Kind::Float)
+            .to_device(home);
             if f.new_sequence {
                 self.streams.remove(&f.stream);
             }
@@ -384,6 +387,9 @@ impl<'b> Dispatcher<'b> {
                 continue;
             }
             let det = &self.bank.branches[br].detector;
+            // A branch on another device than the router gets its frames there (no-op otherwise).
+            let dev = det.vs.device();
+            let on = |t: &Tensor| t.to_device(dev);
             match (&det.model, self.mode) {
                 (Model::StreamYolo(m), Mode::Streaming { stale }) => {
                     for &b in &members {
@@ -402,24 +408,24 @@ impl<'b> Dispatcher<'b> {
                             (Some(f), _) => Some(f),
                             (None, Some(prev)) if stale == StaleBuffer::Recompute => {
                                 recomputed[b] = true;
-                                Some(tch::no_grad(|| m.features(prev, false).1))
+                                Some(tch::no_grad(|| m.features(&on(prev), false).1))
                             }
                             _ => None,
                         };
                         let o =
-                            tch::no_grad(|| m.forward_streaming(&cur[b], support.as_ref(), false));
+                            tch::no_grad(|| m.forward_streaming(&on(&cur[b]), support.as_ref(), false));
                         st.buffers[br] = Some((fi, o.pan_t));
                         decoded[b] = Some(o.decoded.squeeze_dim(0));
                     }
                 }
                 _ => {
                     let frames: Vec<Tensor> =
-                        members.iter().map(|&b| cur[b].shallow_clone()).collect();
+                        members.iter().map(|&b| on(&cur[b])).collect();
                     let past: Vec<Tensor> = (0..det.history())
                         .map(|j| {
                             let col: Vec<Tensor> = members
                                 .iter()
-                                .map(|&b| past_of(&self.streams[&batch[b].stream], &cur[b], j))
+                                .map(|&b| on(&past_of(&self.streams[&batch[b].stream], &cur[b], j)))
                                 .collect();
                             Tensor::cat(&col, 0)
                         })

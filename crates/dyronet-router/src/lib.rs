@@ -25,7 +25,7 @@ pub mod router;
 pub mod rules;
 pub mod stale;
 
-pub use bank::{Bank, BankFile, Branch};
+pub use bank::{Bank, BankFile, Branch, Placement};
 pub use dispatch::{Dispatcher, FrameIn, Mode, Policy, Routed};
 pub use router::{BatchRule, FrameFeed, RouterConfig, RouterInput, SpeedRouter};
 pub use stale::StaleBuffer;

@@ -18,8 +18,9 @@ pub struct Gate {
 }
 
 impl Gate {
-    pub fn load(path: &Path, config: RouterConfig) -> Result<Self, RouterError> {
-        let mut vs = nn::VarStore::new(Device::Cpu);
+    /// Load a gate's weights onto `device`.
+    pub fn load(path: &Path, config: RouterConfig, device: Device) -> Result<Self, RouterError> {
+        let mut vs = nn::VarStore::new(device);
         let net = SpeedRouter::new(&vs.root(), config);
         let ck = dyronet_ckpt::read(path)?;
         dyronet_nn::load_checkpoint(&mut vs, &ck, true)?;
@@ -27,12 +28,12 @@ impl Gate {
     }
 
     /// The trained router as the gate (SPEC §2.3: the MoE baseline's default gate is the
-    /// DyRoNet router's weights): a copy of its weights.
+    /// DyRoNet router's weights): a copy of its weights, on the router's device.
     pub fn from_router(
         router: &crate::bank::LoadedRouter,
         config: RouterConfig,
     ) -> Result<Self, RouterError> {
-        let mut vs = nn::VarStore::new(Device::Cpu);
+        let mut vs = nn::VarStore::new(router.vs.device());
         let net = SpeedRouter::new(&vs.root(), config);
         vs.copy(&router.vs)?;
         Ok(Self { net, vs })
@@ -58,7 +59,8 @@ pub fn moe_combine(decoded: &[Tensor], weights: &[f32]) -> Result<Tensor, Router
                 d.size()
             )));
         }
-        acc += d * f64::from(w);
+        // Branches placed on different devices: summed on the first one's.
+        acc += d.to_device(acc.device()) * f64::from(w);
     }
     Ok(acc)
 }

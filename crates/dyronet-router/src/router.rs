@@ -185,6 +185,9 @@ impl SpeedRouter {
     /// Bilinear resize to 100×100 (align_corners = false), antialiased or not per the config.
     pub fn resize(&self, x: &Tensor) -> Tensor {
         let size = [ROUTER_SIZE, ROUTER_SIZE];
+        // The resize (and so ΔI) runs where the router's weights are; a no-op move when the
+        // frame is already there.
+        let x = &x.to_device(self.device());
         if self.config.antialias {
             x.internal_upsample_bilinear2d_aa(size, false, None, None)
         } else {
@@ -205,6 +208,11 @@ impl SpeedRouter {
     /// # Shapes
     /// router input `[B, C, H, W]` (any H, W; C = [`RouterInput::channels`]) → [`RouterOutput`].
     /// This is upstream's order of operations (difference at full size, then resize).
+    /// The device of the router's weights.
+    pub fn device(&self) -> tch::Device {
+        self.linear.ws.device()
+    }
+
     pub fn forward(&self, input: &Tensor) -> RouterOutput {
         self.forward_resized(self.resize(&input.to_kind(Kind::Float)))
     }

@@ -78,6 +78,9 @@ pub struct Loader {
     pub decoded: usize,
     /// Prepared frames kept (the oldest is dropped beyond this).
     pub capacity: usize,
+    /// Where prepared frames live: each decoded frame is moved there once, when it is cached,
+    /// and every use (current frame, history, support, ΔI) reads it from there.
+    pub device: tch::Device,
 }
 
 impl Loader {
@@ -88,7 +91,15 @@ impl Loader {
             order: VecDeque::new(),
             decoded: 0,
             capacity: 24,
+            device: tch::Device::Cpu,
         }
+    }
+
+    /// Prepared frames on `device` (see [`Loader::device`]).
+    pub fn on(mut self, device: tch::Device) -> Self {
+        self.device = device;
+        self.clear();
+        self
     }
 
     /// Drop every prepared frame.
@@ -117,7 +128,9 @@ impl Loader {
             .ok_or_else(|| RuntimeError::Frames(format!("no frame {k} in sequence {sid}")))?;
         let img = decode_file(path).map_err(|e| RuntimeError::Frames(format!("{e:#}")))?;
         let (chw, r) = letterbox(&img, h, w);
-        let t = Tensor::from_slice(&chw).reshape([1, 3, h as i64, w as i64]);
+        let t = Tensor::from_slice(&chw)
+            .reshape([1, 3, h as i64, w as i64])
+            .to_device(self.device);
         self.decoded += 1;
         self.cache.insert(key, (t.shallow_clone(), r));
         self.order.push_back(key);

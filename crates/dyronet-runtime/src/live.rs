@@ -340,7 +340,11 @@ impl<'b> LiveSource<'b> {
         let br = &self.branches[b];
         let (h, w) = br.size;
         let det = br.det;
+        // Frames come from the loader's device; a branch placed elsewhere gets them moved
+        // (no-op when the devices agree, the usual case).
+        let dev = det.vs.device();
         let (x, r) = self.loader.borrow_mut().get(sid, k, h, w)?;
+        let x = x.to_device(dev);
         match &det.model {
             Model::StreamYolo(m) => {
                 let support = self.support_features(m, b, sid, k, (h, w))?;
@@ -352,7 +356,10 @@ impl<'b> LiveSource<'b> {
                 let past = {
                     let mut ld = self.loader.borrow_mut();
                     (1..=det.history())
-                        .map(|j| ld.get(sid, k.saturating_sub(j), h, w).map(|p| p.0))
+                        .map(|j| {
+                            ld.get(sid, k.saturating_sub(j), h, w)
+                                .map(|p| p.0.to_device(dev))
+                        })
                         .collect::<Result<Vec<_>, _>>()?
                 };
                 Ok((det.detect(&x, &past).get(0), r))
@@ -421,6 +428,7 @@ impl<'b> LiveSource<'b> {
             }
         }
         let (prev, _) = self.loader.borrow_mut().get(sid, f, h, w)?;
+        let prev = prev.to_device(self.branches[b].det.vs.device());
         Ok(Some(tch::no_grad(|| m.features(&prev, false).1)))
     }
 
@@ -456,10 +464,15 @@ impl<'b> LiveSource<'b> {
                 first.name, size, b.name, b.size
             )));
         }
-        let mut decoded = Vec::with_capacity(self.branches.len());
+        let mut decoded: Vec<Tensor> = Vec::with_capacity(self.branches.len());
         let mut ratio = 1.0;
         for b in 0..self.branches.len() {
             let (d, r) = self.decoded(b, sid, k)?;
+            // The mixture is summed on the first branch's device.
+            let d = match decoded.first() {
+                Some(first) => d.to_device(first.device()),
+                None => d,
+            };
             decoded.push(d);
             ratio = r;
         }

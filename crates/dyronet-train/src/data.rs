@@ -112,6 +112,20 @@ pub struct Batch {
     pub targets: Targets,
 }
 
+impl Batch {
+    /// The batch on `device` (frames and targets moved once; a no-op copy-free move when they
+    /// are already there).
+    pub fn to_device(self, device: tch::Device) -> Self {
+        Self {
+            frames: self.frames.iter().map(|t| t.to_device(device)).collect(),
+            targets: Targets {
+                future: self.targets.future.to_device(device),
+                current: self.targets.current.map(|t| t.to_device(device)),
+            },
+        }
+    }
+}
+
 /// `[B, M, 5]` rows (class, cx, cy, w, h), zero-padded to the largest label count (at least 1).
 pub fn label_tensor<'a>(sets: impl Iterator<Item = &'a [LabelBox]>) -> Tensor {
     let sets: Vec<&[LabelBox]> = sets.collect();

@@ -784,7 +784,7 @@ pub fn moe_mix_heads(outs: &[HeadOutputs], w: &Tensor, mixture: MoeMixture) -> H
         probs = Some(probs.map_or(p.shallow_clone(), |a| a + &p));
         origin = Some(origin.map_or(r.shallow_clone(), |a| a + &r));
     }
-    let empty = || Tensor::zeros([0], (Kind::Float, Device::Cpu));
+    let empty = || Tensor::zeros([0], (Kind::Float, w.device()));
     let boxes = boxes.unwrap_or_else(empty);
     let (grid, strides) = (
         outs[0].grid.shallow_clone(),
@@ -848,14 +848,14 @@ pub fn measure_latency(
         LatencyForward::Offline => {
             let model = &det.model;
             let (h, w) = (input.0 as i64, input.1 as i64);
-            let x = Tensor::full([1, 3, h, w], 114.0, (Kind::Float, Device::Cpu));
+            let x = Tensor::full([1, 3, h, w], 114.0, (Kind::Float, det.vs.device()));
             let past: Vec<Tensor> = (0..model.history()).map(|_| x.shallow_clone()).collect();
             let mut times = Vec::with_capacity(repeats.max(1));
             for r in 0..repeats.max(1) + warmup {
                 let t0 = Instant::now();
                 let _ = tch::no_grad(|| model.forward_frames(&x, &past, false).1.sum(Kind::Float));
-                if tch::Cuda::is_available() {
-                    tch::Cuda::synchronize(0);
+                if let Device::Cuda(i) = det.vs.device() {
+                    tch::Cuda::synchronize(i as i64);
                 }
                 if r >= warmup {
                     times.push(t0.elapsed().as_secs_f64());
@@ -924,6 +924,11 @@ impl Trainee {
     /// `lora_bias` trainable, unless `finetune = "full"`), a fresh router when the bank has none, the MoE gate and one optimiser
     /// per trained module, built after the wrapping (SPEC F2).
     pub fn new(cfg: &DyronetConfig) -> Result<Self, RouterError> {
+        Self::new_on(cfg, Device::Cpu)
+    }
+
+    /// [`Trainee::new`] with every network (branches, router, gate) on `device`.
+    pub fn new_on(cfg: &DyronetConfig, device: Device) -> Result<Self, RouterError> {
         let mut file = BankFile::read(&cfg.bank)?;
         if cfg.train.finetune == Finetune::Lora {
             for b in &mut file.branch {
@@ -937,9 +942,9 @@ impl Trainee {
             }
         }
         let dir = cfg.bank.parent().unwrap_or(Path::new("."));
-        let mut bank = Bank::from_config(&file, dir, Device::Cpu)?;
+        let mut bank = Bank::from_config(&file, dir, device)?;
         if bank.router.is_none() {
-            let vs = nn::VarStore::new(Device::Cpu);
+            let vs = nn::VarStore::new(device);
             let net = SpeedRouter::new(&vs.root(), bank.router_config);
             bank.router = Some(LoadedRouter {
                 net,
@@ -947,7 +952,7 @@ impl Trainee {
                 source: "fresh".into(),
             });
         }
-        let gate_vs = nn::VarStore::new(Device::Cpu);
+        let gate_vs = nn::VarStore::new(device);
         let gate = SpeedRouter::new(&gate_vs.root(), bank.router_config);
         let sgd_cfg = SgdConfig {
             momentum: cfg.train.momentum,
@@ -1158,6 +1163,9 @@ pub struct TrainData<'f> {
     pub router_prev: RouterPrev,
     /// The frame rate of the annotations (set by [`train`]; 30 by default); `e2.fps` overrides.
     pub fps: f64,
+    /// Where each branch's batches go (its weights' device) and where the router's frames go.
+    pub branch_devices: Vec<Device>,
+    pub router_device: Device,
 }
 
 impl std::fmt::Debug for TrainData<'_> {
@@ -1200,6 +1208,12 @@ impl<'f> TrainData<'f> {
             slots,
             router_prev: RouterPrev::default(),
             fps: 30.0,
+            branch_devices: bank
+                .branches
+                .iter()
+                .map(|b| b.detector.vs.device())
+                .collect(),
+            router_device: bank.home_device(),
         })
     }
 
@@ -1264,7 +1278,7 @@ impl<'f> TrainData<'f> {
             .iter()
             .map(|&(i, f)| &self.samples[k][i][usize::from(f)])
             .collect();
-        make_batch(self.frames, &chosen, self.slots[k])
+        make_batch(self.frames, &chosen, self.slots[k]).to_device(self.branch_devices[k])
     }
 
     /// The position `offset` frames after `i` within its sequence (clamped to its last frame).
@@ -1289,7 +1303,11 @@ impl<'f> TrainData<'f> {
             .iter()
             .map(|&(i, f)| (self.router_prev_position(i), f))
             .collect();
-        (self.frames.stack(&cur), self.frames.stack(&prev))
+        let d = self.router_device;
+        (
+            self.frames.stack(&cur).to_device(d),
+            self.frames.stack(&prev).to_device(d),
+        )
     }
 }
 
@@ -1780,6 +1798,19 @@ pub fn train(
     stop_after: Option<usize>,
     obs: &mut dyn DyronetObserver,
 ) -> Result<DyronetSummary, RouterError> {
+    train_on(cfg, run_dir, resume, stop_after, Device::Cpu, obs)
+}
+
+/// [`train`] with the bank, router and gate on `device` (batches moved there once each).
+/// Snapshots hold CPU tensors whatever the device; resuming copies them onto this run's device.
+pub fn train_on(
+    cfg: &DyronetConfig,
+    run_dir: &Path,
+    resume: bool,
+    stop_after: Option<usize>,
+    device: Device,
+    obs: &mut dyn DyronetObserver,
+) -> Result<DyronetSummary, RouterError> {
     cfg.validate().map_err(cfg_err)?;
     let io = |e: std::io::Error| cfg_err(format!("{}: {e}", run_dir.display()));
     std::fs::create_dir_all(run_dir).map_err(io)?;
@@ -1797,7 +1828,7 @@ pub fn train(
         tch::set_num_threads(cfg.train.threads as i32);
     }
     tch::manual_seed(cfg.train.seed as i64);
-    let mut t = Trainee::new(cfg)?;
+    let mut t = Trainee::new_on(cfg, device)?;
     let k = t.bank.k();
     obs.message(&format!(
         "bank {}: {} branches ({}), router {}",

@@ -11,9 +11,11 @@ use tch::Tensor;
 
 /// Detections of `model` on every image position in `positions` (sequence order), each made
 /// from the frame and its history within the sequence, in original-image pixels and keyed by the
-/// input image. Runs under no-grad in eval mode, `batch` frames at a time.
+/// input image. Runs under no-grad in eval mode, `batch` frames at a time; frames are moved to
+/// `device`, where the model's weights are (decode + NMS stay on the host).
 pub fn detect_frames(
     model: &Model,
+    device: tch::Device,
     val: &FrameSet,
     positions: &[usize],
     batch: usize,
@@ -33,12 +35,12 @@ pub fn detect_frames(
             i - k.min(fid)
         };
         let cur: Vec<(usize, bool)> = chunk.iter().map(|&i| (i, false)).collect();
-        let x = val.stack(&cur);
+        let x = val.stack(&cur).to_device(device);
         let past: Vec<Tensor> = (1..=hist)
             .map(|k| {
                 let sel: Vec<(usize, bool)> =
                     chunk.iter().map(|&i| (past_of(i, k), false)).collect();
-                val.stack(&sel)
+                val.stack(&sel).to_device(device)
             })
             .collect();
         let decoded = tch::no_grad(|| model.forward_frames(&x, &past, false).1);
@@ -59,7 +61,12 @@ pub fn detect_frames(
 
 /// Offline-proxy COCO summary of `model` on the validation frames at `positions` (sorted image
 /// positions; the GT is restricted to those images).
-pub fn proxy_ap(model: &Model, val: &FrameSet, positions: &[usize]) -> Result<Summary, String> {
-    let dets = detect_frames(model, val, positions, 8, 0.01, 0.65)?;
+pub fn proxy_ap(
+    model: &Model,
+    device: tch::Device,
+    val: &FrameSet,
+    positions: &[usize],
+) -> Result<Summary, String> {
+    let dets = detect_frames(model, device, val, positions, 8, 0.01, 0.65)?;
     proxy_summary_at(val, positions, &dets)
 }

@@ -201,11 +201,25 @@ fn slots(model: &Model) -> (usize, usize) {
     (1 + h, h.max(1))
 }
 
-/// Train by `cfg` into `run_dir` (created; must not hold a previous run unless `resume`).
+/// Train by `cfg` into `run_dir` (created; must not hold a previous run unless `resume`), on
+/// the CPU ([`train_on`] for another device).
 pub fn train(
     cfg: &TrainConfig,
     run_dir: &Path,
     resume: bool,
+    obs: &mut dyn Observer,
+) -> Result<RunSummary, TrainError> {
+    train_on(cfg, run_dir, resume, Device::Cpu, obs)
+}
+
+/// [`train`] on `device`: the model, its EMA and optimiser state live there and each batch is
+/// moved there once. Snapshots are written with CPU tensors whatever the device, and resuming
+/// copies them into this run's device, so a run continues on another device than it began on.
+pub fn train_on(
+    cfg: &TrainConfig,
+    run_dir: &Path,
+    resume: bool,
+    device: Device,
     obs: &mut dyn Observer,
 ) -> Result<RunSummary, TrainError> {
     cfg.validate().map_err(TrainError::Setup)?;
@@ -226,7 +240,7 @@ pub fn train(
     if cfg.run.threads > 0 {
         tch::set_num_threads(cfg.run.threads as i32);
     }
-    let mut vs = nn::VarStore::new(Device::Cpu);
+    let mut vs = nn::VarStore::new(device);
     let (spec, model, lora) = build_model(cfg, &mut vs, obs)?;
     let lora_bias = match cfg.lora.as_ref().map(|l| l.bias.as_str()) {
         Some("none") => LoraBias::None,
@@ -383,7 +397,7 @@ pub fn train(
     let results_path = run_dir.join("results.csv");
 
     // The evaluation copy of the model (EMA weights go here).
-    let eval_vs = nn::VarStore::new(Device::Cpu);
+    let eval_vs = nn::VarStore::new(device);
     let (eval_model, eval_lora) = match &lora {
         None => (Model::build(&eval_vs.root(), &spec)?, None),
         Some(set) => {
@@ -440,7 +454,7 @@ pub fn train(
             plan_epoch = epoch;
         }
         let items = &plan[in_epoch * bs..(in_epoch + 1) * bs];
-        let batch = train_set.batch(items);
+        let batch = train_set.batch(items).to_device(device);
         let lr = schedule.lr(iter);
         sgd.zero_grad();
         let (raw, _) = model.forward_frames(&batch.frames[0], &batch.frames[1..], train_bn);
@@ -574,7 +588,7 @@ fn evaluate_point(
     if let Some(e) = ema {
         copy_named(eval_vs, e.state());
     }
-    let s = proxy_ap(eval_model, val, positions).map_err(TrainError::Setup)?;
+    let s = proxy_ap(eval_model, eval_vs.device(), val, positions).map_err(TrainError::Setup)?;
     Ok(EvalPoint {
         iter,
         epoch,
