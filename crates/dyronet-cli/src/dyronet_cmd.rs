@@ -69,8 +69,8 @@ pub struct TrainDyronetArgs {
     /// Override train.max_iters_per_epoch (0 = the whole split).
     #[arg(long, value_name = "N")]
     pub max_iters_per_epoch: Option<usize>,
-    /// (Training puts every network of the bank on this one device; the bank's per-branch
-    /// `device` fields are for inference.)
+    // Training puts every network of the bank on this one device; the bank's per-branch
+    // `device` fields are for inference.
     #[command(flatten)]
     pub device: crate::device::DeviceArg,
 }
