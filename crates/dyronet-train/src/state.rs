@@ -138,3 +138,67 @@ impl Snapshot {
         self.meta.get(key)?.parse().ok()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::optim::SgdConfig;
+    use tch::{nn::Module, Device, Kind};
+
+    fn net(vs: &nn::VarStore) -> nn::Linear {
+        nn::linear(vs.root() / "fc", 3, 2, Default::default())
+    }
+
+    /// A snapshot holds CPU tensors whatever device the run used (they go through plain host
+    /// bytes), and restoring copies every part into the destination's device.
+    #[test]
+    fn snapshots_are_host_tensors_restored_onto_the_runs_device() {
+        let dir = std::env::temp_dir().join(format!("dyronet-state-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).expect("dir");
+        let path = dir.join("state.safetensors");
+        let vs = nn::VarStore::new(Device::Cpu);
+        let fc = net(&vs);
+        let mut sgd = Sgd::new(&vs, SgdConfig::default());
+        let x = Tensor::ones([4, 3], (Kind::Float, vs.device()));
+        fc.forward(&x).sum(Kind::Float).backward();
+        sgd.step(0.1);
+        let mut ema = Ema::new(&vs, |_| true);
+        ema.update(&vs);
+        let mut meta = BTreeMap::new();
+        meta.insert("iteration".into(), "1".into());
+        save(&path, &vs, Some(&ema), &sgd, meta).expect("save");
+
+        let snap = Snapshot::read(&path).expect("read");
+        let shallow = |v: &[(String, Tensor)]| -> Vec<(String, Tensor)> {
+            v.iter().map(|(k, t)| (k.clone(), t.shallow_clone())).collect()
+        };
+        assert!(!snap.model.is_empty() && !snap.ema.is_empty() && !snap.optim.is_empty());
+        for (k, t) in snap.model.iter().chain(&snap.ema).chain(&snap.optim) {
+            assert_eq!(t.device(), Device::Cpu, "{k}");
+        }
+        assert_eq!(snap.ema_updates, 1);
+
+        // Restore into a fresh run (its VarStore's device is where everything must land).
+        let vs2 = nn::VarStore::new(Device::Cpu);
+        let _fc2 = net(&vs2);
+        snap.restore_model(&vs2).expect("restore");
+        let mut sgd2 = Sgd::new(&vs2, SgdConfig::default());
+        sgd2.load_state(shallow(&snap.optim)).expect("optim");
+        let mut ema2 = Ema::new(&vs2, |_| true);
+        ema2.load_state(shallow(&snap.ema), snap.ema_updates).expect("ema");
+        let a = vs.variables();
+        for (k, v) in vs2.variables() {
+            assert_eq!(v.device(), vs2.device(), "{k}");
+            assert!(v.equal(&a[&k]), "{k} restored exactly");
+        }
+        for ((k, got), (_, want)) in sgd2.state().iter().zip(sgd.state().iter()) {
+            assert_eq!(got.device(), vs2.device(), "{k}");
+            assert!(got.equal(want), "momentum {k}");
+        }
+        for ((k, got), (_, want)) in ema2.state().iter().zip(ema.state()) {
+            assert_eq!(got.device(), vs2.device(), "{k}");
+            assert!(got.equal(want), "ema {k}");
+        }
+        std::fs::remove_dir_all(&dir).ok();
+    }
+}
