@@ -40,7 +40,12 @@ fn nvidia_lib_dirs(site: &Path) -> Vec<PathBuf> {
 }
 
 fn main() {
-    for v in ["LIBTORCH", "LIBTORCH_LIB", "LD_LIBRARY_PATH", "DYRONET_NO_RPATH"] {
+    for v in [
+        "LIBTORCH",
+        "LIBTORCH_LIB",
+        "LD_LIBRARY_PATH",
+        "DYRONET_NO_RPATH",
+    ] {
         println!("cargo:rerun-if-env-changed={v}");
     }
     if std::env::var_os("DYRONET_NO_RPATH").is_some() {

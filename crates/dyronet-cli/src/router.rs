@@ -3,9 +3,9 @@
 use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
+use dyronet_device::device_name;
 use dyronet_router::bank::scale_label;
 use dyronet_router::router::ROUTER_SIZE;
-use dyronet_device::device_name;
 
 #[derive(Debug, Subcommand)]
 pub enum RouterCommand {

@@ -36,7 +36,10 @@ fn assert_clean_error(o: &std::process::Output, what: &str) {
     let e = stderr(o);
     assert!(!o.status.success(), "{what}: succeeded without CUDA:\n{e}");
     assert_eq!(o.status.code(), Some(1), "{what}: exit code\n{e}");
-    assert!(!e.contains("panicked") && !e.contains("backtrace"), "{what}: {e}");
+    assert!(
+        !e.contains("panicked") && !e.contains("backtrace"),
+        "{what}: {e}"
+    );
     assert!(e.contains("error: "), "{what}: {e}");
 }
 
@@ -50,7 +53,10 @@ fn assert_names_what_is_missing(e: &str, what: &str) {
     let range = e.contains("CUDA device(s)");
     assert!(load || cpu_only || no_gpu || range, "{what}: {e}");
     if load || cpu_only {
-        assert!(e.contains("scripts/setup-libtorch.sh --cuda"), "{what}: {e}");
+        assert!(
+            e.contains("scripts/setup-libtorch.sh --cuda"),
+            "{what}: {e}"
+        );
         assert!(e.contains("--use-existing PATH_TO_TORCH"), "{what}: {e}");
     }
 }
@@ -103,8 +109,18 @@ fn cuda_without_a_usable_gpu_is_a_clear_error_on_every_network_command() {
         (
             "stream run",
             vec![
-                "stream", "run", "--bank", &b, "--root", &o_eval, "--strategy", "router",
-                "--clock", "realtime", "--out", &o_stream,
+                "stream",
+                "run",
+                "--bank",
+                &b,
+                "--root",
+                &o_eval,
+                "--strategy",
+                "router",
+                "--clock",
+                "realtime",
+                "--out",
+                &o_stream,
             ],
         ),
         (
@@ -144,7 +160,10 @@ fn cuda_without_a_usable_gpu_is_a_clear_error_on_every_network_command() {
                 assert_names_what_is_missing(&e, &what);
                 assert!(e.contains(&format!("--device {spec}")), "{what}: {e}");
                 if available {
-                    assert!(e.contains("cuda:1 asked for, but this machine has"), "{what}: {e}");
+                    assert!(
+                        e.contains("cuda:1 asked for, but this machine has"),
+                        "{what}: {e}"
+                    );
                 }
             } else {
                 // With a GPU the device resolves: whatever fails later is not the device.
@@ -162,16 +181,28 @@ fn auto_and_cpu_run_on_the_cpu_here() {
     let e = stderr(&o);
     if env["cuda_available"] == false {
         assert!(e.contains("device: cpu (auto: CUDA not available: "), "{e}");
-        assert!(stdout(&o).contains("devices: router cpu, branches cpu, cpu"), "{}", stdout(&o));
+        assert!(
+            stdout(&o).contains("devices: router cpu, branches cpu, cpu"),
+            "{}",
+            stdout(&o)
+        );
     } else {
         assert!(e.contains("device: cuda:0 (auto: first of"), "{e}");
     }
     let o = ok(&["router", "inspect", &bank(), "--device", "cpu"]);
-    assert!(stderr(&o).lines().any(|l| l == "device: cpu"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).lines().any(|l| l == "device: cpu"),
+        "{}",
+        stderr(&o)
+    );
     assert!(stdout(&o).contains("devices: router cpu, branches cpu, cpu"));
     let o = dyronet(&["router", "inspect", &bank(), "--device", "tpu"]);
     assert_eq!(o.status.code(), Some(2), "a parse error: {}", stderr(&o));
-    assert!(stderr(&o).contains("expected auto, cpu, cuda or cuda:N"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("expected auto, cpu, cuda or cuda:N"),
+        "{}",
+        stderr(&o)
+    );
 }
 
 /// A copy of the bundled bank with `extra` in branch 0's table (weights paths made absolute).
@@ -186,8 +217,14 @@ fn bank_with(dir: &Path, extra: &str) -> String {
                 abs.display()
             ),
         )
-        .replace("\"branch1.safetensors\"", &format!("\"{}/branch1.safetensors\"", abs.display()))
-        .replace("\"router.safetensors\"", &format!("\"{}/router.safetensors\"", abs.display()));
+        .replace(
+            "\"branch1.safetensors\"",
+            &format!("\"{}/branch1.safetensors\"", abs.display()),
+        )
+        .replace(
+            "\"router.safetensors\"",
+            &format!("\"{}/router.safetensors\"", abs.display()),
+        );
     let p = dir.join("bank.toml");
     std::fs::write(&p, text).expect("write bank");
     p.display().to_string()
@@ -198,10 +235,15 @@ fn bank_branch_devices_apply_under_auto_and_yield_to_an_explicit_device() {
     let dir = tmp("bank");
     let b = bank_with(&dir, "device = \"cpu\"");
     let o = ok(&["router", "inspect", &b]);
-    assert!(stderr(&o).contains("device: branch 0 on cpu (bank file)"), "{}", stderr(&o));
+    assert!(
+        stderr(&o).contains("device: branch 0 on cpu (bank file)"),
+        "{}",
+        stderr(&o)
+    );
     let o = ok(&["router", "inspect", &b, "--device", "cpu"]);
     assert!(
-        stderr(&o).contains("--device cpu overrides the device(s)") && stderr(&o).contains("branch 0: cpu"),
+        stderr(&o).contains("--device cpu overrides the device(s)")
+            && stderr(&o).contains("branch 0: cpu"),
         "{}",
         stderr(&o)
     );
@@ -222,7 +264,10 @@ fn bank_branch_devices_apply_under_auto_and_yield_to_an_explicit_device() {
     let o = dyronet(&["router", "inspect", &b]);
     assert_clean_error(&o, "bank branch gpu0");
     let e = stderr(&o);
-    assert!(e.contains("bank.toml") && e.contains("branch 0: field `device`"), "{e}");
+    assert!(
+        e.contains("bank.toml") && e.contains("branch 0: field `device`"),
+        "{e}"
+    );
     std::fs::remove_dir_all(&dir).ok();
 }
 
@@ -235,18 +280,39 @@ fn env_reports_the_libtorch_in_use_in_text_and_json() {
     let lib = PathBuf::from(j["libtorch_lib_dir"].as_str().expect("lib dir"));
     assert!(lib.join("libtorch_cpu.so").is_file(), "{}", lib.display());
     // The wheel carries libtorch_cuda.so: CUDA is compiled in.
-    assert_eq!(j["cuda_compiled_in"], lib.join("libtorch_cuda.so").is_file());
+    assert_eq!(
+        j["cuda_compiled_in"],
+        lib.join("libtorch_cuda.so").is_file()
+    );
     assert!(j["intra_op_threads"].as_i64().expect("threads") >= 1);
     let text = stdout(&ok(&["env"]));
-    assert!(text.contains(&format!("libtorch:            {v}")), "{text}");
-    let compiled = if j["cuda_compiled_in"] == true { "yes" } else { "no" };
-    assert!(text.contains(&format!("CUDA compiled in:    {compiled}")), "{text}");
+    assert!(
+        text.contains(&format!("libtorch:            {v}")),
+        "{text}"
+    );
+    let compiled = if j["cuda_compiled_in"] == true {
+        "yes"
+    } else {
+        "no"
+    };
+    assert!(
+        text.contains(&format!("CUDA compiled in:    {compiled}")),
+        "{text}"
+    );
     if j["cuda_available"] == false {
-        let why = j["cuda_error"].as_str().expect("a reason when CUDA is not available");
+        let why = j["cuda_error"]
+            .as_str()
+            .expect("a reason when CUDA is not available");
         assert!(!why.is_empty());
-        assert!(text.contains(&format!("CUDA available:      no ({why})")), "{text}");
+        assert!(
+            text.contains(&format!("CUDA available:      no ({why})")),
+            "{text}"
+        );
         assert_eq!(j["cuda_device_count"], 0);
-        assert!(j["auto_device"].as_str().expect("auto").starts_with("cpu (auto: CUDA not available: "));
+        assert!(j["auto_device"]
+            .as_str()
+            .expect("auto")
+            .starts_with("cpu (auto: CUDA not available: "));
     } else {
         assert!(text.contains("CUDA available:      yes"), "{text}");
         assert!(j["gpus"].as_array().is_some_and(|g| !g.is_empty()));
@@ -258,7 +324,10 @@ fn version_names_the_libtorch_without_loading_cuda() {
     let o = ok(&["--version"]);
     let t = stdout(&o);
     let mut lines = t.lines();
-    assert_eq!(lines.next(), Some(format!("dyronet {}", env!("CARGO_PKG_VERSION")).as_str()));
+    assert_eq!(
+        lines.next(),
+        Some(format!("dyronet {}", env!("CARGO_PKG_VERSION")).as_str())
+    );
     let l = lines.next().expect("libtorch line");
     assert!(l.starts_with("libtorch 2.11.0"), "{l}");
     assert!(!t.contains("CUDA") && stderr(&o).is_empty(), "{t}");
@@ -272,7 +341,14 @@ fn the_binary_finds_libtorch_through_its_runpath() {
         .env_remove("LD_LIBRARY_PATH")
         .output()
         .expect("run dyronet");
-    assert!(o.status.success(), "without LD_LIBRARY_PATH: {}", stderr(&o));
+    assert!(
+        o.status.success(),
+        "without LD_LIBRARY_PATH: {}",
+        stderr(&o)
+    );
     let j: Value = serde_json::from_str(&stdout(&o)).expect("json");
-    assert!(j["libtorch_version"].as_str().expect("v").starts_with("2.11.0"));
+    assert!(j["libtorch_version"]
+        .as_str()
+        .expect("v")
+        .starts_with("2.11.0"));
 }

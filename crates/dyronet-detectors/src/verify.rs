@@ -611,8 +611,9 @@ pub fn verify_on(
                 let Some(x) = tf.get(&format!("stream.step{step}.input")) else {
                     break;
                 };
-                let o =
-                    tch::no_grad(|| model.forward_streaming(&tensor(x).to_device(device), buffer.as_ref(), false));
+                let o = tch::no_grad(|| {
+                    model.forward_streaming(&tensor(x).to_device(device), buffer.as_ref(), false)
+                });
                 let tol =
                     run.compare_decoded(&format!("stream.step{step}.decoded"), &o.decoded, &o.raw);
                 run.compare3(&format!("stream.step{step}.buffer_"), OUT, &o.pan_t);

@@ -200,7 +200,11 @@ fn or_unknown(v: &Option<String>) -> &str {
 impl fmt::Display for EnvInfo {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(f, "libtorch:            {}", self.libtorch_version)?;
-        writeln!(f, "libtorch lib dir:    {}", or_unknown(&self.libtorch_lib_dir))?;
+        writeln!(
+            f,
+            "libtorch lib dir:    {}",
+            or_unknown(&self.libtorch_lib_dir)
+        )?;
         writeln!(f, "CUDA compiled in:    {}", yes_no(self.cuda_compiled_in))?;
         writeln!(f, "CUDA loaded:         {}", yes_no(self.cuda_loaded))?;
         write!(f, "CUDA available:      {}", yes_no(self.cuda_available))?;
@@ -209,8 +213,16 @@ impl fmt::Display for EnvInfo {
             None => writeln!(f)?,
         }
         writeln!(f, "CUDA devices:        {}", self.cuda_device_count)?;
-        writeln!(f, "CUDA runtime:        {}", or_unknown(&self.cuda_runtime_version))?;
-        writeln!(f, "CUDA driver:         {}", or_unknown(&self.cuda_driver_version))?;
+        writeln!(
+            f,
+            "CUDA runtime:        {}",
+            or_unknown(&self.cuda_runtime_version)
+        )?;
+        writeln!(
+            f,
+            "CUDA driver:         {}",
+            or_unknown(&self.cuda_driver_version)
+        )?;
         for g in &self.gpus {
             let mem = g
                 .total_memory_bytes
@@ -228,11 +240,23 @@ impl fmt::Display for EnvInfo {
             f,
             "cuDNN:               {}{}",
             or_unknown(&self.cudnn_version),
-            if self.cudnn_available { "" } else { " (not available)" }
+            if self.cudnn_available {
+                ""
+            } else {
+                " (not available)"
+            }
         )?;
         writeln!(f, "intra-op threads:    {}", self.intra_op_threads)?;
-        writeln!(f, "ATEN_CPU_CAPABILITY: {}", self.aten_cpu_capability.as_deref().unwrap_or("(not set)"))?;
-        writeln!(f, "ONEDNN_MAX_CPU_ISA:  {}", self.onednn_max_cpu_isa.as_deref().unwrap_or("(not set)"))?;
+        writeln!(
+            f,
+            "ATEN_CPU_CAPABILITY: {}",
+            self.aten_cpu_capability.as_deref().unwrap_or("(not set)")
+        )?;
+        writeln!(
+            f,
+            "ONEDNN_MAX_CPU_ISA:  {}",
+            self.onednn_max_cpu_isa.as_deref().unwrap_or("(not set)")
+        )?;
         write!(f, "--device auto:       {}", self.auto_device)
     }
 }
@@ -251,12 +275,18 @@ mod tests {
             "from typing import Optional\n__version__ = '2.11.0+cu130'\ncuda: Optional[str] = '13.0'\n",
         )
         .expect("write");
-        assert_eq!(version_from_install(&wheel.join("lib")).as_deref(), Some("2.11.0+cu130"));
+        assert_eq!(
+            version_from_install(&wheel.join("lib")).as_deref(),
+            Some("2.11.0+cu130")
+        );
         let archive = root.join("libtorch");
         std::fs::create_dir_all(archive.join("lib")).expect("mkdir");
         assert_eq!(version_from_install(&archive.join("lib")), None);
         std::fs::write(archive.join("build-version"), "2.11.0+cpu\n").expect("write");
-        assert_eq!(version_from_install(&archive.join("lib")).as_deref(), Some("2.11.0+cpu"));
+        assert_eq!(
+            version_from_install(&archive.join("lib")).as_deref(),
+            Some("2.11.0+cpu")
+        );
         std::fs::remove_dir_all(&root).ok();
     }
 

@@ -12,16 +12,16 @@
 //! and `device_count()` answer for real. Measured on the 2-core CPU-only development machine with
 //! the torch 2.11.0+cu130 wheel and only cudart/cupti installed (10 CUDA libraries missing):
 //!
-//! | | links? | starts here? | start-up |
+//! | | links? | starts here? | start-up (medians of 15 runs) |
 //! |---|---|---|---|
-//! | `-Wl,--no-as-needed -ltorch_cuda` (tiny C program) | no: ~240 undefined references (cuDNN, cuBLAS, NCCL, …) | – | – |
-//! | same + `-Wl,--allow-shlib-undefined` | yes | no: exit 127, `libcusparse.so.12: cannot open shared object file` before `main` | – |
-//! | libtorch_cpu + c10 only (tiny C program) | yes | yes | 0.26–0.39 s (loading libtorch_cpu dominates) |
-//! | `dlopen(libtorch_cuda.so)` from that program | – | yes: fails in 0.5–1.2 ms with dlerror naming `libcusparse.so.12` | +1 ms |
-//! | `dyronet --version` / `dyronet env` (dlopen attempt) | yes | yes | see the report of issue 14 |
+//! | tiny C program, `gcc … -Wl,--no-as-needed -ltorch_cuda` (GNU ld) | no: ~240 undefined references (cuDNN, cuBLAS, NCCL, …) | – | – |
+//! | same + `-Wl,--allow-shlib-undefined` | yes | no: exit 127 before `main` | – |
+//! | `dyronet`, `cargo rustc … -C link-arg=-Wl,--no-as-needed -C link-arg=-ltorch_cuda` (rustc 1.95 links with rust-lld, which does not check the libraries' own undefined symbols) | yes | no: exit 127, `libcusparse.so.12: cannot open shared object file` | – |
+//! | `dyronet` as built (libtorch_cpu + c10 only) | yes | yes | 0.42–0.46 s (loading libtorch_cpu dominates); `dyronet env` (with the failing dlopen) 0.43–0.51 s |
+//! | `dlopen(libtorch_cuda.so)` (tiny C program, timed around the call) | – | fails in 0.5–1.2 ms, dlerror naming `libcusparse.so.12` | +1 ms |
 //!
 //! Linking makes a binary that cannot start on any machine without the full CUDA stack (and cannot
-//! even be linked on one without `--allow-shlib-undefined`); run-time loading costs about a
+//! even be linked with GNU ld without `--allow-shlib-undefined`); run-time loading costs about a
 //! millisecond when it fails and keeps one binary for CPU-only and GPU machines, so this crate loads
 //! at run time. The one constraint (libtorch `aten/src/ATen/detail/CUDAHooksInterface.cpp`): the
 //! CUDA hooks are looked up once, at the first CUDA query, so [`load_cuda`] (through [`resolve`])
@@ -177,8 +177,12 @@ impl DeviceError {
         match self {
             Self::Parse(e) => e.to_string(),
             Self::LibtorchNotFound => "libtorch_cpu.so not found in this process".into(),
-            Self::NoCudaInLibtorch { .. } => "the libtorch in use is CPU-only (no libtorch_cuda.so)".into(),
-            Self::CudaLoad { dlerror, .. } => format!("libtorch_cuda.so cannot be loaded: {dlerror}"),
+            Self::NoCudaInLibtorch { .. } => {
+                "the libtorch in use is CPU-only (no libtorch_cuda.so)".into()
+            }
+            Self::CudaLoad { dlerror, .. } => {
+                format!("libtorch_cuda.so cannot be loaded: {dlerror}")
+            }
             Self::NoGpu { .. } => "no GPU or driver".into(),
             Self::OutOfRange { index, count } => format!("cuda:{index} of {count} device(s)"),
         }
@@ -336,7 +340,10 @@ mod tests {
             let back: DeviceSpec = serde_json::from_str(&j).expect("de");
             assert_eq!(back, d);
         }
-        assert_eq!(" CUDA:2 ".parse::<DeviceSpec>(), Ok(DeviceSpec::Cuda(Some(2))));
+        assert_eq!(
+            " CUDA:2 ".parse::<DeviceSpec>(),
+            Ok(DeviceSpec::Cuda(Some(2)))
+        );
         assert_eq!(DeviceSpec::default(), DeviceSpec::Auto);
         assert_eq!(DeviceSpec::of(tch::Device::Cuda(3)).to_string(), "cuda:3");
         assert_eq!(device_name(tch::Device::Cpu), "cpu");
@@ -345,7 +352,11 @@ mod tests {
     #[test]
     fn bad_specs_say_what_is_expected() {
         let e = |s: &str| s.parse::<DeviceSpec>().expect_err(s).to_string();
-        assert!(e("gpu").contains("expected auto, cpu, cuda or cuda:N"), "{}", e("gpu"));
+        assert!(
+            e("gpu").contains("expected auto, cpu, cuda or cuda:N"),
+            "{}",
+            e("gpu")
+        );
         assert!(e("gpu").contains("cuda or cuda:N"));
         assert!(e("cuda:").contains("needs a GPU index"));
         assert!(e("cuda:x").contains("\"x\" is not a GPU index"));
@@ -375,12 +386,16 @@ mod tests {
 
     #[test]
     fn a_lib_dir_without_libtorch_cuda_is_a_cpu_only_libtorch() {
-        let dir = std::env::temp_dir().join(format!("dyronet-device-nocuda-{}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("dyronet-device-nocuda-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("mkdir");
         let e = load_cuda_from(&dir).expect_err("no libtorch_cuda.so");
         assert!(matches!(e, DeviceError::NoCudaInLibtorch { .. }));
         let m = e.to_string();
-        assert!(m.contains("no libtorch_cuda.so beside libtorch_cpu.so"), "{m}");
+        assert!(
+            m.contains("no libtorch_cuda.so beside libtorch_cpu.so"),
+            "{m}"
+        );
         assert!(m.contains("scripts/setup-libtorch.sh --cuda"), "{m}");
         assert!(m.contains("--use-existing PATH_TO_TORCH"), "{m}");
         assert!(e.reason().contains("CPU-only"));
@@ -389,7 +404,8 @@ mod tests {
 
     #[test]
     fn a_libtorch_cuda_that_cannot_load_quotes_dlerror() {
-        let dir = std::env::temp_dir().join(format!("dyronet-device-badcuda-{}", std::process::id()));
+        let dir =
+            std::env::temp_dir().join(format!("dyronet-device-badcuda-{}", std::process::id()));
         std::fs::create_dir_all(&dir).expect("mkdir");
         // Not an ELF file: dlopen fails (without running anything) and dlerror says why.
         std::fs::write(dir.join("libtorch_cuda.so"), b"not a shared object").expect("write");
@@ -398,17 +414,28 @@ mod tests {
             panic!("{e:?}")
         };
         assert!(path.ends_with("libtorch_cuda.so"));
-        assert!(!dlerror.is_empty() && dlerror != "unknown dlopen error", "{dlerror}");
+        assert!(
+            !dlerror.is_empty() && dlerror != "unknown dlopen error",
+            "{dlerror}"
+        );
         let m = e.to_string();
-        assert!(m.contains(dlerror.as_str()) && m.contains("--cuda") && m.contains("ldd "), "{m}");
-        assert!(e.reason().starts_with("libtorch_cuda.so cannot be loaded: "));
+        assert!(
+            m.contains(dlerror.as_str()) && m.contains("--cuda") && m.contains("ldd "),
+            "{m}"
+        );
+        assert!(e
+            .reason()
+            .starts_with("libtorch_cuda.so cannot be loaded: "));
         std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
     fn out_of_range_says_how_many_exist() {
         let m = DeviceError::OutOfRange { index: 1, count: 1 }.to_string();
-        assert_eq!(m, "cuda:1 asked for, but this machine has 1 CUDA device(s) (cuda:0..cuda:0)");
+        assert_eq!(
+            m,
+            "cuda:1 asked for, but this machine has 1 CUDA device(s) (cuda:0..cuda:0)"
+        );
         let m = DeviceError::OutOfRange { index: 2, count: 0 }.to_string();
         assert_eq!(m, "cuda:2 asked for, but this machine has 0 CUDA device(s)");
     }

@@ -42,9 +42,9 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use dyronet_ckpt::{Checkpoint, Format, RawTensor};
-use dyronet_device::DeviceSpec;
 use dyronet_detectors::zoo::{Detector, Family, ModelSpec};
 use dyronet_detectors::Scale;
+use dyronet_device::DeviceSpec;
 use dyronet_nn::lora::{build_with_lora, LoraSet, LoraSpec};
 use dyronet_nn::LoadReport;
 use serde::Deserialize;
@@ -883,21 +883,29 @@ weights = "b.safetensors"
         for d in ["auto", "cpu", "cuda", "cuda:0"] {
             let text = TWO.replace("cuda:1", d);
             let f = BankFile::parse(&text, "bank.toml").expect(d);
-            assert_eq!(f.branch[0].device_spec().map(|s| s.to_string()).as_deref(), Some(d));
+            assert_eq!(
+                f.branch[0].device_spec().map(|s| s.to_string()).as_deref(),
+                Some(d)
+            );
         }
     }
 
     #[test]
     fn a_bad_branch_device_names_the_branch_and_the_field() {
         let text = TWO.replace("scale = \"tiny\"", "scale = \"tiny\"\ndevice = \"gpu1\"");
-        let e = BankFile::parse(&text, "bank.toml").expect_err("gpu1").to_string();
+        let e = BankFile::parse(&text, "bank.toml")
+            .expect_err("gpu1")
+            .to_string();
         assert!(e.contains("bank.toml"), "{e}");
         assert!(e.contains("branch 1: field `device`"), "{e}");
         assert!(e.contains("expected auto, cpu, cuda or cuda:N"), "{e}");
         let e = BankFile::parse(&TWO.replace("cuda:1", "cuda:one"), "b.toml")
             .expect_err("cuda:one")
             .to_string();
-        assert!(e.contains("branch 0: field `device`") && e.contains("not a GPU index"), "{e}");
+        assert!(
+            e.contains("branch 0: field `device`") && e.contains("not a GPU index"),
+            "{e}"
+        );
         // Not a string: the TOML error names the key.
         let e = BankFile::parse(&TWO.replace("\"cuda:1\"", "1"), "b.toml")
             .expect_err("integer")
@@ -913,8 +921,15 @@ weights = "b.safetensors"
             branches: vec![Device::Cpu],
         };
         let e = Bank::from_config_placed(&f, Path::new("."), &p).expect_err("one device for two");
-        assert!(e.to_string().contains("placement names 1 branch devices, the bank has 2"), "{e}");
-        assert_eq!(Placement::uniform(Device::Cpu, 2).branches, vec![Device::Cpu; 2]);
+        assert!(
+            e.to_string()
+                .contains("placement names 1 branch devices, the bank has 2"),
+            "{e}"
+        );
+        assert_eq!(
+            Placement::uniform(Device::Cpu, 2).branches,
+            vec![Device::Cpu; 2]
+        );
     }
 
     #[test]

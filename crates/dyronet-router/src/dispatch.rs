@@ -412,15 +412,15 @@ impl<'b> Dispatcher<'b> {
                             }
                             _ => None,
                         };
-                        let o =
-                            tch::no_grad(|| m.forward_streaming(&on(&cur[b]), support.as_ref(), false));
+                        let o = tch::no_grad(|| {
+                            m.forward_streaming(&on(&cur[b]), support.as_ref(), false)
+                        });
                         st.buffers[br] = Some((fi, o.pan_t));
                         decoded[b] = Some(o.decoded.squeeze_dim(0));
                     }
                 }
                 _ => {
-                    let frames: Vec<Tensor> =
-                        members.iter().map(|&b| on(&cur[b])).collect();
+                    let frames: Vec<Tensor> = members.iter().map(|&b| on(&cur[b])).collect();
                     let past: Vec<Tensor> = (0..det.history())
                         .map(|j| {
                             let col: Vec<Tensor> = members

@@ -170,7 +170,9 @@ mod tests {
 
         let snap = Snapshot::read(&path).expect("read");
         let shallow = |v: &[(String, Tensor)]| -> Vec<(String, Tensor)> {
-            v.iter().map(|(k, t)| (k.clone(), t.shallow_clone())).collect()
+            v.iter()
+                .map(|(k, t)| (k.clone(), t.shallow_clone()))
+                .collect()
         };
         assert!(!snap.model.is_empty() && !snap.ema.is_empty() && !snap.optim.is_empty());
         for (k, t) in snap.model.iter().chain(&snap.ema).chain(&snap.optim) {
@@ -185,7 +187,8 @@ mod tests {
         let mut sgd2 = Sgd::new(&vs2, SgdConfig::default());
         sgd2.load_state(shallow(&snap.optim)).expect("optim");
         let mut ema2 = Ema::new(&vs2, |_| true);
-        ema2.load_state(shallow(&snap.ema), snap.ema_updates).expect("ema");
+        ema2.load_state(shallow(&snap.ema), snap.ema_updates)
+            .expect("ema");
         let a = vs.variables();
         for (k, v) in vs2.variables() {
             assert_eq!(v.device(), vs2.device(), "{k}");

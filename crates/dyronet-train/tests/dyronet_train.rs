@@ -359,7 +359,12 @@ fn eval_runs_every_strategy_and_the_oracle_bounds_fixed_branches() {
     let run = dir.join("run");
     train(&cfg, &run, false, None, &mut Quiet).expect("run");
     let bank = Bank::load(&run.join("bank.toml"), tch::Device::Cpu).expect("exported bank");
-    let gate = Gate::load(&run.join("moe_gate.safetensors"), bank.router_config, tch::Device::Cpu).expect("gate");
+    let gate = Gate::load(
+        &run.join("moe_gate.safetensors"),
+        bank.router_config,
+        tch::Device::Cpu,
+    )
+    .expect("gate");
     // The same run with the default gate (the router): no moe_gate.safetensors is exported, and
     // an earlier export's is removed.
     let mut by_router = cfg.clone();
