@@ -7,6 +7,7 @@ use clap::{Args, Subcommand};
 use dyronet_router::Bank;
 use dyronet_runtime::profiler::{profile_calls, ProfileOptions, ProfiledBranch};
 use dyronet_stream::{LatencyProfile, Preset};
+use tch::Device;
 
 const EXAMPLES: &str = "Examples:
   dyronet bench latency --bank bank.toml --size 600x960 --runs 50 --out profile.json
@@ -142,7 +143,10 @@ pub fn run(c: &BenchCommand) -> anyhow::Result<()> {
                 conf: a.conf,
                 ..ProfileOptions::default()
             };
-            let p = measure(&branches, &bank, &opts, "bench")?;
+            let mut p = measure(&branches, &bank, &opts, "bench")?;
+            if let Some(name) = gpu_name(bank.home_device()) {
+                p.device_name = name;
+            }
             std::fs::write(&a.out, p.to_json())
                 .map_err(|e| anyhow::anyhow!("{}: {e}", a.out.display()))?;
             let names: Vec<&str> = branches.iter().map(|b| b.name).collect();
@@ -183,6 +187,18 @@ pub fn run(c: &BenchCommand) -> anyhow::Result<()> {
             Ok(())
         }
     }
+}
+
+/// The name of GPU `device` (`cudaGetDeviceProperties`), when it is one and the runtime says.
+pub fn gpu_name(device: Device) -> Option<String> {
+    let Device::Cuda(i) = device else {
+        return None;
+    };
+    dyronet_device::env_info()
+        .gpus
+        .into_iter()
+        .find(|g| g.index == i)
+        .and_then(|g| g.name)
 }
 
 /// [`dyronet_runtime::profiler::profile`] with a progress bar, then one line per measurement.
