@@ -29,6 +29,9 @@ pub const RUN_EXAMPLES: &str = "Examples:
   dyronet stream run --bank bank.toml --root ROOT --split val --strategy router \\
       --profile profile.json --scheduler dynamic --out results.json --evaluate
   dyronet stream run --bank bank.toml --root ROOT --strategy fixed:0 --clock realtime --out rt.json
+  # a video at its own frame rate, drawn as the streaming evaluation would pair it
+  dyronet stream run --bank bank.toml --video drive.mp4 --strategy router --clock realtime \
+      --out rt.json --save-video streamed.mp4
   # the streaming oracle's decisions, kept and replayed
   dyronet stream run --bank bank.toml --root ROOT --strategy streaming-oracle \\
       --profile profile.json --save-table oracle.json --out oracle_results.json --evaluate
@@ -45,8 +48,14 @@ pub struct RunArgs {
     #[arg(long, value_name = "BANK.toml")]
     pub bank: PathBuf,
     /// Dataset root in the Argoverse-HD layout (`dyronet data synth` writes one).
-    #[arg(long, value_name = "ROOT")]
-    pub root: PathBuf,
+    #[arg(long, value_name = "ROOT", required_unless_present = "video")]
+    pub root: Option<PathBuf>,
+    /// Stream a video file instead (mp4/avi/mkv, decoded by the system's ffmpeg) as one sequence
+    /// at its own frame rate (--fps overrides): image ids are frame numbers from 0, the classes
+    /// Argoverse-HD's. A video has no annotations, so --evaluate is refused; --save-video draws
+    /// the stream.
+    #[arg(long, value_name = "VIDEO", conflicts_with = "root")]
+    pub video: Option<PathBuf>,
     /// Split: ROOT/Argoverse-HD/annotations/SPLIT.json.
     #[arg(long, default_value = "val")]
     pub split: String,
@@ -324,17 +333,36 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
     // a device error should not wait for the data.
     let device = a.device.resolve()?;
     tch::set_num_threads(a.threads);
-    let ann = dyronet_data::synth::annotation_path(&a.root, &a.split);
-    let gt = CocoGt::read(&ann)?;
-    let fps = match a.fps {
-        Some(f) => f,
-        None => dyronet_data::argoverse::stated_fps(&ann)?.unwrap_or(30.0),
+    let (gt, frames, source_label, stated_fps) = match (&a.video, &a.root) {
+        (Some(v), _) => {
+            anyhow::ensure!(
+                !a.evaluate,
+                "--evaluate scores against annotations and a video has none: score the results with `dyronet eval stream --annotations YOURS.json`, or stream an Argoverse-HD split (--root)"
+            );
+            let (frames, gt, info) = SplitFrames::of_video(v)?;
+            let label = format!(
+                "{} ({}x{}, {:.3} fps)",
+                v.display(),
+                info.width,
+                info.height,
+                info.fps
+            );
+            (gt, frames, label, Some(info.fps))
+        }
+        (None, Some(root)) => {
+            let ann = dyronet_data::synth::annotation_path(root, &a.split);
+            let gt = CocoGt::read(&ann)?;
+            let fps = dyronet_data::argoverse::stated_fps(&ann)?;
+            let frames = SplitFrames::of(&gt, &ann, root)?;
+            (gt, frames, ann.display().to_string(), fps)
+        }
+        (None, None) => anyhow::bail!("give --root ROOT (an Argoverse-HD split) or --video VIDEO"),
     };
+    let fps = a.fps.or(stated_fps).unwrap_or(30.0);
     anyhow::ensure!(
         fps > 0.0 && fps.is_finite(),
         "--fps must be positive, got {fps}"
     );
-    let frames = SplitFrames::of(&gt, &ann, &a.root)?;
     let bank = a.device.load_bank_on(&a.bank, device)?;
     let branch_names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
     let params: Vec<i64> = bank.branches.iter().map(|b| b.num_params()).collect();
@@ -372,7 +400,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
     };
     eprintln!(
         "stream run: {} ({} sequences, {} frames), branches {}, strategy {spec}, history {history}, clock {}",
-        ann.display(),
+        source_label,
         gt.sequences.as_ref().map_or(0, Vec::len),
         gt.images.len(),
         names.join(", "),

@@ -200,3 +200,176 @@ fn missing_ffmpeg_is_a_clear_error() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The outputs of a `stream run --out` sequence entry as matching sets, per output.
+fn stream_outputs(seq: &serde_json::Value, atol: f64) -> Vec<Vec<Detection>> {
+    seq["results"]
+        .as_array()
+        .expect("results")
+        .iter()
+        .map(|r| {
+            let boxes = r["bboxes_ltrb"].as_array().expect("boxes");
+            let labels = r["labels"].as_array().expect("labels");
+            let scores = r["scores"].as_array().expect("scores");
+            boxes
+                .iter()
+                .zip(labels)
+                .zip(scores)
+                .map(|((b, l), s)| {
+                    let b: Vec<f64> = b
+                        .as_array()
+                        .expect("box")
+                        .iter()
+                        .map(|v| v.as_f64().expect("f"))
+                        .collect();
+                    Detection::new(
+                        l.as_i64().expect("label"),
+                        [b[0], b[1], b[2], b[3]],
+                        s.as_f64().expect("score"),
+                        atol,
+                        0.0,
+                    )
+                })
+                .collect()
+        })
+        .collect()
+}
+
+#[test]
+fn stream_run_streams_a_video_at_its_own_rate() {
+    need_ffmpeg();
+    let dir = tmpdir("stream");
+    let root = dir.join("world");
+    ok(&[
+        "data",
+        "synth",
+        "--out",
+        s(&root),
+        "--sequences",
+        "2",
+        "--frames",
+        "12",
+        "--size",
+        "64x96",
+        "--split-ratio",
+        "0",
+        "--force",
+        "--quiet",
+    ]);
+    let vid = dir.join("clip.mkv");
+    // 15 fps: a rate other than the annotations' 30, so the run must take the file's.
+    ok(&[
+        "data",
+        "to-video",
+        "--root",
+        s(&root),
+        "--split",
+        "val",
+        "--sequence",
+        "0",
+        "--out",
+        s(&vid),
+        "--fps",
+        "15",
+        "--lossless",
+    ]);
+    let fx = fixtures::root();
+    let bank = dir.join("bank.toml");
+    std::fs::write(
+        &bank,
+        format!(
+            "[[branch]]\nname = \"nano\"\nfamily = \"streamyolo\"\nscale = \"0.33x0.25\"\nweights = {:?}\n\n\
+             [[branch]]\nname = \"lsn\"\nfamily = \"longshortnet\"\nscale = \"0.33x0.25\"\nweights = {:?}\n",
+            fx.join("streamyolo_nano/streamyolo_nano.pth"),
+            fx.join("longshortnet_nano/longshortnet_nano.pth"),
+        ),
+    )
+    .expect("bank");
+    // 50 ms per frame: inside 1/15 s, so every frame of the video is processed; at 30 fps
+    // every other frame would be skipped.
+    let run = |src: &[&str], out: &Path| {
+        let mut a = vec![
+            "stream",
+            "run",
+            "--bank",
+            s(&bank),
+            "--strategy",
+            "fixed:0",
+            "--runtime",
+            "0.05",
+            "--size",
+            "64x96",
+            "--out",
+            s(out),
+            "--quiet",
+        ];
+        a.extend_from_slice(src);
+        ok(&a);
+        let v = read_json(out);
+        let m = v.as_object().expect("object");
+        assert_eq!(
+            m.len(),
+            1,
+            "one sequence: {:?}",
+            m.keys().collect::<Vec<_>>()
+        );
+        m.values().next().expect("seq").clone()
+    };
+    let from_video = run(&["--video", s(&vid)], &dir.join("video.json"));
+    let from_split = run(
+        &["--root", s(&root), "--split", "val", "--fps", "15"],
+        &dir.join("split.json"),
+    );
+    let fidx: Vec<i64> = from_video["input_fidx"]
+        .as_array()
+        .expect("fidx")
+        .iter()
+        .map(|v| v.as_i64().expect("i"))
+        .collect();
+    assert_eq!(fidx, (0..12).collect::<Vec<_>>(), "every frame, in order");
+    assert_eq!(from_video["timestamps"], from_split["timestamps"]);
+    assert_eq!(from_video["input_fidx"], from_split["input_fidx"]);
+    let ts = from_video["timestamps"].as_array().expect("ts");
+    assert!(
+        (ts[1].as_f64().expect("t") - (1.0 / 15.0 + 0.05)).abs() < 1e-9,
+        "{ts:?}"
+    );
+    let rules = Rules {
+        score_threshold: Some(0.05),
+        ordered: false,
+        iou_tol: 0.05,
+        ..Rules::default()
+    };
+    let (v, f) = (
+        stream_outputs(&from_video, 2.0),
+        stream_outputs(&from_split, 2.0),
+    );
+    assert_eq!(v.len(), f.len());
+    let mut boxes = 0;
+    for (k, (a, b)) in v.iter().zip(&f).enumerate() {
+        boxes += b.iter().filter(|d| d.score >= 0.05).count();
+        compare(a, b, &rules).assert_ok(&format!("output {k}: --video vs --root"));
+    }
+    assert!(boxes > 0, "something to compare");
+    // A video has no annotations: --evaluate is refused with the reason.
+    let o = dyronet(&[
+        "stream",
+        "run",
+        "--bank",
+        s(&bank),
+        "--video",
+        s(&vid),
+        "--strategy",
+        "fixed:0",
+        "--runtime",
+        "0.05",
+        "--size",
+        "64x96",
+        "--out",
+        s(&dir.join("e.json")),
+        "--evaluate",
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("a video has none"), "{}", stderr(&o));
+    let _ = std::fs::remove_dir_all(&dir);
+}
