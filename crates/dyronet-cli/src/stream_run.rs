@@ -585,8 +585,18 @@ fn save_stream_video(
                 .find(|s| s.frame == k && s.outcome == dyronet_stream::Outcome::Emitted)?;
             names.get(st.branch).map(String::as_str)
         };
+        // A video is read forward once, frame by frame; a split's frames are image files.
+        let mut reader = match &frames.video {
+            Some(v) => Some(dyronet_runtime::video::VideoReader::open(v)?),
+            None => None,
+        };
         for (ii, (_, file)) in frames.seqs.get(sid).into_iter().flatten().enumerate() {
-            let img = dyronet_data::preprocess::decode_file(file)?;
+            let img = match reader.as_mut() {
+                Some(r) => r.next_frame()?.with_context(|| {
+                    format!("{}: the video ends before frame {ii}", file.display())
+                })?,
+                None => dyronet_data::preprocess::decode_file(file)?,
+            };
             let t = ii as f64 / fps;
             // The streaming pairing (SPEC §6.2): the latest output with timestamp <= t.
             let shown =

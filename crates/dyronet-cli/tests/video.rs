@@ -351,6 +351,30 @@ fn stream_run_streams_a_video_at_its_own_rate() {
         compare(a, b, &rules).assert_ok(&format!("output {k}: --video vs --root"));
     }
     assert!(boxes > 0, "something to compare");
+    // --save-video draws the video's own frames, at its rate.
+    let drawn = dir.join("drawn.mp4");
+    ok(&[
+        "stream",
+        "run",
+        "--bank",
+        s(&bank),
+        "--video",
+        s(&vid),
+        "--strategy",
+        "fixed:0",
+        "--runtime",
+        "0.05",
+        "--size",
+        "64x96",
+        "--out",
+        s(&dir.join("d.json")),
+        "--quiet",
+        "--save-video",
+        s(&drawn),
+    ]);
+    let di = video::probe(&drawn).expect("probe drawn");
+    assert_eq!((di.frames, di.width, di.height), (12, 96, 64), "{di:?}");
+    assert!((di.fps - 15.0).abs() < 1e-9, "{di:?}");
     // A video has no annotations: --evaluate is refused with the reason.
     let o = dyronet(&[
         "stream",
