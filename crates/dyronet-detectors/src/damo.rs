@@ -13,8 +13,9 @@
 use dyronet_ckpt::Checkpoint;
 use dyronet_nn::blocks::{upsample_nearest_to, BaseConv};
 use dyronet_nn::dcn::{DeformConv2d, DeformGeometry};
+use dyronet_nn::precision::Fuse;
 use dyronet_nn::rep::{ConvBnAct, RepConv};
-use tch::{nn, Tensor};
+use tch::{nn, Kind, Tensor};
 
 use crate::longshort::{FrameBranch, LongShortConfig, MergeForm};
 use crate::yolox::{CspDarknet, Head, LevelRaw};
@@ -107,6 +108,13 @@ impl DcnBlock {
     }
 }
 
+impl Fuse for DcnBlock {
+    fn fuse(&mut self, kind: Kind) {
+        Fuse::fuse(&mut self.conv2, kind);
+        self.conv1.fuse(kind);
+    }
+}
+
 /// `CSPStage(c_in, ratio, c_out, n)`: `conv3(cat[conv1(x), b0, b1, …])` where the blocks run in
 /// sequence on `conv2(x)` and each one's output is kept.
 #[derive(Debug)]
@@ -144,6 +152,15 @@ impl CspStage {
 
     fn repconvs(&mut self) -> impl Iterator<Item = &mut RepConv> {
         self.convs.iter_mut().map(|b| &mut b.conv2)
+    }
+}
+
+impl Fuse for CspStage {
+    fn fuse(&mut self, kind: Kind) {
+        self.conv1.fuse(kind);
+        self.conv2.fuse(kind);
+        self.convs.fuse(kind);
+        self.conv3.fuse(kind);
     }
 }
 
@@ -262,6 +279,29 @@ impl GiraffeNeckV2 {
     }
 }
 
+impl Fuse for GiraffeNeckV2 {
+    fn fuse(&mut self, kind: Kind) {
+        for c in [
+            &mut self.bu_conv13,
+            &mut self.bu_conv24,
+            &mut self.bu_conv57,
+            &mut self.bu_conv46,
+            &mut self.bu_conv76,
+        ] {
+            c.fuse(kind);
+        }
+        for m in [
+            &mut self.merge_3,
+            &mut self.merge_4,
+            &mut self.merge_5,
+            &mut self.merge_7,
+            &mut self.merge_6,
+        ] {
+            m.fuse(kind);
+        }
+    }
+}
+
 /// DAMO-StreamNet (`YOLOXLONGSHORTV3ODDIL`, student part) with the upstream key layout.
 #[derive(Debug)]
 pub struct DamoStreamNet {
@@ -289,6 +329,18 @@ pub struct DamoOutputs {
     pub decoded: Tensor,
     /// The 15 DCNs of the frame-t pass (only from [`DamoStreamNet::forward_traced`]).
     pub dcn: DcnTrace,
+}
+
+impl Fuse for DamoStreamNet {
+    /// Every conv-BN folded, every RepConv fused, the DCNs' weights cast.
+    fn fuse(&mut self, kind: Kind) {
+        self.darknet.fuse(kind);
+        self.neck.fuse(kind);
+        self.short.fuse(kind);
+        self.long.fuse(kind);
+        self.jian.fuse(kind);
+        self.head.fuse(kind);
+    }
 }
 
 impl DamoStreamNet {

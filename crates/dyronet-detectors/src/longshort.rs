@@ -3,7 +3,8 @@
 //! `jian` 1×1 convs in each branch, and the long-short fusion module (LSFM).
 
 use dyronet_nn::blocks::BaseConv;
-use tch::{nn, Tensor};
+use dyronet_nn::precision::Fuse;
+use tch::{nn, Kind, Tensor};
 
 use crate::yolox::{CspDarknet, Head, LevelRaw, Pafpn};
 use crate::Scale;
@@ -123,6 +124,14 @@ impl FrameBranch {
     }
 }
 
+impl Fuse for FrameBranch {
+    fn fuse(&mut self, kind: Kind) {
+        for (jian, _) in &mut self.groups {
+            jian.fuse(kind);
+        }
+    }
+}
+
 /// LongShortNet with the upstream key layout (`backbone.*`, `short_backbone.*`, `long_backbone.*`,
 /// `jian{0,1,2}` for `long_fusion`, `head.*`).
 #[derive(Debug)]
@@ -145,6 +154,17 @@ pub struct LongShortOutputs {
     pub raw: Vec<LevelRaw>,
     pub undecoded: Tensor,
     pub decoded: Tensor,
+}
+
+impl Fuse for LongShortNet {
+    fn fuse(&mut self, kind: Kind) {
+        self.darknet.fuse(kind);
+        self.pafpn.fuse(kind);
+        self.short.fuse(kind);
+        self.long.fuse(kind);
+        self.jian.fuse(kind);
+        self.head.fuse(kind);
+    }
 }
 
 impl LongShortNet {

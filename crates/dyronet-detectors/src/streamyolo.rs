@@ -5,7 +5,8 @@
 //! `jian1` at 16, `jian0` at 32.
 
 use dyronet_nn::blocks::BaseConv;
-use tch::{nn, Tensor};
+use dyronet_nn::precision::Fuse;
+use tch::{nn, Kind, Tensor};
 
 use crate::yolox::{CspDarknet, Head, LevelRaw, Pafpn};
 use crate::Scale;
@@ -32,6 +33,15 @@ pub struct StreamYoloOutputs {
     pub raw: Vec<LevelRaw>,
     pub undecoded: Tensor,
     pub decoded: Tensor,
+}
+
+impl Fuse for StreamYolo {
+    fn fuse(&mut self, kind: Kind) {
+        self.darknet.fuse(kind);
+        self.pafpn.fuse(kind);
+        self.jian.fuse(kind);
+        self.head.fuse(kind);
+    }
 }
 
 impl StreamYolo {

@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 
 use dyronet_ckpt::{Checkpoint, RawTensor};
 use dyronet_geom::matching::{compare, DetTol, Detection, Rules};
+use dyronet_nn::precision::{Fuse, Inference, Precision};
 use serde::Serialize;
 use serde_json::Value;
 use tch::{nn, Device, Kind, Tensor};
@@ -45,6 +46,44 @@ pub struct Report {
     pub checks: Vec<Check>,
     /// Stored output tensors nobody compared (a failure).
     pub not_compared: Vec<String>,
+    /// The inference form the model ran in and the tolerance that applied (`None`: the
+    /// float32 training form at [`ATOL`] / [`RTOL`], and every loss report).
+    pub inference: Option<InferenceCheck>,
+}
+
+/// How a model fixture was run by [`verify_in`].
+#[derive(Debug, Clone, Serialize)]
+pub struct InferenceCheck {
+    pub precision: String,
+    pub fused: bool,
+    /// The rule every tensor was held to ([`tolerance`]).
+    pub tolerance: Tolerance,
+}
+
+/// What a compared tensor must satisfy.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub enum Tolerance {
+    /// Every element: `|ours − upstream| ≤ atol + rtol·|upstream|` (float32: the parity check);
+    /// detections as matched sets.
+    Elementwise { atol: f64, rtol: f64 },
+    /// A 16-bit forward of these random-weight fixtures: the rounding of ~60 layers compounds to
+    /// errors of the order of the values themselves, so no element bound holds. Each tensor must
+    /// be finite with `max |ours − upstream| ≤ scale · max |upstream|` (a sanity bound: a wrong
+    /// fold, cast or layout is far outside it); the relative RMS error is reported; detection
+    /// sets are compared and reported, not judged.
+    Scale { scale: f64 },
+}
+
+impl std::fmt::Display for Tolerance {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Elementwise { atol, rtol } => write!(f, "|a-b| <= {atol:e} + {rtol:e}|b|"),
+            Self::Scale { scale } => write!(
+                f,
+                "max|a-b| <= {scale} max|b| per tensor (reduced-precision sanity bound; detections reported only)"
+            ),
+        }
+    }
 }
 
 impl Report {
@@ -185,6 +224,12 @@ const OUT: [&str; 3] = ["out0", "out1", "out2"];
 
 struct Run<'a> {
     tf: &'a Checkpoint,
+    /// Element tolerance `atol + rtol·|upstream|` (with [`Tolerance::Scale`]: the loose element
+    /// bound detection sets are matched with, for the report).
+    atol: f64,
+    rtol: f64,
+    /// `Some(scale)`: [`Tolerance::Scale`].
+    scale: Option<f64>,
     nc: usize,
     conf: f32,
     nms: f64,
@@ -211,7 +256,7 @@ impl Run<'_> {
     fn compare(&mut self, key: &str, ours: &Tensor) {
         let Some(want) = self.tf.get(key) else { return };
         let want = tensor(want);
-        let tol = want.abs() * RTOL + ATOL;
+        let tol = want.abs() * self.rtol + self.atol;
         self.compare_within(key, ours, &want, &tol);
     }
 
@@ -227,17 +272,36 @@ impl Run<'_> {
             });
             return;
         }
-        let d = (ours - want).abs();
-        let over = d.gt_tensor(tol);
-        let bad = over.sum(Kind::Int64).int64_value(&[]);
+        let d = (ours.to_kind(Kind::Float) - want).abs();
         let nan = d.isnan().any().int64_value(&[]) != 0;
         let rel = (&d / (want.abs() + 1e-6)).max().double_value(&[]);
+        let max_abs_err = d.max().double_value(&[]);
+        let (ok, note) = match self.scale {
+            None => {
+                let bad = d.gt_tensor(tol).sum(Kind::Int64).int64_value(&[]);
+                (
+                    bad == 0 && !nan,
+                    (bad > 0).then(|| format!("{bad} of {} values outside tolerance", d.numel())),
+                )
+            }
+            Some(scale) => {
+                let peak = want.abs().max().double_value(&[]);
+                let rms = |t: &Tensor| t.square().mean(Kind::Double).sqrt().double_value(&[]);
+                let rel_rms = rms(&d) / rms(want).max(1e-30);
+                (
+                    !nan && max_abs_err <= scale * peak,
+                    Some(format!(
+                        "rel rms {rel_rms:.2e}, max|upstream| {peak:.3e}"
+                    )),
+                )
+            }
+        };
         self.checks.push(Check {
             name: format!("{key}{}", self.suffix),
-            max_abs_err: d.max().double_value(&[]),
+            max_abs_err,
             max_rel_err: rel,
-            ok: bad == 0 && !nan,
-            note: (bad > 0).then(|| format!("{bad} of {} values outside tolerance", d.numel())),
+            ok,
+            note,
         });
     }
 
@@ -246,7 +310,7 @@ impl Run<'_> {
     fn compare_decoded(&mut self, key: &str, ours: &Tensor, raw: &[LevelRaw]) -> Option<Tensor> {
         let want = tensor(self.tf.get(key)?);
         let hw = level_hw(raw);
-        let tol = decoded_tolerance(&want, &hw, &STRIDES[..hw.len()], ATOL, RTOL);
+        let tol = decoded_tolerance(&want, &hw, &STRIDES[..hw.len()], self.atol, self.rtol);
         self.compare_within(key, ours, &want, &tol);
         Some(tol)
     }
@@ -291,7 +355,7 @@ impl Run<'_> {
         let ours: Vec<Detection> = dets
             .iter()
             .map(|d| {
-                let mut m = detection_of(d, ATOL, RTOL);
+                let mut m = detection_of(d, self.atol, self.rtol);
                 let anchor = tol.as_ref().and_then(|t| {
                     let a = pred.chunks_exact(width).position(|p| {
                         p[4] == d.obj
@@ -316,14 +380,28 @@ impl Run<'_> {
                 m
             })
             .collect();
-        let want = detections_of_rows(&want.to_f32(), ATOL, RTOL);
+        let want = detections_of_rows(&want.to_f32(), self.atol, self.rtol);
         let r = compare(&ours, &want, &self.match_rules());
+        let (ok, note) = match self.scale {
+            None => (r.ok(), (!r.ok() || r.tolerated() > 0).then(|| r.summary())),
+            // Reported, not judged: 16-bit rounding moves scores across the threshold and NMS.
+            Some(_) => (
+                true,
+                Some(format!(
+                    "reported only: {} of {} upstream detections matched (|a-b| <= {} + {}|b|)",
+                    r.matched.len(),
+                    want.len(),
+                    self.atol,
+                    self.rtol
+                )),
+            ),
+        };
         self.checks.push(Check {
             name: format!("{key}{}", self.suffix),
             max_abs_err: r.max_abs_err,
             max_rel_err: r.max_rel_err,
-            ok: r.ok(),
-            note: (!r.ok() || r.tolerated() > 0).then(|| r.summary()),
+            ok,
+            note,
         });
     }
 
@@ -375,6 +453,25 @@ pub fn detections_of_rows(rows: &[f32], atol: f64, rtol: f64) -> Vec<Detection> 
 /// Element tolerance of the parity checks: `|ours − upstream| ≤ ATOL + RTOL·|upstream|`.
 pub const ATOL: f64 = 1e-3;
 pub const RTOL: f64 = 1e-4;
+
+/// The rule a model fixture run in `precision` is held to: float32 (fused or not) keeps the
+/// parity tolerance [`ATOL`] / [`RTOL`]; a 16-bit forward gets [`Tolerance::Scale`] (float16's 11
+/// significant bits: 0.25 of the tensor's peak; bfloat16's 8 bits: the peak itself — measured
+/// bf16 errors on the fixtures reach 0.76 of it, see bench/results/precision.md).
+pub fn tolerance(precision: Precision) -> Tolerance {
+    match precision {
+        Precision::F32 => Tolerance::Elementwise {
+            atol: ATOL,
+            rtol: RTOL,
+        },
+        Precision::F16 => Tolerance::Scale { scale: 0.25 },
+        Precision::Bf16 => Tolerance::Scale { scale: 1.0 },
+    }
+}
+
+/// The element bound detection sets are matched with (for the report) under
+/// [`Tolerance::Scale`]: 1 pixel / 0.05 of the value.
+const REDUCED_MATCH: (f64, f64) = (1.0, 5e-2);
 /// The head's strides, level by level.
 const STRIDES: [i64; 3] = [8, 16, 32];
 
@@ -434,6 +531,7 @@ fn verify_damo(
     ck: &Checkpoint,
     scale: Scale,
     nc: i64,
+    inf: Inference,
 ) -> Result<(), VerifyError> {
     let nc_ = |k: &str| field(m, &["neck_cfg", k]);
     let ints = |v: &Value| -> Result<[i64; 3], VerifyError> {
@@ -475,6 +573,9 @@ fn verify_damo(
     let mut model = DamoStreamNet::new(&vs.root(), scale, nc, cfg);
     let (student, _teacher) = split_teacher(ck);
     dyronet_nn::load_checkpoint(&mut vs, &student, true)?;
+    if inf.fuse {
+        model.fuse(inf.precision.kind());
+    }
     let tf = run.tf;
     let input = |k: &str| {
         tf.get(k)
@@ -519,11 +620,22 @@ fn verify_damo(
         let [w, ow, ob] = keys.map(input);
         let (w, ow, ob) = (w?, ow?, ob?);
         let g = dyronet_nn::dcn::DeformGeometry::default();
+        // In the model's precision (the op's float32 sampling of a 16-bit input included).
+        let k = if inf.fuse {
+            inf.precision.kind()
+        } else {
+            Kind::Float
+        };
+        let (x, w, ow, ob) = (x.to_kind(k), w.to_kind(k), ow.to_kind(k), ob.to_kind(k));
         let off = x.conv2d(&ow, Some(&ob), [g.stride], [g.padding], [g.dilation], 1);
         let y = dyronet_nn::dcn::deform_conv2d(&x, &off, &w, g);
         run.compare("dcn_op.offset", &off);
         run.compare("dcn_op.output", &y);
         run.used.extend(keys.map(String::from));
+    }
+    if inf.fuse {
+        // Already in the inference form: RepConv fused with everything else.
+        return Ok(());
     }
     // Inference-time re-parameterisation must not change anything.
     let fused = model.fuse_repconv();
@@ -540,8 +652,28 @@ fn verify_damo(
     Ok(())
 }
 
-/// Verify the fixture in `dir` (manifest `m`) with its weights file `weights` (a file name in `dir`).
+/// Verify the fixture in `dir` (manifest `m`) with its weights file `weights` (a file name in `dir`)
+/// in the model's float32 training form (BatchNorm unfolded).
 pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyError> {
+    verify_in(dir, m, weights, Inference::UNFUSED_F32)
+}
+
+/// [`verify`] with the model in the inference form `inf` (on the CPU): BatchNorm folded, RepConv
+/// fused and weights cast when `inf.fuse`, the stored float32 inputs fed as they are (the model
+/// casts them at its entry) and every output compared at [`tolerance`]`(inf.precision)`.
+pub fn verify_in(
+    dir: &Path,
+    m: &Value,
+    weights: &str,
+    inf: Inference,
+) -> Result<Report, VerifyError> {
+    inf.check(Device::Cpu)?;
+    let tol = tolerance(inf.precision);
+    let ((atol, rtol), peak_scale) = match tol {
+        Tolerance::Elementwise { atol, rtol } => ((atol, rtol), None),
+        Tolerance::Scale { scale } => (REDUCED_MATCH, Some(scale)),
+    };
+    let kind = inf.fuse.then(|| inf.precision.kind());
     let family = str_of(m, &["family"])?.to_string();
     let scale = Scale {
         depth: f64_of(m, &["depth"])?,
@@ -553,6 +685,9 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
     let tf = dyronet_ckpt::read(&dir.join(str_of(m, &["tensors_file"])?))?;
     let mut run = Run {
         tf: &tf,
+        atol,
+        rtol,
+        scale: peak_scale,
         nc: nc as usize,
         conf: f64_of(m, &["postprocess", "conf_thre"])? as f32,
         nms: f64_of(m, &["postprocess", "nms_thre"])?,
@@ -568,8 +703,11 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
     let mut vs = nn::VarStore::new(Device::Cpu);
     match family.as_str() {
         "yolox" => {
-            let model = Yolox::new(&vs.root(), scale, nc);
+            let mut model = Yolox::new(&vs.root(), scale, nc);
             dyronet_nn::load_checkpoint(&mut vs, &ck, true)?;
+            if let Some(k) = kind {
+                model.fuse(k);
+            }
             let x = input("input")?;
             let o = tch::no_grad(|| model.forward_all(&x, false));
             run.compare3("darknet.frame[t].", DARK, &o.darknet);
@@ -578,8 +716,11 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
             run.compare_head(&o.raw, &o.undecoded, &o.decoded);
         }
         "streamyolo" => {
-            let model = StreamYolo::new(&vs.root(), scale, nc);
+            let mut model = StreamYolo::new(&vs.root(), scale, nc);
             dyronet_nn::load_checkpoint(&mut vs, &ck, true)?;
+            if let Some(k) = kind {
+                model.fuse(k);
+            }
             let x = input("input")?;
             let o = tch::no_grad(|| model.forward_offline(&x, false));
             run.compare3("darknet.frame[t].", DARK, &o.darknet_t);
@@ -611,8 +752,11 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
             }
         }
         "longshortnet" => {
-            let model = LongShortNet::new(&vs.root(), scale, nc, longshort_of(m)?);
+            let mut model = LongShortNet::new(&vs.root(), scale, nc, longshort_of(m)?);
             dyronet_nn::load_checkpoint(&mut vs, &ck, true)?;
+            if let Some(k) = kind {
+                model.fuse(k);
+            }
             let (short, long) = (input("input.short")?, input("input.long")?);
             let o = tch::no_grad(|| model.forward(&short, &long, false));
             for (f, feats) in o.frames.iter().enumerate() {
@@ -626,7 +770,7 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
             run.compare3("neck.", OUT, &o.fused);
             run.compare_head(&o.raw, &o.undecoded, &o.decoded);
         }
-        "damo" => verify_damo(&mut run, m, &ck, scale, nc)?,
+        "damo" => verify_damo(&mut run, m, &ck, scale, nc, inf)?,
         other => {
             return Err(VerifyError::UnbuiltFamily {
                 family: other.to_string(),
@@ -655,6 +799,11 @@ pub fn verify(dir: &Path, m: &Value, weights: &str) -> Result<Report, VerifyErro
         weights: weights.to_string(),
         checks: run.checks,
         not_compared,
+        inference: Some(InferenceCheck {
+            precision: inf.precision.to_string(),
+            fused: inf.fuse,
+            tolerance: tol,
+        }),
     })
 }
 
@@ -746,5 +895,6 @@ pub fn verify_postprocess(dir: &Path) -> Result<Report, VerifyError> {
         weights: "-".into(),
         checks,
         not_compared,
+        inference: None,
     })
 }

@@ -2,6 +2,7 @@
 
 use dyronet_nn::blocks::{upsample_nearest_to, BaseConv, Conv, CspLayer, Focus, SppBottleneck};
 use dyronet_nn::conv::{Conv2d, ConvSpec};
+use dyronet_nn::precision::{widen, Fuse};
 use tch::nn;
 use tch::{Kind, Tensor};
 
@@ -43,6 +44,11 @@ impl CspDarknet {
         }
     }
 
+    /// The dtype the backbone computes in (float32 until [`Fuse::fuse`] casts it).
+    pub fn kind(&self) -> Kind {
+        self.stem.kind()
+    }
+
     /// # Shapes
     /// `[B, 3, H, W]` → (dark3 `[B, 4b, H/8, W/8]`, dark4 `[B, 8b, H/16, W/16]`, dark5 `[B, 16b, H/32, W/32]`).
     pub fn forward_t(&self, x: &Tensor, train: bool) -> [Tensor; 3] {
@@ -63,6 +69,19 @@ impl CspDarknet {
         let x = self.dark5.1.forward_t(&x, train);
         let d5 = self.dark5.2.forward_t(&x, train);
         [d3, d4, d5]
+    }
+}
+
+impl Fuse for CspDarknet {
+    fn fuse(&mut self, kind: Kind) {
+        self.stem.fuse(kind);
+        for (c, csp) in [&mut self.dark2, &mut self.dark3, &mut self.dark4] {
+            c.fuse(kind);
+            csp.fuse(kind);
+        }
+        self.dark5.0.fuse(kind);
+        self.dark5.1.fuse(kind);
+        self.dark5.2.fuse(kind);
     }
 }
 
@@ -129,6 +148,19 @@ impl Pafpn {
     }
 }
 
+impl Fuse for Pafpn {
+    fn fuse(&mut self, kind: Kind) {
+        self.lateral_conv0.fuse(kind);
+        self.c3_p4.fuse(kind);
+        self.reduce_conv1.fuse(kind);
+        self.c3_p3.fuse(kind);
+        self.bu_conv2.fuse(kind);
+        self.c3_n3.fuse(kind);
+        self.bu_conv1.fuse(kind);
+        self.c3_n4.fuse(kind);
+    }
+}
+
 /// Raw 1×1 prediction outputs of one level.
 #[derive(Debug)]
 pub struct LevelRaw {
@@ -182,7 +214,9 @@ impl Head {
         }
     }
 
-    /// The raw outputs per level (before sigmoid / exp). obj is predicted from the reg feature.
+    /// The raw outputs per level (before sigmoid / exp), always float32 (a reduced-precision
+    /// model's outputs are cast back here, so decoding and NMS run in float32). obj is predicted
+    /// from the reg feature.
     pub fn forward_raw(&self, feats: &[Tensor; 3], train: bool) -> Vec<LevelRaw> {
         (0..3)
             .map(|k| {
@@ -192,12 +226,23 @@ impl Head {
                 let r = self.reg_convs[k][1]
                     .forward_t(&self.reg_convs[k][0].forward_t(&x, train), train);
                 LevelRaw {
-                    reg: self.reg_preds[k].forward(&r),
-                    obj: self.obj_preds[k].forward(&r),
-                    cls: self.cls_preds[k].forward(&c),
+                    reg: widen(self.reg_preds[k].forward(&r)),
+                    obj: widen(self.obj_preds[k].forward(&r)),
+                    cls: widen(self.cls_preds[k].forward(&c)),
                 }
             })
             .collect()
+    }
+}
+
+impl Fuse for Head {
+    fn fuse(&mut self, kind: Kind) {
+        self.stems.fuse(kind);
+        self.cls_convs.fuse(kind);
+        self.reg_convs.fuse(kind);
+        self.cls_preds.fuse(kind);
+        self.reg_preds.fuse(kind);
+        self.obj_preds.fuse(kind);
     }
 }
 
@@ -314,6 +359,14 @@ pub struct YoloxOutputs {
     pub raw: Vec<LevelRaw>,
     pub undecoded: Tensor,
     pub decoded: Tensor,
+}
+
+impl Fuse for Yolox {
+    fn fuse(&mut self, kind: Kind) {
+        self.darknet.fuse(kind);
+        self.pafpn.fuse(kind);
+        self.head.fuse(kind);
+    }
 }
 
 impl Yolox {

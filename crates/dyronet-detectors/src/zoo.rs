@@ -2,7 +2,8 @@
 //! keys and shapes, and one [`Detector`] type that runs any family.
 
 use dyronet_ckpt::Checkpoint;
-use tch::{nn, Device, Tensor};
+use dyronet_nn::precision::{Fuse, Inference};
+use tch::{nn, Device, Kind, Tensor};
 
 use crate::damo::{is_teacher_key, split_teacher, DamoConfig, DamoStreamNet, NeckConfig};
 use crate::longshort::{LongShortConfig, LongShortNet, MergeForm};
@@ -355,7 +356,45 @@ impl Model {
     }
 }
 
+impl Fuse for Model {
+    fn fuse(&mut self, kind: Kind) {
+        match self {
+            Model::Yolox(m) => m.fuse(kind),
+            Model::StreamYolo(m) => m.fuse(kind),
+            Model::LongShortNet(m) => m.fuse(kind),
+            Model::DamoStreamNet(m) => m.fuse(kind),
+        }
+    }
+}
+
+impl Model {
+    /// The dtype the model computes in (inputs are cast to it at the stem; the head's outputs
+    /// come back as float32).
+    pub fn kind(&self) -> Kind {
+        match self {
+            Model::Yolox(m) => m.darknet.kind(),
+            Model::StreamYolo(m) => m.darknet.kind(),
+            Model::LongShortNet(m) => m.darknet.kind(),
+            Model::DamoStreamNet(m) => m.darknet.kind(),
+        }
+    }
+}
+
 impl Detector {
+    /// Turn the loaded model into its inference form (the one entry point; see
+    /// [`dyronet_nn::precision`]): with `inf.fuse`, every BatchNorm folded into its conv, every
+    /// RepConv fused, LoRA merged, the fused weights cast to `inf.precision`; without, the model
+    /// stays in its float32 training form. Errors when the precision is not available on the
+    /// model's device (f16 on a CPU) or unfused reduced precision is asked for. Call once, after
+    /// loading and before inference; training must use a model that was not prepared.
+    pub fn prepare_inference(&mut self, inf: Inference) -> Result<(), DetectorError> {
+        inf.check(self.vs.device())?;
+        if inf.fuse {
+            self.model.fuse(inf.precision.kind());
+        }
+        Ok(())
+    }
+
     /// Build the model the checkpoint describes and load it (strictly unless `strict = false`).
     /// A DAMO-StreamNet distillation teacher (`backbone_t.*`, `head_t.*`) is set aside and listed
     /// in the report's `ignored` (see [`crate::teacher::load_teacher`] to build it).

@@ -1,9 +1,10 @@
 //! YOLOX building blocks (SPEC §3.1).
 
 use tch::nn::{self, ModuleT};
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
 use crate::conv::{Conv2d, ConvSpec};
+use crate::precision::{cast_to, Fuse};
 
 /// BatchNorm settings of every upstream model.
 pub fn bn_config() -> nn::BatchNormConfig {
@@ -14,11 +15,33 @@ pub fn bn_config() -> nn::BatchNormConfig {
     }
 }
 
+/// An eval-mode BatchNorm as the per-channel affine map `y ↦ y·scale + shift`:
+/// `scale = γ/√(var + eps)`, `shift = β − mean·scale` (γ = 1, β = 0 without affine parameters).
+/// `eps` must be the one the layer was built with (tch does not expose it).
+pub fn bn_scale_shift(bn: &nn::BatchNorm, eps: f64) -> (Tensor, Tensor) {
+    tch::no_grad(|| {
+        let std = (&bn.running_var + eps).sqrt();
+        let scale = match &bn.ws {
+            Some(g) => g / &std,
+            None => std.reciprocal(),
+        };
+        let shift = match &bn.bs {
+            Some(b) => b - &bn.running_mean * &scale,
+            None => -(&bn.running_mean * &scale),
+        };
+        (scale.detach(), shift.detach())
+    })
+}
+
 /// Conv2d(k, stride, padding (k−1)/2, no bias) → BN → SiLU. Keys `conv.weight`, `bn.*`.
+///
+/// [`Fuse::fuse`] folds the BN into the conv (inference only).
 #[derive(Debug)]
 pub struct BaseConv {
     pub conv: Conv2d,
     bn: nn::BatchNorm,
+    /// The BN's eps (what folding needs).
+    eps: f64,
 }
 
 impl BaseConv {
@@ -34,13 +57,46 @@ impl BaseConv {
                 ConvSpec::same(c_in, c_out, k, stride).with_groups(groups),
             ),
             bn: nn::batch_norm2d(p / "bn", c_out, bn_config()),
+            eps: bn_config().eps,
         }
+    }
+
+    /// The BN layer (its running statistics and affine parameters).
+    pub fn bn(&self) -> &nn::BatchNorm {
+        &self.bn
+    }
+
+    /// The dtype the forward computes in.
+    pub fn kind(&self) -> Kind {
+        self.conv.kind()
+    }
+
+    pub fn is_fused(&self) -> bool {
+        self.conv.is_fused()
     }
 
     /// # Shapes
     /// `[B, c_in, H, W]` → `[B, c_out, ⌈H/s⌉, ⌈W/s⌉]`.
+    ///
+    /// # Panics
+    /// A fused block in training mode (the folded form has no BN to train): a caller's bug.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        if self.conv.is_fused() {
+            assert!(
+                !train,
+                "BaseConv: a BatchNorm-folded conv is for inference only"
+            );
+            return self.conv.forward(x).silu();
+        }
         self.bn.forward_t(&x.apply(&self.conv), train).silu()
+    }
+}
+
+impl Fuse for BaseConv {
+    /// `conv(x)·scale + shift` as one conv (eval-mode statistics, the layer's eps).
+    fn fuse(&mut self, kind: Kind) {
+        let (scale, shift) = bn_scale_shift(&self.bn, self.eps);
+        self.conv.fuse_with(Some((&scale, &shift)), kind);
     }
 }
 
@@ -62,6 +118,13 @@ impl DwConv {
 
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
         self.pconv.forward_t(&self.dconv.forward_t(x, train), train)
+    }
+}
+
+impl Fuse for DwConv {
+    fn fuse(&mut self, kind: Kind) {
+        self.dconv.fuse(kind);
+        self.pconv.fuse(kind);
     }
 }
 
@@ -91,6 +154,15 @@ impl Conv {
     }
 }
 
+impl Fuse for Conv {
+    fn fuse(&mut self, kind: Kind) {
+        match self {
+            Self::Base(c) => c.fuse(kind),
+            Self::Dw(c) => c.fuse(kind),
+        }
+    }
+}
+
 /// Space-to-depth: sub-images TL, BL, TR, BR concatenated on channels, then a 3×3 BaseConv
 /// (keys `conv.*`).
 #[derive(Debug)]
@@ -105,15 +177,28 @@ impl Focus {
         }
     }
 
+    /// The dtype the stem (and so the model) computes in.
+    pub fn kind(&self) -> Kind {
+        self.conv.kind()
+    }
+
     /// # Shapes
-    /// `[B, C, H, W]` → `[B, c_out, H/2, W/2]`.
+    /// `[B, C, H, W]` → `[B, c_out, H/2, W/2]`. The input is cast to the conv's dtype: the
+    /// stem is every model's entry, so a model in reduced precision takes float32 frames.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Tensor {
+        let x = cast_to(x, self.conv.kind());
         let tl = x.slice(2, 0, None, 2).slice(3, 0, None, 2);
         let bl = x.slice(2, 1, None, 2).slice(3, 0, None, 2);
         let tr = x.slice(2, 0, None, 2).slice(3, 1, None, 2);
         let br = x.slice(2, 1, None, 2).slice(3, 1, None, 2);
         self.conv
             .forward_t(&Tensor::cat(&[tl, bl, tr, br], 1), train)
+    }
+}
+
+impl Fuse for Focus {
+    fn fuse(&mut self, kind: Kind) {
+        self.conv.fuse(kind);
     }
 }
 
@@ -154,6 +239,13 @@ impl Bottleneck {
         } else {
             y
         }
+    }
+}
+
+impl Fuse for Bottleneck {
+    fn fuse(&mut self, kind: Kind) {
+        self.conv1.fuse(kind);
+        self.conv2.fuse(kind);
     }
 }
 
@@ -202,6 +294,15 @@ impl CspLayer {
     }
 }
 
+impl Fuse for CspLayer {
+    fn fuse(&mut self, kind: Kind) {
+        self.conv1.fuse(kind);
+        self.conv2.fuse(kind);
+        self.conv3.fuse(kind);
+        self.m.fuse(kind);
+    }
+}
+
 /// `conv2(cat[x, maxpool5(x), maxpool9(x), maxpool13(x)])` with `x = conv1(input)`.
 #[derive(Debug)]
 pub struct SppBottleneck {
@@ -228,6 +329,13 @@ impl SppBottleneck {
         let p13 = pool5(&p9);
         let parts = [x, p5, p9, p13];
         self.conv2.forward_t(&Tensor::cat(&parts, 1), train)
+    }
+}
+
+impl Fuse for SppBottleneck {
+    fn fuse(&mut self, kind: Kind) {
+        self.conv1.fuse(kind);
+        self.conv2.fuse(kind);
     }
 }
 

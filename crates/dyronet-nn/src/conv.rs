@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 
 use tch::nn::{self, Init};
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
 use crate::lora;
 
@@ -77,6 +77,8 @@ pub struct Conv2d {
     pub bs: Option<Tensor>,
     pub spec: ConvSpec,
     pub(crate) adapter: Option<Adapter>,
+    /// The inference form ([`Conv2d::fuse_with`]): weight and bias the forward uses instead.
+    fused: Option<(Tensor, Option<Tensor>)>,
 }
 
 impl Conv2d {
@@ -153,6 +155,7 @@ impl Conv2d {
             bs,
             spec,
             adapter,
+            fused: None,
         }
     }
 
@@ -171,10 +174,53 @@ impl Conv2d {
         }
     }
 
+    /// Switch to the inference form: the effective weight (LoRA delta included) and bias, with
+    /// an eval-mode BatchNorm `y ↦ y·scale + shift` (per output channel) folded in when given —
+    /// `W·scale`, `b·scale + shift` — held in `kind`. A snapshot: call again after changing the
+    /// parameters.
+    pub fn fuse_with(&mut self, bn: Option<(&Tensor, &Tensor)>, kind: Kind) {
+        let (w, b) = tch::no_grad(|| {
+            let w = self.effective_weight().detach();
+            let b = self.bs.as_ref().map(Tensor::detach);
+            match bn {
+                None => (w, b),
+                Some((scale, shift)) => {
+                    let w = w * scale.view([-1, 1, 1, 1]);
+                    let b = match b {
+                        Some(b) => b * scale + shift,
+                        None => shift.shallow_clone(),
+                    };
+                    (w, Some(b))
+                }
+            }
+        });
+        self.fused = Some((w.to_kind(kind), b.map(|b| b.to_kind(kind))));
+    }
+
+    /// Whether the forward runs the inference form.
+    pub fn is_fused(&self) -> bool {
+        self.fused.is_some()
+    }
+
+    /// The dtype of the weight the forward uses.
+    pub fn kind(&self) -> Kind {
+        self.fused.as_ref().map_or(self.ws.kind(), |(w, _)| w.kind())
+    }
+
     /// # Shapes
     /// `[B, c_in, H, W]` → `[B, c_out, ⌊(H + 2p − k)/s⌋ + 1, …]`.
     pub fn forward(&self, x: &Tensor) -> Tensor {
         let s = self.spec;
+        if let Some((w, b)) = &self.fused {
+            return x.conv2d(
+                w,
+                b.as_ref(),
+                [s.stride, s.stride],
+                [s.padding, s.padding],
+                [s.dilation, s.dilation],
+                s.groups,
+            );
+        }
         x.conv2d(
             &self.effective_weight(),
             self.bs.as_ref(),
@@ -183,6 +229,13 @@ impl Conv2d {
             [s.dilation, s.dilation],
             s.groups,
         )
+    }
+}
+
+impl crate::precision::Fuse for Conv2d {
+    /// A plain conv (no BatchNorm after it): LoRA merged, cast to `kind`.
+    fn fuse(&mut self, kind: Kind) {
+        self.fuse_with(None, kind);
     }
 }
 

@@ -12,7 +12,9 @@
 //! backward for the input, the offsets and the weight.
 
 use tch::nn::{self, Module};
-use tch::Tensor;
+use tch::{Kind, Tensor};
+
+use crate::precision::Fuse;
 
 /// Geometry of a deformable convolution (one deformable group, no groups).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -64,7 +66,15 @@ pub fn deform_conv2d(x: &Tensor, offset: &Tensor, weight: &Tensor, g: DeformGeom
         [b, 2 * k, ho, wo],
         "deform_conv2d: offset must be [B, 2·kh·kw, Ho, Wo]"
     );
-    let opts = (offset.kind(), offset.device());
+    // Sampling positions and the bilinear sampling stay in float32 for a reduced-precision
+    // model: bf16 holds 8 significant bits, so a position near pixel 200 would be off by up to
+    // a pixel. The sampled columns are cast back to the weight's dtype for the matrix product.
+    let ck = match x.kind() {
+        Kind::Half | Kind::BFloat16 => Kind::Float,
+        k => k,
+    };
+    let offset = &offset.to_kind(ck);
+    let opts = (ck, offset.device());
     // Sampling positions without offsets, per tap and output pixel: [K, Ho, Wo].
     let tap_y = Tensor::arange(kh, opts) * g.dilation as f64;
     let tap_x = Tensor::arange(kw, opts) * g.dilation as f64;
@@ -85,8 +95,8 @@ pub fn deform_conv2d(x: &Tensor, offset: &Tensor, weight: &Tensor, g: DeformGeom
     let gx = (px * 2.0 + 1.0) / w as f64 - 1.0;
     let grid = Tensor::stack(&[gx, gy], -1).view([b, k * ho, wo, 2]);
     // bilinear = 0, zeros padding = 0.
-    let sampled = x.grid_sampler(&grid.to_kind(x.kind()), 0, 0, false);
-    let cols = sampled.view([b, c * k, ho * wo]);
+    let sampled = x.to_kind(ck).grid_sampler(&grid.to_kind(ck), 0, 0, false);
+    let cols = sampled.view([b, c * k, ho * wo]).to_kind(weight.kind());
     weight
         .reshape([o, c * k])
         .matmul(&cols)
@@ -101,6 +111,8 @@ pub struct DeformConv2d {
     pub weight: Tensor,
     pub conv_offset: crate::conv::Conv2d,
     pub geometry: DeformGeometry,
+    /// The inference form's weight ([`Fuse::fuse`]): `weight` cast to the model's dtype.
+    fused: Option<Tensor>,
 }
 
 impl DeformConv2d {
@@ -134,6 +146,7 @@ impl DeformConv2d {
             weight,
             conv_offset,
             geometry,
+            fused: None,
         }
     }
 
@@ -145,8 +158,17 @@ impl DeformConv2d {
     /// `(offset, output)`.
     pub fn forward_with_offsets(&self, x: &Tensor) -> (Tensor, Tensor) {
         let off = self.offsets(x);
-        let y = deform_conv2d(x, &off, &self.weight, self.geometry);
+        let w = self.fused.as_ref().unwrap_or(&self.weight);
+        let y = deform_conv2d(x, &off, w, self.geometry);
         (off, y)
+    }
+}
+
+impl Fuse for DeformConv2d {
+    /// The weight and the offset conv held in `kind` (no BatchNorm to fold).
+    fn fuse(&mut self, kind: Kind) {
+        self.conv_offset.fuse(kind);
+        self.fused = Some(tch::no_grad(|| self.weight.detach().to_kind(kind)));
     }
 }
 

@@ -11,6 +11,7 @@ pub mod conv;
 pub mod dcn;
 pub mod load;
 pub mod lora;
+pub mod precision;
 pub mod rep;
 pub mod seeded;
 
@@ -18,6 +19,7 @@ pub use blocks::{BaseConv, Bottleneck, Conv, CspLayer, DwConv, Focus, SppBottlen
 pub use conv::{Conv2d, ConvSpec};
 pub use dcn::{deform_conv2d, DeformConv2d, DeformGeometry};
 pub use load::{load_checkpoint, LoadReport, NnError};
+pub use precision::{Fuse, Inference, Precision};
 pub use rep::{ConvBn, ConvBnAct, RepConv};
 
 #[cfg(test)]

@@ -12,6 +12,9 @@ pub enum NnError {
     Mismatch(String),
     #[error("libtorch: {0}")]
     Torch(#[from] tch::TchError),
+    /// An inference precision that is unknown or not available (the message says why).
+    #[error("{0}")]
+    Precision(String),
 }
 
 /// What loading did: every key that did not fit, by kind.

@@ -2,10 +2,11 @@
 //! re-parameterisable `RepConv`.
 
 use tch::nn::{self, ModuleT};
-use tch::Tensor;
+use tch::{Kind, Tensor};
 
-use crate::blocks::{bn_config, BaseConv};
+use crate::blocks::{bn_config, bn_scale_shift, BaseConv};
 use crate::conv::{Conv2d, ConvSpec};
+use crate::precision::Fuse;
 
 /// DAMO-YOLO `ConvBNAct(c_in, c_out, k, stride)` with SiLU: the same module and keys as YOLOX's
 /// [`BaseConv`] (conv without bias, padding (k−1)/2, BN eps 1e-3, SiLU).
@@ -16,6 +17,8 @@ pub type ConvBnAct = BaseConv;
 pub struct ConvBn {
     pub conv: Conv2d,
     pub bn: nn::BatchNorm,
+    /// The BN's eps (what folding needs).
+    eps: f64,
 }
 
 impl ConvBn {
@@ -26,6 +29,7 @@ impl ConvBn {
                 ConvSpec::same(c_in, c_out, k, stride).with_padding(padding),
             ),
             bn: nn::batch_norm2d(p / "bn", c_out, bn_config()),
+            eps: bn_config().eps,
         }
     }
 
@@ -35,21 +39,9 @@ impl ConvBn {
 
     /// The eval-mode BN folded into the conv: `W·γ/σ` and `β − μ·γ/σ` with `σ = √(var + eps)`.
     pub fn folded(&self) -> (Tensor, Tensor) {
-        let std = (&self.bn.running_var + bn_config().eps).sqrt();
-        let gamma = self
-            .bn
-            .ws
-            .as_ref()
-            .map_or_else(|| std.ones_like(), Tensor::shallow_clone);
-        let beta = self
-            .bn
-            .bs
-            .as_ref()
-            .map_or_else(|| std.zeros_like(), Tensor::shallow_clone);
-        let t = &gamma / &std;
-        let w = self.conv.effective_weight() * t.view([-1, 1, 1, 1]);
-        let b = beta - &self.bn.running_mean * &t;
-        (w, b)
+        let (scale, shift) = bn_scale_shift(&self.bn, self.eps);
+        let w = self.conv.effective_weight() * scale.view([-1, 1, 1, 1]);
+        (w, shift)
     }
 }
 
@@ -100,6 +92,13 @@ impl RepConv {
         self.fused.is_some()
     }
 
+    /// The dtype the forward computes in.
+    pub fn kind(&self) -> Kind {
+        self.fused
+            .as_ref()
+            .map_or_else(|| self.rbr_dense.conv.kind(), |(w, _)| w.kind())
+    }
+
     /// # Shapes
     /// `[B, c_in, H, W]` → `[B, c_out, ⌈H/s⌉, ⌈W/s⌉]`. A fused block in training mode is an error
     /// of the caller (the fused form has no BN to train) and panics.
@@ -111,5 +110,13 @@ impl RepConv {
             }
             None => (self.rbr_dense.forward_t(x, train) + self.rbr_1x1.forward_t(x, train)).silu(),
         }
+    }
+}
+
+impl Fuse for RepConv {
+    /// [`RepConv::fuse`], the kernel and bias held in `kind`.
+    fn fuse(&mut self, kind: Kind) {
+        let (w, b) = self.equivalent_kernel_bias();
+        self.fused = Some((w.to_kind(kind), b.to_kind(kind)));
     }
 }

@@ -1724,6 +1724,7 @@ pub fn verify_loss(dir: &Path, m: &Value, weights: &str) -> Result<LossCheck, Ve
         weights: weights.to_string(),
         checks: ck.checks,
         not_compared,
+        inference: None,
     }))
 }
 
