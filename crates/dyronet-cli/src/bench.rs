@@ -112,6 +112,8 @@ pub struct LatencyArgs {
     /// The profile to write.
     #[arg(long, value_name = "PROFILE.json")]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 pub fn run(c: &BenchCommand) -> anyhow::Result<()> {
@@ -120,6 +122,7 @@ pub fn run(c: &BenchCommand) -> anyhow::Result<()> {
             let (h, w) = crate::detect::parse_size(&a.size)?;
             tch::set_num_threads(a.threads);
             let bank = Bank::load(&a.bank, Device::Cpu)?;
+            let bank = a.precision.prepare_bank(bank)?;
             let branches: Vec<ProfiledBranch<'_>> = bank
                 .branches
                 .iter()

@@ -70,6 +70,8 @@ pub struct DemoArgs {
     /// resampled, since frames a few seconds apart are dependent.
     #[arg(long, value_name = "SECONDS", default_value_t = 2.0)]
     pub clip_s: f64,
+    #[command(flatten)]
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
@@ -148,6 +150,7 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
             extra_routers: a.extra_router.clone(),
             no_offline: a.no_offline,
             clip_s: a.clip_s,
+            precision: a.precision.clone(),
         })?;
     }
     Ok(())

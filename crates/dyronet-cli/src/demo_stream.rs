@@ -55,6 +55,8 @@ pub struct StreamDemo {
     pub no_offline: bool,
     /// Clip length of the bootstrap intervals, seconds.
     pub clip_s: f64,
+    /// The branches' inference form.
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 fn bank_path(b: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
@@ -125,6 +127,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     // 2. The bank: branches, router and (when present) the MoE gate, every branch at one size.
     let bp = bank_path(&d.bank)?;
     let bank = Bank::load(&bp, Device::Cpu).with_context(|| format!("bank {}", bp.display()))?;
+    let bank = d.precision.prepare_bank(bank)?;
     // The MoE gate (SPEC §2.3): moe_gate.safetensors beside the bank when there is one (an
     // independently trained gate), else the trained router; none without either.
     let gate_file = bp

@@ -96,6 +96,8 @@ pub struct DetectArgs {
     /// A bank sets this with `strict = false` in its file.
     #[arg(long, conflicts_with = "bank")]
     pub non_strict: bool,
+    #[command(flatten)]
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 /// `--size HxW` ([`dyronet_data::preprocess::parse_hw`]).
@@ -203,6 +205,7 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
         ),
         (None, None) => anyhow::bail!("give --weights CKPT or --bank BANK.toml"),
     };
+    let bank = a.precision.prepare_bank(bank)?;
     let single = a.bank.is_none();
     let mut engine = if single {
         let mode = if a.streaming {

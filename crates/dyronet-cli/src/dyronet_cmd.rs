@@ -194,6 +194,8 @@ pub struct EvalDyronetArgs {
     /// Write the report (table rows, selection, latencies) as JSON.
     #[arg(long, value_name = "OUT.json")]
     pub json: Option<PathBuf>,
+    #[command(flatten)]
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 fn default_size(bank: &Path) -> (usize, usize) {
@@ -205,6 +207,7 @@ fn default_size(bank: &Path) -> (usize, usize) {
 pub fn run_eval(a: &EvalDyronetArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.threads.max(1));
     let bank = Bank::load(&a.bank, tch::Device::Cpu)?;
+    let bank = a.precision.prepare_bank(bank)?;
     let size = match &a.size {
         Some(s) => crate::detect::parse_size(s)?,
         None => default_size(&a.bank),

@@ -11,6 +11,7 @@ mod detect;
 mod dyronet_cmd;
 mod eval;
 mod models;
+mod precision;
 mod progress;
 mod report;
 mod results_png;

@@ -6,7 +6,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use dyronet_ckpt::Format;
-use dyronet_detectors::verify::{manifest_of, verify, verify_postprocess, weights_files};
+use dyronet_detectors::verify::{
+    manifest_of, tolerance, verify_in, verify_postprocess, weights_files, Tolerance,
+};
 use dyronet_detectors::zoo::ModelSpec;
 use dyronet_train::loss_verify::{verify_loss, LossCheck};
 
@@ -23,6 +25,12 @@ pub struct VerifyArgs {
     /// Write every check as JSON.
     #[arg(long, value_name = "OUT.json")]
     pub json: Option<PathBuf>,
+    /// The model's inference form. f32 (fused or --no-fuse) is held to the parity tolerance;
+    /// bf16 / f16 report each tensor's max abs / relative error and relative RMS error against a
+    /// looser sanity bound (max |a-b| <= 1.0 (bf16) or 0.25 (f16) times the tensor's largest
+    /// |value|; detection sets reported, not judged).
+    #[command(flatten)]
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 #[derive(Debug, Subcommand)]
@@ -81,7 +89,7 @@ pub fn run_verify(a: &VerifyArgs) -> anyhow::Result<()> {
     let mut reports = Vec::new();
     for w in &files {
         reports.push(
-            verify(&a.fixture_dir, &m, w)
+            verify_in(&a.fixture_dir, &m, w, a.precision.inference())
                 .with_context(|| format!("verifying {} with {w}", a.fixture_dir.display()))?,
         );
         // The manifest's loss data: SimOTA assignments and every loss component (SPEC §4).
@@ -101,6 +109,14 @@ fn finish(a: &VerifyArgs, reports: &[dyronet_detectors::verify::Report]) -> anyh
     let mut bad = 0;
     for r in reports {
         println!("== {} ({}) with {}", r.fixture, r.family, r.weights);
+        if let Some(i) = &r.inference {
+            println!(
+                "precision {}{}; tolerance: {}",
+                i.precision,
+                if i.fused { " (fused)" } else { " (unfused)" },
+                i.tolerance
+            );
+        }
         println!(
             "{:<56} {:>12} {:>12}  result",
             "tensor", "max abs err", "max rel err"
@@ -132,6 +148,13 @@ fn finish(a: &VerifyArgs, reports: &[dyronet_detectors::verify::Report]) -> anyh
         write_json(out, &serde_json::to_value(reports)?)?;
     }
     anyhow::ensure!(bad == 0, "{bad} check(s) failed");
+    if let tol @ Tolerance::Scale { .. } = tolerance(a.precision.precision) {
+        println!(
+            "OK in {}: every stored tensor within the reduced-precision bound ({tol})",
+            a.precision.inference()
+        );
+        return Ok(());
+    }
     println!(
         "OK: every stored tensor within tolerance (|a-b| <= 1e-3 + 1e-4|b|; decoded boxes: that bound \
          on the undecoded values carried through decode; detections: matched sets, a difference only \

@@ -139,6 +139,8 @@ pub struct RunArgs {
     /// Also score the run and print the sAP.
     #[arg(long)]
     pub evaluate: bool,
+    #[command(flatten)]
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 /// The runtime models of a run from a latency profile: per branch (forward + decode + the
@@ -331,6 +333,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
     );
     let frames = SplitFrames::of(&gt, &ann, &a.root)?;
     let bank = Bank::load(&a.bank, Device::Cpu)?;
+    let bank = a.precision.prepare_bank(bank)?;
     let branch_names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
     let params: Vec<i64> = bank.branches.iter().map(|b| b.num_params()).collect();
     let loader = Rc::new(RefCell::new(Loader::new(frames)));

@@ -33,11 +33,11 @@ pub enum Precision {
 }
 
 /// Why float16 is refused on a CPU device.
-pub const F16_CPU_REASON: &str = "libtorch 2.11's CPU float16 path is not a fast path: the CPUs \
-this project targets have no float16 arithmetic (AVX512-FP16 is a Sapphire Rapids-only extension \
-that oneDNN does not use for these convolutions), so every float16 conv is converted to float32 \
-and back around reference kernels and runs several times slower than float32 (see \
-bench/results/precision.md); use --precision bf16 on a CPU with AVX512-BF16/AMX, or f32";
+pub const F16_CPU_REASON: &str = "libtorch's CPU convolutions have no fast float16 path on CPUs \
+without AVX512-FP16 (measured with libtorch 2.11 on an AVX512-BF16/AMX Xeon: a 3x3 conv runs about \
+2x slower in f16 than in f32, while bf16 runs faster; see bench/results/precision.md), so f16 on a \
+CPU costs accuracy and buys no speed: use --precision bf16 (fast with AVX512-BF16/AMX) or f32, \
+and f16 on CUDA";
 
 impl Precision {
     pub const ALL: [Precision; 3] = [Precision::F32, Precision::F16, Precision::Bf16];

@@ -477,6 +477,20 @@ impl Bank {
         }
     }
 
+    /// Turn every branch into its inference form ([`Detector::prepare_inference`]: BatchNorm
+    /// folded, RepConv fused, LoRA merged, weights cast to `inf.precision`; its outputs come back
+    /// as float32, so decoding, NMS and evaluation are unchanged). The router stays in float32:
+    /// it is a single small conv + linear (well under 1 % of a branch's cost) whose argmax picks
+    /// the branch, and 16-bit rounding would flip near-tied decisions. Errors name the branch.
+    pub fn prepare_inference(&mut self, inf: dyronet_nn::Inference) -> Result<(), RouterError> {
+        for b in &mut self.branches {
+            b.detector
+                .prepare_inference(inf)
+                .map_err(|e| RouterError::Config(format!("branch {}: {e}", b.name)))?;
+        }
+        Ok(())
+    }
+
     /// The most past frames any branch needs.
     pub fn max_history(&self) -> usize {
         self.branches.iter().map(Branch::history).max().unwrap_or(0)
