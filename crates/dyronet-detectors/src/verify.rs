@@ -290,9 +290,7 @@ impl Run<'_> {
                 let rel_rms = rms(&d) / rms(want).max(1e-30);
                 (
                     !nan && max_abs_err <= scale * peak,
-                    Some(format!(
-                        "rel rms {rel_rms:.2e}, max|upstream| {peak:.3e}"
-                    )),
+                    Some(format!("rel rms {rel_rms:.2e}, max|upstream| {peak:.3e}")),
                 )
             }
         };

@@ -62,7 +62,9 @@ fn first_weights(dir: &std::path::Path, m: &Value) -> String {
 /// Frame t and its history (t−1, t−2, …) from a fixture's stored inputs.
 fn frames_of(tf: &dyronet_ckpt::Checkpoint) -> (Tensor, Vec<Tensor>) {
     let split = |t: &Tensor| -> Vec<Tensor> {
-        (0..t.size()[1] / 3).map(|k| t.narrow(1, 3 * k, 3)).collect()
+        (0..t.size()[1] / 3)
+            .map(|k| t.narrow(1, 3 * k, 3))
+            .collect()
     };
     if let Some(x) = tf.get("input") {
         let mut f = split(&tensor(x));
@@ -139,7 +141,11 @@ fn fused_f32_equals_unfused_on_every_model_fixture() {
             dir.display(),
             r.failures().join("\n")
         );
-        eprintln!("{}: verify f32 fused ok ({})", dir.display(), worst_check(&r));
+        eprintln!(
+            "{}: verify f32 fused ok ({})",
+            dir.display(),
+            worst_check(&r)
+        );
     }
 }
 

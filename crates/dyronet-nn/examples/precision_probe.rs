@@ -18,10 +18,7 @@ fn main() {
     let x = rng.randn(&[1, 64, 152, 240], Kind::Float);
     let w = rng.randn(&[64, 64, 3, 3], Kind::Float) * 0.05;
     let reference = x.conv2d(&w, None::<&Tensor>, [1], [1], [1], 1);
-    println!(
-        "cpu bf16: {}",
-        dyronet_nn::precision::cpu_bf16().describe()
-    );
+    println!("cpu bf16: {}", dyronet_nn::precision::cpu_bf16().describe());
     for kind in [Kind::Float, Kind::BFloat16, Kind::Half] {
         let (xk, wk) = (x.to_kind(kind), w.to_kind(kind));
         let y = tch::no_grad(|| xk.conv2d(&wk, None::<&Tensor>, [1], [1], [1], 1));

@@ -204,7 +204,9 @@ impl Conv2d {
 
     /// The dtype of the weight the forward uses.
     pub fn kind(&self) -> Kind {
-        self.fused.as_ref().map_or(self.ws.kind(), |(w, _)| w.kind())
+        self.fused
+            .as_ref()
+            .map_or(self.ws.kind(), |(w, _)| w.kind())
     }
 
     /// # Shapes

@@ -32,9 +32,8 @@ fn randomise(rng: &mut Seeded, conv: &Tensor, bn: &nn::BatchNorm) {
         let s = conv.size();
         let bound = 1.0 / ((s[1] * s[2] * s[3]) as f64).sqrt();
         let c = s[0];
-        conv.shallow_clone().copy_(&rng.tensor(&s, Kind::Float, |r| {
-            (2.0 * r.uniform() - 1.0) * bound
-        }));
+        conv.shallow_clone()
+            .copy_(&rng.tensor(&s, Kind::Float, |r| (2.0 * r.uniform() - 1.0) * bound));
         bn.running_mean
             .shallow_clone()
             .copy_(&rng.tensor(&[c], Kind::Float, |r| 2.0 * r.normal()));
@@ -127,8 +126,7 @@ fn folding_merges_a_lora_adapter() {
     // A non-zero B: the adapter really changes the output.
     tch::no_grad(|| {
         let b = &set.layers[0].b;
-        b.shallow_clone()
-            .copy_(&rng.randn(&b.size(), Kind::Float));
+        b.shallow_clone().copy_(&rng.randn(&b.size(), Kind::Float));
     });
     let x = rng.randn(&[2, 6, 8, 8], Kind::Float);
     let want = tch::no_grad(|| c.forward_t(&x, false));
@@ -147,7 +145,10 @@ fn folding_merges_a_lora_adapter() {
         )
         .silu()
     });
-    assert!(max_abs(&want, &base_only) > 1e-2, "the adapter does nothing");
+    assert!(
+        max_abs(&want, &base_only) > 1e-2,
+        "the adapter does nothing"
+    );
     c.fuse(Kind::Float);
     let got = tch::no_grad(|| c.forward_t(&x, false));
     assert!(max_abs(&got, &want) < 1e-5);
@@ -208,6 +209,9 @@ fn bf16_folded_blocks_stay_within_bf16_rounding() {
         let scale = w.abs().max().double_value(&[]);
         let e = max_abs(g, w);
         assert!(e < 3e-2 * scale, "{name} bf16: {e} vs scale {scale}");
-        assert!(e > 1e-6 * scale, "{name} bf16 identical to f32: not run in bf16");
+        assert!(
+            e > 1e-6 * scale,
+            "{name} bf16 identical to f32: not run in bf16"
+        );
     }
 }
