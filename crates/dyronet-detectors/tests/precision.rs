@@ -189,11 +189,16 @@ fn f16_on_the_cpu_is_a_clear_error() {
     let (dir, m) = model_fixtures().remove(0);
     let w = first_weights(&dir, &m);
     let inf = Inference::new(Precision::F16, true);
-    let e = verify_in(&dir, &m, &w, inf).map(|_| ()).unwrap_err();
+    let e = verify_in(&dir, &m, &w, inf)
+        .map(|_| ())
+        .expect_err("f16 on the CPU must be refused");
     assert!(e.to_string().contains("f16 on the CPU"), "{e}");
     let ck = dyronet_ckpt::read(&dir.join(&w)).expect("checkpoint");
     let (mut det, _) = Detector::from_checkpoint(&ck, true, Device::Cpu).expect("load");
-    let e = det.prepare_inference(inf).unwrap_err().to_string();
+    let e = det
+        .prepare_inference(inf)
+        .expect_err("f16 refused")
+        .to_string();
     assert!(e.contains("f16 on the CPU") && e.contains("bf16"), "{e}");
     // Nothing was changed by the refused call.
     assert_eq!(det.model.kind(), Kind::Float);

@@ -287,7 +287,7 @@ mod tests {
         }
         assert_eq!("BFloat16".parse::<Precision>().ok(), Some(Precision::Bf16));
         assert_eq!("half".parse::<Precision>().ok(), Some(Precision::F16));
-        let e = "f8".parse::<Precision>().map(|_| ()).unwrap_err();
+        let e = "f8".parse::<Precision>().map(|_| ()).expect_err("refused");
         assert!(e.to_string().contains("expected f32, f16 or bf16"), "{e}");
     }
 
@@ -300,11 +300,13 @@ mod tests {
         assert!(Inference::new(Precision::Bf16, true).check(cpu).is_ok());
         assert!(Inference::new(Precision::F16, true).check(cuda).is_ok());
         assert!(Inference::new(Precision::Bf16, true).check(cuda).is_ok());
-        let e = Inference::new(Precision::F16, true).check(cpu).unwrap_err();
+        let e = Inference::new(Precision::F16, true)
+            .check(cpu)
+            .expect_err("refused");
         assert!(e.to_string().contains("f16 on the CPU"), "{e}");
         let e = Inference::new(Precision::Bf16, false)
             .check(cuda)
-            .unwrap_err();
+            .expect_err("refused");
         assert!(e.to_string().contains("f32 only"), "{e}");
     }
 
