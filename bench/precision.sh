@@ -2,13 +2,13 @@
 # Reduced precision on this CPU: latency, offline COCO AP and verify errors of the demo bank's
 # branches (examples/bank/bank.toml: StreamYOLO nano + tiny) in f32 unfused, f32 fused and bf16,
 # side by side in one run, release build, 1 libtorch thread. Writes OUT (default
-# bench/results/precision) with the raw files; bench/results/precision.md reports them.
+# runs/precision) with the raw files; bench/results/precision.md reports them.
 #
 #   bash scripts/setup-libtorch.sh && . .venv-torch/env.sh
 #   cargo build --release -p dyronet-cli
 #   DYRONET_FIXTURES=../shared/fixtures bash bench/precision.sh [OUT]
 set -euo pipefail
-OUT=${1:-bench/results/precision}
+OUT=${1:-runs/precision}
 BIN=${BIN:-target/release/dyronet}
 FIX=${DYRONET_FIXTURES:-../shared/fixtures}
 RUNS=${RUNS:-30}
@@ -40,7 +40,7 @@ for k in 0 1; do
       --root "$WORLD" --size 320x512 $args --out "$OUT/dets_b${k}_$name.json" 2>/dev/null
     "$BIN" -q eval coco --gt "$GT" --dets "$OUT/dets_b${k}_$name.json" \
       --json "$OUT/ap_b${k}_$name.json" > "$OUT/ap_b${k}_$name.txt"
-    echo "branch $k $name: $(sed -n 2p "$OUT/ap_b${k}_$name.txt")"
+    echo "branch $k $name: $(sed -n 1p "$OUT/ap_b${k}_$name.txt")"
   done
 done
 

@@ -35,7 +35,7 @@ pub enum Precision {
 /// Why float16 is refused on a CPU device.
 pub const F16_CPU_REASON: &str = "libtorch's CPU convolutions have no fast float16 path on CPUs \
 without AVX512-FP16 (measured with libtorch 2.11 on an AVX512-BF16/AMX Xeon: a 3x3 conv runs about \
-2x slower in f16 than in f32, while bf16 runs faster; see bench/results/precision.md), so f16 on a \
+1.5x slower in f16 than in f32, while bf16 runs faster; see bench/results/precision.md), so f16 on a \
 CPU costs accuracy and buys no speed: use --precision bf16 (fast with AVX512-BF16/AMX) or f32, \
 and f16 on CUDA";
 
