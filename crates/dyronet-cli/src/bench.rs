@@ -119,6 +119,8 @@ pub struct LatencyArgs {
     pub out: PathBuf,
     #[command(flatten)]
     pub device: crate::device::DeviceArg,
+    #[command(flatten)]
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 pub fn run(c: &BenchCommand) -> anyhow::Result<()> {
@@ -127,6 +129,7 @@ pub fn run(c: &BenchCommand) -> anyhow::Result<()> {
             let (h, w) = crate::detect::parse_size(&a.size)?;
             tch::set_num_threads(a.threads);
             let bank = a.device.load_bank(&a.bank)?;
+            let bank = a.precision.prepare_bank(bank)?;
             let branches: Vec<ProfiledBranch<'_>> = bank
                 .branches
                 .iter()

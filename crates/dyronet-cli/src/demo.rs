@@ -72,6 +72,8 @@ pub struct DemoArgs {
     pub clip_s: f64,
     #[command(flatten)]
     pub device: crate::device::DeviceArg,
+    #[command(flatten)]
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
@@ -158,6 +160,7 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
             clip_s: a.clip_s,
             device: a.device.clone(),
             resolved: device,
+            precision: a.precision.clone(),
         })?;
     }
     Ok(())

@@ -58,6 +58,8 @@ pub struct StreamDemo {
     /// resolved device.
     pub device: crate::device::DeviceArg,
     pub resolved: tch::Device,
+    /// The branches' inference form.
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 fn bank_path(b: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
@@ -131,6 +133,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         .device
         .load_bank_on(&bp, d.resolved)
         .with_context(|| format!("bank {}", bp.display()))?;
+    let bank = d.precision.prepare_bank(bank)?;
     // The MoE gate (SPEC §2.3): moe_gate.safetensors beside the bank when there is one (an
     // independently trained gate), else the trained router; none without either.
     let gate_file = bp

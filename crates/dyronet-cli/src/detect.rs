@@ -98,6 +98,8 @@ pub struct DetectArgs {
     pub non_strict: bool,
     #[command(flatten)]
     pub device: crate::device::DeviceArg,
+    #[command(flatten)]
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 /// `--size HxW` ([`dyronet_data::preprocess::parse_hw`]).
@@ -211,6 +213,7 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
         ),
         (None, None) => anyhow::bail!("give --weights CKPT or --bank BANK.toml"),
     };
+    let bank = a.precision.prepare_bank(bank)?;
     let single = a.bank.is_none();
     let mut engine = if single {
         let mode = if a.streaming {

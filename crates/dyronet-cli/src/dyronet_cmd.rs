@@ -200,6 +200,8 @@ pub struct EvalDyronetArgs {
     pub json: Option<PathBuf>,
     #[command(flatten)]
     pub device: crate::device::DeviceArg,
+    #[command(flatten)]
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 fn default_size(bank: &Path) -> (usize, usize) {
@@ -211,6 +213,7 @@ fn default_size(bank: &Path) -> (usize, usize) {
 pub fn run_eval(a: &EvalDyronetArgs) -> anyhow::Result<()> {
     tch::set_num_threads(a.threads.max(1));
     let bank = a.device.load_bank(&a.bank)?;
+    let bank = a.precision.prepare_bank(bank)?;
     let size = match &a.size {
         Some(s) => crate::detect::parse_size(s)?,
         None => default_size(&a.bank),

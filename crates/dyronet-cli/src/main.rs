@@ -13,6 +13,7 @@ mod dyronet_cmd;
 mod env_cmd;
 mod eval;
 mod models;
+mod precision;
 mod progress;
 mod report;
 mod results_png;

@@ -6,7 +6,9 @@ use std::path::PathBuf;
 use anyhow::Context;
 use clap::{Args, Subcommand};
 use dyronet_ckpt::Format;
-use dyronet_detectors::verify::{manifest_of, verify_on, verify_postprocess, weights_files};
+use dyronet_detectors::verify::{
+    manifest_of, tolerance, verify_postprocess, verify_with, weights_files, Tolerance,
+};
 use dyronet_detectors::zoo::ModelSpec;
 use dyronet_train::loss_verify::{verify_loss, LossCheck};
 
@@ -25,6 +27,12 @@ pub struct VerifyArgs {
     pub json: Option<PathBuf>,
     #[command(flatten)]
     pub device: crate::device::DeviceArg,
+    /// The model's inference form. f32 (fused or --no-fuse) is held to the parity tolerance;
+    /// bf16 / f16 report each tensor's max abs / relative error and relative RMS error against a
+    /// looser sanity bound (max |a-b| <= 1.0 (bf16) or 0.25 (f16) times the tensor's largest
+    /// |value|; detection sets reported, not judged).
+    #[command(flatten)]
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 #[derive(Debug, Subcommand)]
@@ -85,7 +93,7 @@ pub fn run_verify(a: &VerifyArgs) -> anyhow::Result<()> {
     let mut reports = Vec::new();
     for w in &files {
         reports.push(
-            verify_on(&a.fixture_dir, &m, w, device)
+            verify_with(&a.fixture_dir, &m, w, a.precision.inference(), device)
                 .with_context(|| format!("verifying {} with {w}", a.fixture_dir.display()))?,
         );
         // The manifest's loss data: SimOTA assignments and every loss component (SPEC §4).
@@ -105,6 +113,14 @@ fn finish(a: &VerifyArgs, reports: &[dyronet_detectors::verify::Report]) -> anyh
     let mut bad = 0;
     for r in reports {
         println!("== {} ({}) with {}", r.fixture, r.family, r.weights);
+        if let Some(i) = &r.inference {
+            println!(
+                "precision {}{}; tolerance: {}",
+                i.precision,
+                if i.fused { " (fused)" } else { " (unfused)" },
+                i.tolerance
+            );
+        }
         println!(
             "{:<56} {:>12} {:>12}  result",
             "tensor", "max abs err", "max rel err"
@@ -136,6 +152,13 @@ fn finish(a: &VerifyArgs, reports: &[dyronet_detectors::verify::Report]) -> anyh
         write_json(out, &serde_json::to_value(reports)?)?;
     }
     anyhow::ensure!(bad == 0, "{bad} check(s) failed");
+    if let tol @ Tolerance::Scale { .. } = tolerance(a.precision.precision) {
+        println!(
+            "OK in {}: every stored tensor within the reduced-precision bound ({tol})",
+            a.precision.inference()
+        );
+        return Ok(());
+    }
     println!(
         "OK: every stored tensor within tolerance (|a-b| <= 1e-3 + 1e-4|b|; decoded boxes: that bound \
          on the undecoded values carried through decode; detections: matched sets, a difference only \

@@ -149,6 +149,8 @@ pub struct RunArgs {
     pub evaluate: bool,
     #[command(flatten)]
     pub device: crate::device::DeviceArg,
+    #[command(flatten)]
+    pub precision: crate::precision::PrecisionArgs,
 }
 
 /// The runtime models of a run from a latency profile: per branch (forward + decode + the
@@ -364,6 +366,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
         "--fps must be positive, got {fps}"
     );
     let bank = a.device.load_bank_on(&a.bank, device)?;
+    let bank = a.precision.prepare_bank(bank)?;
     let branch_names: Vec<String> = bank.branches.iter().map(|b| b.name.clone()).collect();
     let params: Vec<i64> = bank.branches.iter().map(|b| b.num_params()).collect();
     // Frames are uploaded once, when decoded, to where the router runs.
