@@ -3,11 +3,12 @@
 
 use std::path::PathBuf;
 
+use anyhow::Context;
 use clap::{Args, Subcommand};
 use dyronet_router::Bank;
 use dyronet_runtime::profiler::{profile_calls, ProfileOptions, ProfiledBranch};
 use dyronet_stream::{LatencyProfile, Preset};
-use tch::Device;
+use tch::{Device, Tensor};
 
 const EXAMPLES: &str = "Examples:
   dyronet bench latency --bank bank.toml --size 600x960 --runs 50 --out profile.json
@@ -48,6 +49,123 @@ pub enum BenchCommand {
     /// not). --fastest-ms / --slowest-ms give any other range (named "custom").
     #[command(after_long_help = DERIVE_EXAMPLES)]
     Derive(DeriveArgs),
+    /// The forward latency of fresh (random-weight) StreamYOLO models at batch 1, offline (two
+    /// backbone passes on [t, t−1]) and streaming (one pass, the previous frame's features
+    /// reused): the numbers to set beside PyTorch eager on the same device
+    /// (`bench/pt_models.py streamyolo`, `scripts/gpu-check.sh`). No checkpoint is needed: the
+    /// weights do not change the cost. Same protocol as `bench latency` (warm-up, then each
+    /// timed call between two device synchronisations); prints one line per model and mode and
+    /// writes {"models": {"streamyolo-s streaming": {"median_ms", "min_ms", "runs"}, ...},
+    /// "device", "device_name", "dtype", "size", "threads"} with --out.
+    #[command(after_long_help = FORWARD_EXAMPLES)]
+    Forward(ForwardArgs),
+}
+
+const FORWARD_EXAMPLES: &str = "Examples:
+  dyronet bench forward --size 600x960 --out forward.json
+  dyronet bench forward --models streamyolo-s --device cuda --precision f16 --runs 100 --out s_f16.json";
+
+#[derive(Debug, Args)]
+pub struct ForwardArgs {
+    /// Comma-separated: streamyolo-s, streamyolo-m, streamyolo-l (or any family-scale the zoo
+    /// builds with a StreamYOLO family).
+    #[arg(long, default_value = "streamyolo-s,streamyolo-m,streamyolo-l")]
+    pub models: String,
+    /// Network input size HxW.
+    #[arg(long, default_value = "600x960")]
+    pub size: String,
+    /// Timed runs per measurement (SPEC §6.6: at least 50).
+    #[arg(long, default_value_t = 50)]
+    pub runs: usize,
+    /// Untimed warm-up runs (SPEC §6.6: 10).
+    #[arg(long, default_value_t = 10)]
+    pub warmup: usize,
+    /// libtorch intra-op threads.
+    #[arg(long, default_value_t = 1)]
+    pub threads: i32,
+    /// Also write the measurements as JSON.
+    #[arg(long, value_name = "OUT.json")]
+    pub out: Option<PathBuf>,
+    #[command(flatten)]
+    pub device: crate::device::DeviceArg,
+    #[command(flatten)]
+    pub precision: crate::precision::PrecisionArgs,
+}
+
+/// `bench forward`.
+fn forward(a: &ForwardArgs) -> anyhow::Result<()> {
+    use dyronet_detectors::zoo::{Detector, Family, Model, ModelSpec};
+    use dyronet_runtime::profiler::{cpu_model_name, frame, time_calls, weights_dtype};
+    let device = a.device.resolve()?;
+    tch::set_num_threads(a.threads);
+    let (h, w) = crate::detect::parse_size(&a.size)?;
+    anyhow::ensure!(a.runs > 0, "--runs must be at least 1");
+    let inf = a.precision.inference();
+    let x = frame(h, w, 1, device);
+    let x6 = Tensor::cat(&[x.shallow_clone(), frame(h, w, 2, device)], 1);
+    let mut models = serde_json::Map::new();
+    let mut dtype = String::from("f32");
+    for name in a.models.split(',').map(str::trim).filter(|n| !n.is_empty()) {
+        let (family, scale) = name.split_once('-').with_context(|| {
+            format!("--models {name}: expected FAMILY-SCALE, e.g. streamyolo-s")
+        })?;
+        let spec = ModelSpec::new(family, scale, 8)?;
+        anyhow::ensure!(
+            spec.family == Family::StreamYolo,
+            "--models {name}: bench forward times StreamYOLO's offline and streaming forwards"
+        );
+        let mut det = Detector::build(&spec, device)?;
+        det.prepare_inference(inf)
+            .map_err(|e| anyhow::anyhow!("--precision {}: {e}", a.precision.precision))?;
+        dtype = weights_dtype(&det);
+        let Model::StreamYolo(m) = &det.model else {
+            anyhow::bail!("{name}: not a StreamYOLO model");
+        };
+        let buf = tch::no_grad(|| m.features(&x, false).1);
+        let rows = [
+            (
+                "offline",
+                time_calls(device, a.runs, a.warmup, || {
+                    let _ = tch::no_grad(|| m.forward_offline(&x6, false));
+                }),
+            ),
+            (
+                "streaming",
+                time_calls(device, a.runs, a.warmup, || {
+                    let _ = tch::no_grad(|| m.forward_streaming(&x, Some(&buf), false));
+                }),
+            ),
+        ];
+        for (mode, t) in rows {
+            let min = t.samples_s.iter().copied().fold(f64::INFINITY, f64::min);
+            println!(
+                "{name} {mode:<9} median {:8.2} ms  min {:8.2} ms  ({} runs, {dtype}, {})",
+                t.median_s * 1e3,
+                min * 1e3,
+                a.runs,
+                dyronet_device::device_name(device)
+            );
+            models.insert(
+                format!("{name} {mode}"),
+                serde_json::json!({"median_ms": t.median_s * 1e3, "min_ms": min * 1e3, "runs": a.runs}),
+            );
+        }
+    }
+    if let Some(out) = &a.out {
+        let v = serde_json::json!({
+            "models": models,
+            "device": dyronet_device::device_name(device),
+            "device_name": gpu_name(device).unwrap_or_else(cpu_model_name),
+            "dtype": dtype,
+            "size": [h, w],
+            "threads": a.threads,
+            "warmup": a.warmup,
+        });
+        std::fs::write(out, serde_json::to_string_pretty(&v)? + "\n")
+            .with_context(|| format!("{}", out.display()))?;
+        eprintln!("wrote {}", out.display());
+    }
+    Ok(())
 }
 
 const DERIVE_EXAMPLES: &str = "Examples:
@@ -125,6 +243,7 @@ pub struct LatencyArgs {
 
 pub fn run(c: &BenchCommand) -> anyhow::Result<()> {
     match c {
+        BenchCommand::Forward(a) => forward(a),
         BenchCommand::Latency(a) => {
             let (h, w) = crate::detect::parse_size(&a.size)?;
             tch::set_num_threads(a.threads);

@@ -96,9 +96,15 @@ fn time_it(
     Timing::of(samples)
 }
 
+/// `runs` timed calls of `f` after `warmup` untimed ones, each between two synchronisations of
+/// `device` (the protocol of every measurement here, SPEC §6.6).
+pub fn time_calls(device: Device, runs: usize, warmup: usize, f: impl FnMut()) -> Timing {
+    time_it(device, runs, warmup, &mut || {}, f)
+}
+
 /// A fixed pseudo-random frame `[1, 3, h, w]` in 0..255 on `device` (a seeded draw that does not
 /// touch libtorch's global generator).
-fn frame(h: usize, w: usize, salt: u64, device: Device) -> Tensor {
+pub fn frame(h: usize, w: usize, salt: u64, device: Device) -> Tensor {
     let mut rng = dyronet_data::samples::SplitMix64::new(0x5EED ^ salt);
     let v: Vec<f32> = (0..3 * h * w)
         .map(|_| (rng.next_f64() * 255.0) as f32)
@@ -132,18 +138,13 @@ pub fn cpu_model_name() -> String {
         .unwrap_or_else(|| "unknown CPU".into())
 }
 
-/// `f32`, `bf16`, `f16`: the kind of a detector's weights.
+/// `f32`, `bf16`, `f16`: the dtype a detector computes in (its inference form's, see
+/// `Detector::prepare_inference`).
 pub fn weights_dtype(det: &Detector) -> String {
-    let kind = det
-        .vs
-        .trainable_variables()
-        .first()
-        .or(det.vs.variables().values().next())
-        .map(Tensor::kind);
-    match kind {
-        Some(tch::Kind::BFloat16) => "bf16".into(),
-        Some(tch::Kind::Half) => "f16".into(),
-        Some(tch::Kind::Double) => "f64".into(),
+    match det.model.kind() {
+        tch::Kind::BFloat16 => "bf16".into(),
+        tch::Kind::Half => "f16".into(),
+        tch::Kind::Double => "f64".into(),
         _ => "f32".into(),
     }
 }
