@@ -7,7 +7,7 @@ and reproduce the fixture's `decoded` tensors. The DAMO deformable convolution i
 
 Usage: python pt_models.py check FIXTURES_ROOT
        python pt_models.py latency H W RUNS THREADS
-       python pt_models.py streamyolo H W RUNS WARMUP DEVICE DTYPE   (DEVICE cpu|cuda|cuda:N, DTYPE f32|f16|bf16)
+       python pt_models.py streamyolo H W RUNS WARMUP DEVICE DTYPE [THREADS]   (DEVICE cpu|cuda|cuda:N, DTYPE f32|f16|bf16, THREADS 1)
 
 `streamyolo` times StreamYOLO S/M/L offline (two backbone passes) and streaming (one pass, the
 previous frame's features reused) on random weights in eval mode on DEVICE in DTYPE, each call
@@ -462,7 +462,8 @@ def latency(h, w, runs, threads):
     print(json.dumps(res))
 
 
-def streamyolo_latency(h, w, runs, warmup, device, dtype):
+def streamyolo_latency(h, w, runs, warmup, device, dtype, threads=1):
+    torch.set_num_threads(threads)
     dev = torch.device(device)
     dt = {"f32": torch.float32, "f16": torch.float16, "bf16": torch.bfloat16}[dtype]
     sync = (lambda: torch.cuda.synchronize(dev)) if dev.type == "cuda" else (lambda: None)
@@ -500,6 +501,7 @@ if __name__ == "__main__":
         check(sys.argv[2])
     elif sys.argv[1] == "streamyolo":
         h, w, runs, warmup = (int(a) for a in sys.argv[2:6])
-        streamyolo_latency(h, w, runs, warmup, sys.argv[6], sys.argv[7])
+        threads = int(sys.argv[8]) if len(sys.argv) > 8 else 1
+        streamyolo_latency(h, w, runs, warmup, sys.argv[6], sys.argv[7], threads)
     else:
         latency(int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]))

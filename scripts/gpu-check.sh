@@ -94,7 +94,7 @@ for p in f32 "$LOW"; do
     --size "$SIZE" --runs "$RUNS" --warmup "$WARMUP" --device "$DEVICE" --precision "$p" \
     --threads 1 --out "$OUT/forward-$p.json"
   if "$PY" -c 'import torch' 2>/dev/null; then
-    step "pytorch-$p" sh -c "'$PY' bench/pt_models.py streamyolo $H $W $RUNS $WARMUP $DEVICE $p > '$OUT/pytorch-$p.json'"
+    step "pytorch-$p" sh -c "'$PY' bench/pt_models.py streamyolo $H $W $RUNS $WARMUP $DEVICE $p 1 > '$OUT/pytorch-$p.json'"
   else
     echo "   PyTorch side skipped: $PY cannot import torch" >&2
   fi
