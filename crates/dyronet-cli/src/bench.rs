@@ -71,18 +71,8 @@ pub struct ForwardArgs {
     /// builds with a StreamYOLO family).
     #[arg(long, default_value = "streamyolo-s,streamyolo-m,streamyolo-l")]
     pub models: String,
-    /// Network input size HxW.
-    #[arg(long, default_value = "600x960")]
-    pub size: String,
-    /// Timed runs per measurement (SPEC §6.6: at least 50).
-    #[arg(long, default_value_t = 50)]
-    pub runs: usize,
-    /// Untimed warm-up runs (SPEC §6.6: 10).
-    #[arg(long, default_value_t = 10)]
-    pub warmup: usize,
-    /// libtorch intra-op threads.
-    #[arg(long, default_value_t = 1)]
-    pub threads: i32,
+    #[command(flatten)]
+    pub timing: TimingArgs,
     /// Also write the measurements as JSON.
     #[arg(long, value_name = "OUT.json")]
     pub out: Option<PathBuf>,
@@ -97,9 +87,9 @@ fn forward(a: &ForwardArgs) -> anyhow::Result<()> {
     use dyronet_detectors::zoo::{Detector, Family, Model, ModelSpec};
     use dyronet_runtime::profiler::{cpu_model_name, frame, time_calls, weights_dtype};
     let device = a.device.resolve()?;
-    tch::set_num_threads(a.threads);
-    let (h, w) = crate::detect::parse_size(&a.size)?;
-    anyhow::ensure!(a.runs > 0, "--runs must be at least 1");
+    tch::set_num_threads(a.timing.threads);
+    let (h, w) = crate::detect::parse_size(&a.timing.size)?;
+    anyhow::ensure!(a.timing.runs > 0, "--runs must be at least 1");
     let inf = a.precision.inference();
     let x = frame(h, w, 1, device);
     let x6 = Tensor::cat(&[x.shallow_clone(), frame(h, w, 2, device)], 1);
@@ -125,13 +115,13 @@ fn forward(a: &ForwardArgs) -> anyhow::Result<()> {
         let rows = [
             (
                 "offline",
-                time_calls(device, a.runs, a.warmup, || {
+                time_calls(device, a.timing.runs, a.timing.warmup, || {
                     let _ = tch::no_grad(|| m.forward_offline(&x6, false));
                 }),
             ),
             (
                 "streaming",
-                time_calls(device, a.runs, a.warmup, || {
+                time_calls(device, a.timing.runs, a.timing.warmup, || {
                     let _ = tch::no_grad(|| m.forward_streaming(&x, Some(&buf), false));
                 }),
             ),
@@ -142,12 +132,12 @@ fn forward(a: &ForwardArgs) -> anyhow::Result<()> {
                 "{name} {mode:<9} median {:8.2} ms  min {:8.2} ms  ({} runs, {dtype}, {})",
                 t.median_s * 1e3,
                 min * 1e3,
-                a.runs,
+                a.timing.runs,
                 dyronet_device::device_name(device)
             );
             models.insert(
                 format!("{name} {mode}"),
-                serde_json::json!({"median_ms": t.median_s * 1e3, "min_ms": min * 1e3, "runs": a.runs}),
+                serde_json::json!({"median_ms": t.median_s * 1e3, "min_ms": min * 1e3, "runs": a.timing.runs}),
             );
         }
     }
@@ -158,8 +148,8 @@ fn forward(a: &ForwardArgs) -> anyhow::Result<()> {
             "device_name": gpu_name(device).unwrap_or_else(cpu_model_name),
             "dtype": dtype,
             "size": [h, w],
-            "threads": a.threads,
-            "warmup": a.warmup,
+            "threads": a.timing.threads,
+            "warmup": a.timing.warmup,
         });
         std::fs::write(out, serde_json::to_string_pretty(&v)? + "\n")
             .with_context(|| format!("{}", out.display()))?;
@@ -212,11 +202,9 @@ pub fn preset_or_file(arg: &str, measured: &LatencyProfile) -> anyhow::Result<La
     Ok(LatencyProfile::read(path)?)
 }
 
+/// How a benchmark times (SPEC §6.6), shared by `bench latency` and `bench forward`.
 #[derive(Debug, Args)]
-pub struct LatencyArgs {
-    /// The bank to measure.
-    #[arg(long, value_name = "BANK.toml")]
-    pub bank: PathBuf,
+pub struct TimingArgs {
     /// Network input size HxW.
     #[arg(long, default_value = "600x960")]
     pub size: String,
@@ -229,6 +217,15 @@ pub struct LatencyArgs {
     /// libtorch intra-op threads (1 is the fair setting on a shared machine).
     #[arg(long, default_value_t = 1)]
     pub threads: i32,
+}
+
+#[derive(Debug, Args)]
+pub struct LatencyArgs {
+    /// The bank to measure.
+    #[arg(long, value_name = "BANK.toml")]
+    pub bank: PathBuf,
+    #[command(flatten)]
+    pub timing: TimingArgs,
     /// Score threshold of the NMS measurement.
     #[arg(long, default_value_t = 0.01)]
     pub conf: f32,
@@ -245,8 +242,8 @@ pub fn run(c: &BenchCommand) -> anyhow::Result<()> {
     match c {
         BenchCommand::Forward(a) => forward(a),
         BenchCommand::Latency(a) => {
-            let (h, w) = crate::detect::parse_size(&a.size)?;
-            tch::set_num_threads(a.threads);
+            let (h, w) = crate::detect::parse_size(&a.timing.size)?;
+            tch::set_num_threads(a.timing.threads);
             let bank = a.device.load_bank(&a.bank)?;
             let bank = a.precision.prepare_bank(bank)?;
             let branches: Vec<ProfiledBranch<'_>> = bank
@@ -259,9 +256,9 @@ pub fn run(c: &BenchCommand) -> anyhow::Result<()> {
                 })
                 .collect();
             let opts = ProfileOptions {
-                runs: a.runs,
-                warmup: a.warmup,
-                threads: a.threads,
+                runs: a.timing.runs,
+                warmup: a.timing.warmup,
+                threads: a.timing.threads,
                 conf: a.conf,
                 ..ProfileOptions::default()
             };

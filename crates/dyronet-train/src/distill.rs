@@ -101,6 +101,22 @@ mod tests {
         Tensor::from_slice(v).reshape(shape)
     }
 
+    /// A detection loss whose only content is its foreground and TAL weights.
+    fn detection(num_fg: i64, fg_index: Tensor, iou_weight: Tensor) -> LossOutput {
+        LossOutput {
+            total: Tensor::from(0.0f32),
+            iou: Tensor::from(0.0f32),
+            obj: Tensor::from(0.0f32),
+            cls: Tensor::from(0.0f32),
+            l1: Tensor::from(0.0f32),
+            num_fg,
+            num_gt: num_fg,
+            images: Vec::new(),
+            fg_index,
+            iou_weight,
+        }
+    }
+
     /// One image, three anchors, one class; anchor 1 is the only foreground anchor, weight 1.5.
     #[test]
     fn terms_by_hand() {
@@ -127,18 +143,11 @@ mod tests {
             strides: Tensor::ones([3], (Kind::Float, Device::Cpu)),
             preds: p,
         };
-        let det = LossOutput {
-            total: Tensor::from(0.0f32),
-            iou: Tensor::from(0.0f32),
-            obj: Tensor::from(0.0f32),
-            cls: Tensor::from(0.0f32),
-            l1: Tensor::from(0.0f32),
-            num_fg: 1,
-            num_gt: 1,
-            images: Vec::new(),
-            fg_index: Tensor::from_slice(&[1i64]),
-            iou_weight: Tensor::from_slice(&[1.5f32]),
-        };
+        let det = detection(
+            1,
+            Tensor::from_slice(&[1i64]),
+            Tensor::from_slice(&[1.5f32]),
+        );
         let f = 0.2;
         let d = distillation_loss(&heads(student), &heads(teacher), &det, f).expect("loss");
         // cls: ((−1+1)² + (2−1)² + (0−3)²) / 3 = 10/3.
@@ -167,18 +176,11 @@ mod tests {
             grid: Tensor::zeros([a, 2], (Kind::Float, Device::Cpu)),
             strides: Tensor::ones([a], (Kind::Float, Device::Cpu)),
         };
-        let det = LossOutput {
-            total: Tensor::from(0.0f32),
-            iou: Tensor::from(0.0f32),
-            obj: Tensor::from(0.0f32),
-            cls: Tensor::from(0.0f32),
-            l1: Tensor::from(0.0f32),
-            num_fg: 0,
-            num_gt: 0,
-            images: Vec::new(),
-            fg_index: Tensor::zeros([0], (Kind::Int64, Device::Cpu)),
-            iou_weight: Tensor::zeros([0], (Kind::Float, Device::Cpu)),
-        };
+        let det = detection(
+            0,
+            Tensor::zeros([0], (Kind::Int64, Device::Cpu)),
+            Tensor::zeros([0], (Kind::Float, Device::Cpu)),
+        );
         assert!(distillation_loss(&h(3), &h(4), &det, 0.2).is_err());
         // No foreground: the box term is 0, not NaN.
         let d = distillation_loss(&h(3), &h(3), &det, 0.2).expect("empty fg");
