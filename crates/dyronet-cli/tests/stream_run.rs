@@ -101,7 +101,17 @@ fn bench_latency_writes_a_valid_profile() {
     );
     let p = read_json(&out);
     assert_eq!(p["format"], "dyronet-latency-profile");
-    assert_eq!(p["version"], 1);
+    assert_eq!(p["version"], 2);
+    assert_eq!(
+        (&p["device"], &p["dtype"], &p["batch"], &p["synchronized"]),
+        (
+            &serde_json::json!("cpu"),
+            &serde_json::json!("f32"),
+            &serde_json::json!(1),
+            &serde_json::json!(false)
+        )
+    );
+    assert!(p["device_name"].as_str().is_some_and(|n| !n.is_empty()));
     // One sample per run, ordered statistics.
     let check = |what: &str, e: &Value| {
         let v: Vec<f64> = e["samples_s"]
