@@ -151,12 +151,8 @@ pub fn manifest_of(dir: &Path) -> Result<(PathBuf, Value), VerifyError> {
     Ok((p.clone(), v))
 }
 
-/// Every sub-directory of `root` (sorted) whose manifest has `"fixture": fixture`, with its
-/// manifest. Errors when `root` cannot be read or none is found (tests must fail, not skip).
-pub fn fixtures_of_kind(
-    root: &Path,
-    fixture: &str,
-) -> Result<Vec<(PathBuf, Value)>, DetectorError> {
+/// Every sub-directory of `root` (sorted) that holds a readable manifest, with it.
+fn manifests_under(root: &Path) -> Result<Vec<(PathBuf, Value)>, DetectorError> {
     let rd = std::fs::read_dir(root).map_err(|source| DetectorError::FixturesRoot {
         root: root.to_path_buf(),
         source,
@@ -167,12 +163,21 @@ pub fn fixtures_of_kind(
         .filter(|p| p.is_dir())
         .collect();
     dirs.sort();
-    let found: Vec<(PathBuf, Value)> = dirs
+    Ok(dirs
         .into_iter()
-        .filter_map(|d| {
-            let (_, m) = manifest_of(&d).ok()?;
-            (m["fixture"].as_str() == Some(fixture)).then_some((d, m))
-        })
+        .filter_map(|d| manifest_of(&d).ok().map(|(_, m)| (d, m)))
+        .collect())
+}
+
+/// Every sub-directory of `root` (sorted) whose manifest has `"fixture": fixture`, with its
+/// manifest. Errors when `root` cannot be read or none is found (tests must fail, not skip).
+pub fn fixtures_of_kind(
+    root: &Path,
+    fixture: &str,
+) -> Result<Vec<(PathBuf, Value)>, DetectorError> {
+    let found: Vec<(PathBuf, Value)> = manifests_under(root)?
+        .into_iter()
+        .filter(|(_, m)| m["fixture"].as_str() == Some(fixture))
         .collect();
     if found.is_empty() {
         return Err(DetectorError::NoFixture {
@@ -181,6 +186,15 @@ pub fn fixtures_of_kind(
         });
     }
     Ok(found)
+}
+
+/// Every model fixture under `root` (sorted) of a family this crate builds ([`FAMILIES`]), with
+/// its manifest.
+pub fn model_fixtures(root: &Path) -> Result<Vec<(PathBuf, Value)>, DetectorError> {
+    Ok(manifests_under(root)?
+        .into_iter()
+        .filter(|(_, m)| m["family"].as_str().is_some_and(|f| FAMILIES.contains(&f)))
+        .collect())
 }
 
 fn field<'a>(m: &'a Value, path: &[&str]) -> Result<&'a Value, VerifyError> {

@@ -12,7 +12,7 @@ use std::path::PathBuf;
 
 use dyronet_data::fixtures;
 use dyronet_detectors::verify::{
-    manifest_of, tensor, tolerance, verify_in, weights_files, Report, ATOL, FAMILIES, RTOL,
+    tensor, tolerance, verify_in, weights_files, Report, ATOL, FAMILIES, RTOL,
 };
 use dyronet_detectors::yolox::{decoded_tolerance, level_hw};
 use dyronet_detectors::zoo::Detector;
@@ -23,25 +23,8 @@ use tch::{Device, Kind, Tensor};
 /// Every model fixture of a family this crate builds, with its manifest (at least one per family).
 fn model_fixtures() -> Vec<(PathBuf, Value)> {
     let root = fixtures::root();
-    let rd = std::fs::read_dir(&root)
+    let found = dyronet_detectors::verify::model_fixtures(&root)
         .unwrap_or_else(|e| panic!("fixtures root {}: {e}", root.display()));
-    let mut dirs: Vec<PathBuf> = rd
-        .filter_map(Result::ok)
-        .map(|e| e.path())
-        .filter(|p| p.is_dir())
-        .collect();
-    dirs.sort();
-    let found: Vec<(PathBuf, Value)> = dirs
-        .into_iter()
-        .filter_map(|d| {
-            let (_, m) = manifest_of(&d).ok()?;
-            m["family"]
-                .as_str()
-                .filter(|f| FAMILIES.contains(f))
-                .is_some()
-                .then_some((d, m))
-        })
-        .collect();
     for fam in FAMILIES {
         assert!(
             found.iter().any(|(_, m)| m["family"].as_str() == Some(fam)),
