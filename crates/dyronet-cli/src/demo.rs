@@ -37,8 +37,17 @@ pub struct DemoArgs {
     #[arg(long)]
     pub runs: Option<usize>,
     /// Only the embedded-example evaluation (no world, no networks).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "video")]
     pub no_stream: bool,
+    /// DyRoNet on your own video (mp4/avi/mkv, decoded by the system's ffmpeg) instead of the
+    /// generated world: the bank's router picks a branch per frame, streamed at the video's own
+    /// frame rate on the simulated clock of the latency profile (--latency-profile, default the
+    /// router's), and OUT/video.mp4 shows every frame with the output the stream shows then
+    /// (boxes with class names and scores, the branch that computed it, its latency and whether
+    /// it was on time); OUT/video_results.json holds the streaming results. A video has no
+    /// annotations, so nothing is scored.
+    #[arg(long, value_name = "VIDEO")]
+    pub video: Option<PathBuf>,
     /// Seed of the generated world (a world the bank never saw: the bundled bank was trained
     /// and tuned on other seeds, see examples/bank/README.md).
     #[arg(long, value_name = "N", default_value_t = 2026)]
@@ -83,6 +92,25 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
     } else {
         a.device.resolve()?
     };
+    let stream_demo = || crate::demo_stream::StreamDemo {
+        out: a.out.clone(),
+        bank: a.bank.clone(),
+        quick: a.quick,
+        runs: a.runs.unwrap_or(if a.quick { 3 } else { 20 }),
+        world_seed: a.world_seed,
+        sequences: a.sequences.unwrap_or(if a.quick { 2 } else { 6 }),
+        frames: a.frames.unwrap_or(if a.quick { 24 } else { 120 }),
+        latency_profile: a.latency_profile.clone(),
+        extra_routers: a.extra_router.clone(),
+        no_offline: a.no_offline,
+        clip_s: a.clip_s,
+        device: a.device.clone(),
+        resolved: device,
+        precision: a.precision.clone(),
+    };
+    if let Some(v) = &a.video {
+        return crate::demo_stream::run_video(&stream_demo(), v);
+    }
     let gt = CocoGt::from_json_str("examples/stream_3seq/annotations.json", ANNOTATIONS)?;
     let results: StreamResults = json::from_str(
         std::path::Path::new("examples/stream_3seq/results.json"),
@@ -146,22 +174,7 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
         println!(
             "\n4. DyRoNet strategies under simulated streaming on a generated synthetic world"
         );
-        crate::demo_stream::run(&crate::demo_stream::StreamDemo {
-            out: a.out.clone(),
-            bank: a.bank.clone(),
-            quick: a.quick,
-            runs: a.runs.unwrap_or(if a.quick { 3 } else { 20 }),
-            world_seed: a.world_seed,
-            sequences: a.sequences.unwrap_or(if a.quick { 2 } else { 6 }),
-            frames: a.frames.unwrap_or(if a.quick { 24 } else { 120 }),
-            latency_profile: a.latency_profile.clone(),
-            extra_routers: a.extra_router.clone(),
-            no_offline: a.no_offline,
-            clip_s: a.clip_s,
-            device: a.device.clone(),
-            resolved: device,
-            precision: a.precision.clone(),
-        })?;
+        crate::demo_stream::run(&stream_demo())?;
     }
     Ok(())
 }

@@ -186,55 +186,11 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     ));
     // 3. Latency profile on this machine.
     stages.set_message("latency profile");
-    let bl: Vec<ProfiledBranch<'_>> = bank
-        .branches
-        .iter()
-        .map(|b| ProfiledBranch {
-            name: &b.name,
-            det: &b.detector,
-            size,
-        })
-        .collect();
-    let popts = ProfileOptions {
-        runs: d.runs,
-        warmup: if d.quick { 1 } else { 10 },
-        ..ProfileOptions::default()
-    };
-    // The simulated clock's profile: asked for, else the one the router was trained for; a
-    // preset is derived from the profile measured here, a file is taken as it is.
-    let chosen = d
-        .latency_profile
-        .clone()
-        .or_else(|| bank.router_profile.clone())
-        .unwrap_or_else(|| "measured".to_string());
-    let measured = if dyronet_stream::Preset::parse(&chosen).is_some() {
-        Some(crate::bench::measure(&bl, &bank, &popts, "bench")?)
-    } else {
-        None
-    };
-    let prof = match &measured {
-        Some(m) => crate::bench::preset_or_file(&chosen, m),
-        None => dyronet_stream::LatencyProfile::read(Path::new(&chosen)).map_err(anyhow::Error::from),
-    }
-    .with_context(|| format!("--latency-profile {chosen}: neither a preset (measured, paper-gpu, edge) nor a readable profile"))?;
-    let prof_name = prof
-        .derived
-        .as_ref()
-        .map_or("measured".to_string(), |x| x.name.clone());
-    let cross = match &bank.router_profile {
-        Some(r) if bank.router.is_some() && *r != prof_name => Some(format!(
-            "cross-profile evaluation: the router was trained for the {r} profile, the clock runs {prof_name}"
-        )),
-        _ => None,
-    };
-    let mut files = vec![("profile.json", &prof)];
-    if let Some(m) = &measured {
-        files.push(("measured_profile.json", m));
-    }
-    for (f, p) in files {
-        std::fs::write(d.out.join(f), p.to_json())
-            .with_context(|| format!("cannot write {}", d.out.join(f).display()))?;
-    }
+    let DemoProfile {
+        prof,
+        name: prof_name,
+        cross,
+    } = demo_profile(d, &bank, size)?;
     stages.println(format!(
         "demo: latency profile {}{}",
         prof.label(),
@@ -534,8 +490,9 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             annotate(
                 &path,
                 &o,
+                &gt,
                 &format!(
-                    "{} F{} {} EGO {:.1} M/S {}",
+                    "{} · frame {} · branch {} · ego {:.1} m/s {}",
                     seq_names
                         .first()
                         .map(|x| &x[..x.len().min(8)])
@@ -1061,30 +1018,178 @@ impl Charts<'_> {
     }
 }
 
-fn annotate(path: &Path, o: &StreamOutput, text: &str, out: &Path) -> anyhow::Result<()> {
-    use dyronet_data::synth::{font, preview::class_colour, raster::Canvas};
+/// The frame at `path` with output `o`'s boxes scoring 0.3 or more (labelled with their class
+/// names from `gt`) and `text` on a caption band, written as PNG to `out`.
+fn annotate(
+    path: &Path,
+    o: &StreamOutput,
+    gt: &CocoGt,
+    text: &str,
+    out: &Path,
+) -> anyhow::Result<()> {
+    use dyronet_plot::frame::{Caption, Edge, FrameBox, RgbFrame};
     let img = dyronet_data::preprocess::decode_file(path)?;
-    let mut cv = Canvas::new(img.width, img.height);
-    for (px, bgr) in cv.rgb.chunks_exact_mut(3).zip(img.data.chunks_exact(3)) {
-        px.copy_from_slice(&[bgr[2], bgr[1], bgr[0]]);
+    let mut f = RgbFrame::from_bgr(img.width as u32, img.height as u32, &img.data)?;
+    let boxes: Vec<FrameBox> = o
+        .bboxes_ltrb
+        .iter()
+        .zip(&o.scores)
+        .zip(&o.labels)
+        .filter(|((_, &s), _)| s >= 0.3)
+        .map(|((b, &s), &l)| FrameBox {
+            ltrb: *b,
+            class: usize::try_from(l).unwrap_or(0),
+            label: format!(
+                "{} {s:.2}",
+                gt.categories
+                    .iter()
+                    .find(|c| c.id == l)
+                    .map_or_else(|| l.to_string(), |c| c.name.clone())
+            ),
+        })
+        .collect();
+    f.annotate(&boxes, &[Caption::new(text, Edge::Top)])?;
+    Ok(plot::save_rgb_png(f.width, f.height, f.rgb, out)?)
+}
+
+/// The simulated clock's latency profile of a demo run.
+struct DemoProfile {
+    prof: dyronet_stream::LatencyProfile,
+    /// `measured` or the preset's name.
+    name: String,
+    /// Set when the router was trained for another profile.
+    cross: Option<String>,
+}
+
+/// Measure `bank`'s branches at `size` here (when a preset is asked for, or the router's
+/// profile is one), derive the asked-for profile and write OUT/profile.json (and
+/// measured_profile.json).
+fn demo_profile(d: &StreamDemo, bank: &Bank, size: (usize, usize)) -> anyhow::Result<DemoProfile> {
+    let bl: Vec<ProfiledBranch<'_>> = bank
+        .branches
+        .iter()
+        .map(|b| ProfiledBranch {
+            name: &b.name,
+            det: &b.detector,
+            size,
+        })
+        .collect();
+    let popts = ProfileOptions {
+        runs: d.runs,
+        warmup: if d.quick { 1 } else { 10 },
+        ..ProfileOptions::default()
+    };
+    // The simulated clock's profile: asked for, else the one the router was trained for; a
+    // preset is derived from the profile measured here, a file is taken as it is.
+    let chosen = d
+        .latency_profile
+        .clone()
+        .or_else(|| bank.router_profile.clone())
+        .unwrap_or_else(|| "measured".to_string());
+    let measured = if dyronet_stream::Preset::parse(&chosen).is_some() {
+        Some(crate::bench::measure(&bl, bank, &popts, "bench")?)
+    } else {
+        None
+    };
+    let prof = match &measured {
+        Some(m) => crate::bench::preset_or_file(&chosen, m),
+        None => dyronet_stream::LatencyProfile::read(Path::new(&chosen)).map_err(anyhow::Error::from),
     }
-    for ((b, &s), &l) in o.bboxes_ltrb.iter().zip(&o.scores).zip(&o.labels) {
-        if s < 0.3 {
-            continue;
-        }
-        let cl = |v: f64, hi: usize| v.round().clamp(-1.0, hi as f64) as i64;
-        let (x0, y0, x1, y1) = (
-            cl(b[0], img.width),
-            cl(b[1], img.height),
-            cl(b[2], img.width),
-            cl(b[3], img.height),
-        );
-        if x1 <= x0 || y1 <= y0 {
-            continue;
-        }
-        cv.outline(x0, y0, x1, y1, 1, class_colour(l));
+    .with_context(|| format!("--latency-profile {chosen}: neither a preset (measured, paper-gpu, edge) nor a readable profile"))?;
+    let prof_name = prof
+        .derived
+        .as_ref()
+        .map_or("measured".to_string(), |x| x.name.clone());
+    let cross = match &bank.router_profile {
+        Some(r) if bank.router.is_some() && *r != prof_name => Some(format!(
+            "cross-profile evaluation: the router was trained for the {r} profile, the clock runs {prof_name}"
+        )),
+        _ => None,
+    };
+    let mut files = vec![("profile.json", &prof)];
+    if let Some(m) = &measured {
+        files.push(("measured_profile.json", m));
     }
-    cv.fill_rect(0.0, 0.0, img.width as f32, 12.0, [0, 0, 0], 0);
-    font::draw_text(&mut cv, 2, 3, text, 1, [255, 255, 255]);
-    Ok(plot::save_rgb_png(cv.w as u32, cv.h as u32, cv.rgb, out)?)
+    for (f, p) in files {
+        std::fs::write(d.out.join(f), p.to_json())
+            .with_context(|| format!("cannot write {}", d.out.join(f).display()))?;
+    }
+    Ok(DemoProfile {
+        prof,
+        name: prof_name,
+        cross,
+    })
+}
+
+/// `dyronet demo --video IN`: the bank's router on one's own video, streamed at the video's
+/// own frame rate on the simulated clock of the demo's latency profile (the one the router was
+/// trained for unless --latency-profile says otherwise); writes OUT/profile.json,
+/// OUT/video_results.json (the streaming results) and OUT/video.mp4 (every frame with the output
+/// the stream shows then: boxes with class names and scores, the branch that computed it, its
+/// latency and deadline state).
+pub fn run_video(d: &StreamDemo, video: &Path) -> anyhow::Result<()> {
+    use clap::Parser;
+    #[derive(Parser)]
+    struct Wrap {
+        #[command(flatten)]
+        run: crate::stream_run::RunArgs,
+    }
+    tch::set_num_threads(1);
+    anyhow::ensure!(video.is_file(), "--video {}: no such file", video.display());
+    std::fs::create_dir_all(&d.out)
+        .with_context(|| format!("cannot create {}", d.out.display()))?;
+    let bp = bank_path(&d.bank)?;
+    let bank = d
+        .device
+        .load_bank_on(&bp, d.resolved)
+        .with_context(|| format!("bank {}", bp.display()))?;
+    let bank = d.precision.prepare_bank(bank)?;
+    anyhow::ensure!(
+        bank.router.is_some(),
+        "--video: the bank {} has no router to route the video's frames with",
+        bp.display()
+    );
+    // The bundled bank's input size (the world it was trained on; --quick: the quick world's).
+    let size = if d.quick { (160, 256) } else { (320, 512) };
+    let p = demo_profile(d, &bank, size)?;
+    eprintln!(
+        "demo: latency profile {}{}",
+        p.prof.label(),
+        p.cross
+            .as_deref()
+            .map(|c| format!(" ({c})"))
+            .unwrap_or_default()
+    );
+    drop(bank);
+    let s = |p: &Path| p.display().to_string();
+    let (results, saved) = (d.out.join("video_results.json"), d.out.join("video.mp4"));
+    let mut w = Wrap::try_parse_from([
+        "stream-run".to_string(),
+        "--bank".into(),
+        s(&bp),
+        "--video".into(),
+        s(video),
+        "--strategy".into(),
+        "router".into(),
+        "--profile".into(),
+        s(&d.out.join("profile.json")),
+        "--size".into(),
+        format!("{}x{}", size.0, size.1),
+        "--out".into(),
+        s(&results),
+        "--save-video".into(),
+        s(&saved),
+    ])
+    .map_err(|e| anyhow::anyhow!("demo --video: {e}"))?;
+    w.run.device = d.device.clone();
+    w.run.precision = d.precision.clone();
+    crate::stream_run::run(&w.run)?;
+    println!(
+        "demo: {} routed by the bank's router under the {} latency profile: results {}, annotated video {}",
+        video.display(),
+        p.name,
+        results.display(),
+        saved.display()
+    );
+    Ok(())
 }

@@ -172,14 +172,16 @@ struct Engine<'b> {
 }
 
 impl Engine<'_> {
-    /// Decoded `[A, 5 + C]` for frame `x` `[1, 3, H, W]` of sequence `seq`.
+    /// Decoded `[A, 5 + C]` for frame `x` `[1, 3, H, W]` of sequence `seq`, and the caption of
+    /// a routed frame (the branch that ran and the router's probability of it; `None` for one
+    /// detector).
     fn frame(
         &mut self,
         x: Tensor,
         seq: usize,
         first: bool,
         image_id: i64,
-    ) -> anyhow::Result<Tensor> {
+    ) -> anyhow::Result<(Tensor, Option<String>)> {
         let mut out = self.disp.step(vec![FrameIn {
             stream: 0,
             frame: x,
@@ -198,7 +200,14 @@ impl Engine<'_> {
             });
             writeln!(w, "{line}")?;
         }
-        Ok(r.decoded)
+        let caption = (!self.single).then(|| {
+            let name = &self.disp.bank.branches[r.branch].name;
+            match r.probs.as_ref().and_then(|p| p.get(r.branch)) {
+                Some(p) => format!("frame {} · branch {name} (router p {p:.2})", r.frame_index),
+                None => format!("frame {} · branch {name}", r.frame_index),
+            }
+        });
+        Ok((r.decoded, caption))
     }
 }
 
@@ -359,11 +368,15 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
             let image_id = &image_id;
             let (chw, r) = letterbox(img, h, w);
             let x = Tensor::from_slice(&chw).reshape([1, 3, h as i64, w as i64]);
-            let decoded = engine.frame(x, si, fi == 0, *image_id)?;
+            let (decoded, caption) = engine.frame(x, si, fi == 0, *image_id)?;
             let pred: Vec<f32> = Vec::<f32>::try_from(decoded.flatten(0, -1))?;
             let dets = postprocess(&pred, num_classes as usize, a.conf, a.nms, false);
             if a.draw.is_some() || a.save_video.is_some() {
-                let cv = annotate(img, &dets, r, a.draw_conf, &class_names);
+                let captions: Vec<_> = caption
+                    .into_iter()
+                    .map(|c| dyronet_plot::frame::Caption::new(c, dyronet_plot::frame::Edge::Top))
+                    .collect();
+                let cv = annotate(img, &dets, r, a.draw_conf, &class_names, &captions)?;
                 if let Some(dir) = &a.draw {
                     write_jpeg(dir, *image_id, &cv)?;
                 }
@@ -371,8 +384,8 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
                     if saver.is_none() {
                         saver = Some(dyronet_runtime::video::VideoWriter::create(
                             p,
-                            cv.w,
-                            cv.h,
+                            cv.width as usize,
+                            cv.height as usize,
                             fps,
                             dyronet_runtime::video::PixelOrder::Rgb,
                             &dyronet_runtime::video::Encoding::default(),
@@ -455,57 +468,48 @@ pub fn run(a: &DetectArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `img` with the boxes of `dets` (input pixels, divided by `r`) drawn, each labelled with its
-/// class name and score.
+/// `img` with the boxes of `dets` (input pixels, divided by `r`) at or above `min_score` drawn,
+/// each labelled with its class name and score, and `captions` (drawn by dyronet-plot).
 pub(crate) fn annotate(
     img: &dyronet_data::preprocess::BgrImage,
     dets: &[dyronet_detectors::postprocess::Det],
     r: f64,
     min_score: f32,
     class_names: &[String],
-) -> dyronet_data::synth::raster::Canvas {
-    use dyronet_data::synth::{font, preview::CLASS_COLOURS, raster::Canvas};
-    let mut cv = Canvas::new(img.width, img.height);
-    for (px, bgr) in cv.rgb.chunks_exact_mut(3).zip(img.data.chunks_exact(3)) {
-        px.copy_from_slice(&[bgr[2], bgr[1], bgr[0]]);
-    }
-    for d in dets.iter().filter(|d| d.score() >= min_score) {
-        let c = CLASS_COLOURS[d.class % CLASS_COLOURS.len()];
-        // Clip to the frame first: a box may extend far outside it (boxes are not clipped).
-        let clip = |v: f64, hi: usize| (v / r).round().clamp(-1.0, hi as f64) as i64;
-        let (x0, y0) = (clip(d.bbox.x1, img.width), clip(d.bbox.y1, img.height));
-        let (x1, y1) = (clip(d.bbox.x2, img.width), clip(d.bbox.y2, img.height));
-        if x1 <= x0 || y1 <= y0 {
-            continue;
-        }
-        cv.outline(x0, y0, x1, y1, 2, c);
-        font::draw_text(
-            &mut cv,
-            x0.max(0) as usize,
-            (y0 - 10).max(0) as usize,
-            &format!(
+    captions: &[dyronet_plot::frame::Caption],
+) -> anyhow::Result<dyronet_plot::frame::RgbFrame> {
+    use dyronet_plot::frame::{FrameBox, RgbFrame};
+    let mut f = RgbFrame::from_bgr(img.width as u32, img.height as u32, &img.data)?;
+    let boxes: Vec<FrameBox> = dets
+        .iter()
+        .filter(|d| d.score() >= min_score)
+        .map(|d| FrameBox {
+            ltrb: [d.bbox.x1 / r, d.bbox.y1 / r, d.bbox.x2 / r, d.bbox.y2 / r],
+            class: d.class,
+            label: format!(
                 "{} {:.2}",
                 class_names
                     .get(d.class)
                     .map_or_else(|| d.class.to_string(), String::clone),
                 d.score()
             ),
-            1,
-            c,
-        );
-    }
-    cv
+        })
+        .collect();
+    f.annotate(&boxes, captions)?;
+    Ok(f)
 }
 
 /// Write a drawn frame as `<dir>/<image_id>.jpg`.
-fn write_jpeg(
-    dir: &Path,
-    image_id: i64,
-    cv: &dyronet_data::synth::raster::Canvas,
-) -> anyhow::Result<()> {
+fn write_jpeg(dir: &Path, image_id: i64, f: &dyronet_plot::frame::RgbFrame) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let mut bytes = Vec::new();
-    dyronet_data::synth::jpeg::encode_rgb(&cv.rgb, cv.w, cv.h, 90, &mut bytes);
+    dyronet_data::synth::jpeg::encode_rgb(
+        &f.rgb,
+        f.width as usize,
+        f.height as usize,
+        90,
+        &mut bytes,
+    );
     let p = dir.join(format!("{image_id}.jpg"));
     std::fs::write(&p, bytes).with_context(|| format!("cannot write {}", p.display()))
 }

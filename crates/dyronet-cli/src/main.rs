@@ -134,7 +134,8 @@ enum Command {
     #[command(after_long_help = "Examples:
   dyronet demo                       # about 6 minutes on 2 cores; writes runs/demo/
   dyronet demo --quick --out /tmp/demo
-  dyronet demo --bank runs/dyronet/bank.toml")]
+  dyronet demo --bank runs/dyronet/bank.toml
+  dyronet demo --video my_drive.mp4 --out runs/my_drive   # DyRoNet on your own video -> video.mp4")]
     Demo(demo::DemoArgs),
     /// Analyses of the paper's appendix on any split in the Argoverse-HD layout: per-clip factors
     /// against sAP (weather, time of day, motion, object count, small objects) and the mean

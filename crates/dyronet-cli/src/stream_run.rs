@@ -530,11 +530,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
     if let Some(dir) = &a.out_sap {
         write_sap_dir(dir, &results, &gt)?;
     }
-    eprintln!(
-        "wrote {} ({} frames decoded)",
-        a.out.display(),
-        loader.borrow().decoded
-    );
+    eprintln!("stream run: {} frames decoded", loader.borrow().decoded);
     if a.evaluate {
         let ev = stream_eval(
             &gt,
@@ -604,7 +600,8 @@ fn save_stream_video(
             // The streaming pairing (SPEC §6.2): the latest output with timestamp <= t.
             let shown =
                 out.and_then(|o| o.timestamps.iter().rposition(|&ts| ts <= t).map(|j| (o, j)));
-            let (dets, caption) = match shown {
+            use dyronet_plot::frame::{deadline_colour, Caption, Edge};
+            let (dets, captions) = match shown {
                 Some((o, j)) => {
                     let r = &o.results[j];
                     let dets: Vec<Det> = r
@@ -629,29 +626,41 @@ fn save_stream_video(
                         .runtime
                         .as_ref()
                         .and_then(|rt| rt.get(j))
-                        .map_or(String::new(), |r| format!(" {:.0} MS", r * 1e3));
-                    let branch = branch_of(k).map_or(String::new(), |b| format!(" {b}"));
+                        .map_or(String::new(), |r| format!(" in {:.1} ms", r * 1e3));
+                    let branch = branch_of(k).map_or(String::new(), |b| format!(" by {b}"));
+                    // An output of frame k is on time from frame k + 1 (the first frame after it).
+                    let late = ii.saturating_sub(k).saturating_sub(1);
+                    let state = match late {
+                        0 => "on time".to_string(),
+                        1 => "1 frame late".to_string(),
+                        n => format!("{n} frames late"),
+                    };
                     (
                         dets,
-                        format!("F{ii} SHOWS F{k} (-{}){branch}{runtime}", ii - k.min(ii)),
+                        vec![
+                            Caption::new(format!("{seq} · frame {ii}"), Edge::Top),
+                            Caption::new(
+                                format!("shows frame {k}{branch}{runtime} · {state}"),
+                                Edge::Bottom,
+                            )
+                            .with_colour(deadline_colour(late)),
+                        ],
                     )
                 }
-                None => (Vec::new(), format!("F{ii} NO OUTPUT YET")),
+                None => (
+                    Vec::new(),
+                    vec![
+                        Caption::new(format!("{seq} · frame {ii}"), Edge::Top),
+                        Caption::new("no output yet", Edge::Bottom).with_colour(deadline_colour(2)),
+                    ],
+                ),
             };
-            let mut cv = crate::detect::annotate(&img, &dets, 1.0, 0.3, &class_names);
-            dyronet_data::synth::font::draw_text(
-                &mut cv,
-                2,
-                img.height.saturating_sub(10),
-                &format!("{seq} {caption}"),
-                1,
-                [255, 255, 0],
-            );
+            let cv = crate::detect::annotate(&img, &dets, 1.0, 0.3, &class_names, &captions)?;
             if writer.is_none() {
                 writer = Some(VideoWriter::create(
                     path,
-                    cv.w,
-                    cv.h,
+                    cv.width as usize,
+                    cv.height as usize,
                     fps,
                     PixelOrder::Rgb,
                     &Encoding::default(),

@@ -397,3 +397,106 @@ fn stream_run_streams_a_video_at_its_own_rate() {
     assert!(stderr(&o).contains("a video has none"), "{}", stderr(&o));
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `demo --video`: the bundled bank's router on a video made by the project, at the video's own
+/// rate; the annotated video has every frame, with the caption bands drawn over the picture.
+#[test]
+fn demo_routes_ones_own_video() {
+    need_ffmpeg();
+    let dir = tmpdir("demo");
+    let root = dir.join("world");
+    ok(&[
+        "data",
+        "synth",
+        "--out",
+        s(&root),
+        "--sequences",
+        "1",
+        "--frames",
+        "10",
+        "--size",
+        "160x256",
+        "--split-ratio",
+        "0",
+        "--force",
+        "--quiet",
+    ]);
+    let vid = dir.join("own.mkv");
+    ok(&[
+        "data",
+        "to-video",
+        "--root",
+        s(&root),
+        "--split",
+        "val",
+        "--sequence",
+        "0",
+        "--out",
+        s(&vid),
+        "--fps",
+        "15",
+        "--lossless",
+    ]);
+    let out = dir.join("demo");
+    let o = dyronet(&[
+        "demo",
+        "--video",
+        s(&vid),
+        "--out",
+        s(&out),
+        "--quick",
+        "--quiet",
+    ]);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(
+        stdout(&o).contains("routed by the bank's router under the edge latency profile"),
+        "{}",
+        stdout(&o)
+    );
+    let res = read_json(&out.join("video_results.json"));
+    let m = res.as_object().expect("object");
+    assert_eq!(m.len(), 1);
+    let seq = m.values().next().expect("seq");
+    let n_out = seq["input_fidx"].as_array().expect("fidx").len();
+    assert!((1..=10).contains(&n_out), "{n_out} outputs");
+    let drawn = out.join("video.mp4");
+    let di = video::probe(&drawn).expect("probe");
+    assert_eq!((di.frames, di.width, di.height), (10, 256, 160), "{di:?}");
+    assert!((di.fps - 15.0).abs() < 1e-9, "{di:?}");
+    // The bottom caption band darkens the picture under it; the middle rows are the picture.
+    let (mut src, mut dr) = (
+        video::VideoReader::open(&vid).expect("open"),
+        video::VideoReader::open(&drawn).expect("open"),
+    );
+    let (a, b) = (
+        src.next_frame().expect("f").expect("frame"),
+        dr.next_frame().expect("f").expect("frame"),
+    );
+    let row_mean = |img: &dyronet_data::preprocess::BgrImage, y: usize| {
+        let r = &img.data[y * img.width * 3..(y + 1) * img.width * 3];
+        r.iter().map(|&v| f64::from(v)).sum::<f64>() / r.len() as f64
+    };
+    let (y_band, y_mid) = (158, 80);
+    assert!(
+        row_mean(&b, y_band) < 0.6 * row_mean(&a, y_band),
+        "caption band: {} vs source {}",
+        row_mean(&b, y_band),
+        row_mean(&a, y_band)
+    );
+    assert!(
+        (row_mean(&b, y_mid) - row_mean(&a, y_mid)).abs() < 0.25 * row_mean(&a, y_mid),
+        "picture rows: {} vs {}",
+        row_mean(&b, y_mid),
+        row_mean(&a, y_mid)
+    );
+    let o = dyronet(&[
+        "demo",
+        "--video",
+        s(&dir.join("none.mp4")),
+        "--out",
+        s(&out),
+    ]);
+    assert!(!o.status.success());
+    assert!(stderr(&o).contains("no such file"), "{}", stderr(&o));
+    let _ = std::fs::remove_dir_all(&dir);
+}

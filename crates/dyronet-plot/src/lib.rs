@@ -1,5 +1,7 @@
 //! The charts of the dyronet tools: bar charts, overlaid histograms, line charts (one panel or
-//! several stacked), labelled scatter plots and the branch-choice timeline of a streaming run.
+//! several stacked), labelled scatter plots and the branch-choice timeline of a streaming run;
+//! and annotated camera frames ([`frame`]: detection boxes with class names and scores, caption
+//! bands with the branch, latency and deadline state).
 //!
 //! Every chart is drawn with [`plotters`] and written as PNG or SVG, chosen by the output path's
 //! extension (`.png` / `.svg`, any case). Text is set in DejaVu Sans, embedded in the library and
@@ -13,6 +15,7 @@ use plotters::coord::Shift;
 use plotters::prelude::*;
 
 mod charts;
+pub mod frame;
 mod timeline;
 
 pub use charts::{
