@@ -14,7 +14,7 @@ use dyronet_data::synth::{self, ScheduleMode, SynthConfig};
 use dyronet_data::{CocoGt, StreamOutput};
 use dyronet_eval::stream::StreamOptions;
 use dyronet_plot as plot;
-use dyronet_router::rules::{route_frame, smallest_largest};
+use dyronet_router::rules::{smallest_largest, RouterHistory};
 use dyronet_router::Bank;
 use dyronet_runtime::evaluate::Strategy;
 use dyronet_runtime::frames::{Loader, SplitFrames};
@@ -915,11 +915,10 @@ impl Charts<'_> {
         let mut series = Vec::new();
         for (i, ids) in self.seq_ids.iter().enumerate() {
             let mut p = Vec::with_capacity(ids.len());
-            let mut reference: Option<tch::Tensor> = None;
+            let mut hist = RouterHistory::for_router(net);
             for f in 0..ids.len() {
                 let (x, _) = loader.borrow_mut().get(i, f, size.0, size.1)?;
-                let (o, now) = route_frame(net, &x, reference.as_ref());
-                reference = Some(now);
+                let o = hist.route(net, &x);
                 let probs = Vec::<f32>::try_from(o.probs.view(-1))?;
                 p.push((f as f64, f64::from(probs[self.largest])));
             }

@@ -10,7 +10,7 @@
 //!
 //! [router]
 //! weights = "router.safetensors"      # keys speed_detector.*; optional (see below)
-//! input = "diff"                      # diff | frame | concat
+//! input = "diff"                      # diff | frame | concat | diff-stack:N (N = 2..8)
 //! antialias = false                   # resize with antialiasing (torchvision >= 0.17)
 //! feed = "paper"                      # paper | upstream (upstream's input slicing, F1)
 //! batch_rule = "per-sample"           # per-sample | max | min | most | random

@@ -156,8 +156,9 @@ struct StreamState {
     next: u64,
     /// Per branch: the frame index its buffer holds and the PAFPN outputs.
     buffers: Vec<Option<(u64, [Tensor; 3])>>,
-    /// The router's 100×100 resize of the latest frame (`[1, 3, 100, 100]`).
-    resized: Option<Tensor>,
+    /// The router's 100×100 resizes of the latest frames, most recent first (`[1, 3, 100, 100]`
+    /// each; as many as the router's input needs: one for diff, N for diff-stack:N).
+    resized: VecDeque<Tensor>,
 }
 
 /// Frame t−1−`j` of a stream (the oldest kept one, or `x` itself, when it has fewer).
@@ -322,28 +323,35 @@ impl<'b> Dispatcher<'b> {
                 })?;
                 let out = match self.bank.feed {
                     FrameFeed::Paper => {
-                        // Resize each frame once (kept for the next frame) and build the router
+                        // Resize each frame once (kept for the next frames) and build the router
                         // input at 100×100: no full-size difference image.
+                        let n = r.net.config.input.history();
                         let mut rc = Vec::with_capacity(batch.len());
-                        let mut rp = Vec::with_capacity(batch.len());
+                        let mut slots: Vec<Vec<Tensor>> =
+                            (0..n).map(|_| Vec::with_capacity(batch.len())).collect();
                         for (f, x) in batch.iter().zip(cur) {
                             let st = self.streams.get_mut(&f.stream).ok_or_else(|| {
                                 RouterError::Config("internal: stream state missing".into())
                             })?;
                             let now = tch::no_grad(|| r.net.resize(x));
-                            let before = match (&st.resized, st.past.front()) {
-                                (Some(t), _) => t.shallow_clone(),
-                                (None, Some(p)) => tch::no_grad(|| r.net.resize(p)),
-                                (None, None) => now.shallow_clone(),
-                            };
-                            st.resized = Some(now.shallow_clone());
+                            let mut refs: Vec<Tensor> =
+                                st.resized.iter().map(Tensor::shallow_clone).collect();
+                            if refs.is_empty() {
+                                if let Some(p) = st.past.front() {
+                                    refs.push(tch::no_grad(|| r.net.resize(p)));
+                                }
+                            }
+                            // Frame t−1−j, the oldest kept one repeating (`now` with none).
+                            for (j, slot) in slots.iter_mut().enumerate() {
+                                let t = refs.get(j).or(refs.last()).unwrap_or(&now);
+                                slot.push(t.shallow_clone());
+                            }
+                            st.resized.push_front(now.shallow_clone());
+                            st.resized.truncate(n);
                             rc.push(now);
-                            rp.push(before);
                         }
-                        tch::no_grad(|| {
-                            r.net
-                                .forward_frames(&Tensor::cat(&rc, 0), &Tensor::cat(&rp, 0))
-                        })
+                        let refs: Vec<Tensor> = slots.iter().map(|s| Tensor::cat(s, 0)).collect();
+                        tch::no_grad(|| r.net.forward_history(&Tensor::cat(&rc, 0), &refs))
                     }
                     FrameFeed::Upstream => {
                         let parts = batch

@@ -28,9 +28,10 @@ pub const ROUTER_SIZE: i64 = 100;
 /// `8 · 24 · 24`: the Flatten output of a 100×100 input.
 pub const ROUTER_FEATURES: i64 = 4608;
 
-/// What the router looks at (SPEC §2.3 "Input modality variants").
+/// What the router looks at (SPEC §2.3 "Input modality variants"; `DiffStack` is this project's
+/// extension).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Deserialize)]
-#[serde(rename_all = "kebab-case")]
+#[serde(try_from = "String")]
 pub enum RouterInput {
     /// ΔI_t = I_t − I_{t−1} (the paper; upstream `SpeedDetector`).
     #[default]
@@ -39,25 +40,58 @@ pub enum RouterInput {
     Frame,
     /// cat(I_t, I_{t−1}), 6 channels (upstream `SpeedDetectorV3`).
     Concat,
+    /// The last N frame differences of the camera stream, cat(ΔI_t, ΔI_{t−1}, …, ΔI_{t−N+1}),
+    /// 3N channels (`diff-stack:N`, 2 ≤ N ≤ 8; this project's extension, not the paper's): a
+    /// short motion history instead of one difference. The frames are the true previous camera
+    /// frames I_{t−1} … I_{t−N} (a camera ring buffer holds them whichever frames the detector
+    /// processed); before a sequence's first frame the first frame repeats (ΔI = 0).
+    DiffStack(u8),
+}
+
+impl TryFrom<String> for RouterInput {
+    type Error = RouterError;
+    fn try_from(s: String) -> Result<Self, RouterError> {
+        Self::parse(&s)
+    }
+}
+
+impl std::fmt::Display for RouterInput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Self::Diff => f.write_str("diff"),
+            Self::Frame => f.write_str("frame"),
+            Self::Concat => f.write_str("concat"),
+            Self::DiffStack(n) => write!(f, "diff-stack:{n}"),
+        }
+    }
 }
 
 impl RouterInput {
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Diff => "diff",
-            Self::Frame => "frame",
-            Self::Concat => "concat",
-        }
+    pub fn name(self) -> String {
+        self.to_string()
     }
 
     pub fn parse(s: &str) -> Result<Self, RouterError> {
+        let bad = || {
+            RouterError::Config(format!(
+                "router input {s:?}: expected diff, frame, concat or diff-stack:N (N = 2..8 frame differences)"
+            ))
+        };
         match s {
             "diff" => Ok(Self::Diff),
             "frame" => Ok(Self::Frame),
             "concat" => Ok(Self::Concat),
-            _ => Err(RouterError::Config(format!(
-                "router input {s:?}: expected diff, frame or concat"
-            ))),
+            _ => {
+                let n: u8 = s
+                    .strip_prefix("diff-stack:")
+                    .and_then(|n| n.parse().ok())
+                    .ok_or_else(bad)?;
+                if (2..=8).contains(&n) {
+                    Ok(Self::DiffStack(n))
+                } else {
+                    Err(bad())
+                }
+            }
         }
     }
 
@@ -66,7 +100,24 @@ impl RouterInput {
         match self {
             Self::Concat => 6,
             Self::Diff | Self::Frame => 3,
+            Self::DiffStack(n) => 3 * i64::from(n),
         }
+    }
+
+    /// How many earlier frames the input is built from (1 for diff, frame and concat: frame
+    /// ignores it; N for diff-stack:N).
+    pub fn history(self) -> usize {
+        match self {
+            Self::DiffStack(n) => usize::from(n),
+            _ => 1,
+        }
+    }
+
+    /// Whether the earlier frames are the true previous camera frames I_{t−1} … I_{t−N}
+    /// whatever the history rule of the caller (diff-stack), rather than the one reference
+    /// frame the rule names (diff, concat).
+    pub fn camera_history(self) -> bool {
+        matches!(self, Self::DiffStack(_))
     }
 }
 
@@ -198,10 +249,35 @@ impl SpeedRouter {
     /// The router input from frames t and t−1 (each `[B, 3, H, W]`, preprocessed BGR 0..255).
     /// At a sequence start pass `prev = cur` (ΔI = 0, SPEC §2.3).
     pub fn input(&self, cur: &Tensor, prev: &Tensor) -> Tensor {
+        self.input_history(cur, std::slice::from_ref(prev))
+    }
+
+    /// The router input from frame t (`cur`) and the earlier frames `refs`, most recent first
+    /// (I_{t−1}, I_{t−2}, …; each `[B, 3, H, W]`). The input uses the first
+    /// [`RouterInput::history`] of them; when fewer are given the oldest one given repeats (the
+    /// first frame of a sequence: none given, `cur` itself, ΔI = 0).
+    pub fn input_history(&self, cur: &Tensor, refs: &[Tensor]) -> Tensor {
+        let n = self.config.input.history();
+        let at = |j: usize| -> &Tensor {
+            // Frame t−j for j ≥ 1.
+            refs.get(j - 1).or(refs.last()).unwrap_or(cur)
+        };
         match self.config.input {
-            RouterInput::Diff => cur - prev,
+            RouterInput::Diff => cur - at(1),
             RouterInput::Frame => cur.shallow_clone(),
-            RouterInput::Concat => Tensor::cat(&[cur.shallow_clone(), prev.shallow_clone()], 1),
+            RouterInput::Concat => Tensor::cat(&[cur.shallow_clone(), at(1).shallow_clone()], 1),
+            RouterInput::DiffStack(_) => {
+                let d: Vec<Tensor> = (0..n)
+                    .map(|j| {
+                        if j == 0 {
+                            cur - at(1)
+                        } else {
+                            at(j) - at(j + 1)
+                        }
+                    })
+                    .collect();
+                Tensor::cat(&d, 1)
+            }
         }
     }
 
@@ -228,6 +304,12 @@ impl SpeedRouter {
         self.forward_resized(self.input(cur_resized, prev_resized))
     }
 
+    /// [`Self::forward_frames`] with the earlier frames' resizes `refs_resized`, most recent
+    /// first (see [`Self::input_history`]).
+    pub fn forward_history(&self, cur_resized: &Tensor, refs_resized: &[Tensor]) -> RouterOutput {
+        self.forward_resized(self.input_history(cur_resized, refs_resized))
+    }
+
     /// Conv, pool, flatten, linear and softmax on a resized router input `[B, C, 100, 100]`.
     pub fn forward_resized(&self, resized: Tensor) -> RouterOutput {
         let features = self
@@ -248,7 +330,16 @@ impl SpeedRouter {
     /// Route full-size frames t (`cur`) against t−1 (`prev`), each `[B, 3, H, W]`: the
     /// per-sample argmax and the probabilities (through [`Self::forward_frames`]).
     pub fn route(&self, cur: &Tensor, prev: &Tensor) -> (Vec<usize>, Tensor) {
-        let out = tch::no_grad(|| self.forward_frames(&self.resize(cur), &self.resize(prev)));
+        self.route_history(cur, std::slice::from_ref(prev))
+    }
+
+    /// [`Self::route`] with the earlier full-size frames `refs`, most recent first (see
+    /// [`Self::input_history`]).
+    pub fn route_history(&self, cur: &Tensor, refs: &[Tensor]) -> (Vec<usize>, Tensor) {
+        let out = tch::no_grad(|| {
+            let refs: Vec<Tensor> = refs.iter().map(|x| self.resize(x)).collect();
+            self.forward_history(&self.resize(cur), &refs)
+        });
         (out.argmax(), out.probs)
     }
 }
@@ -419,7 +510,12 @@ mod tests {
 
     #[test]
     fn shapes_and_key_names() {
-        for input in [RouterInput::Diff, RouterInput::Frame, RouterInput::Concat] {
+        for input in [
+            RouterInput::Diff,
+            RouterInput::Frame,
+            RouterInput::Concat,
+            RouterInput::DiffStack(4),
+        ] {
             let vs = nn::VarStore::new(tch::Device::Cpu);
             let r = SpeedRouter::new(
                 &vs.root(),
@@ -452,5 +548,84 @@ mod tests {
                 ]
             );
         }
+    }
+
+    #[test]
+    fn input_names_parse_and_print() {
+        for (text, want, ch, hist) in [
+            ("diff", RouterInput::Diff, 3, 1),
+            ("frame", RouterInput::Frame, 3, 1),
+            ("concat", RouterInput::Concat, 6, 1),
+            ("diff-stack:2", RouterInput::DiffStack(2), 6, 2),
+            ("diff-stack:8", RouterInput::DiffStack(8), 24, 8),
+        ] {
+            let got = RouterInput::parse(text).expect(text);
+            assert_eq!(got, want);
+            assert_eq!(got.to_string(), text);
+            assert_eq!((got.channels(), got.history()), (ch, hist), "{text}");
+            assert_eq!(got.camera_history(), text.starts_with("diff-stack"));
+        }
+        for bad in [
+            "diff-stack:1",
+            "diff-stack:9",
+            "diff-stack:",
+            "diff-stack:x",
+            "flow",
+        ] {
+            let e = RouterInput::parse(bad).expect_err(bad).to_string();
+            assert!(e.contains("diff-stack:N"), "{bad}: {e}");
+        }
+        // Through serde, as a bank file names it.
+        #[derive(serde::Deserialize)]
+        struct T {
+            input: RouterInput,
+        }
+        let t: T = toml::from_str("input = \"diff-stack:3\"").expect("toml");
+        assert_eq!(t.input, RouterInput::DiffStack(3));
+        assert!(toml::from_str::<T>("input = \"diff-stack:0\"").is_err());
+    }
+
+    /// A constant `[1, 3, 2, 2]` frame of value `v`.
+    fn flat(v: f32) -> Tensor {
+        Tensor::full([1, 3, 2, 2], f64::from(v), (Kind::Float, tch::Device::Cpu))
+    }
+
+    /// The per-channel-group values of a diff-stack input (each group of 3 channels constant).
+    fn groups(x: &Tensor) -> Vec<f32> {
+        let n = x.size()[1] / 3;
+        (0..n)
+            .map(|g| x.get(0).get(3 * g).get(0).get(0).double_value(&[]) as f32)
+            .collect()
+    }
+
+    #[test]
+    fn a_diff_stack_is_the_last_frame_differences_with_the_oldest_frame_repeating() {
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let r = SpeedRouter::new(
+            &vs.root(),
+            RouterConfig {
+                k: 2,
+                input: RouterInput::DiffStack(3),
+                antialias: false,
+            },
+        );
+        // I_t = 9, I_{t-1} = 5, I_{t-2} = 4, I_{t-3} = 1: ΔI_t = 4, ΔI_{t-1} = 1, ΔI_{t-2} = 3.
+        let x = r.input_history(&flat(9.0), &[flat(5.0), flat(4.0), flat(1.0)]);
+        assert_eq!(x.size(), vec![1, 9, 2, 2]);
+        assert_eq!(groups(&x), vec![4.0, 1.0, 3.0]);
+        // More frames than needed: the extra ones are not read.
+        let x = r.input_history(&flat(9.0), &[flat(5.0), flat(4.0), flat(1.0), flat(-50.0)]);
+        assert_eq!(groups(&x), vec![4.0, 1.0, 3.0]);
+        // Early in a sequence the oldest frame given repeats: I_{t-2} = I_{t-3} = 5.
+        let x = r.input_history(&flat(9.0), &[flat(5.0)]);
+        assert_eq!(groups(&x), vec![4.0, 0.0, 0.0]);
+        // The first frame: nothing before it, every difference 0.
+        let x = r.input_history(&flat(9.0), &[]);
+        assert_eq!(groups(&x), vec![0.0, 0.0, 0.0]);
+        // diff reads only the first earlier frame, whatever else is given.
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let d = SpeedRouter::new(&vs.root(), RouterConfig::new(2));
+        let x = d.input_history(&flat(9.0), &[flat(5.0), flat(4.0)]);
+        assert_eq!(groups(&x), vec![4.0]);
     }
 }

@@ -17,19 +17,60 @@ use crate::router::{upstream_router_input, RouterOutput, SpeedRouter, UpstreamIn
 use crate::RouterError;
 
 /// The router on one frame with the paper feed, as every path runs it: the frame resized to
-/// 100×100 once, ΔI formed at 100×100 against the kept resize of the reference frame
-/// (`reference_resized`; `None` at a sequence start: the frame itself, ΔI = 0). Returns the
-/// output and this frame's resize, to keep as the next frame's reference.
+/// 100×100 once, the input formed at 100×100 against the kept resizes of the earlier frames
+/// (`refs_resized`, most recent first: the reference frame for diff, the camera frames
+/// I_{t−1} … I_{t−N} for diff-stack:N; empty at a sequence start: the frame itself, ΔI = 0).
+/// Returns the output and this frame's resize, to keep for the frames after it.
 pub fn route_frame(
     net: &SpeedRouter,
     frame: &Tensor,
-    reference_resized: Option<&Tensor>,
+    refs_resized: &[Tensor],
 ) -> (RouterOutput, Tensor) {
     tch::no_grad(|| {
         let now = net.resize(frame);
-        let before = reference_resized.unwrap_or(&now);
-        (net.forward_frames(&now, before), now.shallow_clone())
+        (net.forward_history(&now, refs_resized), now.shallow_clone())
     })
+}
+
+/// The kept 100×100 resizes of the last frames of one stream routed frame after frame (every
+/// frame routed: the previous routed frame is the true previous frame), most recent first, as
+/// many as the router's input needs.
+#[derive(Debug, Default)]
+pub struct RouterHistory {
+    ring: std::collections::VecDeque<Tensor>,
+    cap: usize,
+}
+
+impl RouterHistory {
+    pub fn for_router(net: &SpeedRouter) -> Self {
+        Self {
+            ring: Default::default(),
+            cap: net.config.input.history(),
+        }
+    }
+
+    /// Forget every frame (a new sequence).
+    pub fn clear(&mut self) {
+        self.ring.clear();
+    }
+
+    /// The kept resizes, most recent first.
+    pub fn refs(&self) -> Vec<Tensor> {
+        self.ring.iter().map(Tensor::shallow_clone).collect()
+    }
+
+    /// Keep `resized` as the most recent frame.
+    pub fn push(&mut self, resized: Tensor) {
+        self.ring.push_front(resized);
+        self.ring.truncate(self.cap.max(1));
+    }
+
+    /// Route `frame` against the kept frames ([`route_frame`]) and keep its resize.
+    pub fn route(&mut self, net: &SpeedRouter, frame: &Tensor) -> RouterOutput {
+        let (out, now) = route_frame(net, frame, &self.refs());
+        self.push(now);
+        out
+    }
 }
 
 /// The smallest and the largest branch by parameter count.
@@ -114,5 +155,58 @@ mod tests {
         assert_eq!(mean_diff_choice(&up, &z, 0, 1), 1);
         assert_eq!(mean_diff_choice(&z, &up, 0, 1), 0);
         assert_eq!(mean_diff_choice(&z, &z, 0, 1), 0);
+    }
+
+    #[test]
+    fn router_history_keeps_the_last_frames_most_recent_first() {
+        use crate::router::{RouterConfig, RouterInput};
+        let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+        let net = SpeedRouter::new(
+            &vs.root(),
+            RouterConfig {
+                k: 2,
+                input: RouterInput::DiffStack(2),
+                antialias: false,
+            },
+        );
+        let frames: Vec<Tensor> = (0..4)
+            .map(|i| {
+                Tensor::rand([1, 3, 20, 30], (Kind::Float, tch::Device::Cpu)) * 255.0 + f64::from(i)
+            })
+            .collect();
+        let mut h = RouterHistory::for_router(&net);
+        let mut got = Vec::new();
+        for f in &frames {
+            got.push(h.route(&net, f).probs);
+        }
+        assert_eq!(h.refs().len(), 2, "as many kept as the input needs");
+        // Frame 3 against frames 2 and 1, built by hand from the resizes.
+        let r = |i: usize| net.resize(&frames[i]);
+        let want =
+            tch::no_grad(|| net.forward_resized(Tensor::cat(&[r(3) - r(2), r(2) - r(1)], 1)));
+        assert_eq!(
+            Vec::<f32>::try_from(got[3].view(-1)).expect("p"),
+            Vec::<f32>::try_from(want.probs.view(-1)).expect("p")
+        );
+        // Frame 1: frame 0 repeats as frame -1 (ΔI_{t-1} = 0).
+        let want =
+            tch::no_grad(|| net.forward_resized(Tensor::cat(&[r(1) - r(0), r(0) - r(0)], 1)));
+        assert_eq!(
+            Vec::<f32>::try_from(got[1].view(-1)).expect("p"),
+            Vec::<f32>::try_from(want.probs.view(-1)).expect("p")
+        );
+        // A new sequence forgets the kept frames: frame 3 alone is ΔI = 0 everywhere.
+        h.clear();
+        let o = h.route(&net, &frames[3]);
+        let want = tch::no_grad(|| {
+            net.forward_resized(Tensor::zeros(
+                [1, 6, 100, 100],
+                (Kind::Float, tch::Device::Cpu),
+            ))
+        });
+        assert_eq!(
+            Vec::<f32>::try_from(o.probs.view(-1)).expect("p"),
+            Vec::<f32>::try_from(want.probs.view(-1)).expect("p")
+        );
     }
 }

@@ -691,3 +691,110 @@ fn upstream_feed_shows_a_longshortnet_bank_the_raw_previous_frame() {
         "the two feeds must differ here"
     );
 }
+
+/// A diff-stack router in a bank: the dispatcher feeds it the stream's last frames (the first
+/// frame repeating before the start, again after a new sequence), batched over streams, and
+/// its probabilities are exactly those of the input built by hand from the frames' resizes.
+#[test]
+fn a_diff_stack_router_sees_the_last_frame_differences_of_its_stream() {
+    use dyronet_router::{RouterConfig, RouterInput, SpeedRouter};
+    one_thread();
+    let dir = tmpdir("diffstack");
+    // Random router weights under the upstream key names, for a 3-difference input.
+    let vs = tch::nn::VarStore::new(Device::Cpu);
+    let cfg = RouterConfig {
+        k: 2,
+        input: RouterInput::DiffStack(3),
+        antialias: false,
+    };
+    let _ = SpeedRouter::new(&vs.root(), cfg);
+    let w = dir.join("router.safetensors");
+    vs.save(&w).expect("save router");
+    let p = write_bank(
+        &dir,
+        &format!(
+            "[router]\nweights = \"{}\"\ninput = \"diff-stack:3\"\n",
+            w.display()
+        ),
+    );
+    let bank = Bank::load(&p, Device::Cpu).unwrap_or_else(|e| panic!("{e}"));
+    let r = &bank.router.as_ref().expect("router").net;
+    assert_eq!(r.config.input, RouterInput::DiffStack(3));
+    let x = tensor(&fx("streamyolo").tensors, "input");
+    let frames: Vec<Tensor> = (0..5)
+        .map(|i| frame(&x, 0, 0) * (1.0 - 0.002 * (i * i) as f64))
+        .collect();
+    let mut d = Dispatcher::new(&bank, Policy::Router, Mode::Offline).expect("dispatcher");
+    let rs = |i: usize| tch::no_grad(|| r.resize(&frames[i].unsqueeze(0)));
+    let by_hand = |seq: &[usize]| -> Vec<f32> {
+        // seq = [t, t-1, t-2, t-3] as frame indices.
+        let inp = Tensor::cat(
+            &[
+                rs(seq[0]) - rs(seq[1]),
+                rs(seq[1]) - rs(seq[2]),
+                rs(seq[2]) - rs(seq[3]),
+            ],
+            1,
+        );
+        let o = tch::no_grad(|| r.forward_resized(inp));
+        Vec::<f32>::try_from(o.probs.view(-1)).expect("probs")
+    };
+    // Stream 0 gets frames 0..5 one after the other; stream 1 the same frames in the same
+    // batches but from frame 2 on, so each batch mixes two histories.
+    let mut got0 = Vec::new();
+    let mut got1 = Vec::new();
+    for t in 0..5 {
+        let mut batch = vec![input(0, frames[t].shallow_clone())];
+        if t >= 2 {
+            let mut f = input(1, frames[t].shallow_clone());
+            f.new_sequence = t == 2;
+            batch.push(f);
+        }
+        let out = d.step(batch).expect("step");
+        got0.push(out[0].probs.clone().expect("probs"));
+        if t >= 2 {
+            got1.push(out[1].probs.clone().expect("probs"));
+        }
+    }
+    let clamp = |t: usize, start: usize, j: usize| t.saturating_sub(j).max(start);
+    // Batched and single forwards may round differently: compare within 1e-5, and make sure
+    // the probabilities are not saturated (else any history would pass) and that a wrong
+    // history (every earlier frame = t−1) would be told apart.
+    let close = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-5);
+    let mut told_apart = 0;
+    let mut check = |got: &[f32], t: usize, start: usize, what: &str| {
+        let seq: Vec<usize> = (0..4).map(|j| clamp(t, start, j)).collect();
+        let want = by_hand(&seq);
+        assert!(close(got, &want), "{what}, frame {t}: {got:?} vs {want:?}");
+        assert!(
+            got.iter().all(|&p| (0.001..0.999).contains(&p)),
+            "{what}: saturated {got:?}"
+        );
+        let wrong = by_hand(&[seq[0], seq[1], seq[1], seq[1]]);
+        if !close(got, &wrong) {
+            told_apart += 1;
+        }
+    };
+    for t in 0..5 {
+        check(&got0[t], t, 0, "stream 0");
+    }
+    for (i, t) in (2..5).enumerate() {
+        check(&got1[i], t, 2, "stream 1");
+    }
+    assert!(
+        told_apart >= 3,
+        "only {told_apart} frames tell the history apart"
+    );
+    // A diff-stack router's weights must have the 3N input channels.
+    let p = write_bank(
+        &dir,
+        &format!(
+            "[router]\nweights = \"{}\"\ninput = \"diff-stack:2\"\n",
+            w.display()
+        ),
+    );
+    let e = Bank::load(&p, Device::Cpu)
+        .expect_err("channel mismatch")
+        .to_string();
+    assert!(e.contains("diff-stack:2"), "{e}");
+}

@@ -19,7 +19,7 @@ use dyronet_router::dispatch::{Dispatcher, FrameIn, Mode, Policy};
 use dyronet_router::moe::moe_combine;
 pub use dyronet_router::moe::Gate;
 use dyronet_router::router::SpeedRouter;
-use dyronet_router::rules::{mean_diff_choice, route_frame, smallest_largest};
+use dyronet_router::rules::{mean_diff_choice, smallest_largest, RouterHistory};
 use dyronet_router::RouterError;
 use dyronet_stream::{random_branch, StrategyKind, StrategySpec};
 use serde::Serialize;
@@ -222,15 +222,17 @@ pub fn evaluate_with(
     let run_net = |net: &SpeedRouter| -> Result<(Vec<Vec<f32>>, f64), RouterError> {
         let mut spent = 0.0;
         let mut probs = Vec::with_capacity(n);
-        let mut prev_r: Option<Tensor> = None;
+        // Every frame is routed: the kept frames are the true previous frames.
+        let mut hist = RouterHistory::for_router(net);
         for i in 0..n {
             let x = frame(i);
-            let reference = if new_seq(i) { None } else { prev_r.as_ref() };
+            if new_seq(i) {
+                hist.clear();
+            }
             let t0 = Instant::now();
-            let (o, now) = route_frame(net, &x, reference);
+            let o = hist.route(net, &x);
             spent += t0.elapsed().as_secs_f64();
             probs.push(Vec::<f32>::try_from(o.probs.view(-1))?);
-            prev_r = Some(now);
             step(1);
         }
         Ok((probs, spent / n as f64 * 1e3))

@@ -477,14 +477,17 @@ impl<'b> LiveSource<'b> {
             ratio = r;
         }
         let reference = self.history.reference_frame(k, self.state.last);
-        let (x, p) = {
+        let (x, refs) = {
             let mut ld = self.loader.borrow_mut();
-            (
-                ld.get(sid, k, size.0, size.1)?.0,
-                ld.get(sid, reference, size.0, size.1)?.0,
-            )
+            let x = ld.get(sid, k, size.0, size.1)?.0;
+            let mut refs = Vec::new();
+            for j in router_ref_frames(gate, k, reference) {
+                let f = ld.get(sid, j, size.0, size.1)?.0;
+                refs.push(tch::no_grad(|| gate.resize(&f)));
+            }
+            (x, refs)
         };
-        let probs = tch::no_grad(|| gate.forward_frames(&gate.resize(&x), &gate.resize(&p)))
+        let probs = tch::no_grad(|| gate.forward_history(&gate.resize(&x), &refs))
             .probs
             .view(-1);
         let weights = Vec::<f32>::try_from(&probs)?;
@@ -594,6 +597,8 @@ pub struct FramePolicy<'b> {
     /// The router's 100×100 resizes of recent frames, by (sequence, frame): each frame is
     /// resized once and reused as the next frame's reference.
     resized: VecDeque<((usize, usize), Tensor)>,
+    /// How many resizes are kept.
+    keep: usize,
 }
 
 impl std::fmt::Debug for FramePolicy<'_> {
@@ -603,6 +608,18 @@ impl std::fmt::Debug for FramePolicy<'_> {
             .field("size", &self.size)
             .field("history", &self.history)
             .finish_non_exhaustive()
+    }
+}
+
+/// The earlier frames whose resizes the router input of frame `k` is built from, most recent
+/// first: the history rule's `reference` for diff / concat, the camera frames k−1 … k−N (the
+/// first frame repeating before a sequence starts) for diff-stack:N.
+fn router_ref_frames(net: &SpeedRouter, k: usize, reference: usize) -> Vec<usize> {
+    let input = net.config.input;
+    if input.camera_history() {
+        (1..=input.history()).map(|j| k.saturating_sub(j)).collect()
+    } else {
+        vec![reference]
     }
 }
 
@@ -627,7 +644,7 @@ impl FramePolicy<'_> {
             return;
         }
         self.resized.push_back(((sid, k), t));
-        while self.resized.len() > 4 {
+        while self.resized.len() > self.keep {
             self.resized.pop_front();
         }
     }
@@ -667,10 +684,14 @@ impl Policy for FramePolicy<'_> {
                 })?;
                 let out = match bank.feed {
                     FrameFeed::Paper => {
-                        // R(reference) was kept from when it was the frame (resized once);
-                        // route_frame resizes this frame, kept for the frames after it.
-                        let before = self.resized(&r.net, sid, reference)?;
-                        let (out, now) = route_frame(&r.net, &frame(k)?, Some(&before));
+                        // R(reference) (diff-stack: R(I_{t−1}) … R(I_{t−N})) was kept from when
+                        // it was the frame (resized once); route_frame resizes this frame, kept
+                        // for the frames after it.
+                        let mut refs = Vec::new();
+                        for j in router_ref_frames(&r.net, k, reference) {
+                            refs.push(self.resized(&r.net, sid, j)?);
+                        }
+                        let (out, now) = route_frame(&r.net, &frame(k)?, &refs);
                         self.keep_resized(sid, k, now);
                         out
                     }
@@ -751,6 +772,15 @@ pub fn build_policy<'b>(
             )))
         }
     };
+    // Enough kept resizes for the router's input (diff-stack:N reads N earlier frames) and the
+    // frames a schedule skips between two decisions.
+    let keep = match &rule {
+        FrameRule::Router(b) => b
+            .router
+            .as_ref()
+            .map_or(4, |r| 4.max(r.net.config.input.history() + 2)),
+        FrameRule::MeanDiff { .. } => 4,
+    };
     Ok(Box::new(FramePolicy {
         rule,
         loader: loader.clone(),
@@ -758,6 +788,7 @@ pub fn build_policy<'b>(
         history,
         name: spec.to_string(),
         resized: VecDeque::new(),
+        keep,
     }))
 }
 
@@ -773,6 +804,30 @@ mod tests {
         assert!(!holds_previous_frame(5, Some((4, 1)), 0, 2));
         assert!(!holds_previous_frame(5, Some((3, 0)), 0, 2));
         assert!(holds_previous_frame(5, Some((4, 2)), 0, 2));
+    }
+
+    #[test]
+    fn a_diff_stack_router_reads_the_camera_frames_whatever_the_history_rule() {
+        use dyronet_router::{RouterConfig, RouterInput};
+        let vs = tch::nn::VarStore::new(tch::Device::Cpu);
+        let mk = |input| {
+            SpeedRouter::new(
+                &vs.root(),
+                RouterConfig {
+                    k: 2,
+                    input,
+                    antialias: false,
+                },
+            )
+        };
+        let stack = mk(RouterInput::DiffStack(3));
+        // Frame 7 whose reference (the last processed frame) is 4: frames 6, 5, 4.
+        assert_eq!(router_ref_frames(&stack, 7, 4), vec![6, 5, 4]);
+        assert_eq!(router_ref_frames(&stack, 1, 0), vec![0, 0, 0]);
+        assert_eq!(router_ref_frames(&stack, 0, 0), vec![0, 0, 0]);
+        let vs2 = tch::nn::VarStore::new(tch::Device::Cpu);
+        let diff = SpeedRouter::new(&vs2.root(), RouterConfig::new(2));
+        assert_eq!(router_ref_frames(&diff, 7, 4), vec![4]);
     }
 
     #[test]

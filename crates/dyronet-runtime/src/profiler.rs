@@ -229,10 +229,14 @@ pub fn profile(
         }
     };
     let rp = tch::no_grad(|| net.resize(&p));
+    // As many kept resizes as the input needs (diff-stack:N: N earlier frames).
+    let refs: Vec<Tensor> = (0..net.config.input.history())
+        .map(|_| rp.shallow_clone())
+        .collect();
     let mut tick = || on_progress("router");
     let router = time_it(device, runs, warmup, &mut tick, || {
         let _ = tch::no_grad(|| match feed {
-            FrameFeed::Paper => route_frame(net, &x, Some(&rp)).0,
+            FrameFeed::Paper => route_frame(net, &x, &refs).0,
             FrameFeed::Upstream => {
                 let input = bank
                     .and_then(|b| b.upstream_input(&x, std::slice::from_ref(&p)).ok())

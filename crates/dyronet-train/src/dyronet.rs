@@ -1604,6 +1604,32 @@ impl<'f> TrainData<'f> {
         j
     }
 
+    /// Router inputs of the items for a router reading `input`: frame t `[B, 3, H, W]` and the
+    /// earlier frames, most recent first — for diff / concat / frame the one frame
+    /// [`TrainData::router_prev_position`] names, for diff-stack:N the true previous frames
+    /// t−1 … t−N (clamped to the sequence's first frame), as the runtime feeds them.
+    pub fn router_inputs(
+        &self,
+        items: &[(usize, bool)],
+        input: dyronet_router::RouterInput,
+    ) -> (Tensor, Vec<Tensor>) {
+        if !input.camera_history() {
+            let (cur, prev) = self.router_frames(items);
+            return (cur, vec![prev]);
+        }
+        let d = self.router_device;
+        let mut at: Vec<(usize, bool)> = items.to_vec();
+        let cur = self.fit_frames(self.frames.stack(&at).to_device(d));
+        let mut refs = Vec::with_capacity(input.history());
+        for _ in 0..input.history() {
+            for p in &mut at {
+                p.0 = prev_position(self.frames, p.0);
+            }
+            refs.push(self.fit_frames(self.frames.stack(&at).to_device(d)));
+        }
+        (cur, refs)
+    }
+
     /// Router inputs of the items: frames t and t−1 `[B, 3, H, W]` each (t−1 by
     /// [`TrainData::router_prev_position`]).
     pub fn router_frames(&self, items: &[(usize, bool)]) -> (Tensor, Tensor) {
@@ -1752,11 +1778,10 @@ pub fn router_step(
             _ => e2::targets(&loss, &time, cfg.e2.tau_s)?.index,
         }
     };
-    let (cur, prev) = data.router_frames(items);
     let r = t.router()?;
-    let out = r
-        .net
-        .forward_frames(&r.net.resize(&cur), &r.net.resize(&prev));
+    let (cur, refs) = data.router_inputs(items, r.net.config.input);
+    let refs: Vec<Tensor> = refs.iter().map(|x| r.net.resize(x)).collect();
+    let out = r.net.forward_history(&r.net.resize(&cur), &refs);
     let choices = out.argmax();
     let l = e2::loss(&out.logits, &index, cfg.e2.kl)?;
     t.router_sgd.zero_grad();
@@ -1829,10 +1854,10 @@ pub fn branch_step(
     items: &[(usize, bool)],
     cfg: &DyronetConfig,
 ) -> Result<(f64, Vec<usize>), RouterError> {
-    let (cur, prev) = data.router_frames(items);
     let choices = {
         let r = t.router()?;
-        r.net.route(&cur, &prev).0
+        let (cur, refs) = data.router_inputs(items, r.net.config.input);
+        r.net.route_history(&cur, &refs).0
     };
     let train_bn = cfg.train.bn == "train";
     let lr = step_lr(cfg, t.lr, cfg.train.branch_lr);
@@ -1940,10 +1965,9 @@ pub fn moe_step(
         }
     }
     let targets = targets.ok_or_else(|| cfg_err("empty bank"))?;
-    let (cur, prev) = data.router_frames(items);
-    let g = t
-        .gate
-        .forward_frames(&t.gate.resize(&cur), &t.gate.resize(&prev));
+    let (cur, refs) = data.router_inputs(items, t.gate.config.input);
+    let refs: Vec<Tensor> = refs.iter().map(|x| t.gate.resize(x)).collect();
+    let g = t.gate.forward_history(&t.gate.resize(&cur), &refs);
     let w = g.logits.softmax(1, Kind::Float);
     let mixed = moe_mix_heads(&outs, &w, cfg.moe.mixture);
     let l = detection_loss(&mixed, &targets, &t.loss_cfg[0]).map_err(cfg_err)?;

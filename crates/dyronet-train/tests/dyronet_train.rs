@@ -850,6 +850,41 @@ fn router_input_is_zero_where_the_history_repeats_the_frame() {
     assert!(delta(&old, last) > 0.0);
 }
 
+/// A diff-stack:N router is trained on the true previous frames t−1 … t−N (the runtime's camera
+/// frames), the sequence's first frame repeating before its start, whatever `router_prev` says.
+#[test]
+fn a_diff_stack_router_trains_on_the_previous_camera_frames() {
+    use dyronet_router::RouterInput;
+    let (_serial, _dir, _cfg, t, frames) = prepared("router-stack", "");
+    let n = frames.len();
+    let fid = |i: usize| frames.gt.images[i].fid.unwrap_or(0);
+    let start = (1..n).find(|&i| fid(i) == 0).expect("two train sequences");
+    let data = TrainData::new(&frames, &t.bank).expect("data");
+    let same = |a: &tch::Tensor, b: &tch::Tensor| (a - b).abs().max().double_value(&[]) == 0.0;
+    // Position start + 1 (frame 1 of the second sequence): t−1 = start, t−2 = t−3 = start.
+    let items = [(start + 1, false), (start - 1, true)];
+    let (cur, refs) = data.router_inputs(&items, RouterInput::DiffStack(3));
+    assert_eq!(refs.len(), 3);
+    let (want_cur, _) = data.router_frames(&items);
+    assert!(same(&cur, &want_cur));
+    let at = |pos: [usize; 2]| {
+        let (c, _) = data.router_frames(&[(pos[0], false), (pos[1], true)]);
+        c
+    };
+    let l = start - 1; // the first sequence's last frame (the sample history repeats it)
+    for (j, want) in [[start, l - 1], [start, l - 2], [start, l - 3]]
+        .iter()
+        .enumerate()
+    {
+        assert!(same(&refs[j], &at(*want)), "frame t−{}", j + 1);
+    }
+    // diff keeps the one frame router_prev names.
+    let (_, one) = data.router_inputs(&items, RouterInput::Diff);
+    let (_, prev) = data.router_frames(&items);
+    assert_eq!(one.len(), 1);
+    assert!(same(&one[0], &prev));
+}
+
 /// Gate training (SPEC §2.3) on one anchor of stride 8 at grid cell (1, 2), two branches, weights
 /// (0.25, 0.75). By hand:
 /// * branch a decodes to (cx, cy, w, h) = (16, 24, 8, 16), raw (1, 1, ln 1, ln 2); objectness
