@@ -19,6 +19,13 @@ pub struct PrecisionArgs {
     /// baseline: only with --precision f32.
     #[arg(long)]
     pub no_fuse: bool,
+    /// Hold the fused conv weights channels-last (NHWC strides), the layout oneDNN's and
+    /// cuDNN's fastest convolutions read; activations follow from the first conv on. The same
+    /// values up to the kernels' rounding (verify checks it against the fixtures); the speed
+    /// differs by machine: measure with `dyronet bench forward --channels-last`. Not with
+    /// --no-fuse.
+    #[arg(long, conflicts_with = "no_fuse")]
+    pub channels_last: bool,
 }
 
 fn parse_precision(s: &str) -> Result<Precision, String> {
@@ -27,7 +34,7 @@ fn parse_precision(s: &str) -> Result<Precision, String> {
 
 impl PrecisionArgs {
     pub fn inference(&self) -> Inference {
-        Inference::new(self.precision, !self.no_fuse)
+        Inference::new(self.precision, !self.no_fuse).with_channels_last(self.channels_last)
     }
 
     /// Every branch of `bank` in the inference form (see [`Bank::prepare_inference`]); prints a
@@ -40,7 +47,7 @@ impl PrecisionArgs {
             }
         }
         bank.prepare_inference(inf)
-            .map_err(|e| anyhow::anyhow!("--precision {}: {e}", self.precision))?;
+            .map_err(|e| anyhow::anyhow!("--precision {}: {e}", inf))?;
         Ok(bank)
     }
 }

@@ -13,9 +13,9 @@
 use dyronet_ckpt::Checkpoint;
 use dyronet_nn::blocks::{upsample_nearest_to, BaseConv};
 use dyronet_nn::dcn::{DeformConv2d, DeformGeometry};
-use dyronet_nn::precision::Fuse;
+use dyronet_nn::precision::{Fuse, FuseSpec};
 use dyronet_nn::rep::{ConvBnAct, RepConv};
-use tch::{nn, Kind, Tensor};
+use tch::{nn, Tensor};
 
 use crate::longshort::{FrameBranch, LongShortConfig, MergeForm};
 use crate::yolox::{CspDarknet, Head, LevelRaw};
@@ -109,7 +109,7 @@ impl DcnBlock {
 }
 
 impl Fuse for DcnBlock {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         Fuse::fuse(&mut self.conv2, kind);
         self.conv1.fuse(kind);
     }
@@ -156,7 +156,7 @@ impl CspStage {
 }
 
 impl Fuse for CspStage {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.conv1.fuse(kind);
         self.conv2.fuse(kind);
         self.convs.fuse(kind);
@@ -280,7 +280,7 @@ impl GiraffeNeckV2 {
 }
 
 impl Fuse for GiraffeNeckV2 {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         for c in [
             &mut self.bu_conv13,
             &mut self.bu_conv24,
@@ -333,7 +333,7 @@ pub struct DamoOutputs {
 
 impl Fuse for DamoStreamNet {
     /// Every conv-BN folded, every RepConv fused, the DCNs' weights cast.
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.darknet.fuse(kind);
         self.neck.fuse(kind);
         self.short.fuse(kind);

@@ -3,8 +3,8 @@
 //! `jian` 1×1 convs in each branch, and the long-short fusion module (LSFM).
 
 use dyronet_nn::blocks::BaseConv;
-use dyronet_nn::precision::Fuse;
-use tch::{nn, Kind, Tensor};
+use dyronet_nn::precision::{Fuse, FuseSpec};
+use tch::{nn, Tensor};
 
 use crate::yolox::{CspDarknet, Head, LevelRaw, Pafpn};
 use crate::Scale;
@@ -125,7 +125,7 @@ impl FrameBranch {
 }
 
 impl Fuse for FrameBranch {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         for (jian, _) in &mut self.groups {
             jian.fuse(kind);
         }
@@ -157,7 +157,7 @@ pub struct LongShortOutputs {
 }
 
 impl Fuse for LongShortNet {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.darknet.fuse(kind);
         self.pafpn.fuse(kind);
         self.short.fuse(kind);

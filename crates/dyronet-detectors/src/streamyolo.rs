@@ -5,8 +5,8 @@
 //! `jian1` at 16, `jian0` at 32.
 
 use dyronet_nn::blocks::BaseConv;
-use dyronet_nn::precision::Fuse;
-use tch::{nn, Kind, Tensor};
+use dyronet_nn::precision::{Fuse, FuseSpec};
+use tch::{nn, Tensor};
 
 use crate::yolox::{CspDarknet, Head, LevelRaw, Pafpn};
 use crate::Scale;
@@ -36,7 +36,7 @@ pub struct StreamYoloOutputs {
 }
 
 impl Fuse for StreamYolo {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.darknet.fuse(kind);
         self.pafpn.fuse(kind);
         self.jian.fuse(kind);

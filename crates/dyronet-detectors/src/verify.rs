@@ -589,7 +589,7 @@ fn verify_damo(
     let (student, _teacher) = split_teacher(ck);
     dyronet_nn::load_checkpoint(&mut vs, &student, true)?;
     if inf.fuse {
-        model.fuse(inf.precision.kind());
+        model.fuse(inf.fuse_spec());
     }
     let tf = run.tf;
     let input = |k: &str| {
@@ -711,7 +711,7 @@ pub fn verify_with(
         Tolerance::Elementwise { atol, rtol } => ((atol, rtol), None),
         Tolerance::Scale { scale } => (REDUCED_MATCH, Some(scale)),
     };
-    let kind = inf.fuse.then(|| inf.precision.kind());
+    let kind = inf.fuse.then(|| inf.fuse_spec());
     let family = str_of(m, &["family"])?.to_string();
     let scale = Scale {
         depth: f64_of(m, &["depth"])?,

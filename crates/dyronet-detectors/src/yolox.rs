@@ -2,7 +2,7 @@
 
 use dyronet_nn::blocks::{upsample_nearest_to, BaseConv, Conv, CspLayer, Focus, SppBottleneck};
 use dyronet_nn::conv::{Conv2d, ConvSpec};
-use dyronet_nn::precision::{widen, Fuse};
+use dyronet_nn::precision::{widen, Fuse, FuseSpec};
 use tch::nn;
 use tch::{Kind, Tensor};
 
@@ -73,7 +73,7 @@ impl CspDarknet {
 }
 
 impl Fuse for CspDarknet {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.stem.fuse(kind);
         for (c, csp) in [&mut self.dark2, &mut self.dark3, &mut self.dark4] {
             c.fuse(kind);
@@ -149,7 +149,7 @@ impl Pafpn {
 }
 
 impl Fuse for Pafpn {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.lateral_conv0.fuse(kind);
         self.c3_p4.fuse(kind);
         self.reduce_conv1.fuse(kind);
@@ -236,7 +236,7 @@ impl Head {
 }
 
 impl Fuse for Head {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.stems.fuse(kind);
         self.cls_convs.fuse(kind);
         self.reg_convs.fuse(kind);
@@ -362,7 +362,7 @@ pub struct YoloxOutputs {
 }
 
 impl Fuse for Yolox {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.darknet.fuse(kind);
         self.pafpn.fuse(kind);
         self.head.fuse(kind);

@@ -2,7 +2,7 @@
 //! keys and shapes, and one [`Detector`] type that runs any family.
 
 use dyronet_ckpt::Checkpoint;
-use dyronet_nn::precision::{Fuse, Inference};
+use dyronet_nn::precision::{Fuse, FuseSpec, Inference};
 use tch::{nn, Device, Kind, Tensor};
 
 use crate::damo::{is_teacher_key, split_teacher, DamoConfig, DamoStreamNet, NeckConfig};
@@ -205,6 +205,8 @@ pub struct Detector {
     pub spec: ModelSpec,
     pub model: Model,
     pub vs: nn::VarStore,
+    /// The form [`Detector::prepare_inference`] put it in (the f32 training form until then).
+    pub inference: Inference,
 }
 
 impl ModelSpec {
@@ -357,7 +359,7 @@ impl Model {
 }
 
 impl Fuse for Model {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         match self {
             Model::Yolox(m) => m.fuse(kind),
             Model::StreamYolo(m) => m.fuse(kind),
@@ -390,8 +392,9 @@ impl Detector {
     pub fn prepare_inference(&mut self, inf: Inference) -> Result<(), DetectorError> {
         inf.check(self.vs.device())?;
         if inf.fuse {
-            self.model.fuse(inf.precision.kind());
+            self.model.fuse(inf.fuse_spec());
         }
+        self.inference = inf;
         Ok(())
     }
 
@@ -422,7 +425,12 @@ impl Detector {
         let spec = spec.clone();
         let vs = nn::VarStore::new(device);
         let model = Model::build(&vs.root(), &spec)?;
-        Ok(Self { spec, model, vs })
+        Ok(Self {
+            spec,
+            model,
+            vs,
+            inference: Inference::UNFUSED_F32,
+        })
     }
 
     /// How many past frames the family needs (StreamYOLO 1, LongShortNet its long frames, YOLOX 0).

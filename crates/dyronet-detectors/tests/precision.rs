@@ -132,6 +132,57 @@ fn fused_f32_equals_unfused_on_every_model_fixture() {
     }
 }
 
+/// Channels-last fused weights (`--channels-last`) give the contiguous fused form's outputs up
+/// to the kernels' rounding, on every model fixture, with really different arithmetic.
+#[test]
+fn channels_last_equals_the_contiguous_fused_form_on_every_model_fixture() {
+    for (dir, m) in model_fixtures() {
+        let w = first_weights(&dir, &m);
+        let ck = dyronet_ckpt::read(&dir.join(&w)).expect("checkpoint");
+        let tf = dyronet_ckpt::read(&dir.join(m["tensors_file"].as_str().expect("tensors_file")))
+            .expect("tensors file");
+        let load = |inf: Inference| {
+            let (mut d, _) = Detector::from_checkpoint(&ck, true, Device::Cpu).expect("load");
+            d.prepare_inference(inf).expect("prepare");
+            d
+        };
+        let (plain, cl) = (
+            load(Inference::default()),
+            load(Inference::default().with_channels_last(true)),
+        );
+        let (x, past) = frames_of(&tf);
+        let (raw0, dec0) = tch::no_grad(|| plain.model.forward_frames(&x, &past, false));
+        let (raw1, dec1) = tch::no_grad(|| cl.model.forward_frames(&x, &past, false));
+        let mut worst = 0.0f64;
+        for (a, b) in raw0.iter().zip(&raw1) {
+            for (u, v) in [(&a.reg, &b.reg), (&a.obj, &b.obj), (&a.cls, &b.cls)] {
+                let d = (v - u).abs();
+                let tol = u.abs() * RTOL + ATOL;
+                let over = d.gt_tensor(&tol).sum(Kind::Int64).int64_value(&[]);
+                assert_eq!(over, 0, "{}: raw head outside tolerance", dir.display());
+                worst = worst.max(d.max().double_value(&[]));
+            }
+        }
+        let hw = level_hw(&raw0);
+        let tol = decoded_tolerance(&dec0, &hw, &[8, 16, 32], ATOL, RTOL);
+        let over = (&dec1 - &dec0)
+            .abs()
+            .gt_tensor(&tol)
+            .sum(Kind::Int64)
+            .int64_value(&[]);
+        assert_eq!(over, 0, "{}: decoded outside tolerance", dir.display());
+        assert!(
+            !dec0.equal(&dec1),
+            "{}: channels-last output bit-identical (the layout did not reach the kernels)",
+            dir.display()
+        );
+        eprintln!(
+            "{}: channels-last vs contiguous fused f32: raw max abs diff {worst:.3e}",
+            dir.display()
+        );
+    }
+}
+
 #[test]
 fn bf16_on_the_cpu_matches_upstream_within_the_stated_tolerance() {
     let support = cpu_bf16();

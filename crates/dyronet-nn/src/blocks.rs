@@ -4,7 +4,7 @@ use tch::nn::{self, ModuleT};
 use tch::{Kind, Tensor};
 
 use crate::conv::{Conv2d, ConvSpec};
-use crate::precision::{cast_to, Fuse};
+use crate::precision::{cast_to, Fuse, FuseSpec};
 
 /// BatchNorm settings of every upstream model.
 pub fn bn_config() -> nn::BatchNormConfig {
@@ -94,7 +94,7 @@ impl BaseConv {
 
 impl Fuse for BaseConv {
     /// `conv(x)·scale + shift` as one conv (eval-mode statistics, the layer's eps).
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         let (scale, shift) = bn_scale_shift(&self.bn, self.eps);
         self.conv.fuse_with(Some((&scale, &shift)), kind);
     }
@@ -122,7 +122,7 @@ impl DwConv {
 }
 
 impl Fuse for DwConv {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.dconv.fuse(kind);
         self.pconv.fuse(kind);
     }
@@ -155,7 +155,7 @@ impl Conv {
 }
 
 impl Fuse for Conv {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         match self {
             Self::Base(c) => c.fuse(kind),
             Self::Dw(c) => c.fuse(kind),
@@ -197,7 +197,7 @@ impl Focus {
 }
 
 impl Fuse for Focus {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.conv.fuse(kind);
     }
 }
@@ -243,7 +243,7 @@ impl Bottleneck {
 }
 
 impl Fuse for Bottleneck {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.conv1.fuse(kind);
         self.conv2.fuse(kind);
     }
@@ -295,7 +295,7 @@ impl CspLayer {
 }
 
 impl Fuse for CspLayer {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.conv1.fuse(kind);
         self.conv2.fuse(kind);
         self.conv3.fuse(kind);
@@ -333,7 +333,7 @@ impl SppBottleneck {
 }
 
 impl Fuse for SppBottleneck {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.conv1.fuse(kind);
         self.conv2.fuse(kind);
     }

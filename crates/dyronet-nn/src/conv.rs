@@ -10,6 +10,7 @@ use tch::nn::{self, Init};
 use tch::{Kind, Tensor};
 
 use crate::lora;
+use crate::precision::FuseSpec;
 
 /// Convolution hyper-parameters (square kernels, as in every model here).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -176,9 +177,9 @@ impl Conv2d {
 
     /// Switch to the inference form: the effective weight (LoRA delta included) and bias, with
     /// an eval-mode BatchNorm `y ↦ y·scale + shift` (per output channel) folded in when given —
-    /// `W·scale`, `b·scale + shift` — held in `kind`. A snapshot: call again after changing the
-    /// parameters.
-    pub fn fuse_with(&mut self, bn: Option<(&Tensor, &Tensor)>, kind: Kind) {
+    /// `W·scale`, `b·scale + shift` — held as `kind` says (dtype, channels-last). A snapshot:
+    /// call again after changing the parameters.
+    pub fn fuse_with(&mut self, bn: Option<(&Tensor, &Tensor)>, kind: FuseSpec) {
         let (w, b) = tch::no_grad(|| {
             let w = self.effective_weight().detach();
             let b = self.bs.as_ref().map(Tensor::detach);
@@ -194,7 +195,7 @@ impl Conv2d {
                 }
             }
         });
-        self.fused = Some((w.to_kind(kind), b.map(|b| b.to_kind(kind))));
+        self.fused = Some((kind.hold(&w), b.map(|b| b.to_kind(kind.kind))));
     }
 
     /// Whether the forward runs the inference form.
@@ -236,7 +237,7 @@ impl Conv2d {
 
 impl crate::precision::Fuse for Conv2d {
     /// A plain conv (no BatchNorm after it): LoRA merged, cast to `kind`.
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.fuse_with(None, kind);
     }
 }

@@ -14,7 +14,7 @@
 use tch::nn::{self, Module};
 use tch::{Kind, Tensor};
 
-use crate::precision::Fuse;
+use crate::precision::{Fuse, FuseSpec};
 
 /// Geometry of a deformable convolution (one deformable group, no groups).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -166,9 +166,10 @@ impl DeformConv2d {
 
 impl Fuse for DeformConv2d {
     /// The weight and the offset conv held in `kind` (no BatchNorm to fold).
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.conv_offset.fuse(kind);
-        self.fused = Some(tch::no_grad(|| self.weight.detach().to_kind(kind)));
+        // The deformable conv keeps its weight contiguous (its sampling path reshapes it).
+        self.fused = Some(tch::no_grad(|| self.weight.detach().to_kind(kind.kind)));
     }
 }
 

@@ -94,6 +94,8 @@ pub struct Inference {
     /// Fold BatchNorm, fuse RepConv, merge LoRA (the inference form). `false` keeps the training
     /// form, which runs in float32 only (a comparison baseline).
     pub fuse: bool,
+    /// Hold the fused conv weights channels-last ([`FuseSpec::channels_last`]); needs `fuse`.
+    pub channels_last: bool,
 }
 
 impl Default for Inference {
@@ -102,6 +104,7 @@ impl Default for Inference {
         Self {
             precision: Precision::F32,
             fuse: true,
+            channels_last: false,
         }
     }
 }
@@ -110,9 +113,14 @@ impl fmt::Display for Inference {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         write!(
             f,
-            "{}{}",
+            "{}{}{}",
             self.precision,
-            if self.fuse { " fused" } else { " unfused" }
+            if self.fuse { " fused" } else { " unfused" },
+            if self.channels_last {
+                " channels-last"
+            } else {
+                ""
+            }
         )
     }
 }
@@ -122,10 +130,29 @@ impl Inference {
     pub const UNFUSED_F32: Inference = Inference {
         precision: Precision::F32,
         fuse: false,
+        channels_last: false,
     };
 
     pub fn new(precision: Precision, fuse: bool) -> Self {
-        Self { precision, fuse }
+        Self {
+            precision,
+            fuse,
+            channels_last: false,
+        }
+    }
+
+    /// The same with the fused weights held channels-last (or not).
+    pub fn with_channels_last(mut self, on: bool) -> Self {
+        self.channels_last = on;
+        self
+    }
+
+    /// What [`Fuse::fuse`] is given.
+    pub fn fuse_spec(&self) -> FuseSpec {
+        FuseSpec {
+            kind: self.precision.kind(),
+            channels_last: self.channels_last,
+        }
     }
 
     /// Whether the combination is allowed on `device`: the unfused form is float32 only, and
@@ -143,6 +170,12 @@ impl Inference {
             return Err(NnError::Precision(format!(
                 "precision f16 on the CPU: {F16_CPU_REASON}"
             )));
+        }
+        if self.channels_last && !self.fuse {
+            return Err(NnError::Precision(
+                "channels-last holds the fused weights: it needs the fused (inference) form, not --no-fuse"
+                    .into(),
+            ));
         }
         Ok(())
     }
@@ -235,15 +268,58 @@ pub fn cast_to(x: &Tensor, kind: Kind) -> Tensor {
     }
 }
 
+/// What the fused weights are held as: their dtype, and whether 4-d conv weights are laid out
+/// channels-last (NHWC strides, what oneDNN's and cuDNN's fastest convolutions read; a conv with
+/// a channels-last weight returns a channels-last output, so the layout carries from layer to
+/// layer, and the values are the same up to the kernels' rounding).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct FuseSpec {
+    pub kind: Kind,
+    pub channels_last: bool,
+}
+
+impl FuseSpec {
+    /// Weights in `kind`, the default (contiguous) layout.
+    pub fn kind(kind: Kind) -> Self {
+        Self {
+            kind,
+            channels_last: false,
+        }
+    }
+
+    /// `w` as this spec holds weights: cast to the kind, 4-d tensors channels-last when asked.
+    pub fn hold(&self, w: &Tensor) -> Tensor {
+        let w = w.to_kind(self.kind);
+        if self.channels_last && w.dim() == 4 {
+            channels_last(&w)
+        } else {
+            w
+        }
+    }
+}
+
+/// `x` (`[N, C, H, W]`) with channels-last strides: the same values, laid out N, H, W, C in
+/// memory (PyTorch's `torch.channels_last`; tch has no memory-format argument, so this is the
+/// permute-copy-permute-back that produces exactly those strides).
+pub fn channels_last(x: &Tensor) -> Tensor {
+    x.permute([0, 2, 3, 1]).contiguous().permute([0, 3, 1, 2])
+}
+
+/// Whether `x` has channels-last strides (C the fastest-varying dimension).
+pub fn is_channels_last(x: &Tensor) -> bool {
+    let (size, stride) = (x.size(), x.stride());
+    size.len() == 4 && stride[1] == 1 && stride[3] == size[1] && stride[2] == size[1] * size[3]
+}
+
 /// The inference form of a module (see the module docs): fold BatchNorm, fuse RepConv, merge
-/// LoRA, and hold the fused weights in `kind`. Call once, after loading; the fused weights are a
-/// snapshot of the parameters and statistics at that moment.
+/// LoRA, and hold the fused weights as `kind` says. Call once, after loading; the fused weights
+/// are a snapshot of the parameters and statistics at that moment.
 pub trait Fuse {
-    fn fuse(&mut self, kind: Kind);
+    fn fuse(&mut self, kind: FuseSpec);
 }
 
 impl<T: Fuse> Fuse for [T] {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         for m in self {
             m.fuse(kind);
         }
@@ -251,19 +327,19 @@ impl<T: Fuse> Fuse for [T] {
 }
 
 impl<T: Fuse> Fuse for Vec<T> {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.as_mut_slice().fuse(kind);
     }
 }
 
 impl<T: Fuse, const N: usize> Fuse for [T; N] {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         self.as_mut_slice().fuse(kind);
     }
 }
 
 impl<T: Fuse> Fuse for Option<T> {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         if let Some(m) = self {
             m.fuse(kind);
         }
@@ -271,7 +347,7 @@ impl<T: Fuse> Fuse for Option<T> {
 }
 
 impl<T: Fuse + ?Sized> Fuse for Box<T> {
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         (**self).fuse(kind);
     }
 }
@@ -279,6 +355,49 @@ impl<T: Fuse + ?Sized> Fuse for Box<T> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn channels_last_weights_give_channels_last_outputs_with_the_same_values() {
+        use crate::conv::{Conv2d, ConvSpec};
+        let vs = tch::nn::VarStore::new(Device::Cpu);
+        let spec = ConvSpec {
+            c_in: 8,
+            c_out: 16,
+            k: 3,
+            stride: 1,
+            padding: 1,
+            dilation: 1,
+            groups: 1,
+            bias: true,
+        };
+        let mut a = Conv2d::new(&(vs.root() / "a"), spec);
+        let mut b = Conv2d::new(&(vs.root() / "b"), spec);
+        tch::no_grad(|| {
+            b.ws.copy_(&a.ws);
+            if let (Some(bb), Some(ab)) = (b.bs.as_mut(), a.bs.as_ref()) {
+                bb.copy_(ab);
+            }
+        });
+        a.fuse_with(None, FuseSpec::kind(Kind::Float));
+        b.fuse_with(
+            None,
+            FuseSpec {
+                kind: Kind::Float,
+                channels_last: true,
+            },
+        );
+        let x = Tensor::randn([2, 8, 12, 20], (Kind::Float, Device::Cpu));
+        let (ya, yb) = tch::no_grad(|| (a.forward(&x), b.forward(&x)));
+        assert!(!is_channels_last(&ya), "{:?}", ya.stride());
+        assert!(is_channels_last(&yb), "{:?}", yb.stride());
+        let d = (&ya - &yb).abs().max().double_value(&[]);
+        assert!(d < 1e-4, "max difference {d}");
+        // The layout helper keeps the values and the shape.
+        let c = channels_last(&x);
+        assert!(is_channels_last(&c) && !is_channels_last(&x));
+        assert!(c.equal(&x));
+        assert_eq!(c.size(), x.size());
+    }
 
     #[test]
     fn names_round_trip() {

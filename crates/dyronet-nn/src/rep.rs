@@ -6,7 +6,7 @@ use tch::{Kind, Tensor};
 
 use crate::blocks::{bn_config, bn_scale_shift, BaseConv};
 use crate::conv::{Conv2d, ConvSpec};
-use crate::precision::Fuse;
+use crate::precision::{Fuse, FuseSpec};
 
 /// DAMO-YOLO `ConvBNAct(c_in, c_out, k, stride)` with SiLU: the same module and keys as YOLOX's
 /// [`BaseConv`] (conv without bias, padding (k−1)/2, BN eps 1e-3, SiLU).
@@ -115,8 +115,8 @@ impl RepConv {
 
 impl Fuse for RepConv {
     /// [`RepConv::fuse`], the kernel and bias held in `kind`.
-    fn fuse(&mut self, kind: Kind) {
+    fn fuse(&mut self, kind: FuseSpec) {
         let (w, b) = self.equivalent_kernel_bias();
-        self.fused = Some((w.to_kind(kind), b.to_kind(kind)));
+        self.fused = Some((kind.hold(&w), b.to_kind(kind.kind)));
     }
 }

@@ -11,7 +11,7 @@
 
 use dyronet_nn::blocks::BaseConv;
 use dyronet_nn::lora::{build_with_lora, LoraSpec};
-use dyronet_nn::precision::{cpu_bf16, Fuse};
+use dyronet_nn::precision::{cpu_bf16, Fuse, FuseSpec};
 use dyronet_nn::rep::RepConv;
 use dyronet_nn::seeded::Seeded;
 use tch::nn;
@@ -84,7 +84,7 @@ fn folded_conv_bn_equals_conv_then_bn() {
             ((y - v(&bn.running_mean)) / (v(&bn.running_var) + 1e-3).sqrt() * v(g) + v(b)).silu();
         assert!(max_abs(&want, &by_hand) < 1e-5, "unfused vs by hand");
         assert!(!c.is_fused());
-        c.fuse(Kind::Float);
+        c.fuse(FuseSpec::kind(Kind::Float));
         assert!(c.is_fused());
         let got = tch::no_grad(|| c.forward_t(&x, false));
         let e = max_abs(&got, &want);
@@ -106,7 +106,7 @@ fn a_folded_block_refuses_training() {
     let mut rng = Seeded::new(3);
     let vs = nn::VarStore::new(Device::Cpu);
     let mut c = base_conv(&mut rng, &vs, 3, 1);
-    c.fuse(Kind::Float);
+    c.fuse(FuseSpec::kind(Kind::Float));
     let _ = c.forward_t(&rng.randn(&[1, 6, 5, 5], Kind::Float), true);
 }
 
@@ -149,7 +149,7 @@ fn folding_merges_a_lora_adapter() {
         max_abs(&want, &base_only) > 1e-2,
         "the adapter does nothing"
     );
-    c.fuse(Kind::Float);
+    c.fuse(FuseSpec::kind(Kind::Float));
     let got = tch::no_grad(|| c.forward_t(&x, false));
     assert!(max_abs(&got, &want) < 1e-5);
     assert!(!set.is_merged(), "fusing must not merge in place");
@@ -170,7 +170,7 @@ fn repconv_through_fuse_equals_two_branches() {
     let mut rep = rep_conv(&mut rng, &vs);
     let x = rng.randn(&[2, 5, 7, 10], Kind::Float);
     let two = tch::no_grad(|| rep.forward_t(&x, false));
-    Fuse::fuse(&mut rep, Kind::Float);
+    Fuse::fuse(&mut rep, FuseSpec::kind(Kind::Float));
     assert!(rep.is_fused());
     assert_eq!(rep.kind(), Kind::Float);
     let one = tch::no_grad(|| rep.forward_t(&x, false));
@@ -197,8 +197,8 @@ fn bf16_folded_blocks_stay_within_bf16_rounding() {
     let xr = rng.randn(&[2, 5, 7, 10], Kind::Float);
     let want = tch::no_grad(|| c.forward_t(&x, false));
     let want_r = tch::no_grad(|| rep.forward_t(&xr, false));
-    c.fuse(Kind::BFloat16);
-    Fuse::fuse(&mut rep, Kind::BFloat16);
+    c.fuse(FuseSpec::kind(Kind::BFloat16));
+    Fuse::fuse(&mut rep, FuseSpec::kind(Kind::BFloat16));
     assert_eq!(c.kind(), Kind::BFloat16);
     let got = tch::no_grad(|| c.forward_t(&x.to_kind(Kind::BFloat16), false));
     let got_r = tch::no_grad(|| rep.forward_t(&xr.to_kind(Kind::BFloat16), false));

@@ -743,10 +743,10 @@ fn a_diff_stack_router_sees_the_last_frame_differences_of_its_stream() {
     // batches but from frame 2 on, so each batch mixes two histories.
     let mut got0 = Vec::new();
     let mut got1 = Vec::new();
-    for t in 0..5 {
-        let mut batch = vec![input(0, frames[t].shallow_clone())];
+    for (t, fr) in frames.iter().enumerate() {
+        let mut batch = vec![input(0, fr.shallow_clone())];
         if t >= 2 {
-            let mut f = input(1, frames[t].shallow_clone());
+            let mut f = input(1, fr.shallow_clone());
             f.new_sequence = t == 2;
             batch.push(f);
         }
@@ -775,8 +775,8 @@ fn a_diff_stack_router_sees_the_last_frame_differences_of_its_stream() {
             told_apart += 1;
         }
     };
-    for t in 0..5 {
-        check(&got0[t], t, 0, "stream 0");
+    for (t, g) in got0.iter().enumerate() {
+        check(g, t, 0, "stream 0");
     }
     for (i, t) in (2..5).enumerate() {
         check(&got1[i], t, 2, "stream 1");

@@ -258,6 +258,11 @@ pub fn profile(
             d => device_label(d),
         },
         dtype: weights_dtype(first.det),
+        layout: if first.det.inference.channels_last {
+            "channels-last".into()
+        } else {
+            "contiguous".into()
+        },
         batch: 1,
         synchronized: device.is_cuda(),
         threads: opts.threads,

@@ -140,6 +140,10 @@ pub struct LatencyProfile {
     /// The weights' dtype of the first branch (`f32`, `bf16`, `f16`).
     #[serde(default = "f32_name")]
     pub dtype: String,
+    /// The conv weights' memory layout: `contiguous` (NCHW) or `channels-last` (NHWC,
+    /// `--channels-last`).
+    #[serde(default = "contiguous")]
+    pub layout: String,
     /// Frames per forward (the streaming protocol runs one).
     #[serde(default = "one")]
     pub batch: usize,
@@ -172,6 +176,11 @@ fn unknown() -> String {
 fn f32_name() -> String {
     "f32".into()
 }
+
+fn contiguous() -> String {
+    "contiguous".into()
+}
+
 fn one() -> usize {
     1
 }
@@ -294,12 +303,17 @@ impl LatencyProfile {
         match &self.derived {
             Some(d) => format!("{} (derived from {})", d.name, d.from),
             None => format!(
-                "measured ({}{}, {} thread{})",
+                "measured ({}{}{}, {} thread{})",
                 self.device,
                 if self.dtype == "f32" {
                     String::new()
                 } else {
                     format!(" {}", self.dtype)
+                },
+                if self.layout == "channels-last" {
+                    " channels-last"
+                } else {
+                    ""
                 },
                 self.threads,
                 if self.threads == 1 { "" } else { "s" }
@@ -522,6 +536,7 @@ mod tests {
             device: "cpu".into(),
             device_name: "test".into(),
             dtype: "f32".into(),
+            layout: contiguous(),
             batch: 1,
             synchronized: false,
             threads: 1,

@@ -331,6 +331,7 @@ mod tests {
             device: "cpu".into(),
             device_name: "test".into(),
             dtype: "f32".into(),
+            layout: "contiguous".into(),
             batch: 1,
             synchronized: false,
             threads: 1,

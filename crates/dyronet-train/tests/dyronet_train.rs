@@ -774,6 +774,7 @@ fn the_latency_table_can_come_from_the_runtimes_profile() {
         device: "cpu".into(),
         device_name: "test".into(),
         dtype: "f32".into(),
+        layout: "contiguous".into(),
         batch: 1,
         synchronized: false,
         threads: 1,

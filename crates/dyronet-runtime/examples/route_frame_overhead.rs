@@ -1,7 +1,7 @@
 //! Router overhead against the fastest branch, measured before and after the one-resize router
 //! path in the same run (issue 15, item 6).
 //!
-//! `cargo run --release -p dyronet-runtime --example router_overhead -- [BANK.toml] [HxW] [RUNS]`
+//! `cargo run --release -p dyronet-runtime --example route_frame_overhead -- [BANK.toml] [HxW] [RUNS]`
 //! (defaults: examples/bank/bank.toml, 320x512, 200). One libtorch thread; medians of
 //! interleaved runs:
 //! * before, as `eval dyronet` timed it: the frame's u8 → f32 copy, its resize and the forward;
@@ -62,13 +62,13 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     for i in 0..runs + 10 {
         let t = Instant::now();
         let xf = to_f32(&raw);
-        let _ = route_frame(&r.net, &xf, Some(&rp));
+        let _ = route_frame(&r.net, &xf, std::slice::from_ref(&rp));
         let a = t.elapsed().as_secs_f64();
         let t = Instant::now();
         let _ = tch::no_grad(|| r.net.forward_frames(&r.net.resize(&x), &r.net.resize(&p)));
         let b = t.elapsed().as_secs_f64();
         let t = Instant::now();
-        let _ = route_frame(&r.net, &x, Some(&rp));
+        let _ = route_frame(&r.net, &x, std::slice::from_ref(&rp));
         let c = t.elapsed().as_secs_f64();
         for (j, br) in bank.branches.iter().enumerate() {
             let t = Instant::now();
