@@ -93,6 +93,10 @@ for p in f32 "$LOW"; do
   step "forward-$p" "$BIN" bench forward --models streamyolo-s,streamyolo-m,streamyolo-l \
     --size "$SIZE" --runs "$RUNS" --warmup "$WARMUP" --device "$DEVICE" --precision "$p" \
     --threads 1 --out "$OUT/forward-$p.json"
+  # The same with the conv weights channels-last (cuDNN's NHWC kernels; tensor cores in f16).
+  step "forward-$p-cl" "$BIN" bench forward --models streamyolo-s,streamyolo-m,streamyolo-l \
+    --size "$SIZE" --runs "$RUNS" --warmup "$WARMUP" --device "$DEVICE" --precision "$p" \
+    --channels-last --threads 1 --out "$OUT/forward-$p-cl.json"
   if "$PY" -c 'import torch' 2>/dev/null; then
     step "pytorch-$p" sh -c "'$PY' bench/pt_models.py streamyolo $H $W $RUNS $WARMUP $DEVICE $p 1 > '$OUT/pytorch-$p.json'"
   else
@@ -135,8 +139,8 @@ for f in sorted(os.listdir(vdir)) if os.path.isdir(vdir) else []:
     verify[f[:-5]] = load(os.path.join("verify", f))
 summary["verify"] = verify
 forward = {}
-for p in ("f32", "f16", "bf16"):
-    ours, pt = load(f"forward-{p}.json"), load(f"pytorch-{p}.json")
+for p, layout in [(p, l) for p in ("f32", "f16", "bf16") for l in ("", "-cl")]:
+    ours, pt = load(f"forward-{p}{layout}.json"), load(f"pytorch-{p}.json")
     if not ours:
         continue
     rows = ours.get("models", ours)
@@ -147,7 +151,7 @@ for p in ("f32", "f16", "bf16"):
             r["pytorch_min_ms"] = pt[k]["min_ms"]
             if r["ours_median_ms"] and pt[k]["median_ms"]:
                 r["ratio_median"] = r["ours_median_ms"] / pt[k]["median_ms"]
-        forward[f"{k} {p}"] = r
+        forward[f"{k} {p}{' channels-last' if layout else ''}"] = r
 summary["forward"] = forward
 if forward:
     md += ["", "| model | ours median / min ms | PyTorch eager median / min ms | ratio (median) |", "|---|---|---|---|"]
