@@ -81,6 +81,28 @@ fn bank_path(b: &Option<PathBuf>) -> anyhow::Result<PathBuf> {
     Ok(built)
 }
 
+/// The demo's bank (--bank, else the bundled one) in the inference form asked for.
+fn load_bank(d: &StreamDemo) -> anyhow::Result<(PathBuf, Bank)> {
+    let bp = bank_path(&d.bank)?;
+    let bank = d
+        .device
+        .load_bank_on(&bp, d.resolved)
+        .with_context(|| format!("bank {}", bp.display()))?;
+    Ok((bp, d.precision.prepare_bank(bank)?))
+}
+
+/// The profile's label, with the cross-profile note when there is one.
+fn profile_line(prof: &dyronet_stream::LatencyProfile, cross: &Option<String>) -> String {
+    format!(
+        "{}{}",
+        prof.label(),
+        cross
+            .as_deref()
+            .map(|c| format!(" ({c})"))
+            .unwrap_or_default()
+    )
+}
+
 pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let t0 = Instant::now();
     tch::set_num_threads(1);
@@ -128,12 +150,7 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     let ann = synth::annotation_path(&root, "val");
     let gt = CocoGt::read(&ann)?;
     // 2. The bank: branches, router and (when present) the MoE gate, every branch at one size.
-    let bp = bank_path(&d.bank)?;
-    let bank = d
-        .device
-        .load_bank_on(&bp, d.resolved)
-        .with_context(|| format!("bank {}", bp.display()))?;
-    let bank = d.precision.prepare_bank(bank)?;
+    let (bp, bank) = load_bank(d)?;
     // The MoE gate (SPEC §2.3): moe_gate.safetensors beside the bank when there is one (an
     // independently trained gate), else the trained router; none without either.
     let gate_file = bp
@@ -192,12 +209,8 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         cross,
     } = demo_profile(d, &bank, size)?;
     stages.println(format!(
-        "demo: latency profile {}{}",
-        prof.label(),
-        cross
-            .as_deref()
-            .map(|c| format!(" ({c})"))
-            .unwrap_or_default()
+        "demo: latency profile {}",
+        profile_line(&prof, &cross)
     ));
     stages.inc(1);
     // 4. Every strategy under simulated streaming.
@@ -1137,12 +1150,7 @@ pub fn run_video(d: &StreamDemo, video: &Path) -> anyhow::Result<()> {
     anyhow::ensure!(video.is_file(), "--video {}: no such file", video.display());
     std::fs::create_dir_all(&d.out)
         .with_context(|| format!("cannot create {}", d.out.display()))?;
-    let bp = bank_path(&d.bank)?;
-    let bank = d
-        .device
-        .load_bank_on(&bp, d.resolved)
-        .with_context(|| format!("bank {}", bp.display()))?;
-    let bank = d.precision.prepare_bank(bank)?;
+    let (bp, bank) = load_bank(d)?;
     anyhow::ensure!(
         bank.router.is_some(),
         "--video: the bank {} has no router to route the video's frames with",
@@ -1151,14 +1159,7 @@ pub fn run_video(d: &StreamDemo, video: &Path) -> anyhow::Result<()> {
     // The bundled bank's input size (the world it was trained on; --quick: the quick world's).
     let size = if d.quick { (160, 256) } else { (320, 512) };
     let p = demo_profile(d, &bank, size)?;
-    eprintln!(
-        "demo: latency profile {}{}",
-        p.prof.label(),
-        p.cross
-            .as_deref()
-            .map(|c| format!(" ({c})"))
-            .unwrap_or_default()
-    );
+    eprintln!("demo: latency profile {}", profile_line(&p.prof, &p.cross));
     drop(bank);
     let s = |p: &Path| p.display().to_string();
     let (results, saved) = (d.out.join("video_results.json"), d.out.join("video.mp4"));

@@ -14,7 +14,7 @@ use dyronet_data::fixtures;
 use dyronet_detectors::verify::{
     tensor, tolerance, verify_in, weights_files, Report, ATOL, FAMILIES, RTOL,
 };
-use dyronet_detectors::yolox::{decoded_tolerance, level_hw};
+use dyronet_detectors::yolox::{decoded_tolerance, level_hw, LevelRaw};
 use dyronet_detectors::zoo::Detector;
 use dyronet_nn::precision::{cpu_bf16, Inference, Precision};
 use serde_json::Value;
@@ -69,6 +69,35 @@ fn worst_check(r: &Report) -> String {
     format!("worst {}: {:.3e}", c.name, c.max_abs_err)
 }
 
+/// Model `b`'s head outputs and decoded boxes within the fixtures' f32 tolerance of model `a`'s
+/// (raw: |b − a| <= ATOL + RTOL|a|; decoded: that bound carried through decode); returns the
+/// largest raw difference.
+fn assert_same_outputs(
+    dir: &std::path::Path,
+    a: (&[LevelRaw], &Tensor),
+    b: (&[LevelRaw], &Tensor),
+) -> f64 {
+    let mut worst = 0.0f64;
+    for (x, y) in a.0.iter().zip(b.0) {
+        for (u, v) in [(&x.reg, &y.reg), (&x.obj, &y.obj), (&x.cls, &y.cls)] {
+            let d = (v - u).abs();
+            let tol = u.abs() * RTOL + ATOL;
+            let over = d.gt_tensor(&tol).sum(Kind::Int64).int64_value(&[]);
+            assert_eq!(over, 0, "{}: raw head outside tolerance", dir.display());
+            worst = worst.max(d.max().double_value(&[]));
+        }
+    }
+    let hw = level_hw(a.0);
+    let tol = decoded_tolerance(a.1, &hw, &[8, 16, 32], ATOL, RTOL);
+    let over = (b.1 - a.1)
+        .abs()
+        .gt_tensor(&tol)
+        .sum(Kind::Int64)
+        .int64_value(&[]);
+    assert_eq!(over, 0, "{}: decoded outside tolerance", dir.display());
+    worst
+}
+
 #[test]
 fn fused_f32_equals_unfused_on_every_model_fixture() {
     for (dir, m) in model_fixtures() {
@@ -86,24 +115,7 @@ fn fused_f32_equals_unfused_on_every_model_fixture() {
         let (x, past) = frames_of(&tf);
         let (raw0, dec0) = tch::no_grad(|| plain.model.forward_frames(&x, &past, false));
         let (raw1, dec1) = tch::no_grad(|| fused.model.forward_frames(&x, &past, false));
-        let mut worst = 0.0f64;
-        for (a, b) in raw0.iter().zip(&raw1) {
-            for (u, v) in [(&a.reg, &b.reg), (&a.obj, &b.obj), (&a.cls, &b.cls)] {
-                let d = (v - u).abs();
-                let tol = u.abs() * RTOL + ATOL;
-                let over = d.gt_tensor(&tol).sum(Kind::Int64).int64_value(&[]);
-                assert_eq!(over, 0, "{}: raw head outside tolerance", dir.display());
-                worst = worst.max(d.max().double_value(&[]));
-            }
-        }
-        let hw = level_hw(&raw0);
-        let tol = decoded_tolerance(&dec0, &hw, &[8, 16, 32], ATOL, RTOL);
-        let over = (&dec1 - &dec0)
-            .abs()
-            .gt_tensor(&tol)
-            .sum(Kind::Int64)
-            .int64_value(&[]);
-        assert_eq!(over, 0, "{}: decoded outside tolerance", dir.display());
+        let worst = assert_same_outputs(&dir, (&raw0, &dec0), (&raw1, &dec1));
         // Folding really changed the arithmetic (not the same forward run twice).
         assert!(
             !dec0.equal(&dec1),
@@ -153,24 +165,7 @@ fn channels_last_equals_the_contiguous_fused_form_on_every_model_fixture() {
         let (x, past) = frames_of(&tf);
         let (raw0, dec0) = tch::no_grad(|| plain.model.forward_frames(&x, &past, false));
         let (raw1, dec1) = tch::no_grad(|| cl.model.forward_frames(&x, &past, false));
-        let mut worst = 0.0f64;
-        for (a, b) in raw0.iter().zip(&raw1) {
-            for (u, v) in [(&a.reg, &b.reg), (&a.obj, &b.obj), (&a.cls, &b.cls)] {
-                let d = (v - u).abs();
-                let tol = u.abs() * RTOL + ATOL;
-                let over = d.gt_tensor(&tol).sum(Kind::Int64).int64_value(&[]);
-                assert_eq!(over, 0, "{}: raw head outside tolerance", dir.display());
-                worst = worst.max(d.max().double_value(&[]));
-            }
-        }
-        let hw = level_hw(&raw0);
-        let tol = decoded_tolerance(&dec0, &hw, &[8, 16, 32], ATOL, RTOL);
-        let over = (&dec1 - &dec0)
-            .abs()
-            .gt_tensor(&tol)
-            .sum(Kind::Int64)
-            .int64_value(&[]);
-        assert_eq!(over, 0, "{}: decoded outside tolerance", dir.display());
+        let worst = assert_same_outputs(&dir, (&raw0, &dec0), (&raw1, &dec1));
         assert!(
             !dec0.equal(&dec1),
             "{}: channels-last output bit-identical (the layout did not reach the kernels)",
