@@ -10,8 +10,8 @@ use dyronet_eval::stream::StreamOptions;
 use dyronet_stream::runtime::samples_from_file;
 use dyronet_stream::{
     simulate, streaming_oracle_cached, CachedBranch, DetectionCache, FixedPolicy, NoFeatures,
-    OracleOptions, Policy, RandomPolicy, RuntimeModel, Schedule, SimOptions, StrategyKind,
-    StrategySpec, StreamingOracle, TablePolicy,
+    OracleOptions, Policy, RandomPolicy, RuntimeModel, Schedule, SimOptions, StateTable,
+    StrategyKind, StrategySpec, StreamingOracle, TablePolicy,
 };
 use serde_json::{json, Value};
 
@@ -98,7 +98,10 @@ pub struct SimulateArgs {
     /// Branch selection per candidate frame: fixed:K (index or name), random[:SEED] (uniform per
     /// frame, keyed by sequence, frame and seed as in every command; default seed 0),
     /// table:FILE.json (a per-frame oracle or cached router
-    /// decisions: {"<image_id>": "NAME", ..., "default": "NAME"}) or streaming-oracle[:W] (with
+    /// decisions: {"<image_id>": "NAME", ..., "default": "NAME"}), state-table:FILE.json (a
+    /// branch per motion state, read from each image's "motion_state" in the annotations:
+    /// {"branches": {"stop": "NAME", ...}, "default": "NAME"}; `dyronet analyze state-table`
+    /// derives one from a decision table) or streaming-oracle[:W] (with
     /// hindsight, a branch per window of W frames, default 4, searched through this simulator:
     /// per window, each branch is simulated with the decisions so far and each branch after it,
     /// and the one whose outputs, paired as sAP pairs them, give the best COCO AP on the frames
@@ -189,16 +192,24 @@ fn runtime_model(
 }
 
 /// The strategies of `stream simulate` and the context its messages name.
-const SIMULATE_KINDS: [StrategyKind; 4] = [
+const SIMULATE_KINDS: [StrategyKind; 5] = [
     StrategyKind::Fixed,
     StrategyKind::Random,
     StrategyKind::Table,
+    StrategyKind::StateTable,
     StrategyKind::StreamingOracle,
 ];
 const SIMULATE_CONTEXT: &str = "`stream simulate` (cached detections: no frames to route on)";
 
-fn build_policy(spec: &StrategySpec, names: &[String]) -> anyhow::Result<Box<dyn Policy>> {
+fn build_policy(
+    spec: &StrategySpec,
+    names: &[String],
+    gt: &CocoGt,
+) -> anyhow::Result<Box<dyn Policy>> {
     Ok(match spec {
+        StrategySpec::StateTable(f) => {
+            Box::new(StateTable::read(f)?.policy(names, gt, &f.display().to_string())?)
+        }
         StrategySpec::Fixed(b) => Box::new(FixedPolicy(b.resolve(names)?)),
         StrategySpec::Random { seed } => Box::new(RandomPolicy::new(*seed)),
         StrategySpec::Table(f) => Box::new(TablePolicy::read(f, names)?),
@@ -356,7 +367,7 @@ fn simulate_cmd(a: &SimulateArgs) -> anyhow::Result<()> {
                 a.save_table.is_none(),
                 "--save-table writes the decisions of --strategy streaming-oracle[:W]"
             );
-            let mut policy = build_policy(&spec, &names)?;
+            let mut policy = build_policy(&spec, &names, &gt)?;
             simulate(&gt, &branches, policy.as_mut(), &NoFeatures, &opts)?
         }
     };

@@ -64,7 +64,10 @@ pub struct RunArgs {
     /// mean-diff (the largest branch when the mean frame difference is positive, else the
     /// smallest), moe (every branch runs; decoded outputs mixed by the gate's softmax before
     /// NMS; its runtime is the sum of the branches'), table:FILE.json ({"<image_id>": "NAME",
-    /// ..., "default": "NAME"}, as --save-table writes it) or streaming-oracle[:W] (simulated
+    /// ..., "default": "NAME"}, as --save-table writes it), state-table:FILE.json (a branch per
+    /// motion state, read from each image's "motion_state" in the annotations: {"branches":
+    /// {"stop": "NAME", ...}, "default": "NAME"}, see `dyronet analyze state-table`) or
+    /// streaming-oracle[:W] (simulated
     /// clock: with hindsight, a branch per window of W frames, default 4, searched through this
     /// very simulation — the schedule, the runtimes and the buffers a switch leaves stale: per
     /// window, each branch is simulated with the decisions so far and each branch after it, and
@@ -72,7 +75,7 @@ pub struct RunArgs {
     /// the window and the next (at least the slowest branch's latency) wins, ties to the faster
     /// branch; scored like every strategy by the true sAP, an estimate of a router's headroom,
     /// not a bound). The router, mean-diff and the gate look at ΔI_t against the frame
-    /// --history names; table and streaming-oracle are charged no decision.
+    /// --history names; table, state-table and streaming-oracle are charged no decision.
     #[arg(long, default_value = "router")]
     pub strategy: String,
     /// With --strategy streaming-oracle: write its decisions (every image id → branch name) as
@@ -399,6 +402,7 @@ pub fn run(a: &RunArgs) -> anyhow::Result<()> {
             &loader,
             (h, w),
             history,
+            &gt,
         )?),
     };
     eprintln!(

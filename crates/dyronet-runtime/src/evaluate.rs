@@ -62,7 +62,9 @@ impl Strategy {
                 StrategySpec::MeanDiff => Self::MeanDiff,
                 StrategySpec::Moe => Self::Moe,
                 StrategySpec::Oracle => Self::Oracle,
-                StrategySpec::Table(_) | StrategySpec::StreamingOracle { .. } => {
+                StrategySpec::Table(_)
+                | StrategySpec::StateTable(_)
+                | StrategySpec::StreamingOracle { .. } => {
                     return Err(RouterError::Config(format!(
                         "internal: {s} passed the offline evaluation's check"
                     )))

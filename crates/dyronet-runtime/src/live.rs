@@ -35,7 +35,7 @@ use dyronet_router::rules::{mean_diff_choice, route_frame, smallest_largest};
 use dyronet_router::{Bank, FrameFeed, SpeedRouter};
 use dyronet_stream::{
     DrawState, FixedPolicy, FrameContext, OutputSource, Policy, RandomPolicy, RuntimeModel,
-    RuntimeSampler, StrategyKind, StrategySpec, StreamError, TablePolicy,
+    RuntimeSampler, StateTable, StrategyKind, StrategySpec, StreamError, TablePolicy,
 };
 use tch::Tensor;
 
@@ -696,18 +696,22 @@ impl Policy for FramePolicy<'_> {
 /// The strategies the live path runs as a policy ([`build_policy`]); `streaming-oracle` is a
 /// search rather than a policy: `dyronet_stream::streaming_oracle` on a (memoised)
 /// [`LiveSource`] decides, and its table is then a policy like any other.
-pub const LIVE_STRATEGIES: [StrategyKind; 6] = [
+pub const LIVE_STRATEGIES: [StrategyKind; 7] = [
     StrategyKind::Router,
     StrategyKind::Fixed,
     StrategyKind::Random,
     StrategyKind::MeanDiff,
     StrategyKind::Moe,
     StrategyKind::Table,
+    StrategyKind::StateTable,
 ];
 
 /// The policy of `spec` over the branches `names` (parameter counts `params`) of `bank`:
 /// `moe` is [`FixedPolicy`] on the MoE index `names.len()` (the [`LiveSource`] needs a gate);
-/// `table:FILE` reads the file ([`TablePolicy::read`], branch names among `names`).
+/// `table:FILE` reads the file ([`TablePolicy::read`], branch names among `names`);
+/// `state-table:FILE` reads the per-state table ([`StateTable::read`]) and each frame's state from
+/// `gt`'s image records.
+#[allow(clippy::too_many_arguments)]
 pub fn build_policy<'b>(
     spec: &StrategySpec,
     names: &[String],
@@ -716,6 +720,7 @@ pub fn build_policy<'b>(
     loader: &Rc<RefCell<Loader>>,
     size: (usize, usize),
     history: History,
+    gt: &dyronet_data::CocoGt,
 ) -> Result<Box<dyn Policy + 'b>, RuntimeError> {
     let cfg = |e: StreamError| RuntimeError::Config(e.to_string());
     if let StrategySpec::StreamingOracle { .. } = spec {
@@ -727,6 +732,12 @@ pub fn build_policy<'b>(
         .map_err(cfg)?;
     let rule = match spec {
         StrategySpec::Table(f) => return Ok(Box::new(TablePolicy::read(f, names).map_err(cfg)?)),
+        StrategySpec::StateTable(f) => {
+            let t = StateTable::read(f).map_err(cfg)?;
+            return Ok(Box::new(
+                t.policy(names, gt, &f.display().to_string()).map_err(cfg)?,
+            ));
+        }
         StrategySpec::Fixed(b) => return Ok(Box::new(FixedPolicy(b.resolve(names).map_err(cfg)?))),
         StrategySpec::Random { seed } => return Ok(Box::new(RandomPolicy::new(*seed))),
         StrategySpec::Moe => return Ok(Box::new(FixedPolicy(names.len()))),

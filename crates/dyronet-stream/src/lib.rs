@@ -7,7 +7,7 @@
 //! * [`schedule`]: the toolkit's scheduling regimes ([`Schedule`]): latest available frame with
 //!   busy skipping, det-stride, the dynamic "shrinking-tail" rule, infinite GPUs.
 //! * [`policy`]: the [`Policy`] trait that picks a branch per frame, with fixed, seeded random,
-//!   table (oracle) and callback policies; [`strategy`]: the one strategy grammar
+//!   table (oracle), per-state ([`StatePolicy`]: a branch per motion state) and callback policies; [`strategy`]: the one strategy grammar
 //!   ([`StrategySpec`]) and the frame-keyed random choice every command shares.
 //! * [`profile`]: the typed, versioned latency profile ([`LatencyProfile`]) that
 //!   `dyronet bench latency` writes and the simulated clock charges.
@@ -38,8 +38,8 @@ pub use oracle::{
     OracleProgress, OracleStats, StreamingOracle,
 };
 pub use policy::{
-    FixedPolicy, FnPolicy, FrameContext, FrameFeatures, NoFeatures, Policy, RandomPolicy,
-    TablePolicy,
+    image_states, FixedPolicy, FnPolicy, FrameContext, FrameFeatures, NoFeatures, Policy,
+    RandomPolicy, StatePolicy, StateTable, TablePolicy, MOTION_STATE_FIELD,
 };
 pub use profile::{
     BranchLatency, Decision, Derivation, ForwardMode, LatencyProfile, Preset, Timing,

@@ -12,6 +12,9 @@
 //!                 with hindsight, a branch per window of W frames (default 4) searched through the
 //!                 streaming simulator (crate::oracle; simulated streaming runs)
 //! table:FILE      a branch per image id from a JSON file (cached-detection simulation)
+//! state-table:FILE
+//!                 a branch per state of the frame (its annotation's "motion_state") from a JSON
+//!                 file (crate::policy::StateTable): a policy told the ego's motion state
 //! ```
 //!
 //! Each command accepts the subset it can run ([`StrategySpec::check_supported`]) and says which
@@ -77,6 +80,7 @@ pub enum StrategyKind {
     Oracle,
     StreamingOracle,
     Table,
+    StateTable,
 }
 
 impl StrategyKind {
@@ -91,6 +95,7 @@ impl StrategyKind {
             Self::Oracle => "oracle",
             Self::StreamingOracle => "streaming-oracle[:W]",
             Self::Table => "table:FILE.json",
+            Self::StateTable => "state-table:FILE.json",
         }
     }
 }
@@ -111,10 +116,12 @@ pub enum StrategySpec {
         window: usize,
     },
     Table(PathBuf),
+    /// A branch per state of the frame ([`crate::policy::StateTable`]).
+    StateTable(PathBuf),
 }
 
 /// Every form of the grammar, for messages.
-pub const STRATEGY_FORMS: &str = "router, fixed:K (a branch index or name), random, random:SEED, mean-diff, moe, oracle, streaming-oracle, streaming-oracle:W (frames per decision, >= 1) or table:FILE.json";
+pub const STRATEGY_FORMS: &str = "router, fixed:K (a branch index or name), random, random:SEED, mean-diff, moe, oracle, streaming-oracle, streaming-oracle:W (frames per decision, >= 1), table:FILE.json or state-table:FILE.json";
 
 impl StrategySpec {
     /// Parse one strategy; the error lists every valid form.
@@ -153,6 +160,8 @@ impl StrategySpec {
                 },
                 Some(("table", "")) => return Err(bad("no file after \"table:\"; ")),
                 Some(("table", f)) => Self::Table(PathBuf::from(f)),
+                Some(("state-table", "")) => return Err(bad("no file after \"state-table:\"; ")),
+                Some(("state-table", f)) => Self::StateTable(PathBuf::from(f)),
                 _ => return Err(bad("")),
             },
         })
@@ -179,6 +188,7 @@ impl StrategySpec {
             Self::Oracle => StrategyKind::Oracle,
             Self::StreamingOracle { .. } => StrategyKind::StreamingOracle,
             Self::Table(_) => StrategyKind::Table,
+            Self::StateTable(_) => StrategyKind::StateTable,
         }
     }
 
@@ -222,6 +232,7 @@ impl fmt::Display for StrategySpec {
             Self::Oracle => write!(f, "oracle"),
             Self::StreamingOracle { window } => write!(f, "streaming-oracle:{window}"),
             Self::Table(p) => write!(f, "table:{}", p.display()),
+            Self::StateTable(p) => write!(f, "state-table:{}", p.display()),
         }
     }
 }
@@ -265,6 +276,7 @@ mod tests {
             "streaming-oracle:1",
             "streaming-oracle:30",
             "table:t.json",
+            "state-table:s.json",
         ] {
             let p = StrategySpec::parse(s).expect(s);
             assert_eq!(p.to_string(), s);
@@ -297,7 +309,16 @@ mod tests {
             StrategySpec::parse("random").expect("random"),
             StrategySpec::Random { seed: 0 }
         );
-        for bad in ["", "fixed:", "random:x", "rooter", "table:", "fixed"] {
+        for bad in [
+            "",
+            "fixed:",
+            "random:x",
+            "rooter",
+            "table:",
+            "fixed",
+            "state-table:",
+            "state-table",
+        ] {
             let e = StrategySpec::parse(bad).expect_err(bad).to_string();
             assert!(e.contains(STRATEGY_FORMS), "{bad}: {e}");
         }
