@@ -82,6 +82,11 @@ pub enum AnalyzeCommand {
     /// and absolute, with their relation to motion state and ego speed where known.
     #[command(after_long_help = FRAME_DIFF_HELP)]
     FrameDiff(FrameDiffArgs),
+    /// A branch per motion state, from a decision table (the streaming oracle's on a training
+    /// world): each state's majority branch, ties to the faster; replayed as strategy
+    /// state-table:FILE.json.
+    #[command(after_long_help = crate::state_table::HELP)]
+    StateTable(crate::state_table::StateTableArgs),
 }
 
 #[derive(Debug, Args)]
@@ -130,6 +135,7 @@ pub fn run(cmd: &AnalyzeCommand) -> anyhow::Result<()> {
     match cmd {
         AnalyzeCommand::Factors(a) => run_factors(a),
         AnalyzeCommand::FrameDiff(a) => frame_diff(a),
+        AnalyzeCommand::StateTable(a) => crate::state_table::run(a),
     }
 }
 

@@ -62,6 +62,17 @@ pub struct DemoArgs {
     /// bank's router is used; e.g. one trained with another E² target). Repeatable.
     #[arg(long, value_name = "LABEL=BANK.toml")]
     pub extra_router: Vec<String>,
+    /// Another strategy, evaluated as LABEL beside the others in the same runs and given the
+    /// same paired bootstrap intervals as the routers (LABEL minus every other strategy; with
+    /// the streaming oracle, the share of its headroom over the best fixed branch that LABEL
+    /// captures, overall and per motion state). STRATEGY: fixed:K, random:SEED, table:FILE.json
+    /// (a branch per image id) or state-table:FILE.json (a branch per motion state, read from
+    /// each frame's "motion_state" in the generated world's annotations: {"branches": {"stop":
+    /// "NAME", "straight": "NAME", "turning": "NAME"}}; `dyronet analyze state-table` derives one
+    /// from the streaming oracle's decisions on a training world). Table strategies are charged
+    /// no decision time. Repeatable. Example: --extra-strategy ego-state=state-table:T.json
+    #[arg(long, value_name = "LABEL=STRATEGY")]
+    pub extra_strategy: Vec<String>,
     /// Leave out the offline next-frame proxy (a second pass of every branch over every frame;
     /// the streaming comparison is unchanged).
     #[arg(long)]
@@ -156,6 +167,7 @@ pub fn run(a: &DemoArgs) -> anyhow::Result<()> {
             frames: a.frames.unwrap_or(if a.quick { 24 } else { 120 }),
             latency_profile: a.latency_profile.clone(),
             extra_routers: a.extra_router.clone(),
+            extra_strategies: a.extra_strategy.clone(),
             no_offline: a.no_offline,
             clip_s: a.clip_s,
             device: a.device.clone(),

@@ -22,7 +22,7 @@ use dyronet_runtime::live::{build_policy, History, LiveBranch, LiveSource};
 use dyronet_runtime::profiler::{ProfileOptions, ProfiledBranch};
 use dyronet_stream::{
     simulate_with, streaming_oracle_with, NoFeatures, OracleOptions, Outcome, Schedule, SimOptions,
-    StrategySpec,
+    StateTable, StrategyKind, StrategySpec, TablePolicy,
 };
 use dyronet_train::oracle::evaluate_with_progress;
 use serde_json::{json, Value};
@@ -33,6 +33,15 @@ use crate::stream_run::{load_gate, runtimes_from_profile, WithProgress};
 
 /// The bundled bank (repository-relative; the build's copy is the fallback).
 pub const BUNDLED_BANK: &str = "examples/bank/bank.toml";
+
+/// The strategies `--extra-strategy` takes: per-frame policies that need no other bank (another
+/// router is `--extra-router`; mean-diff, random, moe and every fixed branch already run).
+const EXTRA_KINDS: [StrategyKind; 4] = [
+    StrategyKind::Fixed,
+    StrategyKind::Random,
+    StrategyKind::Table,
+    StrategyKind::StateTable,
+];
 
 /// Settings of the streaming comparison.
 #[derive(Debug, Clone)]
@@ -49,6 +58,10 @@ pub struct StreamDemo {
     /// More routers over the same branches, `LABEL=BANK.toml`: each runs as strategy
     /// `router[LABEL]` (only the router of that bank is used).
     pub extra_routers: Vec<String>,
+    /// More per-frame strategies, `LABEL=STRATEGY` (fixed:K, random:SEED, table:FILE.json,
+    /// state-table:FILE.json): each runs as strategy LABEL, and gets the paired intervals the
+    /// routers get (LABEL minus every other strategy).
+    pub extra_strategies: Vec<String>,
     /// Leave out the offline next-frame proxy (the paper's offline metric, a second pass over
     /// every frame with every branch).
     pub no_offline: bool,
@@ -174,6 +187,32 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         );
         extra.push((label.to_string(), b));
     }
+    // The extra strategies, checked (and their files read) before any network runs.
+    let mut extra_st: Vec<(String, String)> = Vec::new();
+    for e in &d.extra_strategies {
+        let (label, st) = e
+            .split_once('=')
+            .with_context(|| format!("--extra-strategy {e}: expected LABEL=STRATEGY"))?;
+        let label = label.trim();
+        anyhow::ensure!(
+            !label.is_empty(),
+            "--extra-strategy {e}: the label before \"=\" is empty"
+        );
+        let spec = StrategySpec::parse_supported(st, &EXTRA_KINDS, "--extra-strategy")
+            .with_context(|| format!("--extra-strategy {e}"))?;
+        // Read the file now: a bad table should fail before minutes of networks.
+        let check: anyhow::Result<()> = match &spec {
+            StrategySpec::Table(f) => TablePolicy::read(f, &names).map(|_| ()).map_err(Into::into),
+            StrategySpec::StateTable(f) => StateTable::read(f)
+                .and_then(|t| t.policy(&names, &gt, &f.display().to_string()))
+                .map(|_| ())
+                .map_err(Into::into),
+            StrategySpec::Fixed(b) => b.resolve(&names).map(|_| ()).map_err(Into::into),
+            _ => Ok(()),
+        };
+        check.with_context(|| format!("--extra-strategy {e}"))?;
+        extra_st.push((label.to_string(), spec.to_string()));
+    }
     let k = names.len();
     stages.println(format!(
         "demo: bank {}: branches {} at {}x{}, router {}, MoE gate {}",
@@ -269,6 +308,18 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     for (label, b) in &extra {
         strategies.push((format!("router[{label}]"), "router".into(), b));
     }
+    for (label, st) in &extra_st {
+        strategies.push((label.clone(), st.clone(), &bank));
+    }
+    {
+        let mut seen = std::collections::BTreeSet::new();
+        for (label, _, _) in &strategies {
+            anyhow::ensure!(
+                seen.insert(label.as_str()) && label != "streaming-oracle" && label != "moe",
+                "two strategies are labelled \"{label}\": give --extra-strategy / --extra-router another LABEL"
+            );
+        }
+    }
     if gate.is_some() {
         strategies.push(("moe".into(), "moe".into(), &bank));
     }
@@ -309,7 +360,16 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
         let label = label.clone();
         stages.set_message(format!("strategy {label}"));
         let spec = StrategySpec::parse(st)?;
-        let mut pol = build_policy(&spec, &names, &params, Some(*rbank), &loader, size, history)?;
+        let mut pol = build_policy(
+            &spec,
+            &names,
+            &params,
+            Some(*rbank),
+            &loader,
+            size,
+            history,
+            &gt,
+        )?;
         let (runtimes, _) = runtimes_from_profile(&prof, &names, &spec, false, 0)?;
         let sim_names = if spec == StrategySpec::Moe {
             &moe_names
@@ -420,7 +480,8 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
     sims.insert("streaming-oracle".to_string(), o.simulation);
     // Statistics: 95 % paired bootstrap intervals over clips, sAP per motion state.
     stages.set_message("bootstrap intervals");
-    let stats = statistics(&gt, &rows, &sims, d.clip_s)?;
+    let extra_labels: Vec<String> = extra_st.iter().map(|(l, _)| l.clone()).collect();
+    let stats = statistics(&gt, &rows, &sims, d.clip_s, &extra_labels)?;
     for (r, st) in rows.iter_mut().zip(&stats.per_row) {
         if let Some(o) = r.as_object_mut() {
             for (k, v) in st {
@@ -630,13 +691,15 @@ struct Statistics {
 }
 
 /// 95 % paired bootstrap intervals over clips of `clip_s` seconds (2000 replicates, seed 0): each
-/// strategy's sAP, and the router minus each other strategy (every `router*` row against every
-/// non-router row); sAP per motion state; the streaming oracle minus the best fixed branch.
+/// strategy's sAP, and each router (every `router*` row) and each of the `extras` (the
+/// `--extra-strategy` labels) minus every other strategy; sAP per motion state; the streaming
+/// oracle minus the best fixed branch, with each router's and extra strategy's gain per state.
 fn statistics(
     gt: &CocoGt,
     rows: &[Value],
     sims: &BTreeMap<String, dyronet_stream::Simulation>,
     clip_s: f64,
+    extras: &[String],
 ) -> anyhow::Result<Statistics> {
     use dyronet_eval::bootstrap::{
         clip_frames, image_ids_where, subset_summary, BootstrapOptions, Clips, Replicates,
@@ -676,6 +739,11 @@ fn statistics(
     let routers: Vec<usize> = (0..labels.len())
         .filter(|&i| labels[i].starts_with("router"))
         .collect();
+    let extra_rows: Vec<usize> = (0..labels.len())
+        .filter(|&i| extras.contains(&labels[i]))
+        .collect();
+    // Every row whose differences against the others are reported: routers, then the extras.
+    let compared: Vec<usize> = routers.iter().chain(&extra_rows).copied().collect();
     let mut per_row = Vec::with_capacity(labels.len());
     let mut by_state_sap: Vec<BTreeMap<String, f64>> = Vec::new();
     let mut text = format!(
@@ -688,32 +756,38 @@ fn statistics(
         let mut m = serde_json::Map::new();
         m.insert("sap_interval".into(), ap(&reps.single(i)));
         let mut minus = serde_json::Map::new();
-        for &r in routers.iter().filter(|&&r| r != i) {
+        let mut extra_minus = serde_json::Map::new();
+        for &r in compared.iter().filter(|&&r| r != i) {
             let d = reps.difference(r, i);
-            minus.insert(labels[r].clone(), ap(&d));
-            if !labels[i].starts_with("router") || routers.len() > 1 {
-                let a = d.get("AP");
-                if let (Some(e), Some(lo), Some(hi)) = (
-                    a.and_then(|x| x.estimate),
-                    a.and_then(|x| x.lo),
-                    a.and_then(|x| x.hi),
-                ) {
-                    text += &format!(
-                        "  {} − {l}: {e:+.4} [{lo:+.4}, {hi:+.4}]{}\n",
-                        labels[r],
-                        if lo > 0.0 {
-                            "  (above zero)"
-                        } else if hi < 0.0 {
-                            "  (below zero)"
-                        } else {
-                            ""
-                        }
-                    );
-                }
+            if routers.contains(&r) {
+                minus.insert(labels[r].clone(), ap(&d));
+            } else {
+                extra_minus.insert(labels[r].clone(), ap(&d));
+            }
+            let a = d.get("AP");
+            if let (Some(e), Some(lo), Some(hi)) = (
+                a.and_then(|x| x.estimate),
+                a.and_then(|x| x.lo),
+                a.and_then(|x| x.hi),
+            ) {
+                text += &format!(
+                    "  {} − {l}: {e:+.4} [{lo:+.4}, {hi:+.4}]{}\n",
+                    labels[r],
+                    if lo > 0.0 {
+                        "  (above zero)"
+                    } else if hi < 0.0 {
+                        "  (below zero)"
+                    } else {
+                        ""
+                    }
+                );
             }
         }
         if !minus.is_empty() {
             m.insert("router_minus".into(), Value::Object(minus));
+        }
+        if !extra_minus.is_empty() {
+            m.insert("extra_minus".into(), Value::Object(extra_minus));
         }
         let mut bs = BTreeMap::new();
         for (st, ids) in &state_ids {
@@ -748,6 +822,28 @@ fn statistics(
                 .map(|(lo, hi)| format!("[{lo:+.4}, {hi:+.4}]"))
                 .unwrap_or_default()
         );
+        // The share of the oracle's headroom each extra strategy captures.
+        let mut extra_json = serde_json::Map::new();
+        for &e in &extra_rows {
+            let de = reps.difference(e, best);
+            let (gain, head) = (sap(e) - sap(best), sap(oi) - sap(best));
+            let share = (head > 0.0).then(|| gain / head);
+            text += &format!(
+                "  {} − best fixed: {gain:+.4} {}{}\n",
+                labels[e],
+                de.get("AP")
+                    .and_then(|a| a.lo.zip(a.hi))
+                    .map(|(lo, hi)| format!("[{lo:+.4}, {hi:+.4}]"))
+                    .unwrap_or_default(),
+                share
+                    .map(|x| format!(": {:.0} % of the oracle's headroom", 100.0 * x))
+                    .unwrap_or_default()
+            );
+            extra_json.insert(
+                labels[e].clone(),
+                json!({"minus_best_fixed": ap(&de), "share_of_headroom": share}),
+            );
+        }
         for (s, _) in &state_ids {
             let best_here = fixed
                 .iter()
@@ -779,10 +875,21 @@ fn statistics(
                     ))
                     .unwrap_or_default()
             );
+            // Each extra strategy's gain over the best fixed branch here, on the same line.
+            let mut extra_gain = serde_json::Map::new();
+            if !extra_rows.is_empty() {
+                text.pop(); // the line's "\n"
+                for &e in &extra_rows {
+                    let eg = by_state_sap[e][*s] - by_state_sap[best_here][*s];
+                    text += &format!("; {} {eg:+.4}", labels[e]);
+                    extra_gain.insert(labels[e].clone(), json!(eg));
+                }
+                text += "\n";
+            }
             st.insert(
                 s.to_string(),
                 json!({"oracle": by_state_sap[oi][*s], "best_fixed": labels[best_here], "best_fixed_sap": by_state_sap[best_here][*s], "headroom": g,
-                       "router_gain": router_share.map(|x| x.0)}),
+                       "router_gain": router_share.map(|x| x.0), "extra_gain": extra_gain}),
             );
         }
         oracle = json!({
@@ -790,6 +897,7 @@ fn statistics(
             "best_fixed": labels[best],
             "minus_best_fixed": ap(&d),
             "by_motion_state": st,
+            "extra_strategies": extra_json,
             "note": "an estimate of the headroom (a greedy hindsight search on a per-window AP stand-in, scored by true sAP), not a bound",
         });
     }

@@ -18,6 +18,7 @@ mod progress;
 mod report;
 mod results_png;
 mod router;
+mod state_table;
 mod stream;
 mod stream_run;
 mod train;

@@ -488,3 +488,117 @@ fn factors_give_per_clip_sap_and_the_rank_correlation() {
     assert!(e.contains("\"a\"") && e.contains("twice"), "{e}");
     std::fs::remove_dir_all(&dir).ok();
 }
+
+/// A latency profile with one constant forward time per branch (seconds).
+fn write_profile(path: &Path, branches: &[(&str, f64)]) {
+    let t = |x: f64| json!({"samples_s": [x], "median_s": x, "p90_s": x, "mean_s": x});
+    let b: serde_json::Map<String, Value> = branches
+        .iter()
+        .map(|(n, f)| {
+            (
+                n.to_string(),
+                json!({"mode": "streaming", "size": [64, 96], "forward": t(*f),
+                    "postprocess": t(0.001)}),
+            )
+        })
+        .collect();
+    let p = json!({"format": "dyronet-latency-profile", "version": 1, "device": "cpu",
+        "threads": 1, "size": [64, 96], "runs": 1, "warmup": 0, "branches": b,
+        "router": t(0.002), "mean_diff": t(0.0005)});
+    std::fs::write(path, p.to_string()).expect("profile");
+}
+
+#[test]
+fn state_table_is_each_states_majority_with_ties_to_the_faster_branch() {
+    let dir = std::env::temp_dir().join(format!("dyronet-analyze-{}-state", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("tmp");
+    // Branch "a" is the slower one (50 ms against 20 ms): a tie goes to "b", not to the first
+    // name. By hand: stop a a b → a; straight a b → tie → b; turning b b a → b.
+    let rows = [
+        (1, "stop", "a"),
+        (2, "stop", "a"),
+        (3, "stop", "b"),
+        (4, "straight", "a"),
+        (5, "straight", "b"),
+        (6, "turning", "b"),
+        (7, "turning", "b"),
+        (8, "turning", "a"),
+    ];
+    let mut images: Vec<Value> = rows
+        .iter()
+        .map(|(id, st, _)| json!({"id": id, "motion_state": st}))
+        .collect();
+    images.push(json!({"id": 9})); // undecided and stateless: not in the way
+    let ann = dir.join("train.json");
+    std::fs::write(
+        &ann,
+        json!({"images": images, "annotations": [], "categories": []}).to_string(),
+    )
+    .expect("ann");
+    let mut dec: serde_json::Map<String, Value> = rows
+        .iter()
+        .map(|(id, _, b)| (id.to_string(), json!(b)))
+        .collect();
+    dec.insert("default".into(), json!("a")); // not a decision
+    let decisions = dir.join("decisions.json");
+    std::fs::write(&decisions, Value::Object(dec.clone()).to_string()).expect("dec");
+    let profile = dir.join("profile.json");
+    write_profile(&profile, &[("a", 0.05), ("b", 0.02)]);
+    let out = dir.join("table.json");
+    let args = |d: &Path, o: &Path| {
+        vec![
+            "analyze".to_string(),
+            "state-table".into(),
+            "--decisions".into(),
+            s(d).into(),
+            "--annotations".into(),
+            s(&ann).into(),
+            "--profile".into(),
+            s(&profile).into(),
+            "--out".into(),
+            s(o).into(),
+        ]
+    };
+    let run = |v: &[String]| dyronet(&v.iter().map(String::as_str).collect::<Vec<_>>());
+    let o = run(&args(&decisions, &out));
+    assert!(o.status.success(), "{}", stderr(&o));
+    let text = stdout(&o);
+    assert!(
+        text.contains("fastest first: b, a") && text.contains("8 decisions"),
+        "{text}"
+    );
+    let t = read_json(&out);
+    assert_eq!(
+        t["branches"],
+        json!({"stop": "a", "straight": "b", "turning": "b"})
+    );
+    assert_eq!(t["field"], "motion_state");
+    assert_eq!(t["counts"]["stop"], json!({"a": 2, "b": 1}));
+    assert_eq!(t["counts"]["straight"], json!({"a": 1, "b": 1}));
+    assert!(t.get("default").is_none(), "{t}");
+    // --default adds the fallback; an unknown one is refused.
+    let mut v = args(&decisions, &out);
+    v.extend(["--default".to_string(), "a".to_string()]);
+    let o = run(&v);
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(read_json(&out)["default"], "a");
+    let mut v = args(&decisions, &out);
+    v.extend(["--default".to_string(), "c".to_string()]);
+    let o = run(&v);
+    assert!(
+        !o.status.success() && stderr(&o).contains("--default c"),
+        "{}",
+        stderr(&o)
+    );
+    // Decisions on an image the annotations do not state (another world's) are refused.
+    dec.insert("9".into(), json!("a"));
+    let other = dir.join("other.json");
+    std::fs::write(&other, Value::Object(dec).to_string()).expect("dec");
+    let o = run(&args(&other, &dir.join("never.json")));
+    let e = stderr(&o);
+    assert!(
+        !o.status.success() && e.contains("image id 9") && e.contains("motion_state"),
+        "{e}"
+    );
+    assert!(!dir.join("never.json").exists());
+}

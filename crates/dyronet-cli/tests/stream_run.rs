@@ -571,7 +571,23 @@ fn realtime_smoke() {
 fn quick_demo_writes_every_file() {
     let dir = tmpdir("demo");
     let out = dir.join("demo");
-    let o = ok(&["demo", "--quick", "--out", s(&out)]);
+    // A per-motion-state table as an extra strategy: nano when stopped or turning, tiny straight.
+    let table = dir.join("state_table.json");
+    std::fs::write(
+        &table,
+        serde_json::json!({"branches": {"stop": "nano", "straight": "tiny", "turning": "nano"}})
+            .to_string(),
+    )
+    .expect("table");
+    let extra = format!("ego=state-table:{}", table.display());
+    let o = ok(&[
+        "demo",
+        "--quick",
+        "--out",
+        s(&out),
+        "--extra-strategy",
+        &extra,
+    ]);
     let text = String::from_utf8_lossy(&o.stdout).into_owned();
     for f in [
         "summary.txt",
@@ -610,9 +626,45 @@ fn quick_demo_writes_every_file() {
             "random",
             "mean-diff",
             "router",
+            "ego",
             "moe",
             "streaming-oracle"
         ]
+    );
+    // The state table ran per frame on each frame's motion state, and got the routers' intervals.
+    let ego = &rows[5];
+    let by = ego["shares_by_motion_state"].as_object().expect("by state");
+    assert!(!by.is_empty(), "{ego}");
+    for (state, sh) in by {
+        let want = if state == "straight" { 1 } else { 0 };
+        assert_eq!(sh[want], 1.0, "{state}: {ego}");
+    }
+    for r in rows.iter().filter(|r| r["strategy"] != "ego") {
+        let d = &r["extra_minus"]["ego"];
+        let (lo, hi) = (d["lo"].as_f64().expect("lo"), d["hi"].as_f64().expect("hi"));
+        assert!(lo <= hi, "{r}");
+    }
+    assert!(
+        sm["streaming_oracle"]["extra_strategies"]["ego"]["minus_best_fixed"].is_object(),
+        "{}",
+        sm["streaming_oracle"]
+    );
+    assert!(text.contains("ego − fixed:tiny"), "{text}");
+    // A bad table fails before any network runs, naming the flag.
+    let bad = dir.join("bad_table.json");
+    std::fs::write(&bad, r#"{"branches": {"stop": "small"}}"#).expect("bad");
+    let e = stderr(&dyronet(&[
+        "demo",
+        "--quick",
+        "--no-offline",
+        "--out",
+        s(&dir.join("demo_bad")),
+        "--extra-strategy",
+        &format!("ego=state-table:{}", bad.display()),
+    ]));
+    assert!(
+        e.contains("--extra-strategy") && e.contains("no branch \"small\""),
+        "{e}"
     );
     // The bundled router was trained for the edge profile: the demo runs it by default, derived
     // from the profile measured here (which it keeps beside it).
@@ -663,7 +715,7 @@ fn quick_demo_writes_every_file() {
     }
     // Fixed strategies use one branch only; MoE runs the mixture (the virtual third branch).
     assert_eq!(rows[0]["shares"], serde_json::json!([1.0, 0.0]));
-    assert_eq!(rows[5]["shares"], serde_json::json!([0.0, 0.0, 1.0]));
+    assert_eq!(rows[6]["shares"], serde_json::json!([0.0, 0.0, 1.0]));
     assert!(
         text.contains("sAP of the router minus each other strategy"),
         "{text}"
