@@ -1097,6 +1097,64 @@ fn streaming_oracle_in_stream_simulate_replays_and_beats_the_fixed_branches() {
         oracle >= fast.max(slow),
         "oracle {oracle} fast {fast} slow {slow}"
     );
+    // A per-motion-state table runs exactly as the per-image table that spells it out frame by
+    // frame (slow when driving straight, fast otherwise), written here from the annotations.
+    let images = gt["images"].as_array().expect("images");
+    let state = |im: &Value| {
+        im["motion_state"]
+            .as_str()
+            .expect("motion_state")
+            .to_string()
+    };
+    let states: std::collections::BTreeSet<String> = images.iter().map(state).collect();
+    let pick = |st: &str| if st == "straight" { "slow" } else { "fast" };
+    let by_state: serde_json::Map<String, Value> = states
+        .iter()
+        .map(|st| (st.clone(), serde_json::json!(pick(st))))
+        .collect();
+    let by_image: serde_json::Map<String, Value> = images
+        .iter()
+        .map(|im| (im["id"].to_string(), serde_json::json!(pick(&state(im)))))
+        .collect();
+    let (st_file, img_file) = (dir.join("states.json"), dir.join("images.json"));
+    std::fs::write(
+        &st_file,
+        serde_json::json!({"branches": by_state}).to_string(),
+    )
+    .expect("states");
+    std::fs::write(&img_file, Value::Object(by_image).to_string()).expect("images");
+    let (st_out, img_out) = (dir.join("by_state.json"), dir.join("by_image.json"));
+    sim(&format!("state-table:{}", s(&st_file)), &st_out, &[]);
+    sim(&format!("table:{}", s(&img_file)), &img_out, &[]);
+    assert_eq!(read_json(&st_out), read_json(&img_out));
+    // A state the table does not list, without a default, is an error that names the state.
+    let partial = dir.join("partial.json");
+    std::fs::write(
+        &partial,
+        serde_json::json!({"branches": {"no-such-state": "fast"}}).to_string(),
+    )
+    .expect("partial");
+    let e = dyronet(&[
+        "stream",
+        "simulate",
+        "--annotations",
+        s(&ann),
+        "--dets",
+        &format!("fast={}", s(&off)),
+        "--runtime",
+        "0.02",
+        "--strategy",
+        &format!("state-table:{}", s(&partial)),
+        "--out",
+        s(&dir.join("x.json")),
+    ]);
+    let msg = stderr(&e);
+    assert!(
+        !e.status.success()
+            && states.iter().any(|st| msg.contains(&format!("\"{st}\"")))
+            && msg.contains("no \"default\""),
+        "{msg}"
+    );
     // The offline evaluation's oracle is another thing, and says so; a window of 0 frames is no
     // window.
     for (bad, want) in [
