@@ -571,7 +571,23 @@ fn realtime_smoke() {
 fn quick_demo_writes_every_file() {
     let dir = tmpdir("demo");
     let out = dir.join("demo");
-    let o = ok(&["demo", "--quick", "--out", s(&out)]);
+    // A per-motion-state table as an extra strategy: nano when stopped or turning, tiny straight.
+    let table = dir.join("state_table.json");
+    std::fs::write(
+        &table,
+        serde_json::json!({"branches": {"stop": "nano", "straight": "tiny", "turning": "nano"}})
+            .to_string(),
+    )
+    .expect("table");
+    let extra = format!("ego=state-table:{}", table.display());
+    let o = ok(&[
+        "demo",
+        "--quick",
+        "--out",
+        s(&out),
+        "--extra-strategy",
+        &extra,
+    ]);
     let text = String::from_utf8_lossy(&o.stdout).into_owned();
     for f in [
         "summary.txt",
@@ -610,9 +626,45 @@ fn quick_demo_writes_every_file() {
             "random",
             "mean-diff",
             "router",
+            "ego",
             "moe",
             "streaming-oracle"
         ]
+    );
+    // The state table ran per frame on each frame's motion state, and got the routers' intervals.
+    let ego = &rows[5];
+    let by = ego["shares_by_motion_state"].as_object().expect("by state");
+    assert!(!by.is_empty(), "{ego}");
+    for (state, sh) in by {
+        let want = if state == "straight" { 1 } else { 0 };
+        assert_eq!(sh[want], 1.0, "{state}: {ego}");
+    }
+    for r in rows.iter().filter(|r| r["strategy"] != "ego") {
+        let d = &r["extra_minus"]["ego"];
+        let (lo, hi) = (d["lo"].as_f64().expect("lo"), d["hi"].as_f64().expect("hi"));
+        assert!(lo <= hi, "{r}");
+    }
+    assert!(
+        sm["streaming_oracle"]["extra_strategies"]["ego"]["minus_best_fixed"].is_object(),
+        "{}",
+        sm["streaming_oracle"]
+    );
+    assert!(text.contains("ego − fixed:tiny"), "{text}");
+    // A bad table fails before any network runs, naming the flag.
+    let bad = dir.join("bad_table.json");
+    std::fs::write(&bad, r#"{"branches": {"stop": "small"}}"#).expect("bad");
+    let e = stderr(&dyronet(&[
+        "demo",
+        "--quick",
+        "--no-offline",
+        "--out",
+        s(&dir.join("demo_bad")),
+        "--extra-strategy",
+        &format!("ego=state-table:{}", bad.display()),
+    ]));
+    assert!(
+        e.contains("--extra-strategy") && e.contains("no branch \"small\""),
+        "{e}"
     );
     // The bundled router was trained for the edge profile: the demo runs it by default, derived
     // from the profile measured here (which it keeps beside it).
@@ -663,7 +715,7 @@ fn quick_demo_writes_every_file() {
     }
     // Fixed strategies use one branch only; MoE runs the mixture (the virtual third branch).
     assert_eq!(rows[0]["shares"], serde_json::json!([1.0, 0.0]));
-    assert_eq!(rows[5]["shares"], serde_json::json!([0.0, 0.0, 1.0]));
+    assert_eq!(rows[6]["shares"], serde_json::json!([0.0, 0.0, 1.0]));
     assert!(
         text.contains("sAP of the router minus each other strategy"),
         "{text}"
@@ -1044,6 +1096,64 @@ fn streaming_oracle_in_stream_simulate_replays_and_beats_the_fixed_branches() {
     assert!(
         oracle >= fast.max(slow),
         "oracle {oracle} fast {fast} slow {slow}"
+    );
+    // A per-motion-state table runs exactly as the per-image table that spells it out frame by
+    // frame (slow when driving straight, fast otherwise), written here from the annotations.
+    let images = gt["images"].as_array().expect("images");
+    let state = |im: &Value| {
+        im["motion_state"]
+            .as_str()
+            .expect("motion_state")
+            .to_string()
+    };
+    let states: std::collections::BTreeSet<String> = images.iter().map(state).collect();
+    let pick = |st: &str| if st == "straight" { "slow" } else { "fast" };
+    let by_state: serde_json::Map<String, Value> = states
+        .iter()
+        .map(|st| (st.clone(), serde_json::json!(pick(st))))
+        .collect();
+    let by_image: serde_json::Map<String, Value> = images
+        .iter()
+        .map(|im| (im["id"].to_string(), serde_json::json!(pick(&state(im)))))
+        .collect();
+    let (st_file, img_file) = (dir.join("states.json"), dir.join("images.json"));
+    std::fs::write(
+        &st_file,
+        serde_json::json!({"branches": by_state}).to_string(),
+    )
+    .expect("states");
+    std::fs::write(&img_file, Value::Object(by_image).to_string()).expect("images");
+    let (st_out, img_out) = (dir.join("by_state.json"), dir.join("by_image.json"));
+    sim(&format!("state-table:{}", s(&st_file)), &st_out, &[]);
+    sim(&format!("table:{}", s(&img_file)), &img_out, &[]);
+    assert_eq!(read_json(&st_out), read_json(&img_out));
+    // A state the table does not list, without a default, is an error that names the state.
+    let partial = dir.join("partial.json");
+    std::fs::write(
+        &partial,
+        serde_json::json!({"branches": {"no-such-state": "fast"}}).to_string(),
+    )
+    .expect("partial");
+    let e = dyronet(&[
+        "stream",
+        "simulate",
+        "--annotations",
+        s(&ann),
+        "--dets",
+        &format!("fast={}", s(&off)),
+        "--runtime",
+        "0.02",
+        "--strategy",
+        &format!("state-table:{}", s(&partial)),
+        "--out",
+        s(&dir.join("x.json")),
+    ]);
+    let msg = stderr(&e);
+    assert!(
+        !e.status.success()
+            && states.iter().any(|st| msg.contains(&format!("\"{st}\"")))
+            && msg.contains("no \"default\""),
+        "{msg}"
     );
     // The offline evaluation's oracle is another thing, and says so; a window of 0 frames is no
     // window.
