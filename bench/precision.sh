@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Reduced precision on this CPU: latency, offline COCO AP and verify errors of the demo bank's
 # branches (examples/bank/bank.toml: StreamYOLO nano + tiny) in f32 unfused, f32 fused and bf16,
+# fused f32 and bf16 again with the conv weights channels-last (--channels-last),
 # side by side in one run, release build, 1 libtorch thread. Writes OUT (default
 # runs/precision) with the raw files; bench/results/precision.md reports them.
 #
@@ -13,7 +14,8 @@ BIN=${BIN:-target/release/dyronet}
 FIX=${DYRONET_FIXTURES:-../shared/fixtures}
 RUNS=${RUNS:-30}
 mkdir -p "$OUT"
-MODES=("f32-unfused:--precision f32 --no-fuse" "f32-fused:--precision f32" "bf16:--precision bf16")
+MODES=("f32-unfused:--precision f32 --no-fuse" "f32-fused:--precision f32" "bf16:--precision bf16"
+       "f32-cl:--precision f32 --channels-last" "bf16-cl:--precision bf16 --channels-last")
 
 # 1. The synthetic val split (3 sequences x 100 frames at 320x512, world seed 2026: a world the
 #    bank never saw).
