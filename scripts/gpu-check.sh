@@ -154,7 +154,7 @@ for p, layout in [(p, l) for p in ("f32", "f16", "bf16") for l in ("", "-cl")]:
         forward[f"{k} {p}{' channels-last' if layout else ''}"] = r
 summary["forward"] = forward
 if forward:
-    md += ["", "| model | ours median / min ms | PyTorch eager median / min ms | ratio (median) |", "|---|---|---|---|"]
+    md += ["", "| model | ours median / min ms | PyTorch eager (contiguous) median / min ms | ratio (median) |", "|---|---|---|---|"]
     for k, r in forward.items():
         pt = f"{r['pytorch_median_ms']:.2f} / {r['pytorch_min_ms']:.2f}" if "pytorch_median_ms" in r else "–"
         ratio = f"{r['ratio_median']:.2f}" if "ratio_median" in r else "–"

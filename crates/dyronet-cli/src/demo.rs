@@ -45,18 +45,24 @@ pub struct DemoArgs {
     /// router's), and OUT/video.mp4 shows every frame with the output the stream shows then
     /// (boxes with class names and scores, the branch that computed it, its latency and whether
     /// it was on time); OUT/video_results.json holds the streaming results. A video has no
-    /// annotations, so nothing is scored.
+    /// annotations, so nothing is scored. The bank's branches run at 320x512 (the bundled bank's
+    /// size; 160x256 with --quick); the world's options do not apply.
     #[arg(long, value_name = "VIDEO")]
     pub video: Option<PathBuf>,
     /// Seed of the generated world (a world the bank never saw: the bundled bank was trained
     /// and tuned on other seeds, see examples/bank/README.md).
-    #[arg(long, value_name = "N", default_value_t = 2026)]
+    #[arg(
+        long,
+        value_name = "N",
+        default_value_t = 2026,
+        conflicts_with = "video"
+    )]
     pub world_seed: u64,
     /// Sequences of the generated world (default 6, 2 with --quick).
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", conflicts_with = "video")]
     pub sequences: Option<usize>,
     /// Frames per sequence at 30 fps (default 120, 24 with --quick).
-    #[arg(long, value_name = "N")]
+    #[arg(long, value_name = "N", conflicts_with = "video")]
     pub frames: Option<usize>,
     /// The simulated clock's latency profile: measured (the profile measured here), paper-gpu
     /// (branches at 21.3 .. 29.3 ms, inside one frame), edge (25 .. 50 ms: the fastest fits a
@@ -69,7 +75,7 @@ pub struct DemoArgs {
     pub latency_profile: Option<String>,
     /// Another router over the same branches, evaluated as strategy router[LABEL] (only that
     /// bank's router is used; e.g. one trained with another E² target). Repeatable.
-    #[arg(long, value_name = "LABEL=BANK.toml")]
+    #[arg(long, value_name = "LABEL=BANK.toml", conflicts_with = "video")]
     pub extra_router: Vec<String>,
     /// Another strategy, evaluated as LABEL beside the others in the same runs and given the
     /// same paired bootstrap intervals as the routers (LABEL minus every other strategy; with
@@ -80,15 +86,20 @@ pub struct DemoArgs {
     /// "NAME", "straight": "NAME", "turning": "NAME"}}; `dyronet analyze state-table` derives one
     /// from the streaming oracle's decisions on a training world). Table strategies are charged
     /// no decision time. Repeatable. Example: --extra-strategy ego-state=state-table:T.json
-    #[arg(long, value_name = "LABEL=STRATEGY")]
+    #[arg(long, value_name = "LABEL=STRATEGY", conflicts_with = "video")]
     pub extra_strategy: Vec<String>,
     /// Leave out the offline next-frame proxy (a second pass of every branch over every frame;
     /// the streaming comparison is unchanged).
-    #[arg(long)]
+    #[arg(long, conflicts_with = "video")]
     pub no_offline: bool,
     /// Clip length (seconds) of the 95 % paired bootstrap intervals: clips, not frames, are
     /// resampled, since frames a few seconds apart are dependent.
-    #[arg(long, value_name = "SECONDS", default_value_t = 2.0)]
+    #[arg(
+        long,
+        value_name = "SECONDS",
+        default_value_t = 2.0,
+        conflicts_with = "video"
+    )]
     pub clip_s: f64,
     #[command(flatten)]
     pub device: crate::device::DeviceArg,

@@ -215,6 +215,11 @@ pub fn run(d: &StreamDemo) -> anyhow::Result<Value> {
             !label.is_empty(),
             "--extra-strategy {e}: the label before \"=\" is empty"
         );
+        // The report tells the routers' rows by their "router" prefix.
+        anyhow::ensure!(
+            !label.starts_with("router"),
+            "--extra-strategy {e}: labels starting with \"router\" name the routers' rows; choose another LABEL"
+        );
         let spec = StrategySpec::parse_supported(st, &EXTRA_KINDS, "--extra-strategy")
             .with_context(|| format!("--extra-strategy {e}"))?;
         // Read the file now: a bad table should fail before minutes of networks.
@@ -1148,6 +1153,8 @@ fn annotate(
     out: &Path,
 ) -> anyhow::Result<()> {
     use dyronet_plot::frame::{Caption, Edge, FrameBox, RgbFrame};
+    let mut cat_ids: Vec<i64> = gt.categories.iter().map(|c| c.id).collect();
+    cat_ids.sort_unstable();
     let img = dyronet_data::preprocess::decode_file(path)?;
     let mut f = RgbFrame::from_bgr(img.width as u32, img.height as u32, &img.data)?;
     let boxes: Vec<FrameBox> = o
@@ -1158,7 +1165,8 @@ fn annotate(
         .filter(|((_, &s), _)| s >= 0.3)
         .map(|((b, &s), &l)| FrameBox {
             ltrb: *b,
-            class: usize::try_from(l).unwrap_or(0),
+            // The colour of the category's index among the sorted ids, as detect and stream run.
+            class: cat_ids.iter().position(|&c| c == l).unwrap_or(0),
             label: format!(
                 "{} {s:.2}",
                 gt.categories

@@ -47,7 +47,7 @@ impl PrecisionArgs {
             }
         }
         bank.prepare_inference(inf)
-            .map_err(|e| anyhow::anyhow!("--precision {}: {e}", inf))?;
+            .map_err(|e| anyhow::anyhow!("inference form {inf}: {e}"))?;
         Ok(bank)
     }
 }

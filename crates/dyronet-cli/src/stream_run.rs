@@ -75,7 +75,9 @@ pub struct RunArgs {
     /// the window and the next (at least the slowest branch's latency) wins, ties to the faster
     /// branch; scored like every strategy by the true sAP, an estimate of a router's headroom,
     /// not a bound). The router, mean-diff and the gate look at ΔI_t against the frame
-    /// --history names; table, state-table and streaming-oracle are charged no decision.
+    /// --history names (a router or gate with input diff-stack:N reads the true previous camera
+    /// frames t−1 … t−N whatever --history says); table, state-table and streaming-oracle are
+    /// charged no decision.
     #[arg(long, default_value = "router")]
     pub strategy: String,
     /// With --strategy streaming-oracle: write its decisions (every image id → branch name) as
@@ -632,13 +634,7 @@ fn save_stream_video(
                         .and_then(|rt| rt.get(j))
                         .map_or(String::new(), |r| format!(" in {:.1} ms", r * 1e3));
                     let branch = branch_of(k).map_or(String::new(), |b| format!(" by {b}"));
-                    // An output of frame k is on time from frame k + 1 (the first frame after it).
-                    let late = ii.saturating_sub(k).saturating_sub(1);
-                    let state = match late {
-                        0 => "on time".to_string(),
-                        1 => "1 frame late".to_string(),
-                        n => format!("{n} frames late"),
-                    };
+                    let (late, state) = deadline_state(ii, k);
                     (
                         dets,
                         vec![
@@ -677,6 +673,32 @@ fn save_stream_video(
     }
     let w = writer.context("--save-video: the split has no frames")?;
     Ok(w.finish()?)
+}
+
+/// How late the output of frame `computed_on` is when it is shown at frame `shown_at`, in frames,
+/// and in words: an output is on time from the first frame after the one it was computed on
+/// (sAP pairs frame t with the latest output finished before t).
+fn deadline_state(shown_at: usize, computed_on: usize) -> (usize, String) {
+    let late = shown_at.saturating_sub(computed_on).saturating_sub(1);
+    let words = match late {
+        0 => "on time".to_string(),
+        1 => "1 frame late".to_string(),
+        n => format!("{n} frames late"),
+    };
+    (late, words)
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn deadline_states() {
+        use super::deadline_state;
+        assert_eq!(deadline_state(5, 4), (0, "on time".to_string()));
+        assert_eq!(deadline_state(6, 4), (1, "1 frame late".to_string()));
+        assert_eq!(deadline_state(8, 4), (3, "3 frames late".to_string()));
+        // Shown on its own frame (an infinitely fast detector): on time.
+        assert_eq!(deadline_state(4, 4), (0, "on time".to_string()));
+    }
 }
 
 /// The streaming oracle on the live source, with a bar over the frames whose window is decided.

@@ -666,6 +666,17 @@ fn quick_demo_writes_every_file() {
         e.contains("--extra-strategy") && e.contains("no branch \"small\""),
         "{e}"
     );
+    // A label the report would take for a router's row is refused.
+    let e = stderr(&dyronet(&[
+        "demo",
+        "--quick",
+        "--no-offline",
+        "--out",
+        s(&dir.join("demo_bad")),
+        "--extra-strategy",
+        "router2=fixed:nano",
+    ]));
+    assert!(e.contains("name the routers' rows"), "{e}");
     // The bundled router was trained for the edge profile: the demo runs it by default, derived
     // from the profile measured here (which it keeps beside it).
     assert_eq!(

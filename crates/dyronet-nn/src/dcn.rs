@@ -96,7 +96,7 @@ pub fn deform_conv2d(x: &Tensor, offset: &Tensor, weight: &Tensor, g: DeformGeom
     let grid = Tensor::stack(&[gx, gy], -1).view([b, k * ho, wo, 2]);
     // bilinear = 0, zeros padding = 0.
     let sampled = x.to_kind(ck).grid_sampler(&grid.to_kind(ck), 0, 0, false);
-    let cols = sampled.view([b, c * k, ho * wo]).to_kind(weight.kind());
+    let cols = sampled.reshape([b, c * k, ho * wo]).to_kind(weight.kind());
     weight
         .reshape([o, c * k])
         .matmul(&cols)

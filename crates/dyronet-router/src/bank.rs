@@ -474,6 +474,13 @@ impl Bank {
             input: cfg.router.input,
             antialias: cfg.router.antialias,
         };
+        if cfg.router.feed == FrameFeed::Upstream && router_config.input.camera_history() {
+            return Err(RouterError::Config(format!(
+                "[router] input = \"{}\" with feed = \"upstream\": upstream's input slicing builds \
+                 one 3-channel input; a frame-difference stack needs feed = \"paper\"",
+                router_config.input
+            )));
+        }
         let router_ck: Option<(Checkpoint, String)> = match &cfg.router.weights {
             Some(p) => Some((read(p)?, resolve(p).display().to_string())),
             None => lora_full

@@ -337,9 +337,14 @@ impl<'b> Dispatcher<'b> {
                             let mut refs: Vec<Tensor> =
                                 st.resized.iter().map(Tensor::shallow_clone).collect();
                             if refs.is_empty() {
-                                if let Some(p) = st.past.front() {
-                                    refs.push(tch::no_grad(|| r.net.resize(p)));
-                                }
+                                // Frames held without a kept resize (the policy changed to the
+                                // router mid-stream): resize the ones the input needs.
+                                refs = st
+                                    .past
+                                    .iter()
+                                    .take(n)
+                                    .map(|p| tch::no_grad(|| r.net.resize(p)))
+                                    .collect();
                             }
                             // Frame t−1−j, the oldest kept one repeating (`now` with none).
                             for (j, slot) in slots.iter_mut().enumerate() {

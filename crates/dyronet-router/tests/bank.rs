@@ -797,4 +797,16 @@ fn a_diff_stack_router_sees_the_last_frame_differences_of_its_stream() {
         .expect_err("channel mismatch")
         .to_string();
     assert!(e.contains("diff-stack:2"), "{e}");
+    // Upstream's input slicing cannot build a stack: refused when the bank loads.
+    let p = write_bank(
+        &dir,
+        &format!(
+            "[router]\nweights = \"{}\"\ninput = \"diff-stack:3\"\nfeed = \"upstream\"\n",
+            w.display()
+        ),
+    );
+    let e = Bank::load(&p, Device::Cpu)
+        .expect_err("upstream feed")
+        .to_string();
+    assert!(e.contains("feed = \"paper\""), "{e}");
 }

@@ -687,10 +687,13 @@ impl Policy for FramePolicy<'_> {
                         // R(reference) (diff-stack: R(I_{t−1}) … R(I_{t−N})) was kept from when
                         // it was the frame (resized once); route_frame resizes this frame, kept
                         // for the frames after it.
+                        // Oldest first into the cache, so that the most recent frames (the
+                        // next decision's references) are evicted last.
                         let mut refs = Vec::new();
-                        for j in router_ref_frames(&r.net, k, reference) {
+                        for j in router_ref_frames(&r.net, k, reference).into_iter().rev() {
                             refs.push(self.resized(&r.net, sid, j)?);
                         }
+                        refs.reverse();
                         let (out, now) = route_frame(&r.net, &frame(k)?, &refs);
                         self.keep_resized(sid, k, now);
                         out

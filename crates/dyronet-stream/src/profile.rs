@@ -11,7 +11,8 @@
 //!
 //! ```json
 //! {"format": "dyronet-latency-profile", "version": 2, "device": "cpu",
-//!  "device_name": "Intel(R) Xeon(R) ...", "dtype": "f32", "batch": 1, "synchronized": false,
+//!  "device_name": "Intel(R) Xeon(R) ...", "dtype": "f32", "layout": "contiguous", "batch": 1,
+//!  "synchronized": false,
 //!  "threads": 1, "size": [600, 960], "runs": 50, "warmup": 10,
 //!  "branches": {"nano": {"mode": "streaming", "size": [600, 960],
 //!                        "forward": {"samples_s": [...], "median_s": ..., "p90_s": ..., "mean_s": ...},
