@@ -688,18 +688,6 @@ fn deadline_state(shown_at: usize, computed_on: usize) -> (usize, String) {
     (late, words)
 }
 
-#[cfg(test)]
-mod tests {
-    #[test]
-    fn deadline_states() {
-        use super::deadline_state;
-        assert_eq!(deadline_state(5, 4), (0, "on time".to_string()));
-        assert_eq!(deadline_state(6, 4), (1, "1 frame late".to_string()));
-        assert_eq!(deadline_state(8, 4), (3, "3 frames late".to_string()));
-        // Shown on its own frame (an infinitely fast detector): on time.
-        assert_eq!(deadline_state(4, 4), (0, "on time".to_string()));
-    }
-}
 
 /// The streaming oracle on the live source, with a bar over the frames whose window is decided.
 fn run_oracle(
@@ -750,5 +738,18 @@ fn report_sim(sim: &Simulation, names: &[String]) {
             per[i],
             100.0 * per[i] as f64 / sim.outputs().max(1) as f64
         );
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn deadline_states() {
+        use super::deadline_state;
+        assert_eq!(deadline_state(5, 4), (0, "on time".to_string()));
+        assert_eq!(deadline_state(6, 4), (1, "1 frame late".to_string()));
+        assert_eq!(deadline_state(8, 4), (3, "3 frames late".to_string()));
+        // Shown on its own frame (an infinitely fast detector): on time.
+        assert_eq!(deadline_state(4, 4), (0, "on time".to_string()));
     }
 }
