@@ -688,7 +688,6 @@ fn deadline_state(shown_at: usize, computed_on: usize) -> (usize, String) {
     (late, words)
 }
 
-
 /// The streaming oracle on the live source, with a bar over the frames whose window is decided.
 fn run_oracle(
     gt: &CocoGt,
