@@ -885,6 +885,60 @@ fn save_video_writes_every_frame_of_the_stream() {
     assert!((info.fps - 30.0).abs() < 1e-6, "{info:?}");
 }
 
+/// `--channels-last` on the live path (StreamYOLO's buffered features reused across frames, the
+/// router, a skipping schedule): the same timestamps and frames, and the same detections within
+/// the f32 rounding of the NHWC kernels, as the contiguous run.
+#[test]
+fn channels_last_streams_the_same_outputs() {
+    use dyronet_geom::matching::{compare, Rules};
+    let (dir, root, bank) = setup("channels-last", 2, 12);
+    let run = |extra: &[&str], out: &Path| {
+        let mut a = vec![
+            "stream",
+            "run",
+            "--bank",
+            s(&bank),
+            "--root",
+            s(&root),
+            "--strategy",
+            "router",
+            "--runtime",
+            "0.05",
+            "--size",
+            "64x96",
+            "--out",
+            s(out),
+            "--quiet",
+        ];
+        a.extend_from_slice(extra);
+        ok(&a);
+        read_json(out)
+    };
+    let plain = run(&[], &dir.join("plain.json"));
+    let cl = run(&["--channels-last"], &dir.join("cl.json"));
+    let seqs = plain.as_object().expect("object");
+    assert_eq!(seqs.len(), 2);
+    let rules = Rules {
+        score_threshold: Some(0.05),
+        ordered: false,
+        iou_tol: 0.01,
+        ..Rules::default()
+    };
+    let mut boxes = 0;
+    for (name, p) in seqs {
+        let c = &cl[name];
+        assert_eq!(p["timestamps"], c["timestamps"], "{name}");
+        assert_eq!(p["input_fidx"], c["input_fidx"], "{name}");
+        let (a, b) = (stream_outputs(c, 0.05), stream_outputs(p, 0.05));
+        for (k, (x, y)) in a.iter().zip(&b).enumerate() {
+            boxes += y.iter().filter(|d| d.score >= 0.05).count();
+            compare(x, y, &rules)
+                .assert_ok(&format!("{name} output {k}: channels-last vs contiguous"));
+        }
+    }
+    assert!(boxes > 0, "something to compare");
+}
+
 /// `stream run --strategy streaming-oracle:W`: the search runs on the live source (both
 /// histories: under true-previous the support passes' draws must be restored for every
 /// simulation), `--save-table` writes its decisions, and `stream run --strategy table:FILE`

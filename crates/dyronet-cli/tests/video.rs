@@ -201,40 +201,6 @@ fn missing_ffmpeg_is_a_clear_error() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// The outputs of a `stream run --out` sequence entry as matching sets, per output.
-fn stream_outputs(seq: &serde_json::Value, atol: f64) -> Vec<Vec<Detection>> {
-    seq["results"]
-        .as_array()
-        .expect("results")
-        .iter()
-        .map(|r| {
-            let boxes = r["bboxes_ltrb"].as_array().expect("boxes");
-            let labels = r["labels"].as_array().expect("labels");
-            let scores = r["scores"].as_array().expect("scores");
-            boxes
-                .iter()
-                .zip(labels)
-                .zip(scores)
-                .map(|((b, l), s)| {
-                    let b: Vec<f64> = b
-                        .as_array()
-                        .expect("box")
-                        .iter()
-                        .map(|v| v.as_f64().expect("f"))
-                        .collect();
-                    Detection::new(
-                        l.as_i64().expect("label"),
-                        [b[0], b[1], b[2], b[3]],
-                        s.as_f64().expect("score"),
-                        atol,
-                        0.0,
-                    )
-                })
-                .collect()
-        })
-        .collect()
-}
-
 #[test]
 fn stream_run_streams_a_video_at_its_own_rate() {
     need_ffmpeg();

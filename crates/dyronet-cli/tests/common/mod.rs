@@ -53,3 +53,40 @@ pub fn read_json(p: &Path) -> Value {
 pub fn s(p: &Path) -> &str {
     p.to_str().expect("utf8 path")
 }
+
+/// The outputs of a `stream run --out` sequence entry as matching sets, per output.
+pub fn stream_outputs(
+    seq: &serde_json::Value,
+    atol: f64,
+) -> Vec<Vec<dyronet_geom::matching::Detection>> {
+    seq["results"]
+        .as_array()
+        .expect("results")
+        .iter()
+        .map(|r| {
+            let boxes = r["bboxes_ltrb"].as_array().expect("boxes");
+            let labels = r["labels"].as_array().expect("labels");
+            let scores = r["scores"].as_array().expect("scores");
+            boxes
+                .iter()
+                .zip(labels)
+                .zip(scores)
+                .map(|((b, l), s)| {
+                    let b: Vec<f64> = b
+                        .as_array()
+                        .expect("box")
+                        .iter()
+                        .map(|v| v.as_f64().expect("f"))
+                        .collect();
+                    dyronet_geom::matching::Detection::new(
+                        l.as_i64().expect("label"),
+                        [b[0], b[1], b[2], b[3]],
+                        s.as_f64().expect("score"),
+                        atol,
+                        0.0,
+                    )
+                })
+                .collect()
+        })
+        .collect()
+}
