@@ -929,7 +929,9 @@ fn channels_last_streams_the_same_outputs() {
         let c = &cl[name];
         assert_eq!(p["timestamps"], c["timestamps"], "{name}");
         assert_eq!(p["input_fidx"], c["input_fidx"], "{name}");
-        let (a, b) = (stream_outputs(c, 0.05), stream_outputs(p, 0.05));
+        // Boxes of the fixture weights reach 1 000 px: the kernels' rounding grows with them
+        // (carried through exp in the decode), so the tolerance is relative as well.
+        let (a, b) = (stream_outputs(c, 0.05, 2e-4), stream_outputs(p, 0.05, 2e-4));
         for (k, (x, y)) in a.iter().zip(&b).enumerate() {
             boxes += y.iter().filter(|d| d.score >= 0.05).count();
             compare(x, y, &rules)

@@ -307,8 +307,8 @@ fn stream_run_streams_a_video_at_its_own_rate() {
         ..Rules::default()
     };
     let (v, f) = (
-        stream_outputs(&from_video, 2.0),
-        stream_outputs(&from_split, 2.0),
+        stream_outputs(&from_video, 2.0, 0.0),
+        stream_outputs(&from_split, 2.0, 0.0),
     );
     assert_eq!(v.len(), f.len());
     let mut boxes = 0;

@@ -54,10 +54,12 @@ pub fn s(p: &Path) -> &str {
     p.to_str().expect("utf8 path")
 }
 
-/// The outputs of a `stream run --out` sequence entry as matching sets, per output.
+/// The outputs of a `stream run --out` sequence entry as matching sets, per output, each value
+/// with tolerance `atol + rtol·|v|`.
 pub fn stream_outputs(
     seq: &serde_json::Value,
     atol: f64,
+    rtol: f64,
 ) -> Vec<Vec<dyronet_geom::matching::Detection>> {
     seq["results"]
         .as_array()
@@ -83,7 +85,7 @@ pub fn stream_outputs(
                         [b[0], b[1], b[2], b[3]],
                         s.as_f64().expect("score"),
                         atol,
-                        0.0,
+                        rtol,
                     )
                 })
                 .collect()
