@@ -201,29 +201,28 @@ fn missing_ffmpeg_is_a_clear_error() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-#[test]
-fn stream_run_streams_a_video_at_its_own_rate() {
-    need_ffmpeg();
-    let dir = tmpdir("stream");
+/// A synthetic world of `seqs` val sequences × `frames` frames at `size` in DIR/world, and its first
+/// sequence written by `data to-video` as a lossless 15 fps video DIR/clip.mkv.
+fn lossless_clip(dir: &Path, seqs: usize, frames: usize, size: &str) -> (PathBuf, PathBuf) {
     let root = dir.join("world");
+    let (seqs, frames) = (seqs.to_string(), frames.to_string());
     ok(&[
         "data",
         "synth",
         "--out",
         s(&root),
         "--sequences",
-        "2",
+        &seqs,
         "--frames",
-        "12",
+        &frames,
         "--size",
-        "64x96",
+        size,
         "--split-ratio",
         "0",
         "--force",
         "--quiet",
     ]);
     let vid = dir.join("clip.mkv");
-    // 15 fps: a rate other than the annotations' 30, so the run must take the file's.
     ok(&[
         "data",
         "to-video",
@@ -239,6 +238,15 @@ fn stream_run_streams_a_video_at_its_own_rate() {
         "15",
         "--lossless",
     ]);
+    (root, vid)
+}
+
+#[test]
+fn stream_run_streams_a_video_at_its_own_rate() {
+    need_ffmpeg();
+    let dir = tmpdir("stream");
+    // 15 fps: a rate other than the annotations' 30, so the run must take the file's.
+    let (root, vid) = lossless_clip(&dir, 2, 12, "64x96");
     let fx = fixtures::root();
     let bank = dir.join("bank.toml");
     std::fs::write(
@@ -370,39 +378,7 @@ fn stream_run_streams_a_video_at_its_own_rate() {
 fn demo_routes_ones_own_video() {
     need_ffmpeg();
     let dir = tmpdir("demo");
-    let root = dir.join("world");
-    ok(&[
-        "data",
-        "synth",
-        "--out",
-        s(&root),
-        "--sequences",
-        "1",
-        "--frames",
-        "10",
-        "--size",
-        "160x256",
-        "--split-ratio",
-        "0",
-        "--force",
-        "--quiet",
-    ]);
-    let vid = dir.join("own.mkv");
-    ok(&[
-        "data",
-        "to-video",
-        "--root",
-        s(&root),
-        "--split",
-        "val",
-        "--sequence",
-        "0",
-        "--out",
-        s(&vid),
-        "--fps",
-        "15",
-        "--lossless",
-    ]);
+    let (_, vid) = lossless_clip(&dir, 1, 10, "160x256");
     let out = dir.join("demo");
     let o = dyronet(&[
         "demo",
