@@ -1201,20 +1201,26 @@ fn streaming_oracle_in_stream_simulate_replays_and_beats_the_fixed_branches() {
         serde_json::json!({"branches": {"no-such-state": "fast"}}).to_string(),
     )
     .expect("partial");
-    let e = dyronet(&[
-        "stream",
-        "simulate",
-        "--annotations",
-        s(&ann),
-        "--dets",
-        &format!("fast={}", s(&off)),
-        "--runtime",
-        "0.02",
-        "--strategy",
-        &format!("state-table:{}", s(&partial)),
-        "--out",
-        s(&dir.join("x.json")),
-    ]);
+    // One branch and a constant runtime: a run that must be refused before it simulates.
+    let refused = |strategy: &str| {
+        let fast = format!("fast={}", s(&off));
+        let out = dir.join("x.json");
+        dyronet(&[
+            "stream",
+            "simulate",
+            "--annotations",
+            s(&ann),
+            "--dets",
+            &fast,
+            "--runtime",
+            "0.02",
+            "--strategy",
+            strategy,
+            "--out",
+            s(&out),
+        ])
+    };
+    let e = refused(&format!("state-table:{}", s(&partial)));
     let msg = stderr(&e);
     assert!(
         !e.status.success()
@@ -1228,20 +1234,7 @@ fn streaming_oracle_in_stream_simulate_replays_and_beats_the_fixed_branches() {
         ("oracle", "lowest loss on each frame"),
         ("streaming-oracle:0", "integer >= 1"),
     ] {
-        let e = dyronet(&[
-            "stream",
-            "simulate",
-            "--annotations",
-            s(&ann),
-            "--dets",
-            &format!("fast={}", s(&off)),
-            "--runtime",
-            "0.02",
-            "--strategy",
-            bad,
-            "--out",
-            s(&dir.join("x.json")),
-        ]);
+        let e = refused(bad);
         assert!(!e.status.success(), "{bad}");
         assert!(stderr(&e).contains(want), "{bad}: {}", stderr(&e));
     }
